@@ -1,0 +1,352 @@
+//! Collision geometry on `parry2d` (f64): the vehicle footprint against the static map polygons and
+//! against moving boxes at a time `t`.
+//!
+//! * `clearance` is the minimum distance between the footprint and the obstacles, `0` when they touch
+//!   or overlap, capped at a caller-given `cap` (distances beyond the cap are not needed by anyone and
+//!   the cap lets a bounding-box cull skip far obstacles).
+//! * The batch form evaluates `B` trajectories x `L` poses x all obstacles, as the safety filter needs.
+//!
+//! Non-convex polygons are split into triangles (ear clipping) so every shape is convex for parry.
+
+use crate::map::{is_convex, signed_area, StaticMap};
+use crate::pose::Pose;
+use crate::scene::MovingBox;
+use crate::vehicle::Vehicle;
+use parry2d_f64::math::{Pose as Iso, Vector};
+use parry2d_f64::query;
+use parry2d_f64::shape::{ConvexPolygon, Cuboid};
+
+/// Why a map could not be turned into collision shapes.
+#[derive(Debug, thiserror::Error)]
+pub enum GeometryError {
+    #[error("polygon {0} cannot be made into convex pieces (degenerate or self-intersecting)")]
+    Degenerate(usize),
+}
+
+/// An axis-aligned box `[x_min, y_min, x_max, y_max]`.
+pub type Aabb = [f64; 4];
+
+fn aabb_of(points: &[[f64; 2]]) -> Aabb {
+    let mut a = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    for p in points {
+        a = [a[0].min(p[0]), a[1].min(p[1]), a[2].max(p[0]), a[3].max(p[1])];
+    }
+    a
+}
+
+/// Distance from a point to an AABB (0 inside).
+fn point_aabb_distance(x: f64, y: f64, a: &Aabb) -> f64 {
+    let dx = (a[0] - x).max(0.0).max(x - a[2]);
+    let dy = (a[1] - y).max(0.0).max(y - a[3]);
+    dx.hypot(dy)
+}
+
+/// Split a simple polygon into triangles by ear clipping (O(n^2), maps have few vertices).
+pub fn triangulate(poly: &[[f64; 2]]) -> Option<Vec<[[f64; 2]; 3]>> {
+    let n = poly.len();
+    if n < 3 {
+        return None;
+    }
+    let mut idx: Vec<usize> = (0..n).collect();
+    if signed_area(poly) < 0.0 {
+        idx.reverse();
+    }
+    let cross = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+    let mut tris = Vec::with_capacity(n - 2);
+    let mut guard = 0;
+    while idx.len() > 3 {
+        guard += 1;
+        if guard > 10 * n * n {
+            return None;
+        }
+        let m = idx.len();
+        let mut clipped = false;
+        for i in 0..m {
+            let (ia, ib, ic) = (idx[(i + m - 1) % m], idx[i], idx[(i + 1) % m]);
+            let (a, b, c) = (poly[ia], poly[ib], poly[ic]);
+            if cross(a, b, c) <= 1e-14 {
+                continue; // reflex or collinear
+            }
+            let inside = idx.iter().any(|&j| {
+                j != ia && j != ib && j != ic && {
+                    let p = poly[j];
+                    cross(a, b, p) >= 0.0 && cross(b, c, p) >= 0.0 && cross(c, a, p) >= 0.0
+                }
+            });
+            if !inside {
+                tris.push([a, b, c]);
+                idx.remove(i);
+                clipped = true;
+                break;
+            }
+        }
+        if !clipped {
+            return None;
+        }
+    }
+    tris.push([poly[idx[0]], poly[idx[1]], poly[idx[2]]]);
+    Some(tris)
+}
+
+/// The static obstacles as convex parry shapes with their bounding boxes.
+pub struct StaticWorld {
+    shapes: Vec<(ConvexPolygon, Aabb)>,
+}
+
+impl StaticWorld {
+    /// Build the collision shapes of a map.
+    pub fn new(map: &StaticMap) -> Result<Self, GeometryError> {
+        let mut shapes = Vec::new();
+        for (i, poly) in map.polygons.iter().enumerate() {
+            let pieces: Vec<Vec<[f64; 2]>> = if is_convex(poly) {
+                vec![poly.clone()]
+            } else {
+                triangulate(poly).ok_or(GeometryError::Degenerate(i))?.into_iter().map(|t| t.to_vec()).collect()
+            };
+            for piece in pieces {
+                let pts: Vec<Vector> = piece.iter().map(|p| Vector::new(p[0], p[1])).collect();
+                let shape = ConvexPolygon::from_convex_hull(&pts).ok_or(GeometryError::Degenerate(i))?;
+                shapes.push((shape, aabb_of(&piece)));
+            }
+        }
+        Ok(Self { shapes })
+    }
+
+    /// Number of convex pieces.
+    pub fn len(&self) -> usize {
+        self.shapes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.shapes.is_empty()
+    }
+
+    /// Minimum distance between the footprint at `pose` and the static obstacles, capped at `cap`;
+    /// 0 when touching or overlapping.
+    pub fn clearance(&self, vehicle: &Vehicle, pose: &Pose, cap: f64) -> f64 {
+        let car = CarShape::new(vehicle);
+        self.clearance_of(&car, pose, cap)
+    }
+
+    /// True when the footprint at `pose` touches or overlaps a static obstacle.
+    pub fn collides(&self, vehicle: &Vehicle, pose: &Pose) -> bool {
+        self.clearance(vehicle, pose, 1e-6) <= 0.0
+    }
+
+    fn clearance_of(&self, car: &CarShape, pose: &Pose, cap: f64) -> f64 {
+        let (iso, cx, cy) = car.placement(pose);
+        let mut best = cap;
+        for (shape, aabb) in &self.shapes {
+            // The car lies within `radius` of its centre: skip shapes that cannot come closer than `best`.
+            if point_aabb_distance(cx, cy, aabb) - car.radius >= best {
+                continue;
+            }
+            let d = query::distance(&iso, &car.cuboid, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
+            best = best.min(d.max(0.0));
+            if best <= 0.0 {
+                return 0.0;
+            }
+        }
+        best
+    }
+}
+
+/// The footprint as a parry cuboid plus what is needed to place it.
+struct CarShape {
+    cuboid: Cuboid,
+    offset: f64,
+    radius: f64,
+}
+
+impl CarShape {
+    fn new(v: &Vehicle) -> Self {
+        let (hl, hw) = (v.length() / 2.0, v.width / 2.0);
+        Self { cuboid: Cuboid::new(Vector::new(hl, hw)), offset: v.center_offset(), radius: hl.hypot(hw) }
+    }
+
+    fn placement(&self, pose: &Pose) -> (Iso, f64, f64) {
+        let cx = pose.x + self.offset * pose.yaw.cos();
+        let cy = pose.y + self.offset * pose.yaw.sin();
+        (Iso::new(Vector::new(cx, cy), pose.yaw), cx, cy)
+    }
+}
+
+/// Minimum distance between the footprint at `pose` and a box of `length` x `width` centred at
+/// `center` (heading along the length); 0 when touching or overlapping.
+pub fn footprint_box_clearance(vehicle: &Vehicle, pose: &Pose, center: &Pose, length: f64, width: f64) -> f64 {
+    let car = CarShape::new(vehicle);
+    let (iso, _, _) = car.placement(pose);
+    let b = Cuboid::new(Vector::new(length / 2.0, width / 2.0));
+    let biso = Iso::new(Vector::new(center.x, center.y), center.yaw);
+    query::distance(&iso, &car.cuboid, &biso, &b).map(|d| d.distance.max(0.0)).unwrap_or(0.0)
+}
+
+/// Corners of a box of `length` x `width` centred at `center` (counter-clockwise).
+pub fn box_corners(center: &Pose, length: f64, width: f64) -> [[f64; 2]; 4] {
+    let (s, c) = center.yaw.sin_cos();
+    let (hl, hw) = (length / 2.0, width / 2.0);
+    [[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]]
+        .map(|[lx, ly]| [center.x + c * lx - s * ly, center.y + s * lx + c * ly])
+}
+
+/// Everything the footprint can hit: the static map and the moving boxes.
+pub struct Obstacles<'a> {
+    pub world: &'a StaticWorld,
+    pub boxes: &'a [MovingBox],
+}
+
+impl<'a> Obstacles<'a> {
+    pub fn new(world: &'a StaticWorld, boxes: &'a [MovingBox]) -> Self {
+        Self { world, boxes }
+    }
+
+    /// Clearance of the footprint at `pose` at time `t` (moving boxes where they are at `t`),
+    /// capped at `cap`, 0 when touching.
+    pub fn clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
+        let car = CarShape::new(vehicle);
+        self.clearance_with(&car, vehicle, pose, t, cap)
+    }
+
+    /// Clearance to the moving boxes only.
+    pub fn box_clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
+        let car = CarShape::new(vehicle);
+        let (_, cx, cy) = car.placement(pose);
+        let mut best = cap;
+        for b in self.boxes {
+            let c = b.pose_at(t);
+            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= best {
+                continue;
+            }
+            best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
+        }
+        best
+    }
+
+    fn clearance_with(&self, car: &CarShape, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
+        let mut best = self.world.clearance_of(car, pose, cap);
+        if best <= 0.0 {
+            return 0.0;
+        }
+        let (_, cx, cy) = car.placement(pose);
+        for b in self.boxes {
+            let c = b.pose_at(t);
+            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= best {
+                continue;
+            }
+            best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
+        }
+        best
+    }
+
+    /// True when the footprint at `pose` touches anything at time `t`.
+    pub fn collides(&self, vehicle: &Vehicle, pose: &Pose, t: f64) -> bool {
+        self.clearance(vehicle, pose, t, 1e-6) <= 0.0
+    }
+
+    /// Batch clearance: `poses` holds `B` trajectories of `L = times.len()` poses each, row-major
+    /// (`poses[b * L + j]` is at time `times[j]`). Returns the `B x L` clearances, row-major.
+    pub fn batch_clearance(&self, vehicle: &Vehicle, poses: &[Pose], times: &[f64], cap: f64) -> Vec<f64> {
+        let car = CarShape::new(vehicle);
+        let l = times.len().max(1);
+        poses
+            .iter()
+            .enumerate()
+            .map(|(k, p)| self.clearance_with(&car, vehicle, p, times[k % l], cap))
+            .collect()
+    }
+
+    /// Minimum clearance of each of the `B` trajectories in a batch (see [`Self::batch_clearance`]).
+    pub fn batch_min_clearance(&self, vehicle: &Vehicle, poses: &[Pose], times: &[f64], cap: f64) -> Vec<f64> {
+        let l = times.len().max(1);
+        self.batch_clearance(vehicle, poses, times, cap)
+            .chunks(l)
+            .map(|c| c.iter().copied().fold(f64::INFINITY, f64::min))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::StaticMap;
+
+    fn unit_car() -> Vehicle {
+        // A car whose footprint is a 1 x 0.5 box starting 0.25 behind the axle: x in [-0.25, 0.75].
+        Vehicle { wheelbase: 0.5, front_overhang: 0.25, rear_overhang: 0.25, width: 0.5, ..Vehicle::f1tenth() }
+    }
+
+    fn wall_at_x(x0: f64) -> StaticMap {
+        StaticMap { polygons: vec![vec![[x0, -5.0], [x0 + 1.0, -5.0], [x0 + 1.0, 5.0], [x0, 5.0]]] }
+    }
+
+    #[test]
+    fn clearance_to_a_wall_matches_hand_computation() {
+        let w = StaticWorld::new(&wall_at_x(2.0)).unwrap();
+        let car = unit_car();
+        // Front bumper at x = 0.75: 1.25 m to the wall.
+        assert!((w.clearance(&car, &Pose::new(0.0, 0.0, 0.0), 10.0) - 1.25).abs() < 1e-9);
+        // Facing away: the rear bumper is at -0.25 ... the front at 0.75 still points +x? No: yaw pi
+        // puts the front at x = -0.75 and the rear bumper at x = 0.25: 1.75 m.
+        assert!((w.clearance(&car, &Pose::new(0.0, 0.0, std::f64::consts::PI), 10.0) - 1.75).abs() < 1e-9);
+        // Rotated 90 degrees: half-width 0.25 to the side: 1.75 m.
+        assert!((w.clearance(&car, &Pose::new(0.0, 0.0, std::f64::consts::FRAC_PI_2), 10.0) - 1.75).abs() < 1e-9);
+        // 45 degrees: the farthest corner in x is at 0.75 cos45 + 0.25 sin45 = 0.7071.
+        let d = w.clearance(&car, &Pose::new(0.0, 0.0, std::f64::consts::FRAC_PI_4), 10.0);
+        assert!((d - (2.0 - 0.75 * 0.5f64.sqrt() - 0.25 * 0.5f64.sqrt())).abs() < 1e-9, "{d}");
+        // Cap.
+        assert_eq!(w.clearance(&car, &Pose::new(0.0, 0.0, 0.0), 0.5), 0.5);
+        // Touching and overlapping give 0 and count as collisions.
+        assert_eq!(w.clearance(&car, &Pose::new(1.25, 0.0, 0.0), 10.0), 0.0);
+        assert!(w.collides(&car, &Pose::new(1.25, 0.0, 0.0)));
+        assert!(w.collides(&car, &Pose::new(2.5, 0.0, 0.3)));
+        assert!(!w.collides(&car, &Pose::new(1.2, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn corner_to_corner_distance() {
+        // A square obstacle diagonally off the car's front-left corner (0.75, 0.25).
+        let m = StaticMap { polygons: vec![vec![[1.75, 1.25], [2.75, 1.25], [2.75, 2.25], [1.75, 2.25]]] };
+        let w = StaticWorld::new(&m).unwrap();
+        let d = w.clearance(&unit_car(), &Pose::new(0.0, 0.0, 0.0), 10.0);
+        assert!((d - 2f64.sqrt()).abs() < 1e-9, "{d}");
+    }
+
+    #[test]
+    fn non_convex_polygon_is_triangulated() {
+        let l = vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.0], [1.0, 2.0], [0.0, 2.0]];
+        let tris = triangulate(&l).unwrap();
+        assert_eq!(tris.len(), 4);
+        let area: f64 = tris.iter().map(|t| signed_area(t).abs()).sum();
+        assert!((area - 3.0).abs() < 1e-12);
+        let w = StaticWorld::new(&StaticMap { polygons: vec![l] }).unwrap();
+        // A pose in the notch of the L is free; one in an arm collides.
+        let tiny = Vehicle { wheelbase: 0.1, front_overhang: 0.05, rear_overhang: 0.05, width: 0.1, ..Vehicle::f1tenth() };
+        assert!(!w.collides(&tiny, &Pose::new(1.6, 1.6, 0.0)));
+        assert!(w.collides(&tiny, &Pose::new(0.5, 1.5, 0.0)));
+        // From the notch, the nearest faces are y = 1 (under the box's bottom at 1.55) and x = 1.
+        let d = w.clearance(&tiny, &Pose::new(1.6, 1.6, 0.0), 10.0);
+        assert!((d - 0.55).abs() < 1e-9, "{d}");
+    }
+
+    #[test]
+    fn moving_box_clearance_depends_on_time() {
+        let w = StaticWorld::new(&StaticMap::default()).unwrap();
+        let b = MovingBox { length: 0.6, width: 0.4, x: 5.0, y: 0.0, yaw: std::f64::consts::PI, speed: 1.0, t_start: 0.0, t_end: 10.0 };
+        let boxes = [b];
+        let obs = Obstacles::new(&w, &boxes);
+        let car = unit_car();
+        // At t = 0 the box's near face is at x = 4.7: 3.95 from the bumper at 0.75.
+        assert!((obs.clearance(&car, &Pose::new(0.0, 0.0, 0.0), 0.0, 10.0) - 3.95).abs() < 1e-9);
+        // At t = 2 it has moved 2 m towards the car.
+        assert!((obs.clearance(&car, &Pose::new(0.0, 0.0, 0.0), 2.0, 10.0) - 1.95).abs() < 1e-9);
+        assert!(obs.collides(&car, &Pose::new(0.0, 0.0, 0.0), 4.5));
+        // Batch: 2 trajectories x 2 times.
+        let poses = [Pose::new(0.0, 0.0, 0.0), Pose::new(0.0, 0.0, 0.0), Pose::new(0.0, 3.0, 0.0), Pose::new(0.0, 3.0, 0.0)];
+        let c = obs.batch_clearance(&car, &poses, &[0.0, 2.0], 10.0);
+        assert!((c[1] - 1.95).abs() < 1e-9);
+        let mins = obs.batch_min_clearance(&car, &poses, &[0.0, 2.0], 10.0);
+        assert_eq!(mins.len(), 2);
+        assert!((mins[0] - 1.95).abs() < 1e-9);
+        assert!(mins[1] > 1.95);
+    }
+}

@@ -1,0 +1,29 @@
+//! # rstp-proto — the shared vocabulary of rstp
+//!
+//! Everything the planning server and the onboard binary must agree on lives here exactly once:
+//!
+//! * [`pose`] — planar poses and angle helpers;
+//! * [`vehicle`] — the F1TENTH vehicle parameters and its footprint (rectangle about the rear axle);
+//! * [`kinematics`] — the kinematic bicycle and the improved-Euler step of the paper's eq. (mpc);
+//! * [`trajectory`] — timed trajectories (the JSON that `rstp-onboard track` reads and
+//!   `rstp-server plan` writes) and the conversion from the model's `[x, y, cos, sin]` form;
+//! * [`scene`] — scene files (map, goal, bounds, vehicle, moving boxes) and the map loaders
+//!   ([`map`]: TPCAP CSV polygons and ROS map_server occupancy grids);
+//! * [`geometry`] — collision tests and clearance of the footprint against static polygons and
+//!   moving boxes (on `parry2d`);
+//! * [`picture`] — SVG pictures of scenes, trajectories and executed runs.
+
+pub mod geometry;
+pub mod kinematics;
+pub mod map;
+pub mod picture;
+pub mod pose;
+pub mod scene;
+pub mod trajectory;
+pub mod vehicle;
+
+pub use kinematics::{Control, State};
+pub use pose::Pose;
+pub use scene::{MovingBox, Scene};
+pub use trajectory::{TrajPoint, Trajectory};
+pub use vehicle::Vehicle;

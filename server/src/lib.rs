@@ -1,0 +1,10 @@
+//! # rstp-server — the planning side of rstp
+//!
+//! Each concept of the paper lives in one module named after it (see ARCHITECTURE.md):
+//! * [`reference_path`] — geometric guides with gear-shift points;
+//! * `reeds_shepp`, `hybrid_astar` — the reference planner and the paper's BLM baseline;
+//! * `mpc` — the data-generating MPC of eq. (mpc);
+//! * [`scene_check`] — `rstp-server scene check`.
+
+pub mod reference_path;
+pub mod scene_check;
