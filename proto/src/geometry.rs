@@ -133,6 +133,23 @@ impl StaticWorld {
         self.clearance(vehicle, pose, 1e-6) <= 0.0
     }
 
+    /// Minimum distance between a `length` x `width` box centred at `center` and the static
+    /// obstacles, capped at `cap`; 0 when touching or overlapping.
+    pub fn box_clearance(&self, center: &Pose, length: f64, width: f64, cap: f64) -> f64 {
+        let b = Cuboid::new(Vector::new(length / 2.0, width / 2.0));
+        let iso = Iso::new(Vector::new(center.x, center.y), center.yaw);
+        let radius = (length / 2.0).hypot(width / 2.0);
+        let mut best = cap;
+        for (shape, aabb) in &self.shapes {
+            if point_aabb_distance(center.x, center.y, aabb) - radius >= best {
+                continue;
+            }
+            let d = query::distance(&iso, &b, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
+            best = best.min(d.max(0.0));
+        }
+        best
+    }
+
     fn clearance_of(&self, car: &CarShape, pose: &Pose, cap: f64) -> f64 {
         let (iso, cx, cy) = car.placement(pose);
         let mut best = cap;

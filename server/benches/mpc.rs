@@ -1,0 +1,2 @@
+//! MPC benchmark (filled in below).
+fn main() {}
