@@ -13,7 +13,7 @@ use crate::pose::Pose;
 use crate::scene::MovingBox;
 use crate::vehicle::Vehicle;
 use parry2d_f64::math::{Pose as Iso, Vector};
-use parry2d_f64::query;
+use parry2d_f64::query::{self, PointQuery};
 use parry2d_f64::shape::{ConvexPolygon, Cuboid};
 
 /// Why a map could not be turned into collision shapes.
@@ -131,6 +131,19 @@ impl StaticWorld {
     /// True when the footprint at `pose` touches or overlaps a static obstacle.
     pub fn collides(&self, vehicle: &Vehicle, pose: &Pose) -> bool {
         self.clearance(vehicle, pose, 1e-6) <= 0.0
+    }
+
+    /// Distance from a point to the nearest obstacle, capped at `cap`; 0 inside an obstacle.
+    pub fn point_distance(&self, x: f64, y: f64, cap: f64) -> f64 {
+        let pt = Vector::new(x, y);
+        let mut best = cap;
+        for (shape, aabb) in &self.shapes {
+            if point_aabb_distance(x, y, aabb) >= best {
+                continue;
+            }
+            best = best.min(shape.distance_to_point(&Iso::IDENTITY, pt, true).max(0.0));
+        }
+        best
     }
 
     /// Minimum distance between a `length` x `width` box centred at `center` and the static
@@ -317,6 +330,9 @@ mod tests {
         assert!(w.collides(&car, &Pose::new(1.25, 0.0, 0.0)));
         assert!(w.collides(&car, &Pose::new(2.5, 0.0, 0.3)));
         assert!(!w.collides(&car, &Pose::new(1.2, 0.0, 0.0)));
+        assert!((w.point_distance(0.5, 3.0, 10.0) - 1.5).abs() < 1e-9);
+        assert_eq!(w.point_distance(2.5, 0.0, 10.0), 0.0);
+        assert_eq!(w.point_distance(-5.0, 0.0, 1.0), 1.0);
     }
 
     #[test]
