@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The test command: installs missing prerequisites, then runs every test of the workspace.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/install-deps.sh
+export PATH="$PWD/.venv/bin:$PATH"
+cargo test --workspace --locked "$@"
