@@ -1,1 +1,18 @@
+//! # rstp-onboard — the car side of rstp
+//!
+//! Pure Rust (no ONNX Runtime), so it builds for the car's aarch64 Linux computer.
+//!
+//! * [`sim`] — the simulated car: kinematic bicycle with actuator limits, moving obstacles,
+//!   collision and clearance checks, seeded localisation noise;
+//! * [`pure_pursuit`] — the pure-pursuit tracker with reverse gear that drives planned
+//!   trajectories, on schedule, stopping at gear shifts and at the goal;
+//! * [`track`] — `rstp-onboard track`: a trajectory driven in the simulator, and its report
+//!   ([`track::run_tracking`], reusable by the server's evaluation).
 
+pub mod pure_pursuit;
+pub mod sim;
+pub mod track;
+
+pub use pure_pursuit::{PurePursuit, PurePursuitConfig};
+pub use sim::{Command, NoiseConfig, SimCar, SimConfig};
+pub use track::{run_tracking, TrackOptions, TrackReport};

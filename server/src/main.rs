@@ -19,6 +19,55 @@ enum Command {
         #[command(subcommand)]
         command: SceneCommand,
     },
+    /// Generate demonstrations with the paper's MPC tracking Hybrid A* reference paths.
+    Datagen(DatagenArgs),
+    /// Write the test start sets D_A (uniform over the navigable area) and D_C (conflicting with
+    /// the composed scenes' boxes).
+    Testsets {
+        /// The static scene (map and goal).
+        #[arg(long, default_value = "scenes/ss.toml")]
+        scene: PathBuf,
+        /// Composed scenes whose boxes define D_C.
+        #[arg(long, default_values = ["scenes/cs1.toml", "scenes/cs2.toml"])]
+        composed: Vec<PathBuf>,
+        #[arg(long, default_value_t = 1045)]
+        n_all: usize,
+        #[arg(long, default_value_t = 79)]
+        n_comp: usize,
+        #[arg(long, default_value_t = 2026)]
+        seed: u64,
+        /// Output folder (d_a.json, d_c.json).
+        #[arg(long, default_value = "data/test_sets")]
+        out: PathBuf,
+    },
+}
+
+#[derive(clap::Args)]
+struct DatagenArgs {
+    /// Scene file (its map and goal; moving obstacles in it are ignored).
+    #[arg(long)]
+    scene: PathBuf,
+    /// static: the MPC with gamma = 0 among the static obstacles; dynamic: with one random moving box.
+    #[arg(long, value_enum)]
+    mode: rstp_server::datagen::Mode,
+    /// Number of demonstrations to keep.
+    #[arg(long)]
+    count: usize,
+    /// Seed of every random draw.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output folder (demos.npz, manifest.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Start poses to leave out (test-set JSON files written by `rstp-server testsets`).
+    #[arg(long)]
+    exclude: Vec<PathBuf>,
+    /// Also draw a sample of the demonstrations (SVG).
+    #[arg(long)]
+    svg: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Subcommand)]
@@ -51,8 +100,60 @@ fn main() -> ExitCode {
     }
 }
 
+fn datagen(args: DatagenArgs) -> Result<ExitCode> {
+    use anyhow::Context;
+    use rstp_server::datagen;
+    if let Some(n) = args.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("thread pool")?;
+    }
+    let scene = rstp_proto::Scene::load(&args.scene)?;
+    let mut exclude = Vec::new();
+    for f in &args.exclude {
+        exclude.extend(rstp_server::test_sets::load_poses(f)?);
+    }
+    let cfg = datagen::DatagenConfig::new(args.mode, args.count, args.seed);
+    let generator = datagen::Generator::new(&scene, cfg.clone(), exclude)?;
+    let bar = indicatif::ProgressBar::new(args.count as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} demos ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let data = datagen::generate(&generator, &|n| bar.set_position(n as u64))?;
+    bar.finish();
+    let command: Vec<String> = std::env::args().collect();
+    let manifest = datagen::write(&args.out, &scene, &cfg, &data, &command.join(" "))?;
+    if let Some(svg) = &args.svg {
+        datagen::picture(&scene, &data.samples, 40).save(svg)?;
+    }
+    println!(
+        "{} {} demonstrations in {:.1} s ({:.1}/min), {} attempts, kept {:.1}%, mean MPC solve {:.2} ms; failures: {:?}",
+        manifest.count,
+        serde_json::to_string(&manifest.mode)?.trim_matches('"'),
+        data.wall_time_s,
+        manifest.stats.get("demos_per_minute").copied().unwrap_or(0.0),
+        manifest.attempts,
+        100.0 * manifest.stats.get("kept_share").copied().unwrap_or(0.0),
+        manifest.stats.get("mean_mpc_solve_ms").copied().unwrap_or(0.0),
+        manifest.failures
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Datagen(args) => datagen(args),
+        Command::Testsets { scene, composed, n_all, n_comp, seed, out } => {
+            use rstp_server::test_sets;
+            let ss = rstp_proto::Scene::load(&scene)?;
+            let cs = composed.iter().map(|p| rstp_proto::Scene::load(p)).collect::<Result<Vec<_>, _>>()?;
+            std::fs::create_dir_all(&out)?;
+            let d_a = test_sets::generate_d_a(&ss, n_all, seed, 0.05)?;
+            d_a.save(&out.join("d_a.json"))?;
+            let d_c = test_sets::select_d_c(&ss, &d_a, &cs, n_comp, seed + 1, &test_sets::ConflictSettings::default())?;
+            d_c.save(&out.join("d_c.json"))?;
+            println!("wrote {} ({} poses) and {} ({} poses)", out.join("d_a.json").display(), d_a.poses.len(), out.join("d_c.json").display(), d_c.poses.len());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Scene { command: SceneCommand::Check { files, json } } => {
             let mut failed = false;
             for f in &files {

@@ -1,0 +1,567 @@
+//! `rstp-server datagen`: demonstrations for training, from the paper's MPC (§III-C) tracking
+//! Hybrid A* reference paths on the lab map.
+//!
+//! * **static** mode: start poses uniform over the navigable area (position and heading), the scene's
+//!   fixed goal, the MPC with gamma = 0; a demonstration must not touch the static map.
+//! * **dynamic** mode: additionally one moving box (0.6 m x 0.4 m) with random heading, speed
+//!   (0 … 0.6 m/s, standing boxes included), start time and duration, placed so that it meets the
+//!   car's route (it is at a random point of the reference path, with a lateral offset, when the car
+//!   is expected there); the MPC with gamma = 1 (moving-obstacle penalty, static map left out as the
+//!   paper does); a demonstration must not touch the box. Boxes like the ones of the composed scenes
+//!   CS_1 and CS_2 are excluded, so the learned model has to generalise to them.
+//!
+//! Determinism: attempt `i` draws everything from a ChaCha8 stream `(seed, i)`, attempts run in
+//! parallel in fixed-size waves and are collected in index order, and the first `count` successes
+//! are kept — so the same seed gives the same files on any number of cores.
+
+use crate::hybrid_astar::{HybridAStar, HybridAStarConfig};
+use crate::mpc::{self, CollisionCheck, Demonstration, MpcSettings};
+use crate::navigable::Navigable;
+use crate::npz::{Array, NpzError, NpzWriter};
+use crate::reference_path::ReferencePath;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rstp_proto::pose::wrap_angle;
+use rstp_proto::{MovingBox, Pose, Scene, State};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Which kind of demonstrations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Static,
+    Dynamic,
+}
+
+/// How moving boxes are drawn in dynamic mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoxSampling {
+    pub length: f64,
+    pub width: f64,
+    /// Speed range (m/s); 0 included (standing boxes).
+    pub speed: [f64; 2],
+    /// Start-time range (s).
+    pub t_start: [f64; 2],
+    /// Where on the reference path (fraction of its length) the box meets the car.
+    pub encounter_fraction: [f64; 2],
+    /// Nominal car speed used to estimate when the car reaches the encounter point (m/s).
+    pub nominal_speed: f64,
+    /// Standard deviation of the encounter time estimate (s).
+    pub encounter_time_sigma: f64,
+    /// Standard deviation of the box's lateral offset from the path at the encounter (m).
+    pub lateral_sigma: f64,
+    /// The box keeps moving this long after the encounter (range, s).
+    pub after_encounter: [f64; 2],
+    /// Smallest clearance between the box and the car's start footprint at t = 0 (m).
+    pub min_start_clearance: f64,
+    /// Boxes within this distance (m), heading (rad) and speed (m/s) of a composed scene's box are
+    /// redrawn.
+    pub exclude_radius: f64,
+    pub exclude_heading: f64,
+    pub exclude_speed: f64,
+}
+
+impl Default for BoxSampling {
+    fn default() -> Self {
+        Self {
+            length: 0.6,
+            width: 0.4,
+            speed: [0.0, 0.6],
+            t_start: [0.0, 3.0],
+            encounter_fraction: [0.15, 0.9],
+            nominal_speed: 0.8,
+            encounter_time_sigma: 1.0,
+            lateral_sigma: 0.15,
+            after_encounter: [0.5, 4.0],
+            min_start_clearance: 0.3,
+            exclude_radius: 0.5,
+            exclude_heading: 30f64.to_radians(),
+            exclude_speed: 0.15,
+        }
+    }
+}
+
+/// The boxes of CS_1 and CS_2 (scenes/cs1.toml, scenes/cs2.toml), which training must not contain.
+pub fn composed_scene_boxes() -> [MovingBox; 2] {
+    [
+        MovingBox { length: 0.6, width: 0.4, x: 3.5, y: 1.2, yaw: std::f64::consts::PI, speed: 0.4, t_start: 0.0, t_end: 7.1 },
+        MovingBox { length: 0.6, width: 0.4, x: 3.5, y: 2.0, yaw: -(std::f64::consts::PI - 0.40), speed: 0.4, t_start: 0.0, t_end: 5.3 },
+    ]
+}
+
+/// Settings of a dataset run (all recorded in the manifest).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DatagenConfig {
+    pub mode: Mode,
+    pub count: usize,
+    pub seed: u64,
+    /// Trajectory horizon L (states).
+    pub horizon: usize,
+    /// Time step of the demonstrations (s); equals the MPC's Ts.
+    pub dt: f64,
+    /// Give up after this many attempts per requested demonstration.
+    pub max_attempts_per_demo: usize,
+    /// Footprint clearance of sampled start poses from the map (m).
+    pub start_margin: f64,
+    /// Simulated-time limit of one closed-loop run (s).
+    pub max_time: f64,
+    pub hybrid_astar: HybridAStarConfig,
+    pub mpc: MpcSettings,
+    pub boxes: BoxSampling,
+    /// Attempts per parallel wave.
+    pub wave: usize,
+}
+
+impl DatagenConfig {
+    /// The defaults of a mode: the authors' MPC settings of that mode.
+    pub fn new(mode: Mode, count: usize, seed: u64) -> Self {
+        let mut mpc = match mode {
+            Mode::Static => MpcSettings::static_scene(),
+            Mode::Dynamic => MpcSettings::dynamic_scene(),
+        };
+        mpc.collision_check = match mode {
+            Mode::Static => CollisionCheck::StaticMap,
+            Mode::Dynamic => CollisionCheck::MovingBoxes,
+        };
+        let hybrid_astar = HybridAStarConfig { time_limit_s: 1.0, ..HybridAStarConfig::default() };
+        Self {
+            mode,
+            count,
+            seed,
+            horizon: 128,
+            dt: mpc.ts,
+            max_attempts_per_demo: 20,
+            start_margin: 0.05,
+            max_time: 25.0,
+            hybrid_astar,
+            mpc,
+            boxes: BoxSampling::default(),
+            wave: 64,
+        }
+    }
+}
+
+/// Errors of a dataset run.
+#[derive(Debug, thiserror::Error)]
+pub enum DatagenError {
+    #[error("scene: {0}")]
+    Scene(String),
+    #[error("output: {0}")]
+    Io(String),
+    #[error(transparent)]
+    Npz(#[from] NpzError),
+    #[error("only {got} of {want} demonstrations after {attempts} attempts; see the failure counts: {failures:?}")]
+    TooFewSuccesses { got: usize, want: usize, attempts: usize, failures: BTreeMap<String, usize> },
+}
+
+/// One kept demonstration with what it was made from.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    pub attempt: usize,
+    pub start: Pose,
+    pub demo: Demonstration,
+    pub obstacle: Option<MovingBox>,
+    pub path_length: f64,
+    pub gear_shifts: usize,
+}
+
+/// The outcome of one attempt.
+type Attempt = Result<Sample, String>;
+
+/// Everything the attempts share (read-only, `Sync`).
+pub struct Generator<'a> {
+    pub scene: &'a Scene,
+    pub config: DatagenConfig,
+    planner: HybridAStar,
+    navigable: Navigable,
+    exclude: Vec<Pose>,
+}
+
+impl<'a> Generator<'a> {
+    /// Prepare a run. `exclude` holds poses (the test sets) that must not be used as starts.
+    pub fn new(scene: &'a Scene, config: DatagenConfig, exclude: Vec<Pose>) -> Result<Self, DatagenError> {
+        let planner = HybridAStar::new(scene, config.hybrid_astar.clone()).map_err(|e| DatagenError::Scene(e.to_string()))?;
+        let navigable = Navigable::new(scene, 0.05, config.start_margin).map_err(|e| DatagenError::Scene(e.to_string()))?;
+        Ok(Self { scene, config, planner, navigable, exclude })
+    }
+
+    /// The random stream of attempt `i`.
+    fn rng(&self, i: usize) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed);
+        rng.set_stream(i as u64 + 1);
+        rng
+    }
+
+    /// Run attempt `i`.
+    pub fn attempt(&self, i: usize) -> Attempt {
+        let mut rng = self.rng(i);
+        let start = self.navigable.sample(&mut rng).map_err(|_| "start_sampling".to_string())?;
+        if self.exclude.iter().any(|p| p.distance(&start) < 1e-6 && p.yaw_error(&start) < 1e-6) {
+            return Err("start_in_test_set".into());
+        }
+        let path = self.planner.plan(&start).map_err(|e| format!("reference_{}", e.kind()))?.path;
+        let obstacle = match self.config.mode {
+            Mode::Static => None,
+            Mode::Dynamic => Some(self.sample_box(&mut rng, &start, &path)?),
+        };
+        let obstacles: Vec<MovingBox> = obstacle.into_iter().collect();
+        let demo = mpc::run_closed_loop(
+            self.scene,
+            State::from_pose(start, 0.0),
+            &path,
+            &self.config.mpc,
+            &obstacles,
+            self.config.max_time,
+        )
+        .map_err(|e| e.reason().to_string())?;
+        check_demonstration(self.scene, &demo, self.config.mode)?;
+        Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts() })
+    }
+
+    fn sample_box(&self, rng: &mut ChaCha8Rng, start: &Pose, path: &ReferencePath) -> Result<MovingBox, String> {
+        let b = &self.config.boxes;
+        let length = path.length();
+        for _ in 0..50 {
+            let frac = rng.random_range(b.encounter_fraction[0]..b.encounter_fraction[1]);
+            let s_e = frac * length;
+            let Some(p) = point_at_arc_length(path, s_e) else { continue };
+            let lateral: f64 = b.lateral_sigma * standard_normal(rng);
+            let px = p.x - lateral * p.yaw.sin();
+            let py = p.y + lateral * p.yaw.cos();
+            let t_e = (s_e / b.nominal_speed + b.encounter_time_sigma * standard_normal(rng)).max(0.5);
+            let speed = rng.random_range(b.speed[0]..=b.speed[1]);
+            let yaw = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            let t_start = rng.random_range(b.t_start[0]..=b.t_start[1]).min(t_e);
+            let t_end = t_e + rng.random_range(b.after_encounter[0]..=b.after_encounter[1]);
+            // Back-propagate: the box is at (px, py) at t_e.
+            let back = speed * (t_e - t_start);
+            let bx = MovingBox {
+                length: b.length,
+                width: b.width,
+                x: px - back * yaw.cos(),
+                y: py - back * yaw.sin(),
+                yaw,
+                speed,
+                t_start,
+                t_end,
+            };
+            let end = bx.pose_at(bx.t_end);
+            if !self.scene.bounds.contains(bx.x, bx.y) || !self.scene.bounds.contains(end.x, end.y) {
+                continue;
+            }
+            let start_gap = rstp_proto::geometry::footprint_box_clearance(
+                &self.scene.vehicle,
+                start,
+                &bx.pose_at(0.0),
+                bx.length,
+                bx.width,
+            );
+            if start_gap < b.min_start_clearance {
+                continue;
+            }
+            if is_like_composed_scene_box(&bx, b) {
+                continue;
+            }
+            return Ok(bx);
+        }
+        Err("box_sampling".into())
+    }
+}
+
+fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {
+    rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng)
+}
+
+/// Pose of the reference path at arc length `s`.
+fn point_at_arc_length(path: &ReferencePath, s: f64) -> Option<Pose> {
+    let mut acc = 0.0;
+    for w in path.points.windows(2) {
+        let d = (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
+        if acc + d >= s {
+            return Some(w[1].pose());
+        }
+        acc += d;
+    }
+    path.points.last().map(|p| p.pose())
+}
+
+/// True when a box is close to one of the composed scenes' boxes in start, heading and speed.
+pub fn is_like_composed_scene_box(b: &MovingBox, s: &BoxSampling) -> bool {
+    composed_scene_boxes().iter().any(|c| {
+        (b.x - c.x).hypot(b.y - c.y) < s.exclude_radius
+            && wrap_angle(b.yaw - c.yaw).abs() < s.exclude_heading
+            && (b.speed - c.speed).abs() < s.exclude_speed
+    })
+}
+
+/// The acceptance test of a demonstration: goal reached (0.15 m, 20 degrees, at rest), no collision
+/// (the static map in static mode, the box in dynamic mode), speed, steering and yaw-rate limits.
+pub fn check_demonstration(scene: &Scene, demo: &Demonstration, mode: Mode) -> Result<(), String> {
+    let v = &scene.vehicle;
+    let last = demo.states.last().ok_or("check_empty")?;
+    if last.pose().distance(&scene.goal) > 0.15 || last.pose().yaw_error(&scene.goal) > 20f64.to_radians() {
+        return Err("check_goal".into());
+    }
+    if last.v.abs() > 0.05 {
+        return Err("check_goal_speed".into());
+    }
+    let collisions = match mode {
+        Mode::Static => &demo.static_clearance,
+        Mode::Dynamic => &demo.box_clearance,
+    };
+    if collisions.iter().any(|&c| c <= 0.0) {
+        return Err("check_collision".into());
+    }
+    const TOL: f64 = 1e-6;
+    for s in &demo.states {
+        if s.v < v.min_speed - TOL || s.v > v.max_speed + TOL {
+            return Err("check_speed".into());
+        }
+    }
+    for (k, u) in demo.controls.iter().enumerate() {
+        if u.steer.abs() > v.max_steer + TOL {
+            return Err("check_steering".into());
+        }
+        if u.accel.abs() > v.max_accel + TOL {
+            return Err("check_acceleration".into());
+        }
+        let (a, b) = (demo.states[k], demo.states[k + 1]);
+        let yaw_rate = (b.yaw - a.yaw).abs() / demo.ts;
+        let v_mean = a.v.abs().max(b.v.abs());
+        if yaw_rate > v.max_yaw_rate(v_mean) + 1e-3 {
+            return Err("check_yaw_rate".into());
+        }
+    }
+    Ok(())
+}
+
+/// The result of a run, before it is written.
+pub struct Dataset {
+    pub samples: Vec<Sample>,
+    pub attempts: usize,
+    pub failures: BTreeMap<String, usize>,
+    pub wall_time_s: f64,
+}
+
+/// Run attempts until `count` demonstrations are kept. `progress` is told the number kept so far.
+pub fn generate(generator: &Generator<'_>, progress: &dyn Fn(usize)) -> Result<Dataset, DatagenError> {
+    let cfg = &generator.config;
+    let tic = Instant::now();
+    let max_attempts = cfg.count.saturating_mul(cfg.max_attempts_per_demo).max(cfg.wave);
+    let mut samples = Vec::with_capacity(cfg.count);
+    let mut failures: BTreeMap<String, usize> = BTreeMap::new();
+    let mut next = 0;
+    let mut attempts = 0;
+    while samples.len() < cfg.count && next < max_attempts {
+        let wave: Vec<Attempt> = (next..(next + cfg.wave).min(max_attempts)).into_par_iter().map(|i| generator.attempt(i)).collect();
+        next += wave.len();
+        for a in wave {
+            if samples.len() >= cfg.count {
+                break;
+            }
+            attempts += 1;
+            match a {
+                Ok(s) => samples.push(s),
+                Err(reason) => *failures.entry(reason).or_default() += 1,
+            }
+        }
+        progress(samples.len());
+    }
+    if samples.len() < cfg.count {
+        return Err(DatagenError::TooFewSuccesses { got: samples.len(), want: cfg.count, attempts, failures });
+    }
+    Ok(Dataset { samples, attempts, failures, wall_time_s: tic.elapsed().as_secs_f64() })
+}
+
+/// Arrays of the dataset file (C order), see [`write`].
+pub struct Arrays {
+    pub tau: Vec<f32>,
+    pub speed: Vec<f32>,
+    pub controls: Vec<f32>,
+    pub obstacle: Vec<f32>,
+    pub obstacle_box: Vec<f64>,
+    pub start: Vec<f64>,
+    pub length: Vec<i64>,
+    pub v_ref: Vec<f64>,
+}
+
+/// Lay the samples out as fixed-horizon arrays: shorter runs padded with the last state (speed and
+/// controls 0), longer ones truncated.
+pub fn to_arrays(samples: &[Sample], horizon: usize, dt: f64) -> Arrays {
+    let n = samples.len();
+    let l = horizon;
+    let mut a = Arrays {
+        tau: vec![0.0; n * 4 * l],
+        speed: vec![0.0; n * l],
+        controls: vec![0.0; n * 2 * l],
+        obstacle: vec![0.0; n * 2 * l],
+        obstacle_box: vec![0.0; n * 8],
+        start: vec![0.0; n * 3],
+        length: vec![0; n],
+        v_ref: vec![0.0; n],
+    };
+    for (i, s) in samples.iter().enumerate() {
+        let states = &s.demo.states;
+        let last = states.len().saturating_sub(1);
+        for j in 0..l {
+            let st = states[j.min(last)];
+            let base = i * 4 * l;
+            a.tau[base + j] = st.x as f32;
+            a.tau[base + l + j] = st.y as f32;
+            a.tau[base + 2 * l + j] = st.yaw.cos() as f32;
+            a.tau[base + 3 * l + j] = st.yaw.sin() as f32;
+            a.speed[i * l + j] = if j <= last { st.v as f32 } else { 0.0 };
+            if let Some(u) = s.demo.controls.get(j) {
+                a.controls[i * 2 * l + j] = u.steer as f32;
+                a.controls[i * 2 * l + l + j] = u.accel as f32;
+            }
+            if let Some(b) = &s.obstacle {
+                let p = b.pose_at(j as f64 * dt);
+                a.obstacle[i * 2 * l + j] = p.x as f32;
+                a.obstacle[i * 2 * l + l + j] = p.y as f32;
+            }
+        }
+        if let Some(b) = &s.obstacle {
+            a.obstacle_box[i * 8..i * 8 + 8].copy_from_slice(&[b.length, b.width, b.x, b.y, b.yaw, b.speed, b.t_start, b.t_end]);
+        }
+        a.start[i * 3..i * 3 + 3].copy_from_slice(&[s.start.x, s.start.y, s.start.yaw]);
+        a.length[i] = states.len() as i64;
+        a.v_ref[i] = s.demo.v_ref;
+    }
+    a
+}
+
+/// The manifest written next to the arrays.
+#[derive(Debug, Serialize)]
+pub struct Manifest {
+    pub format: &'static str,
+    pub file: String,
+    pub file_sha256: String,
+    pub mode: Mode,
+    pub dt: f64,
+    pub horizon: usize,
+    pub count: usize,
+    pub seed: u64,
+    pub scene: String,
+    pub scene_file: String,
+    pub scene_sha256: String,
+    pub map_sha256: String,
+    pub vehicle: rstp_proto::Vehicle,
+    pub generator: DatagenConfig,
+    pub attempts: usize,
+    pub successes: usize,
+    pub failures: BTreeMap<String, usize>,
+    pub truncated: usize,
+    pub arrays: BTreeMap<&'static str, String>,
+    pub stats: BTreeMap<&'static str, f64>,
+    pub git_commit: Option<String>,
+    pub command: String,
+}
+
+fn sha256_file(path: &Path) -> Result<String, DatagenError> {
+    let bytes = std::fs::read(path).map_err(|e| DatagenError::Io(format!("{}: {e}", path.display())))?;
+    Ok(hex::encode(Sha256::digest(&bytes)))
+}
+
+/// The commit of the working tree, if it is a git checkout.
+pub fn git_commit() -> Option<String> {
+    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// Write `DIR/demos.npz` and `DIR/manifest.json`; returns the manifest.
+pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, command: &str) -> Result<Manifest, DatagenError> {
+    std::fs::create_dir_all(dir).map_err(|e| DatagenError::Io(format!("{}: {e}", dir.display())))?;
+    let (n, l) = (data.samples.len() as u64, cfg.horizon as u64);
+    let a = to_arrays(&data.samples, cfg.horizon, cfg.dt);
+    let npz_path: PathBuf = dir.join("demos.npz");
+    let mut w = NpzWriter::create(&npz_path)?;
+    w.add("tau", &[n, 4, l], Array::F16(&a.tau))?;
+    w.add("speed", &[n, l], Array::F16(&a.speed))?;
+    w.add("controls", &[n, 2, l], Array::F16(&a.controls))?;
+    if cfg.mode == Mode::Dynamic {
+        w.add("obstacle", &[n, 2, l], Array::F16(&a.obstacle))?;
+        w.add("obstacle_box", &[n, 8], Array::F64(&a.obstacle_box))?;
+    }
+    w.add("start", &[n, 3], Array::F64(&a.start))?;
+    w.add("length", &[n], Array::I64(&a.length))?;
+    w.add("v_ref", &[n], Array::F64(&a.v_ref))?;
+    w.finish()?;
+    let mut arrays = BTreeMap::new();
+    arrays.insert("tau", format!("float16 [N, 4, {l}]: x, y (m), cos yaw, sin yaw of the rear axle every dt; padded with the last state"));
+    arrays.insert("speed", format!("float16 [N, {l}]: signed speed (m/s), 0 after the end"));
+    arrays.insert("controls", format!("float16 [N, 2, {l}]: steering (rad), acceleration (m/s^2) applied after each state, 0 after the end"));
+    if cfg.mode == Mode::Dynamic {
+        arrays.insert("obstacle", format!("float16 [N, 2, {l}]: the moving box's centre x, y every dt"));
+        arrays.insert("obstacle_box", "float64 [N, 8]: length, width, x, y, yaw, speed, t_start, t_end of the box".into());
+    }
+    arrays.insert("start", "float64 [N, 3]: start pose x, y, yaw".into());
+    arrays.insert("length", "int64 [N]: number of states of the run before padding/truncation (> L means truncated)".into());
+    arrays.insert("v_ref", "float64 [N]: reference speed of the successful MPC attempt".into());
+    let steps: usize = data.samples.iter().map(|s| s.demo.controls.len()).sum();
+    let mean_solve = if steps > 0 {
+        data.samples.iter().map(|s| s.demo.mean_solve_time * s.demo.controls.len() as f64).sum::<f64>() / steps as f64
+    } else {
+        0.0
+    };
+    let mut stats = BTreeMap::new();
+    stats.insert("wall_time_s", data.wall_time_s);
+    stats.insert("demos_per_minute", data.samples.len() as f64 / (data.wall_time_s / 60.0).max(1e-9));
+    stats.insert("mean_mpc_solve_ms", mean_solve * 1e3);
+    stats.insert("kept_share", data.samples.len() as f64 / data.attempts.max(1) as f64);
+    stats.insert("mean_duration_s", data.samples.iter().map(|s| s.demo.duration()).sum::<f64>() / n.max(1) as f64);
+    stats.insert("mean_gear_shifts", data.samples.iter().map(|s| s.gear_shifts as f64).sum::<f64>() / n.max(1) as f64);
+    stats.insert("threads", rayon::current_num_threads() as f64);
+    let manifest = Manifest {
+        format: "rstp-demonstrations/1",
+        file: "demos.npz".into(),
+        file_sha256: sha256_file(&npz_path)?,
+        mode: cfg.mode,
+        dt: cfg.dt,
+        horizon: cfg.horizon,
+        count: data.samples.len(),
+        seed: cfg.seed,
+        scene: scene.name.clone(),
+        scene_file: scene.path.display().to_string(),
+        scene_sha256: sha256_file(&scene.path)?,
+        map_sha256: scene.map_sha256.clone(),
+        vehicle: scene.vehicle.clone(),
+        generator: cfg.clone(),
+        attempts: data.attempts,
+        successes: data.samples.len(),
+        failures: data.failures.clone(),
+        truncated: data.samples.iter().filter(|s| s.demo.states.len() > cfg.horizon).count(),
+        arrays,
+        stats,
+        git_commit: git_commit(),
+        command: command.to_string(),
+    };
+    let json = serde_json::to_string_pretty(&manifest).map_err(|e| DatagenError::Io(e.to_string()))?;
+    std::fs::write(dir.join("manifest.json"), json).map_err(|e| DatagenError::Io(e.to_string()))?;
+    Ok(manifest)
+}
+
+/// Draw up to `max` demonstrations over the map (and the boxes' paths in dynamic mode).
+pub fn picture(scene: &Scene, samples: &[Sample], max: usize) -> rstp_proto::picture::Picture {
+    use rstp_proto::picture::{Picture, TrajStyle};
+    let mut pic = Picture::new(scene);
+    let step = (samples.len() / max.max(1)).max(1);
+    for s in samples.iter().step_by(step).take(max) {
+        let poses: Vec<Pose> = s.demo.states.iter().map(|st| st.pose()).collect();
+        pic.poses(&poses, TrajStyle::Candidate, None);
+        if let Some(b) = &s.obstacle {
+            let track: Vec<Pose> = (0..=20).map(|k| b.pose_at(b.t_start + (b.t_end - b.t_start) * k as f64 / 20.0)).collect();
+            pic.poses(&track, TrajStyle::Custom { color: "#d62728".into(), width: 0.02, opacity: 0.5 }, None);
+            let c = b.pose_at(0.0);
+            pic.marker(c.x, c.y, "#d62728", "");
+        }
+        pic.marker(s.start.x, s.start.y, "#1f77b4", "");
+    }
+    pic.title(&format!("{} demonstrations on {} (every {step}th of {})", samples.len().min(max), scene.name, samples.len()));
+    pic
+}

@@ -1,0 +1,213 @@
+//! The paper's test sets (§IV-A): `D_A`, 1045 start poses drawn uniformly over the navigable area
+//! with a fixed seed, and `D_C`, 79 of them whose routes conflict with the moving boxes of the
+//! composed scenes CS_1 / CS_2. Written as JSON files that the evaluation reads.
+//!
+//! A route conflicts with a box when the Hybrid A* reference path from the start, driven at a
+//! nominal speed, passes within `conflict_distance` of the box while the box is there (time window
+//! of ± `time_window` s around the nominal passing time, to allow for the planner driving
+//! faster or slower).
+
+use crate::hybrid_astar::{HybridAStar, HybridAStarConfig};
+use crate::navigable::Navigable;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use rstp_proto::geometry::footprint_box_clearance;
+use rstp_proto::{Pose, Scene};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A start set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TestSet {
+    pub format: String,
+    pub name: String,
+    pub description: String,
+    pub scene: String,
+    pub goal: Pose,
+    pub seed: u64,
+    pub poses: Vec<Pose>,
+    /// For D_C: the composed scenes each pose conflicts in (same order as `poses`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub conflicts: Vec<Vec<String>>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TestSetError {
+    #[error("{path}: {msg}")]
+    Io { path: String, msg: String },
+    #[error("{0}")]
+    Scene(String),
+    #[error("only {got} of the {want} poses conflict with the composed scenes' boxes")]
+    TooFewConflicts { got: usize, want: usize },
+}
+
+/// Settings of the conflict test.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ConflictSettings {
+    pub nominal_speed: f64,
+    pub time_window: f64,
+    pub conflict_distance: f64,
+}
+
+impl Default for ConflictSettings {
+    fn default() -> Self {
+        Self { nominal_speed: 0.8, time_window: 2.0, conflict_distance: 0.3 }
+    }
+}
+
+/// Draw `n` start poses uniformly over the navigable area of `scene` (position and heading).
+pub fn generate_d_a(scene: &Scene, n: usize, seed: u64, margin: f64) -> Result<TestSet, TestSetError> {
+    let nav = Navigable::new(scene, 0.05, margin).map_err(|e| TestSetError::Scene(e.to_string()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let poses = (0..n).map(|_| nav.sample(&mut rng)).collect::<Result<Vec<_>, _>>().map_err(|e| TestSetError::Scene(e.to_string()))?;
+    Ok(TestSet {
+        format: "rstp-starts/1".into(),
+        name: "D_A".into(),
+        description: format!(
+            "{n} start poses uniform over the navigable area of {} (footprint clearance > {margin} m), seed {seed}",
+            scene.name
+        ),
+        scene: scene.name.clone(),
+        goal: scene.goal,
+        seed,
+        poses,
+        conflicts: vec![],
+    })
+}
+
+/// Which of `scenes` (composed scenes with moving boxes) the route from `start` conflicts in.
+pub fn conflicts(planner: &HybridAStar, scenes: &[Scene], start: &Pose, s: &ConflictSettings) -> Vec<String> {
+    let Ok(result) = planner.plan(start) else { return vec![] };
+    let pts = &result.path.points;
+    let mut hits = Vec::new();
+    for scene in scenes {
+        let mut hit = false;
+        let mut arc = 0.0;
+        'path: for (k, p) in pts.iter().enumerate().step_by(5) {
+            if k > 0 {
+                arc += pts[k.saturating_sub(5)..=k].windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum::<f64>();
+            }
+            let t_pass = arc / s.nominal_speed;
+            let mut t = (t_pass - s.time_window).max(0.0);
+            while t <= t_pass + s.time_window {
+                for b in &scene.obstacles {
+                    let c = b.pose_at(t);
+                    if footprint_box_clearance(&scene.vehicle, &p.pose(), &c, b.length, b.width) < s.conflict_distance {
+                        hit = true;
+                        break 'path;
+                    }
+                }
+                t += 0.25;
+            }
+        }
+        if hit {
+            hits.push(scene.name.clone());
+        }
+    }
+    hits
+}
+
+/// Pick `n` poses of `d_a` whose routes conflict with the boxes of `scenes` (seeded choice).
+pub fn select_d_c(
+    static_scene: &Scene,
+    d_a: &TestSet,
+    scenes: &[Scene],
+    n: usize,
+    seed: u64,
+    settings: &ConflictSettings,
+) -> Result<TestSet, TestSetError> {
+    let cfg = HybridAStarConfig { time_limit_s: 2.0, ..HybridAStarConfig::default() };
+    let planner = HybridAStar::new(static_scene, cfg).map_err(|e| TestSetError::Scene(e.to_string()))?;
+    let hits: Vec<Vec<String>> = d_a.poses.par_iter().map(|p| conflicts(&planner, scenes, p, settings)).collect();
+    let mut candidates: Vec<usize> = (0..d_a.poses.len()).filter(|&i| !hits[i].is_empty()).collect();
+    if candidates.len() < n {
+        return Err(TestSetError::TooFewConflicts { got: candidates.len(), want: n });
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    candidates.shuffle(&mut rng);
+    let mut chosen: Vec<usize> = candidates[..n].to_vec();
+    chosen.sort_unstable();
+    let names: Vec<&str> = scenes.iter().map(|s| s.name.as_str()).collect();
+    Ok(TestSet {
+        format: "rstp-starts/1".into(),
+        name: "D_C".into(),
+        description: format!(
+            "{n} poses of D_A whose Hybrid A* routes at {} m/s pass within {} m of the moving box of {} within ±{} s (seed {seed})",
+            settings.nominal_speed,
+            settings.conflict_distance,
+            names.join(" or "),
+            settings.time_window
+        ),
+        scene: static_scene.name.clone(),
+        goal: static_scene.goal,
+        seed,
+        poses: chosen.iter().map(|&i| d_a.poses[i]).collect(),
+        conflicts: chosen.iter().map(|&i| hits[i].clone()).collect(),
+    })
+}
+
+impl TestSet {
+    pub fn save(&self, path: &Path) -> Result<(), TestSetError> {
+        let io = |msg: String| TestSetError::Io { path: path.display().to_string(), msg };
+        let json = serde_json::to_string_pretty(self).map_err(|e| io(e.to_string()))?;
+        std::fs::write(path, json).map_err(|e| io(e.to_string()))
+    }
+
+    pub fn load(path: &Path) -> Result<Self, TestSetError> {
+        let io = |msg: String| TestSetError::Io { path: path.display().to_string(), msg };
+        let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
+        let set: TestSet = serde_json::from_str(&text).map_err(|e| io(format!("not a start-set JSON file: {e}")))?;
+        if let Some(i) = set.poses.iter().position(|p| !p.is_finite()) {
+            return Err(io(format!("pose {i} is not finite")));
+        }
+        Ok(set)
+    }
+}
+
+/// The poses of a start-set file.
+pub fn load_poses(path: &Path) -> Result<Vec<Pose>, TestSetError> {
+    Ok(TestSet::load(path)?.poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(name: &str) -> Scene {
+        Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes").join(name)).unwrap()
+    }
+
+    #[test]
+    fn d_a_is_seeded_free_and_roundtrips() {
+        let ss = scene("ss.toml");
+        let a = generate_d_a(&ss, 50, 3, 0.05).unwrap();
+        let b = generate_d_a(&ss, 50, 3, 0.05).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a.poses, generate_d_a(&ss, 50, 4, 0.05).unwrap().poses);
+        let world = ss.static_world().unwrap();
+        assert!(a.poses.iter().all(|p| world.clearance(&ss.vehicle, p, 1.0) > 0.05));
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("d_a.json");
+        a.save(&f).unwrap();
+        assert_eq!(TestSet::load(&f).unwrap(), a);
+        std::fs::write(&f, "{\"poses\": 3}").unwrap();
+        assert!(TestSet::load(&f).unwrap_err().to_string().contains("not a start-set"));
+    }
+
+    #[test]
+    fn a_route_through_the_middle_corridor_conflicts_with_cs1() {
+        let ss = scene("ss.toml");
+        let cs = [scene("cs1.toml"), scene("cs2.toml")];
+        let planner = HybridAStar::new(&ss, HybridAStarConfig::default()).unwrap();
+        // From the right end of the middle corridor, heading west, the car drives where the CS_1
+        // box drives, at the same time.
+        let hits = conflicts(&planner, &cs, &Pose::new(2.9, 1.3, std::f64::consts::PI), &ConflictSettings::default());
+        assert!(hits.contains(&"CS_1".to_string()), "{hits:?}");
+        // From right next to the goal the route never meets either box.
+        let goal = ss.goal;
+        let near = Pose::new(goal.x - 0.5, goal.y, goal.yaw);
+        assert!(conflicts(&planner, &cs, &near, &ConflictSettings::default()).is_empty());
+    }
+}
