@@ -565,3 +565,93 @@ pub fn picture(scene: &Scene, samples: &[Sample], max: usize) -> rstp_proto::pic
     pic.title(&format!("{} demonstrations on {} (every {step}th of {})", samples.len().min(max), scene.name, samples.len()));
     pic
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ss() -> Scene {
+        Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap()
+    }
+
+    fn run(scene: &Scene, mode: Mode, count: usize, seed: u64, dir: &Path) -> (Dataset, Manifest) {
+        let mut cfg = DatagenConfig::new(mode, count, seed);
+        cfg.wave = 4;
+        let g = Generator::new(scene, cfg.clone(), vec![]).unwrap();
+        let data = generate(&g, &|_| {}).unwrap();
+        let m = write(dir, scene, &cfg, &data, "test").unwrap();
+        (data, m)
+    }
+
+    #[test]
+    fn tiny_static_run_is_deterministic_and_every_demo_passes_the_checks() {
+        let scene = ss();
+        let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let (data, m1) = run(&scene, Mode::Static, 3, 11, d1.path());
+        let (_, m2) = run(&scene, Mode::Static, 3, 11, d2.path());
+        assert_eq!(m1.file_sha256, m2.file_sha256, "same seed, same bytes");
+        assert_eq!(std::fs::read(d1.path().join("demos.npz")).unwrap(), std::fs::read(d2.path().join("demos.npz")).unwrap());
+        assert_eq!(m1.successes, 3);
+        assert_eq!(m1.attempts, m1.successes + m1.failures.values().sum::<usize>());
+        let world = scene.static_world().unwrap();
+        for s in &data.samples {
+            assert!(check_demonstration(&scene, &s.demo, Mode::Static).is_ok());
+            for st in &s.demo.states {
+                assert!(!world.collides(&scene.vehicle, &st.pose()), "demo touches the map");
+            }
+        }
+        // The file holds what the manifest says, padded to the horizon.
+        let mut r = crate::npz::NpzReader::open(&d1.path().join("demos.npz")).unwrap();
+        let (shape, tau) = r.read("tau").unwrap();
+        assert_eq!(shape, vec![3, 4, 128]);
+        let (_, len) = r.read("length").unwrap();
+        for i in 0..3 {
+            let n = (len[i] as usize).min(128);
+            let last = data.samples[i].demo.states[n - 1];
+            // Padded with the last state (float16: about 1e-3 m at these magnitudes).
+            assert!((tau[i * 512 + 127] - last.x).abs() < 5e-3);
+            assert!((tau[i * 512 + 128 + 127] - last.y).abs() < 5e-3);
+            let (c, s) = (tau[i * 512 + 256 + 127], tau[i * 512 + 384 + 127]);
+            assert!((c * c + s * s - 1.0).abs() < 5e-3);
+        }
+        // A different seed gives different demonstrations.
+        let d3 = tempfile::tempdir().unwrap();
+        let (_, m3) = run(&scene, Mode::Static, 3, 12, d3.path());
+        assert_ne!(m1.file_sha256, m3.file_sha256);
+    }
+
+    #[test]
+    fn dynamic_demos_avoid_their_box_and_never_use_the_composed_scenes_boxes() {
+        let scene = ss();
+        let dir = tempfile::tempdir().unwrap();
+        let (data, m) = run(&scene, Mode::Dynamic, 2, 5, dir.path());
+        assert_eq!(m.successes, 2);
+        for s in &data.samples {
+            let b = s.obstacle.expect("dynamic demos have a box");
+            assert!(!is_like_composed_scene_box(&b, &BoxSampling::default()));
+            assert!((0.0..=0.6).contains(&b.speed));
+            for (k, st) in s.demo.states.iter().enumerate() {
+                let c = b.pose_at(k as f64 * s.demo.ts);
+                assert!(rstp_proto::geometry::footprint_box_clearance(&scene.vehicle, &st.pose(), &c, b.length, b.width) > 0.0);
+            }
+        }
+        let mut r = crate::npz::NpzReader::open(&dir.path().join("demos.npz")).unwrap();
+        assert_eq!(r.read("obstacle").unwrap().0, vec![2, 2, 128]);
+    }
+
+    #[test]
+    fn composed_scene_boxes_are_recognised() {
+        let s = BoxSampling::default();
+        for b in composed_scene_boxes() {
+            assert!(is_like_composed_scene_box(&b, &s));
+            let moved = MovingBox { x: b.x + 1.0, ..b };
+            assert!(!is_like_composed_scene_box(&moved, &s));
+        }
+        // The shipped scene files hold exactly these boxes.
+        for (i, f) in ["cs1.toml", "cs2.toml"].iter().enumerate() {
+            let sc = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes").join(f)).unwrap();
+            let (a, b) = (sc.obstacles[0], composed_scene_boxes()[i]);
+            assert!((a.x - b.x).abs() < 1e-12 && (a.y - b.y).abs() < 1e-12 && (a.yaw - b.yaw).abs() < 1e-9);
+        }
+    }
+}
