@@ -59,6 +59,10 @@ pub struct BoxSampling {
     pub after_encounter: [f64; 2],
     /// Smallest clearance between the box and the car's start footprint at t = 0 (m).
     pub min_start_clearance: f64,
+    /// Smallest distance between the box's resting place (after `t_end`) and the goal and every
+    /// gear-shift point of the route (m): the paper's 1/d penalty has unlimited range, so a box
+    /// parked near the place the car must come to rest pulls it off that place and the run stalls.
+    pub min_rest_distance: f64,
     /// Boxes within this distance (m), heading (rad) and speed (m/s) of a composed scene's box are
     /// redrawn.
     pub exclude_radius: f64,
@@ -73,12 +77,13 @@ impl Default for BoxSampling {
             width: 0.4,
             speed: [0.0, 0.6],
             t_start: [0.0, 3.0],
-            encounter_fraction: [0.15, 0.9],
+            encounter_fraction: [0.1, 0.75],
             nominal_speed: 0.8,
             encounter_time_sigma: 1.0,
             lateral_sigma: 0.15,
             after_encounter: [0.5, 4.0],
             min_start_clearance: 0.3,
+            min_rest_distance: 2.5,
             exclude_radius: 0.5,
             exclude_heading: 30f64.to_radians(),
             exclude_speed: 0.15,
@@ -226,7 +231,7 @@ impl<'a> Generator<'a> {
     fn sample_box(&self, rng: &mut ChaCha8Rng, start: &Pose, path: &ReferencePath) -> Result<MovingBox, String> {
         let b = &self.config.boxes;
         let length = path.length();
-        for _ in 0..50 {
+        for _ in 0..200 {
             let frac = rng.random_range(b.encounter_fraction[0]..b.encounter_fraction[1]);
             let s_e = frac * length;
             let Some(p) = point_at_arc_length(path, s_e) else { continue };
@@ -262,6 +267,13 @@ impl<'a> Generator<'a> {
                 bx.width,
             );
             if start_gap < b.min_start_clearance {
+                continue;
+            }
+            let rest_points = path.points.windows(2).filter(|w| w[0].gear != w[1].gear).map(|w| w[0].pose());
+            let too_close = std::iter::once(self.scene.goal)
+                .chain(rest_points)
+                .any(|p| (p.x - end.x).hypot(p.y - end.y) < b.min_rest_distance);
+            if too_close {
                 continue;
             }
             if is_like_composed_scene_box(&bx, b) {
@@ -517,6 +529,15 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
     stats.insert("mean_duration_s", data.samples.iter().map(|s| s.demo.duration()).sum::<f64>() / n.max(1) as f64);
     stats.insert("mean_gear_shifts", data.samples.iter().map(|s| s.gear_shifts as f64).sum::<f64>() / n.max(1) as f64);
     stats.insert("threads", rayon::current_num_threads() as f64);
+    if cfg.mode == Mode::Dynamic {
+        // How much the boxes interact: the closest approach of the car to its box per demonstration.
+        let closest: Vec<f64> =
+            data.samples.iter().map(|s| s.demo.box_clearance.iter().copied().fold(f64::INFINITY, f64::min)).collect();
+        let share = |d: f64| closest.iter().filter(|&&c| c < d).count() as f64 / closest.len().max(1) as f64;
+        stats.insert("share_box_closer_than_0.3m", share(0.3));
+        stats.insert("share_box_closer_than_0.5m", share(0.5));
+        stats.insert("mean_closest_box_clearance_m", closest.iter().sum::<f64>() / closest.len().max(1) as f64);
+    }
     let manifest = Manifest {
         format: "rstp-demonstrations/1",
         file: "demos.npz".into(),

@@ -6,5 +6,14 @@
 //! * `mpc` — the data-generating MPC of eq. (mpc);
 //! * [`scene_check`] — `rstp-server scene check`.
 
+pub mod mpc;
+pub mod datagen;
+pub mod demo;
+pub mod navigable;
+pub mod npz;
 pub mod reference_path;
+pub mod reeds_shepp;
+pub mod hybrid_astar;
+pub mod planner;
 pub mod scene_check;
+pub mod test_sets;

@@ -19,6 +19,22 @@ enum Command {
         #[command(subcommand)]
         command: SceneCommand,
     },
+    /// The main job: plan from the scene's start, drive the plan in the simulated car, summarise.
+    Demo {
+        #[arg(long, default_value = "scenes/ss.toml")]
+        scene: PathBuf,
+        /// Localization noise of the simulated car (standard deviation, m and rad).
+        #[arg(long, default_value_t = 0.01)]
+        noise: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// SVG of the executed run (default out/demo_<scene>.svg).
+        #[arg(long)]
+        svg: Option<PathBuf>,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Generate demonstrations with the paper's MPC tracking Hybrid A* reference paths.
     Datagen(DatagenArgs),
     /// Write the test start sets D_A (uniform over the navigable area) and D_C (conflicting with
@@ -142,6 +158,29 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Datagen(args) => datagen(args),
+        Command::Demo { scene, noise, seed, svg, json } => {
+            let scene = rstp_proto::Scene::load(&scene)?;
+            let svg = svg.unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name)));
+            let s = rstp_server::demo::run_demo(&scene, &rstp_server::demo::DemoOptions { noise, seed, svg: Some(svg) })?;
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!("scene {} with planner {}", s.scene, s.planner);
+                println!("  reached goal:    {}", s.reached_goal);
+                println!("  collisions:      {}", s.collisions);
+                println!("  min clearance:   {:.3} m", s.min_clearance_m);
+                println!("  plans:           {} (planning time median {:.1} ms, p99 {:.1} ms)", s.plans, s.planning_ms.median, s.planning_ms.p99);
+                println!("  stops:           {}", s.stops);
+                println!("  tracking error:  {:.3} m mean, run {:.1} s", s.tracking_error_m, s.duration_s);
+                if let Some(f) = &s.failure {
+                    println!("  note:            {f}");
+                }
+                if let Some(p) = &s.svg {
+                    println!("  picture:         {p}");
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Testsets { scene, composed, n_all, n_comp, seed, out } => {
             use rstp_server::test_sets;
             let ss = rstp_proto::Scene::load(&scene)?;
