@@ -119,23 +119,8 @@ impl PurePursuitConfig {
     }
 }
 
-/// Gear of a segment.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Gear {
-    Forward,
-    Reverse,
-}
-
-impl Gear {
-    /// +1 forward, -1 reverse.
-    pub fn sign(self) -> f64 {
-        match self {
-            Gear::Forward => 1.0,
-            Gear::Reverse => -1.0,
-        }
-    }
-}
+/// Gear of a segment (the shared type of `rstp_proto`).
+pub use rstp_proto::Gear;
 
 /// One single-gear piece of the trajectory: points `first ..= last`.
 #[derive(Debug, Clone, PartialEq)]

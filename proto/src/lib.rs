@@ -25,5 +25,5 @@ pub mod vehicle;
 pub use kinematics::{Control, State};
 pub use pose::Pose;
 pub use scene::{MovingBox, Scene};
-pub use trajectory::{TrajPoint, Trajectory};
+pub use trajectory::{Gear, TrajPoint, Trajectory};
 pub use vehicle::Vehicle;

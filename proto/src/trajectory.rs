@@ -9,6 +9,24 @@ use crate::pose::{wrap_angle, Pose};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// Direction of travel (gear) of a trajectory or path segment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Gear {
+    Forward,
+    Reverse,
+}
+
+impl Gear {
+    /// +1 forward, -1 reverse.
+    pub fn sign(self) -> f64 {
+        match self {
+            Gear::Forward => 1.0,
+            Gear::Reverse => -1.0,
+        }
+    }
+}
+
 /// One point of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajPoint {

@@ -134,7 +134,16 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} demos ({per_sec}, eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let data = datagen::generate(&generator, &|n| bar.set_position(n as u64))?;
+    // Without a terminal the bar is hidden: log the progress instead, every 5 %.
+    let logged = std::sync::atomic::AtomicUsize::new(0);
+    let step = (args.count / 20).max(1);
+    let data = datagen::generate(&generator, &|n| {
+        bar.set_position(n as u64);
+        if bar.is_hidden() && n >= logged.load(std::sync::atomic::Ordering::Relaxed) + step {
+            logged.store(n, std::sync::atomic::Ordering::Relaxed);
+            tracing::info!(kept = n, of = args.count, elapsed_s = bar.elapsed().as_secs(), "datagen progress");
+        }
+    })?;
     bar.finish();
     let command: Vec<String> = std::env::args().collect();
     let manifest = datagen::write(&args.out, &scene, &cfg, &data, &command.join(" "))?;

@@ -5,23 +5,8 @@
 use rstp_proto::Pose;
 use serde::{Deserialize, Serialize};
 
-/// Direction of travel.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Gear {
-    Forward,
-    Reverse,
-}
-
-impl Gear {
-    /// +1 forward, -1 reverse.
-    pub fn sign(self) -> f64 {
-        match self {
-            Gear::Forward => 1.0,
-            Gear::Reverse => -1.0,
-        }
-    }
-}
+/// Direction of travel (the shared type of `rstp_proto`).
+pub use rstp_proto::Gear;
 
 /// One pose of a reference path and the gear it is reached in.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

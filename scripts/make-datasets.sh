@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Regenerates the committed test sets and demonstration datasets exactly (same seeds, same bytes
+# for the same commit). About 15-30 minutes on 2 cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -p rstp-server
+bin=target/release/rstp-server
+$bin testsets --scene scenes/ss.toml --composed scenes/cs1.toml scenes/cs2.toml --seed 2026 --out data/test_sets
+$bin datagen --scene scenes/ss.toml --mode static --count 10000 --seed 1 \
+  --exclude data/test_sets/d_a.json --out data/demos/static --svg data/demos/static/sample.svg
+$bin datagen --scene scenes/ss.toml --mode dynamic --count 10000 --seed 2 \
+  --exclude data/test_sets/d_a.json --out data/demos/dynamic --svg data/demos/dynamic/sample.svg
