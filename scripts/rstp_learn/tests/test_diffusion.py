@@ -1,0 +1,149 @@
+"""Schedule, loss weights, DDIM with inpainting, composition rules."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import tiny_cfg
+from rstp_learn.diffusion import (Schedule, Term, TorchEps, composed_eps, cosine_schedule, ddim_sample, inpaint,
+                                  ddim_timesteps, diffusion_loss)
+from rstp_learn.model import RSTPModel
+
+
+def test_cosine_schedule_and_ddim_indices():
+    betas, ab = cosine_schedule(100)
+    assert betas.shape == ab.shape == (100,)
+    assert np.all(betas > 0) and np.all(betas <= 0.999)
+    assert np.all(np.diff(ab) < 0) and 0 < ab[-1] < ab[0] < 1
+    f = lambda i: math.cos((i / 100 + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    assert abs(ab[0] - f(1) / f(0)) < 1e-15
+    assert abs(ab[49] - f(50) / f(0)) < 1e-12
+    assert ddim_timesteps(100, 8) == [99, 85, 71, 57, 42, 28, 14, 0]
+    co = Schedule(100).ddim_coefficients(8)
+    assert [c.t for c in co] == [99, 85, 71, 57, 42, 28, 14, 0]
+    assert co[-1].abar_prev == 1.0 and co[-1].c6 == 0.0
+    assert all(c.t_prev == n.t for c, n in zip(co, co[1:]))
+
+
+class _Zero(torch.nn.Module):
+    """A fake eps model returning a fixed pattern: errors at the inpainted indices must not count."""
+    conditional = False
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+
+    def eps(self, tau, time, cond, mask, create_graph=False):
+        return self.value.expand_as(tau)
+
+
+def test_loss_ignores_the_inpainted_states():
+    sched = Schedule(100)
+    x0 = torch.zeros(2, 4, 16)
+    noise = torch.randn(2, 4, 16)
+    time = torch.tensor([3, 50])
+    mask = torch.ones(2)
+    pred = noise.clone()
+    pred[:, :, 0] += 100.0
+    pred[:, :, -1] -= 7.0
+
+    class M:
+        def eps(self, tau, time, cond, mask, create_graph=False):
+            return pred
+
+    assert diffusion_loss(M(), sched, x0, None, time, noise, mask).item() == 0.0
+    pred[:, :, 5] += 1.0
+    got = diffusion_loss(M(), sched, x0, None, time, noise, mask).item()
+    assert abs(got - 8 / (2 * 4 * 14)) < 1e-7
+
+
+def _models():
+    torch.manual_seed(0)
+    base = TorchEps(RSTPModel(tiny_cfg(conditional=False)))
+    cond = TorchEps(RSTPModel(tiny_cfg(conditional=True)))
+    return base, cond
+
+
+def _problem(b=3, length=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x_T = torch.randn((b, 4, length), generator=g)
+    start = torch.tensor([-0.5, -0.4, 1.0, 0.0])
+    goal = torch.tensor([0.3, 0.6, math.cos(0.3), math.sin(0.3)])
+    obs = torch.rand((2, 2, length), generator=g) * 2 - 1
+    return x_T, start, goal, obs
+
+
+@pytest.mark.parametrize("rule", ["shared", "per_model", "sum"])
+def test_sampler_keeps_start_and_goal_exactly(rule):
+    base, cond = _models()
+    x_T, start, goal, obs = _problem()
+    terms = [Term(cond, obs[0], 0.7), Term(cond, obs[1], 1.3)]
+    x, trace = ddim_sample(base, terms, x_T, start, goal, Schedule(100), steps=8, rule=rule, return_trace=True)
+    assert len(trace) == 9
+    for xi in trace:
+        assert torch.equal(xi[:, :, 0], start.expand(3, 4))
+        assert torch.equal(xi[:, :, -1], goal.expand(3, 4))
+    assert torch.isfinite(x).all()
+    assert x[:, :, 1:-1].abs().max() <= 1.0 + 1e-6  # the last step returns the clipped x0
+
+
+@pytest.mark.parametrize("rule", ["shared", "per_model"])
+def test_zero_weights_reduce_to_the_base_model(rule):
+    base, cond = _models()
+    x_T, start, goal, obs = _problem()
+    sched = Schedule(100)
+    alone = ddim_sample(base, [], x_T, start, goal, sched)
+    zero = ddim_sample(base, [Term(cond, obs[0], 0.0), Term(cond, obs[1], 0.0)], x_T, start, goal, sched, rule=rule)
+    assert torch.equal(alone, zero)
+    # a conditional model used as its own base (mask 0): weights 0 == the masked model alone. Its call
+    # is batched with the term's, so compare one eps (float32 batch effects ~1e-6; the first DDIM step
+    # multiplies eps by c2 = sqrt(1/abar_99 - 1) ~ 1e3, so whole samples are not compared here)
+    time = torch.full((3,), 99, dtype=torch.int64)
+    alone_c = composed_eps(inpaint(x_T, start, goal), time, cond, [], rule)
+    zero_c = composed_eps(inpaint(x_T, start, goal), time, cond, [Term(cond, obs[0], 0.0)], rule)
+    assert torch.allclose(alone_c, zero_c, atol=1e-5)
+    some = ddim_sample(base, [Term(cond, obs[0], 1.0)], x_T, start, goal, sched, rule=rule)
+    assert not torch.allclose(alone, some)
+
+
+def test_composition_formulas():
+    """The three rules on fake eps functions with known outputs."""
+    b, length = 2, 16
+    x = torch.zeros(b, 4, length)
+    time = torch.zeros(b, dtype=torch.int64)
+
+    def make(vu, vc):
+        def fn(tau, t, cond, mask):
+            m = mask.view(-1, 1, 1)
+            c = cond[:, :1, :1]  # the obstacle value identifies the term
+            return (1 - m) * vu + m * (vc + c) * torch.ones_like(tau)
+        return fn
+
+    base = make(1.0, 100.0)      # unconditional prediction 1
+    cm = make(2.0, 10.0)         # term model: unconditional 2, conditional 10 + O
+    o1 = torch.full((2, length), 0.5)
+    o2 = torch.full((2, length), 3.0)
+    terms = [Term(cm, o1, 0.5), Term(cm, o2, 2.0)]
+    e1, e2 = 10.5, 13.0
+    shared = composed_eps(x, time, base, terms, "shared")
+    assert torch.allclose(shared, torch.full_like(x, 1 + 0.5 * (e1 - 1) + 2.0 * (e2 - 1)))
+    per = composed_eps(x, time, base, terms, "per_model")
+    assert torch.allclose(per, torch.full_like(x, 1 + 0.5 * (e1 - 2) + 2.0 * (e2 - 2)))
+    naive = composed_eps(x, time, base, terms, "sum", base_weight=0.25)
+    assert torch.allclose(naive, torch.full_like(x, 0.25 * 1 + 0.5 * e1 + 2.0 * e2))
+    naive_nobase = composed_eps(x, time, None, terms, "sum")
+    assert torch.allclose(naive_nobase, torch.full_like(x, 0.5 * e1 + 2.0 * e2))
+    with pytest.raises(ValueError):
+        composed_eps(x, time, None, terms, "shared")
+
+
+def test_batched_calls_match_separate_calls():
+    base, cond = _models()
+    x_T, start, goal, obs = _problem()
+    time = torch.full((3,), 57, dtype=torch.int64)
+    got = composed_eps(x_T, time, cond, [Term(cond, obs[0], 0.6)], "shared")
+    z = torch.zeros(3)
+    eu = cond(x_T, time, torch.zeros(3, 2, 16), z)
+    ec = cond(x_T, time, obs[0].expand(3, -1, -1), torch.ones(3))
+    assert torch.allclose(got, eu + 0.6 * (ec - eu), atol=1e-5)

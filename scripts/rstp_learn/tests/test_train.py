@@ -1,0 +1,79 @@
+"""Training: the loss goes down, checkpoints resume bit-exactly, the CLI writes its files."""
+import json
+
+import pytest
+import torch
+
+from conftest import TINY, tiny_run
+from rstp_learn.diffusion import diffusion_loss
+from rstp_learn.train import Trainer, latest_checkpoint, load_checkpoint, main, model_from_checkpoint
+
+
+def _fixed_batch_loss(trainer, n=64, seed=123):
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, trainer.tau.shape[0], (n,), generator=g)
+    time = torch.randint(0, 100, (n,), generator=g)
+    noise = torch.randn((n, *trainer.tau.shape[1:]), generator=g)
+    cond = trainer.cond[idx] if trainer.cond is not None else torch.zeros(n, 2, trainer.tau.shape[-1])
+    model = trainer.model.eval()
+    loss = diffusion_loss(model, trainer.schedule, trainer.tau[idx], cond, time, noise, torch.ones(n),
+                          create_graph=False)
+    return float(loss.detach())
+
+
+@pytest.mark.parametrize("kind", ["energy-unconditional", "energy-conditional", "plain"])
+def test_a_few_steps_lower_the_loss(tmp_path, tiny_dataset, tiny_dataset_dynamic, kind):
+    data = tiny_dataset_dynamic if kind == "energy-conditional" else tiny_dataset
+    run = tiny_run(data, tmp_path / "run", kind=kind, steps=25, lr=3e-3, checkpoint_every=1000, batch_size=32)
+    tr = Trainer(run, torch.device("cpu"), progress=False)
+    before = _fixed_batch_loss(tr)
+    tr.fit()
+    after = _fixed_batch_loss(tr)
+    assert after < 0.9 * before, (before, after)
+
+
+def test_resume_continues_bit_exactly(tmp_path, tiny_dataset_dynamic):
+    straight = Trainer(tiny_run(tiny_dataset_dynamic, tmp_path / "a", kind="energy-conditional", steps=4),
+                       torch.device("cpu"), progress=False)
+    straight.fit()
+    half = Trainer(tiny_run(tiny_dataset_dynamic, tmp_path / "b", kind="energy-conditional", steps=4),
+                   torch.device("cpu"), progress=False)
+    half.fit(2)
+    assert latest_checkpoint(tmp_path / "b").name == "step_0000002.pt"
+    resumed = Trainer(tiny_run(tiny_dataset_dynamic, tmp_path / "b", kind="energy-conditional", steps=4),
+                      torch.device("cpu"), resume=True, progress=False)
+    assert resumed.step == 2
+    resumed.fit()
+    assert resumed.step == 4
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b)
+    for a, b in zip(straight.ema.state_dict().values(), resumed.ema.state_dict().values()):
+        assert torch.equal(a, b)
+    assert straight.losses == resumed.losses
+    ck = load_checkpoint(tmp_path / "b")
+    assert ck["step"] == 4
+    model, run = model_from_checkpoint(ck)
+    assert run.kind == "energy-conditional"
+
+
+def test_existing_run_needs_resume(tmp_path, tiny_dataset):
+    Trainer(tiny_run(tiny_dataset, tmp_path / "r", steps=2), torch.device("cpu"), progress=False).fit()
+    with pytest.raises(SystemExit, match="--resume"):
+        Trainer(tiny_run(tiny_dataset, tmp_path / "r", steps=2), torch.device("cpu"), progress=False)
+
+
+def test_cli_two_steps_writes_checkpoint_log_and_plot(tmp_path, tiny_dataset):
+    cfg = {"name": "cli", "kind": "energy-unconditional", "data": str(tiny_dataset), "out": str(tmp_path / "run"),
+           "model": dict(TINY), "train": {"batch_size": 8, "steps": 2, "checkpoint_every": 1, "log_every": 1}}
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps(cfg))
+    assert main(["--config", str(path), "--no-progress", "--seed", "3"]) == 0
+    run = tmp_path / "run"
+    assert (run / "checkpoints" / "step_0000002.pt").exists()
+    assert (run / "loss.png").stat().st_size > 1000
+    log = json.loads((run / "losses.json").read_text())
+    assert [s for s, _ in log["losses"]] == [1, 2]
+    assert json.loads((run / "config.json").read_text())["train"]["seed"] == 3
+    # --resume with nothing left to do keeps the step
+    assert main(["--config", str(path), "--no-progress", "--resume"]) == 0
+    assert load_checkpoint(run)["step"] == 2
