@@ -108,8 +108,13 @@ def _resolve(path: str | Path):
     raise ValueError(f"{p}: expected a datagen folder or an .npz file")
 
 
-def load_demos(paths, need_obstacle: bool = False, check_sha: bool = True) -> Demos:
-    """Reads one or several datagen outputs (folders or .npz) and concatenates them."""
+def load_demos(paths, need_obstacle: bool = False, check_sha: bool = True, drop_truncated: bool = True) -> Demos:
+    """Reads one or several datagen outputs (folders or .npz) and concatenates them.
+
+    With `drop_truncated` (the default), demonstrations whose MPC run was longer than the horizon
+    (`length` > L, so the horizon was cut before the goal) are left out: the sampler inpaints the
+    goal at the last index, and a cut demonstration would teach the model to end elsewhere.
+    """
     if isinstance(paths, (str, Path)):
         paths = [paths]
     if not paths:
@@ -131,6 +136,10 @@ def load_demos(paths, need_obstacle: bool = False, check_sha: bool = True) -> De
                 raise ValueError(f"{npz}: no 'tau' array")
             tau = z["tau"].astype(np.float32)
             o = z["obstacle"].astype(np.float32) if "obstacle" in z else None
+            if drop_truncated and "length" in z:
+                keep = z["length"] <= tau.shape[2]
+                tau = tau[keep]
+                o = o[keep] if o is not None else None
         if tau.ndim != 3 or tau.shape[1] != 4:
             raise ValueError(f"{npz}: tau has shape {tau.shape}, expected [N, 4, L]")
         if need_obstacle:

@@ -50,10 +50,13 @@ def test_corrupt_npz_refused(tmp_path):
         load_demos(folder)
 
 
-@pytest.mark.parametrize("folder,mode", [("/tmp/dg_s", "static"), ("/tmp/dg_d", "dynamic")])
-def test_datagen_sample_if_present(folder, mode):
-    if not (Path(folder) / "manifest.json").exists():
-        pytest.skip(f"{folder} not present")
+REPO = Path(__file__).resolve().parents[3]
+
+
+@pytest.mark.parametrize("folder,mode", [(REPO / "data/demos/static", "static"), (REPO / "data/demos/dynamic", "dynamic")])
+def test_committed_datasets_load(folder, mode):
+    """The datasets written by `rstp-server datagen` and committed under data/demos."""
+    assert (Path(folder) / "manifest.json").exists(), f"{folder} is missing: run scripts/make-datasets.sh"
     d = load_demos(folder, need_obstacle=(mode == "dynamic"))
     assert d.manifests[0]["mode"] == mode
     assert d.tau.shape[1:] == (4, 128)
