@@ -133,7 +133,9 @@ impl DatagenConfig {
             Mode::Static => CollisionCheck::StaticMap,
             Mode::Dynamic => CollisionCheck::MovingBoxes,
         };
-        let hybrid_astar = HybridAStarConfig { time_limit_s: 1.0, ..HybridAStarConfig::default() };
+        // No wall-clock limit: the expansion limit bounds the search, so a loaded machine gives the
+        // same dataset as an idle one.
+        let hybrid_astar = HybridAStarConfig { time_limit_s: 0.0, ..HybridAStarConfig::default() };
         Self {
             mode,
             count,
@@ -358,12 +360,16 @@ pub struct Dataset {
     pub attempts: usize,
     pub failures: BTreeMap<String, usize>,
     pub wall_time_s: f64,
+    /// The commit of the code that generated it (taken at the start; `-dirty` when the working
+    /// tree had uncommitted changes).
+    pub git_commit: Option<String>,
 }
 
 /// Run attempts until `count` demonstrations are kept. `progress` is told the number kept so far.
 pub fn generate(generator: &Generator<'_>, progress: &dyn Fn(usize)) -> Result<Dataset, DatagenError> {
     let cfg = &generator.config;
     let tic = Instant::now();
+    let commit = git_commit();
     let max_attempts = cfg.count.saturating_mul(cfg.max_attempts_per_demo).max(cfg.wave);
     let mut samples = Vec::with_capacity(cfg.count);
     let mut failures: BTreeMap<String, usize> = BTreeMap::new();
@@ -387,7 +393,7 @@ pub fn generate(generator: &Generator<'_>, progress: &dyn Fn(usize)) -> Result<D
     if samples.len() < cfg.count {
         return Err(DatagenError::TooFewSuccesses { got: samples.len(), want: cfg.count, attempts, failures });
     }
-    Ok(Dataset { samples, attempts, failures, wall_time_s: tic.elapsed().as_secs_f64() })
+    Ok(Dataset { samples, attempts, failures, wall_time_s: tic.elapsed().as_secs_f64(), git_commit: commit })
 }
 
 /// Arrays of the dataset file (C order), see [`write`].
@@ -480,10 +486,17 @@ fn sha256_file(path: &Path) -> Result<String, DatagenError> {
     Ok(hex::encode(Sha256::digest(&bytes)))
 }
 
-/// The commit of the working tree, if it is a git checkout.
+/// The commit of the working tree, if it is a git checkout, with `-dirty` when tracked files have
+/// uncommitted changes.
 pub fn git_commit() -> Option<String> {
     let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
-    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    let head = out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())?;
+    let dirty = std::process::Command::new("git")
+        .args(["status", "--porcelain", "--untracked-files=no"])
+        .output()
+        .map(|o| !o.stdout.is_empty())
+        .unwrap_or(false);
+    Some(if dirty { format!("{head}-dirty") } else { head })
 }
 
 /// Write `DIR/demos.npz` and `DIR/manifest.json`; returns the manifest.
@@ -559,7 +572,7 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
         truncated: data.samples.iter().filter(|s| s.demo.states.len() > cfg.horizon).count(),
         arrays,
         stats,
-        git_commit: git_commit(),
+        git_commit: data.git_commit.clone(),
         command: command.to_string(),
     };
     let json = serde_json::to_string_pretty(&manifest).map_err(|e| DatagenError::Io(e.to_string()))?;

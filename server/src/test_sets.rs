@@ -118,7 +118,8 @@ pub fn select_d_c(
     seed: u64,
     settings: &ConflictSettings,
 ) -> Result<TestSet, TestSetError> {
-    let cfg = HybridAStarConfig { time_limit_s: 2.0, ..HybridAStarConfig::default() };
+    // No wall-clock limit (deterministic on a loaded machine); the expansion limit bounds it.
+    let cfg = HybridAStarConfig { time_limit_s: 0.0, ..HybridAStarConfig::default() };
     let planner = HybridAStar::new(static_scene, cfg).map_err(|e| TestSetError::Scene(e.to_string()))?;
     let hits: Vec<Vec<String>> = d_a.poses.par_iter().map(|p| conflicts(&planner, scenes, p, settings)).collect();
     let mut candidates: Vec<usize> = (0..d_a.poses.len()).filter(|&i| !hits[i].is_empty()).collect();
