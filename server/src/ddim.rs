@@ -1,0 +1,798 @@
+//! The DDIM sampler of the composed diffusion planner (paper §III-A, §IV-A).
+//!
+//! Reproduces `scripts/rstp_learn/diffusion.py` `ddim_sample` (eta = 0):
+//! * step indices `np.linspace(0, T-1, steps).round()` descending ([`ddim_timesteps`]; 8 steps:
+//!   [99, 85, 71, 57, 42, 28, 14, 0]), alpha_bar_prev = 1 after the last;
+//! * per step, coefficients computed in f64 from the manifest's alpha_bar and cast to f32, tensor
+//!   arithmetic in f32: `x0 = c1·x − c2·eps; x0 = clamp(x0, −1, 1); eps' = (x − c3·x0)·c4;
+//!   x = c5·x0 + c6·eps'`, then start (index 0) and goal (index L−1) overwritten (also on x_T);
+//! * eps from a [`Composition`] (one ONNX Runtime call per model per step).
+//!
+//! Positions are normalised with the manifest's bounds; obstacle conditions come from a
+//! constant-velocity prediction of each obstacle's current state ([`predict_constant_velocity`]).
+
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha20Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rstp_proto::pose::Pose;
+
+use crate::compose::{CallStats, ComposeError, Composer, Composition, ModelSet};
+use crate::energy::{Normalisation, Schedule};
+
+/// Errors of the sampler.
+#[derive(Debug, thiserror::Error)]
+pub enum DdimError {
+    #[error("ddim: {0}")]
+    Invalid(String),
+    #[error(transparent)]
+    Compose(#[from] ComposeError),
+}
+
+/// Descending DDIM step indices: `np.linspace(0, T-1, steps).round()` reversed (numpy's
+/// arithmetic: `i * ((T-1) / (steps-1))`, the last set to T-1, rounding half to even).
+pub fn ddim_timesteps(t: usize, steps: usize) -> Result<Vec<i64>, DdimError> {
+    if steps < 1 || steps > t {
+        return Err(DdimError::Invalid(format!(
+            "steps must be in 1..={t}, got {steps}"
+        )));
+    }
+    let stop = (t - 1) as f64;
+    let mut v: Vec<f64> = if steps == 1 {
+        vec![0.0]
+    } else {
+        let step = stop / (steps - 1) as f64;
+        let mut v: Vec<f64> = (0..steps).map(|i| i as f64 * step).collect();
+        v[steps - 1] = stop;
+        v
+    };
+    v.reverse();
+    Ok(v.into_iter().map(|x| x.round_ties_even() as i64).collect())
+}
+
+/// One DDIM step: index t, next index (-1 after the last) and c1..c6 as f32.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DdimStep {
+    pub t: i64,
+    pub t_prev: i64,
+    pub c: [f32; 6],
+}
+
+/// The steps for `steps` DDIM steps over the schedule (eta = 0). With the manifest's own step count,
+/// the indices must equal the manifest's.
+pub fn ddim_steps(schedule: &Schedule, steps: usize) -> Result<Vec<DdimStep>, DdimError> {
+    let ts = ddim_timesteps(schedule.t, steps)?;
+    if steps == schedule.ddim.steps && ts != schedule.ddim.timesteps {
+        return Err(DdimError::Invalid(format!(
+            "DDIM timesteps {ts:?} differ from the manifest's {:?}",
+            schedule.ddim.timesteps
+        )));
+    }
+    let ab = &schedule.alpha_bar;
+    Ok(ts
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| {
+            let t_prev = ts.get(k + 1).copied().unwrap_or(-1);
+            let a = ab[t as usize];
+            let ap = if t_prev >= 0 {
+                ab[t_prev as usize]
+            } else {
+                1.0
+            };
+            let c = [
+                (1.0 / a).sqrt(),
+                (1.0 / a - 1.0).sqrt(),
+                a.sqrt(),
+                1.0 / (1.0 - a).sqrt(),
+                ap.sqrt(),
+                (1.0 - ap).max(0.0).sqrt(),
+            ];
+            DdimStep {
+                t,
+                t_prev,
+                c: c.map(|v| v as f32),
+            }
+        })
+        .collect())
+}
+
+/// Sampler settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DdimConfig {
+    /// DDIM steps (default 8).
+    pub steps: usize,
+    /// Candidates per request when the noise is drawn from a seed (default 8).
+    pub candidates: usize,
+    /// Clip x0 to [-1, 1] (default true).
+    pub clip: bool,
+}
+
+impl Default for DdimConfig {
+    fn default() -> Self {
+        Self {
+            steps: 8,
+            candidates: 8,
+            clip: true,
+        }
+    }
+}
+
+/// The initial noise x_T.
+#[derive(Debug, Clone, Copy)]
+pub enum Noise<'a> {
+    /// Drawn with [`standard_normal`] (`candidates` x 4 x L).
+    Seed(u64),
+    /// Given, [B·4·L] in the normalised space (B = its length / (4 L)).
+    Given(&'a [f32]),
+}
+
+/// `n` standard-normal f32 from ChaCha20 seeded with `seed`.
+pub fn standard_normal(seed: u64, n: usize) -> Vec<f32> {
+    let mut rng = ChaCha20Rng::seed_from_u64(seed);
+    (0..n).map(|_| StandardNormal.sample(&mut rng)).collect()
+}
+
+/// A moving obstacle's current state (world frame, metres, m/s, time stamp in s).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ObstacleState {
+    pub x: f64,
+    pub y: f64,
+    pub vx: f64,
+    pub vy: f64,
+    /// Time of the observation.
+    pub stamp: f64,
+}
+
+/// Constant-velocity centre trajectory at t_j = t0 + j·dt, j = 0..horizon: (xs, ys) in metres,
+/// `p_j = p + v (t_j − stamp)`.
+pub fn predict_constant_velocity(
+    obs: &ObstacleState,
+    t0: f64,
+    dt: f64,
+    horizon: usize,
+) -> (Vec<f64>, Vec<f64>) {
+    (0..horizon)
+        .map(|j| {
+            let tj = t0 + j as f64 * dt;
+            (
+                obs.x + obs.vx * (tj - obs.stamp),
+                obs.y + obs.vy * (tj - obs.stamp),
+            )
+        })
+        .unzip()
+}
+
+/// A centre trajectory (metres) as a normalised condition [2·L] (rows x, y), f64 math then f32.
+pub fn obstacle_condition(xs: &[f64], ys: &[f64], norm: &Normalisation) -> Vec<f32> {
+    let (mut cx, mut cy) = (Vec::with_capacity(xs.len()), Vec::with_capacity(ys.len()));
+    for (&x, &y) in xs.iter().zip(ys) {
+        let (a, b) = norm.normalise(x, y);
+        cx.push(a as f32);
+        cy.push(b as f32);
+    }
+    cx.extend(cy);
+    cx
+}
+
+/// Timings of one sampling call.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timings {
+    /// Time inside ONNX Runtime, ms.
+    pub inference_ms: f64,
+    /// The whole call, ms.
+    pub total_ms: f64,
+    pub steps: usize,
+    pub onnx_calls: usize,
+    /// Model rows evaluated over all steps.
+    pub rows: usize,
+}
+
+/// The output of one sampling call.
+#[derive(Debug, Clone)]
+pub struct Candidates {
+    /// [B·4·L], normalised (x_n, y_n, cos, sin rows per candidate).
+    pub tau_n: Vec<f32>,
+    /// B pose sequences of L poses in metres, yaw = atan2(sin, cos).
+    pub poses: Vec<Vec<Pose>>,
+    /// With `trace`: x after inpainting x_T, then after every step ([B·4·L] each).
+    pub trace: Option<Vec<Vec<f32>>>,
+    pub timings: Timings,
+}
+
+/// DDIM with inpainting over a composition of models.
+#[derive(Debug)]
+pub struct Sampler {
+    models: ModelSet,
+    composer: Composer,
+    config: DdimConfig,
+    steps: Vec<DdimStep>,
+    horizon: usize,
+    norm: Normalisation,
+    dt: f64,
+    x: Vec<f32>,
+    eps: Vec<f32>,
+    time: Vec<i64>,
+}
+
+impl Sampler {
+    /// The models must agree on horizon, normalisation and schedule.
+    pub fn new(models: ModelSet, config: DdimConfig) -> Result<Self, DdimError> {
+        let (horizon, norm, _) = models.common()?;
+        let first = models
+            .iter()
+            .next()
+            .map(|(_, m)| m)
+            .ok_or_else(|| DdimError::Invalid("no models".into()))?;
+        let steps = ddim_steps(first.schedule(), config.steps)?;
+        let dt = first.dt();
+        if config.candidates == 0 {
+            return Err(DdimError::Invalid("candidates must be >= 1".into()));
+        }
+        Ok(Self {
+            models,
+            composer: Composer::new(),
+            config,
+            steps,
+            horizon,
+            norm,
+            dt,
+            x: vec![],
+            eps: vec![],
+            time: vec![],
+        })
+    }
+
+    pub fn models(&self) -> &ModelSet {
+        &self.models
+    }
+    pub fn models_mut(&mut self) -> &mut ModelSet {
+        &mut self.models
+    }
+    pub fn config(&self) -> &DdimConfig {
+        &self.config
+    }
+    pub fn steps(&self) -> &[DdimStep] {
+        &self.steps
+    }
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+    pub fn normalisation(&self) -> &Normalisation {
+        &self.norm
+    }
+    /// The models' time step (s).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// The normalised condition of an obstacle state, predicted at constant velocity from `t0`.
+    pub fn condition(&self, obs: &ObstacleState, t0: f64) -> Vec<f32> {
+        let (xs, ys) = predict_constant_velocity(obs, t0, self.dt, self.horizon);
+        obstacle_condition(&xs, &ys, &self.norm)
+    }
+
+    /// Samples candidates from `start` to `goal` (metres, radians).
+    pub fn sample(
+        &mut self,
+        comp: &Composition,
+        start: &Pose,
+        goal: &Pose,
+        noise: Noise<'_>,
+        trace: bool,
+    ) -> Result<Candidates, DdimError> {
+        let s = self.norm.state(start.x, start.y, start.yaw);
+        let g = self.norm.state(goal.x, goal.y, goal.yaw);
+        self.sample_normalised(comp, s, g, noise, trace)
+    }
+
+    /// Samples with start / goal given as normalised states [x_n, y_n, cos, sin].
+    pub fn sample_normalised(
+        &mut self,
+        comp: &Composition,
+        start: [f32; 4],
+        goal: [f32; 4],
+        noise: Noise<'_>,
+        trace: bool,
+    ) -> Result<Candidates, DdimError> {
+        let t_all = Instant::now();
+        let l = self.horizon;
+        let row = 4 * l;
+        match noise {
+            Noise::Seed(seed) => self.x = standard_normal(seed, self.config.candidates * row),
+            Noise::Given(v) => {
+                if v.is_empty() || v.len() % row != 0 {
+                    return Err(DdimError::Invalid(format!(
+                        "noise has {} values, not a multiple of 4 x {l}",
+                        v.len()
+                    )));
+                }
+                self.x.clear();
+                self.x.extend_from_slice(v);
+            }
+        }
+        let b = self.x.len() / row;
+        if start.iter().chain(goal.iter()).any(|v| !v.is_finite()) {
+            return Err(DdimError::Invalid("start and goal must be finite".into()));
+        }
+        comp.validate(&self.models, b)?;
+        self.eps.resize(b * row, 0.0);
+        self.time.resize(b, 0);
+        inpaint(&mut self.x, l, &start, &goal);
+        let mut tr = trace.then(|| vec![self.x.clone()]);
+        let mut stats = CallStats::default();
+        for st in &self.steps {
+            self.time.fill(st.t);
+            let s =
+                self.composer
+                    .eps(&mut self.models, comp, &self.x, &self.time, &mut self.eps)?;
+            stats.onnx_calls += s.onnx_calls;
+            stats.rows += s.rows;
+            stats.inference += s.inference;
+            let [c1, c2, c3, c4, c5, c6] = st.c;
+            for (x, e) in self.x.iter_mut().zip(&self.eps) {
+                let mut x0 = c1 * *x - c2 * *e;
+                if self.config.clip {
+                    x0 = x0.clamp(-1.0, 1.0);
+                }
+                let e2 = (*x - c3 * x0) * c4;
+                *x = c5 * x0 + c6 * e2;
+            }
+            inpaint(&mut self.x, l, &start, &goal);
+            if let Some(tr) = tr.as_mut() {
+                tr.push(self.x.clone());
+            }
+        }
+        let poses = (0..b)
+            .map(|k| {
+                let r = &self.x[k * row..(k + 1) * row];
+                (0..l)
+                    .map(|j| {
+                        let (x, y) = self.norm.denormalise(r[j] as f64, r[l + j] as f64);
+                        Pose::new(x, y, (r[3 * l + j] as f64).atan2(r[2 * l + j] as f64))
+                    })
+                    .collect()
+            })
+            .collect();
+        let timings = Timings {
+            inference_ms: ms(stats.inference),
+            total_ms: ms(t_all.elapsed()),
+            steps: self.steps.len(),
+            onnx_calls: stats.onnx_calls,
+            rows: stats.rows,
+        };
+        tracing::debug!(
+            candidates = b,
+            terms = comp.terms.len(),
+            inference_ms = timings.inference_ms,
+            total_ms = timings.total_ms,
+            "ddim sample"
+        );
+        Ok(Candidates {
+            tau_n: self.x.clone(),
+            poses,
+            trace: tr,
+            timings,
+        })
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// x[:, :, 0] = start, x[:, :, L-1] = goal for every candidate of x [B·4·L].
+pub fn inpaint(x: &mut [f32], l: usize, start: &[f32; 4], goal: &[f32; 4]) {
+    for cand in x.chunks_exact_mut(4 * l) {
+        for c in 0..4 {
+            cand[c * l] = start[c];
+            cand[c * l + l - 1] = goal[c];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::compose::{ModelId, Rule, Term};
+    use crate::energy::tests::{dym_path, fixtures, stm_path};
+    use crate::energy::{EnergyModel, LoadOptions};
+    use serde_json::Value;
+
+    fn sampler() -> (Sampler, ModelId, ModelId) {
+        let mut set = ModelSet::new();
+        let stm = set.add(EnergyModel::load(stm_path(), &LoadOptions::default()).unwrap());
+        let dym = set.add(EnergyModel::load(dym_path(), &LoadOptions::default()).unwrap());
+        (Sampler::new(set, DdimConfig::default()).unwrap(), stm, dym)
+    }
+
+    #[test]
+    fn ddim_timesteps_match_numpy() {
+        assert_eq!(
+            ddim_timesteps(100, 8).unwrap(),
+            vec![99, 85, 71, 57, 42, 28, 14, 0]
+        );
+        assert_eq!(ddim_timesteps(100, 1).unwrap(), vec![0]);
+        assert_eq!(ddim_timesteps(100, 2).unwrap(), vec![99, 0]);
+        // np.linspace(0, 99, 3) = [0, 49.5, 99] -> round half to even -> 50
+        assert_eq!(ddim_timesteps(100, 3).unwrap(), vec![99, 50, 0]);
+        assert_eq!(
+            ddim_timesteps(100, 100).unwrap(),
+            (0..100).rev().collect::<Vec<i64>>()
+        );
+        assert!(ddim_timesteps(100, 0).is_err() && ddim_timesteps(100, 101).is_err());
+    }
+
+    #[test]
+    fn ddim_coefficients_match_the_manifest() {
+        let (s, _, _) = sampler();
+        let m = s.models().iter().next().unwrap().1;
+        for (st, c) in s.steps().iter().zip(&m.schedule().ddim.coefficients) {
+            assert_eq!((st.t, st.t_prev), (c.t, c.t_prev));
+            let want = [c.c1, c.c2, c.c3, c.c4, c.c5, c.c6].map(|v| v as f32);
+            assert_eq!(st.c, want);
+        }
+        assert_eq!(s.steps().len(), 8);
+        assert_eq!(s.steps()[7].c[4], 1.0);
+    }
+
+    #[test]
+    fn ddim_constant_velocity_prediction() {
+        let obs = ObstacleState {
+            x: 1.0,
+            y: 2.0,
+            vx: 0.5,
+            vy: -0.25,
+            stamp: 9.8,
+        };
+        let (xs, ys) = predict_constant_velocity(&obs, 10.0, 0.1, 128);
+        assert_eq!(xs.len(), 128);
+        assert!((xs[0] - 1.1).abs() < 1e-12 && (ys[0] - 1.95).abs() < 1e-12);
+        assert!((xs[127] - (1.0 + 0.5 * (10.0 + 12.7 - 9.8))).abs() < 1e-9);
+        let (s, _, _) = sampler();
+        let c = s.condition(&obs, 10.0);
+        let n = s.normalisation();
+        assert_eq!(c.len(), 256);
+        assert_eq!(c[0], n.normalise(xs[0], ys[0]).0 as f32);
+        assert_eq!(c[128 + 127], n.normalise(xs[127], ys[127]).1 as f32);
+    }
+
+    #[test]
+    fn ddim_inpainting_is_exact_and_same_noise_gives_same_output() {
+        let (mut s, stm, dym) = sampler();
+        let start = Pose::new(0.5, 1.0, 0.3);
+        let goal = Pose::new(3.5, 4.0, -2.0);
+        let obs = ObstacleState {
+            x: 2.0,
+            y: 2.5,
+            vx: -0.3,
+            vy: 0.1,
+            stamp: 0.0,
+        };
+        let comp = Composition::base(stm).with_term(dym, s.condition(&obs, 0.0), 1.0);
+        let a = s
+            .sample(&comp, &start, &goal, Noise::Seed(7), true)
+            .unwrap();
+        let b = s
+            .sample(&comp, &start, &goal, Noise::Seed(7), false)
+            .unwrap();
+        assert_eq!(a.tau_n, b.tau_n);
+        let c = s
+            .sample(&comp, &start, &goal, Noise::Seed(8), false)
+            .unwrap();
+        assert_ne!(a.tau_n, c.tau_n);
+        let noise = standard_normal(7, 8 * 4 * 128);
+        let d = s
+            .sample(&comp, &start, &goal, Noise::Given(&noise), false)
+            .unwrap();
+        assert_eq!(a.tau_n, d.tau_n);
+        let sn = s.normalisation().state(start.x, start.y, start.yaw);
+        let gn = s.normalisation().state(goal.x, goal.y, goal.yaw);
+        let l = 128;
+        assert_eq!(a.poses.len(), 8);
+        for (k, poses) in a.poses.iter().enumerate() {
+            let r = &a.tau_n[k * 4 * l..(k + 1) * 4 * l];
+            for ch in 0..4 {
+                assert_eq!(r[ch * l], sn[ch]);
+                assert_eq!(r[ch * l + l - 1], gn[ch]);
+            }
+            assert_eq!(poses.len(), l);
+            assert!((poses[0].x - start.x).abs() < 1e-5 && (poses[0].y - start.y).abs() < 1e-5);
+            assert!(poses[0].yaw_error(&start) < 1e-6 && poses[l - 1].yaw_error(&goal) < 1e-6);
+            assert!(
+                (poses[l - 1].x - goal.x).abs() < 1e-5 && (poses[l - 1].y - goal.y).abs() < 1e-5
+            );
+        }
+        let tr = a.trace.unwrap();
+        assert_eq!(tr.len(), 9);
+        assert_eq!(tr[8], a.tau_n);
+        assert!(tr[0][0] == sn[0] && tr[0][1] == noise[1]);
+        assert_eq!(a.timings.onnx_calls, 16);
+        assert_eq!(a.timings.rows, 8 * (8 + 8));
+        assert!(a.timings.inference_ms > 0.0 && a.timings.total_ms >= a.timings.inference_ms);
+    }
+
+    #[test]
+    fn ddim_zero_weight_terms_give_the_base_sample_exactly() {
+        let (mut s, stm, dym) = sampler();
+        let start = Pose::new(0.0, 0.0, 0.0);
+        let goal = Pose::new(4.0, 5.0, 1.5);
+        let obs = ObstacleState {
+            x: 2.0,
+            y: 2.5,
+            vx: 0.3,
+            vy: 0.0,
+            stamp: 0.0,
+        };
+        let cond = s.condition(&obs, 0.0);
+        let a = s
+            .sample(
+                &Composition::base(stm),
+                &start,
+                &goal,
+                Noise::Seed(3),
+                false,
+            )
+            .unwrap();
+        let comp = Composition::base(stm)
+            .with_term(dym, cond.clone(), 0.0)
+            .with_term(dym, cond, 0.0);
+        let b = s
+            .sample(&comp, &start, &goal, Noise::Seed(3), false)
+            .unwrap();
+        assert_eq!(a.tau_n, b.tau_n);
+    }
+
+    // ---- equivalence with the Python reference sampler ------------------------------------------
+
+    fn f32s(v: &Value) -> Vec<f32> {
+        fn walk(v: &Value, out: &mut Vec<f32>) {
+            match v {
+                Value::Array(a) => a.iter().for_each(|x| walk(x, out)),
+                Value::Number(n) => out.push(n.as_f64().unwrap() as f32),
+                _ => panic!("not a number: {v}"),
+            }
+        }
+        let mut out = vec![];
+        walk(v, &mut out);
+        out
+    }
+
+    /// Builds the Rust composition of a reference case: base, term model(s), rule, obstacles from
+    /// constant-velocity states.
+    fn case_composition(s: &Sampler, stm: ModelId, dym: ModelId, case: &Value) -> Composition {
+        let id = |name: &str| if name == "stm" { stm } else { dym };
+        let rule: Rule = case["rule"].as_str().unwrap().parse().unwrap();
+        let base = case["base"].as_str().map(id);
+        let t0 = case["t0"].as_f64().unwrap_or(0.0);
+        let terms = case["obstacles"]
+            .as_array()
+            .map(|a| a.as_slice())
+            .unwrap_or(&[])
+            .iter()
+            .zip(
+                case["weights"]
+                    .as_array()
+                    .map(|a| a.as_slice())
+                    .unwrap_or(&[]),
+            )
+            .map(|(o, w)| {
+                let obs: ObstacleState = serde_json::from_value(o.clone()).unwrap();
+                Term {
+                    model: dym,
+                    cond: s.condition(&obs, t0),
+                    weight: w.as_f64().unwrap() as f32,
+                }
+            })
+            .collect();
+        Composition {
+            rule,
+            base,
+            base_weight: case["base_weight"].as_f64().unwrap_or(1.0) as f32,
+            terms,
+        }
+    }
+
+    fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    }
+
+    /// Tolerance in normalised units against the stored fixtures, which another CPU's ONNX Runtime
+    /// kernels may not reproduce bit for bit (eps differences of ~1e-6 times c2 ~ 2000 at the first
+    /// step). Measured on the machine that wrote them: 0 (bit-identical), see the fixtures' README.
+    const TOL: f32 = 1e-3;
+    /// The live test runs the same ONNX Runtime library, single-threaded, on the same machine: the
+    /// trajectories are bit-identical (measured 0); allow only float noise.
+    const TOL_LIVE: f32 = 1e-5;
+
+    fn check_case(
+        s: &mut Sampler,
+        stm: ModelId,
+        dym: ModelId,
+        case: &Value,
+        result: &Value,
+        tol: f32,
+    ) -> f32 {
+        let comp = case_composition(s, stm, dym, case);
+        let pose = |v: &Value| {
+            let a: Vec<f64> = v
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            Pose::new(a[0], a[1], a[2])
+        };
+        let noise = f32s(&result["x_T"]);
+        let out = s
+            .sample(
+                &comp,
+                &pose(&case["start"]),
+                &pose(&case["goal"]),
+                Noise::Given(&noise),
+                true,
+            )
+            .unwrap();
+        let want = f32s(&result["tau_n"]);
+        let err = max_abs(&out.tau_n, &want);
+        if let (Some(tr), Some(wtr)) = (out.trace.as_ref(), result.get("trace_n")) {
+            let wtr = f32s(wtr);
+            let n = out.tau_n.len();
+            let per_step: Vec<f32> = tr
+                .iter()
+                .enumerate()
+                .map(|(k, x)| max_abs(x, &wtr[k * n..(k + 1) * n]))
+                .collect();
+            eprintln!(
+                "case {}: max |rust - python| per step (normalised) {per_step:?}",
+                case["name"]
+            );
+        }
+        // metres and yaw
+        let tau = f32s(&result["tau"]);
+        let yaw = f32s(&result["yaw"]);
+        let l = s.horizon();
+        let mut em = 0.0f64;
+        let mut ey = 0.0f64;
+        for (k, p) in out.poses.iter().enumerate() {
+            for (j, q) in p.iter().enumerate() {
+                em = em
+                    .max((q.x - tau[k * 4 * l + j] as f64).abs())
+                    .max((q.y - tau[k * 4 * l + l + j] as f64).abs());
+                // yaw error relative to what a cos/sin error of tol allows at this point's |(cos, sin)|
+                let r = &out.tau_n[k * 4 * l..(k + 1) * 4 * l];
+                let norm = (r[2 * l + j] as f64).hypot(r[3 * l + j] as f64).max(1e-6);
+                let allowed = 2.0 * tol as f64 / norm + 1e-5;
+                ey = ey.max(
+                    rstp_proto::pose::wrap_angle(q.yaw - yaw[k * l + j] as f64).abs() / allowed,
+                );
+            }
+        }
+        eprintln!(
+            "case {}: tau_n max abs error {err:e}, metres {em:e}, yaw error / allowed {ey:e}",
+            case["name"]
+        );
+        assert!(err <= tol, "case {}: {err} > {tol}", case["name"]);
+        assert!(
+            em <= 4.0 * tol as f64 + 1e-6 && ey <= 1.0,
+            "case {}: metres {em}, yaw {ey}",
+            case["name"]
+        );
+        err
+    }
+
+    #[test]
+    fn ddim_equivalence_with_python_reference_fixtures() {
+        let path = fixtures().join("reference/reference.json");
+        let refs: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let (mut s, stm, dym) = sampler();
+        let cases = refs["cases"].as_array().unwrap();
+        assert!(cases.len() >= 2);
+        let mut names = vec![];
+        for case in cases {
+            check_case(&mut s, stm, dym, &case["problem"], &case["result"], TOL);
+            names.push(case["problem"]["name"].as_str().unwrap().to_string());
+        }
+        assert!(names.iter().any(|n| n == "stm"));
+        assert!(names.iter().any(|n| n.starts_with("stm+dym")));
+    }
+
+    #[test]
+    fn ddim_equivalence_with_python_live() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let py = root.join(".venv/bin/python");
+        if !py.exists() {
+            eprintln!(
+                "skipped: {} does not exist (run scripts/install-deps.sh)",
+                py.display()
+            );
+            return;
+        }
+        let (mut s, stm, dym) = sampler();
+        let dir = tempfile::tempdir().unwrap();
+        let l = s.horizon();
+        let noise = standard_normal(2024, 4 * 4 * l);
+        let x_t: Vec<Vec<Vec<f32>>> = noise
+            .chunks(4 * l)
+            .map(|c| c.chunks(l).map(|r| r.to_vec()).collect())
+            .collect();
+        let obs = [
+            ObstacleState {
+                x: 2.0,
+                y: 2.0,
+                vx: 0.4,
+                vy: 0.1,
+                stamp: 0.0,
+            },
+            ObstacleState {
+                x: 1.0,
+                y: 4.0,
+                vx: 0.0,
+                vy: -0.5,
+                stamp: -0.3,
+            },
+        ];
+        let start = [0.2, -0.5, 0.4];
+        let goal = [4.0, 5.0, 2.5];
+        let mut checked = 0;
+        for (name, rule, base, n_obs) in [
+            ("stm", "shared", "stm", 0usize),
+            ("stm+dym live", "shared", "stm", 2),
+            ("dym per_model live", "per_model", "dym", 1),
+        ] {
+            let obstacles: Vec<Vec<Vec<f64>>> = obs[..n_obs]
+                .iter()
+                .map(|o| {
+                    let (xs, ys) = predict_constant_velocity(o, 0.0, s.dt(), l);
+                    vec![xs, ys]
+                })
+                .collect();
+            let weights: Vec<f64> = (0..n_obs).map(|i| 1.0 + 0.5 * i as f64).collect();
+            let mut problem = serde_json::json!({"x_T": x_t, "start": start, "goal": goal});
+            if n_obs > 0 {
+                problem["obstacles"] = serde_json::json!(obstacles);
+                problem["weights"] = serde_json::json!(weights);
+            }
+            let input = dir.path().join("problem.json");
+            let output = dir.path().join("result.json");
+            std::fs::write(&input, problem.to_string()).unwrap();
+            let manifest = |n: &str| if n == "stm" { stm_path() } else { dym_path() };
+            let mut cmd = std::process::Command::new(&py);
+            cmd.current_dir(&root)
+                .env("PYTHONPATH", root.join("scripts"))
+                .args(["-m", "rstp_learn.sample", "--input"])
+                .arg(&input)
+                .arg("--out")
+                .arg(&output)
+                .arg("--base")
+                .arg(manifest(base))
+                .args(["--rule", rule, "--trace"]);
+            if n_obs > 0 {
+                cmd.arg("--term-model").arg(dym_path());
+            }
+            let st = cmd.output().unwrap();
+            if !st.status.success() {
+                let err = String::from_utf8_lossy(&st.stderr);
+                if err.contains("No module named") {
+                    eprintln!("skipped: the venv lacks the Python dependencies: {err}");
+                    return;
+                }
+                panic!("sample.py failed: {err}");
+            }
+            let result: Value =
+                serde_json::from_str(&std::fs::read_to_string(&output).unwrap()).unwrap();
+            let case = serde_json::json!({
+                "name": name, "rule": rule, "base": base, "t0": 0.0, "start": start, "goal": goal,
+                "obstacles": obs[..n_obs], "weights": weights,
+            });
+            check_case(&mut s, stm, dym, &case, &result, TOL_LIVE);
+            checked += 1;
+        }
+        assert_eq!(checked, 3);
+    }
+}
