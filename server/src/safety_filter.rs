@@ -1,0 +1,951 @@
+//! The paper's safety filter (§III-B "Safety Filter: Test-Time Trajectory Selection", Algorithm 1):
+//! from a batch of `N_filter` sampled candidates pick the one of least cost
+//! `J_i = w1 L~_i + w2 ||a~_i||_2 + w3 ||delta~_i||_2 + w4 J_safe,i`, accept it when its cost and
+//! its yaw-increment penalty are below `V_inf`, otherwise draw a new batch (at most `N_retry`
+//! batches); when every batch fails the plan is empty and the car stops.
+//!
+//! Per candidate `i` with poses `q_ij = (x, y)`, headings `phi_ij`, `j = 0 .. L-1`, every `dt`:
+//! * `d_ij = ||q_i,j+1 - q_ij||`, path length `L_i = sum_j d_ij`;
+//! * speed `v_ij = d_ij / dt` (non-negative, as in the paper), acceleration
+//!   `a_ij = (v_i,j+1 - v_ij) / dt` (`L - 2` values);
+//! * yaw rate `r_ij = wrap(phi_i,j+1 - phi_ij) / dt` (heading differences wrapped into (-pi, pi], so
+//!   a heading that crosses ±pi is a small step, not a 2 pi jump), steering
+//!   `delta_ij = atan(l_w r_ij / v_ij)` (`L - 1` values), see "Steering at rest" below;
+//! * batch-wise min-max normalisation of `L_i`, `||a_i||_2^2 = sum_j a_ij^2` and
+//!   `||delta_i||_2^2 = sum_j delta_ij^2` over the candidates of the batch: `x~ = (x - min) / (max - min)`
+//!   in [0, 1]; when `max == min` every candidate gets 0 (no candidate is better than another);
+//! * clearance `rho_i = min_j` of the footprint clearance against the static map and the moving boxes
+//!   where they are at the pose's time `t0 + j dt` (`rstp_proto::geometry::Obstacles`), capped at
+//!   [`SafetyFilterSettings::clearance_cap`] (beyond the cap all candidates count as equally safe);
+//! * `J_safe,i = 1 / (rho_i + eps_s)` when `rho_i > 0`, `V_inf` when `rho_i = 0` (touching counts);
+//! * yaw-increment check `phi_i = 0` when every `|wrap(Delta phi_ij)| <= r_max dt`, `V_inf` otherwise.
+//!   `phi_i` is not part of `J_i`: Algorithm 1 tests it separately, and only for `i*`.
+//!
+//! **How the norms of the cost are read.** The paper normalises the *squared norms* `||a_i||_2^2` and
+//! `||delta_i||_2^2` (one number per candidate) and then writes `||a~_i||_2` and `||delta~_i||_2` in
+//! `J_i`. Taken literally, the 2-norm of a scalar is its absolute value, and since the normalised
+//! values lie in [0, 1], `||a~_i||_2 = a~_i`: the cost adds the normalised squared norms themselves.
+//! That is what is implemented ([`CandidateCosts::accel_n`], [`CandidateCosts::steer_n`]).
+//!
+//! **Acceptance (Algorithm 1, lines 4-7).** `i* = argmin_i J_i` (first index on ties); the batch is
+//! accepted when `J_i* < V_inf` and `phi_i* < V_inf`. With the default weights (all 1) a collision
+//! gives `J >= V_inf` and a collision-free candidate `J <= 3 + 1 / eps_s < V_inf`, so the cost test
+//! is exactly "no collision"; we also test `rho_i* > 0` explicitly, so that a weight `w4 < 1` cannot
+//! let a colliding candidate through (with `w4 >= 1` this changes nothing).
+//! [`SafetyFilterSettings::yaw_check_all`] (off by default: the paper) instead takes the argmin among
+//! the candidates that pass the yaw check.
+//!
+//! **Steering at rest.** The paper's `v` is a non-negative speed, so `delta` carries the sign of the
+//! yaw rate and a reversing arc has the same steering as the forward one. `delta_ij` is computed as
+//! `atan2(l_w r_ij, v_ij)`, which equals `atan(l_w r / v)` for `v > 0` and is its limit `±pi/2` for
+//! `v = 0, r != 0` (turning on the spot: the largest steering there is). A step that moves less than
+//! [`SafetyFilterSettings::rest_speed`] *and* turns less than [`SafetyFilterSettings::rest_yaw_rate`]
+//! counts as standing still: `delta = 0` there (this removes `0 / 0` and the arbitrary angles of
+//! `atan(noise / noise)` on a stationary tail; a near-zero speed with a real yaw change still gives
+//! a steering close to ±pi/2).
+//!
+//! **Invalid candidates.** A candidate with fewer than 2 poses, a non-finite pose, or non-finite
+//! metrics (e.g. coordinates so large that differences overflow) cannot be evaluated: it is marked
+//! `valid = false`, its clearance is taken as 0 (it cannot be checked, so it counts as colliding),
+//! its cost is `+inf`, it is left out of the min-max normalisation (it would poison the other
+//! candidates' values) and it is never chosen. The clearance is not computed for it.
+//!
+//! Candidates of one batch normally have the same `L`; they need not: each is evaluated on its own
+//! poses (pose `j` at `t0 + j dt`).
+//!
+//! **RSTP-NSF.** With [`SafetyFilterSettings::enabled`] = false (the paper's ablation "RSTP without
+//! the safety filter") nothing is evaluated: the first candidate of the batch is taken as it is,
+//! provided it is a usable pose sequence (2 or more poses, all finite; a NaN plan cannot be driven).
+//!
+//! Cost: the clearance dominates (8 x 128 poses on the lab map, see `benches/safety_filter.rs`);
+//! everything else is one pass over the poses.
+
+use crate::mpc::MpcSettings;
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::pose::wrap_angle;
+use rstp_proto::trajectory::TrajectoryError;
+use rstp_proto::{Pose, Trajectory, Vehicle};
+use serde::{Deserialize, Serialize};
+
+/// The paper's `V_inf`: "set to 10^6 in all experiments" (§III-B).
+pub const PAPER_V_INF: f64 = 1e6;
+
+/// Default `eps_s` of `J_safe = 1 / (rho + eps_s)` (m). The paper only says `eps_s > 0`; 0.01 m keeps
+/// `J_safe` below 100 for every collision-free candidate, far below `V_inf`.
+pub const DEFAULT_EPS_S: f64 = 0.01;
+
+/// Default `N_retry`. The paper gives no number (Algorithm 1 leaves it an input); 3 batches are
+/// our choice (a failed batch costs one more sampling call, about 0.2 s in the paper).
+pub const DEFAULT_N_RETRY: usize = 3;
+
+/// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
+/// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
+/// `rstp_proto::geometry` skip far obstacles.
+pub const DEFAULT_CLEARANCE_CAP: f64 = 1.0;
+
+/// Settings of the safety filter. [`SafetyFilterSettings::paper`] gives the defaults; each field says
+/// where its default comes from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyFilterSettings {
+    /// `(w1, w2, w3, w4)` of `J_i`: path length, acceleration, steering, collision risk. The paper:
+    /// "tunable weights", values not given; default equal weights `[1, 1, 1, 1]`.
+    pub weights: [f64; 4],
+    /// `eps_s` of `J_safe` (m). Default [`DEFAULT_EPS_S`] (ours; the paper only says `> 0`).
+    pub eps_s: f64,
+    /// `V_inf`, the penalty of a collision and of a yaw-increment violation. Default
+    /// [`PAPER_V_INF`] = 1e6 (the paper).
+    pub v_inf: f64,
+    /// Maximum yaw rate `r_max` (rad/s) of the yaw-increment check `|Delta phi| <= r_max dt`. Default
+    /// from the vehicle at the demonstrations' top speed: `1.1 m/s * tan(max_steer) / l_w`
+    /// (the first speed of the data generator's schedule, `MpcSettings::v_ref_start`); for the
+    /// F1TENTH car 1.458 rad/s, i.e. 0.146 rad per 0.1 s step.
+    pub r_max: f64,
+    /// `N_retry`: batches drawn before giving up (the car stops). Default [`DEFAULT_N_RETRY`] (ours;
+    /// the paper gives no number).
+    pub n_retry: usize,
+    /// Cap of the clearance computation (m). Default [`DEFAULT_CLEARANCE_CAP`].
+    pub clearance_cap: f64,
+    /// Time step between poses (s). Default the data generator's `Ts` (`MpcSettings::ts`, 0.1 s):
+    /// the model's trajectories are demonstrations' states every `Ts`.
+    pub dt: f64,
+    /// `false` (default, the paper): Algorithm 1 checks the yaw increments of `i*` only and fails
+    /// the batch when `i*` breaks them. `true`: `i*` is the argmin among the candidates that pass.
+    pub yaw_check_all: bool,
+    /// `true` (default): the filter. `false`: the paper's RSTP-NSF, the first candidate is taken.
+    pub enabled: bool,
+    /// Steering guard (m/s): a step slower than this and turning slower than `rest_yaw_rate` counts as
+    /// standing still (`delta = 0`). Default 0.05 m/s, the data generator's rest threshold
+    /// (`MpcSettings::rest_speed`).
+    pub rest_speed: f64,
+    /// Steering guard (rad/s), see `rest_speed`. Default the yaw rate the vehicle can reach at
+    /// `rest_speed` (`rest_speed * tan(max_steer) / l_w`, 0.066 rad/s for the F1TENTH car).
+    pub rest_yaw_rate: f64,
+}
+
+impl SafetyFilterSettings {
+    /// The paper's filter for `vehicle` (see each field for its source).
+    pub fn paper(vehicle: &Vehicle) -> Self {
+        let demo = MpcSettings::static_scene();
+        Self {
+            weights: [1.0; 4],
+            eps_s: DEFAULT_EPS_S,
+            v_inf: PAPER_V_INF,
+            r_max: vehicle.max_yaw_rate(demo.v_ref_start),
+            n_retry: DEFAULT_N_RETRY,
+            clearance_cap: DEFAULT_CLEARANCE_CAP,
+            dt: demo.ts,
+            yaw_check_all: false,
+            enabled: true,
+            rest_speed: demo.rest_speed,
+            rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
+        }
+    }
+
+    /// Check the settings; the message names the field and what it must be.
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, w) in self.weights.iter().enumerate() {
+            if !(w.is_finite() && *w >= 0.0) {
+                return Err(format!("weights[{k}] (w{}) must be a finite number >= 0, got {w}", k + 1));
+            }
+        }
+        let positive = [
+            ("eps_s", self.eps_s),
+            ("v_inf", self.v_inf),
+            ("r_max", self.r_max),
+            ("clearance_cap", self.clearance_cap),
+            ("dt", self.dt),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} must be a positive number, got {v}"));
+            }
+        }
+        for (name, v) in [("rest_speed", self.rest_speed), ("rest_yaw_rate", self.rest_yaw_rate)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} must be a finite number >= 0, got {v}"));
+            }
+        }
+        if self.n_retry == 0 {
+            return Err("n_retry must be at least 1 (the number of batches drawn)".into());
+        }
+        // The largest cost of a collision-free candidate: every normalised term at most 1 and
+        // J_safe < 1 / eps_s. V_inf must lie above it, or `J < V_inf` would reject safe candidates.
+        let [w1, w2, w3, w4] = self.weights;
+        let safe_max = w1 + w2 + w3 + w4 / self.eps_s;
+        if self.v_inf <= safe_max {
+            return Err(format!(
+                "v_inf ({}) must exceed the largest collision-free cost w1 + w2 + w3 + w4 / eps_s = {safe_max}",
+                self.v_inf
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The filter's numbers for one candidate (serialisable for logs; NaN and infinities become `null`
+/// in JSON).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CandidateCosts {
+    /// `L_i` (m). NaN when the candidate is not valid.
+    pub path_length: f64,
+    /// `||a_i||_2^2` ((m/s^2)^2). NaN when not valid.
+    pub accel_sq: f64,
+    /// `||delta_i||_2^2` (rad^2). NaN when not valid.
+    pub steer_sq: f64,
+    /// Normalised `L~_i` in [0, 1] (1 when not valid).
+    pub length_n: f64,
+    /// Normalised `a~_i` in [0, 1]; the cost's `||a~_i||_2` (1 when not valid).
+    pub accel_n: f64,
+    /// Normalised `delta~_i` in [0, 1]; the cost's `||delta~_i||_2` (1 when not valid).
+    pub steer_n: f64,
+    /// `rho_i` (m), capped at `clearance_cap`; 0 when it touches an obstacle or is not valid.
+    pub clearance: f64,
+    /// Index of the (first) pose of least clearance.
+    pub clearance_step: usize,
+    /// `J_safe,i`.
+    pub j_safe: f64,
+    /// Largest `|wrap(Delta phi_ij)|` (rad). NaN when not valid.
+    pub max_yaw_step: f64,
+    /// `phi_i`: 0 or `V_inf`.
+    pub yaw_penalty: f64,
+    /// `J_i` (`+inf` when not valid).
+    pub total: f64,
+    /// False when the candidate could not be evaluated (see `invalid`).
+    pub valid: bool,
+    /// Why the candidate could not be evaluated.
+    pub invalid: Option<String>,
+}
+
+/// The filter's decision on one batch.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BatchVerdict {
+    /// One entry per candidate (empty when the filter is disabled or the batch was not evaluated).
+    pub costs: Vec<CandidateCosts>,
+    /// The accepted candidate.
+    pub chosen: Option<usize>,
+    /// Why the batch was rejected (`None` when a candidate was chosen).
+    pub reason: Option<String>,
+}
+
+impl BatchVerdict {
+    fn rejected(costs: Vec<CandidateCosts>, reason: String) -> Self {
+        Self { costs, chosen: None, reason: Some(reason) }
+    }
+}
+
+/// What one planning cycle of Algorithm 1 gives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FilterOutcome {
+    /// Candidate `index` of batch `batch` (0-based) was accepted.
+    Accepted {
+        batch: usize,
+        index: usize,
+        verdict: BatchVerdict,
+        /// The accepted candidate's poses (moved out of its batch).
+        poses: Vec<Pose>,
+    },
+    /// Every batch failed: the plan is empty and the car stops. One verdict per batch drawn.
+    Stop { batches: Vec<BatchVerdict> },
+}
+
+/// The per-candidate quantities before normalisation.
+struct Raw {
+    path_length: f64,
+    accel_sq: f64,
+    steer_sq: f64,
+    max_yaw_step: f64,
+}
+
+/// Why a pose sequence cannot be evaluated, if it cannot.
+fn unusable(poses: &[Pose]) -> Option<String> {
+    if poses.len() < 2 {
+        return Some(format!("{} poses; at least 2 are needed", poses.len()));
+    }
+    poses.iter().position(|p| !p.is_finite()).map(|j| format!("pose {j} is not finite"))
+}
+
+/// `wrap_angle` into (-pi, pi], with a fast path for the differences of two wrapped headings
+/// (which lie in (-2 pi, 2 pi)).
+fn wrap_step(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if a > -PI && a <= PI {
+        a
+    } else if a > PI && a < 3.0 * PI {
+        a - TAU
+    } else if a <= -PI && a > -3.0 * PI {
+        a + TAU
+    } else {
+        wrap_angle(a)
+    }
+}
+
+/// Path length, squared acceleration and steering norms, largest yaw increment (one pass).
+fn raw_metrics(poses: &[Pose], vehicle: &Vehicle, s: &SafetyFilterSettings) -> Result<Raw, String> {
+    if let Some(why) = unusable(poses) {
+        return Err(why);
+    }
+    let mut path_length = 0.0;
+    let mut accel_sq = 0.0;
+    let mut steer_sq = 0.0;
+    let mut max_yaw_step: f64 = 0.0;
+    let mut prev_v: Option<f64> = None;
+    for w in poses.windows(2) {
+        // sqrt, not hypot: an overflow gives inf, which the finiteness test below rejects.
+        let (dx, dy) = (w[1].x - w[0].x, w[1].y - w[0].y);
+        let d = (dx * dx + dy * dy).sqrt();
+        let v = d / s.dt;
+        let dphi = wrap_step(w[1].yaw - w[0].yaw);
+        let r = dphi / s.dt;
+        path_length += d;
+        if let Some(pv) = prev_v {
+            let a = (v - pv) / s.dt;
+            accel_sq += a * a;
+        }
+        prev_v = Some(v);
+        let delta = if v < s.rest_speed && r.abs() < s.rest_yaw_rate { 0.0 } else { (vehicle.wheelbase * r).atan2(v) };
+        steer_sq += delta * delta;
+        max_yaw_step = max_yaw_step.max(dphi.abs());
+    }
+    if ![path_length, accel_sq, steer_sq, max_yaw_step].iter().all(|v| v.is_finite()) {
+        return Err("its metrics are not finite (coordinates too large)".into());
+    }
+    Ok(Raw { path_length, accel_sq, steer_sq, max_yaw_step })
+}
+
+/// Min-max normalisation: `(x - lo) / (hi - lo)`, 0 for every candidate when `hi == lo`.
+fn normalise(x: f64, lo: f64, hi: f64) -> f64 {
+    if hi > lo {
+        (x - lo) / (hi - lo)
+    } else {
+        0.0
+    }
+}
+
+/// `(min, max)` of the values (`(inf, -inf)` for none).
+fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+}
+
+/// The RSTP-NSF decision: the first candidate, if it can be driven.
+fn first_candidate(candidates: &[Vec<Pose>]) -> BatchVerdict {
+    match candidates.first().map(|c| unusable(c)) {
+        None => BatchVerdict::rejected(Vec::new(), "empty batch".into()),
+        Some(Some(why)) => BatchVerdict::rejected(Vec::new(), format!("filter disabled: candidate 0 is unusable: {why}")),
+        Some(None) => BatchVerdict { costs: Vec::new(), chosen: Some(0), reason: None },
+    }
+}
+
+/// Evaluate one batch (§III-B) and decide (Algorithm 1, lines 4-7). `candidates[i][j]` is pose `j`
+/// of candidate `i`, at scene time `t0 + j dt`. Never panics: invalid settings, an invalid vehicle
+/// or an empty batch give a rejected verdict with its reason.
+pub fn evaluate_batch(
+    candidates: &[Vec<Pose>],
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    settings: &SafetyFilterSettings,
+) -> BatchVerdict {
+    if let Err(e) = settings.validate() {
+        return BatchVerdict::rejected(Vec::new(), format!("invalid safety-filter settings: {e}"));
+    }
+    if !settings.enabled {
+        return first_candidate(candidates);
+    }
+    if candidates.is_empty() {
+        return BatchVerdict::rejected(Vec::new(), "empty batch".into());
+    }
+    if let Err(e) = vehicle.validate() {
+        return BatchVerdict::rejected(Vec::new(), format!("invalid vehicle: {e}"));
+    }
+    if !t0.is_finite() {
+        return BatchVerdict::rejected(Vec::new(), format!("start time t0 = {t0} is not finite"));
+    }
+    let s = settings;
+    let raw: Vec<Result<Raw, String>> = candidates.iter().map(|c| raw_metrics(c, vehicle, s)).collect();
+    let ok = || raw.iter().filter_map(|r| r.as_ref().ok());
+    let (l_lo, l_hi) = range(ok().map(|r| r.path_length));
+    let (a_lo, a_hi) = range(ok().map(|r| r.accel_sq));
+    let (d_lo, d_hi) = range(ok().map(|r| r.steer_sq));
+    let max_len = candidates.iter().map(Vec::len).max().unwrap_or(0);
+    let times: Vec<f64> = (0..max_len).map(|j| t0 + j as f64 * s.dt).collect();
+    let [w1, w2, w3, w4] = s.weights;
+
+    let costs: Vec<CandidateCosts> = candidates
+        .iter()
+        .zip(raw)
+        .map(|(poses, raw)| match raw {
+            Err(why) => CandidateCosts {
+                path_length: f64::NAN,
+                accel_sq: f64::NAN,
+                steer_sq: f64::NAN,
+                length_n: 1.0,
+                accel_n: 1.0,
+                steer_n: 1.0,
+                clearance: 0.0,
+                clearance_step: 0,
+                j_safe: s.v_inf,
+                max_yaw_step: f64::NAN,
+                yaw_penalty: s.v_inf,
+                total: f64::INFINITY,
+                valid: false,
+                invalid: Some(why),
+            },
+            Ok(r) => {
+                let per_step = obstacles.batch_clearance(vehicle, poses, &times[..poses.len()], s.clearance_cap);
+                let (clearance_step, clearance) = per_step
+                    .iter()
+                    .copied()
+                    .enumerate()
+                    // A NaN clearance (never seen; defensive) counts as touching, not as skipped.
+                    .map(|(j, c)| (j, if c.is_nan() { 0.0 } else { c }))
+                    .fold((0, f64::INFINITY), |best, (j, c)| if c < best.1 { (j, c) } else { best });
+                let j_safe = if clearance > 0.0 { 1.0 / (clearance + s.eps_s) } else { s.v_inf };
+                let length_n = normalise(r.path_length, l_lo, l_hi);
+                let accel_n = normalise(r.accel_sq, a_lo, a_hi);
+                let steer_n = normalise(r.steer_sq, d_lo, d_hi);
+                // ||x~||_2 of the scalar x~ in [0, 1] is x~ itself (see the module docs).
+                let total = w1 * length_n + w2 * accel_n.abs() + w3 * steer_n.abs() + w4 * j_safe;
+                let yaw_penalty = if r.max_yaw_step <= s.r_max * s.dt { 0.0 } else { s.v_inf };
+                CandidateCosts {
+                    path_length: r.path_length,
+                    accel_sq: r.accel_sq,
+                    steer_sq: r.steer_sq,
+                    length_n,
+                    accel_n,
+                    steer_n,
+                    clearance,
+                    clearance_step,
+                    j_safe,
+                    max_yaw_step: r.max_yaw_step,
+                    yaw_penalty,
+                    total,
+                    valid: true,
+                    invalid: None,
+                }
+            }
+        })
+        .collect();
+
+    // i* = argmin J_i (first on ties); with `yaw_check_all` among the candidates passing the yaw check.
+    let eligible = |c: &CandidateCosts| !s.yaw_check_all || (c.valid && c.yaw_penalty < s.v_inf);
+    let best = costs
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| eligible(c))
+        .fold(None::<(usize, f64)>, |best, (i, c)| match best {
+            Some((_, b)) if c.total >= b => best,
+            _ => Some((i, c.total)),
+        });
+    let Some((i, _)) = best else {
+        return BatchVerdict::rejected(
+            costs,
+            format!("no candidate passes the yaw-increment check |dphi| <= r_max dt = {:.4} rad", s.r_max * s.dt),
+        );
+    };
+    let c = &costs[i];
+    let reason = if let Some(why) = &c.invalid {
+        Some(format!("least-cost candidate {i} cannot be evaluated: {why}"))
+    } else if c.clearance <= 0.0 {
+        Some(format!(
+            "least-cost candidate {i} collides at pose {} (t = {:.3} s): J_safe = V_inf",
+            c.clearance_step, times[c.clearance_step]
+        ))
+    } else if c.total >= s.v_inf {
+        Some(format!("least-cost candidate {i} has J = {} >= V_inf", c.total))
+    } else if c.yaw_penalty >= s.v_inf {
+        Some(format!(
+            "least-cost candidate {i} breaks the yaw-rate limit: |dphi| = {:.4} rad > r_max dt = {:.4} rad",
+            c.max_yaw_step,
+            s.r_max * s.dt
+        ))
+    } else {
+        None
+    };
+    match reason {
+        Some(r) => BatchVerdict::rejected(costs, r),
+        None => BatchVerdict { costs, chosen: Some(i), reason: None },
+    }
+}
+
+/// Algorithm 1: `sample_batch(k)` draws the k-th batch (`k = 0 .. n_retry`); returns the first
+/// accepted candidate, or `Stop` (empty plan: the car stops) with every batch's verdict. A sampler
+/// error ends the cycle with that error. Invalid settings give `Stop` without sampling.
+pub fn run_filter<F, E>(
+    mut sample_batch: F,
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    settings: &SafetyFilterSettings,
+) -> Result<FilterOutcome, E>
+where
+    F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
+{
+    if let Err(e) = settings.validate() {
+        let v = BatchVerdict::rejected(Vec::new(), format!("invalid safety-filter settings: {e}"));
+        return Ok(FilterOutcome::Stop { batches: vec![v] });
+    }
+    let mut batches = Vec::with_capacity(settings.n_retry);
+    for k in 0..settings.n_retry {
+        let mut batch = sample_batch(k)?;
+        let verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
+        if let Some(index) = verdict.chosen {
+            let poses = batch.swap_remove(index);
+            return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
+        }
+        batches.push(verdict);
+    }
+    Ok(FilterOutcome::Stop { batches })
+}
+
+/// The chosen pose sequence as a timed trajectory (times `j dt` from the plan's start): headings
+/// unwrapped, signed speed = displacement to the next pose projected on the heading over `dt`
+/// (negative in reverse), 0 at the last pose (see `Trajectory::from_states`).
+pub fn to_trajectory(poses: &[Pose], dt: f64) -> Result<Trajectory, TrajectoryError> {
+    let x: Vec<f64> = poses.iter().map(|p| p.x).collect();
+    let y: Vec<f64> = poses.iter().map(|p| p.y).collect();
+    let cos: Vec<f64> = poses.iter().map(|p| p.yaw.cos()).collect();
+    let sin: Vec<f64> = poses.iter().map(|p| p.yaw.sin()).collect();
+    let t = Trajectory::from_states(&x, &y, &cos, &sin, dt);
+    t.validate()?;
+    Ok(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::geometry::StaticWorld;
+    use rstp_proto::map::StaticMap;
+    use rstp_proto::MovingBox;
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+
+    /// Footprint 1 m x 0.5 m, x in [-0.25, 0.75] and y in [-0.25, 0.25] about the rear axle at yaw 0;
+    /// wheelbase 0.5 m.
+    fn car() -> Vehicle {
+        Vehicle { wheelbase: 0.5, front_overhang: 0.25, rear_overhang: 0.25, width: 0.5, ..Vehicle::f1tenth() }
+    }
+
+    /// Settings with r_max = 1.5 rad/s (0.15 rad per step), the rest as the paper's.
+    fn settings() -> SafetyFilterSettings {
+        SafetyFilterSettings { r_max: 1.5, ..SafetyFilterSettings::paper(&car()) }
+    }
+
+    fn line(xs: &[f64]) -> Vec<Pose> {
+        xs.iter().map(|&x| Pose::new(x, 0.0, 0.0)).collect()
+    }
+
+    /// Left arc: 4 poses, heading +0.1 rad per step, on a circle whose chords are exactly 0.1 m.
+    fn arc() -> Vec<Pose> {
+        let dth: f64 = 0.1;
+        let r = 0.05 / (dth / 2.0).sin();
+        (0..4).map(|j| j as f64 * dth).map(|th| Pose::new(r * th.sin(), r * (1.0 - th.cos()), th)).collect()
+    }
+
+    /// A wall whose face is the line x = 1.25.
+    fn wall() -> StaticWorld {
+        let m = StaticMap { polygons: vec![vec![[1.25, -5.0], [2.25, -5.0], [2.25, 5.0], [1.25, 5.0]]] };
+        StaticWorld::new(&m).unwrap()
+    }
+
+    fn empty() -> StaticWorld {
+        StaticWorld::new(&StaticMap::default()).unwrap()
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    /// P: 1 m/s straight. Q: decelerates 1 -> 0.5 m/s. B: accelerates 1, 2, 3 m/s into the wall.
+    /// C: the left arc at 1 m/s, 1 rad/s.
+    fn hand_batch() -> Vec<Vec<Pose>> {
+        vec![line(&[0.0, 0.1, 0.2, 0.3]), line(&[0.0, 0.1, 0.15, 0.2]), line(&[0.0, 0.1, 0.3, 0.6]), arc()]
+    }
+
+    #[test]
+    fn costs_match_the_hand_computation() {
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = settings();
+        let v = evaluate_batch(&hand_batch(), 0.0, &obs, &car(), &s);
+        let c = &v.costs;
+        assert_eq!(c.len(), 4);
+        // Lengths 0.3, 0.2, 0.6, 0.3 -> normalised over [0.2, 0.6].
+        for (k, (l, ln)) in [(0.3, 0.25), (0.2, 0.0), (0.6, 1.0), (0.3, 0.25)].into_iter().enumerate() {
+            assert!(close(c[k].path_length, l), "L_{k} = {}", c[k].path_length);
+            assert!(close(c[k].length_n, ln), "L~_{k} = {}", c[k].length_n);
+        }
+        // Accelerations: P 0; Q (0.5 - 1)/0.1 = -5 then 0 -> 25; B 10, 10 -> 200; C 0.
+        for (k, (a, an)) in [(0.0, 0.0), (25.0, 0.125), (200.0, 1.0), (0.0, 0.0)].into_iter().enumerate() {
+            assert!(close(c[k].accel_sq, a), "a_{k} = {}", c[k].accel_sq);
+            assert!(close(c[k].accel_n, an), "a~_{k} = {}", c[k].accel_n);
+        }
+        // Steering: C has r = 1 rad/s at v = 1 m/s: delta = atan(l_w r / v) = atan(0.5), 3 steps.
+        let d = 0.5f64.atan();
+        assert!(close(c[3].steer_sq, 3.0 * d * d), "{}", c[3].steer_sq);
+        for ck in &c[..3] {
+            assert_eq!(ck.steer_sq, 0.0);
+            assert_eq!(ck.steer_n, 0.0);
+        }
+        assert!(close(c[3].steer_n, 1.0));
+        assert!(close(c[3].max_yaw_step, 0.1));
+        // Clearance: wall face at 1.25, front bumper 0.75 ahead of the axle.
+        assert!(close(c[0].clearance, 1.25 - 1.05) && c[0].clearance_step == 3);
+        assert!(close(c[1].clearance, 1.25 - 0.95));
+        assert_eq!(c[2].clearance, 0.0); // bumper at 1.35 at the last pose: overlaps
+        assert_eq!(c[2].clearance_step, 3);
+        // C: the front-right corner (0.75, -0.25) leads in x: x + 0.75 cos th + 0.25 sin th at pose 3.
+        let p = arc()[3];
+        let cx = p.x + 0.75 * p.yaw.cos() + 0.25 * p.yaw.sin();
+        assert!(close(c[3].clearance, 1.25 - cx), "{} vs {}", c[3].clearance, 1.25 - cx);
+        // J_safe and J.
+        let js = |rho: f64| 1.0 / (rho + 0.01);
+        assert!(close(c[0].j_safe, js(0.2)));
+        assert_eq!(c[2].j_safe, 1e6);
+        let expect = [
+            0.25 + js(0.2),
+            0.125 + js(0.3),
+            1.0 + 1.0 + 1e6,
+            0.25 + 1.0 + js(1.25 - cx),
+        ];
+        for k in 0..4 {
+            assert!(close(c[k].total, expect[k]), "J_{k} = {} vs {}", c[k].total, expect[k]);
+            assert_eq!(c[k].yaw_penalty, 0.0);
+        }
+        // The paper's cost picks Q (3.35 against 5.01, 7.0, 1e6).
+        assert_eq!(v.chosen, Some(1));
+        assert_eq!(v.reason, None);
+
+        // Weights favouring smooth speed over clearance flip the choice to P:
+        // P 0.25 + 0.1 / 0.21 = 0.726, Q 10 * 0.125 + 0.1 / 0.31 = 1.573.
+        let s2 = SafetyFilterSettings { weights: [1.0, 10.0, 1.0, 0.1], ..s };
+        let v2 = evaluate_batch(&hand_batch(), 0.0, &obs, &car(), &s2);
+        assert!(close(v2.costs[0].total, 0.25 + 0.1 * js(0.2)));
+        assert!(close(v2.costs[1].total, 1.25 + 0.1 * js(0.3)));
+        assert_eq!(v2.chosen, Some(0));
+    }
+
+    #[test]
+    fn equal_metrics_normalise_to_zero() {
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let b = vec![line(&[0.0, 0.1, 0.2]), line(&[0.0, -0.1, -0.2])];
+        let v = evaluate_batch(&b, 0.0, &obs, &car(), &settings());
+        for c in &v.costs {
+            assert_eq!((c.length_n, c.accel_n, c.steer_n), (0.0, 0.0, 0.0));
+            assert_eq!(c.clearance, 1.0); // empty map: the cap
+            assert!(close(c.total, 1.0 / 1.01));
+        }
+        assert_eq!(v.chosen, Some(0)); // ties: the first
+    }
+
+    #[test]
+    fn steering_guard_at_rest_and_on_the_spot() {
+        let s = settings();
+        // Standing still: v = 0, r = 0 -> delta = 0, no NaN.
+        let r = raw_metrics(&[Pose::new(1.0, 1.0, 0.3); 3], &car(), &s).unwrap();
+        assert_eq!((r.path_length, r.accel_sq, r.steer_sq), (0.0, 0.0, 0.0));
+        // Turning on the spot (v = 0, r = 1 rad/s > rest_yaw_rate): delta = pi/2, twice.
+        let spot = [Pose::new(0.0, 0.0, 0.0), Pose::new(0.0, 0.0, 0.1), Pose::new(0.0, 0.0, 0.2)];
+        let r = raw_metrics(&spot, &car(), &s).unwrap();
+        assert!(close(r.steer_sq, 2.0 * FRAC_PI_2 * FRAC_PI_2), "{}", r.steer_sq);
+        // Tiny jitter below both thresholds counts as rest.
+        let jitter = [Pose::new(0.0, 0.0, 0.0), Pose::new(0.001, 0.0, 0.002)];
+        assert_eq!(raw_metrics(&jitter, &car(), &s).unwrap().steer_sq, 0.0);
+        // Right turn: negative steering, same magnitude; reversing: same as forward (v is a speed).
+        let right: Vec<Pose> = arc().iter().map(|p| Pose::new(p.x, -p.y, -p.yaw)).collect();
+        let d = 0.5f64.atan();
+        assert!(close(raw_metrics(&right, &car(), &s).unwrap().steer_sq, 3.0 * d * d));
+        let back: Vec<Pose> = arc().iter().map(|p| Pose::new(-p.x, p.y, -p.yaw)).collect();
+        assert!(close(raw_metrics(&back, &car(), &s).unwrap().steer_sq, 3.0 * d * d));
+        // r = 2 rad/s at v = 1 m/s: atan(0.5 * 2 / 1) = pi/4.
+        let kink = [Pose::new(0.0, 0.0, 0.0), Pose::new(0.1, 0.0, 0.2)];
+        assert!(close(raw_metrics(&kink, &car(), &s).unwrap().steer_sq, FRAC_PI_4 * FRAC_PI_4));
+    }
+
+    /// A 0.2 m box driving in -y at 5 m/s along x = 0.6 that crosses y = 0 at t = 2.3 s.
+    fn crossing_box() -> MovingBox {
+        MovingBox { length: 0.2, width: 0.2, x: 0.6, y: 11.5, yaw: -FRAC_PI_2, speed: 5.0, t_start: 0.0, t_end: 100.0 }
+    }
+
+    #[test]
+    fn collision_with_a_moving_box_is_indexed_by_time() {
+        let w = empty();
+        let boxes = [crossing_box()];
+        let obs = Obstacles::new(&w, &boxes);
+        // K drives forward: at pose 3 (t = t0 + 0.3) its footprint spans x in [0.05, 1.05] and meets
+        // the box there; at poses 2 and 4 the box is 0.5 m off the axis (0.15 m gap).
+        // K2 reverses: at pose 3 its bumper is at x = 0.45, 0.05 m short of the box.
+        let k: Vec<Pose> = line(&[0.0, 0.1, 0.2, 0.3, 0.4, 0.5]);
+        let k2: Vec<Pose> = line(&[0.0, -0.1, -0.2, -0.3, -0.4, -0.5]);
+        let b = vec![k, k2];
+        let s = settings();
+        let v = evaluate_batch(&b, 2.0, &obs, &car(), &s);
+        assert_eq!(v.costs[0].clearance, 0.0);
+        assert_eq!(v.costs[0].clearance_step, 3);
+        assert_eq!(v.costs[0].j_safe, 1e6);
+        assert!(v.costs[0].total >= 1e6);
+        assert!(close(v.costs[1].clearance, 0.05), "{}", v.costs[1].clearance);
+        assert_eq!(v.costs[1].clearance_step, 3);
+        assert_eq!(v.chosen, Some(1));
+        // The box passes y = 0 only at t = 2.3: starting at t0 = 0 nothing is near, both are capped
+        // and the tie goes to K.
+        let v0 = evaluate_batch(&b, 0.0, &obs, &car(), &s);
+        assert_eq!(v0.costs[0].clearance, 1.0);
+        assert_eq!(v0.chosen, Some(0));
+        // Starting at t0 = 2.1 K meets the box at pose 2 (x = 0.2, footprint up to 0.95).
+        let v1 = evaluate_batch(&b, 2.1, &obs, &car(), &s);
+        assert_eq!((v1.costs[0].clearance, v1.costs[0].clearance_step), (0.0, 2));
+        // Alone, the colliding candidate fails the batch even though it is the argmin.
+        let alone = evaluate_batch(&b[..1], 2.0, &obs, &car(), &s);
+        assert_eq!(alone.chosen, None);
+        assert!(alone.reason.as_deref().unwrap_or("").contains("collides at pose 3"), "{:?}", alone.reason);
+    }
+
+    #[test]
+    fn small_safety_weight_cannot_let_a_collision_through() {
+        // w4 = 0.1: J of the colliding candidate is 1e5 < V_inf, yet it is rejected.
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = SafetyFilterSettings { weights: [0.0, 0.0, 0.0, 0.1], ..settings() };
+        let v = evaluate_batch(&[line(&[0.0, 0.3, 0.6])], 0.0, &obs, &car(), &s);
+        assert!(v.costs[0].total < 1e6);
+        assert_eq!(v.chosen, None);
+    }
+
+    /// Y: straight at 1 m/s with one heading jump of 0.2 rad (> 0.15 = r_max dt), steering
+    /// atan(0.5 * 2) = pi/4 once: cheaper than the arc's 3 atan(0.5)^2 = 0.645 > pi^2/16 = 0.617.
+    /// The third candidate (long, accelerating, straight) spreads the ranges, so that the
+    /// rounding-level differences of Y's and the arc's lengths do not decide the normalisation:
+    /// J_Y = 0.617 / 0.645 + 1 / 1.01 = 1.947, J_arc = 1 + 1 / 1.01 = 1.990, J_3 = 2 + 1 / 1.01.
+    fn yaw_batch() -> Vec<Vec<Pose>> {
+        let y = vec![Pose::new(0.0, 0.0, 0.0), Pose::new(0.1, 0.0, 0.0), Pose::new(0.2, 0.0, 0.2), Pose::new(0.3, 0.0, 0.2)];
+        vec![y, arc(), line(&[0.0, 0.1, 0.3, 0.6])]
+    }
+
+    #[test]
+    fn yaw_rate_violation_rejects_the_batch_when_it_is_the_argmin() {
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let s = settings();
+        let v = evaluate_batch(&yaw_batch(), 0.0, &obs, &car(), &s);
+        assert!(close(v.costs[0].steer_sq, FRAC_PI_4 * FRAC_PI_4));
+        assert_eq!(v.costs[0].yaw_penalty, 1e6);
+        assert_eq!(v.costs[1].yaw_penalty, 0.0);
+        let d = 0.5f64.atan();
+        let steer_n = FRAC_PI_4 * FRAC_PI_4 / (3.0 * d * d);
+        assert!((v.costs[0].total - (steer_n + 1.0 / 1.01)).abs() < 1e-9, "{}", v.costs[0].total);
+        assert!((v.costs[1].total - (1.0 + 1.0 / 1.01)).abs() < 1e-9, "{}", v.costs[1].total);
+        assert_eq!(v.chosen, None, "Algorithm 1 checks phi of i* only");
+        assert!(v.reason.as_deref().unwrap_or("").contains("yaw-rate limit"), "{:?}", v.reason);
+        // The variant: argmin among the candidates that pass.
+        let all = SafetyFilterSettings { yaw_check_all: true, ..s.clone() };
+        assert_eq!(evaluate_batch(&yaw_batch(), 0.0, &obs, &car(), &all).chosen, Some(1));
+        // A generous r_max (3 rad/s: 0.3 rad per step) accepts Y.
+        let loose = SafetyFilterSettings { r_max: 3.0, ..s.clone() };
+        assert_eq!(evaluate_batch(&yaw_batch(), 0.0, &obs, &car(), &loose).chosen, Some(0));
+        // A heading crossing +-pi (3.1 -> -3.1) is a 0.083 rad step, not 6.2 rad.
+        let across: Vec<Pose> = [3.1, -3.1, -3.0].iter().enumerate().map(|(j, &h)| Pose::new(-0.1 * j as f64, 0.0, h)).collect();
+        let v = evaluate_batch(&[across], 0.0, &obs, &car(), &s);
+        assert!(close(v.costs[0].max_yaw_step, 0.1), "{}", v.costs[0].max_yaw_step);
+        assert_eq!(v.chosen, Some(0));
+        // Only the violating candidate and the variant on: no candidate passes.
+        let v = evaluate_batch(&yaw_batch()[..1], 0.0, &obs, &car(), &all);
+        assert_eq!(v.chosen, None);
+        assert!(v.reason.as_deref().unwrap_or("").contains("no candidate passes"));
+    }
+
+    #[test]
+    fn retries_then_stop_or_accept_from_the_second_batch() {
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = settings();
+        let bad = || vec![line(&[0.0, 0.3, 0.6]), line(&[0.0, 0.4, 0.8])]; // both hit the wall
+        let mut calls = Vec::new();
+        let out = run_filter(
+            |k| {
+                calls.push(k);
+                Ok::<_, String>(bad())
+            },
+            0.0,
+            &obs,
+            &car(),
+            &s,
+        )
+        .unwrap();
+        assert_eq!(calls, vec![0, 1, 2]);
+        match out {
+            FilterOutcome::Stop { batches } => {
+                assert_eq!(batches.len(), 3);
+                assert!(batches.iter().all(|b| b.chosen.is_none() && b.reason.is_some() && b.costs.len() == 2));
+            }
+            other => panic!("expected Stop, got {other:?}"),
+        }
+        // Batch 1 (the second) holds a good candidate at index 1.
+        let mut calls = 0;
+        let good = line(&[0.0, 0.1, 0.2]);
+        let out = run_filter(
+            |k| {
+                calls += 1;
+                Ok::<_, String>(if k == 0 { bad() } else { vec![bad()[0].clone(), good.clone()] })
+            },
+            0.0,
+            &obs,
+            &car(),
+            &s,
+        )
+        .unwrap();
+        assert_eq!(calls, 2);
+        match out {
+            FilterOutcome::Accepted { batch, index, verdict, poses } => {
+                assert_eq!((batch, index), (1, 1));
+                assert_eq!(verdict.chosen, Some(1));
+                assert_eq!(poses, good);
+            }
+            other => panic!("expected Accepted, got {other:?}"),
+        }
+        // A sampler error ends the cycle with that error.
+        let err = run_filter(|_| Err::<Vec<Vec<Pose>>, _>("no model"), 0.0, &obs, &car(), &s);
+        assert_eq!(err, Err("no model"));
+        // n_retry = 1: one call only.
+        let one = SafetyFilterSettings { n_retry: 1, ..s };
+        let mut calls = 0;
+        let out = run_filter(
+            |_| {
+                calls += 1;
+                Ok::<_, String>(bad())
+            },
+            0.0,
+            &obs,
+            &car(),
+            &one,
+        )
+        .unwrap();
+        assert_eq!(calls, 1);
+        assert!(matches!(out, FilterOutcome::Stop { ref batches } if batches.len() == 1));
+    }
+
+    #[test]
+    fn disabled_filter_takes_the_first_candidate() {
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = SafetyFilterSettings { enabled: false, ..settings() };
+        // The first candidate collides with the wall and is the costliest; RSTP-NSF takes it anyway.
+        let b = vec![line(&[0.0, 0.3, 0.6]), line(&[0.0, 0.1, 0.2])];
+        let v = evaluate_batch(&b, 0.0, &obs, &car(), &s);
+        assert_eq!(v.chosen, Some(0));
+        assert!(v.costs.is_empty());
+        let out = run_filter(|_| Ok::<_, String>(b.clone()), 0.0, &obs, &car(), &s).unwrap();
+        assert!(matches!(out, FilterOutcome::Accepted { batch: 0, index: 0, .. }));
+        // ... but not a NaN plan, nor an empty batch.
+        let nan = vec![vec![Pose::new(0.0, 0.0, 0.0), Pose::new(f64::NAN, 0.0, 0.0)]];
+        assert_eq!(evaluate_batch(&nan, 0.0, &obs, &car(), &s).chosen, None);
+        assert_eq!(evaluate_batch(&[], 0.0, &obs, &car(), &s).chosen, None);
+    }
+
+    #[test]
+    fn nan_candidates_are_infeasible_not_a_panic() {
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = settings();
+        // A copy of the best candidate (Q) with a NaN pose, put first.
+        let mut q_nan = hand_batch()[1].clone();
+        q_nan[2].y = f64::NAN;
+        let mut b = vec![q_nan];
+        b.extend(hand_batch());
+        let v = evaluate_batch(&b, 0.0, &obs, &car(), &s);
+        assert!(!v.costs[0].valid);
+        assert_eq!(v.costs[0].total, f64::INFINITY);
+        assert_eq!(v.costs[0].clearance, 0.0);
+        assert_eq!(v.chosen, Some(2)); // Q, now at index 2
+        // The other candidates' numbers are those of the batch without it.
+        let clean = evaluate_batch(&hand_batch(), 0.0, &obs, &car(), &s);
+        assert_eq!(&v.costs[1..], &clean.costs[..]);
+        // Only invalid candidates (NaN yaw, infinite x, a single pose): the batch fails.
+        let bad = vec![
+            vec![Pose::new(0.0, 0.0, f64::NAN), Pose::new(0.1, 0.0, 0.0)],
+            vec![Pose::new(0.0, 0.0, 0.0), Pose::new(f64::INFINITY, 0.0, 0.0)],
+            vec![Pose::new(0.0, 0.0, 0.0)],
+            vec![Pose::new(-1e308, 0.0, 0.0), Pose::new(1e308, 0.0, 0.0)],
+        ];
+        let v = evaluate_batch(&bad, 0.0, &obs, &car(), &s);
+        assert_eq!(v.chosen, None);
+        assert!(v.costs.iter().all(|c| !c.valid && c.invalid.is_some()));
+        assert!(v.reason.as_deref().unwrap_or("").contains("cannot be evaluated"));
+        // JSON of a verdict with NaN fields works (NaN -> null).
+        let json = serde_json::to_string(&v).unwrap();
+        assert!(json.contains("\"path_length\":null"));
+    }
+
+    #[test]
+    fn wrap_step_agrees_with_wrap_angle() {
+        for k in -2000..=2000 {
+            let a = k as f64 * 0.01;
+            assert!((wrap_step(a) - wrap_angle(a)).abs() < 1e-12, "{a}");
+            let w = wrap_step(a);
+            assert!(w > -PI && w <= PI);
+        }
+        assert_eq!(wrap_step(PI), PI);
+        assert!((wrap_step(-PI) - PI).abs() < 1e-12);
+        assert!((wrap_step(3.0 * PI) - PI).abs() < 1e-12);
+    }
+
+    #[test]
+    fn paper_settings_and_validation() {
+        let f1 = Vehicle::f1tenth();
+        let s = SafetyFilterSettings::paper(&f1);
+        assert!(s.validate().is_ok());
+        assert_eq!(s.weights, [1.0; 4]);
+        assert_eq!((s.eps_s, s.v_inf, s.n_retry, s.clearance_cap, s.dt), (0.01, 1e6, 3, 1.0, 0.1));
+        assert!((s.r_max - 1.1 * 0.4f64.tan() / 0.319).abs() < 1e-12);
+        assert!((s.r_max - 1.4578).abs() < 1e-3);
+        assert!(!s.yaw_check_all && s.enabled);
+        assert_eq!(s.rest_speed, 0.05);
+        let bad = [
+            SafetyFilterSettings { eps_s: 0.0, ..s.clone() },
+            SafetyFilterSettings { n_retry: 0, ..s.clone() },
+            SafetyFilterSettings { weights: [1.0, -1.0, 1.0, 1.0], ..s.clone() },
+            SafetyFilterSettings { dt: f64::NAN, ..s.clone() },
+            SafetyFilterSettings { v_inf: 50.0, ..s.clone() }, // below 3 + 1 / 0.01
+            SafetyFilterSettings { rest_speed: -1.0, ..s.clone() },
+        ];
+        for b in &bad {
+            assert!(b.validate().is_err(), "{b:?}");
+        }
+        // Invalid settings: the batch is rejected and nothing is sampled.
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let v = evaluate_batch(&[line(&[0.0, 0.1])], 0.0, &obs, &f1, &bad[0]);
+        assert!(v.chosen.is_none() && v.reason.as_deref().unwrap_or("").contains("eps_s"));
+        let mut calls = 0;
+        let out = run_filter(
+            |_| {
+                calls += 1;
+                Ok::<_, String>(vec![line(&[0.0, 0.1])])
+            },
+            0.0,
+            &obs,
+            &f1,
+            &bad[1],
+        )
+        .unwrap();
+        assert_eq!(calls, 0);
+        assert!(matches!(out, FilterOutcome::Stop { .. }));
+    }
+
+    #[test]
+    fn chosen_poses_become_a_signed_trajectory() {
+        // Facing +x, moving to -x: reverse, -1 m/s; heading across pi is unwrapped.
+        let poses = vec![Pose::new(0.0, 0.0, 0.0), Pose::new(-0.1, 0.0, 0.0), Pose::new(-0.2, 0.0, 0.0)];
+        let t = to_trajectory(&poses, 0.1).unwrap();
+        assert_eq!(t.len(), 3);
+        assert!(close(t.points[0].v, -1.0) && close(t.points[1].v, -1.0));
+        assert_eq!(t.points[2].v, 0.0);
+        assert!(close(t.points[2].t, 0.2));
+        let turn = vec![Pose::new(0.0, 0.0, 3.1), Pose::new(-0.1, 0.0, -3.1)];
+        let t = to_trajectory(&turn, 0.1).unwrap();
+        assert!(close(t.points[1].yaw, 2.0 * PI - 3.1));
+        assert!(t.points[0].v > 0.0); // facing about -x, moving to -x: forward
+        assert!(to_trajectory(&poses[..1], 0.1).is_err());
+        assert!(to_trajectory(&[Pose::new(f64::NAN, 0.0, 0.0), Pose::new(0.0, 0.0, 0.0)], 0.1).is_err());
+    }
+}
