@@ -12,6 +12,11 @@ py=.venv/bin/python
 run() {
   local name=$1
   local resume=()
+  # A fresh checkout has no out/runs: start from the checkpoint committed under models/training.
+  if ! ls "out/runs/$name/checkpoints/"step_*.pt >/dev/null 2>&1 && ls "models/training/$name/"step_*.pt >/dev/null 2>&1; then
+    mkdir -p "out/runs/$name/checkpoints"
+    cp "models/training/$name/"step_*.pt "out/runs/$name/checkpoints/"
+  fi
   if ls "out/runs/$name/checkpoints/"step_*.pt >/dev/null 2>&1; then resume=(--resume); fi
   "$py" -m rstp_learn.train --config "scripts/rstp_learn/configs/$name.json" --steps "$steps" \
     --threads 1 --checkpoint-every 1000 --no-progress "${resume[@]}"
