@@ -21,3 +21,4 @@ pub mod test_sets;
 pub mod energy;
 pub mod compose;
 pub mod ddim;
+pub mod plan;

@@ -56,6 +56,52 @@ enum Command {
         #[arg(long, default_value = "data/test_sets")]
         out: PathBuf,
     },
+    /// One RSTP planning cycle: composed diffusion (StM + one DyM term per moving obstacle), DDIM,
+    /// safety filter; prints the chosen trajectory (times from 0) or "stop".
+    Plan(PlanArgs),
+}
+
+#[derive(clap::Args)]
+struct PlanArgs {
+    /// Scene file (map, goal, moving obstacles).
+    #[arg(long)]
+    scene: PathBuf,
+    /// Start pose X,Y,YAW (m, m, rad); default the scene's [start].
+    #[arg(long, allow_hyphen_values = true)]
+    start: Option<String>,
+    /// Folder of the bundles stm.manifest.json (+ dym.manifest.json), or stm/ and dym/ subfolders.
+    #[arg(long, default_value = rstp_server::plan::DEFAULT_MODELS_DIR)]
+    models: PathBuf,
+    /// The base (StM) bundle: its manifest, ONNX file or folder (overrides --models).
+    #[arg(long)]
+    base: Option<PathBuf>,
+    /// The obstacle-conditioned (DyM) bundle (overrides --models).
+    #[arg(long)]
+    obstacle_model: Option<PathBuf>,
+    /// Noise seed of the first batch; retry k uses SEED + k.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object (status, trajectory, costs, retries, timing_ms, ...).
+    #[arg(long)]
+    json: bool,
+    /// SVG of every candidate (faint) and the chosen trajectory (bold).
+    #[arg(long)]
+    svg: Option<PathBuf>,
+    /// Scene time of the start (s): obstacles are predicted from their state then.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    t0: f64,
+    /// RSTP-NSF: no safety filter, take the first candidate.
+    #[arg(long)]
+    no_filter: bool,
+    /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
+    #[arg(long, default_value = "1,1", allow_hyphen_values = true)]
+    weights: String,
+    /// Composition rule: shared (the paper), per-model or sum.
+    #[arg(long, default_value = "shared")]
+    rule: String,
+    /// ONNX Runtime intra-op threads per model call (0 = all cores).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -164,8 +210,52 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+fn plan(args: PlanArgs) -> Result<ExitCode> {
+    use anyhow::{anyhow, Context};
+    use rstp_server::plan::{self as p, PlanReport, PlanSettings, RstpPlanner};
+    let scene = rstp_proto::Scene::load(&args.scene)?;
+    let start = match &args.start {
+        Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
+        None => scene.start.ok_or_else(|| anyhow!("scene {} has no [start]; pass --start X,Y,YAW", scene.name))?,
+    };
+    let settings = PlanSettings {
+        t0: args.t0,
+        seed: args.seed,
+        rule: args.rule.parse().map_err(|e| anyhow!("--rule: {e}"))?,
+        weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
+        no_filter: args.no_filter,
+        ..PlanSettings::default()
+    };
+    // Bad input is refused before the models are loaded.
+    p::check_start(&scene, &start, settings.t0)?;
+    let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;
+    let opts = rstp_server::energy::LoadOptions { intra_threads: args.threads, ..Default::default() };
+    let mut planner = RstpPlanner::load(&paths, &opts, settings.ddim)?;
+    let result = planner.plan(&scene, &start, &settings)?;
+    let report = PlanReport::new(&planner, &scene, &start, &settings, &result);
+    if let Some(svg) = &args.svg {
+        if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        p::picture(&scene, &start, settings.t0, &result).save(svg)?;
+    }
+    // Written with error handling (a closed pipe is an error, not a panic).
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?).context("writing to stdout")?;
+    } else {
+        write!(out, "{}", report.to_text()).context("writing to stdout")?;
+        if let Some(svg) = &args.svg {
+            writeln!(out, "  picture:     {}", svg.display()).context("writing to stdout")?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Plan(args) => plan(args),
         Command::Datagen(args) => datagen(args),
         Command::Demo { scene, noise, seed, svg, json } => {
             let scene = rstp_proto::Scene::load(&scene)?;

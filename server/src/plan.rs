@@ -1,0 +1,1077 @@
+//! `rstp-server plan`: one planning cycle of RSTP (paper §III), from a start pose to the scene's goal.
+//!
+//! [`RstpPlanner`] loads the model bundles (`energy::EnergyModel::load`) and, per request:
+//! 1. builds the composition of eq. (compose) ([`compose::Composition`]): the base model (StM,
+//!    bundle `stm`) gives the one shared unconditional prediction, and every moving obstacle of the
+//!    scene adds one conditional term of the obstacle model (DyM, bundle `dym`), conditioned on the
+//!    obstacle's constant-velocity prediction from its state at `t0` (`MovingBox::pose_at(t0)`,
+//!    `velocity_at(t0)`, then `Sampler::condition`, i.e. `ddim::predict_constant_velocity`);
+//! 2. samples batches of candidates with the 8-step DDIM sampler ([`ddim::Sampler`], 8 candidates,
+//!    start and goal inpainted), batch `k` from the noise seed `seed + k` (so retries draw new noise);
+//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter` with
+//!    `SafetyFilterSettings::paper(vehicle)`) against the scene's static world and its moving boxes
+//!    at `t0 + j dt`; with the filter disabled (RSTP-NSF) the first candidate of the first batch is
+//!    taken as it is.
+//!
+//! **Weights.** [`Weights::base`] is `nu_base` and [`Weights::obstacle`] the `nu_i` of every
+//! obstacle term. Default 1 and 1. As in `scripts/rstp_learn/diffusion.py` `composed_eps`, the base
+//! weight enters only the `sum` rule (`eps = nu_base eps_u + sum_i nu_i eps_i`); the `shared` rule of
+//! the paper (`eps = eps_u + sum_i nu_i (eps_i - eps_u)`) and `per_model` have no base weight, so a
+//! base weight other than 1 with them is refused rather than ignored. The paper's Table III settings
+//! (conditional weights 0.8 / 2.5 / 5 / 8 with unconditional weight 5) are e.g.
+//! `--rule sum --weights 5,0.8`.
+//!
+//! **Times.** The trajectory's times start at 0 (`Trajectory::from_states` via
+//! `safety_filter::to_trajectory`): point `j` is at scene time `t0 + j dt`. That is the form
+//! `rstp-onboard track` reads.
+//!
+//! **Input checks.** The start must be finite, inside the scene's bounds, clear of the static map
+//! and clear of the moving boxes at `t0`; `t0` and the weights must be finite. Violations are
+//! [`PlanError::BadStart`] / [`PlanError::BadInput`] and nothing is sampled.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::picture::{Picture, PictureError, TrajStyle};
+use rstp_proto::trajectory::TrajectoryError;
+use rstp_proto::{Pose, Scene, Trajectory};
+use serde::Serialize;
+
+use crate::compose::{Composition, ModelId, ModelSet, Rule};
+use crate::ddim::{DdimConfig, DdimError, Noise, ObstacleState, Sampler};
+use crate::energy::{EnergyError, EnergyModel, LoadOptions};
+use crate::safety_filter::{
+    self, BatchVerdict, CandidateCosts, FilterOutcome, SafetyFilterSettings,
+};
+
+/// Bundle name of the static unconditional model (StM).
+pub const BASE_BUNDLE: &str = "stm";
+/// Bundle name of the obstacle-conditioned model (DyM).
+pub const OBSTACLE_BUNDLE: &str = "dym";
+/// The default models folder (relative to the working directory).
+pub const DEFAULT_MODELS_DIR: &str = "models";
+
+/// How trained bundles are produced (appended to "model not found" errors).
+pub const HOW_TO_MAKE_MODELS: &str = "train the models with `bash scripts/train-models.sh`, then export them with \
+`PYTHONPATH=scripts .venv/bin/python -m rstp_learn.export --checkpoint out/runs/stm --out models/stm` \
+(and likewise `out/runs/dym` -> `models/dym`), or pass --models DIR / --base PATH / --obstacle-model PATH";
+
+/// Errors of planning. Model files are refused with the loader's message.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("{what} model bundle not found: looked for {}; {HOW_TO_MAKE_MODELS}", looked.join(" and "))]
+    ModelMissing { what: String, looked: Vec<String> },
+    #[error("models folder {0} does not exist; {HOW_TO_MAKE_MODELS}")]
+    ModelsDirMissing(String),
+    #[error("scene {scene} has {count} moving obstacle(s) but no obstacle-conditioned model (DyM): looked for {}; {HOW_TO_MAKE_MODELS}", looked.join(" and "))]
+    NoObstacleModel {
+        scene: String,
+        count: usize,
+        looked: Vec<String>,
+    },
+    #[error("{path}: {what}")]
+    WrongModel { path: String, what: String },
+    #[error(transparent)]
+    Model(#[from] EnergyError),
+    #[error(transparent)]
+    Sampler(#[from] DdimError),
+    #[error("start pose {start}: {why}")]
+    BadStart { start: String, why: String },
+    #[error("{0}")]
+    BadInput(String),
+    #[error("scene {scene}: {what}")]
+    Scene { scene: String, what: String },
+    #[error("chosen trajectory: {0}")]
+    Trajectory(#[from] TrajectoryError),
+    #[error(transparent)]
+    Picture(#[from] PictureError),
+}
+
+/// Where the two bundles are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelPaths {
+    /// The base (unconditional) bundle's manifest or ONNX file.
+    pub base: PathBuf,
+    /// The obstacle-conditioned bundle, if there is one.
+    pub obstacle: Option<PathBuf>,
+    /// Where the obstacle model was looked for (for the error when a scene needs it).
+    pub obstacle_looked: Vec<String>,
+}
+
+/// `DIR/NAME.manifest.json` and `DIR/NAME/NAME.manifest.json` (the layout of
+/// `rstp_learn.export --out models/NAME`).
+fn bundle_candidates(dir: &Path, name: &str) -> [PathBuf; 2] {
+    [
+        dir.join(format!("{name}.manifest.json")),
+        dir.join(name).join(format!("{name}.manifest.json")),
+    ]
+}
+
+/// An explicit bundle path: it (or, for an `.onnx` / folder, its manifest) must exist.
+fn explicit(path: &Path, what: &str) -> Result<PathBuf, PlanError> {
+    let manifest = crate::energy::manifest_path_for(path).unwrap_or_else(|_| path.to_path_buf());
+    if !path.exists() || (!path.is_dir() && !manifest.exists()) {
+        return Err(PlanError::ModelMissing {
+            what: what.into(),
+            looked: vec![manifest.display().to_string()],
+        });
+    }
+    Ok(path.to_path_buf())
+}
+
+/// Resolves the bundles: explicit paths win; otherwise `stm` (required) and `dym` (optional) in
+/// `models_dir`, as `NAME.manifest.json` or `NAME/NAME.manifest.json`.
+pub fn resolve_models(
+    models_dir: &Path,
+    base: Option<&Path>,
+    obstacle: Option<&Path>,
+) -> Result<ModelPaths, PlanError> {
+    let need_dir = base.is_none() || obstacle.is_none();
+    let dir_exists = models_dir.is_dir();
+    let base = match base {
+        Some(p) => explicit(p, "base (StM)")?,
+        None => {
+            if !dir_exists {
+                return Err(PlanError::ModelsDirMissing(
+                    models_dir.display().to_string(),
+                ));
+            }
+            let c = bundle_candidates(models_dir, BASE_BUNDLE);
+            c.iter()
+                .find(|p| p.is_file())
+                .cloned()
+                .ok_or_else(|| PlanError::ModelMissing {
+                    what: "base (StM)".into(),
+                    looked: c.iter().map(|p| p.display().to_string()).collect(),
+                })?
+        }
+    };
+    let (obstacle, obstacle_looked) = match obstacle {
+        Some(p) => (
+            Some(explicit(p, "obstacle (DyM)")?),
+            vec![p.display().to_string()],
+        ),
+        None => {
+            let c = bundle_candidates(models_dir, OBSTACLE_BUNDLE);
+            let looked = c.iter().map(|p| p.display().to_string()).collect();
+            (
+                if need_dir && dir_exists {
+                    c.iter().find(|p| p.is_file()).cloned()
+                } else {
+                    None
+                },
+                looked,
+            )
+        }
+    };
+    Ok(ModelPaths {
+        base,
+        obstacle,
+        obstacle_looked,
+    })
+}
+
+/// The composition weights nu (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Weights {
+    /// nu_base: used by the `sum` rule only. Default 1.
+    pub base: f32,
+    /// nu_i of every obstacle term. Default 1.
+    pub obstacle: f32,
+}
+
+impl Default for Weights {
+    fn default() -> Self {
+        Self {
+            base: 1.0,
+            obstacle: 1.0,
+        }
+    }
+}
+
+impl std::str::FromStr for Weights {
+    type Err = String;
+    /// `"W_BASE,W_OBS"`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        let [b, o] = parts.as_slice() else {
+            return Err(format!(
+                "weights must be W_BASE,W_OBS (two numbers), got {s:?}"
+            ));
+        };
+        let num = |v: &str| -> Result<f32, String> {
+            let x: f32 = v
+                .parse()
+                .map_err(|e| format!("weight {v:?} in {s:?} is not a number: {e}"))?;
+            if x.is_finite() {
+                Ok(x)
+            } else {
+                Err(format!("weight {v:?} in {s:?} is not finite"))
+            }
+        };
+        Ok(Self {
+            base: num(b)?,
+            obstacle: num(o)?,
+        })
+    }
+}
+
+/// Settings of one planning request.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanSettings {
+    /// Scene time of the start (s); obstacles are predicted from their state at `t0`. Default 0.
+    pub t0: f64,
+    /// Seed of batch 0's noise; batch k uses `seed + k`. Default 0.
+    pub seed: u64,
+    pub rule: Rule,
+    pub weights: Weights,
+    /// DDIM steps and candidates per batch (default 8 and 8).
+    pub ddim: DdimConfig,
+    /// The safety filter; `None`: `SafetyFilterSettings::paper(scene vehicle)` with its `dt` set to
+    /// the models' `dt`. Set `enabled = false` for RSTP-NSF.
+    pub filter: Option<SafetyFilterSettings>,
+    /// RSTP-NSF: take the first candidate (overrides `filter.enabled`).
+    pub no_filter: bool,
+}
+
+impl Default for PlanSettings {
+    fn default() -> Self {
+        Self {
+            t0: 0.0,
+            seed: 0,
+            rule: Rule::Shared,
+            weights: Weights::default(),
+            ddim: DdimConfig::default(),
+            filter: None,
+            no_filter: false,
+        }
+    }
+}
+
+/// "ok": a trajectory was chosen; "stop": every batch was rejected, the plan is empty.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanStatus {
+    Ok,
+    Stop,
+}
+
+/// Timing breakdown (ms).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct TimingMs {
+    /// DDIM sampling of every batch drawn (ONNX Runtime calls and the step arithmetic).
+    pub inference: f64,
+    /// The safety filter's evaluation of every batch (cost terms, clearances, decision).
+    pub filter: f64,
+    /// The whole request (conditions, sampling, filter, trajectory).
+    pub total: f64,
+}
+
+/// Which candidate was chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Chosen {
+    /// Batch (0-based; batch k was drawn from seed + k).
+    pub batch: usize,
+    /// Candidate within the batch.
+    pub index: usize,
+}
+
+/// The result of one planning request.
+#[derive(Debug, Clone)]
+pub struct PlanResult {
+    pub status: PlanStatus,
+    /// The chosen trajectory (times from 0, see the module docs); `None` on stop.
+    pub trajectory: Option<Trajectory>,
+    /// The chosen candidate's cost terms. With the filter disabled they are computed for the
+    /// report only (candidate 0 within its batch); `None` on stop.
+    pub costs: Option<CandidateCosts>,
+    pub chosen: Option<Chosen>,
+    /// Batches drawn.
+    pub batches: usize,
+    /// Extra batches drawn after the first (`batches - 1`).
+    pub retries: usize,
+    /// The filter's reason for each rejected batch.
+    pub rejections: Vec<String>,
+    /// Every candidate of every batch drawn (poses every `dt`), for pictures.
+    pub candidates: Vec<Vec<Vec<Pose>>>,
+    pub timing_ms: TimingMs,
+    /// Moving obstacles composed (one term each).
+    pub obstacle_terms: usize,
+    /// The models' time step (s).
+    pub dt: f64,
+}
+
+/// Checks a start pose against the scene (finite, inside the bounds, clear of the map and of the
+/// moving boxes at `t0`).
+pub fn check_start(scene: &Scene, start: &Pose, t0: f64) -> Result<(), PlanError> {
+    let bad = |why: String| PlanError::BadStart {
+        start: format!("({}, {}, {})", start.x, start.y, start.yaw),
+        why,
+    };
+    if !start.is_finite() {
+        return Err(bad("not finite".into()));
+    }
+    if !t0.is_finite() {
+        return Err(PlanError::BadInput(format!("t0 = {t0} is not finite")));
+    }
+    let b = &scene.bounds;
+    if !b.contains(start.x, start.y) {
+        return Err(bad(format!(
+            "lies outside the bounds of scene {} (x [{:.3}, {:.3}], y [{:.3}, {:.3}])",
+            scene.name, b.x_min, b.x_max, b.y_min, b.y_max
+        )));
+    }
+    let world = scene.static_world().map_err(|e| PlanError::Scene {
+        scene: scene.name.clone(),
+        what: e.to_string(),
+    })?;
+    if world.collides(&scene.vehicle, start) {
+        return Err(bad(
+            "is inside an obstacle: the vehicle footprint there overlaps the map".into(),
+        ));
+    }
+    let obs = Obstacles::new(&world, &scene.obstacles);
+    if obs.box_clearance(&scene.vehicle, start, t0, 1e-6) <= 0.0 {
+        return Err(bad(format!("overlaps a moving obstacle at t0 = {t0} s")));
+    }
+    Ok(())
+}
+
+/// The RSTP planner: StM as the base, DyM for the moving obstacles, DDIM, the safety filter.
+#[derive(Debug)]
+pub struct RstpPlanner {
+    sampler: Sampler,
+    base: ModelId,
+    obstacle: Option<ModelId>,
+    paths: ModelPaths,
+}
+
+impl RstpPlanner {
+    /// Loads the bundles (the loader refuses corrupt or mismatched files) with `opts`
+    /// (`intra_threads`: ONNX Runtime threads per call).
+    pub fn load(
+        paths: &ModelPaths,
+        opts: &LoadOptions,
+        ddim: DdimConfig,
+    ) -> Result<Self, PlanError> {
+        let mut set = ModelSet::new();
+        let base_model = EnergyModel::load(&paths.base, opts)?;
+        tracing::info!(model = base_model.name(), kind = ?base_model.kind(), path = %base_model.manifest_path().display(), "base model loaded");
+        let base = set.add(base_model);
+        let obstacle = match &paths.obstacle {
+            Some(p) => {
+                let m = EnergyModel::load(p, opts)?;
+                if !m.is_conditional() {
+                    return Err(PlanError::WrongModel {
+                        path: m.manifest_path().display().to_string(),
+                        what: format!(
+                            "model {} is of kind {:?}, not an obstacle-conditioned model",
+                            m.name(),
+                            m.kind()
+                        ),
+                    });
+                }
+                tracing::info!(model = m.name(), path = %m.manifest_path().display(), "obstacle model loaded");
+                Some(set.add(m))
+            }
+            None => None,
+        };
+        let sampler = Sampler::new(set, ddim)?;
+        Ok(Self {
+            sampler,
+            base,
+            obstacle,
+            paths: paths.clone(),
+        })
+    }
+
+    pub fn paths(&self) -> &ModelPaths {
+        &self.paths
+    }
+
+    /// Manifest name of the base model.
+    pub fn base_name(&self) -> &str {
+        self.sampler
+            .models()
+            .get(self.base)
+            .map(|m| m.name())
+            .unwrap_or("")
+    }
+
+    /// Manifest name of the obstacle model, if loaded.
+    pub fn obstacle_name(&self) -> Option<&str> {
+        self.obstacle
+            .and_then(|id| self.sampler.models().get(id))
+            .map(|m| m.name())
+    }
+
+    /// The models' time step (s).
+    pub fn dt(&self) -> f64 {
+        self.sampler.dt()
+    }
+
+    /// The composition for the scene's moving obstacles at `t0`.
+    pub fn composition(
+        &self,
+        scene: &Scene,
+        settings: &PlanSettings,
+    ) -> Result<Composition, PlanError> {
+        let w = settings.weights;
+        if settings.rule != Rule::Sum && w.base != 1.0 {
+            return Err(PlanError::BadInput(format!(
+                "base weight {} has no effect under rule {} (eps = eps_u + sum nu_i (eps_i - eps_u) has none); \
+                 use --rule sum for a weighted base, or base weight 1",
+                w.base,
+                rule_name(settings.rule)
+            )));
+        }
+        if !(w.base.is_finite() && w.obstacle.is_finite()) {
+            return Err(PlanError::BadInput(format!(
+                "weights must be finite, got {w:?}"
+            )));
+        }
+        let mut comp = Composition::base(self.base).with_rule(settings.rule);
+        comp.base_weight = w.base;
+        if scene.obstacles.is_empty() {
+            return Ok(comp);
+        }
+        let Some(dym) = self.obstacle else {
+            return Err(PlanError::NoObstacleModel {
+                scene: scene.name.clone(),
+                count: scene.obstacles.len(),
+                looked: self.paths.obstacle_looked.clone(),
+            });
+        };
+        let t0 = settings.t0;
+        for o in &scene.obstacles {
+            let p = o.pose_at(t0);
+            let (vx, vy) = o.velocity_at(t0);
+            let state = ObstacleState {
+                x: p.x,
+                y: p.y,
+                vx,
+                vy,
+                stamp: t0,
+            };
+            comp = comp.with_term(dym, self.sampler.condition(&state, t0), w.obstacle);
+        }
+        Ok(comp)
+    }
+
+    /// One planning cycle from `start` to the scene's goal. Never panics; bad input is an error,
+    /// a plan without an acceptable candidate is `status = Stop`.
+    pub fn plan(
+        &mut self,
+        scene: &Scene,
+        start: &Pose,
+        settings: &PlanSettings,
+    ) -> Result<PlanResult, PlanError> {
+        let t_all = Instant::now();
+        check_start(scene, start, settings.t0)?;
+        if settings.ddim != *self.sampler.config() {
+            return Err(PlanError::BadInput(format!(
+                "the planner was loaded with {:?}, the request asks for {:?}",
+                self.sampler.config(),
+                settings.ddim
+            )));
+        }
+        let comp = self.composition(scene, settings)?;
+        let dt = self.sampler.dt();
+        let mut filter = match &settings.filter {
+            Some(f) => f.clone(),
+            None => {
+                let mut f = SafetyFilterSettings::paper(&scene.vehicle);
+                if (f.dt - dt).abs() > 1e-12 {
+                    tracing::warn!(
+                        filter_dt = f.dt,
+                        model_dt = dt,
+                        "the models' dt differs from the filter's default; using the models'"
+                    );
+                }
+                f.dt = dt;
+                f
+            }
+        };
+        if settings.no_filter {
+            filter.enabled = false;
+        }
+        let world = scene.static_world().map_err(|e| PlanError::Scene {
+            scene: scene.name.clone(),
+            what: e.to_string(),
+        })?;
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let t0 = settings.t0;
+        let goal = scene.goal;
+        let seed = settings.seed;
+
+        let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
+        let mut inference_ms = 0.0;
+        let sampler = &mut self.sampler;
+        let t_cycle = Instant::now();
+        let outcome = safety_filter::run_filter(
+            |k| -> Result<Vec<Vec<Pose>>, DdimError> {
+                let c = sampler.sample(
+                    &comp,
+                    start,
+                    &goal,
+                    Noise::Seed(seed.wrapping_add(k as u64)),
+                    false,
+                )?;
+                inference_ms += c.timings.total_ms;
+                candidates.push(c.poses.clone());
+                Ok(c.poses)
+            },
+            t0,
+            &obstacles,
+            &scene.vehicle,
+            &filter,
+        )?;
+        let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;
+        let mut filter_ms = (cycle_ms - inference_ms).max(0.0);
+
+        let (status, trajectory, costs, chosen, rejections) = match outcome {
+            FilterOutcome::Accepted {
+                batch,
+                index,
+                verdict,
+                poses,
+            } => {
+                let mut costs = verdict.costs.get(index).cloned();
+                if costs.is_none() {
+                    // RSTP-NSF: the filter did not evaluate; compute the chosen candidate's terms for
+                    // the report only (within its batch).
+                    let t = Instant::now();
+                    let report = SafetyFilterSettings {
+                        enabled: true,
+                        ..filter.clone()
+                    };
+                    if let Some(b) = candidates.get(batch) {
+                        let v = safety_filter::evaluate_batch(
+                            b,
+                            t0,
+                            &obstacles,
+                            &scene.vehicle,
+                            &report,
+                        );
+                        costs = v.costs.get(index).cloned();
+                    }
+                    filter_ms += t.elapsed().as_secs_f64() * 1e3;
+                }
+                let traj = safety_filter::to_trajectory(&poses, dt)?;
+                (
+                    PlanStatus::Ok,
+                    Some(traj),
+                    costs,
+                    Some(Chosen { batch, index }),
+                    Vec::new(),
+                )
+            }
+            FilterOutcome::Stop { batches } => {
+                let reasons = batches
+                    .iter()
+                    .map(|b: &BatchVerdict| b.reason.clone().unwrap_or_default())
+                    .collect();
+                (PlanStatus::Stop, None, None, None, reasons)
+            }
+        };
+        let batches = candidates.len();
+        let timing_ms = TimingMs {
+            inference: inference_ms,
+            filter: filter_ms,
+            total: t_all.elapsed().as_secs_f64() * 1e3,
+        };
+        tracing::info!(
+            status = ?status,
+            batches,
+            obstacles = comp.terms.len(),
+            inference_ms = timing_ms.inference,
+            filter_ms = timing_ms.filter,
+            total_ms = timing_ms.total,
+            "plan"
+        );
+        Ok(PlanResult {
+            status,
+            trajectory,
+            costs,
+            chosen,
+            batches,
+            retries: batches.saturating_sub(1),
+            rejections,
+            candidates,
+            timing_ms,
+            obstacle_terms: comp.terms.len(),
+            dt,
+        })
+    }
+}
+
+/// The `--json` object (keys `status`, `trajectory`, `costs`, `retries`, `timing_ms` are the
+/// stable interface; the rest is context).
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanReport {
+    pub status: PlanStatus,
+    /// `[{t, x, y, yaw, v}]`, times from 0; empty on stop.
+    pub trajectory: Trajectory,
+    /// The chosen candidate's cost terms (`null` on stop; NaN fields are `null`).
+    pub costs: Option<CandidateCosts>,
+    pub retries: usize,
+    pub timing_ms: TimingMs,
+    pub batches: usize,
+    pub chosen: Option<Chosen>,
+    /// Why each batch was rejected (empty when a candidate was chosen at once).
+    pub rejections: Vec<String>,
+    pub scene: String,
+    pub start: Pose,
+    pub goal: Pose,
+    pub t0: f64,
+    pub dt: f64,
+    pub seed: u64,
+    pub rule: Rule,
+    pub weights: Weights,
+    pub filter: bool,
+    pub obstacle_terms: usize,
+    pub models: ReportModels,
+}
+
+/// The bundles a report was planned with.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportModels {
+    pub base: String,
+    pub obstacle: Option<String>,
+}
+
+impl PlanReport {
+    pub fn new(
+        planner: &RstpPlanner,
+        scene: &Scene,
+        start: &Pose,
+        settings: &PlanSettings,
+        r: &PlanResult,
+    ) -> Self {
+        Self {
+            status: r.status,
+            trajectory: r.trajectory.clone().unwrap_or_default(),
+            costs: r.costs.clone(),
+            retries: r.retries,
+            timing_ms: r.timing_ms,
+            batches: r.batches,
+            chosen: r.chosen,
+            rejections: r.rejections.clone(),
+            scene: scene.name.clone(),
+            start: *start,
+            goal: scene.goal,
+            t0: settings.t0,
+            dt: r.dt,
+            seed: settings.seed,
+            rule: settings.rule,
+            weights: settings.weights,
+            filter: !settings.no_filter && settings.filter.as_ref().is_none_or(|f| f.enabled),
+            obstacle_terms: r.obstacle_terms,
+            models: ReportModels {
+                base: planner.paths().base.display().to_string(),
+                obstacle: if r.obstacle_terms > 0 {
+                    planner
+                        .paths()
+                        .obstacle
+                        .as_ref()
+                        .map(|p| p.display().to_string())
+                } else {
+                    None
+                },
+            },
+        }
+    }
+
+    /// The human-readable summary.
+    pub fn to_text(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let status = match self.status {
+            PlanStatus::Ok => "ok",
+            PlanStatus::Stop => "stop (empty plan: the car stops)",
+        };
+        let _ = writeln!(
+            s,
+            "plan on scene {} from ({:.3}, {:.3}, {:.3}) at t0 = {:.2} s to ({:.3}, {:.3}, {:.3}): {status}",
+            self.scene, self.start.x, self.start.y, self.start.yaw, self.t0, self.goal.x, self.goal.y, self.goal.yaw
+        );
+        let _ = writeln!(
+            s,
+            "  models:      base {}{}; rule {}, weights base {} obstacle {}; filter {}",
+            self.models.base,
+            match &self.models.obstacle {
+                Some(o) => format!(", obstacle {o} x {} term(s)", self.obstacle_terms),
+                None => String::new(),
+            },
+            rule_name(self.rule),
+            self.weights.base,
+            self.weights.obstacle,
+            if self.filter { "on" } else { "off (RSTP-NSF)" }
+        );
+        if let (Some(c), Some(t)) = (self.chosen, self.trajectory.points.last()) {
+            let _ = writeln!(
+                s,
+                "  chosen:      batch {} candidate {}: {} points, {:.1} s, {:.2} m",
+                c.batch,
+                c.index,
+                self.trajectory.len(),
+                t.t,
+                self.trajectory.path_length()
+            );
+        }
+        if let Some(c) = &self.costs {
+            let _ = writeln!(
+                s,
+                "  costs:       J = {:.4} (length~ {:.3}, accel~ {:.3}, steer~ {:.3}, J_safe {:.3}); clearance {:.3} m at pose {}, max yaw step {:.4} rad",
+                c.total, c.length_n, c.accel_n, c.steer_n, c.j_safe, c.clearance, c.clearance_step, c.max_yaw_step
+            );
+        }
+        let _ = writeln!(
+            s,
+            "  retries:     {} ({} batch(es) drawn, seed {})",
+            self.retries, self.batches, self.seed
+        );
+        for (k, r) in self.rejections.iter().enumerate() {
+            let _ = writeln!(s, "  rejected:    batch {k}: {r}");
+        }
+        let _ = writeln!(
+            s,
+            "  timing:      inference {:.1} ms, filter {:.1} ms, total {:.1} ms",
+            self.timing_ms.inference, self.timing_ms.filter, self.timing_ms.total
+        );
+        s
+    }
+}
+
+/// The CLI / JSON name of a rule.
+pub fn rule_name(rule: Rule) -> &'static str {
+    match rule {
+        Rule::Shared => "shared",
+        Rule::PerModel => "per_model",
+        Rule::Sum => "sum",
+    }
+}
+
+/// The picture of a plan: every candidate of every batch faint, the chosen one bold, the moving
+/// obstacles every 2 s over the horizon (until shortly after they stop).
+pub fn picture(scene: &Scene, start: &Pose, t0: f64, r: &PlanResult) -> Picture {
+    let mut shown = scene.clone();
+    shown.start = Some(*start);
+    let mut pic = Picture::new(&shown);
+    let status = match r.status {
+        PlanStatus::Ok => "ok",
+        PlanStatus::Stop => "stop",
+    };
+    pic.title(&format!(
+        "{}: RSTP plan at t0 = {t0:.1} s ({status}, {} batch(es))",
+        scene.name, r.batches
+    ));
+    let horizon_s = r
+        .candidates
+        .first()
+        .and_then(|b| b.first())
+        .map_or(0, Vec::len) as f64
+        * r.dt;
+    let ghosts: Vec<f64> = (0..)
+        .map(|k| t0 + 2.0 * k as f64)
+        // over the horizon, and not long after the last box has stopped (they would pile up)
+        .take_while(|t| *t <= (t0 + horizon_s).min(scene.obstacles_end_time().max(t0) + 2.0) + 1e-9)
+        .collect();
+    pic.obstacle_ghosts(&ghosts);
+    let mut first = true;
+    for batch in &r.candidates {
+        for c in batch {
+            pic.poses(c, TrajStyle::Candidate, first.then_some("candidates"));
+            first = false;
+        }
+    }
+    if let Some(t) = &r.trajectory {
+        pic.trajectory(t, TrajStyle::Chosen, Some("chosen"));
+    }
+    pic
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::energy::tests::{dym_path, fixtures, stm_path};
+
+    fn scene(name: &str) -> Scene {
+        Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../scenes/{name}.toml")))
+            .unwrap()
+    }
+
+    fn fixture_paths() -> ModelPaths {
+        resolve_models(
+            &fixtures().join("models"),
+            Some(&stm_path()),
+            Some(&dym_path()),
+        )
+        .unwrap()
+    }
+
+    fn planner() -> RstpPlanner {
+        RstpPlanner::load(
+            &fixture_paths(),
+            &LoadOptions::default(),
+            DdimConfig::default(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn plan_resolves_bundles_and_names_missing_files() {
+        let dir = tempfile::tempdir().unwrap();
+        // no folder
+        let e = resolve_models(&dir.path().join("nope"), None, None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("nope")
+                && e.contains("does not exist")
+                && e.contains("scripts/train-models.sh"),
+            "{e}"
+        );
+        // folder without stm
+        let e = resolve_models(dir.path(), None, None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("stm.manifest.json") && e.contains("rstp_learn.export"),
+            "{e}"
+        );
+        // NAME/NAME.manifest.json layout; dym optional
+        std::fs::create_dir(dir.path().join("stm")).unwrap();
+        std::fs::write(dir.path().join("stm/stm.manifest.json"), "{}").unwrap();
+        let p = resolve_models(dir.path(), None, None).unwrap();
+        assert_eq!(p.base, dir.path().join("stm/stm.manifest.json"));
+        assert_eq!(p.obstacle, None);
+        std::fs::write(dir.path().join("dym.manifest.json"), "{}").unwrap();
+        let p = resolve_models(dir.path(), None, None).unwrap();
+        assert_eq!(p.obstacle, Some(dir.path().join("dym.manifest.json")));
+        // explicit paths that do not exist
+        let e = resolve_models(dir.path(), Some(&dir.path().join("x.onnx")), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("x.manifest.json") && e.contains("not found"),
+            "{e}"
+        );
+        // the fixtures by explicit path
+        let p = fixture_paths();
+        assert_eq!((p.base, p.obstacle), (stm_path(), Some(dym_path())));
+    }
+
+    #[test]
+    fn plan_parses_weights() {
+        assert_eq!("1,1".parse::<Weights>().unwrap(), Weights::default());
+        assert_eq!(
+            "5, 0.8".parse::<Weights>().unwrap(),
+            Weights {
+                base: 5.0,
+                obstacle: 0.8
+            }
+        );
+        for bad in ["1", "1,2,3", "a,1", "1,inf", "NaN,1", ""] {
+            assert!(bad.parse::<Weights>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn plan_refuses_bad_starts() {
+        let ss = scene("ss");
+        let cs1 = scene("cs1");
+        let ok = ss.start.unwrap();
+        assert!(check_start(&ss, &ok, 0.0).is_ok());
+        let e = check_start(&ss, &Pose::new(100.0, 0.0, 0.0), 0.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("outside the bounds"), "{e}");
+        let e = check_start(&ss, &Pose::new(f64::NAN, 0.0, 0.0), 0.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not finite"), "{e}");
+        assert!(matches!(
+            check_start(&ss, &ok, f64::INFINITY),
+            Err(PlanError::BadInput(_))
+        ));
+        // a point inside a map polygon: the first polygon's vertex centroid is not guaranteed to be
+        // inside, so search the bounds for a colliding pose
+        let world = ss.static_world().unwrap();
+        let b = ss.bounds;
+        let inside = (0..40)
+            .flat_map(|i| (0..40).map(move |j| (i, j)))
+            .map(|(i, j)| {
+                Pose::new(
+                    b.x_min + b.width() * i as f64 / 39.0,
+                    b.y_min + b.height() * j as f64 / 39.0,
+                    0.0,
+                )
+            })
+            .find(|p| world.collides(&ss.vehicle, p))
+            .unwrap();
+        let e = check_start(&ss, &inside, 0.0).unwrap_err().to_string();
+        assert!(e.contains("inside an obstacle"), "{e}");
+        // on the moving box of CS_1 at t0 = 0 (its centre)
+        let o = cs1.obstacles[0];
+        let on_box = Pose::new(o.x, o.y, 0.0);
+        assert!(
+            !world.collides(&cs1.vehicle, &on_box),
+            "the box starts in free space"
+        );
+        let e = check_start(&cs1, &on_box, 0.0).unwrap_err().to_string();
+        assert!(e.contains("moving obstacle"), "{e}");
+        // ... and has left by t0 = 3 s (0.4 m/s west: 1.2 m away)
+        assert!(check_start(&cs1, &on_box, 3.0).is_ok());
+    }
+
+    #[test]
+    fn plan_composes_one_term_per_moving_obstacle() {
+        let p = planner();
+        let cs1 = scene("cs1");
+        let s = PlanSettings::default();
+        let comp = p.composition(&cs1, &s).unwrap();
+        assert_eq!(comp.terms.len(), cs1.obstacles.len());
+        assert_eq!(comp.rule, Rule::Shared);
+        assert_eq!(comp.terms[0].weight, 1.0);
+        // the condition starts at the obstacle's position at t0 and moves at its velocity
+        let t0 = 2.0;
+        let comp = p
+            .composition(&cs1, &PlanSettings { t0, ..s.clone() })
+            .unwrap();
+        let o = cs1.obstacles[0];
+        let pos = o.pose_at(t0);
+        let (vx, _) = o.velocity_at(t0);
+        let n = p.sampler.normalisation();
+        assert_eq!(comp.terms[0].cond[0], n.normalise(pos.x, pos.y).0 as f32);
+        let l = p.sampler.horizon();
+        let x_last = pos.x + vx * (l - 1) as f64 * p.dt();
+        assert!((comp.terms[0].cond[l - 1] - n.normalise(x_last, pos.y).0 as f32).abs() < 1e-6);
+        // static scene: the base alone
+        assert!(p.composition(&scene("ss"), &s).unwrap().terms.is_empty());
+        // a base weight means nothing under the shared rule; under sum it is nu_base
+        let w = Weights {
+            base: 5.0,
+            obstacle: 0.8,
+        };
+        assert!(matches!(
+            p.composition(
+                &cs1,
+                &PlanSettings {
+                    weights: w,
+                    ..s.clone()
+                }
+            ),
+            Err(PlanError::BadInput(_))
+        ));
+        let comp = p
+            .composition(
+                &cs1,
+                &PlanSettings {
+                    weights: w,
+                    rule: Rule::Sum,
+                    ..s.clone()
+                },
+            )
+            .unwrap();
+        assert_eq!((comp.base_weight, comp.terms[0].weight), (5.0, 0.8));
+        // without an obstacle model the composed scene is refused, naming what is missing
+        let mut paths = fixture_paths();
+        paths.obstacle = None;
+        paths.obstacle_looked = vec!["somewhere/dym.manifest.json".into()];
+        let p2 = RstpPlanner::load(&paths, &LoadOptions::default(), DdimConfig::default()).unwrap();
+        let e = p2.composition(&cs1, &s).unwrap_err().to_string();
+        assert!(
+            e.contains("somewhere/dym.manifest.json") && e.contains("1 moving obstacle"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn plan_without_filter_takes_the_first_candidate_and_is_deterministic() {
+        let mut p = planner();
+        let ss = scene("ss");
+        let start = ss.start.unwrap();
+        let s = PlanSettings {
+            no_filter: true,
+            seed: 3,
+            ..PlanSettings::default()
+        };
+        let a = p.plan(&ss, &start, &s).unwrap();
+        assert_eq!(a.status, PlanStatus::Ok);
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0 }));
+        assert_eq!(
+            (
+                a.batches,
+                a.retries,
+                a.candidates.len(),
+                a.candidates[0].len()
+            ),
+            (1, 0, 1, 8)
+        );
+        let t = a.trajectory.as_ref().unwrap();
+        assert_eq!(t.len(), 128);
+        let (first, last) = (t.points[0], t.points[127]);
+        assert_eq!(first.t, 0.0);
+        assert!((last.t - 12.7).abs() < 1e-9);
+        assert!(first.pose().distance(&start) < 1e-4 && first.pose().yaw_error(&start) < 1e-5);
+        assert!(last.pose().distance(&ss.goal) < 1e-4 && last.pose().yaw_error(&ss.goal) < 1e-5);
+        // the chosen trajectory is candidate 0 of batch 0
+        assert!(t
+            .points
+            .iter()
+            .zip(&a.candidates[0][0])
+            .all(|(q, c)| q.x == c.x && q.y == c.y));
+        // report-only costs exist
+        assert!(a.costs.as_ref().is_some_and(|c| c.valid));
+        assert!(a.timing_ms.inference > 0.0 && a.timing_ms.total >= a.timing_ms.inference);
+        let b = p.plan(&ss, &start, &s).unwrap();
+        assert_eq!(a.trajectory, b.trajectory);
+        assert_eq!(a.costs, b.costs);
+        let c = p.plan(&ss, &start, &PlanSettings { seed: 4, ..s }).unwrap();
+        assert_ne!(a.trajectory, c.trajectory);
+    }
+
+    #[test]
+    fn plan_stops_when_every_batch_is_rejected_and_retries_draw_new_noise() {
+        // A parked box on the goal: every candidate ends there (inpainted), so every candidate
+        // collides and every batch is rejected, whatever the models.
+        let mut cs = scene("ss");
+        let g = cs.goal;
+        cs.obstacles = vec![rstp_proto::MovingBox {
+            length: 0.3,
+            width: 0.3,
+            x: g.x,
+            y: g.y,
+            yaw: 0.0,
+            speed: 0.0,
+            t_start: 0.0,
+            t_end: 100.0,
+        }];
+        let mut p = planner();
+        let start = cs.start.unwrap();
+        let r = p.plan(&cs, &start, &PlanSettings::default()).unwrap();
+        assert_eq!(r.status, PlanStatus::Stop);
+        assert!(r.trajectory.is_none() && r.costs.is_none() && r.chosen.is_none());
+        assert_eq!((r.batches, r.retries), (3, 2));
+        assert_eq!(r.rejections.len(), 3);
+        assert!(
+            r.rejections.iter().all(|m| m.contains("collides")),
+            "{:?}",
+            r.rejections
+        );
+        assert_ne!(r.candidates[0], r.candidates[1]);
+        assert_ne!(r.candidates[1], r.candidates[2]);
+        let report = PlanReport::new(&p, &cs, &start, &PlanSettings::default(), &r);
+        let v = serde_json::to_value(&report).unwrap();
+        assert_eq!(v["status"], "stop");
+        assert_eq!(v["trajectory"], serde_json::json!([]));
+        assert!(v["costs"].is_null());
+        assert!(report.to_text().contains("stop"));
+        // the SVG draws every candidate and no chosen trajectory
+        let svg = picture(&cs, &start, 0.0, &r).to_svg();
+        assert!(svg.matches("traj-candidate").count() >= 24);
+        assert!(!svg.contains("traj-chosen"));
+    }
+}

@@ -1,0 +1,408 @@
+//! `rstp-server plan` end to end, with the random-init fixture bundles (they plan nothing sensible:
+//! these tests check the mechanics — JSON schema, stop / ok, inpainting, determinism, refusals).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/models")
+        .join(name)
+}
+fn scene(name: &str) -> PathBuf {
+    root().join("scenes").join(format!("{name}.toml"))
+}
+
+struct Out {
+    code: Option<i32>,
+    stdout: String,
+    stderr: String,
+}
+
+fn plan(args: &[&str]) -> Out {
+    let o = Command::new(env!("CARGO_BIN_EXE_rstp-server"))
+        .arg("plan")
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run rstp-server");
+    Out {
+        code: o.status.code(),
+        stdout: String::from_utf8_lossy(&o.stdout).into(),
+        stderr: String::from_utf8_lossy(&o.stderr).into(),
+    }
+}
+
+/// `plan` with the fixture bundles given explicitly.
+fn plan_fixtures(scene_file: &Path, extra: &[&str]) -> Out {
+    let (stm, dym) = (
+        fixture("stm_fixture.manifest.json"),
+        fixture("dym_fixture.manifest.json"),
+    );
+    let mut args = vec![
+        "--scene".to_string(),
+        scene_file.display().to_string(),
+        "--base".into(),
+        stm.display().to_string(),
+        "--obstacle-model".into(),
+        dym.display().to_string(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    plan(&refs)
+}
+
+fn json(o: &Out) -> Value {
+    assert_eq!(o.code, Some(0), "stderr: {}", o.stderr);
+    serde_json::from_str(o.stdout.trim()).unwrap_or_else(|e| panic!("not JSON ({e}): {}", o.stdout))
+}
+
+/// The stable keys and their types.
+fn check_schema(v: &Value) {
+    let status = v["status"].as_str().expect("status is a string");
+    assert!(status == "ok" || status == "stop", "{status}");
+    let traj = v["trajectory"].as_array().expect("trajectory is a list");
+    for p in traj {
+        for k in ["t", "x", "y", "yaw", "v"] {
+            assert!(p[k].is_f64(), "trajectory point {k}: {p}");
+        }
+    }
+    assert!(
+        v["costs"].is_object() || v["costs"].is_null(),
+        "costs: {}",
+        v["costs"]
+    );
+    assert!(v["retries"].is_u64(), "retries: {}", v["retries"]);
+    for k in ["inference", "filter", "total"] {
+        let t = v["timing_ms"][k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("timing_ms.{k}: {}", v["timing_ms"]));
+        assert!(t >= 0.0 && t.is_finite());
+    }
+    assert!(v["timing_ms"]["total"].as_f64() >= v["timing_ms"]["inference"].as_f64());
+}
+
+/// A copy of SS with a parked box on the goal: every candidate ends on the goal (inpainted), so
+/// every candidate collides and the filter rejects every batch, whatever the models.
+fn blocked_goal_scene(dir: &Path) -> PathBuf {
+    let ss = rstp_proto::Scene::load(&scene("ss")).unwrap();
+    let g = ss.goal;
+    let text = format!(
+        r#"name = "SS_blocked"
+vehicle = "f1tenth"
+[map]
+format = "tpcap"
+file = {map:?}
+[goal]
+x = {gx}
+y = {gy}
+yaw = {gyaw}
+[start]
+x = 0.86
+y = 0.03
+yaw = 0.0
+[[obstacles]]
+length = 0.3
+width = 0.3
+x = {gx}
+y = {gy}
+yaw = 0.0
+speed = 0.0
+t_start = 0.0
+t_end = 100.0
+"#,
+        map = ss.map_path.canonicalize().unwrap().display().to_string(),
+        gx = g.x,
+        gy = g.y,
+        gyaw = g.yaw
+    );
+    let p = dir.join("blocked.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn plan_cli_stops_with_an_empty_trajectory_when_the_filter_rejects_everything() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = blocked_goal_scene(dir.path());
+    let svg = dir.path().join("pics/plan.svg");
+    let o = plan_fixtures(&s, &["--json", "--svg", svg.to_str().unwrap()]);
+    let v = json(&o);
+    check_schema(&v);
+    assert_eq!(v["status"], "stop");
+    assert_eq!(v["trajectory"], serde_json::json!([]));
+    assert!(v["costs"].is_null());
+    assert_eq!(v["retries"], 2, "3 batches drawn (N_retry = 3): 2 retries");
+    assert_eq!(v["batches"], 3);
+    let rej = v["rejections"].as_array().unwrap();
+    assert_eq!(rej.len(), 3);
+    assert!(
+        rej.iter()
+            .all(|r| r.as_str().unwrap_or("").contains("collides")),
+        "{rej:?}"
+    );
+    // the picture: 3 x 8 faint candidates, nothing chosen
+    let pic = std::fs::read_to_string(&svg).unwrap();
+    assert!(pic.starts_with("<svg") || pic.starts_with("<?xml"));
+    assert!(pic.matches("traj-candidate").count() >= 24);
+    assert!(!pic.contains("traj-chosen"));
+}
+
+#[test]
+fn plan_cli_without_filter_takes_the_first_candidate_from_start_to_goal() {
+    let cs1 = rstp_proto::Scene::load(&scene("cs1")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let svg = dir.path().join("nsf.svg");
+    let o = plan_fixtures(
+        &scene("cs1"),
+        &[
+            "--json",
+            "--no-filter",
+            "--seed",
+            "11",
+            "--svg",
+            svg.to_str().unwrap(),
+        ],
+    );
+    let v = json(&o);
+    check_schema(&v);
+    assert_eq!(v["status"], "ok");
+    assert_eq!(v["retries"], 0);
+    assert_eq!(v["filter"], false);
+    assert_eq!(v["obstacle_terms"], 1);
+    assert_eq!(v["chosen"], serde_json::json!({"batch": 0, "index": 0}));
+    assert!(
+        v["costs"].is_object(),
+        "report-only costs of the chosen candidate"
+    );
+    let t = v["trajectory"].as_array().unwrap();
+    assert_eq!(t.len(), 128);
+    let f = |p: &Value, k: &str| p[k].as_f64().unwrap();
+    let start = cs1.start.unwrap();
+    let (a, b) = (&t[0], &t[127]);
+    assert_eq!(f(a, "t"), 0.0);
+    assert!((f(b, "t") - 12.7).abs() < 1e-9);
+    assert!(
+        (f(a, "x") - start.x).abs() < 1e-4 && (f(a, "y") - start.y).abs() < 1e-4,
+        "{a}"
+    );
+    assert!(
+        rstp_proto::pose::wrap_angle(f(a, "yaw") - start.yaw).abs() < 1e-5,
+        "{a}"
+    );
+    let g = cs1.goal;
+    assert!(
+        (f(b, "x") - g.x).abs() < 1e-4 && (f(b, "y") - g.y).abs() < 1e-4,
+        "{b}"
+    );
+    assert!(
+        rstp_proto::pose::wrap_angle(f(b, "yaw") - g.yaw).abs() < 1e-5,
+        "{b}"
+    );
+    assert_eq!(f(b, "v"), 0.0);
+    // what `rstp-onboard track` reads: the whole object parses as a trajectory
+    let traj = rstp_proto::Trajectory::from_json(&o.stdout).unwrap();
+    assert_eq!(traj.len(), 128);
+    let pic = std::fs::read_to_string(&svg).unwrap();
+    assert!(pic.contains("traj-chosen") && pic.matches("traj-candidate").count() >= 8);
+}
+
+#[test]
+fn plan_cli_same_seed_same_output() {
+    let strip = |mut v: Value| {
+        v.as_object_mut().unwrap().remove("timing_ms");
+        v
+    };
+    let a = strip(json(&plan_fixtures(
+        &scene("cs1"),
+        &["--json", "--no-filter", "--seed", "5"],
+    )));
+    let b = strip(json(&plan_fixtures(
+        &scene("cs1"),
+        &["--json", "--no-filter", "--seed", "5"],
+    )));
+    assert_eq!(a, b);
+    let c = strip(json(&plan_fixtures(
+        &scene("cs1"),
+        &["--json", "--no-filter", "--seed", "6"],
+    )));
+    assert_ne!(a["trajectory"], c["trajectory"]);
+}
+
+#[test]
+fn plan_cli_text_output_and_the_filtered_plan_with_fixtures() {
+    // With the filter on, the random-init fixtures give whatever they give (a stop in practice);
+    // the mechanics: the text names the status, the retries and the timing.
+    let o = plan_fixtures(&scene("ss"), &["--seed", "1"]);
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
+    assert!(o.stdout.contains("plan on scene SS"), "{}", o.stdout);
+    assert!(
+        o.stdout.contains(": ok") || o.stdout.contains(": stop"),
+        "{}",
+        o.stdout
+    );
+    assert!(
+        o.stdout.contains("retries:")
+            && o.stdout.contains("timing:")
+            && o.stdout.contains("rule shared"),
+        "{}",
+        o.stdout
+    );
+    // the same request as JSON has the schema
+    check_schema(&json(&plan_fixtures(
+        &scene("ss"),
+        &["--seed", "1", "--json"],
+    )));
+}
+
+#[test]
+fn plan_cli_refuses_a_corrupt_model_with_the_loaders_message() {
+    let dir = tempfile::tempdir().unwrap();
+    for f in ["stm_fixture.manifest.json", "stm_fixture.onnx"] {
+        std::fs::copy(fixture(f), dir.path().join(f)).unwrap();
+    }
+    let onnx = dir.path().join("stm_fixture.onnx");
+    let mut bytes = std::fs::read(&onnx).unwrap();
+    let i = bytes.len() / 3;
+    bytes[i] ^= 0x40;
+    std::fs::write(&onnx, &bytes).unwrap();
+    let m = dir.path().join("stm_fixture.manifest.json");
+    let o = plan(&[
+        "--scene",
+        scene("ss").to_str().unwrap(),
+        "--base",
+        m.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_ne!(o.code, Some(0));
+    assert!(o.stdout.is_empty(), "no plan: {}", o.stdout);
+    assert!(
+        o.stderr.contains("stm_fixture.onnx")
+            && o.stderr.contains("sha256")
+            && o.stderr.contains("corrupt"),
+        "{}",
+        o.stderr
+    );
+}
+
+#[test]
+fn plan_cli_names_missing_models_and_how_to_make_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let ss = scene("ss");
+    let missing = dir.path().join("no_models");
+    let o = plan(&[
+        "--scene",
+        ss.to_str().unwrap(),
+        "--models",
+        missing.to_str().unwrap(),
+    ]);
+    assert_eq!(o.code, Some(2));
+    assert!(
+        o.stderr.contains("no_models") && o.stderr.contains("scripts/train-models.sh"),
+        "{}",
+        o.stderr
+    );
+    // the fixture folder has stm_fixture, not stm: the missing file is named
+    let fx = fixture("");
+    let o = plan(&[
+        "--scene",
+        ss.to_str().unwrap(),
+        "--models",
+        fx.to_str().unwrap(),
+    ]);
+    assert_eq!(o.code, Some(2));
+    assert!(
+        o.stderr.contains("stm.manifest.json") && o.stderr.contains("rstp_learn.export"),
+        "{}",
+        o.stderr
+    );
+    // a folder holding stm.manifest.json (a renamed copy of the fixture) is a models folder;
+    // a composed scene then needs dym too
+    let models = dir.path().join("models");
+    std::fs::create_dir(&models).unwrap();
+    let mut man: Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("stm_fixture.manifest.json")).unwrap(),
+    )
+    .unwrap();
+    man["name"] = "stm".into();
+    man["onnx_file"] = "stm.onnx".into();
+    std::fs::write(models.join("stm.manifest.json"), man.to_string()).unwrap();
+    std::fs::copy(fixture("stm_fixture.onnx"), models.join("stm.onnx")).unwrap();
+    let o = plan(&[
+        "--scene",
+        scene("cs1").to_str().unwrap(),
+        "--models",
+        models.to_str().unwrap(),
+        "--no-filter",
+    ]);
+    assert_eq!(o.code, Some(2));
+    assert!(
+        o.stderr.contains("dym.manifest.json") && o.stderr.contains("moving obstacle"),
+        "{}",
+        o.stderr
+    );
+    let o = plan(&[
+        "--scene",
+        ss.to_str().unwrap(),
+        "--models",
+        models.to_str().unwrap(),
+        "--no-filter",
+        "--json",
+    ]);
+    let v = json(&o);
+    assert_eq!(v["status"], "ok");
+    assert!(v["models"]["base"]
+        .as_str()
+        .unwrap()
+        .ends_with("stm.manifest.json"));
+}
+
+#[test]
+fn plan_cli_refuses_bad_starts_and_settings_with_exit_code_2() {
+    let ss_path = scene("ss");
+    let ss = ss_path.to_str().unwrap();
+    let stm = fixture("stm_fixture.manifest.json");
+    let stm = stm.to_str().unwrap();
+    for (start, want) in [
+        ("100,0,0", "outside the bounds"),
+        ("-50,-50,0", "outside the bounds"),
+        ("nan,0,0", "not finite"),
+        ("1,2", "X,Y,YAW"),
+    ] {
+        let o = plan(&["--scene", ss, "--base", stm, "--start", start, "--json"]);
+        assert_eq!(o.code, Some(2), "{start}: {}", o.stderr);
+        assert!(o.stdout.is_empty());
+        assert!(o.stderr.contains(want), "{start}: {}", o.stderr);
+    }
+    // a start inside a map obstacle
+    let scene = rstp_proto::Scene::load(&ss_path).unwrap();
+    let world = scene.static_world().unwrap();
+    let b = scene.bounds;
+    let inside = (0..60)
+        .flat_map(|i| (0..60).map(move |j| (i, j)))
+        .map(|(i, j)| {
+            rstp_proto::Pose::new(
+                b.x_min + b.width() * i as f64 / 59.0,
+                b.y_min + b.height() * j as f64 / 59.0,
+                0.0,
+            )
+        })
+        .find(|p| world.collides(&scene.vehicle, p))
+        .unwrap();
+    let start = format!("{},{},0", inside.x, inside.y);
+    let o = plan(&["--scene", ss, "--base", stm, "--start", &start]);
+    assert_eq!(o.code, Some(2), "{}", o.stderr);
+    assert!(o.stderr.contains("inside an obstacle"), "{}", o.stderr);
+    // settings
+    let o = plan(&["--scene", ss, "--base", stm, "--weights", "5,0.8"]);
+    assert_eq!(o.code, Some(2));
+    assert!(o.stderr.contains("rule sum"), "{}", o.stderr);
+    let o = plan(&["--scene", ss, "--base", stm, "--rule", "product"]);
+    assert_eq!(o.code, Some(2));
+    assert!(o.stderr.contains("--rule"), "{}", o.stderr);
+}
