@@ -151,27 +151,24 @@ impl StaticWorld {
     pub fn box_clearance(&self, center: &Pose, length: f64, width: f64, cap: f64) -> f64 {
         let b = Cuboid::new(Vector::new(length / 2.0, width / 2.0));
         let iso = Iso::new(Vector::new(center.x, center.y), center.yaw);
-        let radius = (length / 2.0).hypot(width / 2.0);
-        let mut best = cap;
-        for (shape, aabb) in &self.shapes {
-            if point_aabb_distance(center.x, center.y, aabb) - radius >= best {
-                continue;
-            }
-            let d = query::distance(&iso, &b, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
-            best = best.min(d.max(0.0));
-        }
-        best
+        self.cuboid_clearance(&b, &iso, (length / 2.0).hypot(width / 2.0), cap)
     }
 
     fn clearance_of(&self, car: &CarShape, pose: &Pose, cap: f64) -> f64 {
-        let (iso, cx, cy) = car.placement(pose);
+        let (iso, _, _) = car.placement(pose);
+        self.cuboid_clearance(&car.cuboid, &iso, car.radius, cap)
+    }
+
+    /// Clearance of a cuboid placed at `iso` that lies within `radius` of its centre, capped at `cap`.
+    fn cuboid_clearance(&self, cuboid: &Cuboid, iso: &Iso, radius: f64, cap: f64) -> f64 {
+        let (cx, cy) = (iso.translation.x, iso.translation.y);
         let mut best = cap;
         for (shape, aabb) in &self.shapes {
-            // The car lies within `radius` of its centre: skip shapes that cannot come closer than `best`.
-            if point_aabb_distance(cx, cy, aabb) - car.radius >= best {
+            // Skip shapes that cannot come closer than `best`.
+            if point_aabb_distance(cx, cy, aabb) - radius >= best {
                 continue;
             }
-            let d = query::distance(&iso, &car.cuboid, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
+            let d = query::distance(iso, cuboid, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
             best = best.min(d.max(0.0));
             if best <= 0.0 {
                 return 0.0;
@@ -239,25 +236,21 @@ impl<'a> Obstacles<'a> {
 
     /// Clearance to the moving boxes only.
     pub fn box_clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        let car = CarShape::new(vehicle);
-        let (_, cx, cy) = car.placement(pose);
-        let mut best = cap;
-        for b in self.boxes {
-            let c = b.pose_at(t);
-            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= best {
-                continue;
-            }
-            best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
-        }
-        best
+        self.boxes_clearance(&CarShape::new(vehicle), vehicle, pose, t, cap)
     }
 
     fn clearance_with(&self, car: &CarShape, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        let mut best = self.world.clearance_of(car, pose, cap);
+        let best = self.world.clearance_of(car, pose, cap);
         if best <= 0.0 {
             return 0.0;
         }
+        self.boxes_clearance(car, vehicle, pose, t, best)
+    }
+
+    /// Clearance to the moving boxes at time `t`, capped at `cap`.
+    fn boxes_clearance(&self, car: &CarShape, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
         let (_, cx, cy) = car.placement(pose);
+        let mut best = cap;
         for b in self.boxes {
             let c = b.pose_at(t);
             if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= best {

@@ -76,7 +76,8 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     let planner = HybridAStarPlanner::new(scene, HybridAStarConfig::default(), SpeedProfile::default())
         .map_err(|e| DemoError::Planner(e.to_string()))?;
     let outcome = planner.plan(&PlanQuery { start, goal: scene.goal, t0: 0.0 });
-    let ms = outcome.planning_time.as_secs_f64() * 1e3;
+    let plan_ms = [outcome.planning_time.as_secs_f64() * 1e3];
+    let planning_ms = PlanningMs { median: percentile(&plan_ms, 50.0), p99: percentile(&plan_ms, 99.0) };
     let Some(traj) = outcome.trajectory.filter(|_| outcome.failure.is_none()) else {
         // No plan: the car stays where it is (an empty plan means stop).
         return Ok(DemoSummary {
@@ -86,7 +87,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
             collisions: 0,
             min_clearance_m: f64::NAN,
             plans: 0,
-            planning_ms: PlanningMs { median: ms, p99: ms },
+            planning_ms,
             stops: 1,
             tracking_error_m: 0.0,
             duration_s: 0.0,
@@ -115,7 +116,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
         collisions: usize::from(report.collision.is_some()),
         min_clearance_m: report.min_clearance_m,
         plans: 1,
-        planning_ms: PlanningMs { median: ms, p99: ms },
+        planning_ms,
         stops: 0,
         tracking_error_m: report.tracking_error_m.mean,
         duration_s: report.duration_s,

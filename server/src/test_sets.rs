@@ -81,15 +81,18 @@ pub fn generate_d_a(scene: &Scene, n: usize, seed: u64, margin: f64) -> Result<T
 pub fn conflicts(planner: &HybridAStar, scenes: &[Scene], start: &Pose, s: &ConflictSettings) -> Vec<String> {
     let Ok(result) = planner.plan(start) else { return vec![] };
     let pts = &result.path.points;
+    // Arc length at every path point.
+    let arcs: Vec<f64> = std::iter::once(0.0)
+        .chain(pts.windows(2).scan(0.0, |acc, w| {
+            *acc += (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
+            Some(*acc)
+        }))
+        .collect();
     let mut hits = Vec::new();
     for scene in scenes {
         let mut hit = false;
-        let mut arc = 0.0;
         'path: for (k, p) in pts.iter().enumerate().step_by(5) {
-            if k > 0 {
-                arc += pts[k.saturating_sub(5)..=k].windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum::<f64>();
-            }
-            let t_pass = arc / s.nominal_speed;
+            let t_pass = arcs[k] / s.nominal_speed;
             let mut t = (t_pass - s.time_window).max(0.0);
             while t <= t_pass + s.time_window {
                 for b in &scene.obstacles {
