@@ -6,8 +6,8 @@ all in float64:
     beta_i = clip(1 - abar_raw(i+1) / abar_raw(i), 0, 0.999), i = 0..T-1
     alpha_bar[i] = prod_{j<=i} (1 - beta_j)                          (the table in the manifest)
 
-DDIM step indices (steps = 8): np.linspace(0, T-1, steps).round().astype(int64)[::-1]
-    = [99, 85, 71, 57, 42, 28, 14, 0]; alpha_bar_prev of the last step is 1.
+DDIM step indices (steps = 8): (np.arange(steps) * (T // steps))[::-1]
+    = [84, 72, 60, 48, 36, 24, 12, 0]; alpha_bar_prev of the last step is 1.
 
 One DDIM step (eta = 0) at index t with next index t' (abar_prev = alpha_bar[t'] or 1 after the last),
 coefficients computed in float64 and cast to float32, the tensor arithmetic in float32:
@@ -49,10 +49,16 @@ def cosine_schedule(T: int = 100, s: float = 0.008, max_beta: float = 0.999):
 
 
 def ddim_timesteps(T: int = 100, steps: int = 8) -> list[int]:
-    """Descending DDIM indices: np.linspace(0, T-1, steps).round() reversed."""
+    """Descending DDIM indices, evenly spaced from 0: (np.arange(steps) * (T // steps))[::-1].
+
+    The rule of the potential-based diffusion code the paper builds on ("leading" spacing; 8 of 100:
+    [84, 72, ..., 12, 0]). The alternative np.linspace(0, T-1, steps) starts at t = 99, where the
+    cosine schedule's alpha-bar is 2.4e-7 and x0 = (x - sqrt(1 - ab) eps) / sqrt(ab) amplifies any
+    eps error by 2000: every sample lands on the clip bounds.
+    """
     if steps < 1 or steps > T:
         raise ValueError(f"steps must be in 1..{T}")
-    idx = np.linspace(0, T - 1, steps).round().astype(np.int64)[::-1]
+    idx = (np.arange(steps, dtype=np.int64) * (T // steps))[::-1]
     return [int(v) for v in idx]
 
 
@@ -105,7 +111,7 @@ class Schedule:
                 "steps": steps,
                 "eta": 0.0,
                 "timesteps": ddim_timesteps(self.T, steps),
-                "timesteps_rule": "np.linspace(0, T-1, steps).round().astype(int64)[::-1]",
+                "timesteps_rule": "(np.arange(steps) * (T // steps))[::-1]",
                 "alpha_bar_prev_after_last": 1.0,
                 "clip_x0": [-1.0, 1.0],
                 "update": "x0 = c1*x - c2*eps; x0 = clamp(x0,-1,1); eps2 = (x - c3*x0)*c4; "

@@ -1,8 +1,9 @@
 //! The DDIM sampler of the composed diffusion planner (paper §III-A, §IV-A).
 //!
 //! Reproduces `scripts/rstp_learn/diffusion.py` `ddim_sample` (eta = 0):
-//! * step indices `np.linspace(0, T-1, steps).round()` descending ([`ddim_timesteps`]; 8 steps:
-//!   [99, 85, 71, 57, 42, 28, 14, 0]), alpha_bar_prev = 1 after the last;
+//! * step indices `(np.arange(steps) * (T // steps))[::-1]` ([`ddim_timesteps`]; 8 of 100:
+//!   [84, 72, 60, 48, 36, 24, 12, 0], the rule of the potential-based diffusion code), alpha_bar_prev
+//!   = 1 after the last;
 //! * per step, coefficients computed in f64 from the manifest's alpha_bar and cast to f32, tensor
 //!   arithmetic in f32: `x0 = c1·x − c2·eps; x0 = clamp(x0, −1, 1); eps' = (x − c3·x0)·c4;
 //!   x = c5·x0 + c6·eps'`, then start (index 0) and goal (index L−1) overwritten (also on x_T);
@@ -30,25 +31,18 @@ pub enum DdimError {
     Compose(#[from] ComposeError),
 }
 
-/// Descending DDIM step indices: `np.linspace(0, T-1, steps).round()` reversed (numpy's
-/// arithmetic: `i * ((T-1) / (steps-1))`, the last set to T-1, rounding half to even).
+/// Descending DDIM step indices, evenly spaced from 0: `(np.arange(steps) * (T // steps))[::-1]`
+/// ("leading" spacing, the potential-based diffusion code's rule; 8 of 100: [84, 72, …, 0]).
+/// Starting at t = T − 1 instead (linspace spacing) puts the first step where the cosine schedule's
+/// alpha-bar is 2.4e-7, which amplifies any eps error 2000-fold and throws samples to the clip bounds.
 pub fn ddim_timesteps(t: usize, steps: usize) -> Result<Vec<i64>, DdimError> {
     if steps < 1 || steps > t {
         return Err(DdimError::Invalid(format!(
             "steps must be in 1..={t}, got {steps}"
         )));
     }
-    let stop = (t - 1) as f64;
-    let mut v: Vec<f64> = if steps == 1 {
-        vec![0.0]
-    } else {
-        let step = stop / (steps - 1) as f64;
-        let mut v: Vec<f64> = (0..steps).map(|i| i as f64 * step).collect();
-        v[steps - 1] = stop;
-        v
-    };
-    v.reverse();
-    Ok(v.into_iter().map(|x| x.round_ties_even() as i64).collect())
+    let stride = (t / steps) as i64;
+    Ok((0..steps as i64).rev().map(|i| i * stride).collect())
 }
 
 /// One DDIM step: index t, next index (-1 after the last) and c1..c6 as f32.
@@ -411,12 +405,12 @@ mod tests {
     fn ddim_timesteps_match_numpy() {
         assert_eq!(
             ddim_timesteps(100, 8).unwrap(),
-            vec![99, 85, 71, 57, 42, 28, 14, 0]
+            vec![84, 72, 60, 48, 36, 24, 12, 0]
         );
         assert_eq!(ddim_timesteps(100, 1).unwrap(), vec![0]);
-        assert_eq!(ddim_timesteps(100, 2).unwrap(), vec![99, 0]);
-        // np.linspace(0, 99, 3) = [0, 49.5, 99] -> round half to even -> 50
-        assert_eq!(ddim_timesteps(100, 3).unwrap(), vec![99, 50, 0]);
+        assert_eq!(ddim_timesteps(100, 2).unwrap(), vec![50, 0]);
+        // 100 // 3 = 33
+        assert_eq!(ddim_timesteps(100, 3).unwrap(), vec![66, 33, 0]);
         assert_eq!(
             ddim_timesteps(100, 100).unwrap(),
             (0..100).rev().collect::<Vec<i64>>()

@@ -869,7 +869,7 @@ pub(crate) mod tests {
         assert_eq!(stm.schedule().t, 100);
         assert_eq!(
             stm.schedule().ddim.timesteps,
-            vec![99, 85, 71, 57, 42, 28, 14, 0]
+            vec![84, 72, 60, 48, 36, 24, 12, 0]
         );
         assert_eq!(stm.schedule().ddim.coefficients.len(), 8);
         assert!((stm.normalisation().x[0] + 1.4385).abs() < 1e-12);

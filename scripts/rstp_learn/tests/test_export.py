@@ -60,7 +60,7 @@ def test_manifest_describes_the_bundle(bundles):
         s = m["schedule"]
         assert s["T"] == 100 and len(s["alpha_bar"]) == 100
         assert np.allclose(s["alpha_bar"], Schedule(100).alpha_bar, rtol=0, atol=0)
-        assert s["ddim"]["timesteps"] == [99, 85, 71, 57, 42, 28, 14, 0]
+        assert s["ddim"]["timesteps"] == [84, 72, 60, 48, 36, 24, 12, 0]
         assert m["dataset"]["manifest_sha256"] == "0" * 64
         assert "git_commit" in m and m["training"]["steps"] == 0
 

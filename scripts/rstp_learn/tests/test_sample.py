@@ -28,7 +28,7 @@ def test_sample_cli_json_and_npz(tmp_path, tiny_dataset_dynamic):
     r = json.loads(out.read_text())
     tau, tau_n = np.array(r["tau"]), np.array(r["tau_n"])
     assert tau.shape == (3, 4, L) and np.array(r["trace_n"]).shape == (9, 3, 4, L)
-    assert r["timesteps"] == [99, 85, 71, 57, 42, 28, 14, 0]
+    assert r["timesteps"] == [84, 72, 60, 48, 36, 24, 12, 0]
     s = normalise_state(start, Normalisation()).astype(np.float32)
     assert np.array_equal(tau_n[:, :, 0], np.broadcast_to(s, (3, 4)))
     assert np.allclose(tau[:, :2, 0], [0.86, 0.03], atol=1e-5)
