@@ -22,3 +22,4 @@ pub mod energy;
 pub mod compose;
 pub mod ddim;
 pub mod plan;
+pub mod astar;
