@@ -11,7 +11,8 @@
 //!   ([`map`]: TPCAP CSV polygons and ROS map_server occupancy grids);
 //! * [`geometry`] — collision tests and clearance of the footprint against static polygons and
 //!   moving boxes (on `parry2d`);
-//! * [`picture`] — SVG pictures of scenes, trajectories and executed runs.
+//! * [`picture`] — SVG pictures of scenes, trajectories and executed runs;
+//! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1).
 
 pub mod geometry;
 pub mod kinematics;
@@ -21,6 +22,7 @@ pub mod pose;
 pub mod scene;
 pub mod trajectory;
 pub mod vehicle;
+pub mod wire;
 
 pub use kinematics::{Control, State};
 pub use pose::Pose;

@@ -57,6 +57,16 @@ pub struct MovingBox {
 }
 
 impl MovingBox {
+    /// A box moving at constant velocity (`vx`, `vy`) from centre (`x`, `y`) at `t_start` until
+    /// `t_end` (an obstacle observation turned into a prediction). The heading is the velocity's
+    /// direction; a standing box (speed below 1e-6 m/s) takes `yaw` (default 0).
+    #[allow(clippy::too_many_arguments)]
+    pub fn constant_velocity(x: f64, y: f64, vx: f64, vy: f64, yaw: Option<f64>, length: f64, width: f64, t_start: f64, t_end: f64) -> Self {
+        let speed = vx.hypot(vy);
+        let yaw = if speed > 1e-6 { vy.atan2(vx) } else { yaw.unwrap_or(0.0) };
+        Self { length, width, x, y, yaw, speed: if speed > 1e-6 { speed } else { 0.0 }, t_start, t_end }
+    }
+
     /// Centre pose at time `t` (s, from the start of the scene).
     pub fn pose_at(&self, t: f64) -> Pose {
         let moving = (t.clamp(self.t_start, self.t_end.max(self.t_start)) - self.t_start).max(0.0);

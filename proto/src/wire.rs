@@ -1,0 +1,685 @@
+//! The MQTT wire protocol between the onboard binary and the planning service (version 1).
+//!
+//! Every message is one JSON object carrying `"v": 1` (the protocol version, also in the topic),
+//! published under `rstp/v1/{vehicle}/{channel}`:
+//!
+//! | channel | direction | message | QoS | retain |
+//! |---|---|---|---|---|
+//! | `pose` | onboard → any | [`PoseMsg`] | 0 | no |
+//! | `request` | onboard → server | [`PlanRequest`] | 1 | no |
+//! | `plan` | server → onboard | [`PlanMsg`] | 1 | no |
+//! | `status` | onboard → any | [`StatusMsg`] (last will: `"state": "offline"`) | 1 | yes |
+//! | `obstacles` | perception → onboard | [`ObstaclesMsg`] | 0 | no |
+//!
+//! The schema, with examples, is documented in `docs/protocol.md`. Every `decode_*` function
+//! parses and then validates ([`Validate`]): non-finite numbers, an unknown version, values out of
+//! range and inconsistent fields are rejected with a typed [`WireError`] that says what is wrong.
+//! Stamps are seconds since the Unix epoch (f64) on the sender's clock; the machines are expected
+//! to be synchronised (NTP/chrony), since the server compares request stamps with its own clock.
+
+use crate::trajectory::{TrajPoint, Trajectory};
+use crate::{MovingBox, Pose};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// The protocol version this crate speaks.
+pub const VERSION: u32 = 1;
+/// Prefix of every topic of this version.
+pub const TOPIC_ROOT: &str = "rstp/v1";
+/// Longest accepted vehicle id.
+pub const MAX_VEHICLE_ID_LEN: usize = 64;
+/// Largest accepted |speed| of the car or an obstacle (m/s).
+pub const MAX_SPEED: f64 = 20.0;
+/// Largest accepted |coordinate| (m).
+pub const MAX_COORD: f64 = 1.0e4;
+/// Largest accepted obstacle size (m).
+pub const MAX_OBSTACLE_SIZE: f64 = 20.0;
+/// Most obstacles in one message.
+pub const MAX_OBSTACLES: usize = 64;
+/// Most points in one plan.
+pub const MAX_PLAN_POINTS: usize = 10_000;
+
+/// Why a message was rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("malformed JSON: {0}")]
+    Json(String),
+    #[error("unknown protocol version {got} (this build speaks version {VERSION})")]
+    Version { got: u32 },
+    #[error("field {field} is not a finite number ({value})")]
+    NotFinite { field: String, value: f64 },
+    #[error("field {field} = {value} is out of range ({range})")]
+    OutOfRange { field: String, value: f64, range: String },
+    #[error("invalid vehicle id {0:?}: 1 to 64 characters of A-Z, a-z, 0-9, '_' and '-'")]
+    VehicleId(String),
+    #[error("the message names vehicle {body:?} but was published on the topic of vehicle {topic:?}")]
+    VehicleMismatch { topic: String, body: String },
+    #[error("topic {0:?} is not rstp/v1/<vehicle>/<pose|request|plan|status|obstacles>")]
+    Topic(String),
+    #[error("invalid {what}: {why}")]
+    Invalid { what: String, why: String },
+    #[error("invalid broker URL {url:?}: {why}")]
+    BrokerUrl { url: String, why: String },
+}
+
+fn not_finite(field: &str, value: f64) -> WireError {
+    WireError::NotFinite { field: field.into(), value }
+}
+
+/// Checks that `value` is finite and within `[lo, hi]`.
+fn check(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), WireError> {
+    if !value.is_finite() {
+        return Err(not_finite(field, value));
+    }
+    if value < lo || value > hi {
+        return Err(WireError::OutOfRange { field: field.into(), value, range: format!("{lo} ..= {hi}") });
+    }
+    Ok(())
+}
+
+fn check_version(v: u32) -> Result<(), WireError> {
+    if v == VERSION {
+        Ok(())
+    } else {
+        Err(WireError::Version { got: v })
+    }
+}
+
+fn check_stamp(field: &str, stamp: f64) -> Result<(), WireError> {
+    // Seconds since the epoch; 0 ..= year 2500.
+    check(field, stamp, 0.0, 1.7e10)
+}
+
+/// Checks a vehicle id (it becomes a topic level: no '/', '+', '#').
+pub fn check_vehicle_id(id: &str) -> Result<(), WireError> {
+    let ok = !id.is_empty()
+        && id.len() <= MAX_VEHICLE_ID_LEN
+        && id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if ok {
+        Ok(())
+    } else {
+        Err(WireError::VehicleId(id.into()))
+    }
+}
+
+/// The channels (last topic level).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Channel {
+    Pose,
+    Request,
+    Plan,
+    Status,
+    Obstacles,
+}
+
+impl Channel {
+    pub const ALL: [Channel; 5] = [Channel::Pose, Channel::Request, Channel::Plan, Channel::Status, Channel::Obstacles];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Channel::Pose => "pose",
+            Channel::Request => "request",
+            Channel::Plan => "plan",
+            Channel::Status => "status",
+            Channel::Obstacles => "obstacles",
+        }
+    }
+}
+
+impl fmt::Display for Channel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// `rstp/v1/{vehicle}/{channel}`.
+pub fn topic(vehicle: &str, channel: Channel) -> String {
+    format!("{TOPIC_ROOT}/{vehicle}/{channel}")
+}
+
+/// The subscription filter for one channel of every vehicle: `rstp/v1/+/{channel}`.
+pub fn all_vehicles(channel: Channel) -> String {
+    format!("{TOPIC_ROOT}/+/{channel}")
+}
+
+/// The MQTT v5 shared-subscription form of a filter: `$share/{group}/{filter}`.
+pub fn shared(group: &str, filter: &str) -> String {
+    format!("$share/{group}/{filter}")
+}
+
+/// Splits `rstp/v1/{vehicle}/{channel}` (a `$share/...` prefix is not part of received topics).
+pub fn parse_topic(topic: &str) -> Result<(String, Channel), WireError> {
+    let bad = || WireError::Topic(topic.into());
+    let rest = topic.strip_prefix(TOPIC_ROOT).and_then(|r| r.strip_prefix('/')).ok_or_else(bad)?;
+    let (vehicle, channel) = rest.split_once('/').ok_or_else(bad)?;
+    let channel = Channel::ALL.into_iter().find(|c| c.as_str() == channel).ok_or_else(bad)?;
+    check_vehicle_id(vehicle).map_err(|_| bad())?;
+    Ok((vehicle.to_string(), channel))
+}
+
+/// Messages that can check themselves after parsing.
+pub trait Validate {
+    fn validate(&self) -> Result<(), WireError>;
+}
+
+/// A planar state: rear-axle pose (m, m, rad) and signed speed (m/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WirePose {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    #[serde(default)]
+    pub speed: f64,
+}
+
+impl WirePose {
+    pub fn pose(&self) -> Pose {
+        Pose::new(self.x, self.y, self.yaw)
+    }
+
+    fn check(&self, prefix: &str) -> Result<(), WireError> {
+        check(&format!("{prefix}.x"), self.x, -MAX_COORD, MAX_COORD)?;
+        check(&format!("{prefix}.y"), self.y, -MAX_COORD, MAX_COORD)?;
+        check(&format!("{prefix}.yaw"), self.yaw, -100.0, 100.0)?;
+        check(&format!("{prefix}.speed"), self.speed, -MAX_SPEED, MAX_SPEED)
+    }
+}
+
+/// `pose`: the car's localised pose, published at a fixed rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseMsg {
+    pub v: u32,
+    pub vehicle: String,
+    /// Increases by one per message of this sender.
+    pub seq: u64,
+    /// When the pose was measured (s since the epoch).
+    pub stamp: f64,
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub speed: f64,
+}
+
+impl Validate for PoseMsg {
+    fn validate(&self) -> Result<(), WireError> {
+        check_version(self.v)?;
+        check_vehicle_id(&self.vehicle)?;
+        check_stamp("stamp", self.stamp)?;
+        WirePose { x: self.x, y: self.y, yaw: self.yaw, speed: self.speed }.check("pose")
+    }
+}
+
+/// One moving obstacle as a perception source saw it: centre (m), velocity (m/s), heading (rad;
+/// default the velocity's direction, 0 when standing), box size (m), when it was seen.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstacleObs {
+    /// Track id of the perception source.
+    #[serde(default)]
+    pub id: u32,
+    pub x: f64,
+    pub y: f64,
+    pub vx: f64,
+    pub vy: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub yaw: Option<f64>,
+    pub length: f64,
+    pub width: f64,
+    pub stamp: f64,
+}
+
+impl ObstacleObs {
+    /// The observation of a scene box at time `t` (scene time), stamped `stamp`.
+    pub fn from_box(id: u32, b: &MovingBox, t: f64, stamp: f64) -> Self {
+        let p = b.pose_at(t);
+        let (vx, vy) = b.velocity_at(t);
+        Self { id, x: p.x, y: p.y, vx, vy, yaw: Some(p.yaw), length: b.length, width: b.width, stamp }
+    }
+
+    /// The constant-velocity box this observation predicts, at time `t_now` (same clock as
+    /// `stamp`) placed at scene time `t0` and moving for `horizon_s` after it.
+    pub fn predict(&self, t_now: f64, t0: f64, horizon_s: f64) -> MovingBox {
+        let age = (t_now - self.stamp).max(0.0);
+        MovingBox::constant_velocity(
+            self.x + self.vx * age,
+            self.y + self.vy * age,
+            self.vx,
+            self.vy,
+            self.yaw,
+            self.length,
+            self.width,
+            t0,
+            t0 + horizon_s,
+        )
+    }
+
+    fn check(&self, i: usize) -> Result<(), WireError> {
+        let f = |n: &str| format!("obstacles[{i}].{n}");
+        check(&f("x"), self.x, -MAX_COORD, MAX_COORD)?;
+        check(&f("y"), self.y, -MAX_COORD, MAX_COORD)?;
+        check(&f("vx"), self.vx, -MAX_SPEED, MAX_SPEED)?;
+        check(&f("vy"), self.vy, -MAX_SPEED, MAX_SPEED)?;
+        if let Some(yaw) = self.yaw {
+            check(&f("yaw"), yaw, -100.0, 100.0)?;
+        }
+        check(&f("length"), self.length, 1e-3, MAX_OBSTACLE_SIZE)?;
+        check(&f("width"), self.width, 1e-3, MAX_OBSTACLE_SIZE)?;
+        check_stamp(&f("stamp"), self.stamp)
+    }
+}
+
+fn check_obstacles(obs: &[ObstacleObs]) -> Result<(), WireError> {
+    if obs.len() > MAX_OBSTACLES {
+        return Err(WireError::Invalid {
+            what: "obstacles".into(),
+            why: format!("{} obstacles, at most {MAX_OBSTACLES} are accepted", obs.len()),
+        });
+    }
+    obs.iter().enumerate().try_for_each(|(i, o)| o.check(i))
+}
+
+/// `obstacles`: moving-obstacle observations of a perception source (in simulation: the
+/// simulated world).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstaclesMsg {
+    pub v: u32,
+    pub vehicle: String,
+    pub seq: u64,
+    pub stamp: f64,
+    pub obstacles: Vec<ObstacleObs>,
+}
+
+impl Validate for ObstaclesMsg {
+    fn validate(&self) -> Result<(), WireError> {
+        check_version(self.v)?;
+        check_vehicle_id(&self.vehicle)?;
+        check_stamp("stamp", self.stamp)?;
+        check_obstacles(&self.obstacles)
+    }
+}
+
+/// `request`: everything a server needs to plan for this vehicle, so that any instance can
+/// answer it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanRequest {
+    pub v: u32,
+    pub vehicle: String,
+    /// Increases per request of this vehicle (the plan names it).
+    pub request_id: u64,
+    /// When the request's pose was measured (s since the epoch); the server drops requests older
+    /// than its deadline.
+    pub stamp: f64,
+    /// The scene (map) the vehicle drives in, by the scene file's `name`; the server refuses
+    /// other scenes.
+    pub scene: String,
+    /// Start of the plan.
+    pub pose: WirePose,
+    /// Goal (reached at rest); `None`: the scene's goal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<WirePose>,
+    /// Moving obstacles (constant-velocity predictions are made from them).
+    #[serde(default)]
+    pub obstacles: Vec<ObstacleObs>,
+}
+
+impl Validate for PlanRequest {
+    fn validate(&self) -> Result<(), WireError> {
+        check_version(self.v)?;
+        check_vehicle_id(&self.vehicle)?;
+        check_stamp("stamp", self.stamp)?;
+        if self.scene.is_empty() || self.scene.len() > 128 {
+            return Err(WireError::Invalid { what: "scene".into(), why: "must be 1 to 128 characters".into() });
+        }
+        self.pose.check("pose")?;
+        if let Some(g) = &self.goal {
+            g.check("goal")?;
+        }
+        check_obstacles(&self.obstacles)
+    }
+}
+
+/// Status of a plan: `ok` (drive the trajectory) or `stop` (no acceptable trajectory: stop).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanStatus {
+    Ok,
+    Stop,
+}
+
+/// `plan`: the server's answer to one request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanMsg {
+    pub v: u32,
+    pub vehicle: String,
+    /// Unique per server instance and plan: `{server}-{counter}`.
+    pub plan_id: String,
+    /// The request this plan answers.
+    pub request_id: u64,
+    /// The stamp of that request (its pose's time), copied.
+    pub request_stamp: f64,
+    /// When the plan was published (s since the epoch, server clock).
+    pub stamp: f64,
+    pub status: PlanStatus,
+    /// Why a stop plan is a stop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// The trajectory; `t` in seconds from the request's pose (empty for `stop`).
+    pub trajectory: Vec<TrajPoint>,
+    /// Wall-clock planning time (ms).
+    pub planning_ms: f64,
+    /// The planner that made it (`rstp`, `hybrid_astar`).
+    pub planner: String,
+    /// The server instance that made it.
+    pub server: String,
+}
+
+impl PlanMsg {
+    pub fn trajectory(&self) -> Trajectory {
+        Trajectory::new(self.trajectory.clone())
+    }
+}
+
+impl Validate for PlanMsg {
+    fn validate(&self) -> Result<(), WireError> {
+        check_version(self.v)?;
+        check_vehicle_id(&self.vehicle)?;
+        check_stamp("request_stamp", self.request_stamp)?;
+        check_stamp("stamp", self.stamp)?;
+        check("planning_ms", self.planning_ms, 0.0, 1.0e7)?;
+        if self.plan_id.is_empty() || self.plan_id.len() > 128 {
+            return Err(WireError::Invalid { what: "plan_id".into(), why: "must be 1 to 128 characters".into() });
+        }
+        if self.trajectory.len() > MAX_PLAN_POINTS {
+            return Err(WireError::Invalid {
+                what: "trajectory".into(),
+                why: format!("{} points, at most {MAX_PLAN_POINTS}", self.trajectory.len()),
+            });
+        }
+        for (i, p) in self.trajectory.iter().enumerate() {
+            check(&format!("trajectory[{i}].t"), p.t, -1.0e4, 1.0e4)?;
+            WirePose { x: p.x, y: p.y, yaw: p.yaw, speed: p.v }.check(&format!("trajectory[{i}]"))?;
+        }
+        match self.status {
+            PlanStatus::Ok => Trajectory::new(self.trajectory.clone())
+                .validate()
+                .map_err(|e| WireError::Invalid { what: "trajectory".into(), why: e.to_string() }),
+            PlanStatus::Stop if !self.trajectory.is_empty() => Err(WireError::Invalid {
+                what: "trajectory".into(),
+                why: "a stop plan carries no trajectory".into(),
+            }),
+            PlanStatus::Stop => Ok(()),
+        }
+    }
+}
+
+/// What the vehicle is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VehicleState {
+    /// Connected, waiting for a plan.
+    Online,
+    /// Tracking a plan.
+    Driving,
+    /// Stopped by the failsafe (see `reason`).
+    Stopped,
+    /// At rest at the goal.
+    Goal,
+    /// Disconnected (the last will, or a clean shutdown).
+    Offline,
+}
+
+/// `status` (retained): the vehicle's state; the broker publishes the last will
+/// (`"state": "offline"`) when the vehicle's connection dies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatusMsg {
+    pub v: u32,
+    pub vehicle: String,
+    pub state: VehicleState,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub stamp: f64,
+}
+
+impl Validate for StatusMsg {
+    fn validate(&self) -> Result<(), WireError> {
+        check_version(self.v)?;
+        check_vehicle_id(&self.vehicle)?;
+        check_stamp("stamp", self.stamp)
+    }
+}
+
+/// Encodes a message as JSON bytes. Validation is the caller's business; non-finite numbers
+/// become `null`, which the decoder rejects.
+pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
+    // Serialising plain structs of numbers and strings into a Vec cannot fail.
+    serde_json::to_vec(msg).unwrap_or_default()
+}
+
+/// Parses and validates a message. The version is checked first, so a message of another
+/// version says so instead of complaining about its fields.
+pub fn decode<T: for<'de> Deserialize<'de> + Validate>(bytes: &[u8]) -> Result<T, WireError> {
+    #[derive(Deserialize)]
+    struct Versioned {
+        v: Option<serde_json::Value>,
+    }
+    let head: Versioned = serde_json::from_slice(bytes).map_err(|e| WireError::Json(e.to_string()))?;
+    match head.v {
+        None => return Err(WireError::Json("missing field `v` (the protocol version)".into())),
+        Some(serde_json::Value::Number(n)) if n.as_u64() == Some(u64::from(VERSION)) => {}
+        Some(serde_json::Value::Number(n)) => {
+            return Err(WireError::Version { got: n.as_u64().and_then(|v| u32::try_from(v).ok()).unwrap_or(u32::MAX) })
+        }
+        Some(other) => return Err(WireError::Json(format!("field `v` must be a number, got {other}"))),
+    }
+    let msg: T = serde_json::from_slice(bytes).map_err(|e| WireError::Json(e.to_string()))?;
+    msg.validate()?;
+    Ok(msg)
+}
+
+/// Checks that a message for `body_vehicle` arrived on the topic of `topic_vehicle`.
+pub fn check_same_vehicle(topic_vehicle: &str, body_vehicle: &str) -> Result<(), WireError> {
+    if topic_vehicle == body_vehicle {
+        Ok(())
+    } else {
+        Err(WireError::VehicleMismatch { topic: topic_vehicle.into(), body: body_vehicle.into() })
+    }
+}
+
+/// Seconds since the Unix epoch now (the stamps' clock).
+pub fn now_stamp() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+/// A broker address: `mqtt://host:port` (or `tcp://`, or bare `host:port`; port default 1883),
+/// `mqtts://host:port` (TLS, port default 8883).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BrokerUrl {
+    pub host: String,
+    pub port: u16,
+    pub tls: bool,
+}
+
+impl BrokerUrl {
+    pub fn parse(url: &str) -> Result<Self, WireError> {
+        let bad = |why: &str| WireError::BrokerUrl { url: url.into(), why: why.into() };
+        let (tls, rest) = if let Some(r) = url.strip_prefix("mqtts://").or_else(|| url.strip_prefix("ssl://")) {
+            (true, r)
+        } else if let Some(r) = url.strip_prefix("mqtt://").or_else(|| url.strip_prefix("tcp://")) {
+            (false, r)
+        } else if url.contains("://") {
+            return Err(bad("the scheme must be mqtt://, tcp://, mqtts:// or ssl://"));
+        } else {
+            (false, url)
+        };
+        let rest = rest.trim_end_matches('/');
+        if rest.contains('/') || rest.contains('?') {
+            return Err(bad("expected host[:port] after the scheme, nothing more"));
+        }
+        let (host, port) = match rest.rsplit_once(':') {
+            Some((h, p)) => (h, p.parse::<u16>().map_err(|_| bad("the port must be a number 1 ..= 65535"))?),
+            None => (rest, if tls { 8883 } else { 1883 }),
+        };
+        if host.is_empty() {
+            return Err(bad("no host"));
+        }
+        if port == 0 {
+            return Err(bad("port 0"));
+        }
+        Ok(Self { host: host.to_string(), port, tls })
+    }
+}
+
+impl fmt::Display for BrokerUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}://{}:{}", if self.tls { "mqtts" } else { "mqtt" }, self.host, self.port)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request() -> PlanRequest {
+        PlanRequest {
+            v: VERSION,
+            vehicle: "car1".into(),
+            request_id: 7,
+            stamp: 1.7e9,
+            scene: "SS".into(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.5 },
+            goal: Some(WirePose { x: 2.79, y: 3.37, yaw: -0.09, speed: 0.0 }),
+            obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9 }],
+        }
+    }
+
+    fn plan() -> PlanMsg {
+        PlanMsg {
+            v: VERSION,
+            vehicle: "car1".into(),
+            plan_id: "srv-1".into(),
+            request_id: 7,
+            request_stamp: 1.7e9,
+            stamp: 1.7e9 + 0.1,
+            status: PlanStatus::Ok,
+            reason: None,
+            trajectory: vec![
+                TrajPoint { t: 0.0, x: 0.86, y: 0.03, yaw: 0.0, v: 0.0 },
+                TrajPoint { t: 0.1, x: 0.9, y: 0.03, yaw: 0.0, v: 0.4 },
+            ],
+            planning_ms: 12.5,
+            planner: "hybrid_astar".into(),
+            server: "srv".into(),
+        }
+    }
+
+    #[test]
+    fn messages_round_trip() {
+        let r = request();
+        assert_eq!(decode::<PlanRequest>(&encode(&r)).unwrap(), r);
+        let p = plan();
+        assert_eq!(decode::<PlanMsg>(&encode(&p)).unwrap(), p);
+        let pose = PoseMsg { v: 1, vehicle: "a-b_9".into(), seq: 3, stamp: 1.7e9, x: 1.0, y: -2.0, yaw: 3.0, speed: -0.5 };
+        assert_eq!(decode::<PoseMsg>(&encode(&pose)).unwrap(), pose);
+        let s = StatusMsg { v: 1, vehicle: "car1".into(), state: VehicleState::Offline, reason: None, stamp: 1.0 };
+        let text = String::from_utf8(encode(&s)).unwrap();
+        assert!(text.contains("\"state\":\"offline\""), "{text}");
+        assert_eq!(decode::<StatusMsg>(text.as_bytes()).unwrap(), s);
+        let o = ObstaclesMsg { v: 1, vehicle: "car1".into(), seq: 0, stamp: 1.7e9, obstacles: r.obstacles.clone() };
+        assert_eq!(decode::<ObstaclesMsg>(&encode(&o)).unwrap(), o);
+    }
+
+    #[test]
+    fn documented_example_parses() {
+        let text = r#"{"v":1,"vehicle":"car1","request_id":12,"stamp":1765692000.25,"scene":"CS_1",
+            "pose":{"x":0.86,"y":0.03,"yaw":0.0,"speed":0.0},
+            "obstacles":[{"id":1,"x":3.5,"y":1.2,"vx":-0.4,"vy":0.0,"length":0.6,"width":0.4,"stamp":1765692000.2}]}"#;
+        let r: PlanRequest = decode(text.as_bytes()).unwrap();
+        assert_eq!(r.goal, None);
+        assert_eq!(r.obstacles.len(), 1);
+    }
+
+    #[test]
+    fn malformed_messages_are_rejected_with_the_reason() {
+        assert!(matches!(decode::<PlanRequest>(b"{not json"), Err(WireError::Json(_))));
+        assert!(matches!(decode::<PlanRequest>(b"{}"), Err(WireError::Json(m)) if m.contains("`v`")));
+        let mut r = request();
+        r.v = 2;
+        assert_eq!(decode::<PlanRequest>(&encode(&r)), Err(WireError::Version { got: 2 }));
+        // NaN serialises as null: rejected as malformed.
+        let mut r = request();
+        r.pose.x = f64::NAN;
+        assert!(matches!(decode::<PlanRequest>(&encode(&r)), Err(WireError::Json(_))));
+        // Validation catches it on a value built in code.
+        assert!(matches!(r.validate(), Err(WireError::NotFinite { field, .. }) if field == "pose.x"));
+        let mut r = request();
+        r.pose.speed = 300.0;
+        assert!(matches!(r.validate(), Err(WireError::OutOfRange { field, .. }) if field == "pose.speed"));
+        let mut r = request();
+        r.obstacles[0].width = -1.0;
+        assert!(matches!(r.validate(), Err(WireError::OutOfRange { field, .. }) if field == "obstacles[0].width"));
+        let mut r = request();
+        r.vehicle = "car/1".into();
+        assert!(matches!(r.validate(), Err(WireError::VehicleId(_))));
+        // Unknown fields are refused (a typo must not silently drop data).
+        let text = String::from_utf8(encode(&request())).unwrap().replacen("\"scene\"", "\"sceen\"", 1);
+        assert!(matches!(decode::<PlanRequest>(text.as_bytes()), Err(WireError::Json(_))));
+        // Plans: times must increase, stop plans are empty.
+        let mut p = plan();
+        p.trajectory[1].t = 0.0;
+        assert!(matches!(p.validate(), Err(WireError::Invalid { .. })));
+        let mut p = plan();
+        p.status = PlanStatus::Stop;
+        assert!(p.validate().is_err());
+        p.trajectory.clear();
+        assert!(p.validate().is_ok());
+        let mut p = plan();
+        p.trajectory[0].yaw = f64::INFINITY;
+        assert!(matches!(p.validate(), Err(WireError::NotFinite { .. })));
+    }
+
+    #[test]
+    fn topics() {
+        assert_eq!(topic("car1", Channel::Plan), "rstp/v1/car1/plan");
+        assert_eq!(all_vehicles(Channel::Request), "rstp/v1/+/request");
+        assert_eq!(shared("planners", &all_vehicles(Channel::Request)), "$share/planners/rstp/v1/+/request");
+        assert_eq!(parse_topic("rstp/v1/car1/request").unwrap(), ("car1".to_string(), Channel::Request));
+        assert!(parse_topic("rstp/v2/car1/request").is_err());
+        assert!(parse_topic("rstp/v1/car1/other").is_err());
+        assert!(parse_topic("rstp/v1/car1").is_err());
+        assert!(check_same_vehicle("a", "b").is_err());
+    }
+
+    #[test]
+    fn broker_urls() {
+        assert_eq!(BrokerUrl::parse("mqtt://127.0.0.1:1884").unwrap(), BrokerUrl { host: "127.0.0.1".into(), port: 1884, tls: false });
+        assert_eq!(BrokerUrl::parse("localhost").unwrap().port, 1883);
+        assert_eq!(BrokerUrl::parse("mqtts://broker.lab").unwrap(), BrokerUrl { host: "broker.lab".into(), port: 8883, tls: true });
+        assert!(BrokerUrl::parse("http://x").is_err());
+        assert!(BrokerUrl::parse("mqtt://x:notaport").is_err());
+        assert!(BrokerUrl::parse("mqtt://:1883").is_err());
+    }
+
+    #[test]
+    fn observations_predict_constant_velocity_boxes() {
+        let o = ObstacleObs { id: 0, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 100.0 };
+        // Seen 0.5 s ago: 0.2 m further west now (scene time 0).
+        let b = o.predict(100.5, 0.0, 10.0);
+        let p = b.pose_at(0.0);
+        assert!((p.x - 3.3).abs() < 1e-12 && (p.y - 1.2).abs() < 1e-12);
+        assert!((b.pose_at(1.0).x - 2.9).abs() < 1e-12);
+        let (vx, vy) = b.velocity_at(0.5);
+        assert!((vx + 0.4).abs() < 1e-12 && vy.abs() < 1e-12);
+        // A standing box keeps its reported heading.
+        let s = ObstacleObs { vx: 0.0, yaw: Some(0.7), ..o }.predict(100.0, 0.0, 10.0);
+        assert_eq!(s.pose_at(3.0), Pose::new(3.5, 1.2, 0.7));
+    }
+}
