@@ -93,8 +93,13 @@ def _write_output(path: str, res: dict) -> None:
 
 
 def run_sampler(base: LoadedModel | None, term_models: list, problem: dict, rule: str = "shared",
-                steps: int = 8, trace: bool = False) -> dict:
-    """problem: x_T [N,4,L] (normalised), start, goal (metres), obstacles [K,2,L] (metres), weights [K]."""
+                steps: int = 8, trace: bool = False, chunk: int | None = None, progress: bool = False) -> dict:
+    """problem: x_T [N,4,L] (normalised), start, goal (metres), obstacles [K,2,L] (metres), weights [K].
+
+    chunk: denoise the N samples in batches of this size (each sample's result is independent of the
+    others; per-sample starts/goals [N, .] are split with them), so hundreds of planning problems run
+    in one process at the planner's batch size.
+    """
     ref = base or term_models[0]
     norm, T, L = ref.norm, ref.T, ref.horizon
     for m in [base, *term_models]:
@@ -130,9 +135,25 @@ def run_sampler(base: LoadedModel | None, term_models: list, problem: dict, rule
             raise ValueError(f"{m.source}: a term model must be obstacle-conditioned")
         terms.append(Term(m.eps, torch.from_numpy(obs_n[i]), float(weights[i])))
     sched = Schedule(T)
-    out = ddim_sample(base.eps if base else None, terms, x_T, start, goal, sched, steps=steps, rule=rule,
-                      base_weight=float(problem.get("base_weight", 1.0)), return_trace=trace)
-    x, tr = out if trace else (out, None)
+    n = x_T.shape[0]
+    chunk = n if not chunk or chunk >= n else chunk
+    xs, trs = [], []
+    bounds = range(0, n, chunk)
+    if progress:
+        from tqdm import tqdm
+        bounds = tqdm(bounds, desc="sampling", unit="batch")
+    for a in bounds:
+        b = min(a + chunk, n)
+        s_c = start[a:b] if start.dim() == 2 else start
+        g_c = goal[a:b] if goal.dim() == 2 else goal
+        out = ddim_sample(base.eps if base else None, terms, x_T[a:b], s_c, g_c, sched, steps=steps, rule=rule,
+                          base_weight=float(problem.get("base_weight", 1.0)), return_trace=trace)
+        x_c, tr_c = out if trace else (out, None)
+        xs.append(x_c)
+        if tr_c is not None:
+            trs.append(torch.stack(tr_c))
+    x = torch.cat(xs)
+    tr = list(torch.cat(trs, dim=1)) if trs else None
     tau_n = x.numpy()
     tau = denormalise_positions(tau_n.astype(np.float64), norm).astype(np.float32)
     res = {
@@ -164,6 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trace", action="store_true", help="also write every intermediate x")
     ap.add_argument("--seed", type=int, help="draw x_T with this seed instead of reading it")
     ap.add_argument("--num", type=int, default=8, help="with --seed: number of samples")
+    ap.add_argument("--chunk", type=int, help="denoise in batches of this many samples (default: all at once)")
+    ap.add_argument("--progress", action="store_true", help="progress bar over the batches")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.base is None and a.rule != "sum":
@@ -184,7 +207,7 @@ def main(argv=None) -> int:
         problem["x_T"] = torch.randn((a.num, 4, L), generator=torch.Generator().manual_seed(a.seed)).numpy()
     elif "x_T" not in problem:
         ap.error("the input has no x_T (or pass --seed)")
-    res = run_sampler(base, terms, problem, a.rule, a.steps, a.trace)
+    res = run_sampler(base, terms, problem, a.rule, a.steps, a.trace, a.chunk, a.progress)
     _write_output(a.out, res)
     print(f"{a.out}: {res['tau'].shape[0]} trajectories, rule {a.rule}, {a.steps} DDIM steps")
     return 0

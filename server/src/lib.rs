@@ -22,4 +22,5 @@ pub mod energy;
 pub mod compose;
 pub mod ddim;
 pub mod plan;
+pub mod quality_gate;
 pub mod astar;

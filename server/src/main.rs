@@ -59,6 +59,11 @@ enum Command {
     /// One RSTP planning cycle: composed diffusion (StM + one DyM term per moving obstacle), DDIM,
     /// safety filter; prints the chosen trajectory (times from 0) or "stop".
     Plan(PlanArgs),
+    /// The models' quality gate on raw samples of the reference sampler (scripts/quality-gate.sh).
+    Gate {
+        #[command(subcommand)]
+        command: rstp_server::quality_gate::GateCommand,
+    },
 }
 
 #[derive(clap::Args)]
@@ -256,6 +261,10 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Plan(args) => plan(args),
+        Command::Gate { command } => {
+            println!("{}", rstp_server::quality_gate::run_cli(&command)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Datagen(args) => datagen(args),
         Command::Demo { scene, noise, seed, svg, json } => {
             let scene = rstp_proto::Scene::load(&scene)?;

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The models' quality gate (issue 4): raw samples of the Python reference sampler (no safety filter),
+# scored against the real map and the moving boxes by `rstp-server gate check`.
+#   SS:          StM alone, a seeded subset of D_A (300 starts x 8 samples)
+#   CS_1, CS_2:  StM + DyM (shared rule, weights 1), all 79 D_C starts x 8 samples
+# Usage: bash scripts/quality-gate.sh [STM] [DYM] [OUT]
+#   STM, DYM: bundles (models/stm, models/dym: default) or checkpoints (out/runs/stm/checkpoints/step_N.pt)
+# Writes OUT/{ss,cs1,cs2}.json and .svg (default models/quality) and OUT/summary.md.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+stm="${1:-models/stm}"
+dym="${2:-models/dym}"
+out="${3:-models/quality}"
+subset="${SUBSET:-300}"
+export PYTHONPATH=scripts
+py=.venv/bin/python
+mkdir -p "$out" out/gate
+cargo build --release --quiet -p rstp-server
+bin=target/release/rstp-server
+# Horizon and dt come from a manifest: the bundle's, or the fixture's (same architecture) for checkpoints.
+manifest_for() {
+  local m="$1"
+  if [[ -d "$m" ]]; then ls "$m"/*.manifest.json | head -n 1
+  elif [[ "$m" == *.manifest.json ]]; then echo "$m"
+  else echo server/tests/fixtures/models/stm_fixture.manifest.json; fi
+}
+man=$(manifest_for "$stm")
+run() {  # name scene starts subset-args... -- sampler-args...
+  local name=$1 scene=$2 starts=$3; shift 3
+  local prep=() samp=()
+  while [[ $# -gt 0 && "$1" != "--" ]]; do prep+=("$1"); shift; done
+  shift || true
+  samp=("$@")
+  "$bin" gate prepare --scene "$scene" --starts "$starts" --seed 0 --model "$man" \
+    --out "out/gate/${name}_problem.npz" "${prep[@]}"
+  "$py" -m rstp_learn.sample --input "out/gate/${name}_problem.npz" --out "out/gate/${name}_result.npz" \
+    --chunk 8 --threads "${THREADS:-1}" --progress "${samp[@]}"
+  "$bin" gate check --scene "$scene" --problem "out/gate/${name}_problem.npz" \
+    --result "out/gate/${name}_result.npz" --model "$man" --json "$out/$name.json" --svg "$out/$name.svg"
+}
+run ss scenes/ss.toml data/test_sets/d_a.json --subset "$subset" -- --base "$stm"
+run cs1 scenes/cs1.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$dym"
+run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$dym"
+{
+  echo "# Quality gate: raw samples (no safety filter) of the reference sampler"
+  echo
+  echo "Models: \`$stm\` + \`$dym\`; written by \`bash scripts/quality-gate.sh\` on $(date -u +%F)."
+  echo "A sample passes when it is collision-free (footprint vs map and moving box at each time, poses"
+  echo "interpolated every 5 cm) and connected (no step longer than v_max dt (1 + 0.2), so the inpainted"
+  echo "start and goal are reached by driving)."
+  echo
+  echo "| scene | starts x samples | collision-free | connected | pass | starts with a passing sample |"
+  echo "|---|---|---|---|---|---|"
+  for n in ss cs1 cs2; do
+    "$py" - "$out/$n.json" <<'EOF'
+import json, sys
+s = json.load(open(sys.argv[1]))
+p = lambda v: f"{100 * v:.1f} %"
+print(f"| {s['scene']} | {s['starts']} x {s['samples'] // max(s['starts'], 1)} | {p(s['collision_free'])} | "
+      f"{p(s['reaches_goal'])} | {p(s['pass'])} | {p(s['starts_with_a_pass'])} |")
+EOF
+  done
+} > "$out/summary.md"
+cat "$out/summary.md"
