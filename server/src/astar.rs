@@ -141,7 +141,7 @@ impl DistanceField {
         }
     }
 
-    /// A conservative clearance (m) of the car's footprint at a rear-axle pose: three circles of
+    /// A conservative clearance (m) of the car's footprint at a rear-axle pose: circles of
     /// radius `r` along the car's axis cover the rectangle; the clearance is the smallest circle
     /// centre's [`lower_bound`](Self::lower_bound) minus `r`. Negative: possibly in collision.
     pub fn footprint_clearance(&self, vehicle: &Vehicle, pose: &Pose) -> f64 {
@@ -150,20 +150,25 @@ impl DistanceField {
     }
 }
 
-/// Three circles along the car's axis that cover its footprint rectangle.
+/// Circles along the car's axis that cover its footprint rectangle (five: the radius is 14 mm
+/// more than the half width for the F1TENTH).
 #[derive(Debug, Clone, Copy)]
 pub struct CircleCover {
     /// Offsets of the circle centres from the rear axle along the heading (m).
-    pub offsets: [f64; 3],
+    pub offsets: [f64; CIRCLES],
     pub radius: f64,
 }
+
+/// Number of circles of a [`CircleCover`].
+pub const CIRCLES: usize = 5;
 
 impl CircleCover {
     pub fn new(vehicle: &Vehicle) -> Self {
         let c = vehicle.center_offset();
-        let third = vehicle.length() / 3.0;
-        let radius = (third / 2.0).hypot(vehicle.width / 2.0);
-        Self { offsets: [c - third, c, c + third], radius }
+        let piece = vehicle.length() / CIRCLES as f64;
+        let radius = (piece / 2.0).hypot(vehicle.width / 2.0);
+        let offsets = std::array::from_fn(|k| c + (k as f64 - (CIRCLES as f64 - 1.0) / 2.0) * piece);
+        Self { offsets, radius }
     }
 
     pub fn clearance(&self, field: &DistanceField, pose: &Pose) -> f64 {
@@ -190,11 +195,17 @@ pub struct AStarConfig {
     pub smoothing_passes: usize,
     /// Spacing of the output path's points (m).
     pub sample_step: f64,
+    /// Extra step cost near obstacles: a step into a cell at distance `d` costs
+    /// `1 + clearance_weight * max(0, clearance_preferred - d) / clearance_preferred` times its
+    /// length. 0 (the default): plain shortest paths, the paper's A*. MPPI's warm start uses 2.
+    pub clearance_weight: f64,
+    /// See `clearance_weight` (m).
+    pub clearance_preferred: f64,
 }
 
 impl Default for AStarConfig {
     fn default() -> Self {
-        Self { resolution: 0.05, inflation: 0.03, snap_radius: 0.3, smoothing_passes: 10, sample_step: 0.02 }
+        Self { resolution: 0.05, inflation: 0.03, snap_radius: 0.3, smoothing_passes: 10, sample_step: 0.02, clearance_weight: 0.0, clearance_preferred: 0.4 }
     }
 }
 
@@ -205,7 +216,10 @@ impl AStarConfig {
                 return Err(format!("{name} must be a positive number, got {v}"));
             }
         }
-        for (name, v) in [("inflation", self.inflation), ("snap_radius", self.snap_radius)] {
+        if !(self.clearance_preferred.is_finite() && self.clearance_preferred > 0.0) {
+            return Err(format!("clearance_preferred must be a positive number, got {}", self.clearance_preferred));
+        }
+        for (name, v) in [("inflation", self.inflation), ("snap_radius", self.snap_radius), ("clearance_weight", self.clearance_weight)] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} must be a number >= 0, got {v}"));
             }
@@ -368,7 +382,11 @@ impl GridAStar {
                 if di != 0 && dj != 0 && !(self.free(ci, j) && self.free(i, cj)) {
                     continue;
                 }
-                let step = if di != 0 && dj != 0 { std::f64::consts::SQRT_2 * res } else { res };
+                let mut step = if di != 0 && dj != 0 { std::f64::consts::SQRT_2 * res } else { res };
+                if self.config.clearance_weight > 0.0 {
+                    let pref = self.config.clearance_preferred;
+                    step *= 1.0 + self.config.clearance_weight * (pref - self.field.at_cell(i, j)).max(0.0) / pref;
+                }
                 let ng = gc + step;
                 if ng < cost[n] {
                     cost[n] = ng;

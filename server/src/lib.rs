@@ -24,3 +24,4 @@ pub mod ddim;
 pub mod plan;
 pub mod quality_gate;
 pub mod astar;
+pub mod mppi;
