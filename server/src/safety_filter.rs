@@ -18,6 +18,11 @@
 //!   where they are at the pose's time `t0 + j dt` (`rstp_proto::geometry::Obstacles`), capped at
 //!   [`SafetyFilterSettings::clearance_cap`] (beyond the cap all candidates count as equally safe);
 //! * `J_safe,i = 1 / (rho_i + eps_s)` when `rho_i > 0`, `V_inf` when `rho_i = 0` (touching counts);
+//! * **speed check (ours, beyond the paper):** the clearance is only known at the sampled poses, so a
+//!   candidate with a step longer than the car can drive in one `dt` (`v_ij > speed_limit`) could
+//!   pass through a wall between two poses, and no controller can follow it: its `rho_i` is taken as
+//!   0 (`J_safe = V_inf`), like a collision. Default limit: the vehicle's top speed (2.5 m/s for the
+//!   F1TENTH car); [`SafetyFilterSettings::speed_limit`] = `None` is the paper's filter exactly;
 //! * yaw-increment check `phi_i = 0` when every `|wrap(Delta phi_ij)| <= r_max dt`, `V_inf` otherwise.
 //!   `phi_i` is not part of `J_i`: Algorithm 1 tests it separately, and only for `i*`.
 //!
@@ -114,6 +119,10 @@ pub struct SafetyFilterSettings {
     pub yaw_check_all: bool,
     /// `true` (default): the filter. `false`: the paper's RSTP-NSF, the first candidate is taken.
     pub enabled: bool,
+    /// Speed check (ours, not in the paper; see the module docs): a candidate with a step faster than
+    /// this (m/s) counts as colliding. Default the vehicle's top speed; `None`: the paper's filter.
+    #[serde(default)]
+    pub speed_limit: Option<f64>,
     /// Steering guard (m/s): a step slower than this and turning slower than `rest_yaw_rate` counts as
     /// standing still (`delta = 0`). Default 0.05 m/s, the data generator's rest threshold
     /// (`MpcSettings::rest_speed`).
@@ -137,6 +146,7 @@ impl SafetyFilterSettings {
             dt: demo.ts,
             yaw_check_all: false,
             enabled: true,
+            speed_limit: Some(vehicle.max_speed.max(-vehicle.min_speed)),
             rest_speed: demo.rest_speed,
             rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
         }
@@ -164,6 +174,11 @@ impl SafetyFilterSettings {
         for (name, v) in [("rest_speed", self.rest_speed), ("rest_yaw_rate", self.rest_yaw_rate)] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} must be a finite number >= 0, got {v}"));
+            }
+        }
+        if let Some(v) = self.speed_limit {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("speed_limit must be a positive number (m/s) or absent, got {v}"));
             }
         }
         if self.n_retry == 0 {
@@ -207,6 +222,10 @@ pub struct CandidateCosts {
     pub j_safe: f64,
     /// Largest `|wrap(Delta phi_ij)|` (rad). NaN when not valid.
     pub max_yaw_step: f64,
+    /// Largest step speed `max_j v_ij` (m/s). NaN when not valid.
+    pub max_speed: f64,
+    /// True when `max_speed` exceeds the settings' `speed_limit` (then `clearance` is 0).
+    pub too_fast: bool,
     /// `phi_i`: 0 or `V_inf`.
     pub yaw_penalty: f64,
     /// `J_i` (`+inf` when not valid).
@@ -255,6 +274,7 @@ struct Raw {
     accel_sq: f64,
     steer_sq: f64,
     max_yaw_step: f64,
+    max_speed: f64,
 }
 
 /// Why a pose sequence cannot be evaluated, if it cannot.
@@ -289,6 +309,7 @@ fn raw_metrics(poses: &[Pose], vehicle: &Vehicle, s: &SafetyFilterSettings) -> R
     let mut accel_sq = 0.0;
     let mut steer_sq = 0.0;
     let mut max_yaw_step: f64 = 0.0;
+    let mut max_speed: f64 = 0.0;
     let mut prev_v: Option<f64> = None;
     for w in poses.windows(2) {
         // sqrt, not hypot: an overflow gives inf, which the finiteness test below rejects.
@@ -306,11 +327,12 @@ fn raw_metrics(poses: &[Pose], vehicle: &Vehicle, s: &SafetyFilterSettings) -> R
         let delta = if v < s.rest_speed && r.abs() < s.rest_yaw_rate { 0.0 } else { (vehicle.wheelbase * r).atan2(v) };
         steer_sq += delta * delta;
         max_yaw_step = max_yaw_step.max(dphi.abs());
+        max_speed = max_speed.max(v);
     }
     if ![path_length, accel_sq, steer_sq, max_yaw_step].iter().all(|v| v.is_finite()) {
         return Err("its metrics are not finite (coordinates too large)".into());
     }
-    Ok(Raw { path_length, accel_sq, steer_sq, max_yaw_step })
+    Ok(Raw { path_length, accel_sq, steer_sq, max_yaw_step, max_speed })
 }
 
 /// Min-max normalisation: `(x - lo) / (hi - lo)`, 0 for every candidate when `hi == lo`.
@@ -386,20 +408,28 @@ pub fn evaluate_batch(
                 clearance_step: 0,
                 j_safe: s.v_inf,
                 max_yaw_step: f64::NAN,
+                max_speed: f64::NAN,
+                too_fast: false,
                 yaw_penalty: s.v_inf,
                 total: f64::INFINITY,
                 valid: false,
                 invalid: Some(why),
             },
             Ok(r) => {
-                let per_step = obstacles.batch_clearance(vehicle, poses, &times[..poses.len()], s.clearance_cap);
-                let (clearance_step, clearance) = per_step
-                    .iter()
-                    .copied()
-                    .enumerate()
-                    // A NaN clearance (never seen; defensive) counts as touching, not as skipped.
-                    .map(|(j, c)| (j, if c.is_nan() { 0.0 } else { c }))
-                    .fold((0, f64::INFINITY), |best, (j, c)| if c < best.1 { (j, c) } else { best });
+                let too_fast = s.speed_limit.is_some_and(|v| r.max_speed > v);
+                let (clearance_step, clearance) = if too_fast {
+                    // Not checkable between its poses: counts as touching (see the module docs).
+                    (0, 0.0)
+                } else {
+                    obstacles
+                        .batch_clearance(vehicle, poses, &times[..poses.len()], s.clearance_cap)
+                        .iter()
+                        .copied()
+                        .enumerate()
+                        // A NaN clearance (never seen; defensive) counts as touching, not as skipped.
+                        .map(|(j, c)| (j, if c.is_nan() { 0.0 } else { c }))
+                        .fold((0, f64::INFINITY), |best, (j, c)| if c < best.1 { (j, c) } else { best })
+                };
                 let j_safe = if clearance > 0.0 { 1.0 / (clearance + s.eps_s) } else { s.v_inf };
                 let length_n = normalise(r.path_length, l_lo, l_hi);
                 let accel_n = normalise(r.accel_sq, a_lo, a_hi);
@@ -418,6 +448,8 @@ pub fn evaluate_batch(
                     clearance_step,
                     j_safe,
                     max_yaw_step: r.max_yaw_step,
+                    max_speed: r.max_speed,
+                    too_fast,
                     yaw_penalty,
                     total,
                     valid: true,
@@ -446,6 +478,12 @@ pub fn evaluate_batch(
     let c = &costs[i];
     let reason = if let Some(why) = &c.invalid {
         Some(format!("least-cost candidate {i} cannot be evaluated: {why}"))
+    } else if c.too_fast {
+        Some(format!(
+            "least-cost candidate {i} moves at {:.2} m/s between two poses, faster than the speed limit {:.2} m/s",
+            c.max_speed,
+            s.speed_limit.unwrap_or(f64::NAN)
+        ))
     } else if c.clearance <= 0.0 {
         Some(format!(
             "least-cost candidate {i} collides at pose {} (t = {:.3} s): J_safe = V_inf",
@@ -525,9 +563,10 @@ mod tests {
         Vehicle { wheelbase: 0.5, front_overhang: 0.25, rear_overhang: 0.25, width: 0.5, ..Vehicle::f1tenth() }
     }
 
-    /// Settings with r_max = 1.5 rad/s (0.15 rad per step), the rest as the paper's.
+    /// Settings with r_max = 1.5 rad/s (0.15 rad per step), the rest as the paper's (so without our
+    /// speed check; it has its own test).
     fn settings() -> SafetyFilterSettings {
-        SafetyFilterSettings { r_max: 1.5, ..SafetyFilterSettings::paper(&car()) }
+        SafetyFilterSettings { r_max: 1.5, speed_limit: None, ..SafetyFilterSettings::paper(&car()) }
     }
 
     fn line(xs: &[f64]) -> Vec<Pose> {
@@ -699,6 +738,33 @@ mod tests {
         let alone = evaluate_batch(&b[..1], 2.0, &obs, &car(), &s);
         assert_eq!(alone.chosen, None);
         assert!(alone.reason.as_deref().unwrap_or("").contains("collides at pose 3"), "{:?}", alone.reason);
+    }
+
+    #[test]
+    fn a_candidate_faster_than_the_car_counts_as_colliding() {
+        // Free space. A: 1 m/s straight (0.1 m per step). J: the same, but one 0.5 m step (5 m/s),
+        // which a wall between two poses could hide. With the
+        // speed check on it is rejected (clearance 0), A is chosen; without it (the paper) both are
+        // collision-free and the argmin decides.
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let a = line(&[0.0, 0.1, 0.2, 0.3]);
+        let j = line(&[0.0, 0.5, 0.6, 0.7]);
+        let on = SafetyFilterSettings { speed_limit: Some(2.5), ..settings() };
+        let v = evaluate_batch(&[j.clone(), a.clone()], 0.0, &obs, &car(), &on);
+        assert!(v.costs[0].too_fast && v.costs[0].clearance == 0.0 && close(v.costs[0].max_speed, 5.0));
+        assert!(!v.costs[1].too_fast && v.costs[1].clearance > 0.0);
+        assert_eq!(v.chosen, Some(1));
+        // Alone, J is rejected with a reason that names the speed.
+        let v = evaluate_batch(&[j.clone()], 0.0, &obs, &car(), &on);
+        assert_eq!(v.chosen, None);
+        assert!(v.reason.unwrap().contains("speed limit"));
+        // The paper's filter has no such check.
+        let v = evaluate_batch(&[j], 0.0, &obs, &car(), &settings());
+        assert_eq!(v.chosen, Some(0));
+        // A limit must be positive.
+        assert!(SafetyFilterSettings { speed_limit: Some(0.0), ..settings() }.validate().is_err());
+        assert_eq!(SafetyFilterSettings::paper(&Vehicle::f1tenth()).speed_limit, Some(2.5));
     }
 
     #[test]
