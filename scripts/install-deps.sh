@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt; do
+for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt; do
   if [ -f "$req" ]; then
     .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
   fi

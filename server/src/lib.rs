@@ -25,3 +25,4 @@ pub mod plan;
 pub mod quality_gate;
 pub mod astar;
 pub mod mppi;
+pub mod ompl;
