@@ -7,11 +7,15 @@
 //! * [`pure_pursuit`] — the pure-pursuit tracker with reverse gear that drives planned
 //!   trajectories, on schedule, stopping at gear shifts and at the goal;
 //! * [`track`] — `rstp-onboard track`: a trajectory driven in the simulator, and its report
-//!   ([`track::run_tracking`], reusable by the server's evaluation).
+//!   ([`track::run_tracking`], reusable by the server's evaluation);
+//! * [`run`] — `rstp-onboard run`: the MQTT client of the deployment, with the failsafe stop;
+//! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers.
 
 pub mod pure_pursuit;
+pub mod run;
 pub mod sim;
 pub mod track;
+pub mod udp;
 
 pub use pure_pursuit::{PurePursuit, PurePursuitConfig};
 pub use sim::{Command, NoiseConfig, SimCar, SimConfig};

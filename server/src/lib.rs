@@ -22,6 +22,7 @@ pub mod energy;
 pub mod compose;
 pub mod ddim;
 pub mod plan;
+pub mod serve;
 pub mod quality_gate;
 pub mod astar;
 pub mod mppi;

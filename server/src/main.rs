@@ -19,22 +19,11 @@ enum Command {
         #[command(subcommand)]
         command: SceneCommand,
     },
-    /// The main job: plan from the scene's start, drive the plan in the simulated car, summarise.
-    Demo {
-        #[arg(long, default_value = "scenes/ss.toml")]
-        scene: PathBuf,
-        /// Localization noise of the simulated car (standard deviation, m and rad).
-        #[arg(long, default_value_t = 0.01)]
-        noise: f64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// SVG of the executed run (default out/demo_<scene>.svg).
-        #[arg(long)]
-        svg: Option<PathBuf>,
-        /// Print the summary as one JSON object.
-        #[arg(long)]
-        json: bool,
-    },
+    /// The main job: embedded MQTT broker, planning service and the simulated car on it; runs the
+    /// scene to the end, prints a summary and writes an SVG of the run.
+    Demo(rstp_server::demo::DemoArgs),
+    /// The planning service on MQTT: answers plan requests of any number of vehicles.
+    Serve(rstp_server::serve::ServeArgs),
     /// Generate demonstrations with the paper's MPC tracking Hybrid A* reference paths.
     Datagen(DatagenArgs),
     /// Write the test start sets D_A (uniform over the navigable area) and D_C (conflicting with
@@ -151,7 +140,7 @@ enum SceneCommand {
 }
 
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,rumqttd=off".into());
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
 }
 
@@ -266,27 +255,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Datagen(args) => datagen(args),
-        Command::Demo { scene, noise, seed, svg, json } => {
-            let scene = rstp_proto::Scene::load(&scene)?;
-            let svg = svg.unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name)));
-            let s = rstp_server::demo::run_demo(&scene, &rstp_server::demo::DemoOptions { noise, seed, svg: Some(svg) })?;
-            if json {
-                println!("{}", serde_json::to_string(&s)?);
-            } else {
-                println!("scene {} with planner {}", s.scene, s.planner);
-                println!("  reached goal:    {}", s.reached_goal);
-                println!("  collisions:      {}", s.collisions);
-                println!("  min clearance:   {:.3} m", s.min_clearance_m);
-                println!("  plans:           {} (planning time median {:.1} ms, p99 {:.1} ms)", s.plans, s.planning_ms.median, s.planning_ms.p99);
-                println!("  stops:           {}", s.stops);
-                println!("  tracking error:  {:.3} m mean, run {:.1} s", s.tracking_error_m, s.duration_s);
-                if let Some(f) = &s.failure {
-                    println!("  note:            {f}");
-                }
-                if let Some(p) = &s.svg {
-                    println!("  picture:         {p}");
-                }
-            }
+        Command::Demo(args) => {
+            println!("{}", rstp_server::demo::demo_command(&args)?.trim_end());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Serve(args) => {
+            rstp_server::serve::serve_command(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Testsets { scene, composed, n_all, n_comp, seed, out } => {

@@ -1,0 +1,289 @@
+//! Planning threads: take a request from the queue, check it is fresh and plannable, plan, publish.
+
+use super::queue::{Job, Queue};
+use super::{PlannerChoice, ServeError, ServeOptions, ServeStats};
+use crate::hybrid_astar::HybridAStarConfig;
+use crate::plan::{check_start, PlanSettings, RstpPlanner};
+use crate::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, PlanStatus};
+use rstp_proto::{Pose, Scene, TrajPoint};
+use rumqttc::v5::mqttbytes::QoS;
+use rumqttc::v5::AsyncClient;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Instant;
+use tracing::{debug, error, info, warn};
+
+/// How far ahead an observed obstacle is predicted at constant velocity (s).
+pub const OBSTACLE_HORIZON_S: f64 = 60.0;
+
+/// What a planner made of a plannable request.
+pub enum Answer {
+    Ok(Vec<TrajPoint>),
+    Stop(String),
+}
+
+/// The planners behind the service.
+pub enum Backend {
+    Rstp(Box<RstpPlanner>),
+    HybridAStar(Arc<HybridAStarPlanner>),
+}
+
+impl Backend {
+    pub fn build(opts: &ServeOptions) -> Result<Self, ServeError> {
+        match &opts.planner {
+            PlannerChoice::Rstp(paths) => {
+                let load = crate::energy::LoadOptions { intra_threads: opts.intra_threads, ..Default::default() };
+                let p = RstpPlanner::load(paths, &load, PlanSettings::default().ddim).map_err(|e| ServeError::Planner(e.to_string()))?;
+                Ok(Backend::Rstp(Box::new(p)))
+            }
+            PlannerChoice::HybridAStar => {
+                let p = HybridAStarPlanner::new(&opts.scene, HybridAStarConfig::default(), SpeedProfile::default())
+                    .map_err(|e| ServeError::Planner(e.to_string()))?;
+                Ok(Backend::HybridAStar(Arc::new(p)))
+            }
+        }
+    }
+
+    fn share(&self, opts: &ServeOptions) -> Result<Self, ServeError> {
+        match self {
+            Backend::HybridAStar(p) => Ok(Backend::HybridAStar(p.clone())),
+            Backend::Rstp(_) => Self::build(opts),
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Rstp(_) => "rstp",
+            Backend::HybridAStar(_) => "hybrid_astar",
+        }
+    }
+
+    /// Plans from `start` in `scene` (its goal and moving obstacles are the request's). `Err`: the
+    /// request cannot be planned (bad start) and gets no plan.
+    pub fn plan(&mut self, scene: &Scene, start: &Pose) -> Result<Answer, String> {
+        check_start(scene, start, 0.0).map_err(|e| e.to_string())?;
+        match self {
+            Backend::HybridAStar(p) => {
+                let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+                match (out.trajectory, out.failure) {
+                    (Some(t), None) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
+                    (_, Some(f)) => Ok(Answer::Stop(format!("hybrid A*: {f}"))),
+                    _ => Ok(Answer::Stop("hybrid A*: no trajectory".into())),
+                }
+            }
+            Backend::Rstp(p) => match p.plan(scene, start, &PlanSettings::default()) {
+                Ok(r) => match (r.status, r.trajectory) {
+                    (crate::plan::PlanStatus::Ok, Some(t)) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
+                    _ => Ok(Answer::Stop(if r.rejections.is_empty() {
+                        "no acceptable candidate".into()
+                    } else {
+                        format!("safety filter rejected every batch: {}", r.rejections.join("; "))
+                    })),
+                },
+                Err(crate::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
+                Err(e) => {
+                    error!(error = %e, "planner error");
+                    Ok(Answer::Stop(format!("planner error: {e}")))
+                }
+            },
+        }
+    }
+}
+
+/// Times from 0 at the first point.
+fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
+    if let Some(t0) = pts.first().map(|p| p.t) {
+        for p in &mut pts {
+            p.t -= t0;
+        }
+    }
+    pts
+}
+
+/// The scene of one request: the server's map, the request's goal, its obstacles predicted at
+/// constant velocity from the request's stamp (scene time 0 = the request's pose).
+pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
+    let mut s = base.clone();
+    if let Some(g) = &req.goal {
+        s.goal = g.pose();
+    }
+    s.obstacles = req.obstacles.iter().map(|o| o.predict(req.stamp, 0.0, OBSTACLE_HORIZON_S)).collect();
+    s
+}
+
+/// Starts the planning threads (planners are built here, so a missing model fails the start).
+pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Vec<JoinHandle<()>>, ServeError> {
+    let first = Backend::build(opts)?;
+    let mut backends = vec![];
+    for _ in 1..opts.workers {
+        backends.push(first.share(opts)?);
+    }
+    backends.insert(0, first);
+    let counter = Arc::new(AtomicU64::new(0));
+    let mut handles = vec![];
+    for (i, backend) in backends.into_iter().enumerate() {
+        let ctx = Ctx {
+            queue: queue.clone(),
+            client: client.clone(),
+            stats: stats.clone(),
+            scene: opts.scene.clone(),
+            deadline_s: opts.deadline_ms / 1e3,
+            instance: opts.instance.clone(),
+            counter: counter.clone(),
+        };
+        let h = std::thread::Builder::new()
+            .name(format!("planner-{i}"))
+            .spawn(move || ctx.run(backend))
+            .map_err(|e| ServeError::Config(format!("cannot start a planning thread: {e}")))?;
+        handles.push(h);
+    }
+    Ok(handles)
+}
+
+struct Ctx {
+    queue: Arc<Queue>,
+    client: AsyncClient,
+    stats: Arc<ServeStats>,
+    scene: Scene,
+    deadline_s: f64,
+    instance: String,
+    counter: Arc<AtomicU64>,
+}
+
+impl Ctx {
+    fn run(self, mut backend: Backend) {
+        while let Some(job) = self.queue.pop() {
+            let vehicle = job.req.vehicle.clone();
+            self.handle(&mut backend, job);
+            self.queue.done(&vehicle);
+        }
+        debug!("planning thread done");
+    }
+
+    fn handle(&self, backend: &mut Backend, job: Job) {
+        let req = job.req;
+        let age = wire::now_stamp() - req.stamp;
+        if age > self.deadline_s {
+            self.stats.stale.fetch_add(1, Ordering::Relaxed);
+            warn!(
+                vehicle = %req.vehicle,
+                request_id = req.request_id,
+                reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, self.deadline_s * 1e3),
+                "request rejected, no plan"
+            );
+            return;
+        }
+        let scene = request_scene(&self.scene, &req);
+        let started = Instant::now();
+        let answer = match backend.plan(&scene, &req.pose.pose()) {
+            Ok(a) => a,
+            Err(reason) => {
+                self.stats.rejected.fetch_add(1, Ordering::Relaxed);
+                warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
+                return;
+            }
+        };
+        let planning_ms = started.elapsed().as_secs_f64() * 1e3;
+        let (status, trajectory, reason) = match answer {
+            Answer::Ok(t) => (PlanStatus::Ok, t, None),
+            Answer::Stop(r) => (PlanStatus::Stop, vec![], Some(r)),
+        };
+        let n = self.counter.fetch_add(1, Ordering::Relaxed) + 1;
+        let msg = PlanMsg {
+            v: wire::VERSION,
+            vehicle: req.vehicle.clone(),
+            plan_id: format!("{}-{n}", self.instance),
+            request_id: req.request_id,
+            request_stamp: req.stamp,
+            stamp: wire::now_stamp(),
+            status,
+            reason,
+            trajectory,
+            planning_ms,
+            planner: backend.name().into(),
+            server: self.instance.clone(),
+        };
+        if let Err(e) = wire::Validate::validate(&msg) {
+            // The planner made something the car would refuse: say so and send a stop instead.
+            error!(vehicle = %req.vehicle, error = %e, "planner output is not a valid plan; sending stop");
+            let stop = PlanMsg { status: PlanStatus::Stop, trajectory: vec![], reason: Some(format!("invalid planner output: {e}")), ..msg };
+            return self.publish(stop, job.waited);
+        }
+        self.publish(msg, job.waited);
+    }
+
+    fn publish(&self, msg: PlanMsg, waited: std::time::Duration) {
+        match msg.status {
+            PlanStatus::Ok => self.stats.plans_ok.fetch_add(1, Ordering::Relaxed),
+            PlanStatus::Stop => self.stats.plans_stop.fetch_add(1, Ordering::Relaxed),
+        };
+        let topic = wire::topic(&msg.vehicle, Channel::Plan);
+        if msg.status == PlanStatus::Stop {
+            info!(vehicle = %msg.vehicle, request_id = msg.request_id, reason = msg.reason.as_deref().unwrap_or(""), "stop plan");
+        } else {
+            debug!(
+                vehicle = %msg.vehicle,
+                request_id = msg.request_id,
+                points = msg.trajectory.len(),
+                planning_ms = msg.planning_ms,
+                queued_ms = waited.as_secs_f64() * 1e3,
+                "plan"
+            );
+        }
+        if let Err(e) = self.client.try_publish(topic, QoS::AtLeastOnce, false, wire::encode(&msg)) {
+            warn!(vehicle = %msg.vehicle, error = %e, "cannot publish the plan (client queue full or closed)");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::wire::{ObstacleObs, WirePose};
+
+    #[test]
+    fn request_scene_takes_goal_and_obstacles_from_the_request() {
+        let base = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let req = PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: 1,
+            stamp: 100.0,
+            scene: base.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
+            obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
+        };
+        let s = request_scene(&base, &req);
+        assert_eq!(s.goal, Pose::new(1.0, 2.0, 0.5));
+        assert_eq!(s.obstacles.len(), 1);
+        // Seen 1 s before the request: 0.4 m further west at the request's time (scene t = 0).
+        assert!((s.obstacles[0].pose_at(0.0).x - 2.6).abs() < 1e-9);
+        assert!((s.obstacles[0].pose_at(2.0).x - 1.8).abs() < 1e-9);
+    }
+
+    #[test]
+    fn hybrid_astar_backend_plans_and_refuses_bad_starts() {
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let mut o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        o.workers = 1;
+        let mut b = Backend::build(&o).unwrap();
+        let start = scene.start.unwrap();
+        match b.plan(&scene, &start).unwrap() {
+            Answer::Ok(t) => {
+                assert_eq!(t[0].t, 0.0);
+                assert!(t.len() > 10);
+            }
+            Answer::Stop(r) => panic!("stop: {r}"),
+        }
+        let outside = Pose::new(scene.bounds.x_max + 5.0, 0.0, 0.0);
+        let e = b.plan(&scene, &outside).err().unwrap();
+        assert!(e.contains("outside the bounds"), "{e}");
+    }
+}
