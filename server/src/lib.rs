@@ -27,3 +27,4 @@ pub mod quality_gate;
 pub mod astar;
 pub mod mppi;
 pub mod ompl;
+pub mod eval;

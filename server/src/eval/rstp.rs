@@ -1,0 +1,144 @@
+//! RSTP, RSTP-NSF and the plain Diffuser behind the [`Planner`] interface, for the evaluation.
+//!
+//! [`RstpPlanner::plan`] takes `&mut self` (the sampler keeps buffers), the trait `&self`: the
+//! adapter holds it in a [`Mutex`]. The planner plans to the scene's goal from times 0; queries to
+//! another goal plan on a copy of the scene with that goal, and the trajectory's times are shifted
+//! by the query's `t0` (the obstacles are predicted from `t0`). The Diffuser is the plain
+//! (non-energy) model alone: no obstacle term (it does not see the moving boxes), no filter.
+
+use crate::energy::LoadOptions;
+use crate::plan::{ModelPaths, PlanSettings, PlanStatus, RstpPlanner};
+use crate::planner::{PlanOutcome, PlanQuery, Planner};
+use rstp_proto::{Scene, Trajectory};
+use serde_json::json;
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// Which variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Variant {
+    /// The paper's planner: StM + DyM terms, the safety filter.
+    Rstp,
+    /// The safety filter off: the first candidate.
+    Nsf,
+    /// The plain diffusion model: no composition, no filter, the moving boxes unseen.
+    Diffuser,
+}
+
+/// The adapter (see the module docs).
+pub struct RstpAdapter {
+    inner: Mutex<RstpPlanner>,
+    scene: Scene,
+    settings: PlanSettings,
+    variant: Variant,
+    name: String,
+}
+
+impl std::fmt::Debug for RstpAdapter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RstpAdapter").field("name", &self.name).field("variant", &self.variant).finish()
+    }
+}
+
+impl RstpAdapter {
+    /// Load the bundles of `paths` for `scene` with `settings` (`no_filter` is set by the variant).
+    pub fn load(
+        scene: &Scene,
+        paths: &ModelPaths,
+        opts: &LoadOptions,
+        mut settings: PlanSettings,
+        variant: Variant,
+    ) -> Result<Self, crate::plan::PlanError> {
+        let mut scene = scene.clone();
+        match variant {
+            Variant::Rstp => settings.no_filter = false,
+            Variant::Nsf => settings.no_filter = true,
+            Variant::Diffuser => {
+                settings.no_filter = true;
+                scene.obstacles.clear();
+            }
+        }
+        let planner = RstpPlanner::load(paths, opts, settings.ddim)?;
+        let name = match variant {
+            Variant::Rstp => "rstp",
+            Variant::Nsf => "rstp-nsf",
+            Variant::Diffuser => "diffuser",
+        }
+        .to_string();
+        Ok(Self { inner: Mutex::new(planner), scene, settings, variant, name })
+    }
+
+    pub fn settings(&self) -> &PlanSettings {
+        &self.settings
+    }
+}
+
+impl Planner for RstpAdapter {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn plan(&self, query: &PlanQuery) -> PlanOutcome {
+        let started = Instant::now();
+        let mut settings = self.settings.clone();
+        settings.t0 = query.t0;
+        let other;
+        let scene = if query.goal.distance(&self.scene.goal) < 1e-9 && (query.goal.yaw - self.scene.goal.yaw).abs() < 1e-9 {
+            &self.scene
+        } else {
+            let mut s = self.scene.clone();
+            s.goal = query.goal;
+            other = s;
+            &other
+        };
+        let result = match self.inner.lock() {
+            Ok(mut p) => p.plan(scene, &query.start, &settings),
+            Err(_) => {
+                return PlanOutcome {
+                    path: None,
+                    trajectory: None,
+                    planning_time: started.elapsed(),
+                    failure: Some("the planner's lock was poisoned by an earlier panic".into()),
+                    stats: json!({ "planner": self.name, "error_kind": "poisoned" }),
+                }
+            }
+        };
+        let planning_time = started.elapsed();
+        match result {
+            Ok(r) => {
+                let stats = json!({
+                    "planner": self.name,
+                    "status": r.status,
+                    "batches": r.batches,
+                    "retries": r.retries,
+                    "inference_ms": r.timing_ms.inference,
+                    "filter_ms": r.timing_ms.filter,
+                    "total_ms": r.timing_ms.total,
+                    "obstacle_terms": r.obstacle_terms,
+                });
+                match (r.status, r.trajectory) {
+                    (PlanStatus::Ok, Some(t)) if !t.is_empty() => {
+                        let shifted = Trajectory::new(
+                            t.points.iter().map(|p| rstp_proto::TrajPoint { t: p.t + query.t0, ..*p }).collect(),
+                        );
+                        PlanOutcome { path: None, trajectory: Some(shifted), planning_time, failure: None, stats }
+                    }
+                    _ => PlanOutcome {
+                        path: None,
+                        trajectory: None,
+                        planning_time,
+                        failure: Some(format!("stop: no acceptable candidate in {} batch(es)", r.batches)),
+                        stats,
+                    },
+                }
+            }
+            Err(e) => PlanOutcome {
+                path: None,
+                trajectory: None,
+                planning_time,
+                failure: Some(e.to_string()),
+                stats: json!({ "planner": self.name, "error_kind": "error" }),
+            },
+        }
+    }
+}
