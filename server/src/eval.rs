@@ -25,6 +25,7 @@
 //! Variances are population variances; an empty sample gives null.
 
 pub mod mpc_track;
+pub mod cli;
 pub mod rstp;
 
 use crate::astar::{AStarConfig, AStarPlanner};

@@ -24,6 +24,13 @@ enum Command {
     Demo(rstp_server::demo::DemoArgs),
     /// The planning service on MQTT: answers plan requests of any number of vehicles.
     Serve(rstp_server::serve::ServeArgs),
+    /// Evaluate one planner over a start set: F.Rate, C.Rate, computation time, tracking error.
+    Eval(rstp_server::eval::cli::EvalArgs),
+    /// The paper's tables from evaluation runs.
+    Tables {
+        #[command(subcommand)]
+        command: rstp_server::eval::cli::TablesCommand,
+    },
     /// Generate demonstrations with the paper's MPC tracking Hybrid A* reference paths.
     Datagen(DatagenArgs),
     /// Write the test start sets D_A (uniform over the navigable area) and D_C (conflicting with
@@ -250,6 +257,14 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Plan(args) => plan(args),
+        Command::Eval(args) => {
+            rstp_server::eval::cli::run_cli(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Tables { command } => {
+            println!("{}", rstp_server::eval::cli::run_tables(&command)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Gate { command } => {
             println!("{}", rstp_server::quality_gate::run_cli(&command)?);
             Ok(ExitCode::SUCCESS)
