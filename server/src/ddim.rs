@@ -395,10 +395,20 @@ mod tests {
     use serde_json::Value;
 
     fn sampler() -> (Sampler, ModelId, ModelId) {
+        sampler_for(&stm_path(), &dym_path())
+    }
+
+    fn sampler_for(stm: &std::path::Path, dym: &std::path::Path) -> (Sampler, ModelId, ModelId) {
         let mut set = ModelSet::new();
-        let stm = set.add(EnergyModel::load(stm_path(), &LoadOptions::default()).unwrap());
-        let dym = set.add(EnergyModel::load(dym_path(), &LoadOptions::default()).unwrap());
+        let stm = set.add(EnergyModel::load(stm, &LoadOptions::default()).unwrap());
+        let dym = set.add(EnergyModel::load(dym, &LoadOptions::default()).unwrap());
         (Sampler::new(set, DdimConfig::default()).unwrap(), stm, dym)
+    }
+
+    /// The checked-in models (models/stm, models/dym).
+    fn checked_in() -> (std::path::PathBuf, std::path::PathBuf) {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        (root.join("stm/stm.manifest.json"), root.join("dym/dym.manifest.json"))
     }
 
     #[test]
@@ -698,6 +708,53 @@ mod tests {
 
     #[test]
     fn ddim_equivalence_with_python_live() {
+        live_equivalence((&stm_path(), &dym_path()), (&stm_path(), &dym_path()), TOL_LIVE);
+    }
+
+    /// The same on the trained models the server ships (models/): same noise in, same trajectories
+    /// out, StM alone and StM + DyM.
+    #[test]
+    fn ddim_equivalence_with_python_live_on_the_checked_in_models() {
+        let (stm, dym) = checked_in();
+        assert!(
+            stm.is_file() && dym.is_file(),
+            "{} / {} missing: the trained bundles are part of the repository (models/README.md)",
+            stm.display(),
+            dym.display()
+        );
+        live_equivalence((&stm, &dym), (&stm, &dym), TOL_LIVE);
+    }
+
+    /// The yardstick of issue 5: the Rust sampler on the checked-in ONNX bundles against the Python
+    /// reference sampler in eager PyTorch (autograd energy gradient) on the training checkpoints they
+    /// were exported from (models/training/NAME/step_N.pt, N = the manifest's training steps). Float
+    /// differences of ONNX Runtime vs PyTorch kernels (about 2e-6 per eps call at export) pass
+    /// through 8 DDIM steps: tolerance 1e-3 in the normalised space (about 3 mm).
+    #[test]
+    fn ddim_matches_eager_pytorch_on_the_checked_in_models() {
+        let (stm, dym) = checked_in();
+        let checkpoint = |manifest: &std::path::Path| {
+            let m: Value = serde_json::from_str(&std::fs::read_to_string(manifest).unwrap()).unwrap();
+            let name = m["name"].as_str().unwrap().to_string();
+            let steps = m["training"]["steps"].as_u64().unwrap();
+            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join(format!("../models/training/{name}/step_{steps:07}.pt"));
+            assert!(p.is_file(), "{}: the checkpoint {} was exported from is not checked in", manifest.display(), p.display());
+            p
+        };
+        let (ck_stm, ck_dym) = (checkpoint(&stm), checkpoint(&dym));
+        live_equivalence((&stm, &dym), (&ck_stm, &ck_dym), TOL);
+    }
+
+    /// Runs the Python reference sampler on `python` = (base, term) models and the Rust sampler on
+    /// `rust` = (StM, DyM) bundles with the same noise, and compares (StM alone, StM + 2 DyM terms,
+    /// DyM as its own base with the per-model rule).
+    fn live_equivalence(
+        rust: (&std::path::Path, &std::path::Path),
+        python: (&std::path::Path, &std::path::Path),
+        tol: f32,
+    ) {
+        let (stm_manifest, dym_manifest) = rust;
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let py = root.join(".venv/bin/python");
         if !py.exists() {
@@ -707,7 +764,7 @@ mod tests {
             );
             return;
         }
-        let (mut s, stm, dym) = sampler();
+        let (mut s, stm, dym) = sampler_for(stm_manifest, dym_manifest);
         let dir = tempfile::tempdir().unwrap();
         let l = s.horizon();
         let noise = standard_normal(2024, 4 * 4 * l);
@@ -755,7 +812,7 @@ mod tests {
             let input = dir.path().join("problem.json");
             let output = dir.path().join("result.json");
             std::fs::write(&input, problem.to_string()).unwrap();
-            let manifest = |n: &str| if n == "stm" { stm_path() } else { dym_path() };
+            let manifest = |n: &str| if n == "stm" { python.0 } else { python.1 };
             let mut cmd = std::process::Command::new(&py);
             cmd.current_dir(&root)
                 .env("PYTHONPATH", root.join("scripts"))
@@ -767,7 +824,7 @@ mod tests {
                 .arg(manifest(base))
                 .args(["--rule", rule, "--trace"]);
             if n_obs > 0 {
-                cmd.arg("--term-model").arg(dym_path());
+                cmd.arg("--term-model").arg(python.1);
             }
             let st = cmd.output().unwrap();
             if !st.status.success() {
@@ -784,7 +841,7 @@ mod tests {
                 "name": name, "rule": rule, "base": base, "t0": 0.0, "start": start, "goal": goal,
                 "obstacles": obs[..n_obs], "weights": weights,
             });
-            check_case(&mut s, stm, dym, &case, &result, TOL_LIVE);
+            check_case(&mut s, stm, dym, &case, &result, tol);
             checked += 1;
         }
         assert_eq!(checked, 3);
