@@ -27,6 +27,7 @@
 pub mod mpc_track;
 pub mod cli;
 pub mod rstp;
+pub mod tables;
 
 use crate::astar::{AStarConfig, AStarPlanner};
 use crate::hybrid_astar::HybridAStarConfig;

@@ -160,16 +160,264 @@ pub fn table2(args: &Table2Args) -> Result<String, EvalError> {
     Ok(md)
 }
 
+/// Where the RSTP bundles are (shared by the table commands).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ModelArgs {
+    /// Model bundles folder (stm + dym).
+    #[arg(long, default_value = crate::plan::DEFAULT_MODELS_DIR)]
+    pub models: PathBuf,
+    /// The base (StM) bundle (overrides --models).
+    #[arg(long)]
+    pub base: Option<PathBuf>,
+    /// The obstacle-conditioned (DyM) bundle (overrides --models).
+    #[arg(long)]
+    pub obstacle_model: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    fn paths(&self) -> Result<crate::plan::ModelPaths, EvalError> {
+        resolve_models(&self.models, self.base.as_deref(), self.obstacle_model.as_deref())
+            .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })
+    }
+}
+
+/// Arguments of `rstp-server tables table3`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Table3Args {
+    /// Composed scenes.
+    #[arg(long, default_values = ["scenes/cs1.toml", "scenes/cs2.toml"])]
+    pub scenes: Vec<PathBuf>,
+    #[arg(long, default_value = "data/test_sets/d_c.json")]
+    pub starts: PathBuf,
+    #[arg(long)]
+    pub limit: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Composition rule: shared (the paper's eq., base weight 1) or sum (base weight applies).
+    #[arg(long, default_value = "shared")]
+    pub rule: String,
+    /// The unconditional weight (rule sum only; the paper: 5).
+    #[arg(long, default_value_t = 1.0)]
+    pub base_weight: f32,
+    #[command(flatten)]
+    pub models: ModelArgs,
+    #[arg(long)]
+    pub md: Option<PathBuf>,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// Arguments of `rstp-server tables table4`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Table4Args {
+    #[arg(long, default_values = ["scenes/cs1.toml", "scenes/cs2.toml"])]
+    pub scenes: Vec<PathBuf>,
+    /// The planner (rstp, the paper's; any eval planner works).
+    #[arg(long, default_value = "rstp")]
+    pub planner: String,
+    /// Localization noise of the simulated car (m and rad).
+    #[arg(long, default_value_t = 0.01)]
+    pub noise: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub models: ModelArgs,
+    #[arg(long)]
+    pub md: Option<PathBuf>,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// Arguments of `rstp-server tables figures`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FiguresArgs {
+    /// Output folder of the SVGs.
+    #[arg(long, default_value = "docs/figures")]
+    pub out: PathBuf,
+    /// Scene of the trajectories figure.
+    #[arg(long, default_value = "scenes/ss.toml")]
+    pub scene: PathBuf,
+    /// Scene of the yaw-rate figure (composed).
+    #[arg(long, default_value = "scenes/cs1.toml")]
+    pub composed: PathBuf,
+    /// Start X,Y,YAW of both (default: the scene's start).
+    #[arg(long, allow_hyphen_values = true)]
+    pub start: Option<String>,
+    /// Planners drawn in the trajectories figure.
+    #[arg(long, value_delimiter = ',', default_value = "hybrid-astar,astar,mppi,rrtstar,bitstar,rstp")]
+    pub planners: Vec<String>,
+    /// Per-start CSVs of eval runs for the planning-time histogram.
+    #[arg(long)]
+    pub csv: Vec<PathBuf>,
+    #[arg(long, default_value_t = 1.0)]
+    pub ompl_budget: f64,
+    #[command(flatten)]
+    pub models: ModelArgs,
+}
+
 /// `rstp-server tables ...`.
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum TablesCommand {
     /// Table II: eval summaries side by side, M.RP against Hybrid A*.
     Table2(Table2Args),
+    /// Table III: composition weight sweep on D_C (F.Rate, computation time).
+    Table3(Table3Args),
+    /// Table IV: clearance along pure-pursuit runs with localization noise, three starts per scene.
+    Table4(Table4Args),
+    /// Figures: yaw-rate profiles per composition rule, planning-time histogram, trajectories.
+    Figures(FiguresArgs),
 }
 
-/// Runs a `tables` command; returns the Markdown it printed.
+fn load_scene(p: &std::path::Path) -> Result<rstp_proto::Scene, EvalError> {
+    rstp_proto::Scene::load(p).map_err(|e| EvalError::Scene(e.to_string()))
+}
+
+fn json_out<T: serde::Serialize>(path: &Option<PathBuf>, v: &T) -> Result<(), EvalError> {
+    if let Some(p) = path {
+        let text = serde_json::to_string_pretty(v).map_err(|e| EvalError::Io { path: p.display().to_string(), why: e.to_string() })?;
+        write_file(p, &(text + "\n"))?;
+    }
+    Ok(())
+}
+
+fn table3_cli(a: &Table3Args) -> Result<String, EvalError> {
+    use super::tables::{table3_markdown, table3_rows, Base};
+    let paths = a.models.paths()?;
+    let set = crate::test_sets::TestSet::load(&a.starts).map_err(|e| EvalError::Io { path: a.starts.display().to_string(), why: e.to_string() })?;
+    let starts: Vec<rstp_proto::Pose> = select_starts(&set.poses, a.limit, a.seed).iter().map(|s| s.pose).collect();
+    let settings = crate::plan::PlanSettings {
+        seed: a.seed,
+        rule: a.rule.parse().map_err(|e: String| EvalError::Planner { planner: "rstp".into(), why: e })?,
+        ..Default::default()
+    };
+    let opts = crate::energy::LoadOptions { intra_threads: 1, ..Default::default() };
+    let mut rows = Vec::new();
+    let total = (a.scenes.len() * 2 * 4 * starts.len()) as u64;
+    let bar = indicatif::ProgressBar::new(total);
+    let mut offset = 0u64;
+    for sp in &a.scenes {
+        let scene = load_scene(sp)?;
+        for base in [Base::UncondDynamic, Base::UncondStatic] {
+            let o = offset;
+            rows.extend(table3_rows(&scene, &starts, &paths, base, &settings, a.base_weight, &opts, &|n| {
+                bar.set_position(o + n as u64);
+                if bar.is_hidden() && n % 20 == 0 {
+                    tracing::info!(done = o + n as u64, of = total, "table3 progress");
+                }
+            })?);
+            offset += 4 * starts.len() as u64;
+        }
+    }
+    bar.finish_and_clear();
+    let md = table3_markdown(&rows);
+    if let Some(p) = &a.md {
+        write_file(p, &md)?;
+    }
+    json_out(&a.json, &rows)?;
+    Ok(md)
+}
+
+fn table4_cli(a: &Table4Args) -> Result<String, EvalError> {
+    use super::tables::{table4_markdown, table4_rows, TABLE4_STARTS};
+    let planner: PlannerName = a.planner.parse()?;
+    let mut rows = Vec::new();
+    for (k, sp) in a.scenes.iter().enumerate() {
+        let scene = load_scene(sp)?;
+        let starts = TABLE4_STARTS.iter().find(|(n, _)| *n == scene.name).map(|(_, s)| *s).unwrap_or(TABLE4_STARTS[k.min(1)].1);
+        let mut cfg = EvalConfig::new(planner, Tracker::PurePursuit);
+        cfg.seed = a.seed;
+        if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
+            cfg.models.rstp = Some(a.models.paths()?);
+        }
+        let built = build_planner(&scene, &cfg)?;
+        rows.extend(table4_rows(&scene, built.as_ref(), &starts, a.noise, a.seed)?);
+    }
+    let md = table4_markdown(&rows);
+    if let Some(p) = &a.md {
+        write_file(p, &md)?;
+    }
+    json_out(&a.json, &rows)?;
+    Ok(md)
+}
+
+/// The `ct_s` column of a per-start CSV written by `eval --csv`.
+fn csv_times(p: &std::path::Path) -> Result<(String, Vec<f64>), EvalError> {
+    let text = std::fs::read_to_string(p).map_err(|e| EvalError::Io { path: p.display().to_string(), why: e.to_string() })?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = header.iter().position(|h| *h == "ct_s").ok_or_else(|| EvalError::Io { path: p.display().to_string(), why: "no ct_s column".into() })?;
+    let mut name = String::new();
+    let mut v = Vec::new();
+    for l in lines {
+        // ct_s comes before any quoted field except `failure`; split respecting quotes.
+        let mut fields = Vec::new();
+        let (mut cur, mut quoted) = (String::new(), false);
+        for ch in l.chars() {
+            match ch {
+                '"' => quoted = !quoted,
+                ',' if !quoted => fields.push(std::mem::take(&mut cur)),
+                c => cur.push(c),
+            }
+        }
+        fields.push(cur);
+        if name.is_empty() {
+            name = fields.first().cloned().unwrap_or_default();
+        }
+        if let Some(x) = fields.get(col).and_then(|f| f.parse::<f64>().ok()) {
+            v.push(x);
+        }
+    }
+    Ok((name, v))
+}
+
+fn figures_cli(a: &FiguresArgs) -> Result<String, EvalError> {
+    use super::tables::{histogram, trajectories_figure, yaw_rate_figure};
+    let mut notes = Vec::new();
+    let scene = load_scene(&a.scene)?;
+    let start = match &a.start {
+        Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| EvalError::Scene(format!("--start: {e}")))?,
+        None => scene.start.ok_or_else(|| EvalError::Scene(format!("scene {} has no [start]; pass --start", scene.name)))?,
+    };
+    let models = a.models.paths().ok();
+    let mut cfg = EvalConfig::new(PlannerName::HybridAStar, Tracker::Mpc);
+    cfg.ompl.time_budget_s = a.ompl_budget;
+    cfg.models.rstp = models.clone();
+    let planners = a.planners.iter().map(|p| p.parse::<PlannerName>()).collect::<Result<Vec<_>, _>>()?;
+    let (pic, n) = trajectories_figure(&scene, &start, &cfg, &planners)?;
+    let path = a.out.join(format!("trajectories_{}.svg", scene.name));
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| EvalError::Io { path: dir.display().to_string(), why: e.to_string() })?;
+    }
+    pic.save(&path).map_err(|e| EvalError::Io { path: path.display().to_string(), why: e.to_string() })?;
+    notes.push(format!("{}: {}", path.display(), n.join("; ")));
+    if !a.csv.is_empty() {
+        let samples = a.csv.iter().map(|p| csv_times(p)).collect::<Result<Vec<_>, _>>()?;
+        let svg = histogram("Planning time per start", "computation time (s)", &samples, 24);
+        let p = a.out.join("planning_time_histogram.svg");
+        write_file(&p, &svg)?;
+        notes.push(format!("{}: {} planners", p.display(), samples.len()));
+    }
+    match &models {
+        Some(m) => {
+            let composed = load_scene(&a.composed)?;
+            let cstart = composed.start.unwrap_or(start);
+            let opts = crate::energy::LoadOptions { intra_threads: 1, ..Default::default() };
+            let svg = yaw_rate_figure(&composed, &cstart, m, &crate::plan::PlanSettings::default(), &opts)?;
+            let p = a.out.join(format!("yaw_rate_{}.svg", composed.name));
+            write_file(&p, &svg)?;
+            notes.push(format!("{}: shared / per_model / sum", p.display()));
+        }
+        None => notes.push("yaw-rate figure: no model bundles (needs stm + dym)".into()),
+    }
+    Ok(notes.join("\n"))
+}
+
+/// Runs a `tables` command; returns the Markdown (or notes) it printed.
 pub fn run_tables(cmd: &TablesCommand) -> Result<String, EvalError> {
     match cmd {
         TablesCommand::Table2(a) => table2(a),
+        TablesCommand::Table3(a) => table3_cli(a),
+        TablesCommand::Table4(a) => table4_cli(a),
+        TablesCommand::Figures(a) => figures_cli(a),
     }
 }
