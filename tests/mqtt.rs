@@ -298,3 +298,31 @@ fn demo_without_models_says_how_to_make_them() {
     assert!(!out.status.success());
     assert!(stderr.contains("train the models with `bash scripts/train-models.sh`"), "{stderr}");
 }
+
+#[test]
+fn documented_acls_keep_each_car_to_its_own_topics() {
+    let dir = tempfile::tempdir().unwrap();
+    let passwd = dir.path().join("rstp.passwd");
+    for (i, user) in ["planner", "car1", "car2"].iter().enumerate() {
+        let mut cmd = std::process::Command::new("mosquitto_passwd");
+        if i == 0 {
+            cmd.arg("-c");
+        }
+        let st = cmd.args(["-b", &passwd.display().to_string(), user, &format!("pw-{user}")]).status().expect("mosquitto_passwd (Debian mosquitto)");
+        assert!(st.success());
+    }
+    let acl = rstp_tests::repo().join("docs/mosquitto/rstp.acl");
+    let m = Mosquitto::start_with(&format!("allow_anonymous false\npassword_file {}\nacl_file {}\n", passwd.display(), acl.display()));
+    let spy = MqttProbe::connect_as(m.port, &["rstp/v1/car1/plan", "rstp/v1/car1/pose"], Some(("car2", "pw-car2")));
+    let own = MqttProbe::connect_as(m.port, &["rstp/v1/car1/plan"], Some(("car1", "pw-car1")));
+    let _srv = server(&m, "ss.toml", &["--username", "planner", "--password", "pw-planner", "--share-group", "planners"]);
+    let mut c = car(&m, "car1", "ss.toml", &["--username", "car1", "--password", "pw-car1"]);
+    let r = report(&mut c, Duration::from_secs(70));
+    assert_reached(&r, "car1 with credentials and ACLs");
+    assert!(!own.on("rstp/v1/car1/plan").is_empty(), "car1's own account cannot read its plans");
+    assert!(spy.on("rstp/v1/car1/plan").is_empty() && spy.on("rstp/v1/car1/pose").is_empty(), "car2 read car1's topics");
+    // A car without its password is refused: it never gets a plan.
+    let mut intruder = car(&m, "car2", "ss.toml", &["--username", "car2", "--password", "wrong", "--timeout", "3"]);
+    let r = report(&mut intruder, Duration::from_secs(20));
+    assert_eq!(r["plans"], 0, "{r}");
+}

@@ -191,12 +191,17 @@ pub struct Mosquitto {
 
 impl Mosquitto {
     pub fn start() -> Mosquitto {
+        Self::start_with("allow_anonymous true\n")
+    }
+
+    /// With extra configuration lines (authentication, ACLs) instead of anonymous access.
+    pub fn start_with(auth: &str) -> Mosquitto {
         let dir = tempfile::tempdir().expect("tempdir");
         let port = free_port();
         let conf = dir.path().join("mosquitto.conf");
         std::fs::write(
             &conf,
-            format!("listener {port} 127.0.0.1\nallow_anonymous true\nset_tcp_nodelay true\npersistence false\nlog_dest stderr\nlog_type error\nlog_type warning\n"),
+            format!("per_listener_settings false\nlistener {port} 127.0.0.1\n{auth}set_tcp_nodelay true\npersistence false\nlog_dest stderr\nlog_type error\nlog_type warning\n"),
         )
         .expect("write mosquitto.conf");
         let mut m = Mosquitto { port, proc: None, conf, _dir: dir };
@@ -249,12 +254,20 @@ pub struct MqttProbe {
 
 impl MqttProbe {
     pub fn connect(port: u16, filters: &[&str]) -> MqttProbe {
+        Self::connect_as(port, filters, None)
+    }
+
+    /// With a username and password.
+    pub fn connect_as(port: u16, filters: &[&str], login: Option<(&str, &str)>) -> MqttProbe {
         use rumqttc::v5::mqttbytes::v5::Packet;
         use rumqttc::v5::mqttbytes::QoS;
         use rumqttc::v5::{Client, Event, MqttOptions};
         let mut o = MqttOptions::new(format!("probe-{}-{port}-{:?}", std::process::id(), Instant::now()), "127.0.0.1", port);
         o.set_keep_alive(Duration::from_secs(5));
         o.set_max_packet_size(Some(1 << 20));
+        if let Some((u, p)) = login {
+            o.set_credentials(u, p);
+        }
         let mut net = rumqttc::NetworkOptions::new();
         net.set_tcp_nodelay(true);
         o.set_network_options(net);

@@ -749,6 +749,7 @@ pub struct RunArgs {
     pub pose_timeout_ms: f64,
     #[arg(long)]
     pub username: Option<String>,
+    /// Password (default: the environment variable RSTP_MQTT_PASSWORD).
     #[arg(long)]
     pub password: Option<String>,
     /// Print the run report as one JSON object.
@@ -779,7 +780,7 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     let scene_name = scene.as_ref().map(|s| s.name.clone()).ok_or_else(|| RunError::Config("--scene is needed (the server checks the scene name)".into()))?;
     let mut o = RunOptions::new(broker, &args.vehicle, &scene_name, goal);
     o.username = args.username.clone();
-    o.password = args.password.clone();
+    o.password = args.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
