@@ -2,7 +2,9 @@
 # Installs everything the demo and the tests need on a fresh machine (idempotent):
 #   * the Python virtual environment in .venv with CasADi (the MPC cross-check against IPOPT) and
 #     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests);
-# Later parts add the ONNX Runtime library and mosquitto here.
+#   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
+#     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root).
+# Later parts add the ONNX Runtime library here.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
@@ -13,4 +15,13 @@ for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt
     .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
   fi
 done
+if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
+  echo "install-deps: installing mosquitto (apt-get)"
+  SUDO=""
+  if [ "$(id -u)" -ne 0 ]; then
+    SUDO="sudo"
+  fi
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mosquitto
+fi
 echo "install-deps: ok"
