@@ -413,6 +413,11 @@ pub struct LoadOptions {
     pub device: Device,
     /// Intra-op threads (0 = ONNX Runtime's default, all cores). Default 1, as the Python reference.
     pub intra_threads: usize,
+    /// ONNX Runtime sessions of the bundle (default 1). With more, one eps call splits its rows
+    /// into that many contiguous parts and runs them at once on as many threads, one session each:
+    /// on a CPU with few cores this beats intra-op threads at the planner's small batches (each row's
+    /// result is the same either way). Memory: one copy of the weights per session (about 5 MB).
+    pub sessions: usize,
     /// Refuse a bundle of another horizon.
     pub expect_horizon: Option<usize>,
     /// Refuse a bundle of another kind.
@@ -424,10 +429,17 @@ impl Default for LoadOptions {
         Self {
             device: Device::Cpu,
             intra_threads: 1,
+            sessions: 1,
             expect_horizon: None,
             expect_kind: None,
         }
     }
+}
+
+/// The planner's default number of sessions per model: the cores this process may use, at most 8
+/// (the candidate batch).
+pub fn default_sessions() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 8)
 }
 
 /// Candidate locations of the ONNX Runtime library: `ORT_DYLIB_PATH` if set, else the venv's wheel
@@ -491,7 +503,8 @@ fn dtype_name(t: TensorElementType) -> &'static str {
 
 /// One loaded bundle: an ONNX Runtime session plus its manifest.
 pub struct EnergyModel {
-    session: Session,
+    /// One or more sessions of the same graph; a call's rows are split across them (parallel).
+    sessions: Vec<Session>,
     manifest: Manifest,
     manifest_path: PathBuf,
     onnx_path: PathBuf,
@@ -572,33 +585,40 @@ impl EnergyModel {
             path: op.clone(),
             msg,
         };
-        let mut builder = Session::builder(env).map_err(|e| load(e.to_string()))?;
-        builder = builder
-            .with_intra_threads(opts.intra_threads)
-            .map_err(|e| load(e.to_string()))?;
-        builder = builder
-            .with_inter_threads(1)
-            .map_err(|e| load(e.to_string()))?;
-        if let Device::Cuda { device_id } = opts.device {
-            let ep = CUDA::default()
-                .with_device_id(device_id)
-                .build()
-                .error_on_failure();
-            builder =
-                builder
-                    .with_execution_providers([ep])
-                    .map_err(|e| EnergyError::Provider {
-                        path: op.clone(),
-                        provider: format!("CUDAExecutionProvider (device {device_id})"),
-                        msg: e.to_string(),
-                    })?;
+        if opts.sessions == 0 {
+            return Err(load("sessions must be at least 1".into()));
         }
-        let session = builder
-            .commit_from_file(&onnx_path)
-            .map_err(|e| load(e.to_string()))?;
-        check_session_interface(&session, &manifest, &op)?;
+        let make_session = || -> Result<Session, EnergyError> {
+            let mut builder = Session::builder(env).map_err(|e| load(e.to_string()))?;
+            builder = builder
+                .with_intra_threads(opts.intra_threads)
+                .map_err(|e| load(e.to_string()))?;
+            builder = builder
+                .with_inter_threads(1)
+                .map_err(|e| load(e.to_string()))?;
+            if let Device::Cuda { device_id } = opts.device {
+                let ep = CUDA::default()
+                    .with_device_id(device_id)
+                    .build()
+                    .error_on_failure();
+                builder =
+                    builder
+                        .with_execution_providers([ep])
+                        .map_err(|e| EnergyError::Provider {
+                            path: op.clone(),
+                            provider: format!("CUDAExecutionProvider (device {device_id})"),
+                            msg: e.to_string(),
+                        })?;
+            }
+            let session = builder
+                .commit_from_file(&onnx_path)
+                .map_err(|e| load(e.to_string()))?;
+            check_session_interface(&session, &manifest, &op)?;
+            Ok(session)
+        };
+        let sessions = (0..opts.sessions).map(|_| make_session()).collect::<Result<Vec<_>, _>>()?;
         let mut model = EnergyModel {
-            session,
+            sessions,
             manifest,
             manifest_path,
             onnx_path,
@@ -616,7 +636,7 @@ impl EnergyModel {
             })?;
         model.calls = 0;
         tracing::info!(model = %model.manifest.name, kind = ?model.manifest.kind, onnx = %op, device = ?opts.device,
-            threads = opts.intra_threads, "model bundle loaded");
+            threads = opts.intra_threads, sessions = opts.sessions, "model bundle loaded");
         Ok(model)
     }
 
@@ -690,41 +710,70 @@ impl EnergyModel {
                 )));
             }
         }
-        let run = |msg: String| EnergyError::Run {
-            model: self.manifest.name.clone(),
-            msg,
-        };
-        let t_tau = TensorRef::from_array_view(([b, 4, l], tau)).map_err(|e| run(e.to_string()))?;
-        let t_time = TensorRef::from_array_view(([b], time)).map_err(|e| run(e.to_string()))?;
-        let t_cond =
-            TensorRef::from_array_view(([b, 2, l], cond)).map_err(|e| run(e.to_string()))?;
-        let t_mask = TensorRef::from_array_view(([b], mask)).map_err(|e| run(e.to_string()))?;
-        let name = self.manifest.name.clone();
-        let outputs = self
-            .session
-            .run(ort::inputs!["tau" => t_tau, "time" => t_time, "cond" => t_cond, "mask" => t_mask])
-            .map_err(|e| EnergyError::Run {
-                model: name.clone(),
-                msg: e.to_string(),
+        let name = self.manifest.name.as_str();
+        let k = self.sessions.len().min(b);
+        if k <= 1 {
+            run_rows(&mut self.sessions[0], name, l, tau, time, cond, mask, out)?;
+        } else {
+            // Contiguous row ranges, the first `b % k` one row longer.
+            let (base, extra) = (b / k, b % k);
+            let mut jobs = Vec::with_capacity(k);
+            let (mut tau, mut time, mut cond, mut mask, mut out) = (tau, time, cond, mask, &mut *out);
+            for (i, session) in self.sessions.iter_mut().take(k).enumerate() {
+                let n = base + usize::from(i < extra);
+                let (t0, t1) = tau.split_at(n * 4 * l);
+                let (m0, m1) = time.split_at(n);
+                let (c0, c1) = cond.split_at(n * 2 * l);
+                let (k0, k1) = mask.split_at(n);
+                let (o0, o1) = std::mem::take(&mut out).split_at_mut(n * 4 * l);
+                jobs.push((session, t0, m0, c0, k0, o0));
+                (tau, time, cond, mask, out) = (t1, m1, c1, k1, o1);
+            }
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = jobs
+                    .into_iter()
+                    .map(|(session, t, m, c, k, o)| scope.spawn(move || run_rows(session, name, l, t, m, c, k, o)))
+                    .collect();
+                handles.into_iter().try_for_each(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(EnergyError::Run { model: name.to_string(), msg: "an inference thread panicked".into() })
+                    })
+                })
             })?;
-        let (shape, data) =
-            outputs["eps"]
-                .try_extract_tensor::<f32>()
-                .map_err(|e| EnergyError::Run {
-                    model: name.clone(),
-                    msg: e.to_string(),
-                })?;
-        let want = [b as i64, 4, l as i64];
-        if shape[..] != want[..] || data.len() != out.len() {
-            return Err(EnergyError::Run {
-                model: name,
-                msg: format!("eps has shape {shape}, {want:?} expected"),
-            });
         }
-        out.copy_from_slice(data);
         self.calls += 1;
         Ok(())
     }
+}
+
+/// One ONNX Runtime call on `session` for the rows of `tau` (lengths checked by the caller).
+#[allow(clippy::too_many_arguments)]
+fn run_rows(
+    session: &mut Session,
+    name: &str,
+    l: usize,
+    tau: &[f32],
+    time: &[i64],
+    cond: &[f32],
+    mask: &[f32],
+    out: &mut [f32],
+) -> Result<(), EnergyError> {
+    let b = time.len();
+    let run = |msg: String| EnergyError::Run { model: name.to_string(), msg };
+    let t_tau = TensorRef::from_array_view(([b, 4, l], tau)).map_err(|e| run(e.to_string()))?;
+    let t_time = TensorRef::from_array_view(([b], time)).map_err(|e| run(e.to_string()))?;
+    let t_cond = TensorRef::from_array_view(([b, 2, l], cond)).map_err(|e| run(e.to_string()))?;
+    let t_mask = TensorRef::from_array_view(([b], mask)).map_err(|e| run(e.to_string()))?;
+    let outputs = session
+        .run(ort::inputs!["tau" => t_tau, "time" => t_time, "cond" => t_cond, "mask" => t_mask])
+        .map_err(|e| run(e.to_string()))?;
+    let (shape, data) = outputs["eps"].try_extract_tensor::<f32>().map_err(|e| run(e.to_string()))?;
+    let want = [b as i64, 4, l as i64];
+    if shape[..] != want[..] || data.len() != out.len() {
+        return Err(run(format!("eps has shape {shape}, {want:?} expected")));
+    }
+    out.copy_from_slice(data);
+    Ok(())
 }
 
 /// The manifest's inputs/outputs must be the model interface at its horizon.
@@ -880,6 +929,28 @@ pub(crate) mod tests {
         .unwrap();
         assert_eq!(dym.kind(), ModelKind::ObstacleConditioned);
         assert!(dym.is_conditional());
+    }
+
+    #[test]
+    fn energy_parallel_sessions_give_the_rows_of_one_session() {
+        let one = LoadOptions::default();
+        let three = LoadOptions { sessions: 3, ..LoadOptions::default() };
+        let mut a = EnergyModel::load(dym_path(), &one).unwrap();
+        let mut b = EnergyModel::load(dym_path(), &three).unwrap();
+        let l = a.horizon();
+        for rows in [1usize, 2, 5, 8] {
+            let tau = crate::ddim::standard_normal(rows as u64, rows * 4 * l);
+            let cond = crate::ddim::standard_normal(99, rows * 2 * l);
+            let time: Vec<i64> = (0..rows as i64).map(|i| (i * 13) % 100).collect();
+            let mask: Vec<f32> = (0..rows).map(|i| (i % 2) as f32).collect();
+            let (mut oa, mut ob) = (vec![0.0f32; rows * 4 * l], vec![1.0f32; rows * 4 * l]);
+            a.eps(&tau, &time, &cond, &mask, &mut oa).unwrap();
+            b.eps(&tau, &time, &cond, &mask, &mut ob).unwrap();
+            let err = oa.iter().zip(&ob).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(err <= 1e-6, "{rows} rows: {err}");
+        }
+        assert_eq!(b.calls(), 4);
+        assert!(EnergyModel::load(dym_path(), &LoadOptions { sessions: 0, ..one }).is_err());
     }
 
     #[test]

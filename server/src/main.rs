@@ -103,6 +103,10 @@ struct PlanArgs {
     /// ONNX Runtime intra-op threads per model call (0 = all cores).
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// ONNX Runtime sessions per model: each call's candidates are split across them and run in
+    /// parallel, one thread each (default: the machine's cores, at most 8 = the batch).
+    #[arg(long)]
+    sessions: Option<usize>,
 }
 
 #[derive(clap::Args)]
@@ -230,7 +234,8 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
     // Bad input is refused before the models are loaded.
     p::check_start(&scene, &start, settings.t0)?;
     let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;
-    let opts = rstp_server::energy::LoadOptions { intra_threads: args.threads, ..Default::default() };
+    let sessions = args.sessions.unwrap_or_else(rstp_server::energy::default_sessions);
+    let opts = rstp_server::energy::LoadOptions { intra_threads: args.threads, sessions, ..Default::default() };
     let mut planner = RstpPlanner::load(&paths, &opts, settings.ddim)?;
     let result = planner.plan(&scene, &start, &settings)?;
     let report = PlanReport::new(&planner, &scene, &start, &settings, &result);
