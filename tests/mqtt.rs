@@ -326,3 +326,54 @@ fn documented_acls_keep_each_car_to_its_own_topics() {
     let r = report(&mut intruder, Duration::from_secs(20));
     assert_eq!(r["plans"], 0, "{r}");
 }
+
+#[test]
+fn udp_backend_commands_the_car_from_plans_and_stops_when_the_pose_stops() {
+    use std::net::UdpSocket;
+    let m = Mosquitto::start();
+    let _srv = server(&m, "ss.toml", &[]);
+    // The car's driver: sends the start pose, reads the Ackermann commands.
+    let driver = UdpSocket::bind("127.0.0.1:0").unwrap();
+    driver.set_read_timeout(Some(Duration::from_millis(5))).unwrap();
+    let listen = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap(); // a free port, released
+    let args: Vec<String> = [
+        "run", "--broker", &m.url(), "--vehicle", "udpcar", "--backend", "udp", "--scene", &scene("ss.toml").display().to_string(),
+        "--udp-listen", &listen.to_string(), "--udp-send", &driver.local_addr().unwrap().to_string(), "--timeout", "8", "--json",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let mut onboard = Proc::spawn("rstp-onboard", &bin("rstp-onboard", "rstp-onboard"), &args);
+    let mut cmds: Vec<Value> = vec![];
+    let mut buf = [0u8; 4096];
+    let posing_until = Instant::now() + Duration::from_secs(5);
+    let mut moved_at = None;
+    while Instant::now() < posing_until {
+        let _ = driver.send_to(br#"{"x": 0.86, "y": 0.03, "yaw": 0.0, "speed": 0.0}"#, listen);
+        while let Ok(n) = driver.recv(&mut buf) {
+            let c: Value = serde_json::from_slice(&buf[..n]).unwrap();
+            if c["stop"] == Value::Bool(false) && c["speed"].as_f64().unwrap() > 0.0 && moved_at.is_none() {
+                moved_at = Some(Instant::now());
+            }
+            cmds.push(c);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(moved_at.is_some(), "no driving command from the plans: {:?}", cmds.last());
+    // The pose stops coming: within the 200 ms pose timeout (+ a tick) the command is a stop.
+    let silent = Instant::now();
+    let mut stopped_at = None;
+    while silent.elapsed() < Duration::from_secs(2) && stopped_at.is_none() {
+        if let Ok(n) = driver.recv(&mut buf) {
+            let c: Value = serde_json::from_slice(&buf[..n]).unwrap();
+            if c["stop"] == Value::Bool(true) && c["speed"] == 0.0 {
+                assert!(c["reason"].as_str().unwrap().contains("no fresh pose"), "{c}");
+                stopped_at = Some(silent.elapsed());
+            }
+        }
+    }
+    let d = stopped_at.expect("the car was not stopped when its pose stopped");
+    assert!(d <= Duration::from_millis(300), "stopped {d:?} after the last pose");
+    let r = report(&mut onboard, Duration::from_secs(20));
+    assert!(r["plans"].as_u64().unwrap() >= 1, "{r}");
+}
