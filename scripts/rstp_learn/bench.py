@@ -1,10 +1,15 @@
 """Short timing measurements (no training run).
 
     python -m rstp_learn.bench [--train-steps 5] [--batch 64] [--ort BUNDLE ...] [--threads 1] [--device cpu]
+    python -m rstp_learn.bench --train-steps 0 --sampler STM [DYM] [--repeats 10]
 
 Prints the training throughput (samples/s of the energy model's training step: forward, eps by
 autograd with create_graph, backward, Adam) on synthetic data, and the time of one eps call in
 onnxruntime at batch sizes 1, 8, 16, 24 for each given bundle (median and min of repeated calls).
+--sampler times the reference sampler's planning call (8 DDIM steps, 8 candidates, start and goal
+inpainted): STM alone and, with DYM, STM + one DyM term (the shared rule), for checkpoints (eager
+PyTorch, the yardstick) or bundles (onnxruntime); scripts/bench-planning.sh runs it beside the Rust
+benchmark.
 """
 from __future__ import annotations
 
@@ -78,6 +83,34 @@ def bench_ort(bundle: str, batches=(1, 8, 16, 24), repeats: int = 20, threads: i
     return out
 
 
+def bench_sampler(stm: str, dym: str | None, repeats: int = 10, threads: int = 1) -> dict:
+    from rstp_learn.diffusion import Term, ddim_sample
+    from rstp_learn.sample import load_model
+    base = load_model(stm, threads=threads)
+    cases = [("stm", [])]
+    if dym:
+        d = load_model(dym, threads=threads)
+        obs = torch.zeros(2, base.horizon)
+        obs[0] = torch.linspace(0.3, -0.2, base.horizon)
+        obs[1] = -0.1
+        cases.append(("stm+dym", [Term(d.eps, obs, 1.0)]))
+    g = torch.Generator().manual_seed(0)
+    start = torch.tensor([-0.6, -0.5, 1.0, 0.0])
+    goal = torch.tensor([0.3, 0.4, 1.0, 0.0])
+    sched = Schedule(base.T)
+    out = {"backend": base.backend, "base": base.source}
+    for name, terms in cases:
+        ts = []
+        for i in range(repeats + 1):
+            x_T = torch.randn((8, 4, base.horizon), generator=g)
+            t0 = time.perf_counter()
+            ddim_sample(base.eps, terms, x_T, start, goal, sched, steps=8)
+            if i > 0:  # the first call warms up
+                ts.append(time.perf_counter() - t0)
+        out[name] = {"median_ms": 1e3 * float(np.median(ts)), "min_ms": 1e3 * float(np.min(ts)), "n": repeats}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--train-steps", type=int, default=5, help="0 = skip the training measurement")
@@ -88,12 +121,16 @@ def main(argv=None) -> int:
     ap.add_argument("--ort", nargs="*", default=[], help="bundle manifests / .onnx files to time")
     ap.add_argument("--threads", type=int, default=1, help="torch and onnxruntime intra-op threads")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--sampler", nargs="+", metavar="MODEL", help="STM [DYM]: time the reference sampler")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     res = {"torch_threads": a.threads}
     if a.train_steps > 0:
         res["training"] = bench_training(a.param, a.conditional, a.train_steps, a.batch, a.device)
     res["ort"] = [bench_ort(b, repeats=a.repeats, threads=a.threads) for b in a.ort]
+    if a.sampler:
+        res["sampler"] = bench_sampler(a.sampler[0], a.sampler[1] if len(a.sampler) > 1 else None,
+                                       repeats=min(a.repeats, 10), threads=a.threads)
     print(json.dumps(res, indent=1))
     return 0
 

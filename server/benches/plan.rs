@@ -1,0 +1,52 @@
+//! Benchmark of one full RSTP planning call (issue 5, item 7): 8 candidates, 8 DDIM steps, the
+//! safety filter, on the checked-in models — SS with StM alone, CS_1 with StM + one DyM term — for
+//! 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`), so
+//! the figure is the paper's "one planning cycle" whether the filter accepts or not.
+//!
+//! `cargo bench -p rstp-server --bench plan`; `scripts/bench-planning.sh` runs it beside the Python
+//! reference sampler. Targets on the 2-core build machine: SS median <= 120 ms, CS_1 <= 210 ms.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use rstp_proto::Scene;
+use rstp_server::ddim::DdimConfig;
+use rstp_server::energy::LoadOptions;
+use rstp_server::plan::{resolve_models, PlanSettings, RstpPlanner};
+use rstp_server::safety_filter::SafetyFilterSettings;
+use std::hint::black_box;
+use std::path::Path;
+
+fn bench(c: &mut Criterion) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let paths = resolve_models(&root.join("models"), None, None).expect("models/stm and models/dym");
+    for sessions in [1usize, 2] {
+        let opts = LoadOptions { sessions, ..LoadOptions::default() };
+        let mut planner = RstpPlanner::load(&paths, &opts, DdimConfig::default()).expect("load models");
+        let mut g = c.benchmark_group(format!("plan_8x8_sessions{sessions}"));
+        g.sample_size(10);
+        for (name, file) in [("ss_stm", "scenes/ss.toml"), ("cs1_stm+dym", "scenes/cs1.toml")] {
+            let scene = Scene::load(&root.join(file)).expect("scene");
+            let start = scene.start.expect("scene start");
+            let mut filter = SafetyFilterSettings::paper(&scene.vehicle);
+            filter.n_retry = 1;
+            filter.dt = planner.dt();
+            let settings = PlanSettings { filter: Some(filter), ..PlanSettings::default() };
+            let r = planner.plan(&scene, &start, &settings).expect("plan");
+            eprintln!(
+                "sessions {sessions}, {name}: status {:?}, inference {:.1} ms, filter {:.2} ms, total {:.1} ms",
+                r.status, r.timing_ms.inference, r.timing_ms.filter, r.timing_ms.total
+            );
+            let mut seed = 0;
+            g.bench_function(name, |b| {
+                b.iter(|| {
+                    seed += 1;
+                    let s = PlanSettings { seed, ..settings.clone() };
+                    black_box(planner.plan(&scene, &start, &s).expect("plan"))
+                })
+            });
+        }
+        g.finish();
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
