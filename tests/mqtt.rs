@@ -377,3 +377,21 @@ fn udp_backend_commands_the_car_from_plans_and_stops_when_the_pose_stops() {
     let r = report(&mut onboard, Duration::from_secs(20));
     assert!(r["plans"].as_u64().unwrap() >= 1, "{r}");
 }
+
+#[test]
+fn a_stop_plan_holds_the_car_and_its_status_says_why() {
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/status"]);
+    let _srv = server(&m, "ss.toml", &[]);
+    // A goal inside the map's obstacles: every plan is a stop.
+    let mut c = car(&m, "car1", "ss.toml", &["--goal", "0.5,3.0,0", "--timeout", "4"]);
+    let r = report(&mut c, Duration::from_secs(30));
+    assert!(r["plans_stop"].as_u64().unwrap() >= 1 && r["plans_stop"] == r["plans"], "{r}");
+    assert_eq!(r["plans_adopted"], 0);
+    let p = r["final_pose"].clone();
+    assert!((p["x"].as_f64().unwrap() - 0.86).abs() < 1e-6 && (p["y"].as_f64().unwrap() - 0.03).abs() < 1e-6, "the car moved: {p}");
+    let said = probe.on("rstp/v1/car1/status").into_iter().filter_map(|(p, _)| wire::decode::<StatusMsg>(&p).ok()).any(|s| {
+        s.state == VehicleState::Stopped && s.reason.as_deref().is_some_and(|r| r.starts_with("plan says stop: hybrid A*: goal") && r.contains("in collision"))
+    });
+    assert!(said, "no stopped status with the planner's reason");
+}
