@@ -287,6 +287,7 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
         .name("mqtt".into())
         .spawn(move || {
             let mut connected = false;
+            let mut failures: u64 = 0;
             while !stop.load(Ordering::Relaxed) {
                 match conn.recv_timeout(Duration::from_millis(50)) {
                     Err(rumqttc::v5::RecvTimeoutError::Timeout) => continue,
@@ -294,6 +295,7 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                     Ok(Ok(Event::Incoming(Packet::ConnAck(_)))) => {
                         info!(%vehicle, "connected to the broker");
                         connected = true;
+                        failures = 0;
                         let _ = c.try_subscribe(plan_topic.clone(), QoS::AtLeastOnce);
                         if listen_obstacles {
                             let _ = c.try_subscribe(obstacles_topic.clone(), QoS::AtMostOnce);
@@ -327,6 +329,12 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                         if connected {
                             warn!(%vehicle, error = %e, "broker connection lost; reconnecting");
                             connected = false;
+                            failures = 1;
+                        } else {
+                            if failures % 50 == 0 {
+                                warn!(%vehicle, error = %e, "cannot connect to the broker; retrying every 0.1 s");
+                            }
+                            failures += 1;
                         }
                         let _ = tx.send(Incoming::Disconnected(e.to_string()));
                         std::thread::sleep(Duration::from_millis(100));

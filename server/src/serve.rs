@@ -284,6 +284,7 @@ where
     );
     tokio::pin!(shutdown);
     let mut connected = false;
+    let mut failures: u64 = 0;
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
@@ -291,6 +292,7 @@ where
                 Ok(Event::Incoming(Packet::ConnAck(_))) => {
                     info!(broker = %opts.broker.url, "connected to the broker; subscribing");
                     connected = true;
+                    failures = 0;
                     if let Err(e) = client.try_subscribe(filter.clone(), QoS::AtLeastOnce) {
                         warn!(error = %e, "subscribe failed");
                     }
@@ -315,9 +317,14 @@ where
                 Err(e) => {
                     if connected {
                         warn!(error = %e, "broker connection lost; reconnecting");
+                    } else if failures % 50 == 0 {
+                        // The first failure of a streak, then every 10 s (a wrong password, a
+                        // broker that is down).
+                        warn!(broker = %opts.broker.url, error = %e, "cannot connect to the broker; retrying every 0.2 s");
                     } else {
                         debug!(error = %e, "cannot reach the broker; retrying");
                     }
+                    failures = if connected { 1 } else { failures + 1 };
                     connected = false;
                     tokio::time::sleep(Duration::from_millis(200)).await;
                 }
