@@ -38,11 +38,13 @@ pub struct DemoOptions {
     pub plan_deadline_ms: f64,
     /// Plan requests per second (the car) and at most plans per second (the server).
     pub replan_hz: f64,
+    /// The server drops requests older than this (ms).
+    pub deadline_ms: f64,
 }
 
 impl DemoOptions {
     pub fn new(planner: PlannerChoice) -> Self {
-        Self { noise: 0.01, seed: 0, svg: None, planner, timeout_s: 90.0, plan_deadline_ms: 500.0, replan_hz: 5.0 }
+        Self { noise: 0.01, seed: 0, svg: None, planner, timeout_s: 90.0, plan_deadline_ms: 500.0, replan_hz: 5.0, deadline_ms: 300.0 }
     }
 }
 
@@ -119,6 +121,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     // The planning service, on its own thread and runtime.
     let mut sopts = ServeOptions::new(BrokerOptions::new(url.clone(), serve::unique_client_id("rstp-demo-server")), scene.clone(), opts.planner.clone());
     sopts.replan_hz = opts.replan_hz;
+    sopts.deadline_ms = opts.deadline_ms;
     let stop_car = Arc::new(AtomicBool::new(false));
     let serve_error: Arc<Mutex<Option<serve::ServeError>>> = Arc::default();
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -259,6 +262,15 @@ pub struct DemoArgs {
     /// End the run after this many seconds.
     #[arg(long, default_value_t = 90.0)]
     pub timeout: f64,
+    /// The car stops when its newest plan is older than this (ms); a slower machine needs more.
+    #[arg(long, default_value_t = 500.0)]
+    pub plan_deadline_ms: f64,
+    /// Plan requests per second (the car) and most plans per second and vehicle (the server).
+    #[arg(long, default_value_t = 5.0)]
+    pub replan_hz: f64,
+    /// The server drops requests older than this when planning would start (ms).
+    #[arg(long, default_value_t = 300.0)]
+    pub deadline_ms: f64,
 }
 
 /// `rstp-server demo`: runs and returns the text to print.
@@ -269,6 +281,9 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.noise = args.noise;
     o.seed = args.seed;
     o.timeout_s = args.timeout;
+    o.plan_deadline_ms = args.plan_deadline_ms;
+    o.replan_hz = args.replan_hz;
+    o.deadline_ms = args.deadline_ms;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {
