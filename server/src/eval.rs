@@ -530,10 +530,15 @@ pub fn run(
     Ok(records)
 }
 
-/// The first words of a failure message, for counting reasons.
+/// A failure message without its numbers and parenthesised details, for counting reasons.
 fn reason_key(msg: &str) -> String {
-    let words: Vec<&str> = msg.split(|c: char| c == ':' || c == '(').next().unwrap_or(msg).split_whitespace().take(6).collect();
-    words.join(" ")
+    let head = msg.split('(').next().unwrap_or(msg);
+    let words: Vec<&str> = head
+        .split_whitespace()
+        .filter(|w| !w.trim_matches(|c: char| c == ',' || c == ':' || c == '.').chars().any(|c| c.is_ascii_digit()))
+        .take(10)
+        .collect();
+    words.join(" ").trim_end_matches([':', ',', '.']).to_string()
 }
 
 /// Summarise the records of one run.
@@ -727,6 +732,16 @@ mod tests {
         assert_eq!("BLM".parse::<PlannerName>().unwrap(), PlannerName::HybridAStar);
         assert!("rrt".parse::<PlannerName>().is_err());
         assert_eq!("pure-pursuit".parse::<Tracker>().unwrap(), Tracker::PurePursuit);
+    }
+
+    #[test]
+    fn failure_reasons_group_without_numbers() {
+        assert_eq!(reason_key("OMPL rrtstar: no exact solution within 1 s"), "OMPL rrtstar: no exact solution within s");
+        assert_eq!(reason_key("stop: no acceptable candidate in 3 batch(es)"), "stop: no acceptable candidate in batch");
+        assert_eq!(
+            reason_key("MPPI stalled: no progress along the A* guide for 10 s (at 12.3 s)"),
+            "MPPI stalled: no progress along the A* guide for s"
+        );
     }
 
     #[test]

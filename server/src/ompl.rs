@@ -246,7 +246,13 @@ impl OmplPlanner {
         let stdout = String::from_utf8_lossy(&out.stdout);
         let line = stdout.lines().rev().find(|l| l.trim_start().starts_with('{')).ok_or_else(|| {
             let err = String::from_utf8_lossy(&out.stderr);
-            format!("the OMPL script gave no answer (exit {:?}): {}", out.status.code(), err.lines().last().unwrap_or(""))
+            use std::os::unix::process::ExitStatusExt as _;
+            let how = match (out.status.code(), out.status.signal()) {
+                (Some(c), _) => format!("exit status {c}"),
+                (None, Some(sig)) => format!("killed by signal {sig}"),
+                _ => "unknown exit".into(),
+            };
+            format!("the OMPL script gave no answer ({how}): {}", err.lines().last().unwrap_or(""))
         })?;
         let ans: Answer = serde_json::from_str(line).map_err(|e| format!("bad answer from the OMPL script: {e}"))?;
         Ok((ans, wall))
