@@ -797,7 +797,7 @@ mod tests {
             for key in ["max", "min", "mean", "var"] {
                 assert!(json["ct_s"].get(key).is_some() && json["tracking_error_m"].get(key).is_some());
             }
-            let md = table_markdown(&[s.clone()], Some(&s));
+            let md = table_markdown(std::slice::from_ref(&s), Some(&s));
             assert!(md.contains("| A* | 3 |"));
         }
     }
