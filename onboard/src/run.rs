@@ -592,7 +592,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 && wrap_angle(s.yaw - g.yaw).abs().to_degrees() <= opts.goal_yaw_tolerance_deg
                 && s.v.abs() < opts.stopped_speed;
             let done = active.as_ref().is_some_and(|a| a.tracker.is_done());
-            if near && (done || at_goal) && !at_goal {
+            if near && done && !at_goal {
                 info!(%vehicle, t = t_run, "goal reached");
                 at_goal = true;
             }
