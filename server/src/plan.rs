@@ -1051,7 +1051,13 @@ mod tests {
         }];
         let mut p = planner();
         let start = cs.start.unwrap();
-        let r = p.plan(&cs, &start, &PlanSettings::default()).unwrap();
+        // The paper's filter (no speed check), so that the box decides, not the fixture models'
+        // jumpy samples.
+        let mut filter = crate::safety_filter::SafetyFilterSettings::paper(&cs.vehicle);
+        filter.speed_limit = None;
+        filter.dt = p.dt();
+        let settings = PlanSettings { filter: Some(filter), ..PlanSettings::default() };
+        let r = p.plan(&cs, &start, &settings).unwrap();
         assert_eq!(r.status, PlanStatus::Stop);
         assert!(r.trajectory.is_none() && r.costs.is_none() && r.chosen.is_none());
         assert_eq!((r.batches, r.retries), (3, 2));
@@ -1063,7 +1069,7 @@ mod tests {
         );
         assert_ne!(r.candidates[0], r.candidates[1]);
         assert_ne!(r.candidates[1], r.candidates[2]);
-        let report = PlanReport::new(&p, &cs, &start, &PlanSettings::default(), &r);
+        let report = PlanReport::new(&p, &cs, &start, &settings, &r);
         let v = serde_json::to_value(&report).unwrap();
         assert_eq!(v["status"], "stop");
         assert_eq!(v["trajectory"], serde_json::json!([]));

@@ -141,9 +141,13 @@ fn plan_cli_stops_with_an_empty_trajectory_when_the_filter_rejects_everything() 
     assert_eq!(v["batches"], 3);
     let rej = v["rejections"].as_array().unwrap();
     assert_eq!(rej.len(), 3);
+    // Each batch's least-cost candidate collides, or (random-init fixture models) jumps faster
+    // than the car can drive, which the filter's speed check counts as colliding.
     assert!(
-        rej.iter()
-            .all(|r| r.as_str().unwrap_or("").contains("collides")),
+        rej.iter().all(|r| {
+            let r = r.as_str().unwrap_or("");
+            r.contains("collides") || r.contains("faster than the speed limit")
+        }),
         "{rej:?}"
     );
     // the picture: 3 x 8 faint candidates, nothing chosen
