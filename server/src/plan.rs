@@ -359,7 +359,26 @@ impl RstpPlanner {
         let base_model = EnergyModel::load(&paths.base, opts)?;
         tracing::info!(model = base_model.name(), kind = ?base_model.kind(), path = %base_model.manifest_path().display(), "base model loaded");
         let base = set.add(base_model);
+        let same = |p: &std::path::Path| {
+            let canon = |q: &std::path::Path| {
+                crate::energy::manifest_path_for(q)
+                    .ok()
+                    .and_then(|m| m.canonicalize().ok())
+            };
+            canon(p).is_some() && canon(p) == canon(&paths.base)
+        };
         let obstacle = match &paths.obstacle {
+            // DyM as its own unconditional base (mask 0): one model, so one batched ONNX call per
+            // step for the base and every term.
+            Some(p) if same(p) => {
+                if !set.get(base).is_some_and(|m| m.is_conditional()) {
+                    return Err(PlanError::WrongModel {
+                        path: p.display().to_string(),
+                        what: "the base model is not obstacle-conditioned, so it cannot also be the obstacle model".into(),
+                    });
+                }
+                Some(base)
+            }
             Some(p) => {
                 let m = EnergyModel::load(p, opts)?;
                 if !m.is_conditional() {
@@ -809,6 +828,23 @@ mod tests {
             Some(&dym_path()),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn dym_as_its_own_base_is_loaded_once_and_stm_cannot_be_an_obstacle_model() {
+        let paths = ModelPaths { base: dym_path(), obstacle: Some(dym_path()), obstacle_looked: vec![] };
+        let p = RstpPlanner::load(&paths, &LoadOptions::default(), DdimConfig::default()).unwrap();
+        assert_eq!(p.sampler.models().len(), 1);
+        assert_eq!(p.obstacle, Some(p.base));
+        let mut cs = scene("cs1");
+        cs.start = cs.start.or(Some(Pose::new(0.86, 0.03, 0.0)));
+        let comp = p.composition(&cs, &PlanSettings::default()).unwrap();
+        assert_eq!(comp.terms.len(), cs.obstacles.len());
+        let paths = ModelPaths { base: stm_path(), obstacle: Some(stm_path()), obstacle_looked: vec![] };
+        assert!(matches!(
+            RstpPlanner::load(&paths, &LoadOptions::default(), DdimConfig::default()),
+            Err(PlanError::WrongModel { .. })
+        ));
     }
 
     fn planner() -> RstpPlanner {
