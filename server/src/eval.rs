@@ -235,7 +235,7 @@ pub fn build_planner(scene: &Scene, cfg: &EvalConfig) -> Result<Box<dyn Planner>
             )
         }
         PlannerName::Rstp | PlannerName::RstpNsf | PlannerName::Diffuser => {
-            let opts = crate::energy::LoadOptions { intra_threads: cfg.models.intra_threads, ..Default::default() };
+            let opts = crate::energy::LoadOptions { intra_threads: cfg.models.intra_threads, sessions: crate::energy::default_sessions(), ..Default::default() };
             let (paths, variant) = match name {
                 PlannerName::Diffuser => {
                     let base = cfg.models.diffuser.clone().ok_or_else(|| {

@@ -290,7 +290,7 @@ fn table3_cli(a: &Table3Args) -> Result<String, EvalError> {
         rule: a.rule.parse().map_err(|e: String| EvalError::Planner { planner: "rstp".into(), why: e })?,
         ..Default::default()
     };
-    let opts = crate::energy::LoadOptions { intra_threads: 1, ..Default::default() };
+    let opts = crate::energy::LoadOptions { intra_threads: 1, sessions: crate::energy::default_sessions(), ..Default::default() };
     let mut rows = Vec::new();
     let total = (a.scenes.len() * 2 * 4 * starts.len()) as u64;
     let bar = indicatif::ProgressBar::new(total);
@@ -401,7 +401,7 @@ fn figures_cli(a: &FiguresArgs) -> Result<String, EvalError> {
         Some(m) => {
             let composed = load_scene(&a.composed)?;
             let cstart = composed.start.unwrap_or(start);
-            let opts = crate::energy::LoadOptions { intra_threads: 1, ..Default::default() };
+            let opts = crate::energy::LoadOptions { intra_threads: 1, sessions: crate::energy::default_sessions(), ..Default::default() };
             let svg = yaw_rate_figure(&composed, &cstart, m, &crate::plan::PlanSettings::default(), &opts)?;
             let p = a.out.join(format!("yaw_rate_{}.svg", composed.name));
             write_file(&p, &svg)?;

@@ -34,7 +34,10 @@ impl Backend {
     pub fn build(opts: &ServeOptions) -> Result<Self, ServeError> {
         match &opts.planner {
             PlannerChoice::Rstp(paths) => {
-                let load = crate::energy::LoadOptions { intra_threads: opts.intra_threads, ..Default::default() };
+                // The cores shared out between the planning workers: one worker (one vehicle) splits
+                // each model call's candidates over all of them.
+                let sessions = (crate::energy::default_sessions() / opts.workers.max(1)).max(1);
+                let load = crate::energy::LoadOptions { intra_threads: opts.intra_threads, sessions, ..Default::default() };
                 let p = RstpPlanner::load(paths, &load, PlanSettings::default().ddim).map_err(|e| ServeError::Planner(e.to_string()))?;
                 Ok(Backend::Rstp(Box::new(p)))
             }
