@@ -11,7 +11,6 @@ use crate::mpc::{ArcPath, Mpc, MpcProblem, MpcSettings};
 use crate::reference_path::{Gear, PathPoint, ReferencePath};
 use rstp_proto::geometry::{Obstacles, StaticWorld};
 use rstp_proto::kinematics::step;
-use rstp_proto::pose::wrap_angle;
 use rstp_proto::{Control, Scene, State, Trajectory};
 use serde::Serialize;
 
@@ -110,11 +109,7 @@ pub fn track(scene: &Scene, world: &StaticWorld, traj: &Trajectory, settings: &M
     }
     let n_steps_max = (max_time / ts).ceil().max(0.0) as usize;
     let goal = scene.goal;
-    let goal_test = |s: &State| {
-        (s.x - goal.x).hypot(s.y - goal.y) <= settings.goal_position_tolerance
-            && wrap_angle(s.yaw - goal.yaw).abs() <= settings.goal_yaw_tolerance
-            && s.v.abs() <= settings.goal_speed_tolerance
-    };
+    let goal_test = |s: &State| settings.at_goal(s, &goal);
     let mut state = start;
     let mut prev_u = Control::default();
     for (si, seg) in segments.iter().enumerate() {

@@ -219,11 +219,7 @@ pub fn run_closed_loop_at(
         (0.0, 0.0f64, 0usize, 0usize, 0usize);
     let mut max_violation: f64 = 0.0;
     let goal = scene.goal;
-    let goal_test = |s: &State| {
-        (s.x - goal.x).hypot(s.y - goal.y) <= settings.goal_position_tolerance
-            && wrap_angle(s.yaw - goal.yaw).abs() <= settings.goal_yaw_tolerance
-            && s.v.abs() <= settings.goal_speed_tolerance
-    };
+    let goal_test = |s: &State| settings.at_goal(s, &goal);
 
     'segments: for (si, seg) in segments.iter().enumerate() {
         let last_segment = si + 1 == segments.len();

@@ -151,6 +151,13 @@ pub struct MpcSettings {
 }
 
 impl MpcSettings {
+    /// Whether `s` has arrived at `goal`: within the position and yaw tolerances, at the goal speed.
+    pub fn at_goal(&self, s: &rstp_proto::State, goal: &rstp_proto::Pose) -> bool {
+        (s.x - goal.x).hypot(s.y - goal.y) <= self.goal_position_tolerance
+            && rstp_proto::pose::wrap_angle(s.yaw - goal.yaw).abs() <= self.goal_yaw_tolerance
+            && s.v.abs() <= self.goal_speed_tolerance
+    }
+
     /// The authors' static-scene settings (gamma = 0, Q1 = diag(10, 10, 10), terminal position
     /// weight 1).
     pub fn static_scene() -> Self {
