@@ -47,6 +47,7 @@ class ModelConfig:
     vit_depth: int = 2
     vit_heads: int = 4
     vit_mlp_ratio: int = 2
+    endpoint_embedding: bool = False  # start and goal states (the inpainted columns) -> MLP -> + embedding
 
     def validate(self) -> None:
         if self.param not in ("energy", "plain"):
@@ -89,6 +90,8 @@ class TrainConfig:
     log_every: int = 10            # losses.json gets the mean loss of every log_every steps
     keep_checkpoints: int = 3      # older step_*.pt files are deleted (0 = keep all)
     seed: int = 0
+    start_weight: float = 1.0      # loss weight of the first state after the inpainted start (1 = plain)
+    start_weight_len: float = 8.0  # ... decaying to 1 over this many states (diffusion.loss_weights)
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":

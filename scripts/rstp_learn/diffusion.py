@@ -136,16 +136,25 @@ def inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) -> torch.T
     return x
 
 
-def loss_weights(horizon: int, device=None) -> torch.Tensor:
-    """[L] weights: 0 at the inpainted first and last states, 1 elsewhere."""
+def loss_weights(horizon: int, device=None, start_weight: float = 1.0, start_len: float = 8.0) -> torch.Tensor:
+    """[L] weights: 0 at the inpainted first and last states, 1 elsewhere, plus an optional emphasis on
+    the states right after the inpainted start (Diffuser's `action_weight` on the first step, as a decay):
+        w[i] = 1 + (start_weight - 1) exp(-(i - 1) / start_len),   i = 1 .. L-2
+    start_weight = 1 is the plain recipe. The emphasis teaches the model to leave from the start it is
+    given: an undertrained model ignores the one inpainted column at high noise and its samples open
+    with a jump of metres (see models/README.md)."""
     w = torch.ones(horizon, device=device)
+    if start_weight != 1.0:
+        i = torch.arange(horizon, device=device, dtype=torch.float32)
+        w = w + (start_weight - 1.0) * torch.exp(-(i - 1.0).clamp(min=0.0) / start_len)
     w[0] = 0.0
     w[-1] = 0.0
     return w
 
 
 def diffusion_loss(model, schedule: Schedule, x0: torch.Tensor, cond: torch.Tensor, time: torch.Tensor,
-                   noise: torch.Tensor, mask: torch.Tensor, create_graph: bool = True) -> torch.Tensor:
+                   noise: torch.Tensor, mask: torch.Tensor, create_graph: bool = True,
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
     """eps-prediction MSE, averaged over the non-inpainted entries (indices 1..L-2, all channels).
 
     The noisy input carries the clean start and goal (inpainted, as at sampling time)."""
@@ -153,7 +162,7 @@ def diffusion_loss(model, schedule: Schedule, x0: torch.Tensor, cond: torch.Tens
     s1 = schedule.sqrt_1mab.to(x0.device)[time].view(-1, 1, 1)
     x_noisy = inpaint(sa * x0 + s1 * noise, x0[:, :, 0], x0[:, :, -1])
     pred = model.eps(x_noisy, time, cond, mask, create_graph=create_graph)
-    w = loss_weights(x0.shape[-1], x0.device).view(1, 1, -1)
+    w = (loss_weights(x0.shape[-1], x0.device) if weights is None else weights.to(x0.device)).view(1, 1, -1)
     return ((pred - noise) ** 2 * w).sum() / (w.sum() * x0.shape[0] * x0.shape[1])
 
 

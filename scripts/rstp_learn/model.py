@@ -4,6 +4,13 @@ tau [B, 4, L] (x, y, cos, sin; normalised), time [B] int64 (diffusion step 0..T-
 cond [B, 2, L] (obstacle centre, normalised), mask [B] float (1 = use cond, 0 = masked).
 
 Embedding      e = MLP_time(sinusoidal(time)) + mask * ViT1D(cond)        (ViT only if conditional)
+                   + MLP_ends(tau[:, :, 0], tau[:, :, L-1])                 (only if endpoint_embedding)
+               MLP_ends = Linear(8, E) -> SiLU -> Linear(E, E), last layer zero-initialised. The start
+               and goal are the inpainted columns, i.e. conditions like the obstacle: they enter the
+               embedding detached, so eps over the free states 1..L-2 stays the gradient of an energy
+               of those states (the inpainted columns' own eps is overwritten by inpainting anyway).
+               Without it the U-Net sees the start only as one clean column among 127 noisy ones and
+               learns late to leave from it (its samples open with a jump of metres; models/README.md).
                MLP_time = Linear(c0, E) -> SiLU -> Linear(E, E); sinusoidal dimension c0 = channels[0]
                = 16, E = time_emb_dim = 64.  Each residual block adds Linear_b(SiLU(e)) after its
                first Conv1dBlock.
@@ -313,6 +320,11 @@ class RSTPModel(nn.Module):
                   cfg.vit_mlp_ratio, e)
             if cfg.conditional else None
         )
+        self.endpoint_mlp = None
+        if cfg.endpoint_embedding:
+            self.endpoint_mlp = nn.Sequential(nn.Linear(2 * cfg.state_dim, e), nn.SiLU(), nn.Linear(e, e))
+            nn.init.zeros_(self.endpoint_mlp[2].weight)
+            nn.init.zeros_(self.endpoint_mlp[2].bias)
         self.unet = TemporalUnet(cfg)
 
     @property
@@ -323,14 +335,20 @@ class RSTPModel(nn.Module):
     def conditional(self) -> bool:
         return self.cfg.conditional
 
-    def embed(self, time, cond, mask):
+    def embed(self, time, cond, mask, tau=None):
+        """The embedding e (constant in tau: the endpoints enter detached)."""
         emb = self.time_mlp(time)
         if self.cond_encoder is not None:
             emb = emb + mask.to(emb.dtype).unsqueeze(-1) * self.cond_encoder(cond)
+        if self.endpoint_mlp is not None:
+            if tau is None:
+                raise ValueError("this model embeds the start and goal: embed() needs tau")
+            ends = torch.cat([tau[:, :, 0], tau[:, :, -1]], dim=1).detach()
+            emb = emb + self.endpoint_mlp(ends)
         return emb
 
     def f(self, tau, time, cond, mask):
-        return self.unet(tau, self.embed(time, cond, mask))
+        return self.unet(tau, self.embed(time, cond, mask, tau))
 
     def energy(self, tau, time, cond, mask):
         f = self.f(tau, time, cond, mask)

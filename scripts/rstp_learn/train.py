@@ -38,7 +38,7 @@ import torch
 
 from rstp_learn.config import RunConfig, load_run_config
 from rstp_learn.data import load_demos, normalised_tensors
-from rstp_learn.diffusion import Schedule, diffusion_loss, sample_training_batch
+from rstp_learn.diffusion import Schedule, diffusion_loss, loss_weights, sample_training_batch
 from rstp_learn.model import RSTPModel, count_parameters
 
 CKPT_FORMAT = "rstp-learn-checkpoint/1"
@@ -135,13 +135,14 @@ def _plot_losses(losses: list, path: Path, title: str) -> None:
 
 class Trainer:
     def __init__(self, run: RunConfig, device: torch.device | None = None, resume: bool = False,
-                 progress: bool = True):
+                 progress: bool = True, init_from: str | None = None):
         self.run = run
         self.tc = run.train
         self.device = pick_device(None) if device is None else device
         self.progress = progress
         self.run_dir = Path(run.out)
         self.schedule = Schedule(run.T)
+        self.loss_w = loss_weights(run.model.horizon, self.device, self.tc.start_weight, self.tc.start_weight_len)
 
         demos = load_demos(run.data, need_obstacle=run.model.conditional)
         if demos.tau.shape[-1] != run.model.horizon:
@@ -164,6 +165,9 @@ class Trainer:
         if resume and existing is not None:
             self._restore(load_checkpoint(existing, map_location=self.device))
             self.resumed_from = str(existing)
+        elif init_from is not None:
+            self._init_from(load_checkpoint(init_from, map_location=self.device))
+            self.resumed_from = f"{init_from} (weights only)"
         elif resume:
             print(f"[train] --resume: no checkpoint in {self.run_dir}, starting at step 0", file=sys.stderr)
         elif existing is not None:
@@ -220,6 +224,22 @@ class Trainer:
         if "cuda" in rng and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in rng["cuda"]])
 
+    def _init_from(self, ck: dict) -> None:
+        """Warm start from another run's weights (model and EMA) where the parameters match, e.g. a
+        model that gains the endpoint embedding: its new layers keep their zero initialisation, so the
+        network starts as the checkpoint's. The optimizer starts fresh; the step count and the loss
+        log continue from the checkpoint's (the manifest's training steps count every step)."""
+        for name, target in (("model", self.model), ("ema", self.ema)):
+            missing, unexpected = target.load_state_dict(ck[name], strict=False)
+            if unexpected:
+                raise SystemExit(f"--init-from: the checkpoint has parameters this model lacks: {unexpected}")
+            if name == "model" and missing:
+                print(f"[train] --init-from: new parameters (kept at their initialisation): {missing}",
+                      file=sys.stderr)
+        self.step = int(ck["step"])
+        self.losses = list(ck["losses"])
+        self.gen.manual_seed(self.tc.seed + self.step)
+
     def save_checkpoint(self) -> Path:
         d = self.run_dir / "checkpoints"
         d.mkdir(parents=True, exist_ok=True)
@@ -267,7 +287,8 @@ class Trainer:
         x0, cond, time_, noise, mask = sample_training_batch(
             self.tau, self.cond, self.tc.batch_size, self.run.T, self.run.cond_drop,
             self.run.model.conditional, self.gen)
-        loss = diffusion_loss(self.model, self.schedule, x0, cond, time_, noise, mask, create_graph=True)
+        loss = diffusion_loss(self.model, self.schedule, x0, cond, time_, noise, mask, create_graph=True,
+                              weights=self.loss_w)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -316,8 +337,8 @@ class Trainer:
 
 
 def train(run: RunConfig, resume: bool = False, device: str | None = None, progress: bool = True,
-          steps: int | None = None) -> Path:
-    return Trainer(run, pick_device(device), resume=resume, progress=progress).fit(steps)
+          steps: int | None = None, init_from: str | None = None) -> Path:
+    return Trainer(run, pick_device(device), resume=resume, progress=progress, init_from=init_from).fit(steps)
 
 
 def main(argv=None) -> int:
@@ -331,6 +352,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
     ap.add_argument("--checkpoint-every", type=int, help="override train.checkpoint_every")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    ap.add_argument("--init-from", help="warm start from this checkpoint's weights where they match (new "
+                    "layers keep their initialisation, fresh optimizer); ignored when --resume finds a checkpoint")
     ap.add_argument("--threads", type=int,
                     help="torch CPU threads (on a shared, loaded CPU 1 is much faster than oversubscribing)")
     a = ap.parse_args(argv)
@@ -347,7 +370,7 @@ def main(argv=None) -> int:
         run.out = a.out
     if a.checkpoint_every:
         run.train.checkpoint_every = a.checkpoint_every
-    ck = train(run, resume=a.resume, device=a.device, progress=not a.no_progress)
+    ck = train(run, resume=a.resume, device=a.device, progress=not a.no_progress, init_from=a.init_from)
     print(ck)
     return 0
 

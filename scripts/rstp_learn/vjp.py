@@ -1,6 +1,6 @@
 """eps without autograd: the hand-written vector-Jacobian product J_f^T f.
 
-The embedding (time MLP, ViT over the obstacle) does not depend on tau, so only the U-Net is
+The embedding (time MLP, ViT over the obstacle, the detached start/goal) does not depend on tau, so only the U-Net is
 differentiated: Conv1d -> conv_transpose1d with the same weight (stride / padding / output_padding
 chosen to give the input length back), the downsample (stride 2) likewise, ConvTranspose1d (the
 upsample) -> conv1d, GroupNorm -> rstd (g - mean g - xhat mean(g xhat)) with g = gamma * dy,
@@ -25,7 +25,7 @@ class EpsModule(nn.Module):
 
     def forward(self, tau, time, cond, mask):
         m = self.model
-        emb = m.embed(time, cond, mask)
+        emb = m.embed(time, cond, mask, tau)
         if not m.is_energy:
             return m.unet(tau, emb)
         f, cache = m.unet.forward_cached(tau, emb)

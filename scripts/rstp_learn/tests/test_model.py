@@ -130,3 +130,54 @@ def test_training_mode_builds_a_graph_through_the_gradient():
     assert eps.requires_grad
     eps.pow(2).mean().backward()
     assert all(p.grad is not None for p in m.unet.parameters())
+
+
+def _with_random_endpoint_head(m):
+    """The endpoint MLP's last layer starts at zero; give it weights so that the tests see it."""
+    g = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        for p in m.endpoint_mlp[2].parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
+    return m
+
+
+@pytest.mark.parametrize("conditional", [False, True])
+def test_endpoint_embedding_reads_the_start_and_goal_and_keeps_the_vjp_exact(conditional):
+    torch.manual_seed(8)
+    cfg = tiny_cfg(conditional=conditional, endpoint_embedding=True)
+    m = _with_random_endpoint_head(RSTPModel(cfg).double().eval())
+    tau, time, cond, mask = _inputs(cfg, 3, seed=9, dtype=torch.float64)
+    ref = m.eps(tau, time, cond, mask)
+    got = eps_vjp(m, tau, time, cond, mask)
+    assert torch.allclose(got, ref, rtol=0, atol=1e-12 * max(1.0, ref.abs().max().item()))
+    moved = tau.clone()
+    moved[:, :2, 0] += 0.25                                    # another start, same free states
+    free = slice(1, cfg.horizon - 1)
+    assert not torch.allclose(m.eps(moved, time, cond, mask)[:, :, free], ref[:, :, free])
+
+
+def test_endpoint_embedding_field_is_curl_free_over_the_free_states():
+    """Start and goal are conditions (inpainted): over the free states 1..L-2 eps is the gradient of
+    an energy, so that block of the Jacobian is symmetric."""
+    torch.manual_seed(9)
+    cfg = tiny_cfg(conditional=True, endpoint_embedding=True)
+    m = _with_random_endpoint_head(RSTPModel(cfg).double().eval())
+    tau, time, cond, mask = _inputs(cfg, 1, seed=10, dtype=torch.float64)
+    c, length = cfg.state_dim, cfg.horizon
+    idx = torch.arange(c * length).reshape(c, length)[:, 1:length - 1].reshape(-1)
+    for fn in (lambda v: m.eps(v, time, cond, mask, create_graph=True),
+               lambda v: EpsModule(m)(v, time, cond, mask)):
+        j = _jacobian(fn, tau)[idx][:, idx]
+        assert j.norm() > 0
+        assert (j - j.T).norm() / j.norm() < 1e-10
+
+
+def test_endpoint_embedding_starts_as_the_model_without_it():
+    """Warm start (train --init-from): the zero-initialised endpoint head leaves eps unchanged."""
+    torch.manual_seed(10)
+    old = RSTPModel(tiny_cfg(conditional=True)).eval()
+    new = RSTPModel(tiny_cfg(conditional=True, endpoint_embedding=True)).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("endpoint_mlp.") for k in missing)
+    args = _inputs(tiny_cfg(conditional=True), 2, seed=12)
+    assert torch.equal(new.eps(*args), old.eps(*args))

@@ -77,3 +77,26 @@ def test_cli_two_steps_writes_checkpoint_log_and_plot(tmp_path, tiny_dataset):
     # --resume with nothing left to do keeps the step
     assert main(["--config", str(path), "--no-progress", "--resume"]) == 0
     assert load_checkpoint(run)["step"] == 2
+
+
+def test_init_from_warm_starts_a_model_with_the_endpoint_embedding(tmp_path, tiny_dataset):
+    """train --init-from: the older run's weights where they match, the step count continues, the new
+    endpoint head starts at zero (same eps as the checkpoint's model) and then trains."""
+    Trainer(tiny_run(tiny_dataset, tmp_path / "old", steps=2), torch.device("cpu"), progress=False).fit()
+    old_ck = latest_checkpoint(tmp_path / "old")
+    old_model, _ = model_from_checkpoint(load_checkpoint(old_ck), weights="model")
+    run = tiny_run(tiny_dataset, tmp_path / "new", steps=5, start_weight=10.0, start_weight_len=2.0)
+    run.model.endpoint_embedding = True
+    tr = Trainer(run, torch.device("cpu"), progress=False, init_from=str(old_ck))
+    assert tr.step == 2
+    g = torch.Generator().manual_seed(3)
+    tau = torch.randn((2, 4, tr.tau.shape[-1]), generator=g)
+    args = (tau, torch.tensor([5, 60]), torch.zeros(2, 2, tau.shape[-1]), torch.zeros(2))
+    assert torch.equal(tr.model.eps(*args), old_model.eps(*args))
+    assert float(tr.loss_w[1]) == pytest.approx(10.0) and float(tr.loss_w[0]) == 0.0
+    tr.fit()
+    assert tr.step == 5
+    assert tr.model.endpoint_mlp[2].weight.abs().sum() > 0
+    with pytest.raises(SystemExit):   # a model without the head cannot take the new run's weights
+        Trainer(tiny_run(tiny_dataset, tmp_path / "back", steps=6), torch.device("cpu"), progress=False,
+                init_from=str(latest_checkpoint(tmp_path / "new")))
