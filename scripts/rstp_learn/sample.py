@@ -38,7 +38,7 @@ import torch
 
 from rstp_learn.config import Normalisation
 from rstp_learn.data import denormalise_positions, normalise_positions, normalise_state
-from rstp_learn.diffusion import RULES, Schedule, Term, TorchEps, ddim_sample
+from rstp_learn.diffusion import DEFAULT_ANCHOR, RULES, Schedule, Term, TorchEps, ddim_sample
 
 
 class LoadedModel:
@@ -93,7 +93,8 @@ def _write_output(path: str, res: dict) -> None:
 
 
 def run_sampler(base: LoadedModel | None, term_models: list, problem: dict, rule: str = "shared",
-                steps: int = 8, trace: bool = False, chunk: int | None = None, progress: bool = False) -> dict:
+                steps: int = 8, trace: bool = False, chunk: int | None = None, progress: bool = False,
+                anchor: float = DEFAULT_ANCHOR) -> dict:
     """problem: x_T [N,4,L] (normalised), start, goal (metres), obstacles [K,2,L] (metres), weights [K].
 
     chunk: denoise the N samples in batches of this size (each sample's result is independent of the
@@ -147,7 +148,7 @@ def run_sampler(base: LoadedModel | None, term_models: list, problem: dict, rule
         s_c = start[a:b] if start.dim() == 2 else start
         g_c = goal[a:b] if goal.dim() == 2 else goal
         out = ddim_sample(base.eps if base else None, terms, x_T[a:b], s_c, g_c, sched, steps=steps, rule=rule,
-                          base_weight=float(problem.get("base_weight", 1.0)), return_trace=trace)
+                          base_weight=float(problem.get("base_weight", 1.0)), return_trace=trace, anchor=anchor)
         x_c, tr_c = out if trace else (out, None)
         xs.append(x_c)
         if tr_c is not None:
@@ -162,7 +163,7 @@ def run_sampler(base: LoadedModel | None, term_models: list, problem: dict, rule
         "yaw": np.arctan2(tau[:, 3], tau[:, 2]).astype(np.float32),
         "x_T": x_T.numpy(),
         "timesteps": np.asarray([c.t for c in sched.ddim_coefficients(steps)], dtype=np.int64),
-        "meta": {"rule": rule, "steps": steps, "base": base.source if base else None,
+        "meta": {"rule": rule, "steps": steps, "anchor": anchor, "base": base.source if base else None,
                  "terms": [m.source for m in term_models], "weights": weights.tolist(),
                  "backend": (base or term_models[0]).backend},
     }
@@ -187,7 +188,12 @@ def main(argv=None) -> int:
     ap.add_argument("--num", type=int, default=8, help="with --seed: number of samples")
     ap.add_argument("--chunk", type=int, help="denoise in batches of this many samples (default: all at once)")
     ap.add_argument("--progress", action="store_true", help="progress bar over the batches")
+    ap.add_argument("--anchor", type=float, default=DEFAULT_ANCHOR,
+                    help=f"x0 anchoring ramp in states (default {DEFAULT_ANCHOR:g}, as the Rust sampler; "
+                         "0 = the paper's sampler: inpainting only)")
     a = ap.parse_args(argv)
+    if a.anchor < 0:
+        ap.error("--anchor must be >= 0")
     torch.set_num_threads(a.threads)
     if a.base is None and a.rule != "sum":
         ap.error(f"--rule {a.rule} needs --base")
@@ -207,7 +213,7 @@ def main(argv=None) -> int:
         problem["x_T"] = torch.randn((a.num, 4, L), generator=torch.Generator().manual_seed(a.seed)).numpy()
     elif "x_T" not in problem:
         ap.error("the input has no x_T (or pass --seed)")
-    res = run_sampler(base, terms, problem, a.rule, a.steps, a.trace, a.chunk, a.progress)
+    res = run_sampler(base, terms, problem, a.rule, a.steps, a.trace, a.chunk, a.progress, a.anchor)
     _write_output(a.out, res)
     print(f"{a.out}: {res['tau'].shape[0]} trajectories, rule {a.rule}, {a.steps} DDIM steps")
     return 0

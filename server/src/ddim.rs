@@ -7,6 +7,15 @@
 //! * per step, coefficients computed in f64 from the manifest's alpha_bar and cast to f32, tensor
 //!   arithmetic in f32: `x0 = c1·x − c2·eps; x0 = clamp(x0, −1, 1); eps' = (x − c3·x0)·c4;
 //!   x = c5·x0 + c6·eps'`, then start (index 0) and goal (index L−1) overwritten (also on x_T);
+//! * with `anchor` R > 0 (ours; default [`DEFAULT_ANCHOR`] = 32 states; 0 = the paper's sampler),
+//!   right after the clamp the x0 prediction's positions are pulled onto the start and then the goal
+//!   along linear ramps: `x0[c][j] += (start[c] − x0[c][1])·ws[j]`, `ws[j] = max(0, 1 − max(j−1, 0)/R)`,
+//!   then `x0[c][j] += (goal[c] − x0[c][L−2])·wg[j]`, `wg[j] = max(0, 1 − max(L−2−j, 0)/R)`, for
+//!   c = x, y (ramps in f64, cast to f32), then x0 is clamped again. Inpainting alone fixes only the first and last state; a
+//!   model that has not learnt to leave from the start (ours, CPU-trained) draws trajectories that begin
+//!   metres away and join the start with a jump, which the safety filter rejects. The ramp makes the
+//!   remaining steps denoise a trajectory that starts where the car is (quality gate: connected raw
+//!   samples 7 % -> 98 % on SS); the safety filter still checks every candidate;
 //! * eps from a [`Composition`] (one ONNX Runtime call per model per step).
 //!
 //! Positions are normalised with the manifest's bounds; obstacle conditions come from a
@@ -101,7 +110,13 @@ pub struct DdimConfig {
     pub candidates: usize,
     /// Clip x0 to [-1, 1] (default true).
     pub clip: bool,
+    /// Length (states) of the x0 anchoring ramps (see the module docs); 0 = off, the paper's
+    /// sampler. Default [`DEFAULT_ANCHOR`].
+    pub anchor: f64,
 }
+
+/// Default x0 anchoring ramp (states), as `rstp_learn.diffusion.DEFAULT_ANCHOR`.
+pub const DEFAULT_ANCHOR: f64 = 32.0;
 
 impl Default for DdimConfig {
     fn default() -> Self {
@@ -109,6 +124,36 @@ impl Default for DdimConfig {
             steps: 8,
             candidates: 8,
             clip: true,
+            anchor: DEFAULT_ANCHOR,
+        }
+    }
+}
+
+/// The anchoring ramps `(ws, wg)` of length `l` for a ramp of `r` states (r > 0).
+pub fn anchor_weights(l: usize, r: f64) -> (Vec<f32>, Vec<f32>) {
+    let ws = (0..l)
+        .map(|j| (1.0 - (j as f64 - 1.0).max(0.0) / r).max(0.0) as f32)
+        .collect();
+    let wg = (0..l)
+        .map(|j| (1.0 - ((l as f64 - 2.0) - j as f64).max(0.0) / r).max(0.0) as f32)
+        .collect();
+    (ws, wg)
+}
+
+/// Pulls the positions (channels 0, 1) of every candidate of x0 [B·4·L] onto `start`, then onto
+/// `goal`, along the ramps of [`anchor_weights`].
+pub fn anchor_x0(x0: &mut [f32], l: usize, start: &[f32; 4], goal: &[f32; 4], ws: &[f32], wg: &[f32]) {
+    for cand in x0.chunks_exact_mut(4 * l) {
+        for c in 0..2 {
+            let row = &mut cand[c * l..(c + 1) * l];
+            let off = start[c] - row[1];
+            for (v, w) in row.iter_mut().zip(ws) {
+                *v += off * *w;
+            }
+            let off = goal[c] - row[l - 2];
+            for (v, w) in row.iter_mut().zip(wg) {
+                *v += off * *w;
+            }
         }
     }
 }
@@ -206,6 +251,7 @@ pub struct Sampler {
     norm: Normalisation,
     dt: f64,
     x: Vec<f32>,
+    x0: Vec<f32>,
     eps: Vec<f32>,
     time: Vec<i64>,
 }
@@ -224,6 +270,12 @@ impl Sampler {
         if config.candidates == 0 {
             return Err(DdimError::Invalid("candidates must be >= 1".into()));
         }
+        if !(config.anchor.is_finite() && config.anchor >= 0.0) {
+            return Err(DdimError::Invalid(format!(
+                "the anchor ramp must be >= 0 states (0 = off), got {}",
+                config.anchor
+            )));
+        }
         Ok(Self {
             models,
             composer: Composer::new(),
@@ -233,6 +285,7 @@ impl Sampler {
             norm,
             dt,
             x: vec![],
+            x0: vec![],
             eps: vec![],
             time: vec![],
         })
@@ -314,6 +367,7 @@ impl Sampler {
         self.eps.resize(b * row, 0.0);
         self.time.resize(b, 0);
         inpaint(&mut self.x, l, &start, &goal);
+        let ramps = (self.config.anchor > 0.0).then(|| anchor_weights(l, self.config.anchor));
         let mut tr = trace.then(|| vec![self.x.clone()]);
         let mut stats = CallStats::default();
         for st in &self.steps {
@@ -325,13 +379,24 @@ impl Sampler {
             stats.rows += s.rows;
             stats.inference += s.inference;
             let [c1, c2, c3, c4, c5, c6] = st.c;
-            for (x, e) in self.x.iter_mut().zip(&self.eps) {
-                let mut x0 = c1 * *x - c2 * *e;
+            self.x0.clear();
+            self.x0.extend(self.x.iter().zip(&self.eps).map(|(x, e)| {
+                let x0 = c1 * *x - c2 * *e;
                 if self.config.clip {
-                    x0 = x0.clamp(-1.0, 1.0);
+                    x0.clamp(-1.0, 1.0)
+                } else {
+                    x0
                 }
-                let e2 = (*x - c3 * x0) * c4;
-                *x = c5 * x0 + c6 * e2;
+            }));
+            if let Some((ws, wg)) = &ramps {
+                anchor_x0(&mut self.x0, l, &start, &goal, ws, wg);
+                if self.config.clip {
+                    self.x0.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
+                }
+            }
+            for (x, x0) in self.x.iter_mut().zip(&self.x0) {
+                let e2 = (*x - c3 * *x0) * c4;
+                *x = c5 * *x0 + c6 * e2;
             }
             inpaint(&mut self.x, l, &start, &goal);
             if let Some(tr) = tr.as_mut() {
@@ -399,10 +464,41 @@ mod tests {
     }
 
     fn sampler_for(stm: &std::path::Path, dym: &std::path::Path) -> (Sampler, ModelId, ModelId) {
+        sampler_with(stm, dym, DdimConfig::default())
+    }
+
+    fn sampler_with(stm: &std::path::Path, dym: &std::path::Path, config: DdimConfig) -> (Sampler, ModelId, ModelId) {
         let mut set = ModelSet::new();
         let stm = set.add(EnergyModel::load(stm, &LoadOptions::default()).unwrap());
         let dym = set.add(EnergyModel::load(dym, &LoadOptions::default()).unwrap());
-        (Sampler::new(set, DdimConfig::default()).unwrap(), stm, dym)
+        (Sampler::new(set, config).unwrap(), stm, dym)
+    }
+
+    #[test]
+    fn anchoring_puts_the_second_and_last_but_one_positions_on_start_and_goal() {
+        let l = 128;
+        let (ws, wg) = anchor_weights(l, 32.0);
+        assert_eq!((ws[0], ws[1], ws[33], ws[l - 1]), (1.0, 1.0, 0.0, 0.0));
+        assert_eq!((wg[l - 1], wg[l - 2], wg[l - 34], wg[0]), (1.0, 1.0, 0.0, 0.0));
+        assert!((ws[17] - 0.5).abs() < 1e-7 && (wg[l - 18] - 0.5).abs() < 1e-7);
+        let mut x0: Vec<f32> = (0..2 * 4 * l).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let before = x0.clone();
+        let (start, goal) = ([0.1, -0.2, 0.6, 0.8], [0.5, 0.4, 1.0, 0.0]);
+        anchor_x0(&mut x0, l, &start, &goal, &ws, &wg);
+        for k in 0..2 {
+            let c = &x0[k * 4 * l..(k + 1) * 4 * l];
+            let b = &before[k * 4 * l..(k + 1) * 4 * l];
+            for ch in 0..2 {
+                assert!((c[ch * l + 1] - start[ch]).abs() < 1e-6);
+                assert!((c[ch * l + l - 2] - goal[ch]).abs() < 1e-6);
+                assert_eq!(c[ch * l + 64], b[ch * l + 64], "the middle is left alone");
+            }
+            assert_eq!(&c[2 * l..], &b[2 * l..], "cos / sin are left alone");
+        }
+        let bad = DdimConfig { anchor: f64::NAN, ..DdimConfig::default() };
+        let mut set = ModelSet::new();
+        set.add(EnergyModel::load(&stm_path(), &LoadOptions::default()).unwrap());
+        assert!(Sampler::new(set, bad).is_err());
     }
 
     /// The checked-in models (models/stm, models/dym).
@@ -694,7 +790,10 @@ mod tests {
     fn ddim_equivalence_with_python_reference_fixtures() {
         let path = fixtures().join("reference/reference.json");
         let refs: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        let (mut s, stm, dym) = sampler();
+        // The fixtures were written by the paper's sampler (no x0 anchoring); the live tests below
+        // compare the default (anchored) samplers.
+        let paper = DdimConfig { anchor: 0.0, ..DdimConfig::default() };
+        let (mut s, stm, dym) = sampler_with(&stm_path(), &dym_path(), paper);
         let cases = refs["cases"].as_array().unwrap();
         assert!(cases.len() >= 2);
         let mut names = vec![];

@@ -94,6 +94,9 @@ struct PlanArgs {
     /// RSTP-NSF: no safety filter, take the first candidate.
     #[arg(long)]
     no_filter: bool,
+    /// x0 anchoring ramp of the sampler, in states (0 = the paper's sampler: inpainting only).
+    #[arg(long, default_value_t = rstp_server::ddim::DEFAULT_ANCHOR)]
+    anchor: f64,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = "1,1", allow_hyphen_values = true)]
     weights: String,
@@ -229,6 +232,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         rule: args.rule.parse().map_err(|e| anyhow!("--rule: {e}"))?,
         weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
         no_filter: args.no_filter,
+        ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };
     // Bad input is refused before the models are loaded.

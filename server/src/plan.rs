@@ -7,9 +7,11 @@
 //!    obstacle's constant-velocity prediction from its state at `t0` (`MovingBox::pose_at(t0)`,
 //!    `velocity_at(t0)`, then `Sampler::condition`, i.e. `ddim::predict_constant_velocity`);
 //! 2. samples batches of candidates with the 8-step DDIM sampler ([`ddim::Sampler`], 8 candidates,
-//!    start and goal inpainted), batch `k` from the noise seed `seed + k` (so retries draw new noise);
+//!    start and goal inpainted, x0 anchored onto them: `DdimConfig::anchor`), batch `k` from the
+//!    noise seed `seed + k` (so retries draw new noise);
 //! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter` with
-//!    `SafetyFilterSettings::paper(vehicle)`) against the scene's static world and its moving boxes
+//!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
+//!    that pass the yaw check) against the scene's static world and its moving boxes
 //!    at `t0 + j dt`; with the filter disabled (RSTP-NSF) the first candidate of the first batch is
 //!    taken as it is.
 //!
@@ -228,7 +230,7 @@ pub struct PlanSettings {
     pub weights: Weights,
     /// DDIM steps and candidates per batch (default 8 and 8).
     pub ddim: DdimConfig,
-    /// The safety filter; `None`: `SafetyFilterSettings::paper(scene vehicle)` with its `dt` set to
+    /// The safety filter; `None`: `SafetyFilterSettings::rstp(scene vehicle)` with its `dt` set to
     /// the models' `dt`. Set `enabled = false` for RSTP-NSF.
     pub filter: Option<SafetyFilterSettings>,
     /// RSTP-NSF: take the first candidate (overrides `filter.enabled`).
@@ -500,7 +502,7 @@ impl RstpPlanner {
         let mut filter = match &settings.filter {
             Some(f) => f.clone(),
             None => {
-                let mut f = SafetyFilterSettings::paper(&scene.vehicle);
+                let mut f = SafetyFilterSettings::rstp(&scene.vehicle);
                 if (f.dt - dt).abs() > 1e-12 {
                     tracing::warn!(
                         filter_dt = f.dt,

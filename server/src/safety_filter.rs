@@ -37,8 +37,11 @@
 //! gives `J >= V_inf` and a collision-free candidate `J <= 3 + 1 / eps_s < V_inf`, so the cost test
 //! is exactly "no collision"; we also test `rho_i* > 0` explicitly, so that a weight `w4 < 1` cannot
 //! let a colliding candidate through (with `w4 >= 1` this changes nothing).
-//! [`SafetyFilterSettings::yaw_check_all`] (off by default: the paper) instead takes the argmin among
-//! the candidates that pass the yaw check.
+//! [`SafetyFilterSettings::yaw_check_all`] (off in [`SafetyFilterSettings::paper`], on in
+//! [`SafetyFilterSettings::rstp`], the planner's default) instead takes the argmin among the
+//! candidates that pass the yaw check: the paper's rule throws a batch away when its cheapest
+//! candidate turns too fast even if another one passes every check; ours takes that one. Every
+//! accepted trajectory still passes the same checks, so this accepts more batches and none less safe.
 //!
 //! **Steering at rest.** The paper's `v` is a non-negative speed, so `delta` carries the sign of the
 //! yaw rate and a reversing arc has the same steering as the forward one. `delta_ij` is computed as
@@ -149,6 +152,15 @@ impl SafetyFilterSettings {
             speed_limit: Some(vehicle.max_speed.max(-vehicle.min_speed)),
             rest_speed: demo.rest_speed,
             rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
+        }
+    }
+
+    /// The planner's default: [`Self::paper`] with `yaw_check_all` on (the least-cost candidate
+    /// among those that pass the yaw check; see the module docs).
+    pub fn rstp(vehicle: &Vehicle) -> Self {
+        Self {
+            yaw_check_all: true,
+            ..Self::paper(vehicle)
         }
     }
 

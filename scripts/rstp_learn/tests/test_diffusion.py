@@ -149,3 +149,19 @@ def test_batched_calls_match_separate_calls():
     eu = cond(x_T, time, torch.zeros(3, 2, 16), z)
     ec = cond(x_T, time, obs[0].expand(3, -1, -1), torch.ones(3))
     assert torch.allclose(got, eu + 0.6 * (ec - eu), atol=1e-5)
+
+
+def test_anchoring_ramps_and_the_anchored_sampler_keeps_start_and_goal():
+    from rstp_learn.diffusion import anchor_weights, anchor_x0
+    ws, wg = anchor_weights(128, 32.0)
+    assert (ws[0], ws[1], ws[33], ws[127]) == (1.0, 1.0, 0.0, 0.0)
+    assert (wg[127], wg[126], wg[94], wg[0]) == (1.0, 1.0, 0.0, 0.0)
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.rand((3, 4, 128), generator=g) * 2 - 1
+    start, goal = torch.tensor([0.1, -0.2, 0.6, 0.8]), torch.tensor([0.5, 0.4, 1.0, 0.0])
+    y = anchor_x0(x0, start, goal, ws, wg)
+    assert torch.allclose(y[:, :2, 1], start[:2].expand(3, -1), atol=1e-6)
+    assert torch.allclose(y[:, :2, 126], goal[:2].expand(3, -1), atol=1e-6)
+    assert torch.equal(y[:, :, 64], x0[:, :, 64]) and torch.equal(y[:, 2:], x0[:, 2:])
+    with pytest.raises(ValueError):
+        anchor_weights(128, 0.0)

@@ -64,6 +64,10 @@ pub struct EvalArgs {
     /// W_BASE,W_OBS composition weights for rstp.
     #[arg(long, default_value = "1,1", allow_hyphen_values = true)]
     pub weights: String,
+    /// x0 anchoring ramp of the learned planners' sampler, in states (0 = the paper's sampler:
+    /// inpainting only; see `ddim`).
+    #[arg(long, default_value_t = crate::ddim::DEFAULT_ANCHOR)]
+    pub anchor: f64,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -84,6 +88,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.ompl.time_budget_s = args.ompl_budget;
     cfg.plan.rule = args.rule.parse().map_err(|e: String| EvalError::Planner { planner: planner.name().into(), why: e })?;
     cfg.plan.weights = args.weights.parse::<Weights>().map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e })?;
+    cfg.plan.ddim.anchor = args.anchor;
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
