@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The models' quality gate (issue 4): raw samples of the Python reference sampler (no safety filter),
 # scored against the real map and the moving boxes by `rstp-server gate check`.
-#   SS:          StM alone, a seeded subset of D_A (300 starts x 8 samples)
+#   SS:          StM alone, a seeded subset of D_A (300 starts x 8 samples), with the shipped
+#                sampler (x0 anchoring) and the paper's (inpainting only: ss_paper)
 #   CS_1, CS_2:  StM + DyM (shared rule, weights 1), all 79 D_C starts x 8 samples
 # Usage: bash scripts/quality-gate.sh [STM] [DYM] [OUT]
 #   STM, DYM: bundles (models/stm, models/dym: default) or checkpoints (out/runs/stm/checkpoints/step_N.pt)
@@ -39,6 +40,7 @@ run() {  # name scene starts subset-args... -- sampler-args...
     --result "out/gate/${name}_result.npz" --model "$man" --json "$out/$name.json" --svg "$out/$name.svg"
 }
 run ss scenes/ss.toml data/test_sets/d_a.json --subset "$subset" -- --base "$stm"
+run ss_paper scenes/ss.toml data/test_sets/d_a.json --subset "$subset" -- --base "$stm" --anchor 0
 run cs1 scenes/cs1.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$dym"
 run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$dym"
 {
@@ -47,16 +49,19 @@ run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$
   echo "Models: \`$stm\` + \`$dym\`; written by \`bash scripts/quality-gate.sh\` on $(date -u +%F)."
   echo "A sample passes when it is collision-free (footprint vs map and moving box at each time, poses"
   echo "interpolated every 5 cm) and connected (no step longer than v_max dt (1 + 0.2), so the inpainted"
-  echo "start and goal are reached by driving)."
+  echo "start and goal are reached by driving). Sampler \"anchored\": the shipped one (x0 pulled onto start and"
+  echo "goal along 32-state ramps, \`--anchor 32\`); \"paper\": inpainting only (\`--anchor 0\`)."
   echo
-  echo "| scene | starts x samples | collision-free | connected | pass | starts with a passing sample |"
-  echo "|---|---|---|---|---|---|"
-  for n in ss cs1 cs2; do
-    "$py" - "$out/$n.json" <<'EOF'
+  echo "| scene | sampler | starts x samples | collision-free | connected | pass | starts with a passing sample |"
+  echo "|---|---|---|---|---|---|---|"
+  for n in ss ss_paper cs1 cs2; do
+    sampler=anchored
+    if [ "$n" = ss_paper ]; then sampler=paper; fi
+    "$py" - "$out/$n.json" "$sampler" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
 p = lambda v: f"{100 * v:.1f} %"
-print(f"| {s['scene']} | {s['starts']} x {s['samples'] // max(s['starts'], 1)} | {p(s['collision_free'])} | "
+print(f"| {s['scene']} | {sys.argv[2]} | {s['starts']} x {s['samples'] // max(s['starts'], 1)} | {p(s['collision_free'])} | "
       f"{p(s['reaches_goal'])} | {p(s['pass'])} | {p(s['starts_with_a_pass'])} |")
 EOF
   done
