@@ -13,8 +13,12 @@
 //! On the current segment the controller keeps a progress `s` (arc length of the closest point),
 //! searched only ahead of the previous progress, so it never goes backwards along the segment.
 //! The look-ahead distance is `Ld = clamp(k |v| + ld_min, ld_min, ld_max)` with `v` the measured
-//! speed; the look-ahead point lies `Ld` further along the segment (beyond its end, along the
-//! direction of motion at the end, so the steering stays calm while stopping). With `alpha` the
+//! speed; the look-ahead point lies `Ld` further along the segment. Beyond the segment's end it
+//! lies on an extension that starts along the direction of motion at the end (the last edge
+//! that points the way the gear drives: the edge across a cusp may point backwards) and continues
+//! the path's end curvature for up to a quarter turn, then goes straight; so the steering stays
+//! calm while stopping, and a segment that ends on an arc is driven on that arc to its end and
+//! the car reaches the cusp with the planned heading. With `alpha` the
 //! angle from the direction of travel to the look-ahead point and `d` the distance to it:
 //!
 //! * forward: the direction of travel is the heading `phi`; the rear-axle arc through the point
@@ -52,11 +56,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PurePursuitConfig {
-    /// Look-ahead gain `k` (s): `Ld = clamp(k |v| + ld_min, ld_min, ld_max)`. Default 0.3 (with
+    /// Look-ahead gain `k` (s): `Ld = clamp(k |v| + ld_min, ld_min, ld_max)`. Default 0.2 (with
     /// 0.6 s and 0.25 m the car cuts a full-lock S-curve at 1.2 m/s by 0.21 m; with 0.3 s and
-    /// 0.2 m by 0.08 m, see the tests).
+    /// 0.2 m by 0.08 m, see the tests). Measured on the lab map (`rstp-server eval --tracker
+    /// pure-pursuit`, Hybrid A* plans on SS, 100 D_A starts): 0.2 s and 0.15 m collide in 3 runs
+    /// (8 with 0.01 m / 0.01 rad localisation noise), 0.3 s and 0.2 m in 13 (15): the plans turn
+    /// at full lock a few centimetres from the walls, and the longer look-ahead cuts into the
+    /// curvature changes and leaves the car outside a full-lock arc, which it cannot get back to.
     pub lookahead_gain: f64,
-    /// Minimum look-ahead distance (m). Default 0.2.
+    /// Minimum look-ahead distance (m). Default 0.15 (see `lookahead_gain`).
     pub ld_min: f64,
     /// Maximum look-ahead distance (m). Default 1.0.
     pub ld_max: f64,
@@ -93,8 +101,8 @@ pub struct PurePursuitConfig {
 impl Default for PurePursuitConfig {
     fn default() -> Self {
         Self {
-            lookahead_gain: 0.3,
-            ld_min: 0.2,
+            lookahead_gain: 0.2,
+            ld_min: 0.15,
             ld_max: 1.0,
             speed_gain: 1.0,
             max_speed_correction: 0.5,
@@ -122,6 +130,11 @@ impl PurePursuitConfig {
 /// Gear of a segment (the shared type of `rstp_proto`).
 pub use rstp_proto::Gear;
 
+/// Arc length over which a segment's end curvature is measured (m).
+const END_CURVATURE_SPAN: f64 = 0.15;
+/// Vertex spacing of the arc part of a segment's extension (m).
+const EXTENSION_STEP: f64 = 0.02;
+
 /// One single-gear piece of the trajectory: points `first ..= last`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Segment {
@@ -130,9 +143,10 @@ pub struct Segment {
     pub last: usize,
     /// Path length (m).
     pub length: f64,
-    /// Polyline: the points, then one extension point beyond the end along the direction of
-    /// motion there.
+    /// Polyline: the points, then the extension beyond the end (see [`Segment::new`]).
     pts: Vec<[f64; 2]>,
+    /// How many of `pts` are the segment's own points (the rest is the extension).
+    n_path: usize,
     /// Arc length at each polyline vertex.
     cum: Vec<f64>,
 }
@@ -148,24 +162,63 @@ impl Segment {
             s += (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
             cum.push(s);
         }
-        // Direction of motion at the end: the last edge that has a length, else the heading.
+        // Direction of motion at the end: the last edge that has a length and points the way the
+        // gear drives (the last edge of a segment often straddles the cusp: sampled every dt, its
+        // net displacement can point backwards, and an extension along it would fold back onto
+        // the segment, where the projection would then jump past the segment's end), else the
+        // heading.
         let end = pts[pts.len() - 1];
+        let heading = [gear.sign() * p[last].yaw.cos(), gear.sign() * p[last].yaw.sin()];
         let dir = pts
             .windows(2)
             .rev()
             .map(|w| [w[1][0] - w[0][0], w[1][1] - w[0][1]])
-            .find(|d| d[0].hypot(d[1]) > 1e-4)
+            .find(|d| d[0].hypot(d[1]) > 1e-4 && d[0] * heading[0] + d[1] * heading[1] > 0.5 * d[0].hypot(d[1]))
             .map(|d| {
                 let n = d[0].hypot(d[1]);
                 [d[0] / n, d[1] / n]
             })
-            .unwrap_or_else(|| {
-                let yaw = p[last].yaw;
-                [gear.sign() * yaw.cos(), gear.sign() * yaw.sin()]
-            });
-        pts.push([end[0] + extension * dir[0], end[1] + extension * dir[1]]);
-        cum.push(s + extension);
-        Self { gear, first, last, length: s, pts, cum }
+            .unwrap_or(heading);
+        // The heading along the segment, unwrapped.
+        let mut psi: Vec<f64> = Vec::with_capacity(pts.len());
+        for q in &p[first..=last] {
+            let yaw = match psi.last() {
+                Some(&prev) => prev + wrap_angle(q.yaw - prev),
+                None => q.yaw,
+            };
+            psi.push(yaw);
+        }
+        // The extension continues the path's curvature at the end (heading change per metre over
+        // the last `END_CURVATURE_SPAN` m) for at most a quarter turn, then goes straight: a
+        // segment that ends on an arc (a cusp or the goal at full lock, as Reeds-Shepp paths do)
+        // keeps the look-ahead point on that arc while the car brakes to the end, so the car
+        // arrives with the planned heading; along a straight extension pure pursuit would open
+        // the steering early and reach the cusp with a heading error that the next full-lock
+        // arc cannot take out.
+        let n = pts.len();
+        let j = (0..n).rev().find(|&j| s - cum[j] >= END_CURVATURE_SPAN).unwrap_or(0);
+        let kappa = if s - cum[j] > 1e-3 { (psi[n - 1] - psi[j]) / (s - cum[j]) } else { 0.0 };
+        let arc = if kappa.abs() > 1e-6 { extension.min(std::f64::consts::FRAC_PI_2 / kappa.abs()) } else { 0.0 };
+        let steps = (arc / EXTENSION_STEP).ceil() as usize;
+        let theta0 = dir[1].atan2(dir[0]);
+        let (mut x, mut y) = (end[0], end[1]);
+        let (mut acc, mut ext_s) = (s, 0.0);
+        for k in 1..=steps {
+            let ds = arc / steps as f64;
+            // Chord of the arc step: along the heading at mid-step.
+            let th = theta0 + kappa * (ext_s + 0.5 * ds);
+            x += ds * th.cos();
+            y += ds * th.sin();
+            ext_s = arc * k as f64 / steps as f64;
+            acc = s + ext_s;
+            pts.push([x, y]);
+            cum.push(acc);
+        }
+        let th = theta0 + kappa * arc;
+        let rest = (extension - arc).max(0.0);
+        pts.push([x + rest * th.cos(), y + rest * th.sin()]);
+        cum.push(acc + rest);
+        Self { gear, first, last, length: s, pts, n_path: n, cum }
     }
 
     /// Point at arc length `s` on the extended polyline (clamped).
@@ -212,7 +265,7 @@ impl Segment {
 
     /// Distance from `(x, y)` to the segment itself (without the extension).
     fn distance(&self, x: f64, y: f64) -> f64 {
-        polyline_distance(&self.pts[..self.pts.len() - 1], x, y)
+        polyline_distance(&self.pts[..self.n_path], x, y)
     }
 }
 
@@ -632,9 +685,9 @@ pub(crate) mod tests {
     #[test]
     fn lookahead_is_speed_dependent_and_clamped() {
         let c = PurePursuitConfig::default();
-        assert_eq!(c.lookahead(0.0), 0.2);
-        assert!((c.lookahead(-1.0) - 0.5).abs() < 1e-12);
-        assert!((c.lookahead(2.5) - 0.95).abs() < 1e-12);
+        assert_eq!(c.lookahead(0.0), 0.15);
+        assert!((c.lookahead(-1.0) - 0.35).abs() < 1e-12);
+        assert!((c.lookahead(2.5) - 0.65).abs() < 1e-12);
         let c = PurePursuitConfig { lookahead_gain: 0.6, ld_min: 0.25, ld_max: 1.0, ..c };
         assert!((c.lookahead(-1.0) - 0.85).abs() < 1e-12);
         assert_eq!(c.lookahead(2.5), 1.0);
@@ -861,5 +914,155 @@ pub(crate) mod tests {
         let pp = PurePursuit::new(traj, Vehicle::f1tenth(), PurePursuitConfig::default());
         assert!((pp.tracking_error(&Pose::new(0.5, 0.3, 0.0)) - 0.3).abs() < 1e-9);
         assert!((pp.tracking_error(&Pose::new(-0.4, 0.3, 0.0)) - 0.5).abs() < 1e-9);
+    }
+
+    /// A planner-style trajectory (as `rstp-server`'s trapezoidal speed profile writes one): a
+    /// chain of constant-steering pieces `(gear sign, steer rad, length m)`, each single-gear run
+    /// driven with a trapezoid (accelerate at 1 m/s^2 to 0.8 m/s, brake to rest at its end, no
+    /// standing at a cusp), sampled every 0.1 s with the instantaneous signed speed. The samples
+    /// do not fall on the cusps, so the edge across a cusp carries the old gear's sign while it
+    /// moves the new gear's way, and the segments end and start on full-lock arcs.
+    pub(crate) fn planner_trajectory(start: Pose, pieces: &[(f64, f64, f64)]) -> Trajectory {
+        let (a, vmax, dt): (f64, f64, f64) = (1.0, 0.8, 0.1);
+        let wheelbase = Vehicle::f1tenth().wheelbase;
+        // Pose after driving `d` m (signed) on a piece of steering `steer` from `p`.
+        let drive = |p: Pose, sign: f64, steer: f64, d: f64| -> Pose {
+            let k = steer.tan() / wheelbase;
+            let ds = sign * d;
+            if k.abs() < 1e-9 {
+                return Pose::new(p.x + ds * p.yaw.cos(), p.y + ds * p.yaw.sin(), p.yaw);
+            }
+            let yaw = p.yaw + k * ds;
+            Pose::new(p.x + (yaw.sin() - p.yaw.sin()) / k, p.y - (yaw.cos() - p.yaw.cos()) / k, yaw)
+        };
+        // Runs of equal gear: (sign, pieces).
+        let mut runs: Vec<(f64, Vec<(f64, f64)>)> = vec![];
+        for &(sign, steer, len) in pieces {
+            match runs.last_mut() {
+                Some(r) if r.0 == sign => r.1.push((steer, len)),
+                _ => runs.push((sign, vec![(steer, len)])),
+            }
+        }
+        let mut pts = vec![];
+        let (mut t_run, mut pose) = (0.0, start);
+        let mut next_sample = 0.0f64;
+        for (sign, run) in &runs {
+            let length: f64 = run.iter().map(|r| r.1).sum();
+            let peak = vmax.min((a * length).sqrt());
+            let (t_acc, t_cruise) = (peak / a, ((length - peak * peak / a) / peak).max(0.0));
+            let duration = 2.0 * t_acc + t_cruise;
+            let at = |tau: f64| -> (f64, f64) {
+                if tau <= t_acc {
+                    (0.5 * a * tau * tau, a * tau)
+                } else if tau <= t_acc + t_cruise {
+                    (0.5 * peak * t_acc + peak * (tau - t_acc), peak)
+                } else {
+                    let left = (duration - tau).max(0.0);
+                    (length - 0.5 * a * left * left, a * left)
+                }
+            };
+            let pose_at = |d: f64| -> Pose {
+                let (mut p, mut rest) = (pose, d);
+                for &(steer, len) in run {
+                    let step = rest.min(len);
+                    p = drive(p, *sign, steer, step);
+                    rest -= step;
+                    if rest <= 0.0 {
+                        break;
+                    }
+                }
+                p
+            };
+            while next_sample < t_run + duration - 1e-9 {
+                let (d, v) = at(next_sample - t_run);
+                let p = pose_at(d);
+                pts.push(rstp_proto::TrajPoint { t: next_sample, x: p.x, y: p.y, yaw: p.yaw, v: sign * v });
+                next_sample += dt;
+            }
+            pose = pose_at(length);
+            t_run += duration;
+        }
+        pts.push(rstp_proto::TrajPoint { t: t_run, x: pose.x, y: pose.y, yaw: pose.yaw, v: 0.0 });
+        Trajectory::new(pts)
+    }
+
+    /// Track `traj` from its first point at rest; returns (max cross-track error to the whole
+    /// trajectory, per segment boundary the distance and heading error of the car to the cusp
+    /// when the tracker shifted, done).
+    fn run_through_cusps(traj: &Trajectory) -> (f64, Vec<(f64, f64)>, bool) {
+        let scene = empty_scene();
+        let p0 = traj.points[0];
+        let mut car = SimCar::new(&scene, State::from_pose(p0.pose(), 0.0), SimConfig::default()).unwrap();
+        let mut pp = PurePursuit::new(traj.clone(), scene.vehicle.clone(), PurePursuitConfig::default());
+        let (mut max_err, mut shifts, mut seg) = (0.0f64, vec![], 0);
+        while !pp.is_done() && car.time() < traj.duration() + 10.0 {
+            let s = car.true_state();
+            let cmd = pp.control(car.time(), &s);
+            if pp.current_segment() != seg {
+                seg = pp.current_segment();
+                let cusp = traj.points[pp.segments()[seg].first];
+                shifts.push(((s.x - cusp.x).hypot(s.y - cusp.y), wrap_angle(s.yaw - cusp.yaw).abs()));
+            }
+            car.step(cmd);
+            max_err = max_err.max(pp.distance_to_trajectory(&car.true_state().pose()));
+        }
+        (max_err, shifts, pp.is_done())
+    }
+
+    #[test]
+    fn the_extension_never_folds_back_at_a_sampled_cusp() {
+        // Reverse 0.45 m at full lock, then forward: the last edge of the reverse segment goes
+        // across the cusp and points forward. The extension must leave the segment end the way
+        // the reverse gear drives (away from the segment), else the projection jumps onto it.
+        let traj = planner_trajectory(Pose::new(0.0, 0.0, 0.0), &[(-1.0, 0.4, 0.45), (1.0, -0.4, 1.5)]);
+        let segs = split_segments(&traj, &PurePursuitConfig::default());
+        assert_eq!(segs.len(), 2);
+        let s0 = &segs[0];
+        let (e, x) = (s0.pts[s0.n_path - 1], s0.pts[s0.n_path]);
+        let q = traj.points[s0.last];
+        let backwards = [-(q.yaw.cos()), -(q.yaw.sin())];
+        let along = ((x[0] - e[0]) * backwards[0] + (x[1] - e[1]) * backwards[1]) / (x[0] - e[0]).hypot(x[1] - e[1]);
+        assert!(along > 0.9, "the extension of the reverse segment points {along} along the reverse direction");
+    }
+
+    #[test]
+    fn three_point_turn_at_full_lock_stays_on_the_path() {
+        // The lab map's tight corners: Hybrid A* answers with Reeds-Shepp manoeuvres at full
+        // lock, a few centimetres from the walls (docs/results.md). Forward at full lock left,
+        // reverse at full lock right, forward at full lock left: the car must reach each cusp
+        // where and as the plan does (an outward heading error on a full-lock arc can never be
+        // steered out) and stay within 3 cm of the path. (Measured: 1.5-2.5 cm, within 1 cm and
+        // 0.02 rad of the cusps; with the former straight extension the car stopped 0.1-0.25 m
+        // short of the cusps, 0.6-1.0 rad off, and left the path by 0.9 m.)
+        for (l1, l2) in [(1.2, 0.45), (0.9, 0.8), (1.5, 0.6)] {
+            let traj = planner_trajectory(Pose::new(0.0, 0.0, 0.0), &[(1.0, 0.4, l1), (-1.0, -0.4, l2), (1.0, 0.4, 1.5)]);
+            let (max_err, shifts, done) = run_through_cusps(&traj);
+            eprintln!("three-point turn {l1}/{l2}: max err {max_err:.4} m, at the cusps (distance m, heading rad) {shifts:.3?}");
+            assert!(done);
+            assert_eq!(shifts.len(), 2);
+            for (d, yaw) in &shifts {
+                assert!(*d < 0.04, "shifted {d} m from the cusp");
+                assert!(*yaw < 0.03, "heading {yaw} rad off the plan's at the cusp");
+            }
+            assert!(max_err < 0.03, "max cross-track error {max_err} m");
+        }
+    }
+
+    #[test]
+    fn tight_ninety_degree_turn_is_not_cut() {
+        // Straight 1 m, a 90-degree turn at full lock (radius 0.75 m), straight 1 m, at the
+        // planner's 0.8 m/s: pure pursuit cuts into the turn by about Ld^2 / (8 R); the default
+        // look-ahead keeps that within 2.5 cm (measured 1.9 cm; the former 0.3 s / 0.2 m: 2.9 cm).
+        let r = Vehicle::f1tenth().wheelbase / 0.4f64.tan();
+        let traj = planner_trajectory(
+            Pose::new(0.0, 0.0, 0.0),
+            &[(1.0, 0.0, 1.0), (1.0, 0.4, r * std::f64::consts::FRAC_PI_2), (1.0, 0.0, 1.0)],
+        );
+        let end = traj.points[traj.len() - 1];
+        assert!((end.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+        let (max_err, _, done) = run_through_cusps(&traj);
+        eprintln!("90-degree turn: max err {max_err:.4} m");
+        assert!(done);
+        assert!(max_err < 0.025, "max cross-track error {max_err} m");
     }
 }
