@@ -141,12 +141,14 @@ fn plan_cli_stops_with_an_empty_trajectory_when_the_filter_rejects_everything() 
     assert_eq!(v["batches"], 3);
     let rej = v["rejections"].as_array().unwrap();
     assert_eq!(rej.len(), 3);
-    // Each batch's least-cost candidate collides, or (random-init fixture models) jumps faster
-    // than the car can drive, which the filter's speed check counts as colliding.
+    // Each batch is rejected for a reason of the filter: its least-cost candidate collides, or
+    // (random-init fixture models) jumps faster than the car can drive, which the speed check counts
+    // as colliding, or no candidate at all passes the yaw-increment check (the default filter,
+    // `SafetyFilterSettings::rstp`, picks among the candidates that pass it).
     assert!(
         rej.iter().all(|r| {
             let r = r.as_str().unwrap_or("");
-            r.contains("collides") || r.contains("faster than the speed limit")
+            r.contains("collides") || r.contains("faster than the speed limit") || r.contains("no candidate passes the yaw-increment check")
         }),
         "{rej:?}"
     );
