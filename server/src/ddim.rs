@@ -11,9 +11,10 @@
 //!   right after the clamp the x0 prediction's positions are pulled onto the start and then the goal
 //!   along linear ramps: `x0[c][j] += (start[c] − x0[c][1])·ws[j]`, `ws[j] = max(0, 1 − max(j−1, 0)/R)`,
 //!   then `x0[c][j] += (goal[c] − x0[c][L−2])·wg[j]`, `wg[j] = max(0, 1 − max(L−2−j, 0)/R)`, for
-//!   c = x, y (ramps in f64, cast to f32), then x0 is clamped again. Inpainting alone fixes only the first and last state; a
-//!   model that has not learnt to leave from the start (ours, CPU-trained) draws trajectories that begin
-//!   metres away and join the start with a jump, which the safety filter rejects. The ramp makes the
+//!   c = x, y (ramps in f64, cast to f32), then x0 is clamped again. Inpainting alone fixes only
+//!   the first and last state; a model that has not learnt to leave from the start (ours,
+//!   CPU-trained) draws trajectories that begin metres away and join the start with a jump, which
+//!   the safety filter rejects. The ramp makes the
 //!   remaining steps denoise a trajectory that starts where the car is (quality gate: connected raw
 //!   samples 7 % -> 98 % on SS); the safety filter still checks every candidate;
 //! * eps from a [`Composition`] (one ONNX Runtime call per model per step).
