@@ -22,8 +22,8 @@ coefficients computed in float64 and cast to float32, the tensor arithmetic in f
         x0[:, c, j] += (start[c] - x0[:, c, 1])   * ws[j]     ws[j] = max(0, 1 - max(j - 1, 0) / R)
         x0[:, c, j] += (goal[c]  - x0[:, c, L-2]) * wg[j]     wg[j] = max(0, 1 - max(L-2 - j, 0) / R)
     (ws, wg computed in float64, cast to float32), then x0 is clamped again. Inpainting alone fixes
-    only the first and last states; a model that has not learnt to leave from the start (ours, CPU-trained) then draws a
-    trajectory that begins metres away and joins the start with a jump. The ramp moves the early
+    only the first and last states; a model that has not learnt to leave from the start (ours,
+    CPU-trained) then draws a trajectory that begins metres away and joins the start with a jump. The ramp moves the early
     (late) part of the predicted x0 onto the start (goal) smoothly at every step, so the remaining
     steps denoise a trajectory that starts where the car is. The safety filter still checks the result.
 (the clipped-model-output form of the potential-based diffusion code; eta > 0 adds

@@ -251,6 +251,8 @@ pub struct Sampler {
     horizon: usize,
     norm: Normalisation,
     dt: f64,
+    /// The anchoring ramps `(ws, wg)` of `config.anchor` (None when it is 0).
+    ramps: Option<(Vec<f32>, Vec<f32>)>,
     x: Vec<f32>,
     x0: Vec<f32>,
     eps: Vec<f32>,
@@ -285,6 +287,7 @@ impl Sampler {
             horizon,
             norm,
             dt,
+            ramps: (config.anchor > 0.0).then(|| anchor_weights(horizon, config.anchor)),
             x: vec![],
             x0: vec![],
             eps: vec![],
@@ -368,7 +371,6 @@ impl Sampler {
         self.eps.resize(b * row, 0.0);
         self.time.resize(b, 0);
         inpaint(&mut self.x, l, &start, &goal);
-        let ramps = (self.config.anchor > 0.0).then(|| anchor_weights(l, self.config.anchor));
         let mut tr = trace.then(|| vec![self.x.clone()]);
         let mut stats = CallStats::default();
         for st in &self.steps {
@@ -389,7 +391,7 @@ impl Sampler {
                     x0
                 }
             }));
-            if let Some((ws, wg)) = &ramps {
+            if let Some((ws, wg)) = &self.ramps {
                 anchor_x0(&mut self.x0, l, &start, &goal, ws, wg);
                 if self.config.clip {
                     self.x0.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
