@@ -187,7 +187,7 @@ fn broker_restart_both_sides_reconnect_and_resume() {
 }
 
 fn request(vehicle: &str, pose: WirePose, stamp: f64) -> PlanRequest {
-    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, goal: None, obstacles: vec![] }
+    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, goal: None, obstacles: vec![], composition: None }
 }
 
 #[test]

@@ -75,6 +75,8 @@ pub struct RunOptions {
     pub timeout_s: Option<f64>,
     /// End the run once the goal is reached (sim default; UDP keeps running).
     pub exit_at_goal: bool,
+    /// The composition every request asks for (None: the server's defaults).
+    pub composition: Option<wire::CompositionMsg>,
 }
 
 impl RunOptions {
@@ -99,6 +101,7 @@ impl RunOptions {
             stopped_speed: 0.05,
             timeout_s: Some(120.0),
             exit_at_goal: true,
+            composition: None,
         }
     }
 
@@ -114,6 +117,9 @@ impl RunOptions {
             if !(v.is_finite() && v > 0.0) {
                 return Err(RunError::Config(format!("{name} must be a positive number, got {v}")));
             }
+        }
+        if let Some(c) = &self.composition {
+            c.check()?;
         }
         if self.password.is_some() && self.username.is_none() {
             return Err(RunError::Config("--password needs --username".into()));
@@ -635,6 +641,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     pose: WirePose { x: s.x, y: s.y, yaw: s.yaw, speed: s.v },
                     goal: Some(WirePose { x: opts.goal.x, y: opts.goal.y, yaw: opts.goal.yaw, speed: 0.0 }),
                     obstacles,
+                    composition: opts.composition,
                 };
                 report.requests += 1;
                 if let Err(e) = client.try_publish(request_topic.clone(), QoS::AtLeastOnce, false, wire::encode(&req)) {
@@ -763,6 +770,9 @@ pub struct RunArgs {
     /// Print the run report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Ask the server for this weight nu_i of every obstacle term (default: the server's).
+    #[arg(long)]
+    pub obstacle_weight: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -792,6 +802,9 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
+    if let Some(w) = args.obstacle_weight {
+        o.composition = Some(wire::CompositionMsg { obstacle_weight: Some(w), ..Default::default() });
+    }
     let backend = match args.backend {
         BackendKind::Sim => {
             let scene = scene.as_ref().ok_or_else(|| RunError::Config("--backend sim needs --scene".into()))?;

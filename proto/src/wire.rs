@@ -38,6 +38,8 @@ pub const MAX_OBSTACLE_SIZE: f64 = 20.0;
 pub const MAX_OBSTACLES: usize = 64;
 /// Most points in one plan.
 pub const MAX_PLAN_POINTS: usize = 10_000;
+/// Largest accepted composition weight nu (the paper sweeps 0.2 ... 8).
+pub const MAX_COMPOSITION_WEIGHT: f64 = 20.0;
 
 /// Why a message was rejected.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -324,6 +326,55 @@ pub struct PlanRequest {
     /// Moving obstacles (constant-velocity predictions are made from them).
     #[serde(default)]
     pub obstacles: Vec<ObstacleObs>,
+    /// How the learned planner composes its models for this request (paper eq. (compose));
+    /// `None`, or a `None` field: the server's defaults (`rstp-server serve --rule --weights`).
+    /// Planners without composition (Hybrid A*) ignore it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub composition: Option<CompositionMsg>,
+}
+
+/// The composition rule (paper eq. (compose) and the two rules it is compared with).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CompositionRule {
+    /// `eps = eps_u + sum_i nu_i (eps_i(O_i) - eps_u)` with one shared unconditional eps_u (the paper).
+    Shared,
+    /// `eps = eps_u + sum_i nu_i (eps_i(O_i) - eps_i(mask 0))` (the potential-based diffusion code).
+    PerModel,
+    /// `eps = nu_base eps_u + sum_i nu_i eps_i(O_i)` (naive).
+    Sum,
+}
+
+/// Per-request composition settings of a [`PlanRequest`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompositionMsg {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rule: Option<CompositionRule>,
+    /// nu_i of every obstacle term, 0 ..= [`MAX_COMPOSITION_WEIGHT`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacle_weight: Option<f64>,
+    /// nu_base, the unconditional term's weight (rule `sum` only), 0 ..= [`MAX_COMPOSITION_WEIGHT`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_weight: Option<f64>,
+}
+
+impl CompositionMsg {
+    /// Weights finite and in range; a base weight only with the `sum` rule.
+    pub fn check(&self) -> Result<(), WireError> {
+        for (field, w) in [("composition.obstacle_weight", self.obstacle_weight), ("composition.base_weight", self.base_weight)] {
+            if let Some(w) = w {
+                check(field, w, 0.0, MAX_COMPOSITION_WEIGHT)?;
+            }
+        }
+        if self.base_weight.is_some() && self.rule != Some(CompositionRule::Sum) {
+            return Err(WireError::Invalid {
+                what: "composition".into(),
+                why: "base_weight enters only the rule \"sum\"; set \"rule\": \"sum\" or leave base_weight out".into(),
+            });
+        }
+        Ok(())
+    }
 }
 
 impl Validate for PlanRequest {
@@ -337,6 +388,9 @@ impl Validate for PlanRequest {
         self.pose.check("pose")?;
         if let Some(g) = &self.goal {
             g.check("goal")?;
+        }
+        if let Some(c) = &self.composition {
+            c.check()?;
         }
         check_obstacles(&self.obstacles)
     }
@@ -558,6 +612,7 @@ mod tests {
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.5 },
             goal: Some(WirePose { x: 2.79, y: 3.37, yaw: -0.09, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9 }],
+            composition: Some(CompositionMsg { rule: Some(CompositionRule::Shared), obstacle_weight: Some(0.3), base_weight: None }),
         }
     }
 
@@ -644,6 +699,33 @@ mod tests {
         let mut p = plan();
         p.trajectory[0].yaw = f64::INFINITY;
         assert!(matches!(p.validate(), Err(WireError::NotFinite { .. })));
+    }
+
+    #[test]
+    fn composition_is_optional_and_checked() {
+        // Absent: the server's defaults; present: the rule's wire name and finite weights in range.
+        let mut r = request();
+        r.composition = None;
+        assert!(!String::from_utf8(encode(&r)).unwrap().contains("composition"));
+        let text = r#"{"v":1,"vehicle":"car1","request_id":1,"stamp":1765692000.25,"scene":"CS_1",
+            "pose":{"x":0.86,"y":0.03,"yaw":0.0},"composition":{"rule":"per_model","obstacle_weight":0.8}}"#;
+        let c = decode::<PlanRequest>(text.as_bytes()).unwrap().composition.unwrap();
+        assert_eq!((c.rule, c.obstacle_weight, c.base_weight), (Some(CompositionRule::PerModel), Some(0.8), None));
+        let with = |c: CompositionMsg| PlanRequest { composition: Some(c), ..request() }.validate();
+        let field = |e: Result<(), WireError>| match e {
+            Err(WireError::OutOfRange { field, .. }) | Err(WireError::NotFinite { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(field(with(CompositionMsg { obstacle_weight: Some(-0.1), ..Default::default() })), "composition.obstacle_weight");
+        assert_eq!(field(with(CompositionMsg { obstacle_weight: Some(f64::NAN), ..Default::default() })), "composition.obstacle_weight");
+        assert_eq!(field(with(CompositionMsg { obstacle_weight: Some(1e3), ..Default::default() })), "composition.obstacle_weight");
+        // The base weight means something only for the sum rule: refused elsewhere, not ignored.
+        assert!(matches!(with(CompositionMsg { base_weight: Some(5.0), ..Default::default() }), Err(WireError::Invalid { .. })));
+        assert!(with(CompositionMsg { rule: Some(CompositionRule::Sum), base_weight: Some(5.0), obstacle_weight: Some(0.8) }).is_ok());
+        for bad in [r#""rule":"average""#, r#""weight":1"#] {
+            let t = text.replace(r#""rule":"per_model""#, bad);
+            assert!(matches!(decode::<PlanRequest>(t.as_bytes()), Err(WireError::Json(_))), "{t}");
+        }
     }
 
     #[test]

@@ -110,6 +110,7 @@ fn main() -> anyhow::Result<()> {
             pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
             goal: None,
             obstacles: vec![],
+            composition: None,
         };
         let sent = Instant::now();
         client.publish(wire::topic("bench", Channel::Request), QoS::AtLeastOnce, false, wire::encode(&req))?;

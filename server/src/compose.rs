@@ -41,6 +41,17 @@ pub enum Rule {
     Sum,
 }
 
+impl From<rstp_proto::wire::CompositionRule> for Rule {
+    fn from(r: rstp_proto::wire::CompositionRule) -> Self {
+        use rstp_proto::wire::CompositionRule as W;
+        match r {
+            W::Shared => Rule::Shared,
+            W::PerModel => Rule::PerModel,
+            W::Sum => Rule::Sum,
+        }
+    }
+}
+
 impl std::str::FromStr for Rule {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

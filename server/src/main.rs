@@ -98,7 +98,7 @@ struct PlanArgs {
     #[arg(long, default_value_t = rstp_server::ddim::DEFAULT_ANCHOR)]
     anchor: f64,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
-    #[arg(long, default_value = "1,1", allow_hyphen_values = true)]
+    #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
     /// Composition rule: shared (the paper), per-model or sum.
     #[arg(long, default_value = "shared")]

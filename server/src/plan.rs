@@ -16,7 +16,8 @@
 //!    taken as it is.
 //!
 //! **Weights.** [`Weights::base`] is `nu_base` and [`Weights::obstacle`] the `nu_i` of every
-//! obstacle term. Default 1 and 1. As in `scripts/rstp_learn/diffusion.py` `composed_eps`, the base
+//! obstacle term. Default 1 and 0.3 (the paper's best weight with StM as the base, Table III;
+//! [`Weights::default`]). As in `scripts/rstp_learn/diffusion.py` `composed_eps`, the base
 //! weight enters only the `sum` rule (`eps = nu_base eps_u + sum_i nu_i eps_i`); the `shared` rule of
 //! the paper (`eps = eps_u + sum_i nu_i (eps_i - eps_u)`) and `per_model` have no base weight, so a
 //! base weight other than 1 with them is refused rather than ignored. The paper's Table III settings
@@ -183,12 +184,41 @@ pub struct Weights {
     pub obstacle: f32,
 }
 
+/// [`Weights::default`] as `W_BASE,W_OBS` (the command lines' default).
+pub const DEFAULT_WEIGHTS: &str = "1,0.3";
+
 impl Default for Weights {
+    /// nu_base 1 and nu_i 0.3: the paper's best setting with the static model's unconditional as
+    /// the base (Table III: 0 % F.Rate at 0.3 in CS_1, 0.2 in CS_2). With the shared rule,
+    /// `eps = 0.7 eps_StM + 0.3 eps_DyM(O)`: StM keeps the map, DyM adds the obstacle; nu_i = 1
+    /// would be DyM's prediction alone.
     fn default() -> Self {
         Self {
             base: 1.0,
-            obstacle: 1.0,
+            obstacle: 0.3,
         }
+    }
+}
+
+impl Weights {
+    /// Refuses weights that are not finite, negative (the paper's nu_i >= 0) or larger than the
+    /// wire protocol accepts, and a base weight other than 1 under a rule that has none.
+    pub fn check(&self, rule: Rule) -> Result<(), String> {
+        let max = rstp_proto::wire::MAX_COMPOSITION_WEIGHT as f32;
+        for (what, w) in [("base", self.base), ("obstacle", self.obstacle)] {
+            if !(w.is_finite() && (0.0..=max).contains(&w)) {
+                return Err(format!("{what} weight must be a finite number in 0 ..= {max}, got {w}"));
+            }
+        }
+        if rule != Rule::Sum && self.base != 1.0 {
+            return Err(format!(
+                "base weight {} has no effect under rule {} (eps = eps_u + sum nu_i (eps_i - eps_u) has none); \
+                 use --rule sum for a weighted base, or base weight 1",
+                self.base,
+                rule_name(rule)
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -439,19 +469,7 @@ impl RstpPlanner {
         settings: &PlanSettings,
     ) -> Result<Composition, PlanError> {
         let w = settings.weights;
-        if settings.rule != Rule::Sum && w.base != 1.0 {
-            return Err(PlanError::BadInput(format!(
-                "base weight {} has no effect under rule {} (eps = eps_u + sum nu_i (eps_i - eps_u) has none); \
-                 use --rule sum for a weighted base, or base weight 1",
-                w.base,
-                rule_name(settings.rule)
-            )));
-        }
-        if !(w.base.is_finite() && w.obstacle.is_finite()) {
-            return Err(PlanError::BadInput(format!(
-                "weights must be finite, got {w:?}"
-            )));
-        }
+        w.check(settings.rule).map_err(PlanError::BadInput)?;
         let mut comp = Composition::base(self.base).with_rule(settings.rule);
         comp.base_weight = w.base;
         if scene.obstacles.is_empty() {
@@ -903,7 +921,7 @@ mod tests {
 
     #[test]
     fn plan_parses_weights() {
-        assert_eq!("1,1".parse::<Weights>().unwrap(), Weights::default());
+        assert_eq!(DEFAULT_WEIGHTS.parse::<Weights>().unwrap(), Weights::default());
         assert_eq!(
             "5, 0.8".parse::<Weights>().unwrap(),
             Weights {
@@ -972,7 +990,12 @@ mod tests {
         let comp = p.composition(&cs1, &s).unwrap();
         assert_eq!(comp.terms.len(), cs1.obstacles.len());
         assert_eq!(comp.rule, Rule::Shared);
-        assert_eq!(comp.terms[0].weight, 1.0);
+        assert_eq!(comp.terms[0].weight, Weights::default().obstacle);
+        // negative, non-finite or huge weights are refused before sampling
+        for w in [-0.1, f32::NAN, 1e3] {
+            let bad = PlanSettings { weights: Weights { base: 1.0, obstacle: w }, ..s.clone() };
+            assert!(matches!(p.composition(&cs1, &bad), Err(PlanError::BadInput(_))), "{w}");
+        }
         // the condition starts at the obstacle's position at t0 and moves at its velocity
         let t0 = 2.0;
         let comp = p

@@ -104,6 +104,9 @@ pub struct ServeOptions {
     pub intra_threads: usize,
     /// Name of this instance in plan ids and logs.
     pub instance: String,
+    /// The composition of a request that does not set its own (`PlanRequest::composition`).
+    pub rule: crate::compose::Rule,
+    pub weights: crate::plan::Weights,
 }
 
 impl ServeOptions {
@@ -120,6 +123,8 @@ impl ServeOptions {
             workers: 1,
             intra_threads: 1,
             instance,
+            rule: crate::compose::Rule::default(),
+            weights: crate::plan::Weights::default(),
         }
     }
 
@@ -428,6 +433,12 @@ pub struct ServeArgs {
     /// ONNX Runtime threads per model call (rstp).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Composition rule of requests that do not set one: shared (the paper), per-model or sum.
+    #[arg(long, default_value = "shared")]
+    pub rule: String,
+    /// W_BASE,W_OBS composition weights of requests that do not set them (W_BASE: rule sum only).
+    #[arg(long, default_value = crate::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
+    pub weights: String,
     #[arg(long)]
     pub username: Option<String>,
     /// Password (default: the environment variable RSTP_MQTT_PASSWORD, which keeps it out of
@@ -469,6 +480,8 @@ impl ServeArgs {
         o.vehicles = self.vehicles.clone();
         o.workers = self.workers;
         o.intra_threads = self.threads;
+        o.rule = self.rule.parse().map_err(|e| ServeError::Config(format!("--rule: {e}")))?;
+        o.weights = self.weights.parse().map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
         o.validate()?;
         Ok(o)
     }
@@ -499,6 +512,7 @@ mod tests {
             pose: wire::WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
             goal: None,
             obstacles: vec![],
+            composition: None,
         })
     }
 

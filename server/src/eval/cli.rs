@@ -62,7 +62,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "shared")]
     pub rule: String,
     /// W_BASE,W_OBS composition weights for rstp.
-    #[arg(long, default_value = "1,1", allow_hyphen_values = true)]
+    #[arg(long, default_value = crate::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     pub weights: String,
     /// x0 anchoring ramp of the learned planners' sampler, in states (0 = the paper's sampler:
     /// inpainting only; see `ddim`).

@@ -27,8 +27,15 @@ use rstp_proto::{Pose, Scene, Trajectory};
 use serde::Serialize;
 use std::fmt::Write as _;
 
-/// The paper's conditional weights of Table III.
-pub const TABLE3_WEIGHTS: [f32; 4] = [0.8, 2.5, 5.0, 8.0];
+/// The paper's conditional weights of Table III, per scene and base: 0.8 / 2.5 / 5 / 8, except
+/// that its first static-base rows are at 0.3 (CS_1) and 0.2 (CS_2).
+pub fn table3_weights(scene: &str, base: Base) -> [f32; 4] {
+    match (scene, base) {
+        ("CS_1", Base::UncondStatic) => [0.3, 2.5, 5.0, 8.0],
+        ("CS_2", Base::UncondStatic) => [0.2, 2.5, 5.0, 8.0],
+        _ => [0.8, 2.5, 5.0, 8.0],
+    }
+}
 
 /// The paper's Table IV starts (x, y) per composed scene.
 pub const TABLE4_STARTS: [(&str, [[f64; 2]; 3]); 2] =
@@ -83,7 +90,7 @@ pub fn table3_rows(
     };
     let mut rows = Vec::new();
     let mut done = 0;
-    for &w in &TABLE3_WEIGHTS {
+    for w in table3_weights(&scene.name, base) {
         let s = PlanSettings { weights: Weights { base: base_weight, obstacle: w }, ..settings.clone() };
         let planner = rstp::RstpAdapter::load(scene, &paths, opts, s, rstp::Variant::Rstp)
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })?;
@@ -123,14 +130,13 @@ fn paper_table3(scene: &str, base: Base, k: usize) -> Option<(f64, f64, f64)> {
     t.get(k).copied()
 }
 
-/// Table III as Markdown, ours beside the paper's (its first static-base weights are 0.3 / 0.2,
-/// not 0.8).
+/// Table III as Markdown, ours beside the paper's.
 pub fn table3_markdown(rows: &[Table3Row]) -> String {
     let mut out = String::from(
         "| Scene | Base | Cond. weight | N | F.Rate (ours) | C.T mean (s) | C.T std | F.Rate (paper) | C.T mean (paper) | C.T std (paper) |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
-        let k = TABLE3_WEIGHTS.iter().position(|&w| w == r.weight).unwrap_or(usize::MAX);
+        let k = table3_weights(&r.scene, r.base).iter().position(|&w| w == r.weight).unwrap_or(usize::MAX);
         let p = paper_table3(&r.scene, r.base, k);
         let base = match r.base {
             Base::UncondDynamic => "uncond-dynamic",

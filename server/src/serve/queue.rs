@@ -114,6 +114,7 @@ mod tests {
             pose: WirePose { x: 0.0, y: 0.0, yaw: 0.0, speed: 0.0 },
             goal: None,
             obstacles: vec![],
+            composition: None,
         }
     }
 

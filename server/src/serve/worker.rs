@@ -63,9 +63,10 @@ impl Backend {
         }
     }
 
-    /// Plans from `start` in `scene` (its goal and moving obstacles are the request's). `Err`: the
-    /// request cannot be planned (bad start) and gets no plan.
-    pub fn plan(&mut self, scene: &Scene, start: &Pose) -> Result<Answer, String> {
+    /// Plans from `start` in `scene` (its goal and moving obstacles are the request's) with
+    /// `settings` (RSTP's composition and noise seed; see [`request_settings`]). `Err`: the request
+    /// cannot be planned (bad start, bad weights) and gets no plan.
+    pub fn plan(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Result<Answer, String> {
         check_start(scene, start, 0.0).map_err(|e| e.to_string())?;
         match self {
             Backend::HybridAStar(p) => {
@@ -76,7 +77,7 @@ impl Backend {
                     _ => Ok(Answer::Stop("hybrid A*: no trajectory".into())),
                 }
             }
-            Backend::Rstp(p) => match p.plan(scene, start, &PlanSettings::default()) {
+            Backend::Rstp(p) => match p.plan(scene, start, settings) {
                 Ok(r) => match (r.status, r.trajectory) {
                     (crate::plan::PlanStatus::Ok, Some(t)) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
                     _ => Ok(Answer::Stop(if r.rejections.is_empty() {
@@ -86,6 +87,7 @@ impl Backend {
                     })),
                 },
                 Err(crate::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
+                Err(crate::plan::PlanError::BadInput(why)) => Err(why),
                 Err(e) => {
                     error!(error = %e, "planner error");
                     Ok(Answer::Stop(format!("planner error: {e}")))
@@ -116,6 +118,27 @@ pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
     s
 }
 
+/// RSTP's settings for one request: the server's composition (`--rule`, `--weights`) overridden
+/// by the request's own `composition` fields, and the noise seed = the request id, so that
+/// successive requests of a car draw fresh candidates (a start the first draw fails is not failed
+/// again and again with the same noise) and every plan can be reproduced from its request.
+pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings {
+    let c = req.composition.unwrap_or_default();
+    let rule = c.rule.map(crate::compose::Rule::from).unwrap_or(opts.rule);
+    let mut weights = opts.weights;
+    if let Some(w) = c.obstacle_weight {
+        weights.obstacle = w as f32;
+    }
+    // The base weight belongs to the sum rule: a request that picks another rule drops the
+    // server's (the wire refuses a base weight without rule sum).
+    weights.base = match (rule, c.base_weight) {
+        (_, Some(b)) => b as f32,
+        (crate::compose::Rule::Sum, None) => weights.base,
+        _ => 1.0,
+    };
+    PlanSettings { seed: req.request_id, rule, weights, ..PlanSettings::default() }
+}
+
 /// Starts the planning threads (planners are built here, so a missing model fails the start).
 pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Vec<JoinHandle<()>>, ServeError> {
     let first = Backend::build(opts)?;
@@ -133,6 +156,7 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
             stats: stats.clone(),
             scene: opts.scene.clone(),
             deadline_s: opts.deadline_ms / 1e3,
+            opts: Arc::new(opts.clone()),
             instance: opts.instance.clone(),
             counter: counter.clone(),
         };
@@ -151,6 +175,8 @@ struct Ctx {
     stats: Arc<ServeStats>,
     scene: Scene,
     deadline_s: f64,
+    /// The service's settings (the composition defaults of [`request_settings`]).
+    opts: Arc<ServeOptions>,
     instance: String,
     counter: Arc<AtomicU64>,
 }
@@ -180,7 +206,8 @@ impl Ctx {
         }
         let scene = request_scene(&self.scene, &req);
         let started = Instant::now();
-        let answer = match backend.plan(&scene, &req.pose.pose()) {
+        let settings = request_settings(&self.opts, &req);
+        let answer = match backend.plan(&scene, &req.pose.pose(), &settings) {
             Ok(a) => a,
             Err(reason) => {
                 self.stats.rejected.fetch_add(1, Ordering::Relaxed);
@@ -258,6 +285,7 @@ mod tests {
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
             goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
+            composition: None,
         };
         let s = request_scene(&base, &req);
         assert_eq!(s.goal, Pose::new(1.0, 2.0, 0.5));
@@ -278,7 +306,8 @@ mod tests {
         o.workers = 1;
         let mut b = Backend::build(&o).unwrap();
         let start = scene.start.unwrap();
-        match b.plan(&scene, &start).unwrap() {
+        let settings = PlanSettings::default();
+        match b.plan(&scene, &start, &settings).unwrap() {
             Answer::Ok(t) => {
                 assert_eq!(t[0].t, 0.0);
                 assert!(t.len() > 10);
@@ -286,7 +315,52 @@ mod tests {
             Answer::Stop(r) => panic!("stop: {r}"),
         }
         let outside = Pose::new(scene.bounds.x_max + 5.0, 0.0, 0.0);
-        let e = b.plan(&scene, &outside).err().unwrap();
+        let e = b.plan(&scene, &outside, &settings).err().unwrap();
         assert!(e.contains("outside the bounds"), "{e}");
+    }
+
+    #[test]
+    fn a_request_sets_its_own_composition_and_draws_its_own_noise() {
+        use crate::compose::Rule;
+        use crate::plan::Weights;
+        use rstp_proto::wire::{CompositionMsg, CompositionRule};
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        let req = |id, composition| PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: id,
+            stamp: 100.0,
+            scene: scene.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            goal: None,
+            obstacles: vec![],
+            composition,
+        };
+        // No composition: the server's defaults (the paper's rule, nu_i 0.3); the seed is the id.
+        let s = request_settings(&o, &req(41, None));
+        assert_eq!((s.rule, s.weights, s.seed), (Rule::Shared, Weights::default(), 41));
+        assert_ne!(request_settings(&o, &req(42, None)).seed, s.seed);
+        // The request's fields override one by one.
+        let c = CompositionMsg { obstacle_weight: Some(0.8), ..Default::default() };
+        let s = request_settings(&o, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
+        let c = CompositionMsg { rule: Some(CompositionRule::Sum), base_weight: Some(5.0), obstacle_weight: None };
+        let s = request_settings(&o, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Sum, Weights { base: 5.0, obstacle: 0.3 }));
+        // A server defaulting to `sum` with base 5: a request asking for `shared` gets base 1,
+        // which the planner accepts (base weights other than 1 are refused outside `sum`).
+        let mut o5 = o.clone();
+        o5.rule = Rule::Sum;
+        o5.weights = Weights { base: 5.0, obstacle: 0.8 };
+        let c = CompositionMsg { rule: Some(CompositionRule::Shared), ..Default::default() };
+        let s = request_settings(&o5, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
+        assert!(s.weights.check(s.rule).is_ok());
+        assert_eq!(request_settings(&o5, &req(1, None)).weights.base, 5.0);
     }
 }
