@@ -86,6 +86,11 @@ pub const DEFAULT_EPS_S: f64 = 0.01;
 /// our choice (a failed batch costs one more sampling call, about 0.2 s in the paper).
 pub const DEFAULT_N_RETRY: usize = 3;
 
+/// How far the data generator's MPC overshoots its first reference speed `v_ref_start` (1.1 m/s) in
+/// the demonstrations: at most 4.8 % (|v| up to 1.153 m/s in `data/demos/static`, 7 % of the states
+/// above 1.1 m/s). [`SafetyFilterSettings::rstp`] takes `r_max` at `v_ref_start (1 + this)`; see there.
+pub const RSTP_DEMO_SPEED_OVERSHOOT: f64 = 0.05;
+
 /// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
 /// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
 /// `rstp_proto::geometry` skip far obstacles.
@@ -107,7 +112,8 @@ pub struct SafetyFilterSettings {
     /// Maximum yaw rate `r_max` (rad/s) of the yaw-increment check `|Delta phi| <= r_max dt`. Default
     /// from the vehicle at the demonstrations' top speed: `1.1 m/s * tan(max_steer) / l_w`
     /// (the first speed of the data generator's schedule, `MpcSettings::v_ref_start`); for the
-    /// F1TENTH car 1.458 rad/s, i.e. 0.146 rad per 0.1 s step.
+    /// F1TENTH car 1.458 rad/s, i.e. 0.146 rad per 0.1 s step ([`Self::paper`]; [`Self::rstp`] takes
+    /// it at the demonstrations' measured top speed instead).
     pub r_max: f64,
     /// `N_retry`: batches drawn before giving up (the car stops). Default [`DEFAULT_N_RETRY`] (ours;
     /// the paper gives no number).
@@ -155,11 +161,22 @@ impl SafetyFilterSettings {
         }
     }
 
-    /// The planner's default: [`Self::paper`] with `yaw_check_all` on (the least-cost candidate
-    /// among those that pass the yaw check; see the module docs).
+    /// The planner's default: [`Self::paper`] with
+    /// * `yaw_check_all` on (the least-cost candidate among those that pass the yaw check; see the
+    ///   module docs), and
+    /// * `r_max` at the demonstrations' top speed, `v_ref_start (1 + RSTP_DEMO_SPEED_OVERSHOOT)`
+    ///   (1.155 m/s: 1.531 rad/s, 0.153 rad per step, for the F1TENTH car), not at `v_ref_start`.
+    ///   The paper's bound sits exactly at full lock at 1.1 m/s, but the MPC overshoots that speed,
+    ///   so 62 % of the static demonstrations break it (largest increment 0.1527 rad > 0.1458): it
+    ///   rejected a model for reproducing its kinematically feasible training data. Every static
+    ///   demonstration passes this bound (tested on `data/demos/static`), and a step at it is
+    ///   still full lock at 1.155 m/s, well inside the car's speed range (the dynamic
+    ///   demonstrations dodge at up to 2.5 m/s and break both bounds; not changed here).
     pub fn rstp(vehicle: &Vehicle) -> Self {
+        let demo = MpcSettings::static_scene();
         Self {
             yaw_check_all: true,
+            r_max: vehicle.max_yaw_rate(demo.v_ref_start * (1.0 + RSTP_DEMO_SPEED_OVERSHOOT)),
             ..Self::paper(vehicle)
         }
     }
@@ -565,6 +582,40 @@ pub fn to_trajectory(poses: &[Pose], dt: f64) -> Result<Trajectory, TrajectoryEr
 mod tests {
     use super::*;
     use rstp_proto::geometry::StaticWorld;
+
+    /// The largest yaw increment of each demonstration in `data/demos/*/demos.npz` (cos/sin states,
+    /// float16 as stored), over its `length` valid states.
+    fn demo_max_yaw_steps(set: &str) -> Vec<f64> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../data/demos/{set}/demos.npz"));
+        let mut r = crate::npz::NpzReader::open(&path).unwrap();
+        let (shape, tau) = r.read("tau").unwrap();
+        let (_, len) = r.read("length").unwrap();
+        let (n, l) = (shape[0] as usize, shape[2] as usize);
+        (0..n)
+            .map(|i| {
+                let yaw = |j: usize| tau[(i * 4 + 3) * l + j].atan2(tau[(i * 4 + 2) * l + j]);
+                (1..(len[i] as usize).min(l)).map(|j| wrap_step(yaw(j) - yaw(j - 1)).abs()).fold(0.0, f64::max)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_planners_yaw_bound_accepts_every_demonstration_and_the_papers_does_not() {
+        let v = Vehicle::f1tenth();
+        let (paper, rstp) = (SafetyFilterSettings::paper(&v), SafetyFilterSettings::rstp(&v));
+        // The static demonstrations (SS, StM's data). The dynamic ones dodge their box at up to the
+        // car's top speed, 2.5 m/s (0.33 rad per step), and are not bounded by either.
+        for set in ["static"] {
+            let steps = demo_max_yaw_steps(set);
+            assert!(steps.len() > 1000, "{set}: {} demonstrations", steps.len());
+            let worst = steps.iter().copied().fold(0.0, f64::max);
+            assert!(worst <= rstp.r_max * rstp.dt, "{set}: a demonstration turns {worst} rad > {}", rstp.r_max * rstp.dt);
+            let over_paper = steps.iter().filter(|&&d| d > paper.r_max * paper.dt).count();
+            assert!(over_paper * 10 > steps.len(), "{set}: {over_paper} of {} above the paper's bound", steps.len());
+        }
+        // Still the car's full lock, at a speed inside its range.
+        assert!(rstp.r_max > paper.r_max && rstp.r_max < v.max_yaw_rate(1.2));
+    }
     use rstp_proto::map::StaticMap;
     use rstp_proto::MovingBox;
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
