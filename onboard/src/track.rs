@@ -155,7 +155,7 @@ pub fn run_tracking(scene: &Scene, traj: &Trajectory, opts: &TrackOptions) -> Re
     }
     let mut car = SimCar::new(scene, State::from_pose(first.pose(), 0.0), opts.sim)?;
     let mut pp = PurePursuit::new(traj.clone(), scene.vehicle.clone(), opts.pure_pursuit);
-    tracing::info!(
+    tracing::debug!(
         scene = %scene.name,
         points = traj.len(),
         duration = traj.duration(),
@@ -224,7 +224,7 @@ pub fn run_tracking(scene: &Scene, traj: &Trajectory, opts: &TrackOptions) -> Re
         seed: opts.sim.seed,
         executed: Trajectory::new(executed),
     };
-    tracing::info!(?outcome, reached_goal, duration = report.duration_s, "tracking ended");
+    tracing::debug!(?outcome, reached_goal, duration = report.duration_s, "tracking ended");
     Ok(report)
 }
 

@@ -548,7 +548,8 @@ impl RstpPlanner {
         let mut inference_ms = 0.0;
         let sampler = &mut self.sampler;
         let t_cycle = Instant::now();
-        let outcome = safety_filter::run_filter(
+        let margin = filter.tracking_margin.unwrap_or(0.0);
+        let outcome = safety_filter::run_filter_verified(
             |k| -> Result<Vec<Vec<Pose>>, DdimError> {
                 let c = sampler.sample(
                     &comp,
@@ -561,6 +562,7 @@ impl RstpPlanner {
                 candidates.push(c.poses.clone());
                 Ok(c.poses)
             },
+            |poses: &[Pose]| safety_filter::tracking_check(scene, t0, poses, dt, margin),
             t0,
             &obstacles,
             &scene.vehicle,

@@ -65,11 +65,23 @@
 //! the safety filter") nothing is evaluated: the first candidate of the batch is taken as it is,
 //! provided it is a usable pose sequence (2 or more poses, all finite; a NaN plan cannot be driven).
 //!
+//! **Tracking check (ours, beyond the paper).** With [`SafetyFilterSettings::tracking_margin`] =
+//! `Some(m)` ([`SafetyFilterSettings::rstp`], the planner's default) the chosen candidate is also
+//! driven, before it is accepted, by the car's own controller: `rstp_onboard`'s pure pursuit in the
+//! simulated car (kinematic bicycle, steering-rate limit, 50 Hz, no noise), from rest at its first
+//! pose, against the map and the moving boxes at their times ([`tracking_check`]). A candidate whose
+//! tracked run comes closer than `m` to an obstacle is vetoed and the next least-cost candidate that
+//! passes the checks is tried, then the next batch. Diffusion samples are not exactly kinematically
+//! consistent (the heading and the motion disagree a little from pose to pose), and the car cuts and
+//! overshoots them where they wiggle: plans with 0.08-0.16 m clearance collided when tracked. The
+//! check costs one simulated run (about 5 ms) per tried candidate.
+//!
 //! Cost: the clearance dominates (8 x 128 poses on the lab map, see `benches/safety_filter.rs`);
 //! everything else is one pass over the poses.
 
 use crate::mpc::MpcSettings;
 use rstp_proto::geometry::Obstacles;
+use rstp_proto::Scene;
 use rstp_proto::pose::wrap_angle;
 use rstp_proto::trajectory::TrajectoryError;
 use rstp_proto::{Pose, Trajectory, Vehicle};
@@ -90,6 +102,10 @@ pub const DEFAULT_N_RETRY: usize = 3;
 /// the demonstrations: at most 4.8 % (|v| up to 1.153 m/s in `data/demos/static`, 7 % of the states
 /// above 1.1 m/s). [`SafetyFilterSettings::rstp`] takes `r_max` at `v_ref_start (1 + this)`; see there.
 pub const RSTP_DEMO_SPEED_OVERSHOOT: f64 = 0.05;
+
+/// [`SafetyFilterSettings::rstp`]'s tracking margin (m): the car's tracked run of an accepted plan
+/// keeps at least this far from every obstacle.
+pub const RSTP_TRACKING_MARGIN: f64 = 0.02;
 
 /// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
 /// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
@@ -139,6 +155,11 @@ pub struct SafetyFilterSettings {
     /// Steering guard (rad/s), see `rest_speed`. Default the yaw rate the vehicle can reach at
     /// `rest_speed` (`rest_speed * tan(max_steer) / l_w`, 0.066 rad/s for the F1TENTH car).
     pub rest_yaw_rate: f64,
+    /// Tracking check (ours, see the module docs): `Some(m)`, the chosen candidate must keep at
+    /// least `m` metres from every obstacle when the car's pure pursuit tracks it in the simulated
+    /// car. `None` (the paper's filter): not checked. [`Self::rstp`]: [`RSTP_TRACKING_MARGIN`].
+    #[serde(default)]
+    pub tracking_margin: Option<f64>,
 }
 
 impl SafetyFilterSettings {
@@ -158,10 +179,12 @@ impl SafetyFilterSettings {
             speed_limit: Some(vehicle.max_speed.max(-vehicle.min_speed)),
             rest_speed: demo.rest_speed,
             rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
+            tracking_margin: None,
         }
     }
 
     /// The planner's default: [`Self::paper`] with
+    /// * the tracking check at [`RSTP_TRACKING_MARGIN`] (see the module docs),
     /// * `yaw_check_all` on (the least-cost candidate among those that pass the yaw check; see the
     ///   module docs), and
     /// * `r_max` at the demonstrations' top speed, `v_ref_start (1 + RSTP_DEMO_SPEED_OVERSHOOT)`
@@ -177,6 +200,7 @@ impl SafetyFilterSettings {
         Self {
             yaw_check_all: true,
             r_max: vehicle.max_yaw_rate(demo.v_ref_start * (1.0 + RSTP_DEMO_SPEED_OVERSHOOT)),
+            tracking_margin: Some(RSTP_TRACKING_MARGIN),
             ..Self::paper(vehicle)
         }
     }
@@ -203,6 +227,11 @@ impl SafetyFilterSettings {
         for (name, v) in [("rest_speed", self.rest_speed), ("rest_yaw_rate", self.rest_yaw_rate)] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} must be a finite number >= 0, got {v}"));
+            }
+        }
+        if let Some(m) = self.tracking_margin {
+            if !(m.is_finite() && m >= 0.0) {
+                return Err(format!("tracking_margin must be a finite number >= 0 (m) or absent, got {m}"));
             }
         }
         if let Some(v) = self.speed_limit {
@@ -488,21 +517,30 @@ pub fn evaluate_batch(
         })
         .collect();
 
-    // i* = argmin J_i (first on ties); with `yaw_check_all` among the candidates passing the yaw check.
+    decide(costs, t0, s, &[])
+}
+
+/// Algorithm 1, lines 4-7, on a batch's costs: `i* = argmin J_i` (first on ties; with
+/// `yaw_check_all` among the candidates passing the yaw check), skipping the candidates vetoed by
+/// the tracking check (`vetoes[i] = Some(why)`), and the acceptance tests on `i*`.
+fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes: &[Option<String>]) -> BatchVerdict {
+    let vetoed = |i: usize| vetoes.get(i).is_some_and(Option::is_some);
     let eligible = |c: &CandidateCosts| !s.yaw_check_all || (c.valid && c.yaw_penalty < s.v_inf);
     let best = costs
         .iter()
         .enumerate()
-        .filter(|(_, c)| eligible(c))
+        .filter(|(i, c)| eligible(c) && !vetoed(*i))
         .fold(None::<(usize, f64)>, |best, (i, c)| match best {
             Some((_, b)) if c.total >= b => best,
             _ => Some((i, c.total)),
         });
     let Some((i, _)) = best else {
-        return BatchVerdict::rejected(
-            costs,
-            format!("no candidate passes the yaw-increment check |dphi| <= r_max dt = {:.4} rad", s.r_max * s.dt),
-        );
+        let first_veto = vetoes.iter().enumerate().find_map(|(i, v)| v.as_ref().map(|why| (i, why)));
+        let reason = match first_veto {
+            Some((i, why)) => format!("every candidate that passes the checks fails the tracking check (candidate {i}: {why})"),
+            None => format!("no candidate passes the yaw-increment check |dphi| <= r_max dt = {:.4} rad", s.r_max * s.dt),
+        };
+        return BatchVerdict::rejected(costs, reason);
     };
     let c = &costs[i];
     let reason = if let Some(why) = &c.invalid {
@@ -516,7 +554,8 @@ pub fn evaluate_batch(
     } else if c.clearance <= 0.0 {
         Some(format!(
             "least-cost candidate {i} collides at pose {} (t = {:.3} s): J_safe = V_inf",
-            c.clearance_step, times[c.clearance_step]
+            c.clearance_step,
+            t0 + c.clearance_step as f64 * s.dt
         ))
     } else if c.total >= s.v_inf {
         Some(format!("least-cost candidate {i} has J = {} >= V_inf", c.total))
@@ -537,9 +576,10 @@ pub fn evaluate_batch(
 
 /// Algorithm 1: `sample_batch(k)` draws the k-th batch (`k = 0 .. n_retry`); returns the first
 /// accepted candidate, or `Stop` (empty plan: the car stops) with every batch's verdict. A sampler
-/// error ends the cycle with that error. Invalid settings give `Stop` without sampling.
+/// error ends the cycle with that error. Invalid settings give `Stop` without sampling. No
+/// tracking check (it needs the scene: [`run_filter_verified`]).
 pub fn run_filter<F, E>(
-    mut sample_batch: F,
+    sample_batch: F,
     t0: f64,
     obstacles: &Obstacles<'_>,
     vehicle: &Vehicle,
@@ -548,21 +588,76 @@ pub fn run_filter<F, E>(
 where
     F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
 {
+    run_filter_verified(sample_batch, |_: &[Pose]| Ok(()), t0, obstacles, vehicle, settings)
+}
+
+/// [`run_filter`] with a second opinion: `verify(poses)` is asked about each candidate the filter
+/// would accept (when the filter is enabled and [`SafetyFilterSettings::tracking_margin`] is set);
+/// `Err(why)` vetoes it and the next least-cost candidate of the batch that passes the checks is
+/// tried, then the next batch. The planner passes [`tracking_check`].
+pub fn run_filter_verified<F, V, E>(
+    mut sample_batch: F,
+    mut verify: V,
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    settings: &SafetyFilterSettings,
+) -> Result<FilterOutcome, E>
+where
+    F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
+    V: FnMut(&[Pose]) -> Result<(), String>,
+{
     if let Err(e) = settings.validate() {
         let v = BatchVerdict::rejected(Vec::new(), format!("invalid safety-filter settings: {e}"));
         return Ok(FilterOutcome::Stop { batches: vec![v] });
     }
+    let checked = settings.enabled && settings.tracking_margin.is_some();
     let mut batches = Vec::with_capacity(settings.n_retry);
     for k in 0..settings.n_retry {
         let mut batch = sample_batch(k)?;
-        let verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
-        if let Some(index) = verdict.chosen {
-            let poses = batch.swap_remove(index);
-            return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
+        let mut verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
+        let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
+        while let Some(index) = verdict.chosen {
+            let veto = if checked { verify(&batch[index]).err() } else { None };
+            match veto {
+                None => {
+                    let poses = batch.swap_remove(index);
+                    return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
+                }
+                Some(why) => {
+                    vetoes[index] = Some(why);
+                    verdict = decide(verdict.costs, t0, settings, &vetoes);
+                }
+            }
         }
         batches.push(verdict);
     }
     Ok(FilterOutcome::Stop { batches })
+}
+
+/// The tracking check of one candidate (see the module docs): `poses` (pose `j` at scene time
+/// `t0 + j dt`) as a timed trajectory, driven by `rstp_onboard`'s pure pursuit in the simulated car
+/// from rest at its first pose, against `scene`'s map and moving boxes (shifted so that the run's
+/// time 0 is scene time `t0`). `Err` says why it fails: a collision, a clearance below `margin`,
+/// or a trajectory the car cannot start.
+pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64) -> Result<(), String> {
+    use rstp_onboard::track::{run_tracking, TrackOptions};
+    let traj = to_trajectory(poses, dt).map_err(|e| format!("not a trajectory: {e}"))?;
+    let mut shifted = scene.clone();
+    for b in &mut shifted.obstacles {
+        b.t_start -= t0;
+        b.t_end -= t0;
+    }
+    // Only the run matters here, not the goal test; 3 s past the plan's end let the car settle.
+    let opts = TrackOptions { timeout_margin_s: 3.0, ..TrackOptions::default() };
+    let r = run_tracking(&shifted, &traj, &opts).map_err(|e| format!("the car cannot track it: {e}"))?;
+    if let Some(c) = r.collision {
+        return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+    }
+    if r.min_clearance_m < margin {
+        return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle (margin {margin} m)", r.min_clearance_m));
+    }
+    Ok(())
 }
 
 /// The chosen pose sequence as a timed trajectory (times `j dt` from the plan's start): headings
@@ -1076,5 +1171,74 @@ mod tests {
         assert!(t.points[0].v > 0.0); // facing about -x, moving to -x: forward
         assert!(to_trajectory(&poses[..1], 0.1).is_err());
         assert!(to_trajectory(&[Pose::new(f64::NAN, 0.0, 0.0), Pose::new(0.0, 0.0, 0.0)], 0.1).is_err());
+    }
+
+    #[test]
+    fn a_vetoed_candidate_gives_way_to_the_next_least_cost_one_then_to_the_next_batch() {
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let s = SafetyFilterSettings { tracking_margin: Some(0.0), yaw_check_all: true, ..settings() };
+        // The arc (cheapest passing the yaw check) is vetoed: the straight line is taken instead.
+        let batch = yaw_batch();
+        let not_the_arc = |p: &[Pose]| if p == arc().as_slice() { Err("cuts the corner".to_string()) } else { Ok(()) };
+        let best = evaluate_batch(&batch, 0.0, &obs, &car(), &s).chosen;
+        assert_eq!(best, Some(1));
+        match run_filter_verified(|_| Ok::<_, String>(batch.clone()), not_the_arc, 0.0, &obs, &car(), &s).unwrap() {
+            FilterOutcome::Accepted { batch: 0, index, poses, .. } => {
+                assert_eq!(index, 2);
+                assert_eq!(poses, batch[2]);
+            }
+            other => panic!("{other:?}"),
+        }
+        // Everything vetoed: each batch is rejected with the tracking reason, and all are drawn.
+        let mut drawn = 0;
+        let out = run_filter_verified(
+            |_| {
+                drawn += 1;
+                Ok::<_, String>(batch.clone())
+            },
+            |_: &[Pose]| Err("collides".to_string()),
+            0.0,
+            &obs,
+            &car(),
+            &s,
+        )
+        .unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        assert_eq!((drawn, batches.len()), (s.n_retry, s.n_retry));
+        let why = batches[0].reason.clone().unwrap_or_default();
+        assert!(why.contains("tracking check") && why.contains("collides"), "{why}");
+        // Without a tracking margin (the paper's filter) and with the filter off, no one is asked.
+        for off in [SafetyFilterSettings { tracking_margin: None, ..s.clone() }, SafetyFilterSettings { enabled: false, ..s.clone() }] {
+            let out = run_filter_verified(|_| Ok::<_, String>(batch.clone()), |_: &[Pose]| -> Result<(), String> { panic!("asked") }, 0.0, &obs, &car(), &off);
+            assert!(matches!(out, Ok(FilterOutcome::Accepted { .. })));
+        }
+        assert!(SafetyFilterSettings { tracking_margin: Some(-0.1), ..s.clone() }.validate().is_err());
+        assert!(SafetyFilterSettings { tracking_margin: Some(f64::NAN), ..s }.validate().is_err());
+    }
+
+    #[test]
+    fn the_tracking_check_drives_the_plan_with_the_cars_pure_pursuit_against_boxes_at_their_times() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut scene = rstp_proto::Scene::load(&root.join("scenes/ss.toml")).unwrap();
+        // 1.5 m east along the bottom corridor from the scene's start at 0.5 m/s (0.05 m per 0.1 s).
+        let start = scene.start.unwrap();
+        let poses: Vec<Pose> = (0..31).map(|j| Pose::new(start.x + 0.05 * j as f64, start.y, 0.0)).collect();
+        assert_eq!(tracking_check(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
+        // A margin wider than the corridor's clearance is not met.
+        let e = tracking_check(&scene, 0.0, &poses, 0.1, 0.6).unwrap_err();
+        assert!(e.contains("comes") && e.contains("margin"), "{e}");
+        // A box that comes down from 3 m north between scene times 7 and 10 s and then stands on
+        // the path: a plan made at t0 = 0 is driven long before; the same plan made at t0 = 9.5 s
+        // meets it (the run's time 0 is the scene's t0).
+        let on_path = start.x + 1.2;
+        let b = MovingBox { length: 0.3, width: 0.3, x: on_path, y: start.y + 3.0, yaw: -FRAC_PI_2, speed: 1.0, t_start: 7.0, t_end: 10.0 };
+        scene.obstacles = vec![b];
+        assert!((scene.obstacles[0].pose_at(10.0).y - start.y).abs() < 1e-9);
+        assert_eq!(tracking_check(&scene, 0.0, &poses, 0.1, 0.0), Ok(()));
+        let e = tracking_check(&scene, 9.5, &poses, 0.1, 0.0).unwrap_err();
+        assert!(e.contains("collides") || e.contains("comes"), "{e}");
+        // Not a trajectory: refused with the reason.
+        assert!(tracking_check(&scene, 0.0, &poses[..1], 0.1, 0.0).unwrap_err().contains("not a trajectory"));
     }
 }
