@@ -16,6 +16,7 @@ pub mod reeds_shepp;
 pub mod hybrid_astar;
 pub mod planner;
 pub mod safety_filter;
+pub mod smoothing;
 pub mod scene_check;
 pub mod test_sets;
 pub mod energy;

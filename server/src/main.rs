@@ -97,6 +97,9 @@ struct PlanArgs {
     /// x0 anchoring ramp of the sampler, in states (0 = the paper's sampler: inpainting only).
     #[arg(long, default_value_t = rstp_server::ddim::DEFAULT_ANCHOR)]
     anchor: f64,
+    /// Smoothing passes over each candidate before the filter (0 = the paper's pipeline).
+    #[arg(long, default_value_t = rstp_server::smoothing::DEFAULT_PASSES)]
+    smoothing: usize,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -232,6 +235,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         rule: args.rule.parse().map_err(|e| anyhow!("--rule: {e}"))?,
         weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
         no_filter: args.no_filter,
+        smoothing: args.smoothing,
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };

@@ -8,10 +8,11 @@
 //!    `velocity_at(t0)`, then `Sampler::condition`, i.e. `ddim::predict_constant_velocity`);
 //! 2. samples batches of candidates with the 8-step DDIM sampler ([`ddim::Sampler`], 8 candidates,
 //!    start and goal inpainted, x0 anchored onto them: `DdimConfig::anchor`), batch `k` from the
-//!    noise seed `seed + k` (so retries draw new noise);
-//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter` with
+//!    noise seed `seed + k` (so retries draw new noise), and smooths each candidate
+//!    ([`crate::smoothing`], ours: `PlanSettings::smoothing` passes, 0 = the paper's pipeline);
+//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_verified` with
 //!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
-//!    that pass the yaw check) against the scene's static world and its moving boxes
+//!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
 //!    at `t0 + j dt`; with the filter disabled (RSTP-NSF) the first candidate of the first batch is
 //!    taken as it is.
 //!
@@ -265,6 +266,9 @@ pub struct PlanSettings {
     pub filter: Option<SafetyFilterSettings>,
     /// RSTP-NSF: take the first candidate (overrides `filter.enabled`).
     pub no_filter: bool,
+    /// Smoothing passes over each candidate before the filter ([`crate::smoothing`]; ours).
+    /// Default [`crate::smoothing::DEFAULT_PASSES`]; 0 = the paper's pipeline.
+    pub smoothing: usize,
 }
 
 impl Default for PlanSettings {
@@ -277,6 +281,7 @@ impl Default for PlanSettings {
             ddim: DdimConfig::default(),
             filter: None,
             no_filter: false,
+            smoothing: crate::smoothing::DEFAULT_PASSES,
         }
     }
 }
@@ -543,6 +548,7 @@ impl RstpPlanner {
         let t0 = settings.t0;
         let goal = scene.goal;
         let seed = settings.seed;
+        let smoothing = settings.smoothing;
 
         let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
         let mut inference_ms = 0.0;
@@ -559,8 +565,10 @@ impl RstpPlanner {
                     false,
                 )?;
                 inference_ms += c.timings.total_ms;
-                candidates.push(c.poses.clone());
-                Ok(c.poses)
+                let poses: Vec<Vec<Pose>> =
+                    c.poses.iter().map(|p| crate::smoothing::smooth(p, smoothing)).collect();
+                candidates.push(poses.clone());
+                Ok(poses)
             },
             |poses: &[Pose]| safety_filter::tracking_check(scene, t0, poses, dt, margin),
             t0,

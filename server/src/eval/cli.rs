@@ -68,6 +68,10 @@ pub struct EvalArgs {
     /// inpainting only; see `ddim`).
     #[arg(long, default_value_t = crate::ddim::DEFAULT_ANCHOR)]
     pub anchor: f64,
+    /// Smoothing passes over each RSTP candidate before the filter (0 = the paper's pipeline; see
+    /// `smoothing`).
+    #[arg(long, default_value_t = crate::smoothing::DEFAULT_PASSES)]
+    pub smoothing: usize,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -89,6 +93,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.rule = args.rule.parse().map_err(|e: String| EvalError::Planner { planner: planner.name().into(), why: e })?;
     cfg.plan.weights = args.weights.parse::<Weights>().map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e })?;
     cfg.plan.ddim.anchor = args.anchor;
+    cfg.plan.smoothing = args.smoothing;
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
