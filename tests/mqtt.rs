@@ -2,10 +2,11 @@
 //! binaries against a real mosquitto (Debian, `set_tcp_nodelay true`) on a free port of
 //! 127.0.0.1, and the one-command demo against its embedded rumqttd.
 //!
-//! The planner of the closed-loop runs is [`PLANNER`] (Hybrid A*, fast and deterministic, but it
-//! ignores the moving box); the composed scenes need the RSTP planner and are run by
-//! `composed_scenes_reach_the_goal_with_the_rstp_planner` (ignored until the trained models pass
-//! the safety filter within the plan deadline on this machine).
+//! The planner of most closed-loop runs is [`PLANNER`] (Hybrid A*, fast and deterministic, but it
+//! ignores the moving box); `the_rstp_planner_drives_the_car_to_the_goal_through_the_broker` runs
+//! RSTP itself (checked-in models) on SS from the upper corridor. The whole scenes with RSTP,
+//! the composed ones included, are `composed_scenes_reach_the_goal_with_the_rstp_planner`
+//! (ignored: the models do not yet plan CS_1 / CS_2 from their starts, see models/README.md).
 
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, StatusMsg, VehicleState, WirePose};
 use rstp_tests::{bin, scene, MqttProbe, Mosquitto, Proc};
@@ -90,7 +91,23 @@ fn static_scene_reaches_the_goal_with_localization_noise() {
 }
 
 #[test]
-#[ignore = "needs trained RSTP models (models/stm, models/dym) whose plans pass the safety filter within the 0.5 s plan deadline on this machine; run with --ignored"]
+fn the_rstp_planner_drives_the_car_to_the_goal_through_the_broker() {
+    // RSTP end to end on the checked-in StM bundle (DDIM, smoothing, safety filter with the
+    // tracking check) and the car's pure pursuit, from the upper corridor 1.3 m before the goal.
+    // A generous plan deadline: the test shares two cores with the others (planning 0.1-0.6 s).
+    let m = Mosquitto::start();
+    let args: Vec<String> = ["serve", "--broker", &m.url(), "--scene", &scene("ss.toml").display().to_string(), "--planner", "rstp"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let _srv = Proc::spawn("rstp-server", &bin("rstp-server", "rstp-server"), &args);
+    let mut c = car(&m, "car1", "ss.toml", &["--seed", "1", "--start", "1.5,3.72,0", "--plan-deadline-ms", "2000", "--timeout", "60"]);
+    let r = report(&mut c, Duration::from_secs(80));
+    assert_reached(&r, "SS with RSTP");
+}
+
+#[test]
+#[ignore = "the checked-in models (models/stm, models/dym) do not yet plan CS_1 / CS_2 from the scenes' starts (SS: yes, 45-90 s); run with --ignored"]
 fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
     for s in ["ss.toml", "cs1.toml", "cs2.toml"] {
         let m = Mosquitto::start();
