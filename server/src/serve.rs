@@ -146,6 +146,7 @@ impl ServeOptions {
         for v in self.vehicles.iter().flatten() {
             wire::check_vehicle_id(v)?;
         }
+        self.weights.check(self.rule).map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
         Ok(())
     }
 }
@@ -542,5 +543,13 @@ mod tests {
         let mut o = opts();
         o.broker.password = Some("x".into());
         assert!(mqtt_options(&o.broker).is_err());
+        // A base weight without the sum rule, or a negative weight: refused at start, not per request.
+        let mut o = opts();
+        o.weights = crate::plan::Weights { base: 5.0, obstacle: 0.8 };
+        assert!(o.validate().unwrap_err().to_string().contains("--weights"));
+        o.rule = crate::compose::Rule::Sum;
+        assert!(o.validate().is_ok());
+        o.weights.obstacle = -1.0;
+        assert!(o.validate().is_err());
     }
 }
