@@ -679,6 +679,8 @@ pub struct PlanReport {
     pub rule: Rule,
     pub weights: Weights,
     pub filter: bool,
+    /// Smoothing passes over each candidate before the filter (0: the paper's pipeline).
+    pub smoothing: usize,
     pub obstacle_terms: usize,
     pub models: ReportModels,
 }
@@ -716,6 +718,7 @@ impl PlanReport {
             rule: settings.rule,
             weights: settings.weights,
             filter: !settings.no_filter && settings.filter.as_ref().is_none_or(|f| f.enabled),
+            smoothing: settings.smoothing,
             obstacle_terms: r.obstacle_terms,
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),
