@@ -3,7 +3,7 @@
 # scored against the real map and the moving boxes by `rstp-server gate check`.
 #   SS:          StM alone, a seeded subset of D_A (300 starts x 8 samples), with the shipped
 #                sampler (x0 anchoring) and the paper's (inpainting only: ss_paper)
-#   CS_1, CS_2:  StM + DyM (shared rule, weights 1), all 79 D_C starts x 8 samples
+#   CS_1, CS_2:  StM + DyM (shared rule, the planner's default weight nu_i = 0.3), all 79 D_C starts x 8
 # Usage: bash scripts/quality-gate.sh [STM] [DYM] [OUT]
 #   STM, DYM: bundles (models/stm, models/dym: default) or checkpoints (out/runs/stm/checkpoints/step_N.pt)
 # Writes OUT/{ss,cs1,cs2}.json and .svg (default models/quality) and OUT/summary.md.
@@ -50,7 +50,9 @@ run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$
   echo "A sample passes when it is collision-free (footprint vs map and moving box at each time, poses"
   echo "interpolated every 5 cm) and connected (no step longer than v_max dt (1 + 0.2), so the inpainted"
   echo "start and goal are reached by driving). Sampler \"anchored\": the shipped one (x0 pulled onto start and"
-  echo "goal along 32-state ramps, \`--anchor 32\`); \"paper\": inpainting only (\`--anchor 0\`)."
+  echo "goal along 32-state ramps, \`--anchor 32\`); \"paper\": inpainting only (\`--anchor 0\`). CS_1 / CS_2:"
+  echo "StM + DyM, the paper's shared rule at the planner's default obstacle weight 0.3. Raw samples: no"
+  echo "smoothing, no safety filter (the planner adds both; its rates are in docs/results.md)."
   echo
   echo "| scene | sampler | starts x samples | collision-free | connected | pass | starts with a passing sample |"
   echo "|---|---|---|---|---|---|---|"

@@ -61,10 +61,14 @@ pub fn prepare(
     seed: u64,
     manifest: &Manifest,
     t0: f64,
+    obstacle_weight: f64,
     out: &Path,
 ) -> Result<usize, GateError> {
     if starts.is_empty() || per_start == 0 {
         return Err(GateError::Bad("no starts or zero samples per start".into()));
+    }
+    if !(obstacle_weight.is_finite() && obstacle_weight >= 0.0) {
+        return Err(GateError::Bad(format!("the obstacle weight must be a finite number >= 0, got {obstacle_weight}")));
     }
     let l = manifest.horizon;
     let dt = manifest.dt;
@@ -98,6 +102,8 @@ pub fn prepare(
     w.add("start_index", &[n as u64], Array::I64(&index))?;
     if !scene.obstacles.is_empty() {
         w.add("obstacles", &[scene.obstacles.len() as u64, 2, l as u64], Array::F64(&obstacles))?;
+        let weights = vec![obstacle_weight; scene.obstacles.len()];
+        w.add("weights", &[scene.obstacles.len() as u64], Array::F64(&weights))?;
     }
     w.finish()?;
     Ok(n)
@@ -280,6 +286,9 @@ pub enum GateCommand {
         model: std::path::PathBuf,
         #[arg(long, default_value_t = 0.0)]
         t0: f64,
+        /// Composition weight nu_i of every obstacle term (default: the planner's, `plan::Weights`).
+        #[arg(long, default_value_t = crate::plan::Weights::default().obstacle as f64)]
+        obstacle_weight: f64,
         #[arg(long)]
         out: std::path::PathBuf,
     },
@@ -312,7 +321,7 @@ fn manifest_of(path: &Path) -> Result<Manifest, GateError> {
 /// Runs a gate subcommand; returns the text to print.
 pub fn run_cli(cmd: &GateCommand) -> Result<String, GateError> {
     match cmd {
-        GateCommand::Prepare { scene, starts, subset, per_start, seed, model, t0, out } => {
+        GateCommand::Prepare { scene, starts, subset, per_start, seed, model, t0, obstacle_weight, out } => {
             use rand::seq::SliceRandom;
             use rand::SeedableRng;
             let scene = Scene::load(scene).map_err(|e| GateError::Bad(e.to_string()))?;
@@ -322,7 +331,7 @@ pub fn run_cli(cmd: &GateCommand) -> Result<String, GateError> {
                 poses.shuffle(&mut rng);
                 poses.truncate(*k);
             }
-            let n = prepare(&scene, &poses, *per_start, *seed, &manifest_of(model)?, *t0, out)?;
+            let n = prepare(&scene, &poses, *per_start, *seed, &manifest_of(model)?, *t0, *obstacle_weight, out)?;
             Ok(format!("{}: {n} samples ({} starts x {per_start})", out.display(), poses.len()))
         }
         GateCommand::Check { scene, problem, result, model, t0, json, svg } => {
