@@ -148,16 +148,14 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
     }
     backends.insert(0, first);
     let counter = Arc::new(AtomicU64::new(0));
+    let shared = Arc::new(opts.clone());
     let mut handles = vec![];
     for (i, backend) in backends.into_iter().enumerate() {
         let ctx = Ctx {
             queue: queue.clone(),
             client: client.clone(),
             stats: stats.clone(),
-            scene: opts.scene.clone(),
-            deadline_s: opts.deadline_ms / 1e3,
-            opts: Arc::new(opts.clone()),
-            instance: opts.instance.clone(),
+            opts: shared.clone(),
             counter: counter.clone(),
         };
         let h = std::thread::Builder::new()
@@ -173,11 +171,8 @@ struct Ctx {
     queue: Arc<Queue>,
     client: AsyncClient,
     stats: Arc<ServeStats>,
-    scene: Scene,
-    deadline_s: f64,
-    /// The service's settings (the composition defaults of [`request_settings`]).
+    /// The service's settings: scene, deadline, instance name, composition defaults.
     opts: Arc<ServeOptions>,
-    instance: String,
     counter: Arc<AtomicU64>,
 }
 
@@ -194,17 +189,18 @@ impl Ctx {
     fn handle(&self, backend: &mut Backend, job: Job) {
         let req = job.req;
         let age = wire::now_stamp() - req.stamp;
-        if age > self.deadline_s {
+        let deadline_s = self.opts.deadline_ms / 1e3;
+        if age > deadline_s {
             self.stats.stale.fetch_add(1, Ordering::Relaxed);
             warn!(
                 vehicle = %req.vehicle,
                 request_id = req.request_id,
-                reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, self.deadline_s * 1e3),
+                reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3),
                 "request rejected, no plan"
             );
             return;
         }
-        let scene = request_scene(&self.scene, &req);
+        let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
         let settings = request_settings(&self.opts, &req);
         let answer = match backend.plan(&scene, &req.pose.pose(), &settings) {
@@ -224,7 +220,7 @@ impl Ctx {
         let msg = PlanMsg {
             v: wire::VERSION,
             vehicle: req.vehicle.clone(),
-            plan_id: format!("{}-{n}", self.instance),
+            plan_id: format!("{}-{n}", self.opts.instance),
             request_id: req.request_id,
             request_stamp: req.stamp,
             stamp: wire::now_stamp(),
@@ -233,7 +229,7 @@ impl Ctx {
             trajectory,
             planning_ms,
             planner: backend.name().into(),
-            server: self.instance.clone(),
+            server: self.opts.instance.clone(),
         };
         if let Err(e) = wire::Validate::validate(&msg) {
             // The planner made something the car would refuse: say so and send a stop instead.
