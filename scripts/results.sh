@@ -39,7 +39,12 @@ else
 rm -f "$OUT"/*.json "$OUT"/*.csv "$OUT"/*.md
 
 cargo build --release -p rstp-server
-BIN=target/release/rstp-server
+# The run uses a copy of the binary, so that rebuilding target/ while it runs (hours in full mode)
+# cannot change the planner half-way through; the commit is the one it was built from.
+BIN=$OUT/rstp-server
+cp target/release/rstp-server "$BIN"
+COMMIT=$(git rev-parse --short HEAD)
+DIRTY=$(git status --porcelain --untracked-files=no | wc -l)
 export RUST_LOG=${RUST_LOG:-warn}
 START_TIME=$(date -u +%Y-%m-%dT%H:%M:%SZ)
 SECONDS=0
@@ -100,7 +105,7 @@ ELAPSED=$SECONDS
   echo "QUICK=$QUICK"; echo "MODE='$MODE'"; echo "START_TIME=$START_TIME"; echo "ELAPSED=$ELAPSED"; echo "OMPL_BUDGET=$OMPL_BUDGET"
   echo "HAVE_MODELS=$HAVE_MODELS"; echo "PLANNERS=(${PLANNERS[*]})"; echo "PP_PLANNERS=(${PP_PLANNERS[*]})"
   printf 'MISSING=('; for m in "${MISSING[@]}"; do printf '%q ' "$m"; done; echo ')'
-  echo "COMMIT=$(git rev-parse --short HEAD)"; echo "DIRTY=$(git status --porcelain --untracked-files=no | wc -l)"
+  echo "COMMIT=$COMMIT"; echo "DIRTY=$DIRTY"
 } > "$OUT/run.env"
 fi
 # shellcheck disable=SC1091
