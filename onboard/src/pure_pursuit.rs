@@ -251,16 +251,18 @@ impl Segment {
             let f_min = if len > 1e-12 { ((s_from - self.cum[i]) / len).max(0.0) } else { 0.0 };
             f = f.clamp(f_min, 1.0);
             let (px, py) = (a[0] + f * dx, a[1] + f * dy);
-            let d = (x - px).hypot(y - py);
-            if d < best.1 {
-                best = (self.cum[i] + f * len, d);
+            // Squared distances in the loop, one square root at the end (hypot per edge cost half
+            // of a simulated tracking run).
+            let d2 = (x - px) * (x - px) + (y - py) * (y - py);
+            if d2 < best.1 {
+                best = (self.cum[i] + f * len, d2);
             }
         }
         if best.1.is_infinite() {
             let p = self.point_at(s_from);
-            best = (s_from, (x - p[0]).hypot(y - p[1]));
+            return (s_from, (x - p[0]).hypot(y - p[1]));
         }
-        best
+        (best.0, best.1.sqrt())
     }
 
     /// Distance from `(x, y)` to the segment itself (without the extension).
@@ -281,9 +283,11 @@ pub fn polyline_distance(pts: &[[f64; 2]], x: f64, y: f64) -> f64 {
                 let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
                 let l2 = dx * dx + dy * dy;
                 let f = if l2 > 1e-18 { (((x - a[0]) * dx + (y - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
-                (x - a[0] - f * dx).hypot(y - a[1] - f * dy)
+                let (ex, ey) = (x - a[0] - f * dx, y - a[1] - f * dy);
+                ex * ex + ey * ey
             })
-            .fold(f64::INFINITY, f64::min),
+            .fold(f64::INFINITY, f64::min)
+            .sqrt(),
     }
 }
 
@@ -1064,5 +1068,22 @@ pub(crate) mod tests {
         eprintln!("90-degree turn: max err {max_err:.4} m");
         assert!(done);
         assert!(max_err < 0.025, "max cross-track error {max_err} m");
+    }
+
+    #[test]
+    fn polyline_distance_matches_parry2ds_polyline_distance() {
+        use parry2d_f64::math::{Pose as Iso, Vector};
+        use parry2d_f64::shape::Polyline;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..200 {
+            let n = rng.random_range(2..12);
+            let pts: Vec<[f64; 2]> = (0..n).map(|_| [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)]).collect();
+            let line = Polyline::new(pts.iter().map(|p| Vector::new(p[0], p[1])).collect(), None);
+            let (x, y) = (rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0));
+            let reference = parry2d_f64::query::PointQuery::distance_to_point(&line, &Iso::IDENTITY, Vector::new(x, y), true);
+            let d = polyline_distance(&pts, x, y);
+            assert!((d - reference).abs() < 1e-9, "{d} vs parry2d {reference} for ({x}, {y}) and {pts:?}");
+        }
     }
 }

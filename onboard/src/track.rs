@@ -37,6 +37,10 @@ pub struct TrackOptions {
     /// The trajectory's first point may lie at most this far outside the scene bounds (m).
     /// Default 1.
     pub start_bounds_margin_m: f64,
+    /// Measure the cross-track error at every tick (default true). A caller that only needs the
+    /// outcome and the clearance (the planner's tracking check) turns it off: it is a distance to
+    /// the whole segment's polyline per tick, a quarter of the run's cost.
+    pub measure_tracking_error: bool,
 }
 
 impl Default for TrackOptions {
@@ -50,6 +54,7 @@ impl Default for TrackOptions {
             goal_yaw_tolerance_deg: 20.0,
             stopped_speed: 0.05,
             start_bounds_margin_m: 1.0,
+            measure_tracking_error: true,
         }
     }
 }
@@ -192,10 +197,12 @@ pub fn run_tracking(scene: &Scene, traj: &Trajectory, opts: &TrackOptions) -> Re
         }
         car.step(cmd);
         record(&car, &mut executed);
-        let e = pp.tracking_error(&car.true_state().pose());
-        err_sum += e;
-        err_max = err_max.max(e);
-        n += 1;
+        if opts.measure_tracking_error {
+            let e = pp.tracking_error(&car.true_state().pose());
+            err_sum += e;
+            err_max = err_max.max(e);
+            n += 1;
+        }
     };
     let s = car.true_state();
     let goal = scene.goal;

@@ -17,7 +17,7 @@ use rstp_proto::map::StaticMap;
 use rstp_proto::{Pose, Scene};
 use rstp_server::hybrid_astar::{HybridAStar, HybridAStarConfig};
 use rstp_server::planner::{time_parametrize, SpeedProfile};
-use rstp_server::safety_filter::{evaluate_batch, SafetyFilterSettings};
+use rstp_server::safety_filter::{evaluate_batch, tracking_check, SafetyFilterSettings, RSTP_TRACKING_MARGIN};
 use std::hint::black_box;
 use std::path::Path;
 
@@ -111,6 +111,13 @@ fn filter(c: &mut Criterion) {
             })
         });
     }
+    // The tracking check of RSTP's filter: the chosen candidate driven by the car's pure pursuit in
+    // the simulated car (with the box parked: at t0 = 0 the nominal plan meets it), and the part of
+    // it that builds the map's collision shapes.
+    g.bench_function("tracking_check_128_cs1_box_parked_t0_8", |b| {
+        b.iter(|| black_box(tracking_check(&scene, 8.0, black_box(&nominal), settings.dt, RSTP_TRACKING_MARGIN).is_ok()))
+    });
+    g.bench_function("static_world_build_lab_map", |b| b.iter(|| black_box(scene.static_world().is_ok())));
     if let Some(w) = &empty_world {
         let none = Obstacles::new(w, &[]);
         g.bench_function("evaluate_batch_8x128_no_obstacles", |b| {

@@ -649,7 +649,16 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
         b.t_end -= t0;
     }
     // Only the run matters here, not the goal test; 3 s past the plan's end let the car settle.
-    let opts = TrackOptions { timeout_margin_s: 3.0, ..TrackOptions::default() };
+    // Clearances above the margin do not change the verdict, so the simulated car measures them
+    // only up to just above it (a small cap culls almost every map polygon per tick), and the
+    // cross-track error is not measured.
+    let defaults = TrackOptions::default();
+    let opts = TrackOptions {
+        timeout_margin_s: 3.0,
+        measure_tracking_error: false,
+        sim: rstp_onboard::sim::SimConfig { clearance_cap: margin + 0.05, ..defaults.sim },
+        ..defaults
+    };
     let r = run_tracking(&shifted, &traj, &opts).map_err(|e| format!("the car cannot track it: {e}"))?;
     if let Some(c) = r.collision {
         return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
