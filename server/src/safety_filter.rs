@@ -74,7 +74,9 @@
 //! passes the checks is tried, then the next batch. Diffusion samples are not exactly kinematically
 //! consistent (the heading and the motion disagree a little from pose to pose), and the car cuts and
 //! overshoots them where they wiggle: plans with 0.08-0.16 m clearance collided when tracked. The
-//! check costs one simulated run (about 5 ms) per tried candidate.
+//! check costs one simulated run per tried candidate (`benches/safety_filter.rs`,
+//! `tracking_check_128_cs1_box_parked_t0_8`: 5.5 ms with other jobs on both cores; the run measures
+//! clearance only up to just above the margin and no cross-track error).
 //!
 //! Cost: the clearance dominates (8 x 128 poses on the lab map, see `benches/safety_filter.rs`);
 //! everything else is one pass over the poses.
