@@ -4,6 +4,8 @@
 #   bash scripts/results.sh            # everything: all 1045 D_A starts, all 79 D_C starts
 #   bash scripts/results.sh --quick    # a seeded subset (100 D_A starts, 20 D_C starts): minutes on 2 cores
 #   bash scripts/results.sh --report-only   # rewrite docs/results.md from the last run's out/results/
+#   bash scripts/results.sh --learned-only  # rerun Tables III, IV and the figures (after retraining DyM),
+#                                           # keeping the last run's Table II; refused if StM changed
 #
 # Needs: a Rust toolchain, .venv with `ompl` for the OMPL rows (scripts/install-deps.sh), trained model
 # bundles models/stm + models/dym for the RSTP rows (and models/diffuser for the Diffuser row); rows
@@ -15,14 +17,31 @@ cd "$(dirname "$0")/.."
 QUICK=0
 SEED=0
 REPORT_ONLY=0
+LEARNED_ONLY=0
 for a in "$@"; do
   case "$a" in
     --quick) QUICK=1 ;;
     --report-only) REPORT_ONLY=1 ;;
+    --learned-only) LEARNED_ONLY=1 ;;
     --seed=*) SEED="${a#--seed=}" ;;
-    *) echo "usage: $0 [--quick] [--seed=N] [--report-only]" >&2; exit 2 ;;
+    *) echo "usage: $0 [--quick] [--seed=N] [--report-only | --learned-only]" >&2; exit 2 ;;
   esac
 done
+# The static model's files: Table II's RSTP rows on SS use StM alone, so Tables III / IV may be rerun
+# with another DyM and still sit beside them, but not with another StM.
+stm_sha() { cat models/stm/* 2>/dev/null | sha256sum | cut -c1-16; }
+models_note() {
+  if [ ! -f models/stm/stm.manifest.json ]; then echo "no learned models"; return; fi
+  .venv/bin/python - <<'PY' 2>/dev/null || echo "models/stm, models/dym"
+import json
+out = []
+for n in ("stm", "dym"):
+    m = json.load(open(f"models/{n}/{n}.manifest.json"))
+    steps = (m.get("training") or {}).get("steps", "?")
+    out.append(f"models/{n} ({m.get('name', n)}, {steps} training steps)")
+print(", ".join(out))
+PY
+}
 if [ "$QUICK" = 1 ]; then
   DA_LIMIT=(--limit 100); DC_LIMIT=(--limit 20); MODE="quick (seeded subset: 100 of 1045 D_A starts, 20 of 79 D_C starts, seed $SEED)"
 else
@@ -32,10 +51,26 @@ OMPL_BUDGET=${OMPL_BUDGET:-1.0}
 OUT=out/results
 FIG=docs/figures
 mkdir -p "$OUT" "$FIG"
+if [ "$LEARNED_ONLY" = 1 ]; then
+  if [ ! -f "$OUT/run.env" ]; then echo "--learned-only: no earlier run in $OUT (run.env)" >&2; exit 1; fi
+  # shellcheck disable=SC1091
+  . "$OUT/run.env"
+  if [ "${STM_SHA:-}" != "$(stm_sha)" ]; then
+    echo "--learned-only: models/stm differs from the one Table II was run with; rerun everything" >&2; exit 1
+  fi
+  if [ "$QUICK" = 1 ]; then DC_LIMIT=(--limit 20); else DC_LIMIT=(); fi
+  cargo build --release -p rstp-server
+  BIN=$OUT/rstp-server
+  cp target/release/rstp-server "$BIN"
+  export RUST_LOG=${RUST_LOG:-warn}
+  LEARNED_TIME=$(date -u +%Y-%m-%dT%H:%M:%SZ)
+  LEARNED_COMMIT=$(git rev-parse --short HEAD)
+  SECONDS=0
+fi
 if [ "$REPORT_ONLY" = 1 ]; then
   # shellcheck disable=SC1091
   . "$OUT/run.env"
-else
+elif [ "$LEARNED_ONLY" = 0 ]; then
 rm -f "$OUT"/*.json "$OUT"/*.csv "$OUT"/*.md
 
 cargo build --release -p rstp-server
@@ -86,7 +121,9 @@ mpc_files=(); for p in "${PLANNERS[@]}"; do mpc_files+=("$OUT/mpc_$p.json"); don
 pp_files=(); for p in "${PP_PLANNERS[@]}"; do pp_files+=("$OUT/pure-pursuit_$p.json"); done
 "$BIN" tables table2 "${mpc_files[@]}" --md "$OUT/table2_mpc.md" > /dev/null
 "$BIN" tables table2 "${pp_files[@]}" --md "$OUT/table2_pp.md" > /dev/null
+fi
 
+if [ "$REPORT_ONLY" = 0 ]; then
 # Table III and IV (learned models), Table IV also with Hybrid A* for reference; figures.
 if [ "$HAVE_MODELS" = 1 ]; then
   echo "== table3" >&2
@@ -100,13 +137,18 @@ echo "== figures" >&2
 fig_planners=$(IFS=,; echo "${PLANNERS[*]}")
 csvs=(); for p in "${PLANNERS[@]}"; do csvs+=(--csv "$OUT/mpc_$p.csv"); done
 "$BIN" tables figures --out "$FIG" --planners "$fig_planners" --ompl-budget "$OMPL_BUDGET" "${csvs[@]}" > "$OUT/figures.txt"
+if [ "$LEARNED_ONLY" = 1 ]; then
+  { echo "LEARNED_TIME=$LEARNED_TIME"; echo "LEARNED_COMMIT=$LEARNED_COMMIT"; echo "LEARNED_ELAPSED=$SECONDS"
+    echo "MODELS_NOTE=$(printf '%q' "$(models_note)")"; } >> "$OUT/run.env"
+else
 ELAPSED=$SECONDS
 {
   echo "QUICK=$QUICK"; echo "MODE='$MODE'"; echo "START_TIME=$START_TIME"; echo "ELAPSED=$ELAPSED"; echo "OMPL_BUDGET=$OMPL_BUDGET"
   echo "HAVE_MODELS=$HAVE_MODELS"; echo "PLANNERS=(${PLANNERS[*]})"; echo "PP_PLANNERS=(${PP_PLANNERS[*]})"
   printf 'MISSING=('; for m in "${MISSING[@]}"; do printf '%q ' "$m"; done; echo ')'
-  echo "COMMIT=$COMMIT"; echo "DIRTY=$DIRTY"
+  echo "COMMIT=$COMMIT"; echo "DIRTY=$DIRTY"; echo "STM_SHA=$(stm_sha)"; echo "MODELS_NOTE=$(printf '%q' "$(models_note)")"
 } > "$OUT/run.env"
+fi
 fi
 # shellcheck disable=SC1091
 . "$OUT/run.env"
@@ -115,26 +157,17 @@ fi
 CPU=$(lscpu | sed -n 's/^Model name: *//p' | head -1)
 CORES=$(nproc)
 MEM=$(free -g | awk '/^Mem:/{print $2" GiB"}')
-MODELS_NOTE="no learned models"
-if [ "$HAVE_MODELS" = 1 ]; then
-  MODELS_NOTE=$(.venv/bin/python - <<'PY' 2>/dev/null || echo "models/stm, models/dym"
-import json
-out = []
-for n in ("stm", "dym"):
-    m = json.load(open(f"models/{n}/{n}.manifest.json"))
-    steps = (m.get("training") or {}).get("steps", "?")
-    out.append(f"models/{n} ({m.get('name', n)}, {steps} training steps)")
-print(", ".join(out))
-PY
-)
-fi
+# The models the run used (recorded in run.env when it ran; a run.env without it: the models now).
+MODELS_NOTE=${MODELS_NOTE:-$(models_note)}
 {
 cat <<EOF
 # Results: the paper's section IV on this implementation
 
 Generated by \`bash scripts/results.sh$( [ "$QUICK" = 1 ] && echo " --quick" )\` on $START_TIME (commit $COMMIT$( [ "$DIRTY" != 0 ] && echo ", working tree with $DIRTY modified tracked files" )), in $ELAPSED s.
 
-- **Mode:** $MODE.
+- **Mode:** $MODE.$( [ -n "${LEARNED_TIME:-}" ] && echo "
+- **Tables III and IV and the figures** were rerun on $LEARNED_TIME (commit $LEARNED_COMMIT, \\`--learned-only\\`, $LEARNED_ELAPSED s)
+  with the models below; Table II is from the run above (its RSTP rows plan on SS with StM alone, the same StM)." )
 - **Machine:** $CPU, $CORES cores (\`nproc\`), $MEM RAM; shared with other jobs while it ran, so the
   computation times are upper bounds of an idle machine's.
 - **Models:** $MODELS_NOTE. They were trained on this CPU-only machine, far shorter than the paper's
