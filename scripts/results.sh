@@ -51,6 +51,14 @@ OMPL_BUDGET=${OMPL_BUDGET:-1.0}
 OUT=out/results
 FIG=docs/figures
 mkdir -p "$OUT" "$FIG"
+# The run uses a copy of the binary, so that rebuilding target/ while it runs (hours in full mode)
+# cannot change the planner half-way through; the commit recorded is the one it was built from.
+build_bin() {
+  cargo build --release -p rstp-server
+  BIN=$OUT/rstp-server
+  cp target/release/rstp-server "$BIN"
+  export RUST_LOG=${RUST_LOG:-warn}
+}
 if [ "$LEARNED_ONLY" = 1 ]; then
   if [ ! -f "$OUT/run.env" ]; then echo "--learned-only: no earlier run in $OUT (run.env)" >&2; exit 1; fi
   # shellcheck disable=SC1091
@@ -59,10 +67,7 @@ if [ "$LEARNED_ONLY" = 1 ]; then
     echo "--learned-only: models/stm differs from the one Table II was run with; rerun everything" >&2; exit 1
   fi
   if [ "$QUICK" = 1 ]; then DC_LIMIT=(--limit 20); else DC_LIMIT=(); fi
-  cargo build --release -p rstp-server
-  BIN=$OUT/rstp-server
-  cp target/release/rstp-server "$BIN"
-  export RUST_LOG=${RUST_LOG:-warn}
+  build_bin
   LEARNED_TIME=$(date -u +%Y-%m-%dT%H:%M:%SZ)
   LEARNED_COMMIT=$(git rev-parse --short HEAD)
   SECONDS=0
@@ -73,14 +78,9 @@ if [ "$REPORT_ONLY" = 1 ]; then
 elif [ "$LEARNED_ONLY" = 0 ]; then
 rm -f "$OUT"/*.json "$OUT"/*.csv "$OUT"/*.md
 
-cargo build --release -p rstp-server
-# The run uses a copy of the binary, so that rebuilding target/ while it runs (hours in full mode)
-# cannot change the planner half-way through; the commit is the one it was built from.
-BIN=$OUT/rstp-server
-cp target/release/rstp-server "$BIN"
+build_bin
 COMMIT=$(git rev-parse --short HEAD)
 DIRTY=$(git status --porcelain --untracked-files=no | wc -l)
-export RUST_LOG=${RUST_LOG:-warn}
 START_TIME=$(date -u +%Y-%m-%dT%H:%M:%SZ)
 SECONDS=0
 
