@@ -42,6 +42,16 @@ for n in ("stm", "dym"):
 print(", ".join(out))
 PY
 }
+if [ "$LEARNED_ONLY" = 1 ]; then
+  if [ "$REPORT_ONLY" = 1 ]; then echo "--learned-only and --report-only exclude each other" >&2; exit 2; fi
+  # The earlier run's settings (its mode, planners, commit), so that the rerun matches Table II.
+  if [ ! -f out/results/run.env ]; then echo "--learned-only: no earlier run in out/results (run.env)" >&2; exit 1; fi
+  # shellcheck disable=SC1091
+  . out/results/run.env
+  if [ "${STM_SHA:-}" != "$(stm_sha)" ]; then
+    echo "--learned-only: models/stm differs from the one Table II was run with; rerun everything" >&2; exit 1
+  fi
+fi
 if [ "$QUICK" = 1 ]; then
   DA_LIMIT=(--limit 100); DC_LIMIT=(--limit 20); MODE="quick (seeded subset: 100 of 1045 D_A starts, 20 of 79 D_C starts, seed $SEED)"
 else
@@ -60,13 +70,6 @@ build_bin() {
   export RUST_LOG=${RUST_LOG:-warn}
 }
 if [ "$LEARNED_ONLY" = 1 ]; then
-  if [ ! -f "$OUT/run.env" ]; then echo "--learned-only: no earlier run in $OUT (run.env)" >&2; exit 1; fi
-  # shellcheck disable=SC1091
-  . "$OUT/run.env"
-  if [ "${STM_SHA:-}" != "$(stm_sha)" ]; then
-    echo "--learned-only: models/stm differs from the one Table II was run with; rerun everything" >&2; exit 1
-  fi
-  if [ "$QUICK" = 1 ]; then DC_LIMIT=(--limit 20); else DC_LIMIT=(); fi
   build_bin
   LEARNED_TIME=$(date -u +%Y-%m-%dT%H:%M:%SZ)
   LEARNED_COMMIT=$(git rev-parse --short HEAD)
@@ -143,7 +146,7 @@ if [ "$LEARNED_ONLY" = 1 ]; then
 else
 ELAPSED=$SECONDS
 {
-  echo "QUICK=$QUICK"; echo "MODE='$MODE'"; echo "START_TIME=$START_TIME"; echo "ELAPSED=$ELAPSED"; echo "OMPL_BUDGET=$OMPL_BUDGET"
+  echo "QUICK=$QUICK"; echo "SEED=$SEED"; echo "MODE='$MODE'"; echo "START_TIME=$START_TIME"; echo "ELAPSED=$ELAPSED"; echo "OMPL_BUDGET=$OMPL_BUDGET"
   echo "HAVE_MODELS=$HAVE_MODELS"; echo "PLANNERS=(${PLANNERS[*]})"; echo "PP_PLANNERS=(${PP_PLANNERS[*]})"
   printf 'MISSING=('; for m in "${MISSING[@]}"; do printf '%q ' "$m"; done; echo ')'
   echo "COMMIT=$COMMIT"; echo "DIRTY=$DIRTY"; echo "STM_SHA=$(stm_sha)"; echo "MODELS_NOTE=$(printf '%q' "$(models_note)")"
