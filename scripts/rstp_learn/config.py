@@ -48,6 +48,14 @@ class ModelConfig:
     vit_heads: int = 4
     vit_mlp_ratio: int = 2
     endpoint_embedding: bool = False  # start and goal states (the inpainted columns) -> MLP -> + embedding
+    # "relative" (conditional models): the U-Net also reads, per state, the car's offset from the
+    # obstacle centre at that time, mask * (tau_xy - O), and the mask: 3 more input channels.
+    cond_input: str = "none"
+
+    @property
+    def unet_in_channels(self) -> int:
+        """Input channels of the U-Net: the state, plus offset x, y and mask with cond_input "relative"."""
+        return self.state_dim + (3 if self.cond_input == "relative" else 0)
 
     def validate(self) -> None:
         if self.param not in ("energy", "plain"):
@@ -58,6 +66,10 @@ class ModelConfig:
         for c in self.channels:
             if c % self.groups != 0:
                 raise ValueError(f"channel count {c} not divisible by {self.groups} GroupNorm groups")
+        if self.cond_input not in ("none", "relative"):
+            raise ValueError(f"model.cond_input must be 'none' or 'relative', got {self.cond_input!r}")
+        if self.cond_input != "none" and not self.conditional:
+            raise ValueError("model.cond_input needs a conditional model")
         if self.conditional:
             if self.horizon % self.vit_patch != 0:
                 raise ValueError("horizon must be divisible by vit_patch")

@@ -14,6 +14,12 @@ Embedding      e = MLP_time(sinusoidal(time)) + mask * ViT1D(cond)        (ViT o
                MLP_time = Linear(c0, E) -> SiLU -> Linear(E, E); sinusoidal dimension c0 = channels[0]
                = 16, E = time_emb_dim = 64.  Each residual block adds Linear_b(SiLU(e)) after its
                first Conv1dBlock.
+Relative input (model.cond_input = "relative", conditional models): the U-Net reads
+               x = cat(tau, mask * (tau[:, :2] - cond), mask) [B, 7, L], so that the car's offset
+               from the obstacle at each time is an input feature of every state (the ViT's class
+               token alone, one vector for the whole trajectory, barely moved the samples away from
+               the box: models/training/README.md). eps = J_x^T f mapped back to tau (the offset
+               channels add mask * their gradient to x and y).
 U-Net f        Diffuser / potential-based-diffusion temporal U-Net, channels 4 -> 16 -> 64 -> 128:
                down:  per level ResBlock(c_in, c), ResBlock(c, c), Conv1d(c, c, 3, stride 2, pad 1)
                       (no downsample at the last level)
@@ -212,7 +218,7 @@ class ViT1D(nn.Module):
 class TemporalUnet(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        dims = [cfg.state_dim, *cfg.channels]
+        dims = [cfg.unet_in_channels, *cfg.channels]
         in_out = list(zip(dims[:-1], dims[1:]))
         k, g, e = cfg.kernel_size, cfg.groups, cfg.time_emb_dim
         self.n_levels = len(in_out)
@@ -347,8 +353,24 @@ class RSTPModel(nn.Module):
             emb = emb + self.endpoint_mlp(ends)
         return emb
 
+    def unet_input(self, tau, cond, mask):
+        """The U-Net's input: tau, or with cond_input "relative" cat(tau, m (tau_xy - O), m)."""
+        if self.cfg.cond_input == "none":
+            return tau
+        m = mask.to(tau.dtype).view(-1, 1, 1)
+        rel = m * (tau[:, :2] - cond.to(tau.dtype))
+        return torch.cat([tau, rel, m.expand(-1, 1, tau.shape[-1])], dim=1)
+
+    def tau_grad(self, g, mask):
+        """Maps a cotangent of the U-Net input (unet_input) back to tau."""
+        if self.cfg.cond_input == "none":
+            return g
+        s = self.cfg.state_dim
+        m = mask.to(g.dtype).view(-1, 1, 1)
+        return torch.cat([g[:, :2] + m * g[:, s:s + 2], g[:, 2:s]], dim=1)
+
     def f(self, tau, time, cond, mask):
-        return self.unet(tau, self.embed(time, cond, mask, tau))
+        return self.unet(self.unet_input(tau, cond, mask), self.embed(time, cond, mask, tau))
 
     def energy(self, tau, time, cond, mask):
         f = self.f(tau, time, cond, mask)

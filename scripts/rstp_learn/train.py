@@ -133,6 +133,22 @@ def _plot_losses(losses: list, path: Path, title: str) -> None:
     tmp.replace(path)
 
 
+def widen_input_channels(source: dict, target: dict) -> dict:
+    """source's tensors, where the target's same-named one only has more input channels (dim 1 of a
+    convolution weight) zero-padded to its shape, so the widened network computes what the source
+    did until the new channels' weights are trained."""
+    out = dict(source)
+    for k, v in source.items():
+        t = target.get(k)
+        if t is None or t.shape == v.shape or t.dim() != v.dim() or t.dim() < 2:
+            continue
+        if t.shape[0] == v.shape[0] and t.shape[2:] == v.shape[2:] and t.shape[1] > v.shape[1]:
+            w = torch.zeros(t.shape, dtype=v.dtype, device=v.device)
+            w[:, :v.shape[1]] = v
+            out[k] = w
+    return out
+
+
 class Trainer:
     def __init__(self, run: RunConfig, device: torch.device | None = None, resume: bool = False,
                  progress: bool = True, init_from: str | None = None):
@@ -227,10 +243,12 @@ class Trainer:
     def _init_from(self, ck: dict) -> None:
         """Warm start from another run's weights (model and EMA) where the parameters match, e.g. a
         model that gains the endpoint embedding: its new layers keep their zero initialisation, so the
-        network starts as the checkpoint's. The optimizer starts fresh; the step count and the loss
+        network starts as the checkpoint's; likewise a model that gains input channels
+        (model.cond_input): the new channels' weights start at zero (widen_input_channels). The optimizer starts fresh; the step count and the loss
         log continue from the checkpoint's (the manifest's training steps count every step)."""
         for name, target in (("model", self.model), ("ema", self.ema)):
-            missing, unexpected = target.load_state_dict(ck[name], strict=False)
+            state = widen_input_channels(ck[name], target.state_dict())
+            missing, unexpected = target.load_state_dict(state, strict=False)
             if unexpected:
                 raise SystemExit(f"--init-from: the checkpoint has parameters this model lacks: {unexpected}")
             if name == "model" and missing:

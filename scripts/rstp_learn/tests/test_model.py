@@ -181,3 +181,56 @@ def test_endpoint_embedding_starts_as_the_model_without_it():
     assert not unexpected and all(k.startswith("endpoint_mlp.") for k in missing)
     args = _inputs(tiny_cfg(conditional=True), 2, seed=12)
     assert torch.equal(new.eps(*args), old.eps(*args))
+
+
+def _with_random_weights(m, seed):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
+    return m
+
+
+def test_relative_obstacle_input_keeps_the_vjp_exact_and_the_field_curl_free():
+    """cond_input "relative": the offset tau_xy - O depends on tau, so the hand VJP must carry its
+    gradient back to x, y; the field stays a gradient (symmetric Jacobian over the free states)."""
+    torch.manual_seed(11)
+    cfg = tiny_cfg(conditional=True, endpoint_embedding=True, cond_input="relative")
+    m = _with_random_weights(RSTPModel(cfg).double().eval(), 13)
+    tau, time, cond, mask = _inputs(cfg, 3, seed=14, dtype=torch.float64)
+    ref = m.eps(tau, time, cond, mask)
+    got = eps_vjp(m, tau, time, cond, mask)
+    assert torch.allclose(got, ref, rtol=0, atol=1e-12 * max(1.0, ref.abs().max().item()))
+    c, length = cfg.state_dim, cfg.horizon
+    idx = torch.arange(c * length).reshape(c, length)[:, 1:length - 1].reshape(-1)
+    for b in (0, 1):                                          # mask 1 and mask 0
+        args = (time[b:b + 1], cond[b:b + 1], mask[b:b + 1])
+        for fn in (lambda v: m.eps(v, *args, create_graph=True), lambda v: EpsModule(m)(v, *args)):
+            j = _jacobian(fn, tau[b:b + 1])[idx][:, idx]
+            assert j.norm() > 0
+            assert (j - j.T).norm() / j.norm() < 1e-10
+
+
+def test_relative_obstacle_input_moves_eps_with_the_obstacle_and_mask_zero_removes_it():
+    torch.manual_seed(12)
+    cfg = tiny_cfg(conditional=True, cond_input="relative")
+    m = _with_random_weights(RSTPModel(cfg).eval(), 15)
+    tau, time, cond, _ = _inputs(cfg, 2, seed=16)
+    other = cond + 0.3
+    zero, one = torch.zeros(2), torch.ones(2)
+    assert torch.equal(m.eps(tau, time, cond, zero), m.eps(tau, time, other, zero))
+    assert not torch.allclose(m.eps(tau, time, cond, one), m.eps(tau, time, other, one))
+
+
+def test_widening_the_input_for_the_relative_obstacle_starts_as_the_checkpoint():
+    """train --init-from a model without the relative channels: the new input weights start at 0, so
+    the widened model computes the checkpoint's eps."""
+    from rstp_learn.train import widen_input_channels
+    torch.manual_seed(13)
+    old = _with_random_weights(RSTPModel(tiny_cfg(conditional=True)).eval(), 17)
+    new = RSTPModel(tiny_cfg(conditional=True, cond_input="relative")).eval()
+    new.load_state_dict(widen_input_channels(old.state_dict(), new.state_dict()), strict=True)
+    tau, time, cond, mask = _inputs(tiny_cfg(conditional=True), 2, seed=18)
+    assert torch.allclose(new.eps(tau, time, cond, mask), old.eps(tau, time, cond, mask), atol=1e-6)
+    first = new.unet.downs[0][0]
+    assert first.block0.conv.weight.shape[1] == 7 and torch.all(first.block0.conv.weight[:, 4:] == 0)
