@@ -166,15 +166,28 @@ def loss_weights(horizon: int, device=None, start_weight: float = 1.0, start_len
 def diffusion_loss(model, schedule: Schedule, x0: torch.Tensor, cond: torch.Tensor, time: torch.Tensor,
                    noise: torch.Tensor, mask: torch.Tensor, create_graph: bool = True,
                    weights: torch.Tensor | None = None) -> torch.Tensor:
-    """eps-prediction MSE, averaged over the non-inpainted entries (indices 1..L-2, all channels).
+    """eps-prediction MSE, averaged over the non-inpainted entries (indices 1..L-2, all channels),
+    weighted by `weights` [L] or [B, L] (default: loss_weights).
 
     The noisy input carries the clean start and goal (inpainted, as at sampling time)."""
     sa = schedule.sqrt_ab.to(x0.device)[time].view(-1, 1, 1)
     s1 = schedule.sqrt_1mab.to(x0.device)[time].view(-1, 1, 1)
     x_noisy = inpaint(sa * x0 + s1 * noise, x0[:, :, 0], x0[:, :, -1])
     pred = model.eps(x_noisy, time, cond, mask, create_graph=create_graph)
-    w = (loss_weights(x0.shape[-1], x0.device) if weights is None else weights.to(x0.device)).view(1, 1, -1)
-    return ((pred - noise) ** 2 * w).sum() / (w.sum() * x0.shape[0] * x0.shape[1])
+    b, c, length = x0.shape
+    w = loss_weights(length, x0.device) if weights is None else weights.to(x0.device)
+    w = w.reshape(-1, 1, length).expand(b, 1, length)          # [L] or [B, L] -> [B, 1, L]
+    return ((pred - noise) ** 2 * w).sum() / (w.sum() * c)
+
+
+def obstacle_loss_weights(x0: torch.Tensor, cond: torch.Tensor, norm, weight: float, sigma_m: float) -> torch.Tensor:
+    """[B, L] factors 1 + (weight - 1) exp(-(d / sigma)^2), d the distance (m) between the car's rear
+    axle in the demonstration and the obstacle's centre at the same time: the few states where the
+    demonstration reacts to the obstacle weigh more than the many it shares with every other run."""
+    (x_lo, x_hi), (y_lo, y_hi) = norm.x, norm.y
+    dx = (x0[:, 0] - cond[:, 0]) * ((x_hi - x_lo) / 2.0)
+    dy = (x0[:, 1] - cond[:, 1]) * ((y_hi - y_lo) / 2.0)
+    return 1.0 + (weight - 1.0) * torch.exp(-(dx * dx + dy * dy) / (sigma_m * sigma_m))
 
 
 def sample_training_batch(data_tau: torch.Tensor, data_cond: torch.Tensor | None, batch_size: int,

@@ -38,7 +38,7 @@ import torch
 
 from rstp_learn.config import RunConfig, load_run_config
 from rstp_learn.data import load_demos, normalised_tensors
-from rstp_learn.diffusion import Schedule, diffusion_loss, loss_weights, sample_training_batch
+from rstp_learn.diffusion import Schedule, diffusion_loss, loss_weights, obstacle_loss_weights, sample_training_batch
 from rstp_learn.model import RSTPModel, count_parameters
 
 CKPT_FORMAT = "rstp-learn-checkpoint/1"
@@ -305,8 +305,12 @@ class Trainer:
         x0, cond, time_, noise, mask = sample_training_batch(
             self.tau, self.cond, self.tc.batch_size, self.run.T, self.run.cond_drop,
             self.run.model.conditional, self.gen)
+        w = self.loss_w
+        if self.model.conditional and self.tc.obstacle_weight != 1.0:
+            w = w.unsqueeze(0) * obstacle_loss_weights(x0, cond, self.run.normalisation, self.tc.obstacle_weight,
+                                                       self.tc.obstacle_sigma_m)
         loss = diffusion_loss(self.model, self.schedule, x0, cond, time_, noise, mask, create_graph=True,
-                              weights=self.loss_w)
+                              weights=w)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()

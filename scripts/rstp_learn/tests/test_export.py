@@ -13,16 +13,19 @@ from rstp_learn.export import export_bundle, random_inputs
 from rstp_learn.model import RSTPModel
 from rstp_learn.ort_model import BundleError, OnnxEps
 
-KINDS = {"stm": ("energy", False), "dym": ("energy", True), "diffuser": ("plain", False)}
+KINDS = {"stm": dict(param="energy"), "dym": dict(param="energy", conditional=True),
+         "diffuser": dict(param="plain"),
+         # the shipped DyM's shape: endpoint embedding and the obstacle offset as U-Net input channels
+         "dym_rel": dict(param="energy", conditional=True, endpoint_embedding=True, cond_input="relative")}
 
 
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundles")
     res = {}
-    for i, (name, (param, cond)) in enumerate(KINDS.items()):
+    for i, (name, kw) in enumerate(KINDS.items()):
         torch.manual_seed(10 + i)
-        model = RSTPModel(ModelConfig(param=param, conditional=cond)).eval()
+        model = RSTPModel(ModelConfig(**kw)).eval()
         man = export_bundle(model, out / name, name, Schedule(100), Normalisation(),
                             training={"steps": 0}, dataset={"manifest_sha256": "0" * 64})
         res[name] = (model, man)
@@ -49,7 +52,8 @@ def test_manifest_describes_the_bundle(bundles):
     for name, (model, man) in bundles.items():
         m = json.loads(man.read_text())
         assert m["name"] == name
-        assert m["kind"] == {"stm": "unconditional", "dym": "obstacle-conditioned", "diffuser": "plain"}[name]
+        assert m["kind"] == {"stm": "unconditional", "dym": "obstacle-conditioned", "diffuser": "plain",
+                          "dym_rel": "obstacle-conditioned"}[name]
         assert m["onnx_sha256"] == sha256_file(man.parent / m["onnx_file"])
         assert [i["name"] for i in m["inputs"]] == ["tau", "time", "cond", "mask"]
         assert m["inputs"][0]["shape"] == ["batch", 4, 128] and m["inputs"][1]["dtype"] == "int64"
