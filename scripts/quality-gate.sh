@@ -54,8 +54,8 @@ run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$
   echo "StM + DyM, the paper's shared rule at the planner's default obstacle weight 0.3. Raw samples: no"
   echo "smoothing, no safety filter (the planner adds both; its rates are in docs/results.md)."
   echo
-  echo "| scene | sampler | starts x samples | collision-free | connected | pass | starts with a passing sample |"
-  echo "|---|---|---|---|---|---|---|"
+  echo "| scene | sampler | starts x samples | collision-free | clear of the map | clear of the box | connected | pass | starts with a passing sample |"
+  echo "|---|---|---|---|---|---|---|---|---|"
   for n in ss ss_paper cs1 cs2; do
     sampler=anchored
     if [ "$n" = ss_paper ]; then sampler=paper; fi
@@ -63,8 +63,9 @@ run cs2 scenes/cs2.toml data/test_sets/d_c.json -- --base "$stm" --term-model "$
 import json, sys
 s = json.load(open(sys.argv[1]))
 p = lambda v: f"{100 * v:.1f} %"
+boxes = p(s['boxes_free']) if s['scene'] != 'SS' else "-"
 print(f"| {s['scene']} | {sys.argv[2]} | {s['starts']} x {s['samples'] // max(s['starts'], 1)} | {p(s['collision_free'])} | "
-      f"{p(s['reaches_goal'])} | {p(s['pass'])} | {p(s['starts_with_a_pass'])} |")
+      f"{p(s['map_free'])} | {boxes} | {p(s['reaches_goal'])} | {p(s['pass'])} | {p(s['starts_with_a_pass'])} |")
 EOF
   done
 } > "$out/summary.md"

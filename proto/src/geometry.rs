@@ -227,6 +227,11 @@ impl<'a> Obstacles<'a> {
         Self { world, boxes }
     }
 
+    /// The static map part.
+    pub fn world(&self) -> &'a StaticWorld {
+        self.world
+    }
+
     /// Clearance of the footprint at `pose` at time `t` (moving boxes where they are at `t`),
     /// capped at `cap`, 0 when touching.
     pub fn clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {

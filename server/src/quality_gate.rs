@@ -114,6 +114,10 @@ pub fn prepare(
 pub struct SampleVerdict {
     pub start_index: usize,
     pub collision_free: bool,
+    /// Clear of the static map (boxes left out).
+    pub map_free: bool,
+    /// Clear of the moving boxes (map left out).
+    pub boxes_free: bool,
     pub reaches_goal: bool,
     /// Longest step between consecutive points (m).
     pub max_step_m: f64,
@@ -134,6 +138,10 @@ pub struct GateSummary {
     pub samples: usize,
     pub starts: usize,
     pub collision_free: f64,
+    /// Shares clear of the static map alone and of the moving boxes alone: which one a composed
+    /// scene's samples fail on (the base model knows the map, the obstacle term the boxes).
+    pub map_free: f64,
+    pub boxes_free: f64,
     pub reaches_goal: f64,
     /// Collision-free and reaching the goal: the gate's number.
     pub pass: f64,
@@ -153,23 +161,35 @@ pub fn poses_of(tau: &[f64], n: usize, l: usize) -> Vec<Vec<Pose>> {
         .collect()
 }
 
+/// The score of one sample's poses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Score {
+    /// Touches neither the static map nor a moving box (at each pose's time).
+    pub collision_free: bool,
+    /// Touches no static obstacle (the boxes left out).
+    pub map_free: bool,
+    /// Touches no moving box (the map left out).
+    pub boxes_free: bool,
+    pub reaches_goal: bool,
+    pub max_step_m: f64,
+    pub min_clearance_m: f64,
+}
+
 /// Scores one sample's poses (times `t0 + j·dt`).
-pub fn score(
-    obstacles: &Obstacles<'_>,
-    vehicle: &Vehicle,
-    poses: &[Pose],
-    dt: f64,
-    settings: &GateSettings,
-) -> (bool, bool, f64, f64) {
+pub fn score(obstacles: &Obstacles<'_>, vehicle: &Vehicle, poses: &[Pose], dt: f64, settings: &GateSettings) -> Score {
     let mut max_step: f64 = 0.0;
     let mut min_clear = f64::INFINITY;
-    let mut free = true;
+    let (mut map_free, mut boxes_free) = (true, true);
+    let mut test = |p: &Pose, t: f64| {
+        map_free &= !obstacles.world().collides(vehicle, p);
+        boxes_free &= obstacles.box_clearance(vehicle, p, t, 1e-6) > 0.0;
+    };
     for j in 0..poses.len() {
         let p = poses[j];
         let t = settings.t0 + j as f64 * dt;
         let c = obstacles.clearance(vehicle, &p, t, 1.0);
         min_clear = min_clear.min(c);
-        free &= !obstacles.collides(vehicle, &p, t);
+        test(&p, t);
         if j + 1 < poses.len() {
             let q = poses[j + 1];
             let step = (q.x - p.x).hypot(q.y - p.y);
@@ -179,12 +199,19 @@ pub fn score(
                 let f = m as f64 / k as f64;
                 let dyaw = rstp_proto::pose::wrap_angle(q.yaw - p.yaw);
                 let pi = Pose { x: p.x + f * (q.x - p.x), y: p.y + f * (q.y - p.y), yaw: p.yaw + f * dyaw };
-                free &= !obstacles.collides(vehicle, &pi, t + f * dt);
+                test(&pi, t + f * dt);
             }
         }
     }
-    let reaches = max_step <= vehicle.max_speed.max(-vehicle.min_speed) * dt * (1.0 + settings.step_tolerance);
-    (free, reaches, max_step, min_clear.max(0.0))
+    let reaches_goal = max_step <= vehicle.max_speed.max(-vehicle.min_speed) * dt * (1.0 + settings.step_tolerance);
+    Score {
+        collision_free: map_free && boxes_free,
+        map_free,
+        boxes_free,
+        reaches_goal,
+        max_step_m: max_step,
+        min_clearance_m: min_clear.max(0.0),
+    }
 }
 
 /// Stage 3: scores the sampler's result against the scene.
@@ -212,13 +239,15 @@ pub fn check(
         all.par_iter()
             .zip(index.par_iter())
             .map(|(poses, &i)| {
-                let (free, reaches, step, clear) = score(&obstacles, &scene.vehicle, poses, dt, settings);
+                let sc = score(&obstacles, &scene.vehicle, poses, dt, settings);
                 SampleVerdict {
                     start_index: i as usize,
-                    collision_free: free,
-                    reaches_goal: reaches,
-                    max_step_m: step,
-                    min_clearance_m: clear,
+                    collision_free: sc.collision_free,
+                    map_free: sc.map_free,
+                    boxes_free: sc.boxes_free,
+                    reaches_goal: sc.reaches_goal,
+                    max_step_m: sc.max_step_m,
+                    min_clearance_m: sc.min_clearance_m,
                 }
             })
             .collect()
@@ -235,6 +264,8 @@ pub fn check(
         samples: n,
         starts: n_starts,
         collision_free: share(&|v| v.collision_free),
+        map_free: share(&|v| v.map_free),
+        boxes_free: share(&|v| v.boxes_free),
         reaches_goal: share(&|v| v.reaches_goal),
         pass: share(&|v| v.passes()),
         starts_with_a_pass: any_pass.iter().filter(|&&b| b).count() as f64 / n_starts.max(1) as f64,
@@ -382,16 +413,32 @@ mod tests {
                 })
                 .collect()
         };
-        let (free, reaches, step, _) = score(&obs, &scene.vehicle, &line(0.02), 0.1, &s);
-        assert!(free && reaches, "{step}");
+        let sc = score(&obs, &scene.vehicle, &line(0.02), 0.1, &s);
+        assert!(sc.collision_free && sc.map_free && sc.boxes_free && sc.reaches_goal, "{sc:?}");
         // A step of 1 m per 0.1 s (10 m/s) is no drive.
         let mut jump = line(0.02);
         jump[9].x += 1.0;
-        let (_, reaches, step, _) = score(&obs, &scene.vehicle, &jump, 0.1, &s);
-        assert!(!reaches && step > 0.9);
+        let sc = score(&obs, &scene.vehicle, &jump, 0.1, &s);
+        assert!(!sc.reaches_goal && sc.max_step_m > 0.9);
         // Through the map: from the start to 20 m away crosses the map's boundary walls.
         let far: Vec<Pose> = (0..100).map(|j| Pose { x: start.x + 0.2 * j as f64, y: start.y, yaw: 0.0 }).collect();
-        let (free, _, _, clear) = score(&obs, &scene.vehicle, &far, 0.1, &s);
-        assert!(!free && clear == 0.0);
+        let sc = score(&obs, &scene.vehicle, &far, 0.1, &s);
+        assert!(!sc.collision_free && !sc.map_free && sc.boxes_free && sc.min_clearance_m == 0.0, "{sc:?}");
+    }
+
+    #[test]
+    fn the_score_tells_a_moving_box_from_the_map() {
+        let scene = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let world = scene.static_world().unwrap();
+        let obs = Obstacles::new(&world, &scene.obstacles);
+        let b = &scene.obstacles[0];
+        // Parked on the box's start at t = 0 (free space of the map): a box collision only. The same
+        // poses 5 s later: the box has driven 2 m west and they are clear of everything.
+        let poses: Vec<Pose> = (0..5).map(|_| Pose { x: b.x, y: b.y, yaw: 0.0 }).collect();
+        let sc = score(&obs, &scene.vehicle, &poses, 0.1, &GateSettings::default());
+        assert!(sc.map_free && !sc.boxes_free && !sc.collision_free, "{sc:?}");
+        let later = GateSettings { t0: 5.0, ..GateSettings::default() };
+        let sc = score(&obs, &scene.vehicle, &poses, 0.1, &later);
+        assert!(sc.map_free && sc.boxes_free && sc.collision_free, "{sc:?}");
     }
 }
