@@ -109,25 +109,17 @@ pub fn prepare(
     Ok(n)
 }
 
-/// The verdict on one sample.
+/// The verdict on one sample: its start and its [`Score`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SampleVerdict {
     pub start_index: usize,
-    pub collision_free: bool,
-    /// Clear of the static map (boxes left out).
-    pub map_free: bool,
-    /// Clear of the moving boxes (map left out).
-    pub boxes_free: bool,
-    pub reaches_goal: bool,
-    /// Longest step between consecutive points (m).
-    pub max_step_m: f64,
-    /// Smallest clearance to map and boxes over the checked poses (m; 0 on contact).
-    pub min_clearance_m: f64,
+    #[serde(flatten)]
+    pub score: Score,
 }
 
 impl SampleVerdict {
     pub fn passes(&self) -> bool {
-        self.collision_free && self.reaches_goal
+        self.score.collision_free && self.score.reaches_goal
     }
 }
 
@@ -162,7 +154,7 @@ pub fn poses_of(tau: &[f64], n: usize, l: usize) -> Vec<Vec<Pose>> {
 }
 
 /// The score of one sample's poses.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Score {
     /// Touches neither the static map nor a moving box (at each pose's time).
     pub collision_free: bool,
@@ -170,8 +162,11 @@ pub struct Score {
     pub map_free: bool,
     /// Touches no moving box (the map left out).
     pub boxes_free: bool,
+    /// Connected: no step longer than the top speed allows (plus the tolerance).
     pub reaches_goal: bool,
+    /// Longest step between consecutive points (m).
     pub max_step_m: f64,
+    /// Smallest clearance to map and boxes over the checked poses (m; 0 on contact).
     pub min_clearance_m: f64,
 }
 
@@ -239,16 +234,7 @@ pub fn check(
         all.par_iter()
             .zip(index.par_iter())
             .map(|(poses, &i)| {
-                let sc = score(&obstacles, &scene.vehicle, poses, dt, settings);
-                SampleVerdict {
-                    start_index: i as usize,
-                    collision_free: sc.collision_free,
-                    map_free: sc.map_free,
-                    boxes_free: sc.boxes_free,
-                    reaches_goal: sc.reaches_goal,
-                    max_step_m: sc.max_step_m,
-                    min_clearance_m: sc.min_clearance_m,
-                }
+                SampleVerdict { start_index: i as usize, score: score(&obstacles, &scene.vehicle, poses, dt, settings) }
             })
             .collect()
     };
@@ -258,15 +244,15 @@ pub fn check(
     for v in &verdicts {
         any_pass[v.start_index] |= v.passes();
     }
-    let steps: Vec<f64> = verdicts.iter().map(|v| v.max_step_m).collect();
+    let steps: Vec<f64> = verdicts.iter().map(|v| v.score.max_step_m).collect();
     let summary = GateSummary {
         scene: scene.name.clone(),
         samples: n,
         starts: n_starts,
-        collision_free: share(&|v| v.collision_free),
-        map_free: share(&|v| v.map_free),
-        boxes_free: share(&|v| v.boxes_free),
-        reaches_goal: share(&|v| v.reaches_goal),
+        collision_free: share(&|v| v.score.collision_free),
+        map_free: share(&|v| v.score.map_free),
+        boxes_free: share(&|v| v.score.boxes_free),
+        reaches_goal: share(&|v| v.score.reaches_goal),
         pass: share(&|v| v.passes()),
         starts_with_a_pass: any_pass.iter().filter(|&&b| b).count() as f64 / n_starts.max(1) as f64,
         median_max_step_m: crate::demo::percentile(&steps, 50.0),
