@@ -29,8 +29,8 @@ import json
 import numpy as np
 import torch
 
-from rstp_learn.data import denormalise_positions, load_demos, normalise_positions, normalised_tensors
-from rstp_learn.diffusion import DEFAULT_ANCHOR, Schedule, Term, ddim_sample
+from rstp_learn.data import denormalise_positions, load_demos, normalise_positions, normalise_state, normalised_tensors
+from rstp_learn.diffusion import DEFAULT_ANCHOR, Schedule, Term, ddim_sample, noised
 
 CENTRE_OFFSET_M = 0.16   # rear axle -> footprint centre of the F1TENTH car ((0.319 + 0.13 + 0.15) / 2 - 0.15)
 
@@ -62,8 +62,8 @@ def avoidance(model_path: str, data: str, demos: int, samples: int, steps: int, 
         it = tqdm(list(it), desc="avoidance", unit="demo")
     for i, j in it:
         tau, box = d.tau[i].astype(np.float64), d.obstacle[i].astype(np.float64)
-        start = torch.as_tensor(normalise_positions(tau[:, 0], norm, axis=-1), dtype=torch.float32)
-        goal = torch.as_tensor(normalise_positions(tau[:, -1], norm, axis=-1), dtype=torch.float32)
+        start = torch.as_tensor(normalise_state(tau[:, 0], norm), dtype=torch.float32)
+        goal = torch.as_tensor(normalise_state(tau[:, -1], norm), dtype=torch.float32)
         x_T = torch.randn((samples, 4, m.horizon), generator=gen)
         for name, cond, w in (("conditioned", box, 1.0), ("masked", box, 0.0),
                               ("other_box", d.obstacle[j].astype(np.float64), 1.0)):
@@ -93,12 +93,11 @@ def condition_gap(model_path: str, data: str, n: int, seed: int) -> dict:
     idx = torch.randint(0, tau.shape[0], (n,), generator=g)
     x0, cond = tau[idx], obs[idx]
     shuffled = obs[torch.randint(0, tau.shape[0], (n,), generator=g)]
-    ab = torch.as_tensor(Schedule(run.T).alpha_bar, dtype=torch.float32)
+    sched = Schedule(run.T)
     rows = []
     for t in (5, 20, 50, 80):
         noise = torch.randn(x0.shape, generator=g)
-        xt = ab[t].sqrt() * x0 + (1 - ab[t]).sqrt() * noise
-        xt[:, :, 0], xt[:, :, -1] = x0[:, :, 0], x0[:, :, -1]
+        xt = noised(sched, x0, torch.full((n,), t), noise)
         row = {"t": t}
         for name, c, mask in (("conditioned", cond, torch.ones(n)), ("other_box", shuffled, torch.ones(n)),
                               ("masked", cond, torch.zeros(n))):

@@ -45,6 +45,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from rstp_learn.data import denormalise_positions
+
 RULES = ("shared", "per_model", "sum")
 DEFAULT_ANCHOR = 32.0   # states; the x0 anchoring ramp of ddim_sample (0 = the paper's sampler)
 
@@ -163,6 +165,14 @@ def loss_weights(horizon: int, device=None, start_weight: float = 1.0, start_len
     return w
 
 
+def noised(schedule: Schedule, x0: torch.Tensor, time: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise with the clean start and goal inpainted (the model's
+    training input)."""
+    sa = schedule.sqrt_ab.to(x0.device)[time].view(-1, 1, 1)
+    s1 = schedule.sqrt_1mab.to(x0.device)[time].view(-1, 1, 1)
+    return inpaint(sa * x0 + s1 * noise, x0[:, :, 0], x0[:, :, -1])
+
+
 def diffusion_loss(model, schedule: Schedule, x0: torch.Tensor, cond: torch.Tensor, time: torch.Tensor,
                    noise: torch.Tensor, mask: torch.Tensor, create_graph: bool = True,
                    weights: torch.Tensor | None = None) -> torch.Tensor:
@@ -170,10 +180,7 @@ def diffusion_loss(model, schedule: Schedule, x0: torch.Tensor, cond: torch.Tens
     weighted by `weights` [L] or [B, L] (default: loss_weights).
 
     The noisy input carries the clean start and goal (inpainted, as at sampling time)."""
-    sa = schedule.sqrt_ab.to(x0.device)[time].view(-1, 1, 1)
-    s1 = schedule.sqrt_1mab.to(x0.device)[time].view(-1, 1, 1)
-    x_noisy = inpaint(sa * x0 + s1 * noise, x0[:, :, 0], x0[:, :, -1])
-    pred = model.eps(x_noisy, time, cond, mask, create_graph=create_graph)
+    pred = model.eps(noised(schedule, x0, time, noise), time, cond, mask, create_graph=create_graph)
     b, c, length = x0.shape
     w = loss_weights(length, x0.device) if weights is None else weights.to(x0.device)
     w = w.reshape(-1, 1, length).expand(b, 1, length)          # [L] or [B, L] -> [B, 1, L]
@@ -184,10 +191,8 @@ def obstacle_loss_weights(x0: torch.Tensor, cond: torch.Tensor, norm, weight: fl
     """[B, L] factors 1 + (weight - 1) exp(-(d / sigma)^2), d the distance (m) between the car's rear
     axle in the demonstration and the obstacle's centre at the same time: the few states where the
     demonstration reacts to the obstacle weigh more than the many it shares with every other run."""
-    (x_lo, x_hi), (y_lo, y_hi) = norm.x, norm.y
-    dx = (x0[:, 0] - cond[:, 0]) * ((x_hi - x_lo) / 2.0)
-    dy = (x0[:, 1] - cond[:, 1]) * ((y_hi - y_lo) / 2.0)
-    return 1.0 + (weight - 1.0) * torch.exp(-(dx * dx + dy * dy) / (sigma_m * sigma_m))
+    d2 = ((denormalise_positions(x0[:, :2], norm) - denormalise_positions(cond, norm)) ** 2).sum(dim=1)
+    return 1.0 + (weight - 1.0) * torch.exp(-d2 / (sigma_m * sigma_m))
 
 
 def sample_training_batch(data_tau: torch.Tensor, data_cond: torch.Tensor | None, batch_size: int,
