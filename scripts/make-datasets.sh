@@ -10,3 +10,8 @@ $bin datagen --scene scenes/ss.toml --mode static --count 10000 --seed 1 \
   --exclude data/test_sets/d_a.json --out data/demos/static --svg data/demos/static/sample.svg
 $bin datagen --scene scenes/ss.toml --mode dynamic --count 10000 --seed 2 \
   --exclude data/test_sets/d_a.json --out data/demos/dynamic --svg data/demos/dynamic/sample.svg
+# The paper's DyM1 / DyM2 data: the composed scenes' own boxes, starts uniform (D_A left out).
+$bin datagen --scene scenes/cs1.toml --mode scene-box --count 4000 --seed 3 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs1_box --svg data/demos/cs1_box/sample.svg
+$bin datagen --scene scenes/cs2.toml --mode scene-box --count 4000 --seed 4 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs2_box --svg data/demos/cs2_box/sample.svg

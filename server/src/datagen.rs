@@ -9,6 +9,10 @@
 //!   is expected there); the MPC with gamma = 1 (moving-obstacle penalty, static map left out as the
 //!   paper does); a demonstration must not touch the box. Boxes like the ones of the composed scenes
 //!   CS_1 and CS_2 are excluded, so the learned model has to generalise to them.
+//! * **scene-box** mode: as dynamic, but the box is the scene file's own moving box, exactly as the
+//!   scene moves it (the paper's data for DyM1 / DyM2, "the model trained on this trajectory",
+//!   §IV-A): start poses uniform over the navigable area, those that touch the box at t = 0 (or
+//!   lie within `boxes.min_start_clearance` of it) rejected.
 //!
 //! Determinism: attempt `i` draws everything from a ChaCha8 stream `(seed, i)`, attempts run in
 //! parallel in fixed-size waves and are collected in index order, and the first `count` successes
@@ -36,6 +40,17 @@ use std::time::Instant;
 pub enum Mode {
     Static,
     Dynamic,
+    /// The scene file's one moving box, as the scene moves it.
+    #[value(name = "scene-box")]
+    #[serde(rename = "scene-box")]
+    SceneBox,
+}
+
+impl Mode {
+    /// Whether the demonstrations of this mode have a moving box (MPC gamma = 1, box arrays).
+    pub fn has_box(self) -> bool {
+        matches!(self, Mode::Dynamic | Mode::SceneBox)
+    }
 }
 
 /// How moving boxes are drawn in dynamic mode.
@@ -125,14 +140,8 @@ pub struct DatagenConfig {
 impl DatagenConfig {
     /// The defaults of a mode: the authors' MPC settings of that mode.
     pub fn new(mode: Mode, count: usize, seed: u64) -> Self {
-        let mut mpc = match mode {
-            Mode::Static => MpcSettings::static_scene(),
-            Mode::Dynamic => MpcSettings::dynamic_scene(),
-        };
-        mpc.collision_check = match mode {
-            Mode::Static => CollisionCheck::StaticMap,
-            Mode::Dynamic => CollisionCheck::MovingBoxes,
-        };
+        let mut mpc = if mode.has_box() { MpcSettings::dynamic_scene() } else { MpcSettings::static_scene() };
+        mpc.collision_check = if mode.has_box() { CollisionCheck::MovingBoxes } else { CollisionCheck::StaticMap };
         // No wall-clock limit: the expansion limit bounds the search, so a loaded machine gives the
         // same dataset as an idle one.
         let hybrid_astar = HybridAStarConfig { time_limit_s: 0.0, ..HybridAStarConfig::default() };
@@ -192,6 +201,13 @@ pub struct Generator<'a> {
 impl<'a> Generator<'a> {
     /// Prepare a run. `exclude` holds poses (the test sets) that must not be used as starts.
     pub fn new(scene: &'a Scene, config: DatagenConfig, exclude: Vec<Pose>) -> Result<Self, DatagenError> {
+        if config.mode == Mode::SceneBox && scene.obstacles.len() != 1 {
+            return Err(DatagenError::Scene(format!(
+                "scene-box mode needs a scene with exactly one moving box; {} has {}",
+                scene.path.display(),
+                scene.obstacles.len()
+            )));
+        }
         let planner = HybridAStar::new(scene, config.hybrid_astar.clone()).map_err(|e| DatagenError::Scene(e.to_string()))?;
         let navigable = Navigable::new(scene, 0.05, config.start_margin).map_err(|e| DatagenError::Scene(e.to_string()))?;
         Ok(Self { scene, config, planner, navigable, exclude })
@@ -215,6 +231,7 @@ impl<'a> Generator<'a> {
         let obstacle = match self.config.mode {
             Mode::Static => None,
             Mode::Dynamic => Some(self.sample_box(&mut rng, &start, &path)?),
+            Mode::SceneBox => Some(self.scene_box(&start)?),
         };
         let obstacles: Vec<MovingBox> = obstacle.into_iter().collect();
         let demo = mpc::run_closed_loop(
@@ -228,6 +245,22 @@ impl<'a> Generator<'a> {
         .map_err(|e| e.reason().to_string())?;
         check_demonstration(self.scene, &demo, self.config.mode)?;
         Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts() })
+    }
+
+    /// The scene's own box, unless the start is too close to where it begins.
+    fn scene_box(&self, start: &Pose) -> Result<MovingBox, String> {
+        let bx = *self.scene.obstacles.first().ok_or("scene_box_missing")?;
+        let gap = rstp_proto::geometry::footprint_box_clearance(
+            &self.scene.vehicle,
+            start,
+            &bx.pose_at(0.0),
+            bx.length,
+            bx.width,
+        );
+        if gap < self.config.boxes.min_start_clearance {
+            return Err("start_at_box".into());
+        }
+        Ok(bx)
     }
 
     fn sample_box(&self, rng: &mut ChaCha8Rng, start: &Pose, path: &ReferencePath) -> Result<MovingBox, String> {
@@ -324,10 +357,7 @@ pub fn check_demonstration(scene: &Scene, demo: &Demonstration, mode: Mode) -> R
     if last.v.abs() > 0.05 {
         return Err("check_goal_speed".into());
     }
-    let collisions = match mode {
-        Mode::Static => &demo.static_clearance,
-        Mode::Dynamic => &demo.box_clearance,
-    };
+    let collisions = if mode.has_box() { &demo.box_clearance } else { &demo.static_clearance };
     if collisions.iter().any(|&c| c <= 0.0) {
         return Err("check_collision".into());
     }
@@ -509,7 +539,7 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
     w.add("tau", &[n, 4, l], Array::F16(&a.tau))?;
     w.add("speed", &[n, l], Array::F16(&a.speed))?;
     w.add("controls", &[n, 2, l], Array::F16(&a.controls))?;
-    if cfg.mode == Mode::Dynamic {
+    if cfg.mode.has_box() {
         w.add("obstacle", &[n, 2, l], Array::F16(&a.obstacle))?;
         w.add("obstacle_box", &[n, 8], Array::F64(&a.obstacle_box))?;
     }
@@ -521,7 +551,7 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
     arrays.insert("tau", format!("float16 [N, 4, {l}]: x, y (m), cos yaw, sin yaw of the rear axle every dt; padded with the last state"));
     arrays.insert("speed", format!("float16 [N, {l}]: signed speed (m/s), 0 after the end"));
     arrays.insert("controls", format!("float16 [N, 2, {l}]: steering (rad), acceleration (m/s^2) applied after each state, 0 after the end"));
-    if cfg.mode == Mode::Dynamic {
+    if cfg.mode.has_box() {
         arrays.insert("obstacle", format!("float16 [N, 2, {l}]: the moving box's centre x, y every dt"));
         arrays.insert("obstacle_box", "float64 [N, 8]: length, width, x, y, yaw, speed, t_start, t_end of the box".into());
     }
@@ -542,7 +572,7 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
     stats.insert("mean_duration_s", data.samples.iter().map(|s| s.demo.duration()).sum::<f64>() / n.max(1) as f64);
     stats.insert("mean_gear_shifts", data.samples.iter().map(|s| s.gear_shifts as f64).sum::<f64>() / n.max(1) as f64);
     stats.insert("threads", rayon::current_num_threads() as f64);
-    if cfg.mode == Mode::Dynamic {
+    if cfg.mode.has_box() {
         // How much the boxes interact: the closest approach of the car to its box per demonstration.
         let closest: Vec<f64> =
             data.samples.iter().map(|s| s.demo.box_clearance.iter().copied().fold(f64::INFINITY, f64::min)).collect();
@@ -671,6 +701,31 @@ mod tests {
         }
         let mut r = crate::npz::NpzReader::open(&dir.path().join("demos.npz")).unwrap();
         assert_eq!(r.read("obstacle").unwrap().0, vec![2, 2, 128]);
+    }
+
+    #[test]
+    fn scene_box_demos_avoid_the_scenes_own_box_and_need_one() {
+        let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
+        let cs1 = Scene::load(&scenes.join("cs1.toml")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (data, m) = run(&cs1, Mode::SceneBox, 2, 3, dir.path());
+        assert_eq!(m.successes, 2);
+        for s in &data.samples {
+            let b = s.obstacle.expect("scene-box demos have a box");
+            assert_eq!(b, cs1.obstacles[0]);
+            for (k, st) in s.demo.states.iter().enumerate() {
+                let c = b.pose_at(k as f64 * s.demo.ts);
+                assert!(rstp_proto::geometry::footprint_box_clearance(&cs1.vehicle, &st.pose(), &c, b.length, b.width) > 0.0);
+            }
+        }
+        let mut r = crate::npz::NpzReader::open(&dir.path().join("demos.npz")).unwrap();
+        assert_eq!(r.read("obstacle").unwrap().0, vec![2, 2, 128]);
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(json["mode"], "scene-box");
+        // SS has no moving box: refused with a message naming the file.
+        let ss = ss();
+        let err = Generator::new(&ss, DatagenConfig::new(Mode::SceneBox, 1, 0), vec![]).err().unwrap();
+        assert!(err.to_string().contains("exactly one moving box"), "{err}");
     }
 
     #[test]

@@ -117,10 +117,11 @@ struct PlanArgs {
 
 #[derive(clap::Args)]
 struct DatagenArgs {
-    /// Scene file (its map and goal; moving obstacles in it are ignored).
+    /// Scene file (its map and goal; its moving box is used in scene-box mode only).
     #[arg(long)]
     scene: PathBuf,
-    /// static: the MPC with gamma = 0 among the static obstacles; dynamic: with one random moving box.
+    /// static: the MPC with gamma = 0 among the static obstacles; dynamic: with one random moving box;
+    /// scene-box: with the scene file's own moving box (the paper's DyM1 / DyM2 data).
     #[arg(long, value_enum)]
     mode: rstp_server::datagen::Mode,
     /// Number of demonstrations to keep.
