@@ -337,7 +337,7 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                             connected = false;
                             failures = 1;
                         } else {
-                            if failures % 50 == 0 {
+                            if failures.is_multiple_of(50) {
                                 warn!(%vehicle, error = %e, "cannot connect to the broker; retrying every 0.1 s");
                             }
                             failures += 1;
@@ -615,7 +615,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
 
         // Publish.
         let stamp = wire::now_stamp();
-        if tick % pose_every == 0 {
+        if tick.is_multiple_of(pose_every) {
             if let Some(s) = measured {
                 pose_seq += 1;
                 let msg = PoseMsg { v: wire::VERSION, vehicle: vehicle.clone(), seq: pose_seq, stamp, x: s.x, y: s.y, yaw: s.yaw, speed: s.v };
@@ -626,7 +626,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 let _ = client.try_publish(obstacles_topic.clone(), QoS::AtMostOnce, false, wire::encode(&msg));
             }
         }
-        if tick % request_every == 0 && connected && !at_goal {
+        if tick.is_multiple_of(request_every) && connected && !at_goal {
             if let Some(s) = measured {
                 request_id += 1;
                 let obstacles = backend.obstacles(stamp).unwrap_or_else(|| {
@@ -658,7 +658,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         };
         // Status on change (the reason text of a stop included) and once a second.
         let changed = state_published.as_ref().map(|(s, _)| *s) != Some(state.0);
-        if connected && (changed || tick % (opts.control_hz.round().max(1.0) as u64) == 0) {
+        if connected && (changed || tick.is_multiple_of(opts.control_hz.round().max(1.0) as u64)) {
             let _ = client.try_publish(status_topic.clone(), QoS::AtLeastOnce, true, status_bytes(&vehicle, state.0, state.1.clone()));
             state_published = Some(state);
         }
