@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Trains (or resumes) the learned models on the committed datasets: StM (unconditional, static
-# demonstrations) and DyM (conditioned on the moving box, dynamic demonstrations), then the plain
+# demonstrations) and DyM (conditioned on the moving box: the dynamic demonstrations plus those around
+# CS_1's and CS_2's own boxes, configs/dym.json), then the plain
 # Diffuser baseline. Runs resume from the newest checkpoint in out/runs/<name>. On a 2-core CPU the
 # two energy models train side by side on one thread each; with a GPU they use it.
 #   bash scripts/train-models.sh [STEPS]
