@@ -247,17 +247,15 @@ impl<'a> Generator<'a> {
         Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts() })
     }
 
+    /// Footprint clearance of the car at `start` from the box where it is at t = 0.
+    fn start_gap(&self, start: &Pose, bx: &MovingBox) -> f64 {
+        rstp_proto::geometry::footprint_box_clearance(&self.scene.vehicle, start, &bx.pose_at(0.0), bx.length, bx.width)
+    }
+
     /// The scene's own box, unless the start is too close to where it begins.
     fn scene_box(&self, start: &Pose) -> Result<MovingBox, String> {
         let bx = *self.scene.obstacles.first().ok_or("scene_box_missing")?;
-        let gap = rstp_proto::geometry::footprint_box_clearance(
-            &self.scene.vehicle,
-            start,
-            &bx.pose_at(0.0),
-            bx.length,
-            bx.width,
-        );
-        if gap < self.config.boxes.min_start_clearance {
+        if self.start_gap(start, &bx) < self.config.boxes.min_start_clearance {
             return Err("start_at_box".into());
         }
         Ok(bx)
@@ -294,14 +292,7 @@ impl<'a> Generator<'a> {
             if !self.scene.bounds.contains(bx.x, bx.y) || !self.scene.bounds.contains(end.x, end.y) {
                 continue;
             }
-            let start_gap = rstp_proto::geometry::footprint_box_clearance(
-                &self.scene.vehicle,
-                start,
-                &bx.pose_at(0.0),
-                bx.length,
-                bx.width,
-            );
-            if start_gap < b.min_start_clearance {
+            if self.start_gap(start, &bx) < b.min_start_clearance {
                 continue;
             }
             let rest_points = path.points.windows(2).filter(|w| w[0].gear != w[1].gear).map(|w| w[0].pose());
