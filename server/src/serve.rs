@@ -323,7 +323,7 @@ where
                 Err(e) => {
                     if connected {
                         warn!(error = %e, "broker connection lost; reconnecting");
-                    } else if failures % 50 == 0 {
+                    } else if failures.is_multiple_of(50) {
                         // The first failure of a streak, then every 10 s (a wrong password, a
                         // broker that is down).
                         warn!(broker = %opts.broker.url, error = %e, "cannot connect to the broker; retrying every 0.2 s");

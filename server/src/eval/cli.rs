@@ -122,7 +122,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
             bar.reset();
         }
         bar.set_position(n as u64);
-        if bar.is_hidden() && (n % step == 0 || n == total) {
+        if bar.is_hidden() && (n.is_multiple_of(step) || n == total) {
             tracing::info!(phase, done = n, of = total, elapsed_s = bar.elapsed().as_secs(), "eval progress");
         }
     };
