@@ -245,7 +245,8 @@ class Trainer:
         model that gains the endpoint embedding: its new layers keep their zero initialisation, so the
         network starts as the checkpoint's; likewise a model that gains input channels
         (model.cond_input): the new channels' weights start at zero (widen_input_channels). The
-        optimizer starts fresh; the step count and the loss log continue from the checkpoint's (the manifest's training steps count every step)."""
+        optimizer starts fresh; the step count and the loss log continue from the checkpoint's (the
+        manifest's training steps count every step)."""
         for name, target in (("model", self.model), ("ema", self.ema)):
             state = widen_input_channels(ck[name], target.state_dict())
             missing, unexpected = target.load_state_dict(state, strict=False)
