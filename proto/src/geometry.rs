@@ -216,6 +216,15 @@ pub fn box_corners(center: &Pose, length: f64, width: f64) -> [[f64; 2]; 4] {
         .map(|[lx, ly]| [center.x + c * lx - s * ly, center.y + s * lx + c * ly])
 }
 
+/// One obstacle piece near the footprint ([`Obstacles::contacts`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contact {
+    /// Signed distance (m): positive apart, negative overlapping.
+    pub distance: f64,
+    /// Unit normal from the footprint towards the obstacle.
+    pub normal: [f64; 2],
+}
+
 /// Everything the footprint can hit: the static map and the moving boxes.
 pub struct Obstacles<'a> {
     pub world: &'a StaticWorld,
@@ -264,6 +273,39 @@ impl<'a> Obstacles<'a> {
             best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
         }
         best
+    }
+
+    /// Every obstacle piece closer than `within` to the footprint at `pose` at time `t` (the static
+    /// map's convex pieces, and the moving boxes where they are at `t`), as parry contacts: the
+    /// signed distance (negative when overlapping, its magnitude the penetration depth) and the
+    /// unit normal pointing from the footprint towards the obstacle. Moving the pose by
+    /// `-normal * s` moves the footprint `s` away from that piece (to first order). A triangulated
+    /// polygon may report the same nearest point from two adjacent triangles.
+    pub fn contacts(&self, vehicle: &Vehicle, pose: &Pose, t: f64, within: f64) -> Vec<Contact> {
+        let car = CarShape::new(vehicle);
+        let (iso, cx, cy) = car.placement(pose);
+        let mut out = Vec::new();
+        let mut push = |c: Option<query::Contact>| {
+            if let Some(c) = c {
+                out.push(Contact { distance: c.dist, normal: [c.normal1.x, c.normal1.y] });
+            }
+        };
+        for (shape, aabb) in &self.world.shapes {
+            if point_aabb_distance(cx, cy, aabb) - car.radius >= within {
+                continue;
+            }
+            push(query::contact(&iso, &car.cuboid, &Iso::IDENTITY, shape, within).ok().flatten());
+        }
+        for b in self.boxes {
+            let c = b.pose_at(t);
+            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= within {
+                continue;
+            }
+            let cuboid = Cuboid::new(Vector::new(b.length / 2.0, b.width / 2.0));
+            let biso = Iso::new(Vector::new(c.x, c.y), c.yaw);
+            push(query::contact(&iso, &car.cuboid, &biso, &cuboid, within).ok().flatten());
+        }
+        out
     }
 
     /// True when the footprint at `pose` touches anything at time `t`.
@@ -379,5 +421,31 @@ mod tests {
         assert_eq!(mins.len(), 2);
         assert!((mins[0] - 1.95).abs() < 1e-9);
         assert!(mins[1] > 1.95);
+    }
+
+    #[test]
+    fn contacts_give_the_signed_distance_and_the_way_out() {
+        let w = StaticWorld::new(&wall_at_x(2.0)).unwrap();
+        let b = MovingBox { length: 0.6, width: 0.4, x: 0.0, y: 5.0, yaw: -std::f64::consts::FRAC_PI_2, speed: 1.0, t_start: 0.0, t_end: 10.0 };
+        let boxes = [b];
+        let obs = Obstacles::new(&w, &boxes);
+        let car = unit_car();
+        // 0.05 from the wall (bumper at 1.95): one contact, normal +x, distance = the clearance.
+        let p = Pose::new(1.2, 0.0, 0.0);
+        let c = obs.contacts(&car, &p, 0.0, 0.1);
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert!((c[0].distance - obs.clearance(&car, &p, 0.0, 1.0)).abs() < 1e-9);
+        assert!((c[0].normal[0] - 1.0).abs() < 1e-9 && c[0].normal[1].abs() < 1e-9);
+        // 0.1 into the wall: distance -0.1; nothing beyond `within`.
+        let c = obs.contacts(&car, &Pose::new(1.35, 0.0, 0.0), 0.0, 0.1);
+        assert!(c.len() == 1 && (c[0].distance + 0.1).abs() < 1e-9, "{c:?}");
+        assert!(obs.contacts(&car, &Pose::new(0.0, 0.0, 0.0), 0.0, 0.1).is_empty());
+        // The box comes down the y axis (its length along y): at t = 0 it is far; at t = 3.9 its
+        // centre is at y = 1.1, its near face at 0.8, 0.05 above the car's side (y = 0.5 + 0.25).
+        let p = Pose::new(0.0, 0.5, 0.0);
+        assert!(obs.contacts(&car, &p, 0.0, 0.1).is_empty());
+        let c = obs.contacts(&car, &p, 3.9, 0.1);
+        assert!(c.len() == 1 && (c[0].distance - 0.05).abs() < 1e-9 && (c[0].normal[1] - 1.0).abs() < 1e-9, "{c:?}");
+        assert!((c[0].distance - obs.clearance(&car, &p, 3.9, 1.0)).abs() < 1e-9);
     }
 }

@@ -100,6 +100,9 @@ struct PlanArgs {
     /// Smoothing passes over each candidate before the filter (0 = the paper's pipeline).
     #[arg(long, default_value_t = rstp_server::smoothing::DEFAULT_PASSES)]
     smoothing: usize,
+    /// Clearance-repair rounds over each candidate before the filter (0 = the paper's pipeline).
+    #[arg(long, default_value_t = rstp_server::repair::DEFAULT_ITERATIONS)]
+    repair: usize,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -237,6 +240,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
         no_filter: args.no_filter,
         smoothing: args.smoothing,
+        repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };

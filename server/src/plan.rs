@@ -269,6 +269,9 @@ pub struct PlanSettings {
     /// Smoothing passes over each candidate before the filter ([`crate::smoothing`]; ours).
     /// Default [`crate::smoothing::DEFAULT_PASSES`]; 0 = the paper's pipeline.
     pub smoothing: usize,
+    /// Clearance repair of each smoothed candidate before the filter ([`crate::repair`]; ours).
+    /// `iterations = 0`: off (the paper's pipeline).
+    pub repair: crate::repair::RepairSettings,
 }
 
 impl Default for PlanSettings {
@@ -282,6 +285,7 @@ impl Default for PlanSettings {
             filter: None,
             no_filter: false,
             smoothing: crate::smoothing::DEFAULT_PASSES,
+            repair: crate::repair::RepairSettings::default(),
         }
     }
 }
@@ -549,6 +553,7 @@ impl RstpPlanner {
         let goal = scene.goal;
         let seed = settings.seed;
         let smoothing = settings.smoothing;
+        let repair = settings.repair;
 
         let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
         let mut inference_ms = 0.0;
@@ -565,8 +570,14 @@ impl RstpPlanner {
                     false,
                 )?;
                 inference_ms += c.timings.total_ms;
-                let poses: Vec<Vec<Pose>> =
-                    c.poses.iter().map(|p| crate::smoothing::smooth(p, smoothing)).collect();
+                let poses: Vec<Vec<Pose>> = c
+                    .poses
+                    .iter()
+                    .map(|p| {
+                        let smoothed = crate::smoothing::smooth(p, smoothing);
+                        crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair)
+                    })
+                    .collect();
                 candidates.push(poses.clone());
                 Ok(poses)
             },
@@ -681,6 +692,8 @@ pub struct PlanReport {
     pub filter: bool,
     /// Smoothing passes over each candidate before the filter (0: the paper's pipeline).
     pub smoothing: usize,
+    /// Clearance-repair rounds over each candidate before the filter (0: the paper's pipeline).
+    pub repair: usize,
     pub obstacle_terms: usize,
     pub models: ReportModels,
 }
@@ -719,6 +732,7 @@ impl PlanReport {
             weights: settings.weights,
             filter: !settings.no_filter && settings.filter.as_ref().is_none_or(|f| f.enabled),
             smoothing: settings.smoothing,
+            repair: settings.repair.iterations,
             obstacle_terms: r.obstacle_terms,
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),

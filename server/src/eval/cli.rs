@@ -72,6 +72,10 @@ pub struct EvalArgs {
     /// `smoothing`).
     #[arg(long, default_value_t = crate::smoothing::DEFAULT_PASSES)]
     pub smoothing: usize,
+    /// Clearance-repair rounds over each RSTP candidate before the filter (0 = the paper's
+    /// pipeline; see `repair`).
+    #[arg(long, default_value_t = crate::repair::DEFAULT_ITERATIONS)]
+    pub repair: usize,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -94,6 +98,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.weights = args.weights.parse::<Weights>().map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e })?;
     cfg.plan.ddim.anchor = args.anchor;
     cfg.plan.smoothing = args.smoothing;
+    cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
