@@ -107,7 +107,7 @@ fn the_rstp_planner_drives_the_car_to_the_goal_through_the_broker() {
 }
 
 #[test]
-#[ignore = "the checked-in models (models/stm, models/dym) do not yet plan CS_1 / CS_2 from the scenes' starts (SS: yes, 45-90 s); run with --ignored"]
+#[ignore = "on the 2-core build machine a CS_1 / CS_2 plan takes 0.66 s median, 2.1 s p99, past the car's 0.5 s plan deadline, so the car waits; with the clearance repair the plans reach the goal when late plans are accepted (README, Models); run with --ignored on a faster machine"]
 fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
     for s in ["ss.toml", "cs1.toml", "cs2.toml"] {
         let m = Mosquitto::start();
