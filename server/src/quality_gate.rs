@@ -209,6 +209,9 @@ pub fn score(obstacles: &Obstacles<'_>, vehicle: &Vehicle, poses: &[Pose], dt: f
     }
 }
 
+/// What [`check`] gives: the summary, one verdict per sample, and the samples' poses.
+pub type GateCheck = (GateSummary, Vec<SampleVerdict>, Vec<Vec<Pose>>);
+
 /// Stage 3: scores the sampler's result against the scene.
 pub fn check(
     scene: &Scene,
@@ -216,7 +219,7 @@ pub fn check(
     result: &Path,
     dt: f64,
     settings: &GateSettings,
-) -> Result<(GateSummary, Vec<SampleVerdict>, Vec<Vec<Pose>>), GateError> {
+) -> Result<GateCheck, GateError> {
     let (_, index) = NpzReader::open(problem)?.read("start_index")?;
     let (shape, tau) = NpzReader::open(result)?.read("tau")?;
     if shape.len() != 3 || shape[1] != 4 || shape[0] as usize != index.len() {

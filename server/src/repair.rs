@@ -26,7 +26,7 @@
 //! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --repair N`, the default
 //! models and settings otherwise; F.Rate, all failures are "stop" or start-pose refusals, C.Rate =
 //! F.Rate, no tracked collision): SS, 200 D_A starts (`--limit 200`): 27.5 % (`--repair 0`) ->
-//! **10.5 %** (20 rounds); CS_1, 79 D_C starts: 86.1 % -> **55.7 %**; CS_2: 68.4 % -> **46.8 %**
+//! **10.5 %** (20 rounds), all 1045 D_A starts 25.6 % -> **8.6 %**; CS_1, 79 D_C starts: 86.1 % -> **55.7 %**; CS_2: 68.4 % -> **46.8 %**
 //! (40 rounds: 44.3 %). Margins 0.04-0.10 m and spreads 8-32 give the same within 2 starts on CS_2.
 //! Tried and dropped: turning each heading with its state's direction of motion (inside the rounds
 //! or once at the end) made CS_2 worse (64.6 %): a turned car's corners reach further out, ask for
@@ -39,14 +39,12 @@
 
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Vehicle};
-use serde::{Deserialize, Serialize};
 
 /// Default [`RepairSettings::iterations`] of the planner.
 pub const DEFAULT_ITERATIONS: usize = 20;
 
 /// Settings of [`repair`]. [`RepairSettings::default`] is the planner's.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RepairSettings {
     /// Rounds (0: off). Default [`DEFAULT_ITERATIONS`].
     pub iterations: usize,
@@ -92,7 +90,7 @@ pub fn repair(
 ) -> Vec<Pose> {
     let n = poses.len();
     let finite = poses.iter().all(|p| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite());
-    if settings.iterations == 0 || n < 3 || !finite || !(settings.margin > 0.0) {
+    if settings.iterations == 0 || n < 3 || !finite || settings.margin.is_nan() || settings.margin <= 0.0 {
         return poses.to_vec();
     }
     let mut cur = poses.to_vec();
