@@ -1,9 +1,11 @@
 //! Benchmark of the safety filter (`rstp_server::safety_filter`): one batch of the paper's size,
 //! N_filter = 8 candidates x L = 128 poses, on the lab scene CS_1 (static map + its moving box).
 //!
-//! `cargo bench -p rstp-server --bench safety_filter`. Three timings: the whole `evaluate_batch`,
-//! the clearance alone (`Obstacles::batch_min_clearance` over the 8 x 128 poses, the part that
-//! dominates), and `evaluate_batch` against an empty world (everything but the clearance).
+//! `cargo bench -p rstp-server --bench safety_filter`. Timings: the whole `evaluate_batch`, the
+//! clearance alone (`Obstacles::batch_min_clearance` over the 8 x 128 poses, the part that
+//! dominates), `evaluate_batch` against an empty world (everything but the clearance), the
+//! planner's clearance repair of the batch (`repair::repair`, default settings), the tracking
+//! check and the map's collision shapes.
 //!
 //! The candidates imitate a batch of samples around one mode: the first 128 poses (0.1 s apart) of
 //! the Hybrid A* plan from CS_1's start, timed with the default speed profile, shifted sideways by
@@ -17,6 +19,7 @@ use rstp_proto::map::StaticMap;
 use rstp_proto::{Pose, Scene};
 use rstp_server::hybrid_astar::{HybridAStar, HybridAStarConfig};
 use rstp_server::planner::{time_parametrize, SpeedProfile};
+use rstp_server::repair::RepairSettings;
 use rstp_server::safety_filter::{evaluate_batch, tracking_check, SafetyFilterSettings, RSTP_TRACKING_MARGIN};
 use std::hint::black_box;
 use std::path::Path;
@@ -108,6 +111,22 @@ fn filter(c: &mut Criterion) {
         g.bench_function(format!("clearance_only_8x128_cs1_{name}"), |b| {
             b.iter(|| {
                 black_box(obstacles.batch_min_clearance(&scene.vehicle, black_box(&flat), &times, settings.clearance_cap))
+            })
+        });
+        // The planner's clearance repair of the batch (before the filter, `rstp_server::repair`).
+        let repair = RepairSettings::default();
+        let repaired: Vec<Vec<Pose>> = batch.iter().map(|p| rstp_server::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair)).collect();
+        let after = evaluate_batch(&repaired, t0, &obstacles, &scene.vehicle, &settings);
+        println!(
+            "CS_1 {name}: after the repair {} candidates touch an obstacle; (clearance m) {:?}",
+            after.costs.iter().filter(|c| c.clearance <= 0.0).count(),
+            after.costs.iter().map(|c| (c.clearance * 1000.0).round() / 1000.0).collect::<Vec<_>>()
+        );
+        g.bench_function(format!("repair_8x128_cs1_{name}"), |b| {
+            b.iter(|| {
+                for p in black_box(&batch) {
+                    black_box(rstp_server::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair));
+                }
             })
         });
     }
