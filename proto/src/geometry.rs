@@ -149,8 +149,7 @@ impl StaticWorld {
     /// Minimum distance between a `length` x `width` box centred at `center` and the static
     /// obstacles, capped at `cap`; 0 when touching or overlapping.
     pub fn box_clearance(&self, center: &Pose, length: f64, width: f64, cap: f64) -> f64 {
-        let b = Cuboid::new(Vector::new(length / 2.0, width / 2.0));
-        let iso = Iso::new(Vector::new(center.x, center.y), center.yaw);
+        let (b, iso) = box_shape(center, length, width);
         self.cuboid_clearance(&b, &iso, (length / 2.0).hypot(width / 2.0), cap)
     }
 
@@ -203,9 +202,14 @@ impl CarShape {
 pub fn footprint_box_clearance(vehicle: &Vehicle, pose: &Pose, center: &Pose, length: f64, width: f64) -> f64 {
     let car = CarShape::new(vehicle);
     let (iso, _, _) = car.placement(pose);
-    let b = Cuboid::new(Vector::new(length / 2.0, width / 2.0));
-    let biso = Iso::new(Vector::new(center.x, center.y), center.yaw);
+    let (b, biso) = box_shape(center, length, width);
     query::distance(&iso, &car.cuboid, &biso, &b).map(|d| d.distance.max(0.0)).unwrap_or(0.0)
+}
+
+/// A `length` x `width` box centred at `center` (heading along the length) as a parry cuboid and
+/// its placement.
+fn box_shape(center: &Pose, length: f64, width: f64) -> (Cuboid, Iso) {
+    (Cuboid::new(Vector::new(length / 2.0, width / 2.0)), Iso::new(Vector::new(center.x, center.y), center.yaw))
 }
 
 /// Corners of a box of `length` x `width` centred at `center` (counter-clockwise).
@@ -301,8 +305,7 @@ impl<'a> Obstacles<'a> {
             if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= within {
                 continue;
             }
-            let cuboid = Cuboid::new(Vector::new(b.length / 2.0, b.width / 2.0));
-            let biso = Iso::new(Vector::new(c.x, c.y), c.yaw);
+            let (cuboid, biso) = box_shape(&c, b.length, b.width);
             push(query::contact(&iso, &car.cuboid, &biso, &cuboid, within).ok().flatten());
         }
         out

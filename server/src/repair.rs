@@ -26,8 +26,10 @@
 //! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --repair N`, the default
 //! models and settings otherwise; F.Rate, all failures are "stop" or start-pose refusals, C.Rate =
 //! F.Rate, no tracked collision): SS, 200 D_A starts (`--limit 200`): 27.5 % (`--repair 0`) ->
-//! **10.5 %** (20 rounds), all 1045 D_A starts 25.6 % -> **8.6 %**; CS_1, 79 D_C starts: 86.1 % -> **55.7 %**; CS_2: 68.4 % -> **46.8 %**
-//! (40 rounds: 44.3 %). Margins 0.04-0.10 m and spreads 8-32 give the same within 2 starts on CS_2.
+//! **10.5 %** (20 rounds); all 1045 D_A starts: 25.6 % -> **8.6 %**; CS_1, 79 D_C starts:
+//! 86.1 % -> **55.7 %**; CS_2: 68.4 % -> **46.8 %** (40 rounds: 44.3 %). Margins 0.04-0.10 m and
+//! spreads 8-32 give the same within 2 starts on CS_2. Cost: 10-13 ms per batch of 8 x 128 on one
+//! core (`cargo bench -p rstp-server --bench safety_filter -- repair`).
 //! Tried and dropped: turning each heading with its state's direction of motion (inside the rounds
 //! or once at the end) made CS_2 worse (64.6 %): a turned car's corners reach further out, ask for
 //! more push, and the route overshoots into a dip.
