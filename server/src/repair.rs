@@ -91,7 +91,7 @@ pub fn repair(
     settings: &RepairSettings,
 ) -> Vec<Pose> {
     let n = poses.len();
-    let finite = poses.iter().all(|p| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite());
+    let finite = poses.iter().all(Pose::is_finite);
     if settings.iterations == 0 || n < 3 || !finite || settings.margin.is_nan() || settings.margin <= 0.0 {
         return poses.to_vec();
     }
