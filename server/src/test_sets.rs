@@ -39,7 +39,7 @@ pub enum TestSetError {
     Io { path: String, msg: String },
     #[error("{0}")]
     Scene(String),
-    #[error("only {got} of the {want} poses conflict with the composed scenes' boxes")]
+    #[error("only {got} of the {want} poses conflict with the composed scenes' boxes and start clear of them")]
     TooFewConflicts { got: usize, want: usize },
 }
 
@@ -49,12 +49,33 @@ pub struct ConflictSettings {
     pub nominal_speed: f64,
     pub time_window: f64,
     pub conflict_distance: f64,
+    /// A D_C start must be at least this far from every box of every composed scene at t = 0 (the
+    /// footprint clearance D_A keeps from the map): a start inside a box, or touching it, is
+    /// already a collision, which no planner can undo, so it tests nothing.
+    #[serde(default = "default_start_margin")]
+    pub start_margin: f64,
+}
+
+fn default_start_margin() -> f64 {
+    0.05
 }
 
 impl Default for ConflictSettings {
     fn default() -> Self {
-        Self { nominal_speed: 0.8, time_window: 2.0, conflict_distance: 0.3 }
+        Self { nominal_speed: 0.8, time_window: 2.0, conflict_distance: 0.3, start_margin: default_start_margin() }
     }
+}
+
+/// The footprint clearance of `start` from the nearest box of `scenes` at t = 0 (infinity without boxes).
+pub fn start_box_clearance(scenes: &[Scene], start: &Pose) -> f64 {
+    scenes
+        .iter()
+        .flat_map(|scene| {
+            scene.obstacles.iter().map(move |b| {
+                footprint_box_clearance(&scene.vehicle, start, &b.pose_at(0.0), b.length, b.width)
+            })
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// Draw `n` start poses uniformly over the navigable area of `scene` (position and heading).
@@ -112,7 +133,8 @@ pub fn conflicts(planner: &HybridAStar, scenes: &[Scene], start: &Pose, s: &Conf
     hits
 }
 
-/// Pick `n` poses of `d_a` whose routes conflict with the boxes of `scenes` (seeded choice).
+/// Pick `n` poses of `d_a` whose routes conflict with the boxes of `scenes` and that start clear of
+/// every box (`start_margin`; seeded choice).
 pub fn select_d_c(
     static_scene: &Scene,
     d_a: &TestSet,
@@ -126,23 +148,31 @@ pub fn select_d_c(
     let planner = HybridAStar::new(static_scene, cfg).map_err(|e| TestSetError::Scene(e.to_string()))?;
     let hits: Vec<Vec<String>> = d_a.poses.par_iter().map(|p| conflicts(&planner, scenes, p, settings)).collect();
     let mut candidates: Vec<usize> = (0..d_a.poses.len()).filter(|&i| !hits[i].is_empty()).collect();
-    if candidates.len() < n {
-        return Err(TestSetError::TooFewConflicts { got: candidates.len(), want: n });
-    }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     candidates.shuffle(&mut rng);
-    let mut chosen: Vec<usize> = candidates[..n].to_vec();
+    // The starts too close to a box are skipped after the shuffle, so the set keeps the valid
+    // poses of a selection without the margin and replaces the others with the next in line.
+    let valid: Vec<usize> = candidates
+        .into_iter()
+        .filter(|&i| start_box_clearance(scenes, &d_a.poses[i]) >= settings.start_margin)
+        .collect();
+    if valid.len() < n {
+        return Err(TestSetError::TooFewConflicts { got: valid.len(), want: n });
+    }
+    let mut chosen: Vec<usize> = valid[..n].to_vec();
     chosen.sort_unstable();
     let names: Vec<&str> = scenes.iter().map(|s| s.name.as_str()).collect();
     Ok(TestSet {
         format: "rstp-starts/1".into(),
         name: "D_C".into(),
         description: format!(
-            "{n} poses of D_A whose Hybrid A* routes at {} m/s pass within {} m of the moving box of {} within ±{} s (seed {seed})",
+            "{n} poses of D_A whose Hybrid A* routes at {} m/s pass within {} m of the moving box of {} within ±{} s, \
+             starting at least {} m clear of every box at t = 0 (seed {seed})",
             settings.nominal_speed,
             settings.conflict_distance,
             names.join(" or "),
-            settings.time_window
+            settings.time_window,
+            settings.start_margin
         ),
         scene: static_scene.name.clone(),
         goal: static_scene.goal,
@@ -213,5 +243,23 @@ mod tests {
         let goal = ss.goal;
         let near = Pose::new(goal.x - 0.5, goal.y, goal.yaw);
         assert!(conflicts(&planner, &cs, &near, &ConflictSettings::default()).is_empty());
+    }
+
+    #[test]
+    fn d_c_starts_are_clear_of_every_box_at_t0() {
+        let cs = [scene("cs1.toml"), scene("cs2.toml")];
+        // Right on CS_1's box at t = 0 (its centre) and beside it.
+        assert_eq!(start_box_clearance(&cs, &Pose::new(3.5, 1.2, 0.0)), 0.0);
+        let beside = start_box_clearance(&cs, &Pose::new(1.0, 0.3, 0.0));
+        assert!(beside > 1.0, "{beside}");
+        // The checked-in D_C keeps the margin in both composed scenes.
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let d_c = TestSet::load(&root.join("data/test_sets/d_c.json")).unwrap();
+        let margin = ConflictSettings::default().start_margin;
+        for (i, p) in d_c.poses.iter().enumerate() {
+            let c = start_box_clearance(&cs, p);
+            assert!(c >= margin, "D_C[{i}] ({}, {}) is {c:.3} m from a box at t = 0", p.x, p.y);
+        }
+        assert_eq!(d_c.poses.len(), 79);
     }
 }
