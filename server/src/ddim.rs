@@ -32,6 +32,10 @@ use rstp_proto::pose::Pose;
 use crate::compose::{CallStats, ComposeError, Composer, Composition, ModelSet};
 use crate::energy::{Normalisation, Schedule};
 
+/// A hook on the x0 prediction of each DDIM step: `guide(step, steps, x0)`, x0 [B, 4, L]
+/// normalised (`Sampler::sample_guided`, `crate::guidance`).
+pub type X0Guide<'a> = &'a mut dyn FnMut(usize, usize, &mut [f32]);
+
 /// Errors of the sampler.
 #[derive(Debug, thiserror::Error)]
 pub enum DdimError {
@@ -333,12 +337,27 @@ impl Sampler {
         noise: Noise<'_>,
         trace: bool,
     ) -> Result<Candidates, DdimError> {
-        let s = self.norm.state(start.x, start.y, start.yaw);
-        let g = self.norm.state(goal.x, goal.y, goal.yaw);
-        self.sample_normalised(comp, s, g, noise, trace)
+        self.sample_guided(comp, start, goal, noise, trace, None)
     }
 
-    /// Samples with start / goal given as normalised states [x_n, y_n, cos, sin].
+    /// [`Sampler::sample`] with `guide(step, steps, x0)` called on the x0 prediction ([B, 4, L],
+    /// normalised) of every step, after the clamp and the anchoring and before the DDIM update
+    /// (`crate::guidance`); None is `sample`.
+    pub fn sample_guided(
+        &mut self,
+        comp: &Composition,
+        start: &Pose,
+        goal: &Pose,
+        noise: Noise<'_>,
+        trace: bool,
+        guide: Option<X0Guide<'_>>,
+    ) -> Result<Candidates, DdimError> {
+        let s = self.norm.state(start.x, start.y, start.yaw);
+        let g = self.norm.state(goal.x, goal.y, goal.yaw);
+        self.sample_normalised(comp, s, g, noise, trace, guide)
+    }
+
+    /// [`Sampler::sample_guided`] with start / goal given as normalised states [x_n, y_n, cos, sin].
     pub fn sample_normalised(
         &mut self,
         comp: &Composition,
@@ -346,6 +365,7 @@ impl Sampler {
         goal: [f32; 4],
         noise: Noise<'_>,
         trace: bool,
+        mut guide: Option<X0Guide<'_>>,
     ) -> Result<Candidates, DdimError> {
         let t_all = Instant::now();
         let l = self.horizon;
@@ -373,7 +393,8 @@ impl Sampler {
         inpaint(&mut self.x, l, &start, &goal);
         let mut tr = trace.then(|| vec![self.x.clone()]);
         let mut stats = CallStats::default();
-        for st in &self.steps {
+        let n_steps = self.steps.len();
+        for (i, st) in self.steps.iter().enumerate() {
             self.time.fill(st.t);
             let s =
                 self.composer
@@ -396,6 +417,9 @@ impl Sampler {
                 if self.config.clip {
                     self.x0.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
                 }
+            }
+            if let Some(g) = guide.as_mut() {
+                g(i, n_steps, &mut self.x0);
             }
             for (x, x0) in self.x.iter_mut().zip(&self.x0) {
                 let e2 = (*x - c3 * *x0) * c4;
@@ -559,6 +583,36 @@ mod tests {
         assert_eq!(c.len(), 256);
         assert_eq!(c[0], n.normalise(xs[0], ys[0]).0 as f32);
         assert_eq!(c[128 + 127], n.normalise(xs[127], ys[127]).1 as f32);
+    }
+
+    #[test]
+    fn a_guide_sees_every_step_and_moving_x0_moves_the_sample() {
+        let (mut s, stm, _) = sampler();
+        let start = Pose::new(0.5, 1.0, 0.3);
+        let goal = Pose::new(3.5, 4.0, -2.0);
+        let comp = Composition::base(stm);
+        let plain = s.sample(&comp, &start, &goal, Noise::Seed(3), false).unwrap();
+        // A guide that changes nothing: the paper's sampler bit for bit, called once per step.
+        let mut seen = Vec::new();
+        let mut watch = |i: usize, n: usize, x0: &mut [f32]| seen.push((i, n, x0.len()));
+        let same = s.sample_guided(&comp, &start, &goal, Noise::Seed(3), false, Some(&mut watch)).unwrap();
+        assert_eq!(same.tau_n, plain.tau_n);
+        assert_eq!(seen, (0..8).map(|i| (i, 8, 8 * 4 * 128)).collect::<Vec<_>>());
+        // Shifting x0's x row at the last step shifts the sample by as much (x = x0 there), and
+        // the inpainted ends stay exact.
+        let l = 128;
+        let mut shift = |i: usize, n: usize, x0: &mut [f32]| {
+            if i + 1 == n {
+                x0.chunks_exact_mut(4 * l).for_each(|c| c[..l].iter_mut().for_each(|v| *v += 0.01));
+            }
+        };
+        let moved = s.sample_guided(&comp, &start, &goal, Noise::Seed(3), false, Some(&mut shift)).unwrap();
+        for k in 0..8 {
+            let (a, b) = (&plain.tau_n[k * 4 * l..], &moved.tau_n[k * 4 * l..]);
+            assert_eq!((a[0], a[l - 1]), (b[0], b[l - 1]));
+            assert!((b[64] - a[64] - 0.01).abs() < 1e-5, "{} vs {}", b[64], a[64]);
+            assert_eq!(a[2 * l + 64], b[2 * l + 64], "headings untouched");
+        }
     }
 
     #[test]

@@ -18,6 +18,7 @@ pub mod planner;
 pub mod safety_filter;
 pub mod smoothing;
 pub mod repair;
+pub mod guidance;
 pub mod scene_check;
 pub mod test_sets;
 pub mod energy;

@@ -103,6 +103,9 @@ struct PlanArgs {
     /// Clearance-repair rounds over each candidate before the filter (0 = the paper's pipeline).
     #[arg(long, default_value_t = rstp_server::repair::DEFAULT_ITERATIONS)]
     repair: usize,
+    /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
+    #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_ROUNDS)]
+    guidance: usize,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -241,6 +244,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         no_filter: args.no_filter,
         smoothing: args.smoothing,
         repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
+        guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };

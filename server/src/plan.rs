@@ -272,6 +272,9 @@ pub struct PlanSettings {
     /// Clearance repair of each smoothed candidate before the filter ([`crate::repair`]; ours).
     /// `iterations = 0`: off (the paper's pipeline).
     pub repair: crate::repair::RepairSettings,
+    /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
+    /// `push.iterations = 0`: off (the paper's sampler).
+    pub guidance: crate::guidance::GuidanceSettings,
 }
 
 impl Default for PlanSettings {
@@ -286,6 +289,7 @@ impl Default for PlanSettings {
             no_filter: false,
             smoothing: crate::smoothing::DEFAULT_PASSES,
             repair: crate::repair::RepairSettings::default(),
+            guidance: crate::guidance::GuidanceSettings::default(),
         }
     }
 }
@@ -554,6 +558,16 @@ impl RstpPlanner {
         let seed = settings.seed;
         let smoothing = settings.smoothing;
         let repair = settings.repair;
+        let norm = *self.sampler.normalisation();
+        let horizon = self.sampler.horizon();
+        let guide = crate::guidance::ClearanceGuide {
+            obstacles: &obstacles,
+            vehicle: &scene.vehicle,
+            norm: &norm,
+            t0,
+            dt,
+            settings: settings.guidance,
+        };
 
         let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
         let mut inference_ms = 0.0;
@@ -562,12 +576,14 @@ impl RstpPlanner {
         let margin = filter.tracking_margin.unwrap_or(0.0);
         let outcome = safety_filter::run_filter_verified(
             |k| -> Result<Vec<Vec<Pose>>, DdimError> {
-                let c = sampler.sample(
+                let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
+                let c = sampler.sample_guided(
                     &comp,
                     start,
                     &goal,
                     Noise::Seed(seed.wrapping_add(k as u64)),
                     false,
+                    guide.settings.enabled().then_some(&mut push as crate::ddim::X0Guide<'_>),
                 )?;
                 inference_ms += c.timings.total_ms;
                 let poses: Vec<Vec<Pose>> = c
@@ -694,6 +710,8 @@ pub struct PlanReport {
     pub smoothing: usize,
     /// Clearance-repair rounds over each candidate before the filter (0: the paper's pipeline).
     pub repair: usize,
+    /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
+    pub guidance: usize,
     pub obstacle_terms: usize,
     pub models: ReportModels,
 }
@@ -733,6 +751,7 @@ impl PlanReport {
             filter: !settings.no_filter && settings.filter.as_ref().is_none_or(|f| f.enabled),
             smoothing: settings.smoothing,
             repair: settings.repair.iterations,
+            guidance: settings.guidance.push.iterations,
             obstacle_terms: r.obstacle_terms,
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),

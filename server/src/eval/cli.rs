@@ -76,6 +76,10 @@ pub struct EvalArgs {
     /// pipeline; see `repair`).
     #[arg(long, default_value_t = crate::repair::DEFAULT_ITERATIONS)]
     pub repair: usize,
+    /// Clearance-guidance rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
+    /// `guidance`).
+    #[arg(long, default_value_t = crate::guidance::DEFAULT_ROUNDS)]
+    pub guidance: usize,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -99,6 +103,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.ddim.anchor = args.anchor;
     cfg.plan.smoothing = args.smoothing;
     cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
+    cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
