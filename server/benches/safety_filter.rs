@@ -4,8 +4,9 @@
 //! `cargo bench -p rstp-server --bench safety_filter`. Timings: the whole `evaluate_batch`, the
 //! clearance alone (`Obstacles::batch_min_clearance` over the 8 x 128 poses, the part that
 //! dominates), `evaluate_batch` against an empty world (everything but the clearance), the
-//! planner's clearance repair of the batch (`repair::repair`, default settings), the tracking
-//! check and the map's collision shapes.
+//! planner's clearance repair of the batch (`repair::repair`, default settings), one DDIM step's
+//! clearance guidance of the batch as an x0 prediction (`guidance`), the tracking check and the
+//! map's collision shapes.
 //!
 //! The candidates imitate a batch of samples around one mode: the first 128 poses (0.1 s apart) of
 //! the Hybrid A* plan from CS_1's start, timed with the default speed profile, shifted sideways by
@@ -17,6 +18,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::{Obstacles, StaticWorld};
 use rstp_proto::map::StaticMap;
 use rstp_proto::{Pose, Scene};
+use rstp_server::energy::Normalisation;
+use rstp_server::guidance::{ClearanceGuide, GuidanceSettings};
 use rstp_server::hybrid_astar::{HybridAStar, HybridAStarConfig};
 use rstp_server::planner::{time_parametrize, SpeedProfile};
 use rstp_server::repair::RepairSettings;
@@ -31,6 +34,19 @@ const HORIZON: usize = 128;
 /// Plan start times (s, scene time): at 0 the scene's box crosses the plan (at about 2.5 s) and
 /// every candidate touches it early; at 8 s the box stands at its final pose (t_end = 7.1 s).
 const T0S: [(&str, f64); 2] = [("box_crossing_t0_0", 0.0), ("box_parked_t0_8", 8.0)];
+
+/// The batch as the sampler's x0 ([B, 4, L]: x, y normalised, cos, sin).
+fn to_x0(batch: &[Vec<Pose>], norm: &Normalisation) -> Vec<f32> {
+    let mut x0 = Vec::with_capacity(batch.len() * 4 * HORIZON);
+    for c in batch {
+        let n: Vec<(f64, f64)> = c.iter().map(|p| norm.normalise(p.x, p.y)).collect();
+        x0.extend(n.iter().map(|q| q.0 as f32));
+        x0.extend(n.iter().map(|q| q.1 as f32));
+        x0.extend(c.iter().map(|p| p.yaw.cos() as f32));
+        x0.extend(c.iter().map(|p| p.yaw.sin() as f32));
+    }
+    x0
+}
 
 /// Sideways shift between neighbouring candidates (m).
 const SHIFT: f64 = 0.01;
@@ -128,6 +144,30 @@ fn filter(c: &mut Criterion) {
                     black_box(rstp_server::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair));
                 }
             })
+        });
+        // One DDIM step's clearance guidance of the batch as an x0 prediction (`rstp_server::guidance`,
+        // default settings; the sampler applies it at 7 of its 8 steps), normalised by the scene's
+        // bounds.
+        let bounds = &scene.bounds;
+        let norm = Normalisation { x: [bounds.x_min, bounds.x_max], y: [bounds.y_min, bounds.y_max] };
+        let x0 = to_x0(&batch, &norm);
+        let guide = ClearanceGuide {
+            obstacles: &obstacles,
+            vehicle: &scene.vehicle,
+            norm: &norm,
+            t0,
+            dt: settings.dt,
+            settings: GuidanceSettings::default(),
+        };
+        g.bench_function(format!("guidance_step_8x128_cs1_{name}"), |b| {
+            b.iter_batched(
+                || x0.clone(),
+                |mut x| {
+                    guide.apply(0, 8, &mut x, HORIZON);
+                    black_box(x)
+                },
+                criterion::BatchSize::SmallInput,
+            )
         });
     }
     // The tracking check of RSTP's filter: the chosen candidate driven by the car's pure pursuit in

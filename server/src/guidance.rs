@@ -29,7 +29,9 @@
 //! tracked collision; `--guidance 0` -> 4 rounds per step, paired: the same seed draws the same
 //! noise): CS_1 48.1 -> **45.6 %** (seed 0), 57.0 -> 54.4 % (seed 1); CS_2 45.6 -> **41.8 %**
 //! (seed 0), 48.1 -> 40.5 % (seed 1); SS, 200 D_A starts: 10.5 -> 10.5 %. Computation time per
-//! plan: CS_2 0.86 -> 0.87 s mean (fewer retries pay for the pushes). Wider settings (margin
+//! plan: CS_2 0.86 -> 0.87 s mean (fewer retries pay for the pushes); one step's push of a batch of
+//! 8 x 128 costs 2.5-3.0 ms on one core (`cargo bench -p rstp-server --bench safety_filter --
+//! guidance`), about 20 ms per batch over its 7 steps. Wider settings (margin
 //! 0.2 m, pushes up to 0.2 m, 10 rounds) give the same on CS_2 (40.5-41.8 %) and 12.0 % on SS.
 //! Tried with it and dropped: retiming a rejected batch's paths (waiting at the start, or driving
 //! up to twice as fast where the yaw bound allows) so that the box passes first: CS_2 -1 to -2.5

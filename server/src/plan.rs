@@ -8,8 +8,11 @@
 //!    `velocity_at(t0)`, then `Sampler::condition`, i.e. `ddim::predict_constant_velocity`);
 //! 2. samples batches of candidates with the 8-step DDIM sampler ([`ddim::Sampler`], 8 candidates,
 //!    start and goal inpainted, x0 anchored onto them: `DdimConfig::anchor`), batch `k` from the
-//!    noise seed `seed + k` (so retries draw new noise), and smooths each candidate
-//!    ([`crate::smoothing`], ours: `PlanSettings::smoothing` passes, 0 = the paper's pipeline);
+//!    noise seed `seed + k` (so retries draw new noise), with the x0 prediction of every step but
+//!    the last pushed off the map and the boxes ([`crate::guidance`], ours: `PlanSettings::guidance`,
+//!    0 rounds = the paper's sampler), and smooths each candidate ([`crate::smoothing`], ours:
+//!    `PlanSettings::smoothing` passes, 0 = the paper's pipeline) and repairs its clearance
+//!    ([`crate::repair`], ours: `PlanSettings::repair`);
 //! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_verified` with
 //!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
 //!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
@@ -305,7 +308,8 @@ pub enum PlanStatus {
 /// Timing breakdown (ms).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct TimingMs {
-    /// DDIM sampling of every batch drawn (ONNX Runtime calls and the step arithmetic).
+    /// DDIM sampling of every batch drawn (ONNX Runtime calls, the step arithmetic and the
+    /// clearance guidance).
     pub inference: f64,
     /// The safety filter's evaluation of every batch (cost terms, clearances, decision).
     pub filter: f64,
