@@ -39,11 +39,10 @@ const T0S: [(&str, f64); 2] = [("box_crossing_t0_0", 0.0), ("box_parked_t0_8", 8
 fn to_x0(batch: &[Vec<Pose>], norm: &Normalisation) -> Vec<f32> {
     let mut x0 = Vec::with_capacity(batch.len() * 4 * HORIZON);
     for c in batch {
-        let n: Vec<(f64, f64)> = c.iter().map(|p| norm.normalise(p.x, p.y)).collect();
-        x0.extend(n.iter().map(|q| q.0 as f32));
-        x0.extend(n.iter().map(|q| q.1 as f32));
-        x0.extend(c.iter().map(|p| p.yaw.cos() as f32));
-        x0.extend(c.iter().map(|p| p.yaw.sin() as f32));
+        let states: Vec<[f32; 4]> = c.iter().map(|p| norm.state(p.x, p.y, p.yaw)).collect();
+        for ch in 0..4 {
+            x0.extend(states.iter().map(|s| s[ch]));
+        }
     }
     x0
 }

@@ -430,17 +430,7 @@ impl Sampler {
                 tr.push(self.x.clone());
             }
         }
-        let poses = (0..b)
-            .map(|k| {
-                let r = &self.x[k * row..(k + 1) * row];
-                (0..l)
-                    .map(|j| {
-                        let (x, y) = self.norm.denormalise(r[j] as f64, r[l + j] as f64);
-                        Pose::new(x, y, (r[3 * l + j] as f64).atan2(r[2 * l + j] as f64))
-                    })
-                    .collect()
-            })
-            .collect();
+        let poses = self.x.chunks_exact(row).map(|r| row_poses(r, l, &self.norm)).collect();
         let timings = Timings {
             inference_ms: ms(stats.inference),
             total_ms: ms(t_all.elapsed()),
@@ -466,6 +456,17 @@ impl Sampler {
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
+}
+
+/// The poses (metres, radians) of one candidate's normalised states `row` [4·L] (rows x_n, y_n,
+/// cos, sin).
+pub fn row_poses(row: &[f32], l: usize, norm: &Normalisation) -> Vec<Pose> {
+    (0..l)
+        .map(|j| {
+            let (x, y) = norm.denormalise(f64::from(row[j]), f64::from(row[l + j]));
+            Pose::new(x, y, f64::from(row[3 * l + j]).atan2(f64::from(row[2 * l + j])))
+        })
+        .collect()
 }
 
 /// x[:, :, 0] = start, x[:, :, L-1] = goal for every candidate of x [B·4·L].

@@ -39,8 +39,9 @@
 //! costs a simulated run).
 
 use rstp_proto::geometry::Obstacles;
-use rstp_proto::{Pose, Vehicle};
+use rstp_proto::Vehicle;
 
+use crate::ddim::row_poses;
 use crate::energy::Normalisation;
 use crate::repair::{repair, RepairSettings};
 
@@ -94,12 +95,7 @@ impl ClearanceGuide<'_> {
         }
         let row = 4 * l;
         for cand in x0.chunks_exact_mut(row) {
-            let poses: Vec<Pose> = (0..l)
-                .map(|j| {
-                    let (x, y) = self.norm.denormalise(f64::from(cand[j]), f64::from(cand[l + j]));
-                    Pose::new(x, y, f64::from(cand[3 * l + j]).atan2(f64::from(cand[2 * l + j])))
-                })
-                .collect();
+            let poses = row_poses(cand, l, self.norm);
             let pushed = repair(&poses, self.t0, self.dt, self.obstacles, self.vehicle, &self.settings.push);
             for (j, (p, q)) in poses.iter().zip(&pushed).enumerate() {
                 if p.x != q.x || p.y != q.y {
@@ -117,7 +113,7 @@ mod tests {
     use super::*;
     use rstp_proto::geometry::StaticWorld;
     use rstp_proto::map::StaticMap;
-    use rstp_proto::MovingBox;
+    use rstp_proto::{MovingBox, Pose};
 
     const L: usize = 41;
 
