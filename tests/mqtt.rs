@@ -6,7 +6,7 @@
 //! ignores the moving box); `the_rstp_planner_drives_the_car_to_the_goal_through_the_broker` runs
 //! RSTP itself (checked-in models) on SS from the upper corridor. The whole scenes with RSTP,
 //! the composed ones included, are `composed_scenes_reach_the_goal_with_the_rstp_planner`
-//! (ignored: the models do not yet plan CS_1 / CS_2 from their starts, see models/README.md).
+//! (ignored: not yet reliable on the 2-core build machine, see its reason).
 
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, StatusMsg, VehicleState, WirePose};
 use rstp_tests::{bin, scene, MqttProbe, Mosquitto, Proc};
@@ -107,8 +107,12 @@ fn the_rstp_planner_drives_the_car_to_the_goal_through_the_broker() {
 }
 
 #[test]
-#[ignore = "on the 2-core build machine a CS_1 / CS_2 plan takes 0.66 s median, 2.1 s p99, past the car's 0.5 s plan deadline, so the car waits; with the clearance repair the plans reach the goal when late plans are accepted (README, Models); run with --ignored on a faster machine"]
+#[ignore = "not reliable on the 2-core build machine: a composed plan takes 0.35 s per batch (0.7-1.3 s with retries), so plans come more than the car's 0.5 s deadline apart and it drives stop-and-go; CS_1 then reaches the goal in 3 of 4 runs (CS_2 4 of 4): a late car meets the box parked at the corridor's end, from where about 1 batch in 18 is feasible, and frequent plan switches can cut a corner (README, Deployment); run with --ignored on a faster machine"]
 fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
+    // RSTP (StM, and StM + DyM composed per moving box) on the whole scenes from their starts,
+    // with localisation noise and the car's defaults: plan deadline 0.5 s, automatic lead
+    // (`onboard::plan_lead`: plans start a measured round trip after their request, so a car
+    // waiting at the start drives them on schedule against the box).
     for s in ["ss.toml", "cs1.toml", "cs2.toml"] {
         let m = Mosquitto::start();
         let args: Vec<String> =
@@ -204,7 +208,7 @@ fn broker_restart_both_sides_reconnect_and_resume() {
 }
 
 fn request(vehicle: &str, pose: WirePose, stamp: f64) -> PlanRequest {
-    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, goal: None, obstacles: vec![], composition: None }
+    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, start_stamp: None, goal: None, obstacles: vec![], composition: None }
 }
 
 #[test]
@@ -250,6 +254,65 @@ fn malformed_plan_stops_the_car_and_a_valid_one_moves_it_again() {
     let r = report(&mut c, Duration::from_secs(70));
     assert!(stop_reasons(&r).iter().any(|s| s.contains("malformed plan")), "{r}");
     assert_reached(&r, "after a malformed plan");
+}
+
+#[test]
+fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_deadline_is_stale() {
+    // No server: the probe plays one. The car stands at the SS start; the plans (re-sent every
+    // 0.1 s, as a server's replans confirm a plan) start 1.2 s after the first one is sent
+    // (`start_stamp`). The car must stand until then and drive after it.
+    use rstp_proto::wire::{PlanStatus, PoseMsg};
+    use rstp_proto::TrajPoint;
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/status"]);
+    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "6"]);
+    assert!(probe.wait_for("rstp/v1/car1/pose", Duration::from_secs(20), |_| true).is_some(), "the car published no pose");
+    std::thread::sleep(Duration::from_millis(300));
+    // 1 m east from the start (0.86, 0.03) in 3 s: accelerate, cruise at 0.5 m/s, stop.
+    let s_of = |t: f64| match t {
+        t if t <= 1.0 => (0.25 * t * t, 0.5 * t),
+        t if t <= 2.0 => (0.25 + 0.5 * (t - 1.0), 0.5),
+        t => (0.75 + 0.5 * (t - 2.0) - 0.25 * (t - 2.0).powi(2), 0.5 - 0.5 * (t - 2.0)),
+    };
+    let trajectory: Vec<TrajPoint> = (0..=30)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            let (s, v) = s_of(t);
+            TrajPoint { t, x: 0.86 + s, y: 0.03, yaw: 0.0, v }
+        })
+        .collect();
+    let start = wire::now_stamp() + 1.2;
+    let plan = |id: u64, start_stamp: f64| PlanMsg {
+        v: 1,
+        vehicle: "car1".into(),
+        plan_id: format!("probe-{id}"),
+        request_id: 1_000_000 + id,
+        request_stamp: wire::now_stamp().min(start_stamp),
+        start_stamp: Some(start_stamp),
+        stamp: wire::now_stamp(),
+        status: PlanStatus::Ok,
+        reason: None,
+        trajectory: trajectory.clone(),
+        planning_ms: 1.0,
+        planner: "probe".into(),
+        server: "probe".into(),
+    };
+    for id in 0..32 {
+        // After the start, a replan starts where it was asked (the same path: it confirms).
+        probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, start.max(wire::now_stamp()))));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // A plan that started more than the 0.5 s deadline ago is refused and cannot move the car.
+    probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(99, wire::now_stamp() - 0.8)));
+    let r = report(&mut c, Duration::from_secs(30));
+    let poses: Vec<PoseMsg> = probe.on("rstp/v1/car1/pose").into_iter().filter_map(|(p, _)| wire::decode::<PoseMsg>(&p).ok()).collect();
+    let before: Vec<&PoseMsg> = poses.iter().filter(|p| p.stamp < start - 0.05).collect();
+    assert!(before.len() > 10, "{} poses before the start", before.len());
+    assert!(before.iter().all(|p| (p.x - 0.86).abs() < 0.05), "the car moved before the plan's start: {:?}", before.iter().map(|p| p.x).collect::<Vec<_>>());
+    let moved = poses.iter().filter(|p| p.stamp > start + 1.5 && p.stamp < start + 3.0).map(|p| p.x - 0.86).fold(0.0, f64::max);
+    assert!(moved > 0.3, "the car did not drive the plan after its start: {moved} m");
+    assert!(r["plans_rejected"].as_u64().unwrap_or(0) >= 1, "the stale plan was not refused: {r}");
+    assert!(c.stderr().contains("stale plan: it started"), "{}", tail(&c.stderr()));
 }
 
 #[test]

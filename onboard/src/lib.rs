@@ -9,8 +9,11 @@
 //! * [`track`] — `rstp-onboard track`: a trajectory driven in the simulator, and its report
 //!   ([`track::run_tracking`], reusable by the server's evaluation);
 //! * [`run`] — `rstp-onboard run`: the MQTT client of the deployment, with the failsafe stop;
+//! * [`plan_lead`] — latency compensation: requests ask for plans that start once they will
+//!   have arrived;
 //! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers.
 
+pub mod plan_lead;
 pub mod pure_pursuit;
 pub mod run;
 pub mod sim;

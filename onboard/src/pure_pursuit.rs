@@ -408,6 +408,21 @@ impl PurePursuit {
         Self { traj, vehicle, cfg, segments, seg: 0, progress: 0.0, t0: None, done, last: Command::STOP, status: TrackerStatus::default() }
     }
 
+    /// Tracks on an absolute clock: tracking time 0 (the trajectory's first point) is `t0` on the
+    /// clock of [`control`](Self::control), not its first call. Before `t0` the reference stands
+    /// at the start (the car waits there); after it, a car that started late is behind schedule
+    /// and catches up.
+    pub fn starting_at(mut self, t0: f64) -> Self {
+        self.t0 = Some(t0);
+        self
+    }
+
+    /// When tracking time 0 is (None until the first control call, unless set by
+    /// [`starting_at`](Self::starting_at)).
+    pub fn start_time(&self) -> Option<f64> {
+        self.t0
+    }
+
     pub fn segments(&self) -> &[Segment] {
         &self.segments
     }
@@ -453,7 +468,7 @@ impl PurePursuit {
     }
 
     /// The command for measured state `state` at time `t` (s, any clock; tracking time is
-    /// measured from the first call).
+    /// measured from the first call, or from the time given to [`starting_at`](Self::starting_at)).
     pub fn control(&mut self, t: f64, state: &State) -> Command {
         let tau = t - *self.t0.get_or_insert(t);
         if self.done || self.segments.is_empty() {
@@ -669,6 +684,36 @@ pub(crate) mod tests {
         }
         let total: f64 = segs.iter().map(|s| s.length).sum();
         assert!((total - traj.path_length()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_tracker_on_an_absolute_clock_waits_for_its_start_and_catches_up_when_started_late() {
+        let traj = model_trajectory(State::new(0.0, 0.0, 0.0, 0.0), &[(1.0, 0.0, 1.0), (2.0, 0.0, 0.0), (1.0, 0.0, -1.0)]);
+        let scene = empty_scene();
+        let drive = |start: f64, from: f64, until: f64| {
+            let mut car = SimCar::new(&scene, State::from_pose(traj.points[0].pose(), 0.0), SimConfig::default()).unwrap();
+            let mut pp = PurePursuit::new(traj.clone(), scene.vehicle.clone(), PurePursuitConfig::default()).starting_at(start);
+            assert_eq!(pp.start_time(), Some(start));
+            let mut cmds = vec![];
+            while car.time() + from < until {
+                let cmd = pp.control(car.time() + from, &car.measured_state());
+                cmds.push((car.time() + from, cmd.speed));
+                car.step(cmd);
+            }
+            (cmds, car.true_state())
+        };
+        // Starts at t = 1: stands still until then, then drives.
+        let (cmds, _) = drive(1.0, 0.0, 2.0);
+        assert!(cmds.iter().filter(|(t, _)| *t < 1.0).all(|(_, v)| *v == 0.0));
+        assert!(cmds.iter().any(|(t, v)| *t > 1.2 && *v > 0.1));
+        // Adopted 0.4 s after its start: behind schedule, so it drives faster than the
+        // reference for a while and is closer to where the schedule wants it than a car that
+        // simply started the trajectory 0.4 s late.
+        let (_, late) = drive(0.0, 0.4, 2.5);
+        let (_, shifted) = drive(0.4, 0.4, 2.5);
+        let want = traj.sample(traj.points[0].t + 2.5).unwrap();
+        let gap = |s: State| (s.x - want.x).hypot(s.y - want.y);
+        assert!(gap(late) < gap(shifted) - 0.1, "late {} shifted {}", gap(late), gap(shifted));
     }
 
     #[test]

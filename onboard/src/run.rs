@@ -11,12 +11,24 @@
 //! The car is stopped (speed 0, steering held) when
 //! * the newest valid plan is older than `plan_deadline` (default 0.5 s: time since it arrived),
 //!   i.e. the server went quiet;
+//! * (not a stop, a refusal) a plan arrives more than `plan_deadline` after its own start: it is
+//!   stale and ignored, and the car goes on with what it had;
 //! * the plan says `stop`;
 //! * the broker connection is lost;
 //! * a malformed plan arrives (it is also logged with the reason);
 //! * (UDP) no pose arrived for `pose_timeout`.
 //!
 //! After a stop the next valid plan is adopted afresh.
+//!
+//! ## Latency compensation ([`crate::plan_lead`])
+//! A request asks for a plan that starts a *lead* ahead of its pose's stamp (`start_stamp`,
+//! `--plan-lead-ms`, default `auto`: the recent round trips' 90 % quantile), from the measured
+//! pose; the server predicts the moving boxes for that time. A car at rest (waiting for its
+//! first plan, or after a stop) stands until the plan's start and then drives it on schedule
+//! against the boxes, whenever planning took less than the lead. A plan that arrives late, or
+//! one that replaces the trajectory of a moving car (which is already past the plan's first
+//! pose), is driven from its arrival at its own speeds (catching up would drive faster than the
+//! safety filter checked); more than the plan deadline late, it is stale.
 //!
 //! ## Which plan is driven
 //! A valid `ok` plan replaces the tracked trajectory when none is tracked, when the tracker has
@@ -25,6 +37,7 @@
 //! and the tracker keeps its schedule. This keeps the car moving smoothly: the planners plan from
 //! rest, so adopting every replan would brake the car at every replan.
 
+use crate::plan_lead::{LeadEstimator, PlanLead};
 use crate::pure_pursuit::{polyline_distance, PurePursuit, PurePursuitConfig};
 use crate::sim::{Command, SimCar, SimConfig};
 use crate::udp::UdpLink;
@@ -63,6 +76,8 @@ pub struct RunOptions {
     pub replan_hz: f64,
     /// Stop when the newest valid plan is older than this (s). Default 0.5.
     pub plan_deadline_s: f64,
+    /// How far ahead of its pose a request starts its plan. Default auto.
+    pub plan_lead: PlanLead,
     /// See the module docs. Defaults 0.25 m and 2 m.
     pub switch_threshold_m: f64,
     pub compare_length_m: f64,
@@ -93,6 +108,7 @@ impl RunOptions {
             pose_hz: 20.0,
             replan_hz: 5.0,
             plan_deadline_s: 0.5,
+            plan_lead: PlanLead::Auto,
             switch_threshold_m: 0.25,
             compare_length_m: 2.0,
             pure_pursuit: PurePursuitConfig::default(),
@@ -235,6 +251,8 @@ pub struct RunReport {
     /// Planning time of every received plan (ms).
     pub planning_ms: Vec<f64>,
     pub requests: usize,
+    /// The lead of the last request (ms; see [`crate::plan_lead`]).
+    pub plan_lead_ms: f64,
     pub stops: Vec<StopEvent>,
     pub duration_s: f64,
     pub final_pose: Pose,
@@ -415,6 +433,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     let mut lateness = Vec::new();
     let mut connected = false;
     let mut active: Option<Active> = None;
+    let mut lead = LeadEstimator::default();
     let mut stop_plan: Option<String> = None;
     let mut newest_request_answered = 0u64;
     let mut request_id = 0u64;
@@ -433,6 +452,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         plans_rejected: 0,
         planning_ms: vec![],
         requests: 0,
+        plan_lead_ms: 0.0,
         stops: vec![],
         duration_s: 0.0,
         final_pose: opts.goal,
@@ -489,16 +509,33 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 Incoming::Plan(Ok(plan), at) => {
                     report.plans += 1;
                     report.planning_ms.push(plan.planning_ms);
-                    let age = wire::now_stamp() - plan.request_stamp;
+                    let now_stamp = wire::now_stamp();
+                    lead.record(now_stamp - plan.request_stamp);
                     if plan.request_id < newest_request_answered {
                         debug!(%vehicle, request_id = plan.request_id, "plan for an older request ignored");
                         continue;
                     }
-                    if age > opts.plan_deadline_s {
+                    // How long ago the plan started (negative: it starts in the future).
+                    let late = now_stamp - plan.start();
+                    if late > opts.plan_deadline_s {
                         report.plans_rejected += 1;
-                        warn!(%vehicle, plan_id = %plan.plan_id, reason = %format!("stale plan: its request is {:.0} ms old", age * 1e3), "plan rejected");
+                        warn!(
+                            %vehicle,
+                            plan_id = %plan.plan_id,
+                            reason = %format!(
+                                "stale plan: it started {:.0} ms ago (its request is {:.0} ms old)",
+                                late * 1e3,
+                                (now_stamp - plan.request_stamp) * 1e3
+                            ),
+                            "plan rejected"
+                        );
                         continue;
                     }
+                    // The plan's start on the run clock: a car at rest waits for it; a moving one
+                    // (driving another plan, so already past the plan's first pose) and a late
+                    // plan start at once, at the plan's own speeds (the safety filter checked
+                    // those, not a faster catch-up).
+                    let start = if active.is_some() { t_run } else { t_run - late.min(0.0) };
                     newest_request_answered = plan.request_id;
                     match plan.status {
                         PlanStatus::Stop => {
@@ -522,13 +559,13 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                 if report.first_plan.is_none() {
                                     report.first_plan = Some(traj.clone());
                                 }
-                                debug!(%vehicle, plan_id = %plan.plan_id, points = traj.len(), "plan adopted");
+                                debug!(%vehicle, plan_id = %plan.plan_id, points = traj.len(), starts_in = start - t_run, "plan adopted");
                                 let vehicle_params = match &backend {
                                     Backend::Sim { scene, .. } => scene.vehicle.clone(),
                                     Backend::Udp(link) => link.vehicle().clone(),
                                 };
                                 active = Some(Active {
-                                    tracker: PurePursuit::new(traj, vehicle_params, opts.pure_pursuit),
+                                    tracker: PurePursuit::new(traj, vehicle_params, opts.pure_pursuit).starting_at(start),
                                     fresh: at,
                                     request_id: plan.request_id,
                                 });
@@ -629,6 +666,8 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         if tick.is_multiple_of(request_every) && connected && !at_goal {
             if let Some(s) = measured {
                 request_id += 1;
+                let lead_s = lead.lead(opts.plan_lead);
+                report.plan_lead_ms = lead_s * 1e3;
                 let obstacles = backend.obstacles(stamp).unwrap_or_else(|| {
                     latest_obstacles.as_ref().filter(|m| stamp - m.stamp < 1.0).map(|m| m.obstacles.clone()).unwrap_or_default()
                 });
@@ -639,6 +678,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     stamp,
                     scene: opts.scene_name.clone(),
                     pose: WirePose { x: s.x, y: s.y, yaw: s.yaw, speed: s.v },
+                    start_stamp: (lead_s > 0.0).then_some(stamp + lead_s),
                     goal: Some(WirePose { x: opts.goal.x, y: opts.goal.y, yaw: opts.goal.yaw, speed: 0.0 }),
                     obstacles,
                     composition: opts.composition,
@@ -739,6 +779,11 @@ pub struct RunArgs {
     /// Stop when the newest valid plan is older than this (ms).
     #[arg(long, default_value_t = 500.0)]
     pub plan_deadline_ms: f64,
+    /// Start each plan this far ahead of the request's pose (ms), from the state the car will
+    /// have then, or `auto`: the 90 % quantile of the recent planning round trips plus 50 ms.
+    /// 0: plans start at the pose (no latency compensation).
+    #[arg(long, default_value = "auto")]
+    pub plan_lead_ms: String,
     /// Plan requests per second.
     #[arg(long, default_value_t = 5.0)]
     pub replan_hz: f64,
@@ -800,6 +845,7 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     o.username = args.username.clone();
     o.password = args.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
+    o.plan_lead = PlanLead::parse_ms(&args.plan_lead_ms).map_err(|e| RunError::Config(format!("--plan-lead-ms: {e}")))?;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
     if let Some(w) = args.obstacle_weight {

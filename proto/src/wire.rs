@@ -38,6 +38,8 @@ pub const MAX_OBSTACLE_SIZE: f64 = 20.0;
 pub const MAX_OBSTACLES: usize = 64;
 /// Most points in one plan.
 pub const MAX_PLAN_POINTS: usize = 10_000;
+/// How far after its pose's stamp a request may start its plan (s).
+pub const MAX_PLAN_LEAD_S: f64 = 5.0;
 /// Largest accepted composition weight nu (the paper sweeps 0.2 ... 8).
 pub const MAX_COMPOSITION_WEIGHT: f64 = 20.0;
 
@@ -320,6 +322,12 @@ pub struct PlanRequest {
     pub scene: String,
     /// Start of the plan.
     pub pose: WirePose,
+    /// When the plan starts (s since the epoch, the car's clock; `None`: at `stamp`): a car
+    /// that knows planning takes a while asks for a plan that starts once it will have arrived,
+    /// and the moving obstacles are predicted for that time. At most [`MAX_PLAN_LEAD_S`] after
+    /// `stamp`, never before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_stamp: Option<f64>,
     /// Goal (reached at rest); `None`: the scene's goal.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal: Option<WirePose>,
@@ -377,11 +385,21 @@ impl CompositionMsg {
     }
 }
 
+impl PlanRequest {
+    /// When the plan starts: `start_stamp`, or the pose's `stamp`.
+    pub fn start(&self) -> f64 {
+        self.start_stamp.unwrap_or(self.stamp)
+    }
+}
+
 impl Validate for PlanRequest {
     fn validate(&self) -> Result<(), WireError> {
         check_version(self.v)?;
         check_vehicle_id(&self.vehicle)?;
         check_stamp("stamp", self.stamp)?;
+        if let Some(s) = self.start_stamp {
+            check("start_stamp - stamp", s - self.stamp, 0.0, MAX_PLAN_LEAD_S)?;
+        }
         if self.scene.is_empty() || self.scene.len() > 128 {
             return Err(WireError::Invalid { what: "scene".into(), why: "must be 1 to 128 characters".into() });
         }
@@ -416,6 +434,10 @@ pub struct PlanMsg {
     pub request_id: u64,
     /// The stamp of that request (its pose's time), copied.
     pub request_stamp: f64,
+    /// When the trajectory's `t = 0` is (the request's `start_stamp`, copied; `None`: at
+    /// `request_stamp`). The car drives the trajectory on this clock.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_stamp: Option<f64>,
     /// When the plan was published (s since the epoch, server clock).
     pub stamp: f64,
     pub status: PlanStatus,
@@ -436,6 +458,11 @@ impl PlanMsg {
     pub fn trajectory(&self) -> Trajectory {
         Trajectory::new(self.trajectory.clone())
     }
+
+    /// When the trajectory's `t = 0` is: `start_stamp`, or the request's stamp.
+    pub fn start(&self) -> f64 {
+        self.start_stamp.unwrap_or(self.request_stamp)
+    }
 }
 
 impl Validate for PlanMsg {
@@ -444,6 +471,9 @@ impl Validate for PlanMsg {
         check_vehicle_id(&self.vehicle)?;
         check_stamp("request_stamp", self.request_stamp)?;
         check_stamp("stamp", self.stamp)?;
+        if let Some(s) = self.start_stamp {
+            check("start_stamp - request_stamp", s - self.request_stamp, 0.0, MAX_PLAN_LEAD_S)?;
+        }
         check("planning_ms", self.planning_ms, 0.0, 1.0e7)?;
         if self.plan_id.is_empty() || self.plan_id.len() > 128 {
             return Err(WireError::Invalid { what: "plan_id".into(), why: "must be 1 to 128 characters".into() });
@@ -610,6 +640,7 @@ mod tests {
             stamp: 1.7e9,
             scene: "SS".into(),
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.5 },
+            start_stamp: Some(1.7e9 + 0.4),
             goal: Some(WirePose { x: 2.79, y: 3.37, yaw: -0.09, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9 }],
             composition: Some(CompositionMsg { rule: Some(CompositionRule::Shared), obstacle_weight: Some(0.3), base_weight: None }),
@@ -623,6 +654,7 @@ mod tests {
             plan_id: "srv-1".into(),
             request_id: 7,
             request_stamp: 1.7e9,
+            start_stamp: Some(1.7e9 + 0.4),
             stamp: 1.7e9 + 0.1,
             status: PlanStatus::Ok,
             reason: None,
@@ -726,6 +758,23 @@ mod tests {
             let t = text.replace(r#""rule":"per_model""#, bad);
             assert!(matches!(decode::<PlanRequest>(t.as_bytes()), Err(WireError::Json(_))), "{t}");
         }
+    }
+
+    #[test]
+    fn a_plan_starts_at_the_requests_start_stamp_which_may_not_precede_its_pose_or_lie_far_ahead() {
+        let mut r = request();
+        assert_eq!(r.start(), 1.7e9 + 0.4);
+        r.start_stamp = None;
+        assert_eq!(r.start(), r.stamp);
+        assert!(!String::from_utf8(encode(&r)).unwrap().contains("start_stamp"), "absent means at the pose's stamp");
+        for bad in [r.stamp - 0.1, r.stamp + MAX_PLAN_LEAD_S + 0.1, f64::INFINITY] {
+            let e = PlanRequest { start_stamp: Some(bad), ..request() }.validate();
+            assert!(matches!(&e, Err(WireError::OutOfRange { field, .. }) | Err(WireError::NotFinite { field, .. }) if field == "start_stamp - stamp"), "{bad}: {e:?}");
+        }
+        let p = plan();
+        assert_eq!(p.start(), 1.7e9 + 0.4);
+        assert_eq!(PlanMsg { start_stamp: None, ..plan() }.start(), p.request_stamp);
+        assert!(PlanMsg { start_stamp: Some(p.request_stamp - 1.0), ..plan() }.validate().is_err());
     }
 
     #[test]

@@ -108,6 +108,7 @@ fn main() -> anyhow::Result<()> {
             stamp: wire::now_stamp(),
             scene: scene.name.clone(),
             pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
+            start_stamp: None,
             goal: None,
             obstacles: vec![],
             composition: None,

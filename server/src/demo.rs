@@ -40,11 +40,17 @@ pub struct DemoOptions {
     pub replan_hz: f64,
     /// The server drops requests older than this (ms).
     pub deadline_ms: f64,
+    /// How far ahead of its pose the car starts each requested plan (`onboard::plan_lead`).
+    pub plan_lead: rstp_onboard::plan_lead::PlanLead,
 }
 
 impl DemoOptions {
     pub fn new(planner: PlannerChoice) -> Self {
-        Self { noise: 0.01, seed: 0, svg: None, planner, timeout_s: 90.0, plan_deadline_ms: 500.0, replan_hz: 5.0, deadline_ms: 300.0 }
+        Self { noise: 0.01, seed: 0, svg: None, planner, timeout_s: 90.0, plan_deadline_ms: 500.0,
+            replan_hz: 5.0,
+            deadline_ms: 300.0,
+            plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
+        }
     }
 }
 
@@ -153,6 +159,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     // The car.
     let mut ropts = RunOptions::new(url.clone(), "demo", &scene.name, scene.goal);
     ropts.plan_deadline_s = opts.plan_deadline_ms / 1e3;
+    ropts.plan_lead = opts.plan_lead;
     ropts.replan_hz = opts.replan_hz;
     ropts.timeout_s = Some(opts.timeout_s);
     let sim = SimConfig { noise: NoiseConfig { sigma_xy: opts.noise, sigma_yaw: opts.noise }, seed: opts.seed, ..SimConfig::default() };
@@ -271,6 +278,10 @@ pub struct DemoArgs {
     /// The server drops requests older than this when planning would start (ms).
     #[arg(long, default_value_t = 300.0)]
     pub deadline_ms: f64,
+    /// The car starts each plan this far ahead of its pose (ms), from where it will be then, or
+    /// `auto` (the recent round trips' 90 % quantile); 0: no latency compensation.
+    #[arg(long, default_value = "auto")]
+    pub plan_lead_ms: String,
 }
 
 /// `rstp-server demo`: runs and returns the text to print.
@@ -284,6 +295,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.plan_deadline_ms = args.plan_deadline_ms;
     o.replan_hz = args.replan_hz;
     o.deadline_ms = args.deadline_ms;
+    o.plan_lead = rstp_onboard::plan_lead::PlanLead::parse_ms(&args.plan_lead_ms).map_err(|e| anyhow::anyhow!("--plan-lead-ms: {e}"))?;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {

@@ -511,6 +511,7 @@ mod tests {
             stamp: wire::now_stamp(),
             scene: scene.into(),
             pose: wire::WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
             goal: None,
             obstacles: vec![],
             composition: None,

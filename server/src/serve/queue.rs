@@ -112,6 +112,7 @@ mod tests {
             stamp: 1.0,
             scene: "SS".into(),
             pose: WirePose { x: 0.0, y: 0.0, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
             goal: None,
             obstacles: vec![],
             composition: None,

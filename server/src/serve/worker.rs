@@ -108,13 +108,14 @@ fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
 }
 
 /// The scene of one request: the server's map, the request's goal, its obstacles predicted at
-/// constant velocity from the request's stamp (scene time 0 = the request's pose).
+/// constant velocity for the plan's start (scene time 0 = the request's `start_stamp`, when the
+/// car will be at the request's pose; without one, the pose's stamp).
 pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
     let mut s = base.clone();
     if let Some(g) = &req.goal {
         s.goal = g.pose();
     }
-    s.obstacles = req.obstacles.iter().map(|o| o.predict(req.stamp, 0.0, OBSTACLE_HORIZON_S)).collect();
+    s.obstacles = req.obstacles.iter().map(|o| o.predict(req.start(), 0.0, OBSTACLE_HORIZON_S)).collect();
     s
 }
 
@@ -223,6 +224,7 @@ impl Ctx {
             plan_id: format!("{}-{n}", self.opts.instance),
             request_id: req.request_id,
             request_stamp: req.stamp,
+            start_stamp: Some(req.start()),
             stamp: wire::now_stamp(),
             status,
             reason,
@@ -279,6 +281,7 @@ mod tests {
             stamp: 100.0,
             scene: base.name.clone(),
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
             goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
             composition: None,
@@ -289,6 +292,9 @@ mod tests {
         // Seen 1 s before the request: 0.4 m further west at the request's time (scene t = 0).
         assert!((s.obstacles[0].pose_at(0.0).x - 2.6).abs() < 1e-9);
         assert!((s.obstacles[0].pose_at(2.0).x - 1.8).abs() < 1e-9);
+        // A plan that starts 0.5 s after the pose: the box 0.2 m further on at scene t = 0.
+        let s = request_scene(&base, &PlanRequest { start_stamp: Some(100.5), ..req });
+        assert!((s.obstacles[0].pose_at(0.0).x - 2.4).abs() < 1e-9);
     }
 
     #[test]
@@ -333,6 +339,7 @@ mod tests {
             stamp: 100.0,
             scene: scene.name.clone(),
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
             goal: None,
             obstacles: vec![],
             composition,
