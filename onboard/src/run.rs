@@ -531,11 +531,12 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                         );
                         continue;
                     }
-                    // The plan's start on the run clock: a car at rest waits for it; a moving one
-                    // (driving another plan, so already past the plan's first pose) and a late
-                    // plan start at once, at the plan's own speeds (the safety filter checked
-                    // those, not a faster catch-up).
-                    let start = if active.is_some() { t_run } else { t_run - late.min(0.0) };
+                    // The plan's start on the run clock: a car that waits (no plan, or one that
+                    // has not started) waits for it; one driving a started plan (so already past
+                    // the new plan's first pose) and a late plan start at once, at the plan's own
+                    // speeds (the safety filter checked those, not a faster catch-up).
+                    let driving = active.as_ref().and_then(|a| a.tracker.start_time()).is_some_and(|t0| t0 <= t_run);
+                    let start = if driving { t_run } else { t_run - late.min(0.0) };
                     newest_request_answered = plan.request_id;
                     match plan.status {
                         PlanStatus::Stop => {
