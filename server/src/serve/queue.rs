@@ -93,6 +93,18 @@ impl Queue {
         self.cv.notify_all();
     }
 
+    /// The worker finished the vehicle's job without planning (it dropped the request as stale):
+    /// the job does not count against the vehicle's rate, so its next request is eligible at
+    /// once. Otherwise a car that asks at about the service's rate can lock in phase with it:
+    /// each request waits most of an interval, is stale when taken, and uses up the next slot.
+    pub fn done_unplanned(&self, vehicle: &str) {
+        let mut s = self.lock();
+        s.busy.remove(vehicle);
+        s.last_start.remove(vehicle);
+        drop(s);
+        self.cv.notify_all();
+    }
+
     pub fn shutdown(&self) {
         self.lock().shutdown = true;
         self.cv.notify_all();
@@ -139,5 +151,23 @@ mod tests {
         assert!(t.elapsed() >= Duration::from_millis(80), "waited only {:?}", t.elapsed());
         q.shutdown();
         assert!(q.pop().is_none());
+    }
+
+    #[test]
+    fn a_request_dropped_unplanned_does_not_use_up_the_vehicles_slot() {
+        let q = Queue::new(Duration::from_millis(400));
+        q.push(req("a", 1));
+        let j = q.pop().unwrap();
+        q.done_unplanned(&j.req.vehicle);
+        q.push(req("a", 2));
+        let t = Instant::now();
+        assert_eq!(q.pop().unwrap().req.request_id, 2);
+        assert!(t.elapsed() < Duration::from_millis(200), "waited {:?} for a slot nothing used", t.elapsed());
+        // A planned one does.
+        q.done("a");
+        q.push(req("a", 3));
+        let t = Instant::now();
+        assert_eq!(q.pop().unwrap().req.request_id, 3);
+        assert!(t.elapsed() >= Duration::from_millis(300), "waited only {:?}", t.elapsed());
     }
 }

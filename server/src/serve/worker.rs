@@ -181,13 +181,17 @@ impl Ctx {
     fn run(self, mut backend: Backend) {
         while let Some(job) = self.queue.pop() {
             let vehicle = job.req.vehicle.clone();
-            self.handle(&mut backend, job);
-            self.queue.done(&vehicle);
+            if self.handle(&mut backend, job) {
+                self.queue.done(&vehicle);
+            } else {
+                self.queue.done_unplanned(&vehicle);
+            }
         }
         debug!("planning thread done");
     }
 
-    fn handle(&self, backend: &mut Backend, job: Job) {
+    /// Plans one request and publishes the answer; false when it was dropped unplanned (stale).
+    fn handle(&self, backend: &mut Backend, job: Job) -> bool {
         let req = job.req;
         let age = wire::now_stamp() - req.stamp;
         let deadline_s = self.opts.deadline_ms / 1e3;
@@ -199,7 +203,7 @@ impl Ctx {
                 reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3),
                 "request rejected, no plan"
             );
-            return;
+            return false;
         }
         let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
@@ -209,7 +213,7 @@ impl Ctx {
             Err(reason) => {
                 self.stats.rejected.fetch_add(1, Ordering::Relaxed);
                 warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
-                return;
+                return true;
             }
         };
         let planning_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -237,9 +241,11 @@ impl Ctx {
             // The planner made something the car would refuse: say so and send a stop instead.
             error!(vehicle = %req.vehicle, error = %e, "planner output is not a valid plan; sending stop");
             let stop = PlanMsg { status: PlanStatus::Stop, trajectory: vec![], reason: Some(format!("invalid planner output: {e}")), ..msg };
-            return self.publish(stop, job.waited);
+            self.publish(stop, job.waited);
+            return true;
         }
         self.publish(msg, job.waited);
+        true
     }
 
     fn publish(&self, msg: PlanMsg, waited: std::time::Duration) {
