@@ -780,11 +780,11 @@ pub struct RunArgs {
     /// Stop when the newest valid plan is older than this (ms).
     #[arg(long, default_value_t = 500.0)]
     pub plan_deadline_ms: f64,
-    /// Start each plan this far ahead of the request's pose (ms), from the state the car will
-    /// have then, or `auto`: the 90 % quantile of the recent planning round trips plus 50 ms.
-    /// 0: plans start at the pose (no latency compensation).
-    #[arg(long, default_value = "auto")]
-    pub plan_lead_ms: String,
+    /// Start each plan this long after its request's pose (ms), or `auto`: the 90 % quantile
+    /// of the recent planning round trips plus 50 ms. 0: plans start at the pose (no latency
+    /// compensation).
+    #[arg(long, default_value = "auto", value_parser = PlanLead::parse_ms)]
+    pub plan_lead_ms: PlanLead,
     /// Plan requests per second.
     #[arg(long, default_value_t = 5.0)]
     pub replan_hz: f64,
@@ -846,7 +846,7 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     o.username = args.username.clone();
     o.password = args.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
-    o.plan_lead = PlanLead::parse_ms(&args.plan_lead_ms).map_err(|e| RunError::Config(format!("--plan-lead-ms: {e}")))?;
+    o.plan_lead = args.plan_lead_ms;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
     if let Some(w) = args.obstacle_weight {

@@ -46,7 +46,13 @@ pub struct DemoOptions {
 
 impl DemoOptions {
     pub fn new(planner: PlannerChoice) -> Self {
-        Self { noise: 0.01, seed: 0, svg: None, planner, timeout_s: 90.0, plan_deadline_ms: 500.0,
+        Self {
+            noise: 0.01,
+            seed: 0,
+            svg: None,
+            planner,
+            timeout_s: 90.0,
+            plan_deadline_ms: 500.0,
             replan_hz: 5.0,
             deadline_ms: 300.0,
             plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
@@ -278,10 +284,10 @@ pub struct DemoArgs {
     /// The server drops requests older than this when planning would start (ms).
     #[arg(long, default_value_t = 300.0)]
     pub deadline_ms: f64,
-    /// The car starts each plan this far ahead of its pose (ms), from where it will be then, or
-    /// `auto` (the recent round trips' 90 % quantile); 0: no latency compensation.
-    #[arg(long, default_value = "auto")]
-    pub plan_lead_ms: String,
+    /// The car's plans start this long after their request (ms), or `auto` (the recent round
+    /// trips' 90 % quantile); 0: no latency compensation.
+    #[arg(long, default_value = "auto", value_parser = rstp_onboard::plan_lead::PlanLead::parse_ms)]
+    pub plan_lead_ms: rstp_onboard::plan_lead::PlanLead,
 }
 
 /// `rstp-server demo`: runs and returns the text to print.
@@ -295,7 +301,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.plan_deadline_ms = args.plan_deadline_ms;
     o.replan_hz = args.replan_hz;
     o.deadline_ms = args.deadline_ms;
-    o.plan_lead = rstp_onboard::plan_lead::PlanLead::parse_ms(&args.plan_lead_ms).map_err(|e| anyhow::anyhow!("--plan-lead-ms: {e}"))?;
+    o.plan_lead = args.plan_lead_ms;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {

@@ -108,8 +108,8 @@ fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
 }
 
 /// The scene of one request: the server's map, the request's goal, its obstacles predicted at
-/// constant velocity for the plan's start (scene time 0 = the request's `start_stamp`, when the
-/// car will be at the request's pose; without one, the pose's stamp).
+/// constant velocity for the plan's start (scene time 0 = the request's `start_stamp`; without
+/// one, the pose's stamp).
 pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
     let mut s = base.clone();
     if let Some(g) = &req.goal {
