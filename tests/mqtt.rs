@@ -208,7 +208,7 @@ fn broker_restart_both_sides_reconnect_and_resume() {
 }
 
 fn request(vehicle: &str, pose: WirePose, stamp: f64) -> PlanRequest {
-    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, start_stamp: None, goal: None, obstacles: vec![], composition: None }
+    PlanRequest { v: 1, vehicle: vehicle.into(), request_id: 1, stamp, scene: "SS".into(), pose, start_stamp: None, goal: None, obstacles: vec![], composition: None, tracked: None }
 }
 
 #[test]
@@ -296,6 +296,8 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
         planning_ms: 1.0,
         planner: "probe".into(),
         server: "probe".into(),
+        confirms: None,
+        replaces: None,
     };
     for id in 0..32 {
         // After the start, a replan starts where it was asked (the same path: it confirms).

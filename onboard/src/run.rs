@@ -92,6 +92,11 @@ pub struct RunOptions {
     pub exit_at_goal: bool,
     /// The composition every request asks for (None: the server's defaults).
     pub composition: Option<wire::CompositionMsg>,
+    /// Offer the tracked trajectory for confirmation (`PlanRequest::tracked`) only while the car
+    /// is this close to it (cross-track, m) and to its schedule (along-track, m). Defaults 0.1 m
+    /// and 0.2 m.
+    pub offer_cross_track_m: f64,
+    pub offer_along_track_m: f64,
 }
 
 impl RunOptions {
@@ -118,6 +123,8 @@ impl RunOptions {
             timeout_s: Some(120.0),
             exit_at_goal: true,
             composition: None,
+            offer_cross_track_m: 0.1,
+            offer_along_track_m: 0.2,
         }
     }
 
@@ -129,6 +136,8 @@ impl RunOptions {
             ("replan_hz", self.replan_hz),
             ("plan deadline", self.plan_deadline_s),
             ("switch threshold", self.switch_threshold_m),
+            ("offer cross-track tolerance", self.offer_cross_track_m),
+            ("offer along-track tolerance", self.offer_along_track_m),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(RunError::Config(format!("{name} must be a positive number, got {v}")));
@@ -242,15 +251,19 @@ pub struct RunReport {
     pub collision: Option<[f64; 3]>,
     /// Sim only (m, capped at 2).
     pub min_clearance_m: f64,
-    /// Plans received (ok and stop).
+    /// Plans received (ok and stop, confirmations included).
     pub plans: usize,
     pub plans_stop: usize,
     /// Plans that replaced the tracked trajectory.
     pub plans_adopted: usize,
+    /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
+    pub plans_confirmed: usize,
     pub plans_rejected: usize,
-    /// Planning time of every received plan (ms).
+    /// Planning time of every received new plan, confirmations left out (ms).
     pub planning_ms: Vec<f64>,
     pub requests: usize,
+    /// Requests that offered the tracked trajectory for confirmation.
+    pub requests_tracked: usize,
     /// The lead of the last request (ms; see [`crate::plan_lead`]).
     pub plan_lead_ms: f64,
     pub stops: Vec<StopEvent>,
@@ -391,6 +404,37 @@ struct Active {
     /// When the newest plan that adopted or confirmed it arrived.
     fresh: Instant,
     request_id: u64,
+    /// The plan the trajectory came from.
+    plan_id: String,
+}
+
+/// The rest of the tracked trajectory from run time `t` on, timed from 0 at `t`, when the car
+/// drives it on schedule: started by `t` (not waiting for its start), not done, and within
+/// `cross` of its path and `along` of its schedule at the last control call.
+fn remainder(a: &Active, t: f64, cross: f64, along: f64) -> Option<Vec<TrajPoint>> {
+    let t0 = a.tracker.start_time()?;
+    let st = a.tracker.status();
+    if t < t0
+        || a.tracker.is_done()
+        || st.cross_track_error > cross
+        || st.along_track_error.abs() > along
+    {
+        return None;
+    }
+    let traj = a.tracker.trajectory();
+    let from = traj.points.first()?.t + (t - t0);
+    let first = traj.sample(from)?;
+    let mut out = vec![TrajPoint { t: 0.0, ..first }];
+    out.extend(
+        traj.points
+            .iter()
+            .filter(|p| p.t > from + 1e-3)
+            .map(|p| TrajPoint {
+                t: p.t - from,
+                ..*p
+            }),
+    );
+    (out.len() >= 2).then_some(out)
 }
 
 /// Decides whether `new` differs from the tracked trajectory enough to replace it.
@@ -449,9 +493,11 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         plans: 0,
         plans_stop: 0,
         plans_adopted: 0,
+        plans_confirmed: 0,
         plans_rejected: 0,
         planning_ms: vec![],
         requests: 0,
+        requests_tracked: 0,
         plan_lead_ms: 0.0,
         stops: vec![],
         duration_s: 0.0,
@@ -508,7 +554,9 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 }
                 Incoming::Plan(Ok(plan), at) => {
                     report.plans += 1;
-                    report.planning_ms.push(plan.planning_ms);
+                    if plan.confirms.is_none() {
+                        report.planning_ms.push(plan.planning_ms);
+                    }
                     let now_stamp = wire::now_stamp();
                     lead.record(now_stamp - plan.request_stamp);
                     if plan.request_id < newest_request_answered {
@@ -538,6 +586,23 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     let driving = active.as_ref().and_then(|a| a.tracker.start_time()).is_some_and(|t0| t0 <= t_run);
                     let start = if driving { t_run } else { t_run - late.min(0.0) };
                     newest_request_answered = plan.request_id;
+                    if let Some(id) = &plan.confirms {
+                        // The server found the tracked trajectory still safe: keep its schedule.
+                        // A confirmation of a trajectory no longer driven (the car stopped or
+                        // switched meanwhile) confirms nothing.
+                        match &mut active {
+                            Some(a) if &a.plan_id == id => {
+                                report.plans_confirmed += 1;
+                                a.fresh = at;
+                                a.request_id = plan.request_id;
+                                stop_plan = None;
+                            }
+                            _ => {
+                                debug!(%vehicle, plan_id = %plan.plan_id, confirms = %id, "confirmation of a trajectory no longer driven ignored")
+                            }
+                        }
+                        continue;
+                    }
                     match plan.status {
                         PlanStatus::Stop => {
                             report.plans_stop += 1;
@@ -549,6 +614,11 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                             stop_plan = None;
                             let adopt = match &active {
                                 None => true,
+                                // The server checked the tracked trajectory and found it unsafe.
+                                Some(a) if plan.replaces.as_ref() == Some(&a.plan_id) => {
+                                    info!(%vehicle, plan_id = %plan.plan_id, reason = plan.reason.as_deref().unwrap_or(""), "tracked trajectory replaced");
+                                    true
+                                }
                                 Some(a) => {
                                     a.tracker.is_done()
                                         || deviates(a.tracker.trajectory(), &plan.trajectory, opts.compare_length_m, opts.switch_threshold_m)
@@ -569,6 +639,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                     tracker: PurePursuit::new(traj, vehicle_params, opts.pure_pursuit).starting_at(start),
                                     fresh: at,
                                     request_id: plan.request_id,
+                                    plan_id: plan.plan_id.clone(),
                                 });
                             } else if let Some(a) = &mut active {
                                 a.fresh = at;
@@ -672,6 +743,18 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 let obstacles = backend.obstacles(stamp).unwrap_or_else(|| {
                     latest_obstacles.as_ref().filter(|m| stamp - m.stamp < 1.0).map(|m| m.obstacles.clone()).unwrap_or_default()
                 });
+                let tracked = active.as_ref().filter(|_| reason.is_none()).and_then(|a| {
+                    remainder(
+                        a,
+                        t_run + lead_s,
+                        opts.offer_cross_track_m,
+                        opts.offer_along_track_m,
+                    )
+                    .map(|trajectory| wire::TrackedPlan {
+                        plan_id: a.plan_id.clone(),
+                        trajectory,
+                    })
+                });
                 let req = PlanRequest {
                     v: wire::VERSION,
                     vehicle: vehicle.clone(),
@@ -683,8 +766,10 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     goal: Some(WirePose { x: opts.goal.x, y: opts.goal.y, yaw: opts.goal.yaw, speed: 0.0 }),
                     obstacles,
                     composition: opts.composition,
+                    tracked,
                 };
                 report.requests += 1;
+                report.requests_tracked += usize::from(req.tracked.is_some());
                 if let Err(e) = client.try_publish(request_topic.clone(), QoS::AtLeastOnce, false, wire::encode(&req)) {
                     debug!(%vehicle, error = %e, "request not queued");
                 }
@@ -896,6 +981,73 @@ mod tests {
         }
         assert!(!deviates(&current, &far_end, 2.0, 0.25));
         assert!(deviates(&current, &far_end, 4.0, 0.25));
+    }
+
+    #[test]
+    fn a_car_on_schedule_offers_the_rest_of_its_trajectory_from_the_next_plans_start() {
+        let vehicle = rstp_proto::Vehicle::f1tenth();
+        // 0.5 m/s along y = 0, started at run time 2 s.
+        let mut a = Active {
+            tracker: PurePursuit::new(
+                Trajectory::new(line(0.0, 100)),
+                vehicle.clone(),
+                PurePursuitConfig::default(),
+            )
+            .starting_at(2.0),
+            fresh: Instant::now(),
+            request_id: 1,
+            plan_id: "srv-1".into(),
+        };
+        let on = |t: f64| State {
+            x: 0.5 * (t - 2.0),
+            y: 0.0,
+            yaw: 0.0,
+            v: 0.5,
+        };
+        a.tracker.control(3.0, &on(3.0));
+        // Asked at 3.0 s for a plan starting at 3.3 s: the trajectory from its t = 1.3 s on.
+        let r = remainder(&a, 3.3, 0.1, 0.2).unwrap();
+        assert_eq!(r[0].t, 0.0);
+        assert!((r[0].x - 0.65).abs() < 1e-9, "{:?}", r[0]);
+        assert!(r.windows(2).all(|w| w[1].t > w[0].t));
+        assert!(
+            (r.last().unwrap().x - 99.0 * 0.05).abs() < 1e-9
+                && (r.last().unwrap().t - (9.9 - 1.3)).abs() < 1e-9
+        );
+        // Before its start (the car waits for it) there is nothing to offer from a later start...
+        let waiting = Active {
+            tracker: PurePursuit::new(
+                Trajectory::new(line(0.0, 100)),
+                vehicle.clone(),
+                PurePursuitConfig::default(),
+            )
+            .starting_at(5.0),
+            ..a
+        };
+        assert!(remainder(&waiting, 4.0, 0.1, 0.2).is_none());
+        let mut a = Active {
+            tracker: PurePursuit::new(
+                Trajectory::new(line(0.0, 100)),
+                vehicle.clone(),
+                PurePursuitConfig::default(),
+            )
+            .starting_at(2.0),
+            ..waiting
+        };
+        // ... nor off the path (0.3 m aside) ...
+        a.tracker.control(3.0, &State { y: 0.3, ..on(3.0) });
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
+        // ... nor 0.4 m behind the schedule.
+        a.tracker.control(
+            3.02,
+            &State {
+                x: on(3.02).x - 0.4,
+                ..on(3.02)
+            },
+        );
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
+        a.tracker.control(3.04, &on(3.04));
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_some());
     }
 
     #[test]

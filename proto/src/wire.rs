@@ -339,6 +339,84 @@ pub struct PlanRequest {
     /// Planners without composition (Hybrid A*) ignore it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub composition: Option<CompositionMsg>,
+    /// The trajectory the car is driving, for the server to confirm ([`TrackedPlan`]); `None`:
+    /// the car drives nothing (or is off its trajectory) and wants a new plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracked: Option<TrackedPlan>,
+}
+
+/// Most characters of a plan id.
+pub const MAX_PLAN_ID_LEN: usize = 128;
+
+/// The rest of the trajectory a car is driving, sent with a request so that a server can
+/// *confirm* it instead of planning anew: when it is still clear of the map and of the request's
+/// moving obstacles (predicted afresh) and ends at the request's goal, the server answers with a
+/// plan that [`PlanMsg::confirms`] it, in milliseconds; otherwise it plans. The car sends it only
+/// while it drives on the trajectory's schedule (within a tolerance), so that the check's timing
+/// holds. Any server instance can confirm it (nothing is remembered between requests).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackedPlan {
+    /// The id of the plan the trajectory came from (the plan the car adopted).
+    pub plan_id: String,
+    /// The trajectory from the request's start on: `t = 0` at [`PlanRequest::start`], strictly
+    /// increasing, at least 2 points.
+    pub trajectory: Vec<TrajPoint>,
+}
+
+fn check_plan_id(field: &str, id: &str) -> Result<(), WireError> {
+    if id.is_empty() || id.len() > MAX_PLAN_ID_LEN {
+        return Err(WireError::Invalid {
+            what: field.into(),
+            why: format!("must be 1 to {MAX_PLAN_ID_LEN} characters"),
+        });
+    }
+    Ok(())
+}
+
+/// Points finite and in range, at most [`MAX_PLAN_POINTS`]; `field` names them in errors.
+fn check_points(field: &str, points: &[TrajPoint]) -> Result<(), WireError> {
+    if points.len() > MAX_PLAN_POINTS {
+        return Err(WireError::Invalid {
+            what: field.into(),
+            why: format!("{} points, at most {MAX_PLAN_POINTS}", points.len()),
+        });
+    }
+    for (i, p) in points.iter().enumerate() {
+        check(&format!("{field}[{i}].t"), p.t, -1.0e4, 1.0e4)?;
+        WirePose {
+            x: p.x,
+            y: p.y,
+            yaw: p.yaw,
+            speed: p.v,
+        }
+        .check(&format!("{field}[{i}]"))?;
+    }
+    Ok(())
+}
+
+impl TrackedPlan {
+    fn check(&self) -> Result<(), WireError> {
+        check_plan_id("tracked.plan_id", &self.plan_id)?;
+        check_points("tracked.trajectory", &self.trajectory)?;
+        Trajectory::new(self.trajectory.clone())
+            .validate()
+            .map_err(|e| WireError::Invalid {
+                what: "tracked.trajectory".into(),
+                why: e.to_string(),
+            })?;
+        match self.trajectory.first() {
+            Some(p) if p.t.abs() <= 1e-6 => Ok(()),
+            Some(p) => Err(WireError::Invalid {
+                what: "tracked.trajectory".into(),
+                why: format!(
+                    "must start at t = 0 (the request's start), starts at t = {}",
+                    p.t
+                ),
+            }),
+            None => Ok(()),
+        }
+    }
 }
 
 /// The composition rule (paper eq. (compose) and the two rules it is compared with).
@@ -410,6 +488,9 @@ impl Validate for PlanRequest {
         if let Some(c) = &self.composition {
             c.check()?;
         }
+        if let Some(t) = &self.tracked {
+            t.check()?;
+        }
         check_obstacles(&self.obstacles)
     }
 }
@@ -441,7 +522,8 @@ pub struct PlanMsg {
     /// When the plan was published (s since the epoch, server clock).
     pub stamp: f64,
     pub status: PlanStatus,
-    /// Why a stop plan is a stop.
+    /// Why a stop plan is a stop; for an ok plan that [`replaces`](Self::replaces) the tracked
+    /// trajectory, why that one failed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
     /// The trajectory; `t` in seconds from the request's pose (empty for `stop`).
@@ -452,6 +534,17 @@ pub struct PlanMsg {
     pub planner: String,
     /// The server instance that made it.
     pub server: String,
+    /// `Some(id)`: this plan confirms the trajectory of plan `id` that the request said the car
+    /// drives ([`PlanRequest::tracked`]); `trajectory` is that trajectory as the request sent it,
+    /// checked against the request's obstacles (`planning_ms` is the check's time). The car keeps
+    /// its schedule on it. `None`: a new plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirms: Option<String>,
+    /// `Some(id)`: a new plan made because the request's tracked trajectory (of plan `id`) failed
+    /// the server's check (`reason` says why): the car drives this one instead. `None`: the
+    /// request offered no trajectory, or the server does not confirm (`--no-confirm`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replaces: Option<String>,
 }
 
 impl PlanMsg {
@@ -475,19 +568,17 @@ impl Validate for PlanMsg {
             check("start_stamp - request_stamp", s - self.request_stamp, 0.0, MAX_PLAN_LEAD_S)?;
         }
         check("planning_ms", self.planning_ms, 0.0, 1.0e7)?;
-        if self.plan_id.is_empty() || self.plan_id.len() > 128 {
-            return Err(WireError::Invalid { what: "plan_id".into(), why: "must be 1 to 128 characters".into() });
+        check_plan_id("plan_id", &self.plan_id)?;
+        if let Some(id) = &self.replaces {
+            check_plan_id("replaces", id)?;
         }
-        if self.trajectory.len() > MAX_PLAN_POINTS {
-            return Err(WireError::Invalid {
-                what: "trajectory".into(),
-                why: format!("{} points, at most {MAX_PLAN_POINTS}", self.trajectory.len()),
-            });
+        if let Some(id) = &self.confirms {
+            check_plan_id("confirms", id)?;
+            if self.status != PlanStatus::Ok {
+                return Err(WireError::Invalid { what: "confirms".into(), why: "only an ok plan confirms a trajectory".into() });
+            }
         }
-        for (i, p) in self.trajectory.iter().enumerate() {
-            check(&format!("trajectory[{i}].t"), p.t, -1.0e4, 1.0e4)?;
-            WirePose { x: p.x, y: p.y, yaw: p.yaw, speed: p.v }.check(&format!("trajectory[{i}]"))?;
-        }
+        check_points("trajectory", &self.trajectory)?;
         match self.status {
             PlanStatus::Ok => Trajectory::new(self.trajectory.clone())
                 .validate()
@@ -644,6 +735,13 @@ mod tests {
             goal: Some(WirePose { x: 2.79, y: 3.37, yaw: -0.09, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9 }],
             composition: Some(CompositionMsg { rule: Some(CompositionRule::Shared), obstacle_weight: Some(0.3), base_weight: None }),
+            tracked: Some(TrackedPlan {
+                plan_id: "srv-0".into(),
+                trajectory: vec![
+                    TrajPoint { t: 0.0, x: 0.9, y: 0.03, yaw: 0.0, v: 0.5 },
+                    TrajPoint { t: 0.1, x: 0.95, y: 0.03, yaw: 0.0, v: 0.5 },
+                ],
+            }),
         }
     }
 
@@ -665,6 +763,8 @@ mod tests {
             planning_ms: 12.5,
             planner: "hybrid_astar".into(),
             server: "srv".into(),
+            confirms: None,
+            replaces: None,
         }
     }
 
@@ -775,6 +875,68 @@ mod tests {
         assert_eq!(p.start(), 1.7e9 + 0.4);
         assert_eq!(PlanMsg { start_stamp: None, ..plan() }.start(), p.request_stamp);
         assert!(PlanMsg { start_stamp: Some(p.request_stamp - 1.0), ..plan() }.validate().is_err());
+    }
+
+    #[test]
+    fn a_request_may_offer_the_tracked_trajectory_and_a_plan_may_confirm_it() {
+        // Both optional: absent fields are not written, and older messages still decode.
+        let r = PlanRequest {
+            tracked: None,
+            ..request()
+        };
+        assert!(!String::from_utf8(encode(&r)).unwrap().contains("tracked"));
+        assert!(!String::from_utf8(encode(&plan()))
+            .unwrap()
+            .contains("confirms"));
+        let confirm = PlanMsg {
+            confirms: Some("srv-0".into()),
+            ..plan()
+        };
+        assert_eq!(decode::<PlanMsg>(&encode(&confirm)).unwrap(), confirm);
+        // A stop confirms nothing.
+        let e = PlanMsg {
+            status: PlanStatus::Stop,
+            trajectory: vec![],
+            ..confirm.clone()
+        }
+        .validate();
+        assert!(
+            matches!(&e, Err(WireError::Invalid { what, .. }) if what == "confirms"),
+            "{e:?}"
+        );
+        // The tracked trajectory: an id, at least 2 finite points, increasing times from t = 0.
+        let with = |f: &dyn Fn(&mut TrackedPlan)| {
+            let mut r = request();
+            if let Some(t) = r.tracked.as_mut() {
+                f(t);
+            }
+            r.validate()
+        };
+        assert!(with(&|_| ()).is_ok());
+        let what = |e: Result<(), WireError>| match e {
+            Err(WireError::Invalid { what, .. }) => what,
+            Err(WireError::OutOfRange { field, .. }) | Err(WireError::NotFinite { field, .. }) => {
+                field
+            }
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(what(with(&|t| t.plan_id.clear())), "tracked.plan_id");
+        assert_eq!(
+            what(with(&|t| t.trajectory.truncate(1))),
+            "tracked.trajectory"
+        );
+        assert_eq!(
+            what(with(&|t| t.trajectory[1].t = 0.0)),
+            "tracked.trajectory"
+        );
+        assert_eq!(
+            what(with(&|t| t.trajectory.iter_mut().for_each(|p| p.t += 0.3))),
+            "tracked.trajectory"
+        );
+        assert_eq!(
+            what(with(&|t| t.trajectory[1].x = f64::NAN)),
+            "tracked.trajectory[1].x"
+        );
     }
 
     #[test]

@@ -112,6 +112,7 @@ fn main() -> anyhow::Result<()> {
             goal: None,
             obstacles: vec![],
             composition: None,
+            tracked: None,
         };
         let sent = Instant::now();
         client.publish(wire::topic("bench", Channel::Request), QoS::AtLeastOnce, false, wire::encode(&req))?;

@@ -42,6 +42,8 @@ pub struct DemoOptions {
     pub deadline_ms: f64,
     /// How far ahead of its pose the car starts each requested plan (`onboard::plan_lead`).
     pub plan_lead: rstp_onboard::plan_lead::PlanLead,
+    /// The service confirms the car's tracked trajectory while it stays safe (`crate::confirm`).
+    pub confirm: bool,
 }
 
 impl DemoOptions {
@@ -56,6 +58,7 @@ impl DemoOptions {
             replan_hz: 5.0,
             deadline_ms: 300.0,
             plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
+            confirm: true,
         }
     }
 }
@@ -84,6 +87,9 @@ pub struct DemoSummary {
     pub stop_reasons: Vec<String>,
     pub plans_stop: usize,
     pub plans_adopted: usize,
+    /// Plans that confirmed the car's tracked trajectory (in `plans`; `planning_ms` leaves
+    /// them out).
+    pub plans_confirmed: usize,
     pub requests: usize,
     pub duration_s: f64,
     /// Control-loop lateness p99 (ms).
@@ -134,6 +140,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     let mut sopts = ServeOptions::new(BrokerOptions::new(url.clone(), serve::unique_client_id("rstp-demo-server")), scene.clone(), opts.planner.clone());
     sopts.replan_hz = opts.replan_hz;
     sopts.deadline_ms = opts.deadline_ms;
+    sopts.confirm = opts.confirm;
     let stop_car = Arc::new(AtomicBool::new(false));
     let serve_error: Arc<Mutex<Option<serve::ServeError>>> = Arc::default();
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -210,6 +217,7 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
         stop_reasons: r.stops.iter().map(|s| format!("{:.2} s: {}", s.t, s.reason)).collect(),
         plans_stop: r.plans_stop,
         plans_adopted: r.plans_adopted,
+        plans_confirmed: r.plans_confirmed,
         requests: r.requests,
         duration_s: r.duration_s,
         control_jitter_p99_ms: r.jitter.p99_ms,
@@ -288,6 +296,9 @@ pub struct DemoArgs {
     /// trips' 90 % quantile); 0: no latency compensation.
     #[arg(long, default_value = "auto", value_parser = rstp_onboard::plan_lead::PlanLead::parse_ms)]
     pub plan_lead_ms: rstp_onboard::plan_lead::PlanLead,
+    /// Plan every request from scratch (the paper), never confirming the car's trajectory.
+    #[arg(long)]
+    pub no_confirm: bool,
 }
 
 /// `rstp-server demo`: runs and returns the text to print.
@@ -302,6 +313,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.replan_hz = args.replan_hz;
     o.deadline_ms = args.deadline_ms;
     o.plan_lead = args.plan_lead_ms;
+    o.confirm = !args.no_confirm;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {
@@ -311,7 +323,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     out += &format!("  reached goal:    {}\n", s.reached_goal);
     out += &format!("  collisions:      {}\n", s.collisions);
     out += &format!("  min clearance:   {:.3} m\n", s.min_clearance_m);
-    out += &format!("  plans:           {} (planning time median {:.1} ms, p99 {:.1} ms; {} stop, {} adopted)\n", s.plans, s.planning_ms.median, s.planning_ms.p99, s.plans_stop, s.plans_adopted);
+    out += &format!("  plans:           {} (planning time median {:.1} ms, p99 {:.1} ms; {} stop, {} adopted, {} confirmed)\n", s.plans, s.planning_ms.median, s.planning_ms.p99, s.plans_stop, s.plans_adopted, s.plans_confirmed);
     out += &format!("  stops:           {}\n", s.stops);
     for r in &s.stop_reasons {
         out += &format!("    {r}\n");

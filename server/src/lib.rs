@@ -26,6 +26,7 @@ pub mod compose;
 pub mod ddim;
 pub mod plan;
 pub mod serve;
+pub mod confirm;
 pub mod quality_gate;
 pub mod astar;
 pub mod mppi;

@@ -107,6 +107,9 @@ pub struct ServeOptions {
     /// The composition of a request that does not set its own (`PlanRequest::composition`).
     pub rule: crate::compose::Rule,
     pub weights: crate::plan::Weights,
+    /// Confirm a request's tracked trajectory when it is still safe instead of planning anew
+    /// (`crate::confirm`); false: every request is planned from scratch (the paper).
+    pub confirm: bool,
 }
 
 impl ServeOptions {
@@ -125,6 +128,7 @@ impl ServeOptions {
             instance,
             rule: crate::compose::Rule::default(),
             weights: crate::plan::Weights::default(),
+            confirm: true,
         }
     }
 
@@ -160,6 +164,8 @@ pub struct ServeStats {
     pub stale: AtomicU64,
     pub plans_ok: AtomicU64,
     pub plans_stop: AtomicU64,
+    /// Ok plans that confirmed the request's tracked trajectory (also counted in `plans_ok`).
+    pub confirmed: AtomicU64,
 }
 
 impl ServeStats {
@@ -172,6 +178,7 @@ impl ServeStats {
             stale = g(&self.stale),
             plans_ok = g(&self.plans_ok),
             plans_stop = g(&self.plans_stop),
+            confirmed = g(&self.confirmed),
             "service statistics"
         );
     }
@@ -452,6 +459,10 @@ pub struct ServeArgs {
     /// MQTT client id and instance name (default rstp-server-PID-...).
     #[arg(long)]
     pub client_id: Option<String>,
+    /// Plan every request from scratch (the paper), never confirming the trajectory a car says
+    /// it drives when it is still safe (docs/protocol.md "Confirmation").
+    #[arg(long)]
+    pub no_confirm: bool,
 }
 
 /// The planner named on the command line (`rstp` needs the bundles: a missing one is an error
@@ -483,6 +494,7 @@ impl ServeArgs {
         o.intra_threads = self.threads;
         o.rule = self.rule.parse().map_err(|e| ServeError::Config(format!("--rule: {e}")))?;
         o.weights = self.weights.parse().map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
+        o.confirm = !self.no_confirm;
         o.validate()?;
         Ok(o)
     }
@@ -515,6 +527,7 @@ mod tests {
             goal: None,
             obstacles: vec![],
             composition: None,
+            tracked: None,
         })
     }
 

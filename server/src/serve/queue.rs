@@ -128,6 +128,7 @@ mod tests {
             goal: None,
             obstacles: vec![],
             composition: None,
+            tracked: None,
         }
     }
 

@@ -2,11 +2,13 @@
 
 use super::queue::{Job, Queue};
 use super::{PlannerChoice, ServeError, ServeOptions, ServeStats};
+use crate::confirm::{confirm, ConfirmSettings, NotConfirmed};
 use crate::hybrid_astar::HybridAStarConfig;
 use crate::plan::{check_start, PlanSettings, RstpPlanner};
 use crate::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+use rstp_proto::geometry::StaticWorld;
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, PlanStatus};
-use rstp_proto::{Pose, Scene, TrajPoint};
+use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
 use rumqttc::v5::mqttbytes::QoS;
 use rumqttc::v5::AsyncClient;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -119,6 +121,33 @@ pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
     s
 }
 
+/// Whether the trajectory a request says its car drives can be kept (see [`crate::confirm`]):
+/// it starts where the car can be by the plan's start (within the top speed times the lead, plus
+/// 0.3 m) and passes [`confirm`] in the request's scene.
+pub fn confirm_tracked(
+    world: &StaticWorld,
+    scene: &Scene,
+    req: &PlanRequest,
+    tracked: &wire::TrackedPlan,
+) -> Result<(), NotConfirmed> {
+    let traj = Trajectory::new(tracked.trajectory.clone());
+    let settings = ConfirmSettings::new(scene);
+    let first = traj
+        .points
+        .first()
+        .ok_or_else(|| NotConfirmed::from("empty trajectory".to_string()))?;
+    let reach = settings.speed_limit * (req.start() - req.stamp) + 0.3;
+    let off = first.pose().distance(&req.pose.pose());
+    if off > reach {
+        return Err(format!("it starts {off:.2} m from the car's pose, more than it can drive by the plan's start ({reach:.2} m)").into());
+    }
+    confirm(world, scene, &traj, &settings).map(|_| ())
+}
+
+/// A tracked trajectory that fails its check this soon after the plan's start (s) gets a stop at
+/// once rather than a replan: the car could not wait for a new plan before reaching the conflict.
+pub const IMMINENT_CONFLICT_S: f64 = 1.0;
+
 /// RSTP's settings for one request: the server's composition (`--rule`, `--weights`) overridden
 /// by the request's own `composition` fields, and the noise seed = the request id, so that
 /// successive requests of a car draw fresh candidates (a start the first draw fails is not failed
@@ -150,6 +179,10 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
     backends.insert(0, first);
     let counter = Arc::new(AtomicU64::new(0));
     let shared = Arc::new(opts.clone());
+    let world = Arc::new(
+        StaticWorld::new(&opts.scene.map)
+            .map_err(|e| ServeError::Config(format!("the scene's map: {e}")))?,
+    );
     let mut handles = vec![];
     for (i, backend) in backends.into_iter().enumerate() {
         let ctx = Ctx {
@@ -158,6 +191,7 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
             stats: stats.clone(),
             opts: shared.clone(),
             counter: counter.clone(),
+            world: world.clone(),
         };
         let h = std::thread::Builder::new()
             .name(format!("planner-{i}"))
@@ -175,6 +209,8 @@ struct Ctx {
     /// The service's settings: scene, deadline, instance name, composition defaults.
     opts: Arc<ServeOptions>,
     counter: Arc<AtomicU64>,
+    /// The scene's map as collision geometry (for confirming tracked trajectories).
+    world: Arc<StaticWorld>,
 }
 
 impl Ctx {
@@ -207,8 +243,52 @@ impl Ctx {
         }
         let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
+        // The tracked trajectory that failed the check, and why.
+        let mut replaced: Option<(String, String)> = None;
+        if self.opts.confirm {
+            if let Some(tracked) = &req.tracked {
+                match confirm_tracked(&self.world, &scene, &req, tracked) {
+                    Ok(()) => {
+                        self.stats.confirmed.fetch_add(1, Ordering::Relaxed);
+                        let msg = PlanMsg {
+                            trajectory: tracked.trajectory.clone(),
+                            confirms: Some(tracked.plan_id.clone()),
+                            ..self.plan_msg(&req, backend.name(), PlanStatus::Ok, started)
+                        };
+                        self.publish(msg, job.waited);
+                        return true;
+                    }
+                    Err(e) if e.conflict_at.is_some_and(|t| t < IMMINENT_CONFLICT_S) => {
+                        // No time to plan: stop the car now; its next request plans from rest.
+                        let reason = format!(
+                            "the tracked trajectory of plan {} is no longer safe: {e}",
+                            tracked.plan_id
+                        );
+                        let msg = PlanMsg {
+                            reason: Some(reason),
+                            ..self.plan_msg(&req, backend.name(), PlanStatus::Stop, started)
+                        };
+                        self.publish(msg, job.waited);
+                        return true;
+                    }
+                    Err(e) => {
+                        debug!(vehicle = %req.vehicle, request_id = req.request_id, why = %e, "tracked trajectory not confirmed; planning anew");
+                        replaced = Some((
+                            tracked.plan_id.clone(),
+                            format!("the tracked trajectory of plan {}: {e}", tracked.plan_id),
+                        ));
+                    }
+                }
+            }
+        }
         let settings = request_settings(&self.opts, &req);
-        let answer = match backend.plan(&scene, &req.pose.pose(), &settings) {
+        // A car on its tracked trajectory is at the trajectory's first pose at the plan's start
+        // (it said so by offering it); any other car where it was measured.
+        let start = match (&replaced, &req.tracked) {
+            (Some(_), Some(t)) => t.trajectory.first().map_or(req.pose.pose(), |p| p.pose()),
+            _ => req.pose.pose(),
+        };
+        let answer = match backend.plan(&scene, &start, &settings) {
             Ok(a) => a,
             Err(reason) => {
                 self.stats.rejected.fetch_add(1, Ordering::Relaxed);
@@ -216,26 +296,21 @@ impl Ctx {
                 return true;
             }
         };
-        let planning_ms = started.elapsed().as_secs_f64() * 1e3;
-        let (status, trajectory, reason) = match answer {
-            Answer::Ok(t) => (PlanStatus::Ok, t, None),
-            Answer::Stop(r) => (PlanStatus::Stop, vec![], Some(r)),
-        };
-        let n = self.counter.fetch_add(1, Ordering::Relaxed) + 1;
-        let msg = PlanMsg {
-            v: wire::VERSION,
-            vehicle: req.vehicle.clone(),
-            plan_id: format!("{}-{n}", self.opts.instance),
-            request_id: req.request_id,
-            request_stamp: req.stamp,
-            start_stamp: Some(req.start()),
-            stamp: wire::now_stamp(),
-            status,
-            reason,
-            trajectory,
-            planning_ms,
-            planner: backend.name().into(),
-            server: self.opts.instance.clone(),
+        let msg = match answer {
+            Answer::Ok(trajectory) => {
+                let (replaces, reason) =
+                    replaced.map_or((None, None), |(id, why)| (Some(id), Some(why)));
+                PlanMsg {
+                    trajectory,
+                    replaces,
+                    reason,
+                    ..self.plan_msg(&req, backend.name(), PlanStatus::Ok, started)
+                }
+            }
+            Answer::Stop(r) => PlanMsg {
+                reason: Some(r),
+                ..self.plan_msg(&req, backend.name(), PlanStatus::Stop, started)
+            },
         };
         if let Err(e) = wire::Validate::validate(&msg) {
             // The planner made something the car would refuse: say so and send a stop instead.
@@ -246,6 +321,35 @@ impl Ctx {
         }
         self.publish(msg, job.waited);
         true
+    }
+
+    /// The answer to `req` with a fresh plan id, stamped now, planning time since `started`, no
+    /// trajectory yet.
+    fn plan_msg(
+        &self,
+        req: &PlanRequest,
+        planner: &str,
+        status: PlanStatus,
+        started: Instant,
+    ) -> PlanMsg {
+        let n = self.counter.fetch_add(1, Ordering::Relaxed) + 1;
+        PlanMsg {
+            v: wire::VERSION,
+            vehicle: req.vehicle.clone(),
+            plan_id: format!("{}-{n}", self.opts.instance),
+            request_id: req.request_id,
+            request_stamp: req.stamp,
+            start_stamp: Some(req.start()),
+            stamp: wire::now_stamp(),
+            status,
+            reason: None,
+            trajectory: vec![],
+            planning_ms: started.elapsed().as_secs_f64() * 1e3,
+            planner: planner.into(),
+            server: self.opts.instance.clone(),
+            confirms: None,
+            replaces: None,
+        }
     }
 
     fn publish(&self, msg: PlanMsg, waited: std::time::Duration) {
@@ -291,6 +395,7 @@ mod tests {
             goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
             obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
             composition: None,
+            tracked: None,
         };
         let s = request_scene(&base, &req);
         assert_eq!(s.goal, Pose::new(1.0, 2.0, 0.5));
@@ -349,6 +454,7 @@ mod tests {
             goal: None,
             obstacles: vec![],
             composition,
+            tracked: None,
         };
         // No composition: the server's defaults (the paper's rule, nu_i 0.3); the seed is the id.
         let s = request_settings(&o, &req(41, None));
