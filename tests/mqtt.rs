@@ -5,8 +5,7 @@
 //! The planner of most closed-loop runs is [`PLANNER`] (Hybrid A*, fast and deterministic, but it
 //! ignores the moving box); `the_rstp_planner_drives_the_car_to_the_goal_through_the_broker` runs
 //! RSTP itself (checked-in models) on SS from the upper corridor. The whole scenes with RSTP,
-//! the composed ones included, are `composed_scenes_reach_the_goal_with_the_rstp_planner`
-//! (ignored: not yet reliable on the 2-core build machine, see its reason).
+//! the composed ones included, are `composed_scenes_reach_the_goal_with_the_rstp_planner`.
 
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, StatusMsg, VehicleState, WirePose};
 use rstp_tests::{bin, scene, MqttProbe, Mosquitto, Proc};
@@ -107,12 +106,13 @@ fn the_rstp_planner_drives_the_car_to_the_goal_through_the_broker() {
 }
 
 #[test]
-#[ignore = "not reliable on the 2-core build machine: a composed plan takes 0.35 s per batch (0.7-1.3 s with retries), so plans come more than the car's 0.5 s deadline apart and it drives stop-and-go; CS_1 then reaches the goal in 3 of 4 runs (CS_2 4 of 4): a late car meets the box parked at the corridor's end, from where about 1 batch in 18 is feasible, and frequent plan switches can cut a corner (README, Deployment); run with --ignored on a faster machine"]
 fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
     // RSTP (StM, and StM + DyM composed per moving box) on the whole scenes from their starts,
     // with localisation noise and the car's defaults: plan deadline 0.5 s, automatic lead
     // (`onboard::plan_lead`: plans start a measured round trip after their request, so a car
-    // waiting at the start drives them on schedule against the box).
+    // waiting at the start drives them on schedule against the box), and the server confirming
+    // the tracked trajectory while it stays safe (a composed plan takes 0.35-1.3 s on two cores,
+    // longer than the deadline: without confirmations the car drives stop-and-go).
     for s in ["ss.toml", "cs1.toml", "cs2.toml"] {
         let m = Mosquitto::start();
         let args: Vec<String> =
@@ -121,6 +121,7 @@ fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
         let mut c = car(&m, "car1", s, &["--seed", "1"]);
         let r = report(&mut c, Duration::from_secs(70));
         assert_reached(&r, s);
+        assert!(r["plans_confirmed"].as_u64().is_some_and(|n| n > 0), "{s}: no confirmation: {r}");
     }
 }
 
@@ -239,6 +240,51 @@ fn bad_requests_get_no_plan_and_a_logged_reason_while_others_are_served() {
     for reason in ["malformed JSON", "outside the bounds", "stale request", "unknown vehicle \"ghost\"", "unknown protocol version 2"] {
         assert!(log.lines().any(|l| l.contains("request rejected") && l.contains(reason)), "no rejection logged for {reason:?}: {}", tail(&log));
     }
+}
+
+#[test]
+fn the_server_confirms_a_tracked_trajectory_while_it_is_safe_replaces_it_when_a_box_comes_and_stops_the_car_when_it_is_close() {
+    // The probe plays the car: it asks for a plan, then offers that plan's trajectory back with
+    // ever closer obstacle observations.
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/+/plan"]);
+    let _srv = server(&m, "ss.toml", &[]);
+    let start = WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 };
+    // Asks (again every second until answered: the server may not have subscribed yet).
+    let ask = |id: u64, obstacles: Vec<wire::ObstacleObs>, tracked: Option<wire::TrackedPlan>| -> PlanMsg {
+        let topic = wire::topic("t1", Channel::Plan);
+        let is = |p: &[u8]| wire::decode::<PlanMsg>(p).is_ok_and(|m| m.request_id == id);
+        for _ in 0..30 {
+            let req = PlanRequest { request_id: id, obstacles: obstacles.clone(), tracked: tracked.clone(), ..request("t1", start, wire::now_stamp()) };
+            probe.publish("rstp/v1/t1/request", &wire::encode(&req));
+            if probe.wait_for(&topic, Duration::from_secs(1), is).is_some() {
+                return probe.on(&topic).into_iter().filter_map(|(p, _)| wire::decode::<PlanMsg>(&p).ok()).find(|m| m.request_id == id).unwrap();
+            }
+        }
+        panic!("no answer to request {id}");
+    };
+    let first = ask(1, vec![], None);
+    assert_eq!(first.status, wire::PlanStatus::Ok, "{first:?}");
+    assert!(first.confirms.is_none() && first.replaces.is_none());
+    let tracked = wire::TrackedPlan { plan_id: first.plan_id.clone(), trajectory: first.trajectory.clone() };
+    // Nothing in the way: confirmed, the same trajectory back.
+    let ok = ask(2, vec![], Some(tracked.clone()));
+    assert_eq!((ok.status, ok.confirms.as_deref()), (wire::PlanStatus::Ok, Some(first.plan_id.as_str())), "{ok:?}");
+    assert_eq!(ok.trajectory, tracked.trajectory);
+    assert_ne!(ok.plan_id, first.plan_id);
+    // A box standing where the trajectory is 3 s after its start: a new plan replaces it.
+    let traj = first.trajectory();
+    let standing_at = |t: f64| {
+        let p = traj.sample(t).unwrap();
+        wire::ObstacleObs { id: 0, x: p.x, y: p.y, vx: 0.0, vy: 0.0, yaw: Some(p.yaw), length: 0.3, width: 0.2, stamp: wire::now_stamp() }
+    };
+    let later = ask(3, vec![standing_at(3.0)], Some(tracked.clone()));
+    assert_eq!((later.confirms.as_deref(), later.replaces.as_deref()), (None, Some(first.plan_id.as_str())), "{later:?}");
+    assert!(later.reason.as_deref().is_some_and(|r| r.contains("moving box") || r.contains("collides")), "{later:?}");
+    // One 0.5 s ahead: no time to plan, stop now.
+    let close = ask(4, vec![standing_at(0.5)], Some(tracked));
+    assert_eq!(close.status, wire::PlanStatus::Stop, "{close:?}");
+    assert!(close.reason.as_deref().is_some_and(|r| r.contains("no longer safe")), "{close:?}");
 }
 
 #[test]

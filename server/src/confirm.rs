@@ -25,7 +25,8 @@ pub struct ConfirmSettings {
     /// car drives within about 0.1 m of its schedule (the onboard only offers a trajectory it
     /// follows that closely) and the boxes' predictions move between requests.
     pub box_margin: f64,
-    /// The trajectory's end must lie this close to the goal (m, rad). Default 0.05 m, 0.1 rad.
+    /// The trajectory's end must lie this close to the goal (m, rad): it still leads to the
+    /// request's goal. Defaults 0.15 m and 20 deg, the car's own goal tolerance.
     pub goal_tolerance_m: f64,
     pub goal_tolerance_rad: f64,
     /// Resampling step (s). Default 0.1 s (the safety filter's `dt`).
@@ -42,8 +43,8 @@ impl ConfirmSettings {
         let v = &scene.vehicle;
         Self {
             box_margin: 0.05,
-            goal_tolerance_m: 0.05,
-            goal_tolerance_rad: 0.1,
+            goal_tolerance_m: 0.15,
+            goal_tolerance_rad: 20f64.to_radians(),
             dt: 0.1,
             speed_limit: v.max_speed.max(-v.min_speed),
             clearance_cap: 1.0,

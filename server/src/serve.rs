@@ -6,7 +6,10 @@
 //! checks messages; planning runs on dedicated worker threads ([`queue::Queue`]), each with its
 //! own planner. Per vehicle only the newest request waits (older ones are superseded), a vehicle
 //! is planned at most `replan_hz` times a second, and a request older than the deadline when a
-//! worker takes it is dropped.
+//! worker takes it is dropped. A request that offers the car's tracked trajectory goes to the
+//! confirmer thread instead (`crate::confirm`, docs/protocol.md "Confirmation"): it is confirmed
+//! or stopped within about a millisecond, not behind a plan in progress, and queued for planning
+//! only when the trajectory fails its check.
 //!
 //! Bad requests never stop the service: malformed JSON, an unknown version, non-finite or
 //! out-of-range numbers, a vehicle not in the allow-list, another scene, a stale stamp, a start
@@ -285,7 +288,7 @@ where
         None => filter,
     };
     // Planners are built (models loaded) before the first request is taken.
-    let workers = worker::start(&opts, queue.clone(), client.clone(), stats.clone())?;
+    let worker::Workers { handles: workers, confirmer } = worker::start(&opts, queue.clone(), client.clone(), stats.clone())?;
     info!(
         broker = %opts.broker.url,
         subscription = %filter,
@@ -316,8 +319,15 @@ where
                     match intake(&opts, &topic, &p.payload) {
                         Ok(req) => {
                             debug!(vehicle = %req.vehicle, request_id = req.request_id, "request");
-                            if queue.push(req) {
-                                stats.superseded.fetch_add(1, Ordering::Relaxed);
+                            // A tracked trajectory is checked at once, not behind a plan in progress.
+                            let req = match (&confirmer, req.tracked.is_some()) {
+                                (Some(c), true) => c.send(req).err().map(|e| e.0),
+                                _ => Some(req),
+                            };
+                            if let Some(req) = req {
+                                if queue.push(req) {
+                                    stats.superseded.fetch_add(1, Ordering::Relaxed);
+                                }
                             }
                         }
                         Err((vehicle, reason)) => {
@@ -345,6 +355,7 @@ where
         }
     }
     info!("shutting down");
+    drop(confirmer);
     queue.shutdown();
     let joined = tokio::task::spawn_blocking(move || {
         for w in workers {

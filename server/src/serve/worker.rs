@@ -12,7 +12,7 @@ use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
 use rumqttc::v5::mqttbytes::QoS;
 use rumqttc::v5::AsyncClient;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::Instant;
 use tracing::{debug, error, info, warn};
@@ -169,8 +169,19 @@ pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings 
     PlanSettings { seed: req.request_id, rule, weights, ..PlanSettings::default() }
 }
 
-/// Starts the planning threads (planners are built here, so a missing model fails the start).
-pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Vec<JoinHandle<()>>, ServeError> {
+/// The running planning threads and the confirmer (see [`start`]).
+pub struct Workers {
+    pub handles: Vec<JoinHandle<()>>,
+    /// Requests that offer a tracked trajectory go here (with `--no-confirm`: None); the
+    /// confirmer answers them in about a millisecond, or queues them for planning when the
+    /// trajectory fails its check. Dropping it ends the confirmer.
+    pub confirmer: Option<mpsc::Sender<PlanRequest>>,
+}
+
+/// Starts the planning threads (planners are built here, so a missing model fails the start)
+/// and, unless the service plans every request from scratch, the confirmer thread: it answers
+/// the requests that offer a tracked trajectory without waiting behind a plan in progress.
+pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Workers, ServeError> {
     let first = Backend::build(opts)?;
     let mut backends = vec![];
     for _ in 1..opts.workers {
@@ -183,25 +194,40 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
         StaticWorld::new(&opts.scene.map)
             .map_err(|e| ServeError::Config(format!("the scene's map: {e}")))?,
     );
+    let ctx = Ctx { queue, client, stats, opts: shared, counter, world };
     let mut handles = vec![];
     for (i, backend) in backends.into_iter().enumerate() {
-        let ctx = Ctx {
-            queue: queue.clone(),
-            client: client.clone(),
-            stats: stats.clone(),
-            opts: shared.clone(),
-            counter: counter.clone(),
-            world: world.clone(),
-        };
+        let ctx = ctx.clone();
         let h = std::thread::Builder::new()
             .name(format!("planner-{i}"))
             .spawn(move || ctx.run(backend))
             .map_err(|e| ServeError::Config(format!("cannot start a planning thread: {e}")))?;
         handles.push(h);
     }
-    Ok(handles)
+    let mut confirmer = None;
+    if opts.confirm {
+        let (tx, rx) = mpsc::channel::<PlanRequest>();
+        let h = std::thread::Builder::new()
+            .name("confirmer".into())
+            .spawn(move || ctx.confirm_loop(rx))
+            .map_err(|e| ServeError::Config(format!("cannot start the confirmer thread: {e}")))?;
+        handles.push(h);
+        confirmer = Some(tx);
+    }
+    Ok(Workers { handles, confirmer })
 }
 
+/// What [`Ctx::try_confirm`] did.
+enum Confirmation {
+    /// Confirmed, or stopped: the answer is published.
+    Answered,
+    /// The tracked trajectory of plan `.0` failed (`.1` says why): plan anew.
+    Failed(String, String),
+    /// No trajectory offered, or the service does not confirm.
+    NotOffered,
+}
+
+#[derive(Clone)]
 struct Ctx {
     queue: Arc<Queue>,
     client: AsyncClient,
@@ -226,9 +252,26 @@ impl Ctx {
         debug!("planning thread done");
     }
 
-    /// Plans one request and publishes the answer; false when it was dropped unplanned (stale).
-    fn handle(&self, backend: &mut Backend, job: Job) -> bool {
-        let req = job.req;
+    /// Answers the requests that offer a tracked trajectory as they come (until the sender is
+    /// dropped): a confirmation or a stop at once, or, when the trajectory fails its check, the
+    /// request goes to the planning queue (where the planner checks it again and plans).
+    fn confirm_loop(self, rx: mpsc::Receiver<PlanRequest>) {
+        let planner = self.opts.planner.name();
+        while let Ok(req) = rx.recv() {
+            if self.stale(&req) {
+                continue;
+            }
+            if let Confirmation::Failed(..) = self.try_confirm(&req, planner, Instant::now(), std::time::Duration::ZERO) {
+                if self.queue.push(req) {
+                    self.stats.superseded.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        debug!("confirmer done");
+    }
+
+    /// True (logged and counted) when `req` is older than the deadline.
+    fn stale(&self, req: &PlanRequest) -> bool {
         let age = wire::now_stamp() - req.stamp;
         let deadline_s = self.opts.deadline_ms / 1e3;
         if age > deadline_s {
@@ -239,48 +282,25 @@ impl Ctx {
                 reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3),
                 "request rejected, no plan"
             );
+            return true;
+        }
+        false
+    }
+
+    /// Plans one request and publishes the answer; false when it was dropped unplanned (stale).
+    fn handle(&self, backend: &mut Backend, job: Job) -> bool {
+        let req = job.req;
+        if self.stale(&req) {
             return false;
         }
         let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
         // The tracked trajectory that failed the check, and why.
-        let mut replaced: Option<(String, String)> = None;
-        if self.opts.confirm {
-            if let Some(tracked) = &req.tracked {
-                match confirm_tracked(&self.world, &scene, &req, tracked) {
-                    Ok(()) => {
-                        self.stats.confirmed.fetch_add(1, Ordering::Relaxed);
-                        let msg = PlanMsg {
-                            trajectory: tracked.trajectory.clone(),
-                            confirms: Some(tracked.plan_id.clone()),
-                            ..self.plan_msg(&req, backend.name(), PlanStatus::Ok, started)
-                        };
-                        self.publish(msg, job.waited);
-                        return true;
-                    }
-                    Err(e) if e.conflict_at.is_some_and(|t| t < IMMINENT_CONFLICT_S) => {
-                        // No time to plan: stop the car now; its next request plans from rest.
-                        let reason = format!(
-                            "the tracked trajectory of plan {} is no longer safe: {e}",
-                            tracked.plan_id
-                        );
-                        let msg = PlanMsg {
-                            reason: Some(reason),
-                            ..self.plan_msg(&req, backend.name(), PlanStatus::Stop, started)
-                        };
-                        self.publish(msg, job.waited);
-                        return true;
-                    }
-                    Err(e) => {
-                        debug!(vehicle = %req.vehicle, request_id = req.request_id, why = %e, "tracked trajectory not confirmed; planning anew");
-                        replaced = Some((
-                            tracked.plan_id.clone(),
-                            format!("the tracked trajectory of plan {}: {e}", tracked.plan_id),
-                        ));
-                    }
-                }
-            }
-        }
+        let replaced = match self.try_confirm(&req, backend.name(), started, job.waited) {
+            Confirmation::Answered => return true,
+            Confirmation::Failed(id, why) => Some((id, why)),
+            Confirmation::NotOffered => None,
+        };
         let settings = request_settings(&self.opts, &req);
         // A car on its tracked trajectory is at the trajectory's first pose at the plan's start
         // (it said so by offering it); any other car where it was measured.
@@ -321,6 +341,39 @@ impl Ctx {
         }
         self.publish(msg, job.waited);
         true
+    }
+
+    /// Confirms the request's tracked trajectory when it is still safe (publishing the
+    /// confirmation), or stops the car when it fails within [`IMMINENT_CONFLICT_S`] (publishing the
+    /// stop); otherwise says why it failed, or that there is nothing to confirm.
+    fn try_confirm(&self, req: &PlanRequest, planner: &str, started: Instant, waited: std::time::Duration) -> Confirmation {
+        let Some(tracked) = req.tracked.as_ref().filter(|_| self.opts.confirm) else {
+            return Confirmation::NotOffered;
+        };
+        let scene = request_scene(&self.opts.scene, req);
+        match confirm_tracked(&self.world, &scene, req, tracked) {
+            Ok(()) => {
+                self.stats.confirmed.fetch_add(1, Ordering::Relaxed);
+                let msg = PlanMsg {
+                    trajectory: tracked.trajectory.clone(),
+                    confirms: Some(tracked.plan_id.clone()),
+                    ..self.plan_msg(req, planner, PlanStatus::Ok, started)
+                };
+                self.publish(msg, waited);
+                Confirmation::Answered
+            }
+            Err(e) if e.conflict_at.is_some_and(|t| t < IMMINENT_CONFLICT_S) => {
+                // No time to plan: stop the car now; its next request plans from rest.
+                let reason = format!("the tracked trajectory of plan {} is no longer safe: {e}", tracked.plan_id);
+                let msg = PlanMsg { reason: Some(reason), ..self.plan_msg(req, planner, PlanStatus::Stop, started) };
+                self.publish(msg, waited);
+                Confirmation::Answered
+            }
+            Err(e) => {
+                debug!(vehicle = %req.vehicle, request_id = req.request_id, why = %e, "tracked trajectory not confirmed; planning anew");
+                Confirmation::Failed(tracked.plan_id.clone(), format!("the tracked trajectory of plan {}: {e}", tracked.plan_id))
+            }
+        }
     }
 
     /// The answer to `req` with a fresh plan id, stamped now, planning time since `started`, no
