@@ -986,14 +986,10 @@ mod tests {
     #[test]
     fn a_car_on_schedule_offers_the_rest_of_its_trajectory_from_the_next_plans_start() {
         let vehicle = rstp_proto::Vehicle::f1tenth();
-        // 0.5 m/s along y = 0, started at run time 2 s.
+        // 0.5 m/s along y = 0, started at run time `t0`.
+        let tracker = |t0: f64| PurePursuit::new(Trajectory::new(line(0.0, 100)), vehicle.clone(), PurePursuitConfig::default()).starting_at(t0);
         let mut a = Active {
-            tracker: PurePursuit::new(
-                Trajectory::new(line(0.0, 100)),
-                vehicle.clone(),
-                PurePursuitConfig::default(),
-            )
-            .starting_at(2.0),
+            tracker: tracker(2.0),
             fresh: Instant::now(),
             request_id: 1,
             plan_id: "srv-1".into(),
@@ -1016,22 +1012,12 @@ mod tests {
         );
         // Before its start (the car waits for it) there is nothing to offer from a later start...
         let waiting = Active {
-            tracker: PurePursuit::new(
-                Trajectory::new(line(0.0, 100)),
-                vehicle.clone(),
-                PurePursuitConfig::default(),
-            )
-            .starting_at(5.0),
+            tracker: tracker(5.0),
             ..a
         };
         assert!(remainder(&waiting, 4.0, 0.1, 0.2).is_none());
         let mut a = Active {
-            tracker: PurePursuit::new(
-                Trajectory::new(line(0.0, 100)),
-                vehicle.clone(),
-                PurePursuitConfig::default(),
-            )
-            .starting_at(2.0),
+            tracker: tracker(2.0),
             ..waiting
         };
         // ... nor off the path (0.3 m aside) ...

@@ -193,17 +193,9 @@ mod tests {
         );
         // A box coming the other way down the corridor meets the car at t = 1 s: refused.
         let meet = traj.sample(1.0).unwrap();
-        sc.obstacles = vec![MovingBox::constant_velocity(
-            meet.x + 0.8,
-            meet.y,
-            -0.8,
-            0.0,
-            None,
-            0.4,
-            0.2,
-            0.0,
-            5.0,
-        )];
+        // A 0.4 m x 0.2 m box driving west at 0.8 m/s, `dy` beside the path.
+        let oncoming = |dy: f64| vec![MovingBox::constant_velocity(meet.x + 0.8, meet.y + dy, -0.8, 0.0, None, 0.4, 0.2, 0.0, 5.0)];
+        sc.obstacles = oncoming(0.0);
         let e = confirm(&world, &sc, &traj, &s).unwrap_err();
         assert!(
             e.why.contains("collides") || e.why.contains("moving box"),
@@ -213,17 +205,7 @@ mod tests {
         let at = e.conflict_at.unwrap();
         assert!((0.3..=1.0).contains(&at), "{at}");
         // The same box passing 0.4 m beside the path: kept, and its clearance is reported.
-        sc.obstacles = vec![MovingBox::constant_velocity(
-            meet.x + 0.8,
-            meet.y + 0.6,
-            -0.8,
-            0.0,
-            None,
-            0.4,
-            0.2,
-            0.0,
-            5.0,
-        )];
+        sc.obstacles = oncoming(0.6);
         match confirm(&world, &sc, &traj, &s) {
             Ok(c) => assert!(
                 c.box_clearance < s.clearance_cap && c.box_clearance >= s.box_margin,
