@@ -261,7 +261,8 @@ impl Ctx {
             if self.stale(&req) {
                 continue;
             }
-            if let Confirmation::Failed(..) = self.try_confirm(&req, planner, Instant::now(), std::time::Duration::ZERO) {
+            let scene = request_scene(&self.opts.scene, &req);
+            if let Confirmation::Failed(..) = self.try_confirm(&req, &scene, planner, Instant::now(), std::time::Duration::ZERO) {
                 if self.queue.push(req) {
                     self.stats.superseded.fetch_add(1, Ordering::Relaxed);
                 }
@@ -296,7 +297,7 @@ impl Ctx {
         let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
         // The tracked trajectory that failed the check, and why.
-        let replaced = match self.try_confirm(&req, backend.name(), started, job.waited) {
+        let replaced = match self.try_confirm(&req, &scene, backend.name(), started, job.waited) {
             Confirmation::Answered => return true,
             Confirmation::Failed(id, why) => Some((id, why)),
             Confirmation::NotOffered => None,
@@ -346,12 +347,12 @@ impl Ctx {
     /// Confirms the request's tracked trajectory when it is still safe (publishing the
     /// confirmation), or stops the car when it fails within [`IMMINENT_CONFLICT_S`] (publishing the
     /// stop); otherwise says why it failed, or that there is nothing to confirm.
-    fn try_confirm(&self, req: &PlanRequest, planner: &str, started: Instant, waited: std::time::Duration) -> Confirmation {
+    /// `scene` is the request's ([`request_scene`]).
+    fn try_confirm(&self, req: &PlanRequest, scene: &Scene, planner: &str, started: Instant, waited: std::time::Duration) -> Confirmation {
         let Some(tracked) = req.tracked.as_ref().filter(|_| self.opts.confirm) else {
             return Confirmation::NotOffered;
         };
-        let scene = request_scene(&self.opts.scene, req);
-        match confirm_tracked(&self.world, &scene, req, tracked) {
+        match confirm_tracked(&self.world, scene, req, tracked) {
             Ok(()) => {
                 self.stats.confirmed.fetch_add(1, Ordering::Relaxed);
                 let msg = PlanMsg {
