@@ -4,7 +4,10 @@
 //!    (QoS 1) to the planning service (Hybrid A* on SS, in this process) through the broker and
 //!    waits for the plan; the overhead is the round trip minus the plan's `planning_ms` — the
 //!    broker hops, JSON, the queue and the thread hand-offs. Target p99 <= 5 ms.
-//! 2. **Control-loop jitter**: the onboard loop (`rstp_onboard::run::run_vehicle`, 50 Hz, the
+//! 2. **Confirmation round trip**: the same with the first plan's trajectory offered back as the
+//!    tracked one (`PlanRequest::tracked`): request to confirmation, the check included (the
+//!    car's plan freshness while it drives a trajectory that stays safe).
+//! 3. **Control-loop jitter**: the onboard loop (`rstp_onboard::run::run_vehicle`, 50 Hz, the
 //!    simulated car) driving SS through the same broker; lateness of each tick against its
 //!    schedule.
 //!
@@ -58,6 +61,24 @@ fn start_broker(dir: &std::path::Path) -> anyhow::Result<(u16, Option<KillOnDrop
     }
 }
 
+/// Publishes `req` and waits for its answer; returns it and the round trip (ms).
+fn round_trip(client: &Client, conn: &mut rumqttc::v5::Connection, req: &PlanRequest) -> anyhow::Result<(PlanMsg, f64)> {
+    let sent = Instant::now();
+    client.publish(wire::topic(&req.vehicle, Channel::Request), QoS::AtLeastOnce, false, wire::encode(req))?;
+    loop {
+        match conn.recv_timeout(Duration::from_secs(10)) {
+            Ok(Ok(Event::Incoming(Packet::Publish(p)))) => {
+                let m: PlanMsg = wire::decode(&p.payload)?;
+                if m.request_id == req.request_id {
+                    return Ok((m, sent.elapsed().as_secs_f64() * 1e3));
+                }
+            }
+            Ok(Ok(_)) => {}
+            other => anyhow::bail!("waiting for plan {}: {other:?}", req.request_id),
+        }
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     // `cargo bench` passes --bench; nothing to parse.
     let n: usize = std::env::var("RSTP_BENCH_N").ok().and_then(|s| s.parse().ok()).unwrap_or(300);
@@ -99,7 +120,8 @@ fn main() -> anyhow::Result<()> {
         }
     }
     std::thread::sleep(Duration::from_millis(500)); // the service subscribes
-    let (mut overhead, mut round_trip, mut planning) = (vec![], vec![], vec![]);
+    let (mut overhead, mut round_trips, mut planning) = (vec![], vec![], vec![]);
+    let mut last: Option<PlanMsg> = None;
     for i in 0..(n + 20) {
         let req = PlanRequest {
             v: 1,
@@ -114,27 +136,14 @@ fn main() -> anyhow::Result<()> {
             composition: None,
             tracked: None,
         };
-        let sent = Instant::now();
-        client.publish(wire::topic("bench", Channel::Request), QoS::AtLeastOnce, false, wire::encode(&req))?;
-        let plan = loop {
-            match conn.recv_timeout(Duration::from_secs(10)) {
-                Ok(Ok(Event::Incoming(Packet::Publish(p)))) => {
-                    let m: PlanMsg = wire::decode(&p.payload)?;
-                    if m.request_id == req.request_id {
-                        break m;
-                    }
-                }
-                Ok(Ok(_)) => {}
-                other => anyhow::bail!("waiting for plan {}: {other:?}", req.request_id),
-            }
-        };
-        let rt_ms = sent.elapsed().as_secs_f64() * 1e3;
+        let (plan, rt_ms) = round_trip(&client, &mut conn, &req)?;
         if i >= 20 {
             // The first 20 warm up (connections, caches).
-            round_trip.push(rt_ms);
+            round_trips.push(rt_ms);
             planning.push(plan.planning_ms);
             overhead.push(rt_ms - plan.planning_ms);
         }
+        last = Some(plan);
     }
     println!("broker: {broker_name} on 127.0.0.1:{port}, {n} requests (Hybrid A* on SS from its start)");
     println!(
@@ -145,10 +154,46 @@ fn main() -> anyhow::Result<()> {
     );
     println!(
         "  round trip p50 {:.3} ms, p99 {:.3} ms; planning p50 {:.3} ms, p99 {:.3} ms",
-        pct(&mut round_trip.clone(), 50.0),
-        pct(&mut round_trip, 99.0),
+        pct(&mut round_trips.clone(), 50.0),
+        pct(&mut round_trips, 99.0),
         pct(&mut planning.clone(), 50.0),
         pct(&mut planning, 99.0)
+    );
+
+    // Confirmations of the last plan's trajectory.
+    let first = last.ok_or_else(|| anyhow::anyhow!("no plan"))?;
+    anyhow::ensure!(first.status == wire::PlanStatus::Ok, "the plan to confirm is a stop: {:?}", first.reason);
+    let tracked = wire::TrackedPlan { plan_id: first.plan_id.clone(), trajectory: first.trajectory.clone() };
+    let (mut confirm_rt, mut check) = (vec![], vec![]);
+    for i in 0..(n + 20) {
+        let req = PlanRequest {
+            v: 1,
+            vehicle: "bench".into(),
+            request_id: (n + 20 + i) as u64 + 1,
+            stamp: wire::now_stamp(),
+            scene: scene.name.clone(),
+            pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
+            start_stamp: None,
+            goal: None,
+            obstacles: vec![],
+            composition: None,
+            tracked: Some(tracked.clone()),
+        };
+        let (m, rt_ms) = round_trip(&client, &mut conn, &req)?;
+        anyhow::ensure!(m.confirms.as_deref() == Some(first.plan_id.as_str()), "not a confirmation: {m:?}");
+        if i >= 20 {
+            confirm_rt.push(rt_ms);
+            check.push(m.planning_ms);
+        }
+    }
+    println!(
+        "request -> confirmation round trip ({} points): p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms; the check p50 {:.3} ms, p99 {:.3} ms",
+        tracked.trajectory.len(),
+        pct(&mut confirm_rt.clone(), 50.0),
+        pct(&mut confirm_rt.clone(), 99.0),
+        pct(&mut confirm_rt, 100.0),
+        pct(&mut check.clone(), 50.0),
+        pct(&mut check, 99.0)
     );
     drop(client);
 
