@@ -744,16 +744,12 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     latest_obstacles.as_ref().filter(|m| stamp - m.stamp < 1.0).map(|m| m.obstacles.clone()).unwrap_or_default()
                 });
                 let tracked = active.as_ref().filter(|_| reason.is_none()).and_then(|a| {
-                    remainder(
-                        a,
-                        t_run + lead_s,
-                        opts.offer_cross_track_m,
-                        opts.offer_along_track_m,
-                    )
-                    .map(|trajectory| wire::TrackedPlan {
-                        plan_id: a.plan_id.clone(),
-                        trajectory,
-                    })
+                    let r = remainder(a, t_run + lead_s, opts.offer_cross_track_m, opts.offer_along_track_m);
+                    if r.is_none() {
+                        let st = a.tracker.status();
+                        debug!(%vehicle, cross_track = st.cross_track_error, along_track = st.along_track_error, done = a.tracker.is_done(), "tracked trajectory not offered");
+                    }
+                    r.map(|trajectory| wire::TrackedPlan { plan_id: a.plan_id.clone(), trajectory })
                 });
                 let req = PlanRequest {
                     v: wire::VERSION,
