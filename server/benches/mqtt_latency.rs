@@ -120,22 +120,24 @@ fn main() -> anyhow::Result<()> {
         }
     }
     std::thread::sleep(Duration::from_millis(500)); // the service subscribes
+    // Request `id` from the SS start, stamped now.
+    let request = |id: u64, tracked: Option<wire::TrackedPlan>| PlanRequest {
+        v: 1,
+        vehicle: "bench".into(),
+        request_id: id,
+        stamp: wire::now_stamp(),
+        scene: scene.name.clone(),
+        pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
+        start_stamp: None,
+        goal: None,
+        obstacles: vec![],
+        composition: None,
+        tracked,
+    };
     let (mut overhead, mut round_trips, mut planning) = (vec![], vec![], vec![]);
     let mut last: Option<PlanMsg> = None;
     for i in 0..(n + 20) {
-        let req = PlanRequest {
-            v: 1,
-            vehicle: "bench".into(),
-            request_id: i as u64 + 1,
-            stamp: wire::now_stamp(),
-            scene: scene.name.clone(),
-            pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
-            start_stamp: None,
-            goal: None,
-            obstacles: vec![],
-            composition: None,
-            tracked: None,
-        };
+        let req = request(i as u64 + 1, None);
         let (plan, rt_ms) = round_trip(&client, &mut conn, &req)?;
         if i >= 20 {
             // The first 20 warm up (connections, caches).
@@ -166,19 +168,7 @@ fn main() -> anyhow::Result<()> {
     let tracked = wire::TrackedPlan { plan_id: first.plan_id.clone(), trajectory: first.trajectory.clone() };
     let (mut confirm_rt, mut check) = (vec![], vec![]);
     for i in 0..(n + 20) {
-        let req = PlanRequest {
-            v: 1,
-            vehicle: "bench".into(),
-            request_id: (n + 20 + i) as u64 + 1,
-            stamp: wire::now_stamp(),
-            scene: scene.name.clone(),
-            pose: WirePose { x: start.x, y: start.y, yaw: start.yaw, speed: 0.0 },
-            start_stamp: None,
-            goal: None,
-            obstacles: vec![],
-            composition: None,
-            tracked: Some(tracked.clone()),
-        };
+        let req = request((n + 20 + i) as u64 + 1, Some(tracked.clone()));
         let (m, rt_ms) = round_trip(&client, &mut conn, &req)?;
         anyhow::ensure!(m.confirms.as_deref() == Some(first.plan_id.as_str()), "not a confirmation: {m:?}");
         if i >= 20 {
