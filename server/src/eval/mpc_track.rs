@@ -1,17 +1,16 @@
 //! Tracking a plan with the paper's MPC (server::mpc, eq. (mpc) with gamma = 0: reference
 //! tracking), for the kinematic-feasibility metric.
 //!
-//! The same receding-horizon loop as `mpc::run_closed_loop_at` (one reference speed, gear segment
-//! by gear segment, the same stall and goal tests), except that the executed states are kept
-//! whatever the outcome, so a run that stalls or collides still gives a tracking error. The plan's
+//! The demonstrations' receding-horizon loop (`mpc::drive`: one reference speed, gear segment by
+//! gear segment, the same stall and goal tests), which keeps the executed states whatever the
+//! outcome, so a run that stalls or collides still gives a tracking error. The plan's
 //! trajectory becomes a [`ReferencePath`] with the gear of each point taken from the direction of
 //! motion that reaches it.
 
-use crate::mpc::{ArcPath, Mpc, MpcProblem, MpcSettings};
+use crate::mpc::{drive, CollisionWith, DemoFailure, MpcSettings};
 use crate::reference_path::{Gear, PathPoint, ReferencePath};
-use rstp_proto::geometry::{Obstacles, StaticWorld};
-use rstp_proto::kinematics::step;
-use rstp_proto::{Control, Scene, State, Trajectory};
+use rstp_proto::geometry::StaticWorld;
+use rstp_proto::{Scene, State, Trajectory};
 use serde::Serialize;
 
 /// How an MPC tracking run ended.
@@ -73,94 +72,32 @@ pub fn trajectory_to_path(traj: &Trajectory) -> ReferencePath {
     ReferencePath { points }
 }
 
-/// Track `traj` from its first point at rest with the MPC at reference speed `v_ref`.
+/// Track `traj` from its first point at rest with the MPC at reference speed `v_ref`
+/// (`mpc::drive`, the demonstrations' loop; collisions checked per `settings.collision_check`).
 pub fn track(scene: &Scene, world: &StaticWorld, traj: &Trajectory, settings: &MpcSettings, v_ref: f64, max_time: f64) -> MpcTrack {
     let ts = settings.ts;
-    let invalid = |states: Vec<State>| MpcTrack { outcome: MpcOutcome::Invalid, states, ts, min_clearance: f64::NAN };
-    let Some(first) = traj.points.first() else { return invalid(Vec::new()) };
+    let Some(first) = traj.points.first() else {
+        return MpcTrack { outcome: MpcOutcome::Invalid, states: Vec::new(), ts, min_clearance: f64::NAN };
+    };
     let start = State::from_pose(first.pose(), 0.0);
     let path = trajectory_to_path(traj);
-    let segments = path.segments();
-    if segments.is_empty() || path.points.len() < 2 {
-        return invalid(vec![start]);
+    if path.points.len() < 2 {
+        return MpcTrack { outcome: MpcOutcome::Invalid, states: vec![start], ts, min_clearance: f64::NAN };
     }
-    let vehicle = &scene.vehicle;
-    let Ok(mut mpc) = Mpc::new(settings.clone(), vehicle, scene.bounds) else { return invalid(vec![start]) };
-    let obstacles = Obstacles::new(world, &scene.obstacles);
-    let cap = settings.clearance_cap;
-    let mut states = vec![start];
-    let mut min_clearance = f64::INFINITY;
-    let check = |s: &State, t: f64, min_c: &mut f64| -> Option<MpcOutcome> {
-        let pose = s.pose();
-        let sc = world.clearance(vehicle, &pose, cap);
-        let bc = obstacles.box_clearance(vehicle, &pose, t, cap);
-        *min_c = min_c.min(sc).min(bc);
-        if sc <= 0.0 {
-            Some(MpcOutcome::CollisionStatic)
-        } else if bc <= 0.0 {
-            Some(MpcOutcome::CollisionMoving)
-        } else {
-            None
-        }
+    let run = drive(scene, world, start, &path, settings, &scene.obstacles, max_time, v_ref);
+    let outcome = match &run.result {
+        Ok(()) => MpcOutcome::Goal,
+        Err(DemoFailure::Collision { with: CollisionWith::StaticMap, .. }) => MpcOutcome::CollisionStatic,
+        Err(DemoFailure::Collision { with: CollisionWith::MovingBox, .. }) => MpcOutcome::CollisionMoving,
+        Err(DemoFailure::GoalNotReached { .. }) => MpcOutcome::EndNotGoal,
+        Err(DemoFailure::Stalled { .. }) => MpcOutcome::Stalled,
+        Err(DemoFailure::Timeout { .. }) => MpcOutcome::Timeout,
+        Err(DemoFailure::SolverFailed { .. }) => MpcOutcome::SolverFailed,
+        Err(DemoFailure::Invalid(_)) => MpcOutcome::Invalid,
     };
-    let done = |outcome, states, min_clearance| MpcTrack { outcome, states, ts, min_clearance };
-    if let Some(o) = check(&start, 0.0, &mut min_clearance) {
-        return done(o, states, min_clearance);
-    }
-    let n_steps_max = (max_time / ts).ceil().max(0.0) as usize;
-    let goal = scene.goal;
-    let goal_test = |s: &State| settings.at_goal(s, &goal);
-    let mut state = start;
-    let mut prev_u = Control::default();
-    for (si, seg) in segments.iter().enumerate() {
-        let last_segment = si + 1 == segments.len();
-        let Ok(arc) = ArcPath::new(seg) else { return done(MpcOutcome::Invalid, states, min_clearance) };
-        let gear = seg.last().map(|p| p.gear).unwrap_or(Gear::Forward);
-        let v_signed = gear.sign() * v_ref;
-        let end = arc.end();
-        let mut hint: Option<f64> = None;
-        let mut warm: Option<Vec<Control>> = None;
-        let mut stalled = 0usize;
-        loop {
-            let to_end = (state.x - end.x).hypot(state.y - end.y);
-            let at_rest = state.v.abs() <= settings.rest_speed;
-            let at_end = to_end <= settings.segment_end_tolerance && at_rest;
-            if last_segment && goal_test(&state) {
-                return done(MpcOutcome::Goal, states, min_clearance);
-            }
-            if at_end && !last_segment {
-                break;
-            }
-            stalled = if at_rest { stalled + 1 } else { 0 };
-            if stalled > settings.stall_steps {
-                let o = if at_end { MpcOutcome::EndNotGoal } else { MpcOutcome::Stalled };
-                return done(o, states, min_clearance);
-            }
-            let k = states.len() - 1;
-            if k >= n_steps_max {
-                return done(MpcOutcome::Timeout, states, min_clearance);
-            }
-            let s_cur = arc.project(state.x, state.y, hint.map(|h| (h, 0.5, 1.0)));
-            hint = Some(s_cur);
-            let problem = MpcProblem { state, previous_control: prev_u, reference: seg, s_cur, v_ref: v_signed, obstacles: &[] };
-            let sol = match mpc.solve(&problem, warm.as_deref()) {
-                Ok(s) => s,
-                Err(_) => return done(MpcOutcome::SolverFailed, states, min_clearance),
-            };
-            let Some(&u) = sol.controls.first() else { return done(MpcOutcome::SolverFailed, states, min_clearance) };
-            state = step(&state, &u, ts, vehicle.wheelbase);
-            prev_u = u;
-            let mut shifted: Vec<Control> = sol.controls[1..].to_vec();
-            shifted.push(*sol.controls.last().unwrap_or(&u));
-            warm = Some(shifted);
-            states.push(state);
-            if let Some(o) = check(&state, (k + 1) as f64 * ts, &mut min_clearance) {
-                return done(o, states, min_clearance);
-            }
-        }
-    }
-    // Every segment ended at rest without the goal test passing.
-    done(MpcOutcome::EndNotGoal, states, min_clearance)
+    // No state checked (refused before the start): no clearance.
+    let min_clearance = if run.static_clearance.is_empty() { f64::NAN } else { run.min_clearance() };
+    MpcTrack { outcome, min_clearance, states: run.states, ts }
 }
 
 /// Cross-track error of each state to the polyline of `traj` (m): the distance to the nearest

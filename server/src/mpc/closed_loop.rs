@@ -179,6 +179,117 @@ pub fn run_closed_loop_at(
     v_ref: f64,
 ) -> Result<Demonstration, DemoFailure> {
     let tic = std::time::Instant::now();
+    let world = StaticWorld::new(&scene.map).map_err(|e| DemoFailure::Invalid(e.to_string()))?;
+    let run = drive(scene, &world, start, path, settings, obstacles, max_time, v_ref);
+    run.result?;
+    let n = run.solves.max(1) as f64;
+    Ok(Demonstration {
+        states: run.states,
+        controls: run.controls,
+        ts: settings.ts,
+        v_ref,
+        attempts: 1,
+        segment_ends: run.segment_ends,
+        static_clearance: run.static_clearance,
+        box_clearance: run.box_clearance,
+        mean_solve_time: run.solve_time_sum / n,
+        max_solve_time: run.solve_time_max,
+        mean_iterations: run.iterations as f64 / n,
+        unconverged_solves: run.unconverged,
+        max_constraint_violation: run.max_violation,
+        total_time: tic.elapsed().as_secs_f64(),
+    })
+}
+
+/// What one drive along a path produced, whatever its outcome: the executed states are kept when
+/// the run fails (the evaluation's tracking error needs them, `eval::mpc_track`).
+#[derive(Debug, Clone)]
+pub struct Drive {
+    /// `Ok` when the car came to rest at the scene goal.
+    pub result: Result<(), DemoFailure>,
+    /// The true states every `ts`, starting with the start state.
+    pub states: Vec<State>,
+    /// `controls[k]` takes `states[k]` to `states[k + 1]`.
+    pub controls: Vec<Control>,
+    /// Index into `states` where each gear segment was finished.
+    pub segment_ends: Vec<usize>,
+    /// Clearance (m, capped) to the static map and to the moving boxes, per state checked.
+    pub static_clearance: Vec<f64>,
+    pub box_clearance: Vec<f64>,
+    /// MPC solves, their summed and longest wall-clock time (s), PANOC iterations, solves that hit
+    /// an iteration cap, the largest state-bound violation.
+    pub solves: usize,
+    pub solve_time_sum: f64,
+    pub solve_time_max: f64,
+    pub iterations: usize,
+    pub unconverged: usize,
+    pub max_violation: f64,
+}
+
+impl Drive {
+    /// The smallest clearance to the map or a box over the states checked (m, capped; infinite
+    /// when none was checked).
+    pub fn min_clearance(&self) -> f64 {
+        self.static_clearance.iter().chain(&self.box_clearance).fold(f64::INFINITY, |a, &b| a.min(b))
+    }
+}
+
+/// The receding-horizon loop at reference speed `v_ref`, gear segment by gear segment, from
+/// `start` on `path`. `obstacles` are predicted into the cost when `gamma > 0` and collision-checked
+/// per `settings.collision_check`; `max_time` bounds the run (simulated seconds).
+#[allow(clippy::too_many_arguments)]
+pub fn drive(
+    scene: &Scene,
+    world: &StaticWorld,
+    start: State,
+    path: &ReferencePath,
+    settings: &MpcSettings,
+    obstacles: &[MovingBox],
+    max_time: f64,
+    v_ref: f64,
+) -> Drive {
+    let mut rec = Recorder {
+        settings,
+        vehicle: &scene.vehicle,
+        world,
+        boxes: obstacles,
+        states: vec![start],
+        controls: Vec::new(),
+        static_clearance: Vec::new(),
+        box_clearance: Vec::new(),
+    };
+    let mut run = Drive {
+        result: Ok(()),
+        states: Vec::new(),
+        controls: Vec::new(),
+        segment_ends: Vec::new(),
+        static_clearance: Vec::new(),
+        box_clearance: Vec::new(),
+        solves: 0,
+        solve_time_sum: 0.0,
+        solve_time_max: 0.0,
+        iterations: 0,
+        unconverged: 0,
+        max_violation: 0.0,
+    };
+    let result = drive_into(scene, start, path, settings, obstacles, max_time, v_ref, &mut rec, &mut run);
+    run.result = result;
+    let Recorder { states, controls, static_clearance, box_clearance, .. } = rec;
+    Drive { states, controls, static_clearance, box_clearance, ..run }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive_into(
+    scene: &Scene,
+    start: State,
+    path: &ReferencePath,
+    settings: &MpcSettings,
+    obstacles: &[MovingBox],
+    max_time: f64,
+    v_ref: f64,
+    rec: &mut Recorder<'_>,
+    run: &mut Drive,
+) -> Result<(), DemoFailure> {
     if !(v_ref.is_finite() && v_ref > 0.0) {
         return Err(DemoFailure::Invalid(format!(
             "v_ref must be positive, got {v_ref}"
@@ -193,35 +304,19 @@ pub fn run_closed_loop_at(
     if segments.is_empty() {
         return Err(DemoFailure::Invalid("the reference path is empty".into()));
     }
-    let world = StaticWorld::new(&scene.map).map_err(|e| DemoFailure::Invalid(e.to_string()))?;
     let vehicle = &scene.vehicle;
     let mut mpc = Mpc::new(settings.clone(), vehicle, scene.bounds)
         .map_err(|e| DemoFailure::Invalid(e.to_string()))?;
     let ts = settings.ts;
     let n_steps_max = (max_time / ts).ceil().max(0.0) as usize;
-
-    let mut rec = Recorder {
-        settings,
-        vehicle,
-        world: &world,
-        boxes: obstacles,
-        states: vec![start],
-        controls: Vec::new(),
-        static_clearance: Vec::new(),
-        box_clearance: Vec::new(),
-    };
     rec.check(0)?;
 
     let mut state = start;
     let mut prev_u = Control::default();
-    let mut segment_ends = Vec::new();
-    let (mut solve_sum, mut solve_max, mut iter_sum, mut n_solves, mut unconverged) =
-        (0.0, 0.0f64, 0usize, 0usize, 0usize);
-    let mut max_violation: f64 = 0.0;
     let goal = scene.goal;
     let goal_test = |s: &State| settings.at_goal(s, &goal);
 
-    'segments: for (si, seg) in segments.iter().enumerate() {
+    for (si, seg) in segments.iter().enumerate() {
         let last_segment = si + 1 == segments.len();
         let arc = ArcPath::new(seg).map_err(|e| DemoFailure::Invalid(e.to_string()))?;
         // Points are labelled with the gear that reaches them; the first point of a later segment
@@ -237,11 +332,11 @@ pub fn run_closed_loop_at(
             let at_rest = state.v.abs() <= settings.rest_speed;
             let at_end = to_end <= settings.segment_end_tolerance && at_rest;
             if last_segment && goal_test(&state) {
-                segment_ends.push(rec.states.len() - 1);
-                break 'segments;
+                run.segment_ends.push(rec.states.len() - 1);
+                return Ok(());
             }
             if at_end && !last_segment {
-                segment_ends.push(rec.states.len() - 1);
+                run.segment_ends.push(rec.states.len() - 1);
                 break;
             }
             stalled = if at_rest { stalled + 1 } else { 0 };
@@ -283,12 +378,12 @@ pub fn run_closed_loop_at(
                 .solve(&problem, warm.as_deref())
                 .map_err(|error| DemoFailure::SolverFailed { t, error })?;
             let secs = sol.solve_time.as_secs_f64();
-            solve_sum += secs;
-            solve_max = solve_max.max(secs);
-            iter_sum += sol.iterations;
-            n_solves += 1;
-            unconverged += usize::from(!sol.converged);
-            max_violation = max_violation.max(sol.max_violation);
+            run.solve_time_sum += secs;
+            run.solve_time_max = run.solve_time_max.max(secs);
+            run.iterations += sol.iterations;
+            run.solves += 1;
+            run.unconverged += usize::from(!sol.converged);
+            run.max_violation = run.max_violation.max(sol.max_violation);
             let Some(&u) = sol.controls.first() else {
                 return Err(DemoFailure::SolverFailed {
                     t,
@@ -316,38 +411,11 @@ pub fn run_closed_loop_at(
             rec.check(k + 1)?;
         }
     }
-
-    let mean = if n_solves > 0 {
-        solve_sum / n_solves as f64
-    } else {
-        0.0
-    };
-    let Recorder {
-        states,
-        controls,
-        static_clearance,
-        box_clearance,
-        ..
-    } = rec;
-    Ok(Demonstration {
-        states,
-        controls,
-        ts,
-        v_ref,
-        attempts: 1,
-        segment_ends,
-        static_clearance,
-        box_clearance,
-        mean_solve_time: mean,
-        max_solve_time: solve_max,
-        mean_iterations: if n_solves > 0 {
-            iter_sum as f64 / n_solves as f64
-        } else {
-            0.0
-        },
-        unconverged_solves: unconverged,
-        max_constraint_violation: max_violation,
-        total_time: tic.elapsed().as_secs_f64(),
+    // Unreachable in practice: the last segment ends only at the goal or with a failure.
+    Err(DemoFailure::GoalNotReached {
+        distance: (state.x - goal.x).hypot(state.y - goal.y),
+        yaw_error: wrap_angle(state.yaw - goal.yaw).abs(),
+        speed: state.v.abs(),
     })
 }
 

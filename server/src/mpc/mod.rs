@@ -55,7 +55,7 @@ mod ipopt_check;
 mod tests;
 
 pub use closed_loop::{
-    predict_obstacles, run_closed_loop, run_closed_loop_at, CollisionWith, DemoFailure,
+    drive, predict_obstacles, run_closed_loop, run_closed_loop_at, CollisionWith, DemoFailure, Drive,
     Demonstration,
 };
 pub use reference::{ArcPath, ArcPathError};

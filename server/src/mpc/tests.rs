@@ -2,6 +2,7 @@
 
 use super::*;
 use crate::reference_path::{Gear, ReferencePath};
+use rstp_proto::geometry::StaticWorld;
 use rstp_proto::map::StaticMap;
 use rstp_proto::scene::Bounds;
 use rstp_proto::{MovingBox, Scene};
@@ -272,6 +273,14 @@ fn collision_with_the_static_map_is_reported() {
         "{err}"
     );
     assert_eq!(err.reason(), "collision_static");
+    // The drive keeps what was executed up to the collision (the evaluation's tracking error).
+    let world = StaticWorld::new(&scene.map).unwrap();
+    let run = drive(&scene, &world, State::new(0.0, 0.0, 0.0, 0.0), &path, &settings, &[], 30.0, 1.1);
+    assert!(matches!(run.result, Err(DemoFailure::Collision { with: CollisionWith::StaticMap, .. })));
+    assert!(run.states.len() > 5 && run.states.len() == run.controls.len() + 1);
+    assert_eq!(run.static_clearance.len(), run.states.len());
+    assert!(run.min_clearance() <= 0.0 && run.static_clearance[..run.states.len() - 1].iter().all(|&c| c > 0.0));
+    assert!(run.states.last().unwrap().x > 0.5);
 }
 
 #[test]
