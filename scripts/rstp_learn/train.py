@@ -13,7 +13,8 @@ Run folder (config "out", default out/runs/<name>):
 
 Recipe: Adam lr 2e-4, batch 64, eps-prediction MSE with weight 0 at the inpainted first and last
 states, condition dropout 0.2 (conditional models), EMA 0.995 updated every step from `ema_start`
-on (a copy of the model before). Every random draw of the loop comes from one CPU torch.Generator
+on (a copy of the model before); optionally (`train.cooldown_steps`, `--cooldown`) the lr decays
+linearly to `train.cooldown_lr` over the run's last steps. Every random draw of the loop comes from one CPU torch.Generator
 seeded with the seed, saved in the checkpoint: a resumed run is bit-exact on CPU.
 """
 from __future__ import annotations
@@ -301,6 +302,17 @@ class Trainer:
             for be, bm in zip(self.ema.buffers(), self.model.buffers()):
                 be.copy_(bm)
 
+    def lr_at(self, step: int) -> float:
+        """Adam's learning rate for the update that makes step `step + 1`: `lr`, and over the last
+        `cooldown_steps` of the run's `steps` a linear decay to `cooldown_lr` (a function of the step
+        alone, so a resumed run takes the same updates)."""
+        tc = self.tc
+        n = tc.cooldown_steps
+        if n <= 0:
+            return tc.lr
+        f = min(max((step + 1 - (tc.steps - n)) / n, 0.0), 1.0)
+        return tc.lr + (tc.cooldown_lr - tc.lr) * f
+
     def train_step(self) -> float:
         self.model.train()
         x0, cond, time_, noise, mask = sample_training_batch(
@@ -314,6 +326,8 @@ class Trainer:
                               weights=w)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr_at(self.step)
         self.opt.step()
         self.step += 1
         self._ema_update()
@@ -375,6 +389,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
     ap.add_argument("--checkpoint-every", type=int, help="override train.checkpoint_every")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    ap.add_argument("--cooldown", type=int, help="override train.cooldown_steps: the last N steps of --steps "
+                    "decay the lr linearly to train.cooldown_lr")
+    ap.add_argument("--cooldown-lr", type=float, help="override train.cooldown_lr")
     ap.add_argument("--init-from", help="warm start from this checkpoint's weights where they match (new "
                     "layers keep their initialisation, fresh optimizer); ignored when --resume finds a checkpoint")
     ap.add_argument("--threads", type=int,
@@ -393,6 +410,10 @@ def main(argv=None) -> int:
         run.out = a.out
     if a.checkpoint_every:
         run.train.checkpoint_every = a.checkpoint_every
+    if a.cooldown is not None:
+        run.train.cooldown_steps = a.cooldown
+    if a.cooldown_lr is not None:
+        run.train.cooldown_lr = a.cooldown_lr
     ck = train(run, resume=a.resume, device=a.device, progress=not a.no_progress, init_from=a.init_from)
     print(ck)
     return 0

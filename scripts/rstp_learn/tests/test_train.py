@@ -100,3 +100,21 @@ def test_init_from_warm_starts_a_model_with_the_endpoint_embedding(tmp_path, tin
     with pytest.raises(SystemExit):   # a model without the head cannot take the new run's weights
         Trainer(tiny_run(tiny_dataset, tmp_path / "back", steps=6), torch.device("cpu"), progress=False,
                 init_from=str(latest_checkpoint(tmp_path / "new")))
+
+
+def test_cooldown_decays_the_lr_linearly_over_the_last_steps_and_resumes_exactly(tmp_path, tiny_dataset):
+    run = tiny_run(tiny_dataset, tmp_path / "c", steps=10, cooldown_steps=4, cooldown_lr=1e-5)
+    tr = Trainer(run, torch.device("cpu"), progress=False)
+    lrs = [tr.lr_at(s) for s in range(10)]
+    assert lrs[:6] == [run.train.lr] * 6
+    assert lrs[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(lrs[5:], lrs[6:]))
+    tr.fit(7)
+    assert tr.opt.param_groups[0]["lr"] == pytest.approx(tr.lr_at(6))
+    again = Trainer(run, torch.device("cpu"), resume=True, progress=False)
+    again.fit()
+    straight = Trainer(tiny_run(tiny_dataset, tmp_path / "d", steps=10, cooldown_steps=4, cooldown_lr=1e-5),
+                       torch.device("cpu"), progress=False)
+    straight.fit()
+    for a, b in zip(straight.model.state_dict().values(), again.model.state_dict().values()):
+        assert torch.equal(a, b)
