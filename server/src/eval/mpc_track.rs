@@ -96,8 +96,8 @@ pub fn track(scene: &Scene, world: &StaticWorld, traj: &Trajectory, settings: &M
         Err(DemoFailure::Invalid(_)) => MpcOutcome::Invalid,
     };
     // No state checked (refused before the start): no clearance.
-    let min_clearance = if run.static_clearance.is_empty() { f64::NAN } else { run.min_clearance() };
-    MpcTrack { outcome, min_clearance, states: run.states, ts }
+    let min_clearance = if run.run.static_clearance.is_empty() { f64::NAN } else { run.min_clearance() };
+    MpcTrack { outcome, min_clearance, states: run.run.states, ts }
 }
 
 /// Cross-track error of each state to the polyline of `traj` (m): the distance to the nearest

@@ -178,59 +178,28 @@ pub fn run_closed_loop_at(
     max_time: f64,
     v_ref: f64,
 ) -> Result<Demonstration, DemoFailure> {
-    let tic = std::time::Instant::now();
     let world = StaticWorld::new(&scene.map).map_err(|e| DemoFailure::Invalid(e.to_string()))?;
-    let run = drive(scene, &world, start, path, settings, obstacles, max_time, v_ref);
-    run.result?;
-    let n = run.solves.max(1) as f64;
-    Ok(Demonstration {
-        states: run.states,
-        controls: run.controls,
-        ts: settings.ts,
-        v_ref,
-        attempts: 1,
-        segment_ends: run.segment_ends,
-        static_clearance: run.static_clearance,
-        box_clearance: run.box_clearance,
-        mean_solve_time: run.solve_time_sum / n,
-        max_solve_time: run.solve_time_max,
-        mean_iterations: run.iterations as f64 / n,
-        unconverged_solves: run.unconverged,
-        max_constraint_violation: run.max_violation,
-        total_time: tic.elapsed().as_secs_f64(),
-    })
+    let Drive { result, run } = drive(scene, &world, start, path, settings, obstacles, max_time, v_ref);
+    result.map(|()| run)
 }
 
-/// What one drive along a path produced, whatever its outcome: the executed states are kept when
-/// the run fails (the evaluation's tracking error needs them, `eval::mpc_track`).
+/// One drive along a path, whatever its outcome: the executed states are kept when the run fails
+/// (the evaluation's tracking error needs them, `eval::mpc_track`).
 #[derive(Debug, Clone)]
 pub struct Drive {
     /// `Ok` when the car came to rest at the scene goal.
     pub result: Result<(), DemoFailure>,
-    /// The true states every `ts`, starting with the start state.
-    pub states: Vec<State>,
-    /// `controls[k]` takes `states[k]` to `states[k + 1]`.
-    pub controls: Vec<Control>,
-    /// Index into `states` where each gear segment was finished.
-    pub segment_ends: Vec<usize>,
-    /// Clearance (m, capped) to the static map and to the moving boxes, per state checked.
-    pub static_clearance: Vec<f64>,
-    pub box_clearance: Vec<f64>,
-    /// MPC solves, their summed and longest wall-clock time (s), PANOC iterations, solves that hit
-    /// an iteration cap, the largest state-bound violation.
-    pub solves: usize,
-    pub solve_time_sum: f64,
-    pub solve_time_max: f64,
-    pub iterations: usize,
-    pub unconverged: usize,
-    pub max_violation: f64,
+    /// What was executed, up to the failure if there was one (`attempts` = 1; the clearances of
+    /// the states checked).
+    pub run: Demonstration,
 }
 
 impl Drive {
     /// The smallest clearance to the map or a box over the states checked (m, capped; infinite
     /// when none was checked).
     pub fn min_clearance(&self) -> f64 {
-        self.static_clearance.iter().chain(&self.box_clearance).fold(f64::INFINITY, |a, &b| a.min(b))
+        let r = &self.run;
+        r.static_clearance.iter().chain(&r.box_clearance).fold(f64::INFINITY, |a, &b| a.min(b))
     }
 }
 
@@ -248,34 +217,39 @@ pub fn drive(
     max_time: f64,
     v_ref: f64,
 ) -> Drive {
+    let tic = std::time::Instant::now();
     let mut rec = Recorder {
         settings,
         vehicle: &scene.vehicle,
         world,
         boxes: obstacles,
-        states: vec![start],
-        controls: Vec::new(),
-        static_clearance: Vec::new(),
-        box_clearance: Vec::new(),
-    };
-    let mut run = Drive {
-        result: Ok(()),
-        states: Vec::new(),
-        controls: Vec::new(),
-        segment_ends: Vec::new(),
-        static_clearance: Vec::new(),
-        box_clearance: Vec::new(),
+        run: Demonstration {
+            states: vec![start],
+            controls: Vec::new(),
+            ts: settings.ts,
+            v_ref,
+            attempts: 1,
+            segment_ends: Vec::new(),
+            static_clearance: Vec::new(),
+            box_clearance: Vec::new(),
+            mean_solve_time: 0.0,
+            max_solve_time: 0.0,
+            mean_iterations: 0.0,
+            unconverged_solves: 0,
+            max_constraint_violation: 0.0,
+            total_time: 0.0,
+        },
         solves: 0,
         solve_time_sum: 0.0,
-        solve_time_max: 0.0,
         iterations: 0,
-        unconverged: 0,
-        max_violation: 0.0,
     };
-    let result = drive_into(scene, start, path, settings, obstacles, max_time, v_ref, &mut rec, &mut run);
-    run.result = result;
-    let Recorder { states, controls, static_clearance, box_clearance, .. } = rec;
-    Drive { states, controls, static_clearance, box_clearance, ..run }
+    let result = drive_into(scene, start, path, settings, obstacles, max_time, v_ref, &mut rec);
+    let Recorder { mut run, solves, solve_time_sum, iterations, .. } = rec;
+    let n = solves.max(1) as f64;
+    run.mean_solve_time = solve_time_sum / n;
+    run.mean_iterations = iterations as f64 / n;
+    run.total_time = tic.elapsed().as_secs_f64();
+    Drive { result, run }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -288,7 +262,6 @@ fn drive_into(
     max_time: f64,
     v_ref: f64,
     rec: &mut Recorder<'_>,
-    run: &mut Drive,
 ) -> Result<(), DemoFailure> {
     if !(v_ref.is_finite() && v_ref > 0.0) {
         return Err(DemoFailure::Invalid(format!(
@@ -332,11 +305,11 @@ fn drive_into(
             let at_rest = state.v.abs() <= settings.rest_speed;
             let at_end = to_end <= settings.segment_end_tolerance && at_rest;
             if last_segment && goal_test(&state) {
-                run.segment_ends.push(rec.states.len() - 1);
+                rec.run.segment_ends.push(rec.run.states.len() - 1);
                 return Ok(());
             }
             if at_end && !last_segment {
-                run.segment_ends.push(rec.states.len() - 1);
+                rec.run.segment_ends.push(rec.run.states.len() - 1);
                 break;
             }
             stalled = if at_rest { stalled + 1 } else { 0 };
@@ -349,12 +322,12 @@ fn drive_into(
                     });
                 }
                 return Err(DemoFailure::Stalled {
-                    t: rec.controls.len() as f64 * ts,
+                    t: rec.run.controls.len() as f64 * ts,
                     segment: si,
                     distance: to_end,
                 });
             }
-            let k = rec.controls.len();
+            let k = rec.run.controls.len();
             if k >= n_steps_max {
                 return Err(DemoFailure::Timeout { t: k as f64 * ts });
             }
@@ -378,12 +351,13 @@ fn drive_into(
                 .solve(&problem, warm.as_deref())
                 .map_err(|error| DemoFailure::SolverFailed { t, error })?;
             let secs = sol.solve_time.as_secs_f64();
-            run.solve_time_sum += secs;
-            run.solve_time_max = run.solve_time_max.max(secs);
-            run.iterations += sol.iterations;
-            run.solves += 1;
-            run.unconverged += usize::from(!sol.converged);
-            run.max_violation = run.max_violation.max(sol.max_violation);
+            rec.solves += 1;
+            rec.solve_time_sum += secs;
+            rec.iterations += sol.iterations;
+            let r = &mut rec.run;
+            r.max_solve_time = r.max_solve_time.max(secs);
+            r.unconverged_solves += usize::from(!sol.converged);
+            r.max_constraint_violation = r.max_constraint_violation.max(sol.max_violation);
             let Some(&u) = sol.controls.first() else {
                 return Err(DemoFailure::SolverFailed {
                     t,
@@ -406,8 +380,8 @@ fn drive_into(
                 cost = sol.cost,
                 "closed-loop step"
             );
-            rec.states.push(state);
-            rec.controls.push(u);
+            rec.run.states.push(state);
+            rec.run.controls.push(u);
             rec.check(k + 1)?;
         }
     }
@@ -425,22 +399,23 @@ struct Recorder<'a> {
     vehicle: &'a rstp_proto::Vehicle,
     world: &'a StaticWorld,
     boxes: &'a [MovingBox],
-    states: Vec<State>,
-    controls: Vec<Control>,
-    static_clearance: Vec<f64>,
-    box_clearance: Vec<f64>,
+    /// The run so far; its means are filled in at the end from the sums below.
+    run: Demonstration,
+    solves: usize,
+    solve_time_sum: f64,
+    iterations: usize,
 }
 
 impl Recorder<'_> {
     /// Clearances of `states[k]` at `t = k Ts`; a collision the settings care about ends the run.
     fn check(&mut self, k: usize) -> Result<(), DemoFailure> {
-        let pose = self.states[k].pose();
+        let pose = self.run.states[k].pose();
         let t = k as f64 * self.settings.ts;
         let cap = self.settings.clearance_cap;
         let sc = self.world.clearance(self.vehicle, &pose, cap);
         let bc = Obstacles::new(self.world, self.boxes).box_clearance(self.vehicle, &pose, t, cap);
-        self.static_clearance.push(sc);
-        self.box_clearance.push(bc);
+        self.run.static_clearance.push(sc);
+        self.run.box_clearance.push(bc);
         let cc = self.settings.collision_check;
         if cc.static_map() && sc <= 0.0 {
             return Err(DemoFailure::Collision {

@@ -277,10 +277,11 @@ fn collision_with_the_static_map_is_reported() {
     let world = StaticWorld::new(&scene.map).unwrap();
     let run = drive(&scene, &world, State::new(0.0, 0.0, 0.0, 0.0), &path, &settings, &[], 30.0, 1.1);
     assert!(matches!(run.result, Err(DemoFailure::Collision { with: CollisionWith::StaticMap, .. })));
-    assert!(run.states.len() > 5 && run.states.len() == run.controls.len() + 1);
-    assert_eq!(run.static_clearance.len(), run.states.len());
-    assert!(run.min_clearance() <= 0.0 && run.static_clearance[..run.states.len() - 1].iter().all(|&c| c > 0.0));
-    assert!(run.states.last().unwrap().x > 0.5);
+    let r = &run.run;
+    assert!(r.states.len() > 5 && r.states.len() == r.controls.len() + 1);
+    assert_eq!(r.static_clearance.len(), r.states.len());
+    assert!(run.min_clearance() <= 0.0 && r.static_clearance[..r.states.len() - 1].iter().all(|&c| c > 0.0));
+    assert!(r.states.last().unwrap().x > 0.5);
 }
 
 #[test]
