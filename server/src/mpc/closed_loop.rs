@@ -243,7 +243,7 @@ pub fn drive(
         solve_time_sum: 0.0,
         iterations: 0,
     };
-    let result = drive_into(scene, start, path, settings, obstacles, max_time, v_ref, &mut rec);
+    let result = drive_into(scene, path, max_time, v_ref, &mut rec);
     let Recorder { mut run, solves, solve_time_sum, iterations, .. } = rec;
     let n = solves.max(1) as f64;
     run.mean_solve_time = solve_time_sum / n;
@@ -252,17 +252,15 @@ pub fn drive(
     Drive { result, run }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The loop of [`drive`], from the recorder's first state with its settings and boxes.
 fn drive_into(
     scene: &Scene,
-    start: State,
     path: &ReferencePath,
-    settings: &MpcSettings,
-    obstacles: &[MovingBox],
     max_time: f64,
     v_ref: f64,
     rec: &mut Recorder<'_>,
 ) -> Result<(), DemoFailure> {
+    let (settings, obstacles, start) = (rec.settings, rec.boxes, rec.run.states[0]);
     if !(v_ref.is_finite() && v_ref > 0.0) {
         return Err(DemoFailure::Invalid(format!(
             "v_ref must be positive, got {v_ref}"
