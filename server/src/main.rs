@@ -106,10 +106,6 @@ struct PlanArgs {
     /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
     #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_ROUNDS)]
     guidance: usize,
-    /// The safety filter prefers, within a batch, candidates this far (m) from every moving box
-    /// (0 = off, the paper's filter).
-    #[arg(long, default_value_t = rstp_server::safety_filter::RSTP_BOX_PREFERENCE)]
-    box_preference: f64,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -249,7 +245,6 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         smoothing: args.smoothing,
         repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
         guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance),
-        box_preference: p::box_preference_arg(args.box_preference).map_err(|e| anyhow!(e))?,
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };

@@ -253,14 +253,6 @@ impl std::str::FromStr for Weights {
     }
 }
 
-/// A command line's `--box-preference M` (m): `None` for 0 (off), an error unless finite and >= 0.
-pub fn box_preference_arg(m: f64) -> Result<Option<f64>, String> {
-    if !(m.is_finite() && m >= 0.0) {
-        return Err(format!("--box-preference must be a finite number >= 0 (m; 0 = off), got {m}"));
-    }
-    Ok((m > 0.0).then_some(m))
-}
-
 /// Settings of one planning request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanSettings {
@@ -286,10 +278,6 @@ pub struct PlanSettings {
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
-    /// The default filter's box preference (m; `SafetyFilterSettings::box_preference`, ours):
-    /// replaces [`SafetyFilterSettings::rstp`]'s when `filter` is `None`. Default
-    /// `Some(safety_filter::RSTP_BOX_PREFERENCE)`; `None`: off.
-    pub box_preference: Option<f64>,
 }
 
 impl Default for PlanSettings {
@@ -305,7 +293,6 @@ impl Default for PlanSettings {
             smoothing: crate::smoothing::DEFAULT_PASSES,
             repair: crate::repair::RepairSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
-            box_preference: Some(crate::safety_filter::RSTP_BOX_PREFERENCE),
         }
     }
 }
@@ -559,7 +546,6 @@ impl RstpPlanner {
                     );
                 }
                 f.dt = dt;
-                f.box_preference = settings.box_preference;
                 f
             }
         };

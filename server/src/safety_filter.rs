@@ -78,18 +78,6 @@
 //! `tracking_check_128_cs1_box_parked_t0_8`: 5.5 ms with other jobs on both cores; the run measures
 //! clearance only up to just above the margin and no cross-track error).
 //!
-//! **Box preference (ours, beyond the paper).** With [`SafetyFilterSettings::box_preference`] =
-//! `Some(m)` ([`SafetyFilterSettings::rstp`]: [`RSTP_BOX_PREFERENCE`], 0.10 m) the candidates of a
-//! batch whose poses come closer than `m` to a moving box (at the poses' times) are deferred: the
-//! least-cost candidate among the others that passes every check is taken, and only when none does
-//! is the batch decided as without the preference. So it changes which plan is taken, never whether
-//! one is. Why: the service confirms the trajectory a car drives with 0.05 m to every box
-//! (`crate::confirm`), re-timed from the car's pose at each request; a plan that passed a box with
-//! little more than that failed a later confirmation when the car ran a little behind its schedule,
-//! and the car was stopped (then replanned). The cost's `J_safe` already rewards clearance, but on
-//! the least clearance to the map *and* the boxes, so in a narrow corridor it cannot tell a plan
-//! that grazes the box from one that keeps away from it.
-//!
 //! Cost: the clearance dominates (8 x 128 poses on the lab map, see `benches/safety_filter.rs`);
 //! everything else is one pass over the poses.
 
@@ -120,11 +108,6 @@ pub const RSTP_DEMO_SPEED_OVERSHOOT: f64 = 0.05;
 /// [`SafetyFilterSettings::rstp`]'s tracking margin (m): the car's tracked run of an accepted plan
 /// keeps at least this far from every obstacle.
 pub const RSTP_TRACKING_MARGIN: f64 = 0.02;
-
-/// [`SafetyFilterSettings::rstp`]'s box preference (m): twice the service's confirmation margin
-/// (`confirm::ConfirmSettings::box_margin`, 0.05 m), so that a plan the car drives a little behind
-/// its schedule, re-timed from the car's pose at a later request, still confirms.
-pub const RSTP_BOX_PREFERENCE: f64 = 0.10;
 
 /// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
 /// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
@@ -179,13 +162,6 @@ pub struct SafetyFilterSettings {
     /// car. `None` (the paper's filter): not checked. [`Self::rstp`]: [`RSTP_TRACKING_MARGIN`].
     #[serde(default)]
     pub tracking_margin: Option<f64>,
-    /// Box preference (ours, see the module docs): `Some(m)`, within a batch the candidates whose
-    /// poses keep at least `m` metres from every moving box (at the poses' times) are tried before
-    /// the others; a batch whose candidates all come closer is still accepted as without it, so
-    /// this never turns a plan into a stop. `None` (the paper's filter): no preference.
-    /// [`Self::rstp`]: [`RSTP_BOX_PREFERENCE`].
-    #[serde(default)]
-    pub box_preference: Option<f64>,
 }
 
 impl SafetyFilterSettings {
@@ -206,7 +182,6 @@ impl SafetyFilterSettings {
             rest_speed: demo.rest_speed,
             rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
             tracking_margin: None,
-            box_preference: None,
         }
     }
 
@@ -228,7 +203,6 @@ impl SafetyFilterSettings {
             yaw_check_all: true,
             r_max: vehicle.max_yaw_rate(demo.v_ref_start * (1.0 + RSTP_DEMO_SPEED_OVERSHOOT)),
             tracking_margin: Some(RSTP_TRACKING_MARGIN),
-            box_preference: Some(RSTP_BOX_PREFERENCE),
             ..Self::paper(vehicle)
         }
     }
@@ -257,11 +231,9 @@ impl SafetyFilterSettings {
                 return Err(format!("{name} must be a finite number >= 0, got {v}"));
             }
         }
-        for (name, m) in [("tracking_margin", self.tracking_margin), ("box_preference", self.box_preference)] {
-            if let Some(m) = m {
-                if !(m.is_finite() && m >= 0.0) {
-                    return Err(format!("{name} must be a finite number >= 0 (m) or absent, got {m}"));
-                }
+        if let Some(m) = self.tracking_margin {
+            if !(m.is_finite() && m >= 0.0) {
+                return Err(format!("tracking_margin must be a finite number >= 0 (m) or absent, got {m}"));
             }
         }
         if let Some(v) = self.speed_limit {
@@ -642,38 +614,12 @@ where
         return Ok(FilterOutcome::Stop { batches: vec![v] });
     }
     let checked = settings.enabled && settings.tracking_margin.is_some();
-    let preference = settings.box_preference.filter(|_| settings.enabled && !obstacles.boxes.is_empty());
     let mut batches = Vec::with_capacity(settings.n_retry);
     for k in 0..settings.n_retry {
         let mut batch = sample_batch(k)?;
         let mut verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
-        // Tracking vetoes, and (while the preference holds) the candidates deferred by it.
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
-        let mut deferred: Vec<Option<String>> = vec![None; batch.len()];
-        let mut preferring = preference.is_some();
-        loop {
-            let Some(index) = verdict.chosen else {
-                if preferring && deferred.iter().any(Option::is_some) {
-                    // No preferred candidate is accepted: decide as without the preference.
-                    tracing::debug!(
-                        batch = k,
-                        deferred = deferred.iter().filter(|d| d.is_some()).count(),
-                        "box preference: no candidate that keeps it is accepted; deciding without it"
-                    );
-                    preferring = false;
-                    verdict = decide(verdict.costs, t0, settings, &vetoes);
-                    continue;
-                }
-                break;
-            };
-            if let (true, Some(m)) = (preferring, preference) {
-                let b = box_clearance(&batch[index], t0, obstacles, vehicle, settings.dt, m);
-                if b < m {
-                    deferred[index] = Some(format!("{b:.3} m from a moving box (preference {m} m)"));
-                    verdict = decide(verdict.costs, t0, settings, &merged(&vetoes, &deferred));
-                    continue;
-                }
-            }
+        while let Some(index) = verdict.chosen {
             let veto = if checked { verify(&batch[index]).err() } else { None };
             match veto {
                 None => {
@@ -682,30 +628,13 @@ where
                 }
                 Some(why) => {
                     vetoes[index] = Some(why);
-                    let skip = if preferring { merged(&vetoes, &deferred) } else { vetoes.clone() };
-                    verdict = decide(verdict.costs, t0, settings, &skip);
+                    verdict = decide(verdict.costs, t0, settings, &vetoes);
                 }
             }
         }
         batches.push(verdict);
     }
     Ok(FilterOutcome::Stop { batches })
-}
-
-/// Per candidate the first of `a[i]` and `b[i]` that is set.
-fn merged(a: &[Option<String>], b: &[Option<String>]) -> Vec<Option<String>> {
-    a.iter().zip(b).map(|(x, y)| x.clone().or_else(|| y.clone())).collect()
-}
-
-/// The least clearance of `poses` (pose `j` at scene time `t0 + j dt`) to the moving boxes alone,
-/// computed up to `cap` (above it the value is `cap`).
-fn box_clearance(poses: &[Pose], t0: f64, obstacles: &Obstacles<'_>, vehicle: &Vehicle, dt: f64, cap: f64) -> f64 {
-    let cap = cap.max(1e-6);
-    poses
-        .iter()
-        .enumerate()
-        .map(|(j, p)| obstacles.box_clearance(vehicle, p, t0 + j as f64 * dt, cap))
-        .fold(cap, f64::min)
 }
 
 /// The tracking check of one candidate (see the module docs): `poses` (pose `j` at scene time
@@ -1297,50 +1226,6 @@ mod tests {
         }
         assert!(SafetyFilterSettings { tracking_margin: Some(-0.1), ..s.clone() }.validate().is_err());
         assert!(SafetyFilterSettings { tracking_margin: Some(f64::NAN), ..s }.validate().is_err());
-    }
-
-    #[test]
-    fn the_box_preference_takes_a_candidate_farther_from_the_boxes_but_never_makes_a_stop() {
-        let w = empty();
-        // Parked box, y in [0.3, 0.5] over x in [0.2, 0.4]. A (along y = 0, 0.2 m) passes 0.05 m
-        // from it; B (along y = -0.2, 0.3 m, so the longer) 0.25 m. Without the safety weight the
-        // cost prefers the shorter A.
-        let parked = [MovingBox { length: 0.2, width: 0.2, x: 0.3, y: 0.4, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 100.0 }];
-        let obs = Obstacles::new(&w, &parked);
-        let a = line(&[0.0, 0.1, 0.2]);
-        let b: Vec<Pose> = line(&[0.0, 0.1, 0.2, 0.3]).iter().map(|p| Pose::new(p.x, -0.2, 0.0)).collect();
-        assert!(close(super::box_clearance(&a, 0.0, &obs, &car(), 0.1, 1.0), 0.05));
-        assert!(close(super::box_clearance(&b, 0.0, &obs, &car(), 0.1, 1.0), 0.25));
-        let batch = vec![a.clone(), b.clone()];
-        let base = SafetyFilterSettings { weights: [1.0, 1.0, 1.0, 0.0], tracking_margin: Some(0.0), ..settings() };
-        let chosen = |s: &SafetyFilterSettings, batch: &[Vec<Pose>], veto: &dyn Fn(&[Pose]) -> bool| {
-            match run_filter_verified(|_| Ok::<_, String>(batch.to_vec()), |p: &[Pose]| if veto(p) { Err("vetoed".to_string()) } else { Ok(()) }, 0.0, &obs, &car(), s).unwrap() {
-                FilterOutcome::Accepted { index, poses, .. } => Some((index, poses)),
-                FilterOutcome::Stop { .. } => None,
-            }
-        };
-        let none = |_: &[Pose]| false;
-        assert_eq!(evaluate_batch(&batch, 0.0, &obs, &car(), &base).chosen, Some(0));
-        assert_eq!(chosen(&base, &batch, &none).map(|c| c.0), Some(0));
-        let pref = SafetyFilterSettings { box_preference: Some(0.10), ..base.clone() };
-        assert_eq!(chosen(&pref, &batch, &none), Some((1, b.clone())));
-        // A preference A already meets changes nothing.
-        let small = SafetyFilterSettings { box_preference: Some(0.01), ..base.clone() };
-        assert_eq!(chosen(&small, &batch, &none).map(|c| c.0), Some(0));
-        // Every candidate too close: the batch is accepted as without the preference, not a stop;
-        // and when the preferred one fails the tracking check, the deferred one is taken.
-        assert_eq!(chosen(&pref, &[a.clone()], &none), Some((0, a.clone())));
-        assert_eq!(chosen(&pref, &batch, &|p: &[Pose]| p == b.as_slice()), Some((0, a.clone())));
-        // Without boxes, or with the filter off, nothing is preferred; the paper's filter has none.
-        let no_boxes = Obstacles::new(&w, &[]);
-        match run_filter_verified(|_| Ok::<_, String>(batch.clone()), |_: &[Pose]| Ok(()), 0.0, &no_boxes, &car(), &pref).unwrap() {
-            FilterOutcome::Accepted { index, .. } => assert_eq!(index, 0),
-            other => panic!("{other:?}"),
-        }
-        assert_eq!(SafetyFilterSettings::paper(&car()).box_preference, None);
-        assert_eq!(SafetyFilterSettings::rstp(&car()).box_preference, Some(RSTP_BOX_PREFERENCE));
-        assert!(SafetyFilterSettings { box_preference: Some(-0.1), ..base.clone() }.validate().is_err());
-        assert!(SafetyFilterSettings { box_preference: Some(f64::NAN), ..base }.validate().is_err());
     }
 
     #[test]

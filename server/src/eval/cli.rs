@@ -80,10 +80,6 @@ pub struct EvalArgs {
     /// `guidance`).
     #[arg(long, default_value_t = crate::guidance::DEFAULT_ROUNDS)]
     pub guidance: usize,
-    /// RSTP's safety filter prefers, within a batch, candidates this far (m) from every moving box
-    /// (0 = off, the paper's filter; see `safety_filter`).
-    #[arg(long, default_value_t = crate::safety_filter::RSTP_BOX_PREFERENCE)]
-    pub box_preference: f64,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -108,8 +104,6 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.smoothing = args.smoothing;
     cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
     cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance);
-    cfg.plan.box_preference = crate::plan::box_preference_arg(args.box_preference)
-        .map_err(|why| EvalError::Planner { planner: planner.name().into(), why })?;
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
