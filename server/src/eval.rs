@@ -300,6 +300,10 @@ pub struct StartRecord {
     pub tracking_error_max_m: f64,
     pub reached_goal: bool,
     pub tracking_min_clearance_m: f64,
+    /// Where the tracked run ended: distance (m) and heading error (deg) to the scene goal (NaN
+    /// when not tracked).
+    pub tracking_goal_distance_m: f64,
+    pub tracking_goal_yaw_error_deg: f64,
 }
 
 /// max / min / mean / var of a sample (null when empty).
@@ -417,6 +421,8 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         tracking_error_max_m: f64::NAN,
         reached_goal: false,
         tracking_min_clearance_m: f64::NAN,
+        tracking_goal_distance_m: f64::NAN,
+        tracking_goal_yaw_error_deg: f64::NAN,
     };
     let traj = match (out.failure, out.trajectory) {
         (Some(f), _) => {
@@ -464,6 +470,10 @@ fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut Sta
             rec.reached_goal = run.outcome == mpc_track::MpcOutcome::Goal;
             rec.tracking_outcome = serde_json::to_value(run.outcome).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
             rec.tracking_min_clearance_m = run.min_clearance;
+            if let Some(last) = run.states.last() {
+                rec.tracking_goal_distance_m = last.pose().distance(&scene.goal);
+                rec.tracking_goal_yaw_error_deg = rstp_proto::pose::wrap_angle(last.yaw - scene.goal.yaw).abs().to_degrees();
+            }
         }
         Tracker::PurePursuit => {
             let mut opts = TrackOptions::default();
@@ -477,6 +487,8 @@ fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut Sta
                     rec.reached_goal = r.reached_goal;
                     rec.tracking_outcome = serde_json::to_value(r.outcome).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
                     rec.tracking_min_clearance_m = r.min_clearance_m;
+                    rec.tracking_goal_distance_m = r.goal_distance_m;
+                    rec.tracking_goal_yaw_error_deg = r.goal_yaw_error_deg;
                 }
                 Err(e) => {
                     rec.tracked = false;
@@ -602,12 +614,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
     let mut out = String::from(
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
-         reached_goal,tracking_min_clearance_m\n",
+         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -628,6 +640,8 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             num(r.tracking_error_max_m),
             r.reached_goal,
             num(r.tracking_min_clearance_m),
+            num(r.tracking_goal_distance_m),
+            num(r.tracking_goal_yaw_error_deg),
         );
     }
     out
@@ -787,9 +801,22 @@ mod tests {
             for r in records.iter().filter(|r| r.planned) {
                 assert!(r.tracked && r.tracking_error_mean_m.is_finite() && r.tracking_error_mean_m >= 0.0, "{r:?}");
                 assert!(r.ct_s > 0.0 && r.plan_min_clearance_m > 0.0);
+                // Where the run ended, whichever tracker: what tells a goal miss by position from
+                // one by heading.
+                let (d, yaw) = (r.tracking_goal_distance_m, r.tracking_goal_yaw_error_deg);
+                assert!(d.is_finite() && d >= 0.0 && (0.0..=180.0).contains(&yaw), "{r:?}");
+                if r.reached_goal {
+                    assert!(d <= 0.15 && yaw <= 20.0, "{r:?}");
+                }
             }
+            assert!(records[2].tracking_goal_distance_m.is_nan() && records[2].tracking_goal_yaw_error_deg.is_nan());
             let csv = to_csv("astar", &records);
             assert_eq!(csv.lines().count(), 4);
+            let columns = |l: &str| l.split(',').count();
+            let header = csv.lines().next().unwrap_or_default();
+            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg"), "{header}");
+            // The planned starts' rows (the blocked start's failure text is quoted and has commas).
+            assert!(csv.lines().skip(1).take(2).all(|l| columns(l) == columns(header)), "{csv}");
             let json = serde_json::to_value(&s).unwrap();
             for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n"] {
                 assert!(json.get(key).is_some(), "{key}");
