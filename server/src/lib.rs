@@ -17,6 +17,7 @@ pub mod hybrid_astar;
 pub mod planner;
 pub mod safety_filter;
 pub mod smoothing;
+pub mod settle;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

@@ -106,6 +106,10 @@ struct PlanArgs {
     /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
     #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_ROUNDS)]
     guidance: usize,
+    /// Goal-settling radius (m): the tail that stays this close to the goal becomes one creep onto
+    /// it (0 = the paper's pipeline; see `settle`).
+    #[arg(long, default_value_t = rstp_server::settle::DEFAULT_RADIUS)]
+    settle: f64,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -245,6 +249,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         smoothing: args.smoothing,
         repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
         guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance),
+        settle: args.settle,
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         ..PlanSettings::default()
     };

@@ -11,8 +11,9 @@
 //!    noise seed `seed + k` (so retries draw new noise), with the x0 prediction of every step but
 //!    the last pushed off the map and the boxes ([`crate::guidance`], ours: `PlanSettings::guidance`,
 //!    0 rounds = the paper's sampler), and smooths each candidate ([`crate::smoothing`], ours:
-//!    `PlanSettings::smoothing` passes, 0 = the paper's pipeline) and repairs its clearance
-//!    ([`crate::repair`], ours: `PlanSettings::repair`);
+//!    `PlanSettings::smoothing` passes, 0 = the paper's pipeline), repairs its clearance
+//!    ([`crate::repair`], ours: `PlanSettings::repair`) and settles its hovering tail onto the goal
+//!    ([`crate::settle`], ours: `PlanSettings::settle`, radius 0 = the paper's pipeline);
 //! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_verified` with
 //!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
 //!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
@@ -275,6 +276,9 @@ pub struct PlanSettings {
     /// Clearance repair of each smoothed candidate before the filter ([`crate::repair`]; ours).
     /// `iterations = 0`: off (the paper's pipeline).
     pub repair: crate::repair::RepairSettings,
+    /// Goal-settling radius (m) of each repaired candidate before the filter ([`crate::settle`];
+    /// ours). Default [`crate::settle::DEFAULT_RADIUS`]; 0 = the paper's pipeline.
+    pub settle: f64,
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
@@ -292,6 +296,7 @@ impl Default for PlanSettings {
             no_filter: false,
             smoothing: crate::smoothing::DEFAULT_PASSES,
             repair: crate::repair::RepairSettings::default(),
+            settle: crate::settle::DEFAULT_RADIUS,
             guidance: crate::guidance::GuidanceSettings::default(),
         }
     }
@@ -525,6 +530,12 @@ impl RstpPlanner {
     ) -> Result<PlanResult, PlanError> {
         let t_all = Instant::now();
         check_start(scene, start, settings.t0)?;
+        if !(settings.settle.is_finite() && settings.settle >= 0.0) {
+            return Err(PlanError::BadInput(format!(
+                "the goal-settling radius must be a finite number >= 0 m, got {}",
+                settings.settle
+            )));
+        }
         if settings.ddim != *self.sampler.config() {
             return Err(PlanError::BadInput(format!(
                 "the planner was loaded with {:?}, the request asks for {:?}",
@@ -562,6 +573,7 @@ impl RstpPlanner {
         let seed = settings.seed;
         let smoothing = settings.smoothing;
         let repair = settings.repair;
+        let settle = settings.settle;
         let norm = *self.sampler.normalisation();
         let horizon = self.sampler.horizon();
         let guide = crate::guidance::ClearanceGuide {
@@ -595,7 +607,9 @@ impl RstpPlanner {
                     .iter()
                     .map(|p| {
                         let smoothed = crate::smoothing::smooth(p, smoothing);
-                        crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair)
+                        let repaired =
+                            crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair);
+                        crate::settle::settle(&repaired, settle)
                     })
                     .collect();
                 candidates.push(poses.clone());
@@ -714,6 +728,8 @@ pub struct PlanReport {
     pub smoothing: usize,
     /// Clearance-repair rounds over each candidate before the filter (0: the paper's pipeline).
     pub repair: usize,
+    /// Goal-settling radius of each candidate before the filter (m; 0: the paper's pipeline).
+    pub settle: f64,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
     pub obstacle_terms: usize,
@@ -755,6 +771,7 @@ impl PlanReport {
             filter: !settings.no_filter && settings.filter.as_ref().is_none_or(|f| f.enabled),
             smoothing: settings.smoothing,
             repair: settings.repair.iterations,
+            settle: settings.settle,
             guidance: settings.guidance.push.iterations,
             obstacle_terms: r.obstacle_terms,
             models: ReportModels {

@@ -80,6 +80,9 @@ pub struct EvalArgs {
     /// `guidance`).
     #[arg(long, default_value_t = crate::guidance::DEFAULT_ROUNDS)]
     pub guidance: usize,
+    /// Goal-settling radius of each RSTP candidate (m; 0 = the paper's pipeline; see `settle`).
+    #[arg(long, default_value_t = crate::settle::DEFAULT_RADIUS)]
+    pub settle: f64,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -104,6 +107,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.smoothing = args.smoothing;
     cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
     cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance);
+    cfg.plan.settle = args.settle;
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;
