@@ -13,6 +13,10 @@
 //!   i.e. the server went quiet;
 //! * (not a stop, a refusal) a plan arrives more than `plan_deadline` after its own start: it is
 //!   stale and ignored, and the car goes on with what it had;
+//! * (not a stop, a refusal) a new plan would start against the car's motion (it begins in
+//!   reverse while the car rolls forward faster than `against_motion_speed`, or the other way):
+//!   every plan starts from rest, and the car would first brake along its own heading, a path no
+//!   check saw. It is ignored like a stale plan;
 //! * the plan says `stop`;
 //! * the broker connection is lost;
 //! * a malformed plan arrives (it is also logged with the reason);
@@ -38,7 +42,7 @@
 //! rest, so adopting every replan would brake the car at every replan.
 
 use crate::plan_lead::{LeadEstimator, PlanLead};
-use crate::pure_pursuit::{polyline_distance, PurePursuit, PurePursuitConfig};
+use crate::pure_pursuit::{polyline_distance, split_segments, PurePursuit, PurePursuitConfig};
 use crate::sim::{Command, SimCar, SimConfig};
 use crate::udp::UdpLink;
 use rstp_proto::pose::wrap_angle;
@@ -97,6 +101,9 @@ pub struct RunOptions {
     /// and 0.2 m.
     pub offer_cross_track_m: f64,
     pub offer_along_track_m: f64,
+    /// A new plan whose first segment drives against the car's motion is ignored while the car
+    /// rolls faster than this (m/s). Default 0.1 (braking from it takes 5 mm at 1 m/s^2).
+    pub against_motion_speed: f64,
 }
 
 impl RunOptions {
@@ -125,6 +132,7 @@ impl RunOptions {
             composition: None,
             offer_cross_track_m: 0.1,
             offer_along_track_m: 0.2,
+            against_motion_speed: 0.1,
         }
     }
 
@@ -138,6 +146,7 @@ impl RunOptions {
             ("switch threshold", self.switch_threshold_m),
             ("offer cross-track tolerance", self.offer_cross_track_m),
             ("offer along-track tolerance", self.offer_along_track_m),
+            ("against-motion speed", self.against_motion_speed),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(RunError::Config(format!("{name} must be a positive number, got {v}")));
@@ -259,6 +268,9 @@ pub struct RunReport {
     /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
     pub plans_confirmed: usize,
     pub plans_rejected: usize,
+    /// Of those, plans that would have started against the car's motion (see
+    /// `RunOptions::against_motion_speed`).
+    pub plans_against_motion: usize,
     /// Planning time of every received new plan, confirmations left out (ms).
     pub planning_ms: Vec<f64>,
     pub requests: usize,
@@ -437,6 +449,22 @@ fn remainder(a: &Active, t: f64, cross: f64, along: f64) -> Option<Vec<TrajPoint
     (out.len() >= 2).then_some(out)
 }
 
+/// Why `traj` cannot be adopted by a car rolling at `speed` (m/s, signed): its first segment
+/// (pure pursuit's gears, `split_segments`) drives the other way. `None` when it drives the same
+/// way, or the car stands (`speed == 0`).
+fn against_motion(traj: &Trajectory, speed: f64, cfg: &PurePursuitConfig) -> Option<String> {
+    let first = split_segments(traj, cfg).into_iter().next()?;
+    let sign = first.gear.sign();
+    (speed * sign < 0.0).then(|| {
+        format!(
+            "the plan starts {} while the car rolls {} at {:.2} m/s",
+            if sign > 0.0 { "forward" } else { "in reverse" },
+            if speed > 0.0 { "forward" } else { "backwards" },
+            speed.abs()
+        )
+    })
+}
+
 /// Decides whether `new` differs from the tracked trajectory enough to replace it.
 fn deviates(current: &Trajectory, new: &[TrajPoint], compare_length: f64, threshold: f64) -> bool {
     let poly: Vec<[f64; 2]> = current.points.iter().map(|p| [p.x, p.y]).collect();
@@ -495,6 +523,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         plans_adopted: 0,
         plans_confirmed: 0,
         plans_rejected: 0,
+        plans_against_motion: 0,
         planning_ms: vec![],
         requests: 0,
         requests_tracked: 0,
@@ -624,7 +653,18 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                         || deviates(a.tracker.trajectory(), &plan.trajectory, opts.compare_length_m, opts.switch_threshold_m)
                                 }
                             };
-                            if adopt {
+                            let moving = last_state.filter(|st| st.v.abs() > opts.against_motion_speed);
+                            let against = if adopt { moving.and_then(|st| against_motion(&plan.trajectory(), st.v, &opts.pure_pursuit)) } else { None };
+                            if let Some(why) = against {
+                                // A plan starts from rest: a car rolling the other way cannot drive
+                                // it (it first brakes for v^2 / 2a along its own heading, which the
+                                // safety filter never checked). Ignore it like a stale plan: the car
+                                // goes on with what it had, or stops at the plan deadline, and the
+                                // next requests are made from where it then is.
+                                report.plans_rejected += 1;
+                                report.plans_against_motion += 1;
+                                warn!(%vehicle, plan_id = %plan.plan_id, reason = %why, "plan rejected");
+                            } else if adopt {
                                 let traj = plan.trajectory();
                                 report.plans_adopted += 1;
                                 if report.first_plan.is_none() {
@@ -977,6 +1017,33 @@ mod tests {
         }
         assert!(!deviates(&current, &far_end, 2.0, 0.25));
         assert!(deviates(&current, &far_end, 4.0, 0.25));
+    }
+
+    #[test]
+    fn a_plan_that_starts_against_the_cars_motion_is_refused() {
+        let cfg = PurePursuitConfig::default();
+        // From rest: a short crawl, then 0.6 m in reverse, then forward (a three-point turn).
+        let mut pts: Vec<TrajPoint> = Vec::new();
+        let mut x = 0.0;
+        for i in 0..40 {
+            let v = if i < 2 { 0.0 } else if i < 14 { -0.5 } else { 0.5 };
+            pts.push(TrajPoint { t: i as f64 * 0.1, x, y: 0.0, yaw: 0.0, v });
+            x += v * 0.1;
+        }
+        let reverse_first = Trajectory::new(pts);
+        let forward = Trajectory::new(line(0.0, 40));
+        // A car rolling forward cannot start in reverse; one rolling backwards can, and it cannot
+        // start forward; a standing car can start either way.
+        let why = against_motion(&reverse_first, 0.8, &cfg).expect("reverse plan for a car rolling forward");
+        assert!(why.contains("reverse") && why.contains("0.80 m/s"), "{why}");
+        assert_eq!(against_motion(&reverse_first, -0.3, &cfg), None);
+        assert_eq!(against_motion(&reverse_first, 0.0, &cfg), None);
+        assert_eq!(against_motion(&forward, 0.8, &cfg), None);
+        assert!(against_motion(&forward, -0.3, &cfg).is_some());
+        // The option is validated like the others.
+        let mut o = RunOptions::new(BrokerUrl::parse("mqtt://127.0.0.1:1883").unwrap(), "car", "SS", Pose::new(0.0, 0.0, 0.0));
+        o.against_motion_speed = f64::NAN;
+        assert!(o.validate().is_err());
     }
 
     #[test]

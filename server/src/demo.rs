@@ -90,6 +90,10 @@ pub struct DemoSummary {
     /// Plans that confirmed the car's tracked trajectory (in `plans`; `planning_ms` leaves
     /// them out).
     pub plans_confirmed: usize,
+    /// Plans the car ignored (stale, or starting against its motion; malformed ones stop it).
+    pub plans_rejected: usize,
+    /// Of those, plans that would have started against the car's motion.
+    pub plans_against_motion: usize,
     pub requests: usize,
     pub duration_s: f64,
     /// Control-loop lateness p99 (ms).
@@ -218,6 +222,8 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
         plans_stop: r.plans_stop,
         plans_adopted: r.plans_adopted,
         plans_confirmed: r.plans_confirmed,
+        plans_rejected: r.plans_rejected,
+        plans_against_motion: r.plans_against_motion,
         requests: r.requests,
         duration_s: r.duration_s,
         control_jitter_p99_ms: r.jitter.p99_ms,
