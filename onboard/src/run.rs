@@ -670,7 +670,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                 if report.first_plan.is_none() {
                                     report.first_plan = Some(traj.clone());
                                 }
-                                debug!(%vehicle, plan_id = %plan.plan_id, points = traj.len(), starts_in = start - t_run, "plan adopted");
+                                debug!(%vehicle, plan_id = %plan.plan_id, points = traj.len(), starts_in = start - t_run, speed = last_state.map(|st| st.v), "plan adopted");
                                 let vehicle_params = match &backend {
                                     Backend::Sim { scene, .. } => scene.vehicle.clone(),
                                     Backend::Udp(link) => link.vehicle().clone(),
