@@ -24,8 +24,8 @@
 //! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --seed 0 --settle R`,
 //! shipped models, every other setting the default; "arrived" = the tracked run ends within 0.15 m
 //! and 20 deg of the goal): SS, 100 D_A starts (`--limit 100`), 94 tracked plans: 51 arrive with
-//! `--settle 0`, 66 with 0.05 m, **80 with 0.1 m**, 82 with 0.15 m, 81 with 0.2 m; the plans' median
-//! gear changes fall from 4 to 1 (0.05 m). CS_1 / CS_2, all 79 D_C starts: 38 -> 40 of 47 and
+//! `--settle 0`, 66 with 0.05 m, **80 with 0.1 m**, 82 with 0.15 m, 81 with 0.2 m; the plans' gear
+//! changes fall from a median of 5 (mean 6.1) to 1 (mean 1.0). CS_1 / CS_2, all 79 D_C starts: 38 -> 40 of 47 and
 //! 43 -> 45 of 54 tracked plans arrive (0 -> 0.1 m). The F.Rate (6 % SS, 40.5 % CS_1, 31.6 % CS_2)
 //! and the C.Rate are the same with and without, and no tracked run collides. Of the 14 SS misses
 //! left at 0.1 m, 4 end 6-10 cm from the goal 24-36 deg off its heading; the other 10 end 0.16-0.55 m
