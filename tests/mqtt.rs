@@ -364,6 +364,87 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
 }
 
 #[test]
+fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
+    // No server: the probe plays one. The car drives 1.6 m east from the SS start at 0.5 m/s
+    // (replans of the same path confirm it every 0.1 s). While it cruises, a different plan
+    // arrives that starts in reverse, and for 0.5 s the replans say the same (as a server's would):
+    // every plan starts from rest, and a car rolling forward cannot drive it. The car must ignore
+    // them: it cruises on until the plan deadline, stops, and goes on east when the east plans
+    // come back. (A car that adopts the reverse plan brakes at once and then reverses.)
+    use rstp_proto::wire::{PlanStatus, PoseMsg};
+    use rstp_proto::TrajPoint;
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose"]);
+    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "10"]);
+    assert!(probe.wait_for("rstp/v1/car1/pose", Duration::from_secs(20), |_| true).is_some(), "the car published no pose");
+    // Accelerate for 1 s, cruise at 0.5 m/s to 3.7 s, stop at 4.7 s.
+    let s_of = |t: f64| match t {
+        t if t <= 1.0 => (0.25 * t * t, 0.5 * t),
+        t if t <= 3.7 => (0.25 + 0.5 * (t - 1.0), 0.5),
+        t if t <= 4.7 => (1.6 - 0.25 * (4.7 - t).powi(2), 0.5 * (4.7 - t)),
+        _ => (1.6, 0.0),
+    };
+    let east: Vec<TrajPoint> = (0..=50)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            let (s, v) = s_of(t);
+            TrajPoint { t, x: 0.86 + s, y: 0.03, yaw: 0.0, v }
+        })
+        .collect();
+    // 0.6 m straight back west from 0.3 m east of the start, at -0.3 m/s.
+    let west: Vec<TrajPoint> = (0..=20)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            TrajPoint { t, x: 1.16 - 0.03 * i as f64, y: 0.03, yaw: 0.0, v: if i < 20 { -0.3 } else { 0.0 } }
+        })
+        .collect();
+    let start = wire::now_stamp() + 0.3;
+    let plan = |id: u64, start_stamp: f64, trajectory: &[TrajPoint]| PlanMsg {
+        v: 1,
+        vehicle: "car1".into(),
+        plan_id: format!("probe-{id}"),
+        request_id: 1_000_000 + id,
+        request_stamp: wire::now_stamp().min(start_stamp),
+        start_stamp: Some(start_stamp),
+        stamp: wire::now_stamp(),
+        status: PlanStatus::Ok,
+        reason: None,
+        trajectory: trajectory.to_vec(),
+        planning_ms: 1.0,
+        planner: "probe".into(),
+        server: "probe".into(),
+        confirms: None,
+        replaces: None,
+    };
+    let mut sent_west = None;
+    for id in 0..50 {
+        let now = wire::now_stamp();
+        if (18..=23).contains(&id) {
+            // From 1.5 s after the start, while the car cruises at 0.5 m/s.
+            probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, now - 0.05, &west)));
+            sent_west = sent_west.or(Some(now));
+        } else {
+            probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, start.max(now), &east)));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let r = report(&mut c, Duration::from_secs(30));
+    let sent_west = sent_west.expect("the reverse plan was sent");
+    let poses: Vec<PoseMsg> = probe.on("rstp/v1/car1/pose").into_iter().filter_map(|(p, _)| wire::decode::<PoseMsg>(&p).ok()).collect();
+    let at_west: Vec<&PoseMsg> = poses.iter().filter(|p| (p.stamp - sent_west).abs() < 0.1).collect();
+    assert!(at_west.iter().any(|p| p.speed > 0.3), "the car was not cruising when the reverse plan came: {:?}", at_west.iter().map(|p| p.speed).collect::<Vec<_>>());
+    let soon: Vec<f64> = poses.iter().filter(|p| p.stamp > sent_west + 0.15 && p.stamp < sent_west + 0.3).map(|p| p.speed).collect();
+    assert!(!soon.is_empty() && soon.iter().all(|&v| v > 0.4), "the car braked for the reverse plan: {soon:?}");
+    let after: Vec<&PoseMsg> = poses.iter().filter(|p| p.stamp > sent_west).collect();
+    assert!(after.iter().all(|p| p.speed > -0.02), "the car reversed: {:?}", after.iter().map(|p| p.speed).collect::<Vec<_>>());
+    let x_end = after.iter().map(|p| p.x).fold(f64::MIN, f64::max);
+    let x_west = at_west.iter().map(|p| p.x).fold(f64::MIN, f64::max);
+    assert!(x_end > x_west + 0.5, "the car did not go on east with its plan: from x = {x_west} to {x_end}");
+    assert!(r["plans_against_motion"].as_u64().unwrap_or(0) >= 1, "{r}");
+    assert!(c.stderr().contains("the plan starts in reverse while the car rolls forward"), "{}", tail(&c.stderr()));
+}
+
+#[test]
 fn the_last_will_marks_a_dead_car_offline() {
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/car9/status"]);
