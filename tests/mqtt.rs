@@ -302,12 +302,34 @@ fn malformed_plan_stops_the_car_and_a_valid_one_moves_it_again() {
     assert_reached(&r, "after a malformed plan");
 }
 
+/// The `ok` plan `probe-{id}` a probe playing the server sends to `vehicle` (request id
+/// 1,000,000 + `id`, so each is newer than the last), starting at `start_stamp`.
+fn probe_plan(vehicle: &str, id: u64, start_stamp: f64, trajectory: &[rstp_proto::TrajPoint]) -> PlanMsg {
+    PlanMsg {
+        v: 1,
+        vehicle: vehicle.into(),
+        plan_id: format!("probe-{id}"),
+        request_id: 1_000_000 + id,
+        request_stamp: wire::now_stamp().min(start_stamp),
+        start_stamp: Some(start_stamp),
+        stamp: wire::now_stamp(),
+        status: rstp_proto::wire::PlanStatus::Ok,
+        reason: None,
+        trajectory: trajectory.to_vec(),
+        planning_ms: 1.0,
+        planner: "probe".into(),
+        server: "probe".into(),
+        confirms: None,
+        replaces: None,
+    }
+}
+
 #[test]
 fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_deadline_is_stale() {
     // No server: the probe plays one. The car stands at the SS start; the plans (re-sent every
     // 0.1 s, as a server's replans confirm a plan) start 1.2 s after the first one is sent
     // (`start_stamp`). The car must stand until then and drive after it.
-    use rstp_proto::wire::{PlanStatus, PoseMsg};
+    use rstp_proto::wire::PoseMsg;
     use rstp_proto::TrajPoint;
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/status"]);
@@ -328,23 +350,7 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
         })
         .collect();
     let start = wire::now_stamp() + 1.2;
-    let plan = |id: u64, start_stamp: f64| PlanMsg {
-        v: 1,
-        vehicle: "car1".into(),
-        plan_id: format!("probe-{id}"),
-        request_id: 1_000_000 + id,
-        request_stamp: wire::now_stamp().min(start_stamp),
-        start_stamp: Some(start_stamp),
-        stamp: wire::now_stamp(),
-        status: PlanStatus::Ok,
-        reason: None,
-        trajectory: trajectory.clone(),
-        planning_ms: 1.0,
-        planner: "probe".into(),
-        server: "probe".into(),
-        confirms: None,
-        replaces: None,
-    };
+    let plan = |id: u64, start_stamp: f64| probe_plan("car1", id, start_stamp, &trajectory);
     for id in 0..32 {
         // After the start, a replan starts where it was asked (the same path: it confirms).
         probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, start.max(wire::now_stamp()))));
@@ -371,7 +377,7 @@ fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
     // every plan starts from rest, and a car rolling forward cannot drive it. The car must ignore
     // them: it cruises on until the plan deadline, stops, and goes on east when the east plans
     // come back. (A car that adopts the reverse plan brakes at once and then reverses.)
-    use rstp_proto::wire::{PlanStatus, PoseMsg};
+    use rstp_proto::wire::PoseMsg;
     use rstp_proto::TrajPoint;
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose"]);
@@ -399,23 +405,7 @@ fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
         })
         .collect();
     let start = wire::now_stamp() + 0.3;
-    let plan = |id: u64, start_stamp: f64, trajectory: &[TrajPoint]| PlanMsg {
-        v: 1,
-        vehicle: "car1".into(),
-        plan_id: format!("probe-{id}"),
-        request_id: 1_000_000 + id,
-        request_stamp: wire::now_stamp().min(start_stamp),
-        start_stamp: Some(start_stamp),
-        stamp: wire::now_stamp(),
-        status: PlanStatus::Ok,
-        reason: None,
-        trajectory: trajectory.to_vec(),
-        planning_ms: 1.0,
-        planner: "probe".into(),
-        server: "probe".into(),
-        confirms: None,
-        replaces: None,
-    };
+    let plan = |id: u64, start_stamp: f64, trajectory: &[TrajPoint]| probe_plan("car1", id, start_stamp, trajectory);
     let mut sent_west = None;
     for id in 0..50 {
         let now = wire::now_stamp();

@@ -653,8 +653,9 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                         || deviates(a.tracker.trajectory(), &plan.trajectory, opts.compare_length_m, opts.switch_threshold_m)
                                 }
                             };
+                            let traj = adopt.then(|| plan.trajectory());
                             let moving = last_state.filter(|st| st.v.abs() > opts.against_motion_speed);
-                            let against = if adopt { moving.and_then(|st| against_motion(&plan.trajectory(), st.v, &opts.pure_pursuit)) } else { None };
+                            let against = traj.as_ref().zip(moving).and_then(|(t, st)| against_motion(t, st.v, &opts.pure_pursuit));
                             if let Some(why) = against {
                                 // A plan starts from rest: a car rolling the other way cannot drive
                                 // it (it first brakes for v^2 / 2a along its own heading, which the
@@ -664,8 +665,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                                 report.plans_rejected += 1;
                                 report.plans_against_motion += 1;
                                 warn!(%vehicle, plan_id = %plan.plan_id, reason = %why, "plan rejected");
-                            } else if adopt {
-                                let traj = plan.trajectory();
+                            } else if let Some(traj) = traj {
                                 report.plans_adopted += 1;
                                 if report.first_plan.is_none() {
                                     report.first_plan = Some(traj.clone());
