@@ -302,6 +302,18 @@ fn malformed_plan_stops_the_car_and_a_valid_one_moves_it_again() {
     assert_reached(&r, "after a malformed plan");
 }
 
+/// States `0 ..= n` every 0.1 s straight east from the SS start (0.86, 0.03), at arc length and
+/// speed `s_of(t)`.
+fn east_of_the_start(n: usize, s_of: impl Fn(f64) -> (f64, f64)) -> Vec<rstp_proto::TrajPoint> {
+    (0..=n)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            let (s, v) = s_of(t);
+            rstp_proto::TrajPoint { t, x: 0.86 + s, y: 0.03, yaw: 0.0, v }
+        })
+        .collect()
+}
+
 /// The `ok` plan `probe-{id}` a probe playing the server sends to `vehicle` (request id
 /// 1,000,000 + `id`, so each is newer than the last), starting at `start_stamp`.
 fn probe_plan(vehicle: &str, id: u64, start_stamp: f64, trajectory: &[rstp_proto::TrajPoint]) -> PlanMsg {
@@ -330,7 +342,6 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
     // 0.1 s, as a server's replans confirm a plan) start 1.2 s after the first one is sent
     // (`start_stamp`). The car must stand until then and drive after it.
     use rstp_proto::wire::PoseMsg;
-    use rstp_proto::TrajPoint;
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/status"]);
     let mut c = car(&m, "car1", "ss.toml", &["--timeout", "6"]);
@@ -342,13 +353,7 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
         t if t <= 2.0 => (0.25 + 0.5 * (t - 1.0), 0.5),
         t => (0.75 + 0.5 * (t - 2.0) - 0.25 * (t - 2.0).powi(2), 0.5 - 0.5 * (t - 2.0)),
     };
-    let trajectory: Vec<TrajPoint> = (0..=30)
-        .map(|i| {
-            let t = i as f64 * 0.1;
-            let (s, v) = s_of(t);
-            TrajPoint { t, x: 0.86 + s, y: 0.03, yaw: 0.0, v }
-        })
-        .collect();
+    let trajectory = east_of_the_start(30, s_of);
     let start = wire::now_stamp() + 1.2;
     let plan = |id: u64, start_stamp: f64| probe_plan("car1", id, start_stamp, &trajectory);
     for id in 0..32 {
@@ -390,13 +395,7 @@ fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
         t if t <= 4.7 => (1.6 - 0.25 * (4.7 - t).powi(2), 0.5 * (4.7 - t)),
         _ => (1.6, 0.0),
     };
-    let east: Vec<TrajPoint> = (0..=50)
-        .map(|i| {
-            let t = i as f64 * 0.1;
-            let (s, v) = s_of(t);
-            TrajPoint { t, x: 0.86 + s, y: 0.03, yaw: 0.0, v }
-        })
-        .collect();
+    let east = east_of_the_start(50, s_of);
     // 0.6 m straight back west from 0.3 m east of the start, at -0.3 m/s.
     let west: Vec<TrajPoint> = (0..=20)
         .map(|i| {
