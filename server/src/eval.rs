@@ -304,6 +304,9 @@ pub struct StartRecord {
     /// when not tracked).
     pub tracking_goal_distance_m: f64,
     pub tracking_goal_yaw_error_deg: f64,
+    /// Why each batch of a failed request was rejected (RSTP: the safety filter's reasons).
+    #[serde(skip)]
+    pub batch_rejections: Vec<String>,
 }
 
 /// max / min / mean / var of a sample (null when empty).
@@ -357,6 +360,10 @@ pub struct Summary {
     pub limit: Option<usize>,
     /// How the failures split by reason (first words of the message).
     pub failure_reasons: std::collections::BTreeMap<String, usize>,
+    /// How the rejected batches of the failed requests split by reason (RSTP's safety filter:
+    /// first words of each batch's reason).
+    #[serde(default)]
+    pub batch_rejections: std::collections::BTreeMap<String, usize>,
     pub tracking_outcomes: std::collections::BTreeMap<String, usize>,
 }
 
@@ -423,6 +430,12 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         tracking_min_clearance_m: f64::NAN,
         tracking_goal_distance_m: f64::NAN,
         tracking_goal_yaw_error_deg: f64::NAN,
+        batch_rejections: out
+            .stats
+            .get("rejections")
+            .and_then(|v| v.as_array())
+            .map(|a| a.iter().filter_map(|m| m.as_str().map(str::to_string)).collect())
+            .unwrap_or_default(),
     };
     let traj = match (out.failure, out.trajectory) {
         (Some(f), _) => {
@@ -565,6 +578,10 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
     for r in records.iter().filter(|r| !r.planned) {
         *failure_reasons.entry(reason_key(r.failure.as_deref().unwrap_or("unknown"))).or_insert(0) += 1;
     }
+    let mut batch_rejections = std::collections::BTreeMap::new();
+    for m in records.iter().filter(|r| !r.planned).flat_map(|r| &r.batch_rejections) {
+        *batch_rejections.entry(reason_key(m)).or_insert(0) += 1;
+    }
     let mut tracking_outcomes = std::collections::BTreeMap::new();
     for r in records.iter().filter(|r| r.tracked) {
         *tracking_outcomes.entry(r.tracking_outcome.clone()).or_insert(0) += 1;
@@ -589,6 +606,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         seed: cfg.seed,
         limit,
         failure_reasons,
+        batch_rejections,
         tracking_outcomes,
     }
 }
@@ -715,6 +733,12 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
             let _ = writeln!(out, "- {k}: {v}");
         }
     }
+    if !s.batch_rejections.is_empty() {
+        out.push_str("\nRejected batches of the failed requests by reason:\n\n");
+        for (k, v) in &s.batch_rejections {
+            let _ = writeln!(out, "- {k}: {v}");
+        }
+    }
     if !s.tracking_outcomes.is_empty() {
         out.push_str("\nTracking outcomes:\n\n");
         for (k, v) in &s.tracking_outcomes {
@@ -797,6 +821,18 @@ mod tests {
             assert_eq!(s.n, 3);
             assert!(s.failures >= 1, "{s:?}");
             assert!(!records[2].planned && records[2].failure.is_some());
+            // A* gives no batch reasons; RSTP's filter does, and they are counted by their first words.
+            assert!(s.batch_rejections.is_empty());
+            let mut with_reasons = records.clone();
+            with_reasons[2].batch_rejections = vec![
+                "least-cost candidate 3 collides at pose 12 (t = 1.200 s): J_safe = V_inf".into(),
+                "least-cost candidate 5 collides at pose 30 (t = 3.000 s): J_safe = V_inf".into(),
+                "the tracking check vetoed 2 candidates first (candidate 1: ...); then the least-cost ...".into(),
+            ];
+            let s2 = summarize(&with_reasons, PlannerName::AStar, "SS", "test", &cfg, None);
+            assert_eq!(s2.batch_rejections.get("least-cost candidate collides at pose"), Some(&2));
+            assert_eq!(s2.batch_rejections.get("the tracking check vetoed candidates first"), Some(&1));
+            assert!(summary_markdown(&s2, None).contains("- the tracking check vetoed candidates first: 1"));
             assert!(s.c_rate >= s.f_rate);
             for r in records.iter().filter(|r| r.planned) {
                 assert!(r.tracked && r.tracking_error_mean_m.is_finite() && r.tracking_error_mean_m >= 0.0, "{r:?}");

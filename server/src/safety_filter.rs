@@ -570,6 +570,15 @@ fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes:
     } else {
         None
     };
+    // The candidates the tracking check vetoed went first (they cost less); say so, or the
+    // reason would blame the batch on a worse candidate than the ones that were tried.
+    let reason = reason.map(|r| match vetoes.iter().enumerate().find_map(|(i, v)| v.as_ref().map(|why| (i, why))) {
+        Some((k, why)) => {
+            let n = vetoes.iter().filter(|v| v.is_some()).count();
+            format!("the tracking check vetoed {n} candidates first (candidate {k}: {why}); then the {r}")
+        }
+        None => r,
+    });
     match reason {
         Some(r) => BatchVerdict::rejected(costs, r),
         None => BatchVerdict { costs, chosen: Some(i), reason: None },
@@ -1226,6 +1235,26 @@ mod tests {
         }
         assert!(SafetyFilterSettings { tracking_margin: Some(-0.1), ..s.clone() }.validate().is_err());
         assert!(SafetyFilterSettings { tracking_margin: Some(f64::NAN), ..s }.validate().is_err());
+    }
+
+    #[test]
+    fn a_batch_rejected_after_vetoes_says_so_before_blaming_the_colliding_rest() {
+        // Candidate 0 keeps clear of the wall but the tracking check vetoes it; candidate 1 drives
+        // into the wall. The batch's reason names the veto first, then the collision.
+        let w = wall();
+        let obs = Obstacles::new(&w, &[]);
+        let s = SafetyFilterSettings { tracking_margin: Some(0.0), yaw_check_all: true, ..settings() };
+        let batch = vec![line(&[0.0, 0.1, 0.2, 0.3]), line(&[0.0, 0.3, 0.6])];
+        let veto_clear = |p: &[Pose]| if p == batch[0].as_slice() { Err("cuts the corner".to_string()) } else { Ok(()) };
+        let out = run_filter_verified(|_| Ok::<_, String>(batch.clone()), veto_clear, 0.0, &obs, &car(), &s).unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        let why = batches[0].reason.clone().unwrap_or_default();
+        assert!(why.starts_with("the tracking check vetoed 1 candidates first (candidate 0: cuts the corner)"), "{why}");
+        assert!(why.contains("then the least-cost candidate 1 collides at pose"), "{why}");
+        // Without a veto the reason is the collision alone, as before.
+        let only_colliding = vec![batch[1].clone()];
+        let v = evaluate_batch(&only_colliding, 0.0, &obs, &car(), &s);
+        assert!(v.reason.unwrap_or_default().starts_with("least-cost candidate 0 collides"));
     }
 
     #[test]

@@ -115,6 +115,7 @@ impl Planner for RstpAdapter {
                     "filter_ms": r.timing_ms.filter,
                     "total_ms": r.timing_ms.total,
                     "obstacle_terms": r.obstacle_terms,
+                    "rejections": r.rejections,
                 });
                 match (r.status, r.trajectory) {
                     (PlanStatus::Ok, Some(t)) if !t.is_empty() => {
