@@ -527,6 +527,7 @@ pub fn evaluate_batch(
 /// the tracking check (`vetoes[i] = Some(why)`), and the acceptance tests on `i*`.
 fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes: &[Option<String>]) -> BatchVerdict {
     let vetoed = |i: usize| vetoes.get(i).is_some_and(Option::is_some);
+    let first_veto = vetoes.iter().enumerate().find_map(|(i, v)| v.as_ref().map(|why| (i, why)));
     let eligible = |c: &CandidateCosts| !s.yaw_check_all || (c.valid && c.yaw_penalty < s.v_inf);
     let best = costs
         .iter()
@@ -537,7 +538,6 @@ fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes:
             _ => Some((i, c.total)),
         });
     let Some((i, _)) = best else {
-        let first_veto = vetoes.iter().enumerate().find_map(|(i, v)| v.as_ref().map(|why| (i, why)));
         let reason = match first_veto {
             Some((i, why)) => format!("every candidate that passes the checks fails the tracking check (candidate {i}: {why})"),
             None => format!("no candidate passes the yaw-increment check |dphi| <= r_max dt = {:.4} rad", s.r_max * s.dt),
@@ -572,7 +572,7 @@ fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes:
     };
     // The candidates the tracking check vetoed went first (they cost less); say so, or the
     // reason would blame the batch on a worse candidate than the ones that were tried.
-    let reason = reason.map(|r| match vetoes.iter().enumerate().find_map(|(i, v)| v.as_ref().map(|why| (i, why))) {
+    let reason = reason.map(|r| match first_veto {
         Some((k, why)) => {
             let n = vetoes.iter().filter(|v| v.is_some()).count();
             format!("the tracking check vetoed {n} candidates first (candidate {k}: {why}); then the {r}")
