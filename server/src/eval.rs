@@ -727,22 +727,16 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     );
     out.push_str(&table_markdown(std::slice::from_ref(s), blm));
     let _ = writeln!(out, "\nTracked plans: {}, of which reached the goal: {}.", s.tracked, s.reached_goal);
-    if !s.failure_reasons.is_empty() {
-        out.push_str("\nPlanning failures by reason:\n\n");
-        for (k, v) in &s.failure_reasons {
-            let _ = writeln!(out, "- {k}: {v}");
-        }
-    }
-    if !s.batch_rejections.is_empty() {
-        out.push_str("\nRejected batches of the failed requests by reason:\n\n");
-        for (k, v) in &s.batch_rejections {
-            let _ = writeln!(out, "- {k}: {v}");
-        }
-    }
-    if !s.tracking_outcomes.is_empty() {
-        out.push_str("\nTracking outcomes:\n\n");
-        for (k, v) in &s.tracking_outcomes {
-            let _ = writeln!(out, "- {k}: {v}");
+    for (title, counts) in [
+        ("Planning failures by reason", &s.failure_reasons),
+        ("Rejected batches of the failed requests by reason", &s.batch_rejections),
+        ("Tracking outcomes", &s.tracking_outcomes),
+    ] {
+        if !counts.is_empty() {
+            let _ = writeln!(out, "\n{title}:\n");
+            for (k, v) in counts {
+                let _ = writeln!(out, "- {k}: {v}");
+            }
         }
     }
     out
