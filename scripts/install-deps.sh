@@ -10,9 +10,11 @@ cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
+# --no-cache-dir: PyTorch's CUDA wheels are about 3 GB; pip's HTTP cache would hold a second copy
+# (and a third while it writes it), which once filled a CI machine's disk.
 for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt; do
   if [ -f "$req" ]; then
-    .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
+    .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir -r "$req"
   fi
 done
 if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
