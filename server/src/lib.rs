@@ -16,6 +16,7 @@ pub mod reeds_shepp;
 pub mod hybrid_astar;
 pub mod planner;
 pub mod safety_filter;
+pub mod explain;
 pub mod smoothing;
 pub mod settle;
 pub mod repair;

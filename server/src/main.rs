@@ -88,6 +88,10 @@ struct PlanArgs {
     /// SVG of every candidate (faint) and the chosen trajectory (bold).
     #[arg(long)]
     svg: Option<PathBuf>,
+    /// Classify every candidate (touches map / box, yaw-rate limit, tracking check, passes), driving
+    /// each clear one with the car's pure pursuit; text: one line per candidate, JSON: "explain".
+    #[arg(long)]
+    explain: bool,
     /// Scene time of the start (s): obstacles are predicted from their state then.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     t0: f64,
@@ -260,7 +264,10 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
     let opts = rstp_server::energy::LoadOptions { intra_threads: args.threads, sessions, ..Default::default() };
     let mut planner = RstpPlanner::load(&paths, &opts, settings.ddim)?;
     let result = planner.plan(&scene, &start, &settings)?;
-    let report = PlanReport::new(&planner, &scene, &start, &settings, &result);
+    let mut report = PlanReport::new(&planner, &scene, &start, &settings, &result);
+    if args.explain {
+        report.explain = Some(rstp_server::explain::explain(&scene, &settings, &result)?);
+    }
     if let Some(svg) = &args.svg {
         if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

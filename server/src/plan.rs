@@ -302,6 +302,21 @@ impl Default for PlanSettings {
     }
 }
 
+impl PlanSettings {
+    /// The safety-filter settings a request runs with: `filter`, or else the planner's default
+    /// ([`SafetyFilterSettings::rstp`]) at the models' time step `dt`; disabled for `no_filter`.
+    pub fn filter_settings(&self, vehicle: &rstp_proto::Vehicle, dt: f64) -> SafetyFilterSettings {
+        let mut f = match &self.filter {
+            Some(f) => f.clone(),
+            None => SafetyFilterSettings { dt, ..SafetyFilterSettings::rstp(vehicle) },
+        };
+        if self.no_filter {
+            f.enabled = false;
+        }
+        f
+    }
+}
+
 /// "ok": a trajectory was chosen; "stop": every batch was rejected, the plan is empty.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -545,24 +560,17 @@ impl RstpPlanner {
         }
         let comp = self.composition(scene, settings)?;
         let dt = self.sampler.dt();
-        let mut filter = match &settings.filter {
-            Some(f) => f.clone(),
-            None => {
-                let mut f = SafetyFilterSettings::rstp(&scene.vehicle);
-                if (f.dt - dt).abs() > 1e-12 {
-                    tracing::warn!(
-                        filter_dt = f.dt,
-                        model_dt = dt,
-                        "the models' dt differs from the filter's default; using the models'"
-                    );
-                }
-                f.dt = dt;
-                f
+        if settings.filter.is_none() {
+            let default_dt = SafetyFilterSettings::rstp(&scene.vehicle).dt;
+            if (default_dt - dt).abs() > 1e-12 {
+                tracing::warn!(
+                    filter_dt = default_dt,
+                    model_dt = dt,
+                    "the models' dt differs from the filter's default; using the models'"
+                );
             }
-        };
-        if settings.no_filter {
-            filter.enabled = false;
         }
+        let filter = settings.filter_settings(&scene.vehicle, dt);
         let world = scene.static_world().map_err(|e| PlanError::Scene {
             scene: scene.name.clone(),
             what: e.to_string(),
@@ -734,6 +742,9 @@ pub struct PlanReport {
     pub guidance: usize,
     pub obstacle_terms: usize,
     pub models: ReportModels,
+    /// Every candidate's class (`plan --explain`, [`crate::explain`]); absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub explain: Option<crate::explain::Explanation>,
 }
 
 /// The bundles a report was planned with.
@@ -786,6 +797,7 @@ impl PlanReport {
                     None
                 },
             },
+            explain: None,
         }
     }
 
@@ -846,6 +858,9 @@ impl PlanReport {
             "  timing:      inference {:.1} ms, filter {:.1} ms, total {:.1} ms",
             self.timing_ms.inference, self.timing_ms.filter, self.timing_ms.total
         );
+        if let Some(e) = &self.explain {
+            s.push_str(&e.to_text());
+        }
         s
     }
 }
