@@ -117,6 +117,9 @@ struct PlanArgs {
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
+    /// N_retry: batches of 8 candidates drawn at most before the plan is empty (the car stops).
+    #[arg(long, default_value_t = rstp_server::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
+    batches: usize,
     /// Composition rule: shared (the paper), per-model or sum.
     #[arg(long, default_value = "shared")]
     rule: String,
@@ -255,6 +258,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance),
         settle: args.settle,
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
+        batches: Some(args.batches),
         ..PlanSettings::default()
     };
     // Bad input is refused before the models are loaded.

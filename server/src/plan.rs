@@ -282,6 +282,9 @@ pub struct PlanSettings {
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
+    /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
+    /// filter's ([`crate::safety_filter::DEFAULT_N_RETRY`] by default).
+    pub batches: Option<usize>,
 }
 
 impl Default for PlanSettings {
@@ -298,13 +301,15 @@ impl Default for PlanSettings {
             repair: crate::repair::RepairSettings::default(),
             settle: crate::settle::DEFAULT_RADIUS,
             guidance: crate::guidance::GuidanceSettings::default(),
+            batches: None,
         }
     }
 }
 
 impl PlanSettings {
     /// The safety-filter settings a request runs with: `filter`, or else the planner's default
-    /// ([`SafetyFilterSettings::rstp`]) at the models' time step `dt`; disabled for `no_filter`.
+    /// ([`SafetyFilterSettings::rstp`]) at the models' time step `dt`; disabled for `no_filter`;
+    /// `batches` as its `n_retry` when set.
     pub fn filter_settings(&self, vehicle: &rstp_proto::Vehicle, dt: f64) -> SafetyFilterSettings {
         let mut f = match &self.filter {
             Some(f) => f.clone(),
@@ -312,6 +317,9 @@ impl PlanSettings {
         };
         if self.no_filter {
             f.enabled = false;
+        }
+        if let Some(n) = self.batches {
+            f.n_retry = n;
         }
         f
     }
@@ -1203,8 +1211,9 @@ mod tests {
         let r = p.plan(&cs, &start, &settings).unwrap();
         assert_eq!(r.status, PlanStatus::Stop);
         assert!(r.trajectory.is_none() && r.costs.is_none() && r.chosen.is_none());
-        assert_eq!((r.batches, r.retries), (3, 2));
-        assert_eq!(r.rejections.len(), 3);
+        let n = crate::safety_filter::DEFAULT_N_RETRY;
+        assert_eq!((r.batches, r.retries), (n, n - 1));
+        assert_eq!(r.rejections.len(), n);
         assert!(
             r.rejections.iter().all(|m| m.contains("collides")),
             "{:?}",
@@ -1220,7 +1229,7 @@ mod tests {
         assert!(report.to_text().contains("stop"));
         // the SVG draws every candidate and no chosen trajectory
         let svg = picture(&cs, &start, 0.0, &r).to_svg();
-        assert!(svg.matches("traj-candidate").count() >= 24);
+        assert!(svg.matches("traj-candidate").count() >= 8 * n);
         assert!(!svg.contains("traj-chosen"));
     }
 }

@@ -96,9 +96,14 @@ pub const PAPER_V_INF: f64 = 1e6;
 /// `J_safe` below 100 for every collision-free candidate, far below `V_inf`.
 pub const DEFAULT_EPS_S: f64 = 0.01;
 
-/// Default `N_retry`. The paper gives no number (Algorithm 1 leaves it an input); 3 batches are
-/// our choice (a failed batch costs one more sampling call, about 0.2 s in the paper).
-pub const DEFAULT_N_RETRY: usize = 3;
+/// Default `N_retry`. The paper gives no number (Algorithm 1 leaves it an input); 5 batches are
+/// our choice. A batch that fails costs one more sampling call (about 0.2 s in the paper, 0.14 s
+/// for CS_1 on 2 CPU cores), and only requests that would otherwise stop pay it. Measured with the
+/// shipped models (StM 64,000, DyM 40,200), the default pipeline, seed 0, all 79 D_C starts
+/// (session 17): failures 3 / 5 / 8 batches CS_1 33 / 27 / 25 (mean request 0.42 / 0.59 / 1.1 s),
+/// CS_2 27 / 19 (0.41 / 0.51 s); SS, the first 300 D_A starts, 12 / 11. Batches 4 and 5 each
+/// plan 3-5 of the D_C starts that 3 batches fail, later ones about 1.
+pub const DEFAULT_N_RETRY: usize = 5;
 
 /// How far the data generator's MPC overshoots its first reference speed `v_ref_start` (1.1 m/s) in
 /// the demonstrations: at most 4.8 % (|v| up to 1.153 m/s in `data/demos/static`, 7 % of the states
@@ -1016,10 +1021,10 @@ mod tests {
             &s,
         )
         .unwrap();
-        assert_eq!(calls, vec![0, 1, 2]);
+        assert_eq!(calls, (0..DEFAULT_N_RETRY).collect::<Vec<_>>());
         match out {
             FilterOutcome::Stop { batches } => {
-                assert_eq!(batches.len(), 3);
+                assert_eq!(batches.len(), DEFAULT_N_RETRY);
                 assert!(batches.iter().all(|b| b.chosen.is_none() && b.reason.is_some() && b.costs.len() == 2));
             }
             other => panic!("expected Stop, got {other:?}"),
@@ -1139,7 +1144,7 @@ mod tests {
         let s = SafetyFilterSettings::paper(&f1);
         assert!(s.validate().is_ok());
         assert_eq!(s.weights, [1.0; 4]);
-        assert_eq!((s.eps_s, s.v_inf, s.n_retry, s.clearance_cap, s.dt), (0.01, 1e6, 3, 1.0, 0.1));
+        assert_eq!((s.eps_s, s.v_inf, s.n_retry, s.clearance_cap, s.dt), (0.01, 1e6, 5, 1.0, 0.1));
         assert!((s.r_max - 1.1 * 0.4f64.tan() / 0.319).abs() < 1e-12);
         assert!((s.r_max - 1.4578).abs() < 1e-3);
         assert!(!s.yaw_check_all && s.enabled);

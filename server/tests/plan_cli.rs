@@ -137,10 +137,18 @@ fn plan_cli_stops_with_an_empty_trajectory_when_the_filter_rejects_everything() 
     assert_eq!(v["status"], "stop");
     assert_eq!(v["trajectory"], serde_json::json!([]));
     assert!(v["costs"].is_null());
-    assert_eq!(v["retries"], 2, "3 batches drawn (N_retry = 3): 2 retries");
-    assert_eq!(v["batches"], 3);
+    let n = rstp_server::safety_filter::DEFAULT_N_RETRY;
+    assert_eq!(v["retries"], n - 1, "{n} batches drawn (N_retry = {n}): {} retries", n - 1);
+    assert_eq!(v["batches"], n);
     let rej = v["rejections"].as_array().unwrap();
-    assert_eq!(rej.len(), 3);
+    assert_eq!(rej.len(), n);
+    // --batches sets N_retry; at least one batch.
+    let two = json(&plan_fixtures(&s, &["--json", "--batches", "2"]));
+    assert_eq!((two["batches"].as_u64(), two["rejections"].as_array().map(Vec::len)), (Some(2), Some(2)));
+    assert_eq!(&two["rejections"].as_array().unwrap()[..], &rej[..2], "the same noise seeds, the same verdicts");
+    let zero = plan_fixtures(&s, &["--json", "--batches", "0"]);
+    assert_eq!(zero.code, Some(2), "{}", zero.stderr);
+    assert!(zero.stderr.contains("--batches"), "{}", zero.stderr);
     // Each batch is rejected for a reason of the filter: its least-cost candidate collides, or
     // (random-init fixture models) jumps faster than the car can drive, which the speed check counts
     // as colliding, or no candidate at all passes the yaw-increment check (the default filter,
