@@ -227,8 +227,8 @@ of the tracked run to the plan; the paper does not define its M.TE precisely and
 BLM) imply another measure, so compare tracking errors within our table only. (3) MPPI fails mostly by
 stalling at the lab map's tight corners (minimum turning radius 0.76 m; its unimodal sampling does not find
 the reverse manoeuvres), which we count as planning failures; the paper reports 3.16% F.Rate but 82.97%
-C.Rate, i.e. it counted such runs as collisions rather than failures. (4) RSTP's rows reflect the
-under-trained models (see Models above), not the method.
+C.Rate, i.e. it counted such runs as collisions rather than failures. (4) The learned rows come from CPU-trained models far
+shorter than the paper's (see Models above).
 
 ## Table II — SS, D_A, pure-pursuit tracker (ours)
 

@@ -100,9 +100,10 @@ pub const DEFAULT_EPS_S: f64 = 0.01;
 /// our choice. A batch that fails costs one more sampling call (about 0.2 s in the paper, 0.14 s
 /// for CS_1 on 2 CPU cores), and only requests that would otherwise stop pay it. Measured with the
 /// shipped models (StM 64,000, DyM 40,200), the default pipeline, seed 0, all 79 D_C starts
-/// (session 17): failures 3 / 5 / 8 batches CS_1 33 / 27 / 25 (mean request 0.42 / 0.59 / 1.1 s),
-/// CS_2 27 / 19 (0.41 / 0.51 s); SS, the first 300 D_A starts, 12 / 11. Batches 4 and 5 each
-/// plan 3-5 of the D_C starts that 3 batches fail, later ones about 1.
+/// (session 17, `rstp-server eval --planner rstp --tracker pure-pursuit --batches 3|5`): CS_1 33 ->
+/// 27 failures (computation time mean 0.46 -> 0.62 s), CS_2 27 -> 19, no tracked collision; on the
+/// first 300 D_A starts 12 -> 11. Batches 4 and 5 each plan 3-5 of the D_C starts that 3 batches
+/// fail; 8 batches plan 2 more on CS_1 at about twice the time.
 pub const DEFAULT_N_RETRY: usize = 5;
 
 /// How far the data generator's MPC overshoots its first reference speed `v_ref_start` (1.1 m/s) in
