@@ -110,6 +110,9 @@ struct PlanArgs {
     /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
     #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_ROUNDS)]
     guidance: usize,
+    /// Slip-reduction rounds per DDIM step (0 = the paper's sampler; see `guidance::reduce_slip`).
+    #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_SLIP_ROUNDS)]
+    slip: usize,
     /// Goal-settling radius (m): the tail that stays this close to the goal becomes one creep onto
     /// it (0 = the paper's pipeline; see `settle`).
     #[arg(long, default_value_t = rstp_server::settle::DEFAULT_RADIUS)]
@@ -255,7 +258,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         no_filter: args.no_filter,
         smoothing: args.smoothing,
         repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
-        guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance),
+        guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
         settle: args.settle,
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),

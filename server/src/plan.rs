@@ -748,6 +748,8 @@ pub struct PlanReport {
     pub settle: f64,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
+    /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
+    pub slip: usize,
     pub obstacle_terms: usize,
     pub models: ReportModels,
     /// Every candidate's class (`plan --explain`, [`crate::explain`]); absent otherwise.
@@ -792,6 +794,7 @@ impl PlanReport {
             repair: settings.repair.iterations,
             settle: settings.settle,
             guidance: settings.guidance.push.iterations,
+            slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),

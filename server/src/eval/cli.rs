@@ -80,6 +80,10 @@ pub struct EvalArgs {
     /// `guidance`).
     #[arg(long, default_value_t = crate::guidance::DEFAULT_ROUNDS)]
     pub guidance: usize,
+    /// Slip-reduction rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
+    /// `guidance::reduce_slip`).
+    #[arg(long, default_value_t = crate::guidance::DEFAULT_SLIP_ROUNDS)]
+    pub slip: usize,
     /// Goal-settling radius of each RSTP candidate (m; 0 = the paper's pipeline; see `settle`).
     #[arg(long, default_value_t = crate::settle::DEFAULT_RADIUS)]
     pub settle: f64,
@@ -109,7 +113,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.ddim.anchor = args.anchor;
     cfg.plan.smoothing = args.smoothing;
     cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
-    cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance);
+    cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
     cfg.plan.settle = args.settle;
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
