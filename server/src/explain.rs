@@ -223,14 +223,15 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
             });
         }
     }
-    let counts = Class::ALL.iter().map(|&k| (k, out.iter().filter(|c| c.class == k).count())).collect();
-    Ok(Explanation {
+    let mut e = Explanation {
         candidates: out,
-        counts,
+        counts: Vec::new(),
         yaw_bound: filter.r_max * filter.dt,
         v_inf: filter.v_inf,
         tracking_margin: tracking,
-    })
+    };
+    e.counts = Class::ALL.iter().map(|&k| (k, e.count(k))).collect();
+    Ok(e)
 }
 
 #[cfg(test)]

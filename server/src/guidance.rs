@@ -141,8 +141,26 @@ impl SlipSettings {
 /// The sideways displacement (m) of the edge from `a` to `b`: its component along the left normal
 /// of the edge's mean heading. A car cannot slide, so a drivable edge has none (to first order).
 pub fn edge_slip(a: &Pose, b: &Pose) -> f64 {
+    edge_motion(a, b).slip
+}
+
+/// An edge's displacement in the frame of its mean heading.
+struct EdgeMotion {
+    /// cos and sin of the mean heading.
+    c: f64,
+    s: f64,
+    /// Component along the left normal (the slip) and along the heading (m).
+    slip: f64,
+    along: f64,
+    /// Squared length of the edge (m^2).
+    d2: f64,
+}
+
+fn edge_motion(a: &Pose, b: &Pose) -> EdgeMotion {
     let ph = (a.yaw.sin() + b.yaw.sin()).atan2(a.yaw.cos() + b.yaw.cos());
-    -ph.sin() * (b.x - a.x) + ph.cos() * (b.y - a.y)
+    let (c, s) = (ph.cos(), ph.sin());
+    let (ex, ey) = (b.x - a.x, b.y - a.y);
+    EdgeMotion { c, s, slip: -s * ex + c * ey, along: c * ex + s * ey, d2: ex * ex + ey * ey }
 }
 
 /// Reduces the sideways slip of a pose sequence (ours): `settings.rounds` rounds, each computing
@@ -170,12 +188,7 @@ pub fn reduce_slip(p: &mut [Pose], settings: &SlipSettings) {
     for _ in 0..settings.rounds {
         dx.iter_mut().chain(dy.iter_mut()).chain(dh.iter_mut()).for_each(|v| *v = 0.0);
         for j in 0..n - 1 {
-            let (a, b) = (p[j], p[j + 1]);
-            let ph = (a.yaw.sin() + b.yaw.sin()).atan2(a.yaw.cos() + b.yaw.cos());
-            let (c, s) = (ph.cos(), ph.sin());
-            let (ex, ey) = (b.x - a.x, b.y - a.y);
-            let slip = -s * ex + c * ey;
-            let along = c * ex + s * ey;
+            let EdgeMotion { c, s, slip, along, d2 } = edge_motion(&p[j], &p[j + 1]);
             // Half the slip off each end: b moves back along the normal, a forward.
             dx[j + 1] += 0.5 * slip * s;
             dy[j + 1] -= 0.5 * slip * c;
@@ -184,7 +197,6 @@ pub fn reduce_slip(p: &mut [Pose], settings: &SlipSettings) {
             // The angle from the heading to the line of motion (for a reversing edge, to the
             // line behind the car), weighted down on short edges: standing or crawling, the line
             // of motion is the samples' jitter, not a direction.
-            let d2 = ex * ex + ey * ey;
             let weight = d2 / (d2 + SLIP_HEADING_LENGTH * SLIP_HEADING_LENGTH);
             let sign = if along >= 0.0 { 1.0 } else { -1.0 };
             let turn = weight * (slip * sign).atan2(along.abs());
