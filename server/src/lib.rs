@@ -19,6 +19,7 @@ pub mod safety_filter;
 pub mod explain;
 pub mod smoothing;
 pub mod settle;
+pub mod kinematic_fit;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

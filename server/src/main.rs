@@ -117,6 +117,10 @@ struct PlanArgs {
     /// it (0 = the paper's pipeline; see `settle`).
     #[arg(long, default_value_t = rstp_server::settle::DEFAULT_RADIUS)]
     settle: f64,
+    /// Kinematic fit of each candidate onto the car's bicycle model before the filter (off = the
+    /// paper's pipeline; see `kinematic_fit`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    fit: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -260,6 +264,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
         guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
         settle: args.settle,
+        fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

@@ -40,6 +40,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use rayon::prelude::*;
+
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::picture::{Picture, PictureError, TrajStyle};
 use rstp_proto::trajectory::TrajectoryError;
@@ -279,6 +281,9 @@ pub struct PlanSettings {
     /// Goal-settling radius (m) of each repaired candidate before the filter ([`crate::settle`];
     /// ours). Default [`crate::settle::DEFAULT_RADIUS`]; 0 = the paper's pipeline.
     pub settle: f64,
+    /// Kinematic fit of each settled candidate before the filter ([`crate::kinematic_fit`]; ours):
+    /// the nearest trajectory the car can drive. `enabled = false`: the paper's pipeline.
+    pub fit: crate::kinematic_fit::FitSettings,
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
@@ -300,6 +305,7 @@ impl Default for PlanSettings {
             smoothing: crate::smoothing::DEFAULT_PASSES,
             repair: crate::repair::RepairSettings::default(),
             settle: crate::settle::DEFAULT_RADIUS,
+            fit: crate::kinematic_fit::FitSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
             batches: None,
         }
@@ -590,6 +596,7 @@ impl RstpPlanner {
         let smoothing = settings.smoothing;
         let repair = settings.repair;
         let settle = settings.settle;
+        let fit = settings.fit;
         let norm = *self.sampler.normalisation();
         let horizon = self.sampler.horizon();
         let guide = crate::guidance::ClearanceGuide {
@@ -618,16 +625,24 @@ impl RstpPlanner {
                     guide.settings.enabled().then_some(&mut push as crate::ddim::X0Guide<'_>),
                 )?;
                 inference_ms += c.timings.total_ms;
-                let poses: Vec<Vec<Pose>> = c
+                // Each candidate on its own (in parallel, the results in the batch's order):
+                // smoothed, repaired, settled, and its kinematic fit.
+                let processed: Vec<(Vec<Pose>, crate::kinematic_fit::Fit)> = c
                     .poses
-                    .iter()
+                    .par_iter()
                     .map(|p| {
                         let smoothed = crate::smoothing::smooth(p, smoothing);
                         let repaired =
                             crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair);
-                        crate::settle::settle(&repaired, settle)
+                        let settled = crate::settle::settle(&repaired, settle);
+                        let fitted = crate::kinematic_fit::fit(&settled, &scene.vehicle, dt, &fit);
+                        (settled, fitted)
                     })
                     .collect();
+                // The fits join the batch after the candidates they were fitted to (a fit that
+                // was dropped is not added: its candidate is already there).
+                let (mut poses, fits): (Vec<Vec<Pose>>, Vec<crate::kinematic_fit::Fit>) = processed.into_iter().unzip();
+                poses.extend(fits.into_iter().filter(|f| f.used).map(|f| f.poses));
                 candidates.push(poses.clone());
                 Ok(poses)
             },
@@ -746,6 +761,8 @@ pub struct PlanReport {
     pub repair: usize,
     /// Goal-settling radius of each candidate before the filter (m; 0: the paper's pipeline).
     pub settle: f64,
+    /// Kinematic fit of each candidate before the filter (false: the paper's pipeline).
+    pub fit: bool,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
     /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
@@ -793,6 +810,7 @@ impl PlanReport {
             smoothing: settings.smoothing,
             repair: settings.repair.iterations,
             settle: settings.settle,
+            fit: settings.fit.enabled,
             guidance: settings.guidance.push.iterations,
             slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,

@@ -87,6 +87,10 @@ pub struct EvalArgs {
     /// Goal-settling radius of each RSTP candidate (m; 0 = the paper's pipeline; see `settle`).
     #[arg(long, default_value_t = crate::settle::DEFAULT_RADIUS)]
     pub settle: f64,
+    /// Kinematic fit of each RSTP candidate before the filter (off = the paper's pipeline; see
+    /// `kinematic_fit`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub fit: String,
     /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
     #[arg(long, default_value_t = crate::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     pub batches: usize,
@@ -115,6 +119,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
     cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
     cfg.plan.settle = args.settle;
+    cfg.plan.fit = crate::kinematic_fit::FitSettings::switched(args.fit == "on");
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())

@@ -45,7 +45,7 @@
 //! [`DemoFailure`].
 
 mod closed_loop;
-mod ocp;
+pub(crate) mod ocp;
 pub mod reference;
 mod settings;
 
