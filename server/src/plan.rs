@@ -596,7 +596,8 @@ impl RstpPlanner {
         let smoothing = settings.smoothing;
         let repair = settings.repair;
         let settle = settings.settle;
-        let fit = settings.fit;
+        // Without the filter (RSTP-NSF) the first candidate is taken as sampled: no fits to add.
+        let fit = crate::kinematic_fit::FitSettings { enabled: settings.fit.enabled && filter.enabled, ..settings.fit };
         let norm = *self.sampler.normalisation();
         let horizon = self.sampler.horizon();
         let guide = crate::guidance::ClearanceGuide {
