@@ -1,5 +1,5 @@
-//! Kinematic fit (ours, not in the paper): each candidate is replaced by the nearest trajectory the
-//! car can drive, before the safety filter sees it.
+//! Kinematic fit (ours, not in the paper): for each candidate, the nearest trajectory the car can
+//! drive, which the safety filter sees beside the candidate.
 //!
 //! The diffusion model draws positions and headings as four free channels. Nothing ties them
 //! together, and where the model is unsure (the bottom corridor of the lab map with the car across
@@ -12,7 +12,7 @@
 //! The fit: the kinematic bicycle of the paper's MPC ([`rstp_proto::kinematics::step`], improved
 //! Euler, rear axle), started at rest at the candidate's first pose, driven by one input
 //! `(delta_k, a_k)` per step `dt` inside the car's limits (`|delta| <= max_steer`,
-//! `|a| <= max_accel`, hard: PANOC's box), chooses the inputs that minimise
+//! `|a| <= max_accel`, hard), chooses the inputs that minimise
 //!
 //! ```text
 //! sum_k q_pos |p_k - p~_k|^2 + q_yaw 2 (1 - cos(phi_k - phi~_k))
@@ -20,16 +20,34 @@
 //!   + sum_k r_steer (delta_k - delta_{k-1})^2 + r_accel (a_k - a_{k-1})^2
 //! ```
 //!
-//! over the candidate's states `p~_k, phi~_k` (the time indexing is kept, so the fit keeps the
-//! candidate's timing). This is the MPC's own cost ([`crate::mpc`]'s single-shooting problem with its
-//! exact adjoint gradient) over the whole horizon at once, with the candidate as the reference. The
-//! result is a trajectory the car can drive by construction; it is returned as poses, like any
-//! candidate. A fit that does not end within `goal_tolerance` of the candidate's last pose (the
-//! inpainted goal) is not used and the candidate stays as it was.
+//! over the candidate's states `p~_k, phi~_k` (time-indexed, so the fit keeps the candidate's
+//! timing). This is the cost of the MPC's single-shooting problem ([`crate::mpc`], `Ocp::cost`)
+//! over the whole horizon at once, with the candidate as the reference. It is solved by
+//! box-constrained iLQR (Gauss-Newton Riccati recursion on the state augmented with the previous
+//! input, each stage's feed-forward an exact 2-input box QP, a backtracking line search): about
+//! 2 ms for 127 steps, where PANOC, the MPC's solver, needs hundreds of iterations (20-25 ms) for
+//! the same problem from the same start (the single-shooting problem is badly conditioned over a
+//! 12.7 s horizon). The tests check iLQR's optimum against PANOC run to a tight tolerance. The
+//! result is a trajectory the car can drive by construction. A fit that does not end within
+//! `goal_tolerance` of the candidate's last pose (the inpainted goal) is dropped.
 //!
-//! Nothing is taken on trust: the safety filter checks the fitted candidate (clearance against the
-//! map and the boxes, speed, yaw increments, the tracking check), and the car receives it.
-//! [`FitSettings::enabled`] false is the paper's pipeline.
+//! **In the planner** ([`crate::plan`]) each candidate's fit joins the batch *beside* it (the batch
+//! of 8 becomes up to 16): the filter picks the least-cost candidate that passes its checks among
+//! both, so a fit that cuts into a wall or a box costs nothing (its candidate is still there), and
+//! one that the car can follow where its candidate cannot rescues the batch. Nothing is taken on
+//! trust: the filter checks a fit like any candidate (clearance against the map and the boxes at
+//! their times, speed, yaw increments, the tracking check), and the car receives what was checked.
+//!
+//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --seed 0 --fit on|off`,
+//! shipped models, N_retry 5, idle 2-core machine): SS, all 1045 D_A starts: failures 34 -> **9**
+//! (F.Rate 3.25 % -> 0.86 %; the paper 0.57 %), no tracked collision either way, tracked plans that
+//! reach the goal 825 of 1011 -> 881 of 1036, mean tracking error 0.049 -> 0.039 m, C.T mean
+//! 0.185 -> 0.214 s. CS_1 / CS_2, 79 D_C starts: 27 -> 27 and 19 -> 16 failures (there the fits
+//! mostly meet the box: the composed samples dodge it by timing, and a fit that cannot turn as
+//! sharply lags it). Replacing each candidate by its fit instead (tried first) was worse in the
+//! composed scenes: CS_1 27 -> 34 failures, the fits touching the box or breaking the yaw-rate
+//! bound where their candidates had passed. [`FitSettings::enabled`] false (`--fit off`) is the
+//! paper's pipeline.
 
 use crate::mpc::ocp::{Ocp, Weights};
 use rstp_proto::kinematics::step;
@@ -90,7 +108,7 @@ impl FitSettings {
 /// What one fit did (for the plan's report and the tests).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fit {
-    /// The fitted poses (`poses.len()` of the candidate), or the candidate when the fit was dropped.
+    /// The fitted poses (as many as the candidate's), or the candidate when the fit was dropped.
     pub poses: Vec<Pose>,
     /// The fit was used.
     pub used: bool,

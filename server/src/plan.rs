@@ -13,7 +13,9 @@
 //!    0 rounds = the paper's sampler), and smooths each candidate ([`crate::smoothing`], ours:
 //!    `PlanSettings::smoothing` passes, 0 = the paper's pipeline), repairs its clearance
 //!    ([`crate::repair`], ours: `PlanSettings::repair`) and settles its hovering tail onto the goal
-//!    ([`crate::settle`], ours: `PlanSettings::settle`, radius 0 = the paper's pipeline);
+//!    ([`crate::settle`], ours: `PlanSettings::settle`, radius 0 = the paper's pipeline), then adds
+//!    each candidate's kinematic fit, the nearest trajectory the car can drive, to the batch beside
+//!    it ([`crate::kinematic_fit`], ours: `PlanSettings::fit`, off = the paper's pipeline);
 //! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_verified` with
 //!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
 //!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
