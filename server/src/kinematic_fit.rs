@@ -46,8 +46,10 @@
 //! mostly meet the box: the composed samples dodge it by timing, and a fit that cannot turn as
 //! sharply lags it). Replacing each candidate by its fit instead (tried first) was worse in the
 //! composed scenes: CS_1 27 -> 34 failures, the fits touching the box or breaking the yaw-rate
-//! bound where their candidates had passed. [`FitSettings::enabled`] false (`--fit off`) is the
-//! paper's pipeline.
+//! bound where their candidates had passed. Adding the MPC's moving-box term (`alpha / sqrt(d^2 +
+//! eps^2)`, rear axle to box centre at the state's time, eps 0.1 m) to the fit's cost was tried
+//! and not kept: with alpha 1 / 4, CS_1 27 -> 26 / 26 and CS_2 16 -> 17 / 18 failures (noise).
+//! [`FitSettings::enabled`] false (`--fit off`) is the paper's pipeline.
 
 use crate::mpc::ocp::{Ocp, Weights};
 use rstp_proto::kinematics::step;
