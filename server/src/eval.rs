@@ -304,6 +304,8 @@ pub struct StartRecord {
     /// when not tracked).
     pub tracking_goal_distance_m: f64,
     pub tracking_goal_yaw_error_deg: f64,
+    /// The plan is the kinematic fit of a sample, not a sample (RSTP, `crate::kinematic_fit`).
+    pub plan_from_fit: bool,
     /// Why each batch of a failed request was rejected (RSTP: the safety filter's reasons).
     #[serde(skip)]
     pub batch_rejections: Vec<String>,
@@ -356,6 +358,8 @@ pub struct Summary {
     /// Tracked plans that reached the goal.
     pub reached_goal: usize,
     pub tracked: usize,
+    /// Planned starts whose plan is the kinematic fit of a sample (RSTP).
+    pub plans_from_fits: usize,
     pub seed: u64,
     pub limit: Option<usize>,
     /// How the failures split by reason (first words of the message).
@@ -430,6 +434,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         tracking_min_clearance_m: f64::NAN,
         tracking_goal_distance_m: f64::NAN,
         tracking_goal_yaw_error_deg: f64::NAN,
+        plan_from_fit: out.stats.get("chosen_fit").and_then(|v| v.as_bool()).unwrap_or(false),
         batch_rejections: out
             .stats
             .get("rejections")
@@ -603,6 +608,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         tracking_error_m: Stats::of(&te),
         reached_goal: records.iter().filter(|r| r.tracked && r.reached_goal).count(),
         tracked: te.len(),
+        plans_from_fits: records.iter().filter(|r| r.planned && r.plan_from_fit).count(),
         seed: cfg.seed,
         limit,
         failure_reasons,
@@ -632,12 +638,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
     let mut out = String::from(
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
-         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg\n",
+         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -660,6 +666,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             num(r.tracking_min_clearance_m),
             num(r.tracking_goal_distance_m),
             num(r.tracking_goal_yaw_error_deg),
+            r.plan_from_fit,
         );
     }
     out
@@ -727,6 +734,9 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     );
     out.push_str(&table_markdown(std::slice::from_ref(s), blm));
     let _ = writeln!(out, "\nTracked plans: {}, of which reached the goal: {}.", s.tracked, s.reached_goal);
+    if s.plans_from_fits > 0 {
+        let _ = writeln!(out, "\nPlans that are a sample's kinematic fit: {} of {}.", s.plans_from_fits, s.n - s.failures);
+    }
     for (title, counts) in [
         ("Planning failures by reason", &s.failure_reasons),
         ("Rejected batches of the failed requests by reason", &s.batch_rejections),
@@ -844,11 +854,13 @@ mod tests {
             assert_eq!(csv.lines().count(), 4);
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
-            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg"), "{header}");
+            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit"), "{header}");
+            // A* makes no kinematic fits.
+            assert!(records.iter().all(|r| !r.plan_from_fit) && s.plans_from_fits == 0);
             // The planned starts' rows (the blocked start's failure text is quoted and has commas).
             assert!(csv.lines().skip(1).take(2).all(|l| columns(l) == columns(header)), "{csv}");
             let json = serde_json::to_value(&s).unwrap();
-            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n"] {
+            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n", "plans_from_fits"] {
                 assert!(json.get(key).is_some(), "{key}");
             }
             for key in ["max", "min", "mean", "var"] {

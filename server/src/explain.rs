@@ -80,6 +80,8 @@ pub struct CandidateExplain {
     pub batch: usize,
     /// Candidate within the batch.
     pub index: usize,
+    /// The sampled candidate whose kinematic fit it is (`crate::kinematic_fit`); `None`: a sample.
+    pub fit_of: Option<usize>,
     pub class: Class,
     /// The filter's total cost `J_i` (`null` in JSON when infinite).
     pub cost: f64,
@@ -131,14 +133,15 @@ impl Explanation {
             self.yaw_bound,
             self.tracking_margin.map_or("none".to_string(), |m| format!("{m} m"))
         );
-        let _ = writeln!(s, "    batch cand  cost        clearance  map at   box at   yaw step  class");
+        let _ = writeln!(s, "    batch cand  fit of  cost        clearance  map at   box at   yaw step  class");
         for c in &self.candidates {
             let at = |t: Option<f64>| t.map_or("-".to_string(), |t| format!("{t:.1} s"));
             let _ = writeln!(
                 s,
-                "    {:>5} {:>4}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
+                "    {:>5} {:>4}  {:>6}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
                 c.batch,
                 c.index,
+                c.fit_of.map_or("-".to_string(), |i| i.to_string()),
                 if c.cost < self.v_inf { format!("{:.4}", c.cost) } else { ">= V_inf".to_string() },
                 c.clearance,
                 at(c.map_contact_s),
@@ -212,6 +215,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
             out.push(CandidateExplain {
                 batch: b,
                 index: i,
+                fit_of: result.fit_of.get(b).and_then(|o| o.get(i).copied().flatten()),
                 class,
                 cost: c.map_or(f64::INFINITY, |c| c.total),
                 clearance: c.map_or(0.0, |c| c.clearance),
@@ -264,9 +268,22 @@ mod tests {
             assert_eq!(e.candidates.len(), r.candidates.iter().map(Vec::len).sum::<usize>());
             assert_eq!(e.counts.iter().map(|(_, n)| n).sum::<usize>(), e.candidates.len());
             assert_eq!(e.tracking_margin, Some(safety_filter::RSTP_TRACKING_MARGIN));
+            let sampled = settings.ddim.candidates;
             for c in &e.candidates {
                 let poses = &r.candidates[c.batch][c.index];
                 let at = |t: f64| (t / r.dt).round() as usize;
+                // The batch's samples come first, then the kinematic fits, each naming its sample,
+                // which it starts with and ends near (the fit's goal tolerance).
+                match c.fit_of {
+                    None => assert!(c.index < sampled, "{k}: {c:?}"),
+                    Some(i) => {
+                        assert!(c.index >= sampled && i < sampled, "{k}: {c:?}");
+                        let sample = &r.candidates[c.batch][i];
+                        assert_eq!(poses[0], sample[0]);
+                        let (a, b) = (poses[poses.len() - 1], sample[sample.len() - 1]);
+                        assert!(a.distance(&b) <= 0.03 + 1e-9, "{k}: {c:?}");
+                    }
+                }
                 // A contact is a real one, at the stated time; a clear class is clear all along.
                 if let Some(t) = c.map_contact_s {
                     assert!(world.collides(&scene.vehicle, &poses[at(t)]), "{k}: {c:?}");

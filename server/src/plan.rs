@@ -360,6 +360,8 @@ pub struct Chosen {
     pub batch: usize,
     /// Candidate within the batch.
     pub index: usize,
+    /// The sampled candidate (index in the batch) whose kinematic fit it is; `None`: a sample.
+    pub fit_of: Option<usize>,
 }
 
 /// The result of one planning request.
@@ -380,6 +382,9 @@ pub struct PlanResult {
     pub rejections: Vec<String>,
     /// Every candidate of every batch drawn (poses every `dt`), for pictures.
     pub candidates: Vec<Vec<Vec<Pose>>>,
+    /// Per batch and candidate (as `candidates`): the sampled candidate whose kinematic fit it is,
+    /// `None` for the samples themselves.
+    pub fit_of: Vec<Vec<Option<usize>>>,
     pub timing_ms: TimingMs,
     /// Moving obstacles composed (one term each).
     pub obstacle_terms: usize,
@@ -612,6 +617,7 @@ impl RstpPlanner {
         };
 
         let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
+        let mut fit_of: Vec<Vec<Option<usize>>> = Vec::new();
         let mut inference_ms = 0.0;
         let sampler = &mut self.sampler;
         let t_cycle = Instant::now();
@@ -645,7 +651,12 @@ impl RstpPlanner {
                 // The fits join the batch after the candidates they were fitted to (a fit that
                 // was dropped is not added: its candidate is already there).
                 let (mut poses, fits): (Vec<Vec<Pose>>, Vec<crate::kinematic_fit::Fit>) = processed.into_iter().unzip();
-                poses.extend(fits.into_iter().filter(|f| f.used).map(|f| f.poses));
+                let mut origin: Vec<Option<usize>> = vec![None; poses.len()];
+                for (i, f) in fits.into_iter().enumerate().filter(|(_, f)| f.used) {
+                    poses.push(f.poses);
+                    origin.push(Some(i));
+                }
+                fit_of.push(origin);
                 candidates.push(poses.clone());
                 Ok(poses)
             },
@@ -691,7 +702,7 @@ impl RstpPlanner {
                     PlanStatus::Ok,
                     Some(traj),
                     costs,
-                    Some(Chosen { batch, index }),
+                    Some(Chosen { batch, index, fit_of: fit_of.get(batch).and_then(|o| o.get(index).copied().flatten()) }),
                     Vec::new(),
                 )
             }
@@ -727,6 +738,7 @@ impl RstpPlanner {
             retries: batches.saturating_sub(1),
             rejections,
             candidates,
+            fit_of,
             timing_ms,
             obstacle_terms: comp.terms.len(),
             dt,
@@ -1175,7 +1187,7 @@ mod tests {
         };
         let a = p.plan(&ss, &start, &s).unwrap();
         assert_eq!(a.status, PlanStatus::Ok);
-        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0 }));
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None }));
         assert_eq!(
             (
                 a.batches,

@@ -116,6 +116,7 @@ impl Planner for RstpAdapter {
                     "total_ms": r.timing_ms.total,
                     "obstacle_terms": r.obstacle_terms,
                     "rejections": r.rejections,
+                    "chosen_fit": r.chosen.map(|c| c.fit_of.is_some()),
                 });
                 match (r.status, r.trajectory) {
                     (PlanStatus::Ok, Some(t)) if !t.is_empty() => {
