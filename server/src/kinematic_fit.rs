@@ -25,8 +25,9 @@
 //! over the whole horizon at once, with the candidate as the reference. It is solved by
 //! box-constrained iLQR (Gauss-Newton Riccati recursion on the state augmented with the previous
 //! input, each stage's feed-forward an exact 2-input box QP, a backtracking line search): about
-//! 3 ms for 127 steps (`cargo bench -p rstp-server --bench kinematic_fit`: 3.3 ms for a sliding sample, 3.0 ms for a noisy S-curve, 16-25 iterations), where PANOC, the MPC's solver, needs hundreds of iterations (20-25 ms) for
-//! the same problem from the same start (the single-shooting problem is badly conditioned over a
+//! 3 ms for 127 steps (`cargo bench -p rstp-server --bench kinematic_fit`: 3.3 ms for a sliding
+//! sample, 3.0 ms for a noisy S-curve, 16-25 iterations), where PANOC, the MPC's solver, needs
+//! hundreds of iterations (20-25 ms) for the same problem from the same start (the single-shooting problem is badly conditioned over a
 //! 12.7 s horizon). The tests check iLQR's optimum against PANOC run to a tight tolerance. The
 //! result is a trajectory the car can drive by construction. A fit that does not end within
 //! `goal_tolerance` of the candidate's last pose (the inpainted goal) is dropped.
