@@ -389,7 +389,7 @@ pub fn fit(poses: &[Pose], vehicle: &Vehicle, dt: f64, s: &FitSettings) -> Fit {
     if !s.enabled || poses.len() < 3 || !(dt > 0.0) {
         return unchanged(0);
     }
-    if !poses.iter().all(|p| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite()) {
+    if !poses.iter().all(Pose::is_finite) {
         return unchanged(0);
     }
     let n = poses.len() - 1;
@@ -402,14 +402,13 @@ pub fn fit(poses: &[Pose], vehicle: &Vehicle, dt: f64, s: &FitSettings) -> Fit {
     let out: Vec<Pose> =
         std::iter::once(poses[0]).chain(z[1..].iter().map(|z| Pose::new(z[0], z[1], wrap_angle(z[2])))).collect();
     let (end, goal) = (out[n], poses[n]);
-    let finite = out.iter().all(|p| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite());
-    if !finite
-        || (end.x - goal.x).hypot(end.y - goal.y) > s.goal_tolerance_m
+    if !out.iter().all(Pose::is_finite)
+        || end.distance(&goal) > s.goal_tolerance_m
         || wrap_angle(end.yaw - goal.yaw).abs() > s.goal_tolerance_rad
     {
         return unchanged(iterations);
     }
-    let max_deviation_m = out.iter().zip(poses).map(|(a, b)| (a.x - b.x).hypot(a.y - b.y)).fold(0.0, f64::max);
+    let max_deviation_m = out.iter().zip(poses).map(|(a, b)| a.distance(b)).fold(0.0, f64::max);
     Fit { poses: out, used: true, max_deviation_m, iterations }
 }
 
