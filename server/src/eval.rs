@@ -306,6 +306,8 @@ pub struct StartRecord {
     pub tracking_goal_yaw_error_deg: f64,
     /// The plan is the kinematic fit of a sample, not a sample (RSTP, `crate::kinematic_fit`).
     pub plan_from_fit: bool,
+    /// The plan is a retiming of a sample or fit (RSTP, `crate::retime`).
+    pub plan_from_retime: bool,
     /// Why each batch of a failed request was rejected (RSTP: the safety filter's reasons).
     #[serde(skip)]
     pub batch_rejections: Vec<String>,
@@ -360,6 +362,8 @@ pub struct Summary {
     pub tracked: usize,
     /// Planned starts whose plan is the kinematic fit of a sample (RSTP).
     pub plans_from_fits: usize,
+    /// Planned starts whose plan is a retiming (RSTP).
+    pub plans_from_retimes: usize,
     pub seed: u64,
     pub limit: Option<usize>,
     /// How the failures split by reason (first words of the message).
@@ -435,6 +439,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         tracking_goal_distance_m: f64::NAN,
         tracking_goal_yaw_error_deg: f64::NAN,
         plan_from_fit: out.stats.get("chosen_fit").and_then(|v| v.as_bool()).unwrap_or(false),
+        plan_from_retime: out.stats.get("chosen_retime").and_then(|v| v.as_bool()).unwrap_or(false),
         batch_rejections: out
             .stats
             .get("rejections")
@@ -609,6 +614,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         reached_goal: records.iter().filter(|r| r.tracked && r.reached_goal).count(),
         tracked: te.len(),
         plans_from_fits: records.iter().filter(|r| r.planned && r.plan_from_fit).count(),
+        plans_from_retimes: records.iter().filter(|r| r.planned && r.plan_from_retime).count(),
         seed: cfg.seed,
         limit,
         failure_reasons,
@@ -638,12 +644,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
     let mut out = String::from(
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
-         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit\n",
+         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -667,6 +673,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             num(r.tracking_goal_distance_m),
             num(r.tracking_goal_yaw_error_deg),
             r.plan_from_fit,
+            r.plan_from_retime,
         );
     }
     out
@@ -736,6 +743,9 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     let _ = writeln!(out, "\nTracked plans: {}, of which reached the goal: {}.", s.tracked, s.reached_goal);
     if s.plans_from_fits > 0 {
         let _ = writeln!(out, "\nPlans that are a sample's kinematic fit: {} of {}.", s.plans_from_fits, s.n - s.failures);
+    }
+    if s.plans_from_retimes > 0 {
+        let _ = writeln!(out, "\nPlans that are a retimed sample or fit: {} of {}.", s.plans_from_retimes, s.n - s.failures);
     }
     for (title, counts) in [
         ("Planning failures by reason", &s.failure_reasons),
@@ -854,13 +864,14 @@ mod tests {
             assert_eq!(csv.lines().count(), 4);
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
-            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit"), "{header}");
-            // A* makes no kinematic fits.
+            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime"), "{header}");
+            // A* makes no kinematic fits and no retimings.
             assert!(records.iter().all(|r| !r.plan_from_fit) && s.plans_from_fits == 0);
+            assert!(records.iter().all(|r| !r.plan_from_retime) && s.plans_from_retimes == 0);
             // The planned starts' rows (the blocked start's failure text is quoted and has commas).
             assert!(csv.lines().skip(1).take(2).all(|l| columns(l) == columns(header)), "{csv}");
             let json = serde_json::to_value(&s).unwrap();
-            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n", "plans_from_fits"] {
+            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n", "plans_from_fits", "plans_from_retimes"] {
                 assert!(json.get(key).is_some(), "{key}");
             }
             for key in ["max", "min", "mean", "var"] {

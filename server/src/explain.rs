@@ -82,6 +82,8 @@ pub struct CandidateExplain {
     pub index: usize,
     /// The sampled candidate whose kinematic fit it is (`crate::kinematic_fit`); `None`: a sample.
     pub fit_of: Option<usize>,
+    /// The candidate whose retiming it is (`crate::retime`); `None`: not retimed.
+    pub retime_of: Option<usize>,
     pub class: Class,
     /// The filter's total cost `J_i` (`null` in JSON when infinite).
     pub cost: f64,
@@ -133,15 +135,16 @@ impl Explanation {
             self.yaw_bound,
             self.tracking_margin.map_or("none".to_string(), |m| format!("{m} m"))
         );
-        let _ = writeln!(s, "    batch cand  fit of  cost        clearance  map at   box at   yaw step  class");
+        let _ = writeln!(s, "    batch cand  fit of  retime of  cost        clearance  map at   box at   yaw step  class");
         for c in &self.candidates {
             let at = |t: Option<f64>| t.map_or("-".to_string(), |t| format!("{t:.1} s"));
             let _ = writeln!(
                 s,
-                "    {:>5} {:>4}  {:>6}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
+                "    {:>5} {:>4}  {:>6}  {:>9}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
                 c.batch,
                 c.index,
                 c.fit_of.map_or("-".to_string(), |i| i.to_string()),
+                c.retime_of.map_or("-".to_string(), |i| i.to_string()),
                 if c.cost < self.v_inf { format!("{:.4}", c.cost) } else { ">= V_inf".to_string() },
                 c.clearance,
                 at(c.map_contact_s),
@@ -216,6 +219,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                 batch: b,
                 index: i,
                 fit_of: result.fit_of.get(b).and_then(|o| o.get(i).copied().flatten()),
+                retime_of: result.retime_of.get(b).and_then(|o| o.get(i).copied().flatten()),
                 class,
                 cost: c.map_or(f64::INFINITY, |c| c.total),
                 clearance: c.map_or(0.0, |c| c.clearance),
@@ -273,15 +277,24 @@ mod tests {
                 let poses = &r.candidates[c.batch][c.index];
                 let at = |t: f64| (t / r.dt).round() as usize;
                 // The batch's samples come first, then the kinematic fits, each naming its sample,
-                // which it starts with and ends near (the fit's goal tolerance).
-                match c.fit_of {
-                    None => assert!(c.index < sampled, "{k}: {c:?}"),
-                    Some(i) => {
+                // which it starts with and ends near (the fit's goal tolerance), then the
+                // retimings, each naming an earlier candidate with the same start and goal (and
+                // the same sample, for a retimed fit).
+                match (c.fit_of, c.retime_of) {
+                    (None, None) => assert!(c.index < sampled, "{k}: {c:?}"),
+                    (Some(i), None) => {
                         assert!(c.index >= sampled && i < sampled, "{k}: {c:?}");
                         let sample = &r.candidates[c.batch][i];
                         assert_eq!(poses[0], sample[0]);
                         let (a, b) = (poses[poses.len() - 1], sample[sample.len() - 1]);
                         assert!(a.distance(&b) <= 0.03 + 1e-9, "{k}: {c:?}");
+                    }
+                    (fit, Some(o)) => {
+                        assert!(c.index >= sampled && o < c.index, "{k}: {c:?}");
+                        let of = e.candidates.iter().find(|x| x.batch == c.batch && x.index == o).unwrap();
+                        assert_eq!((of.fit_of, of.retime_of), (fit, None), "{k}: {c:?}");
+                        let orig = &r.candidates[c.batch][o];
+                        assert_eq!((poses[0], poses[poses.len() - 1]), (orig[0], orig[orig.len() - 1]), "{k}");
                     }
                 }
                 // A contact is a real one, at the stated time; a clear class is clear all along.

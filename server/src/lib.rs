@@ -20,6 +20,7 @@ pub mod explain;
 pub mod smoothing;
 pub mod settle;
 pub mod kinematic_fit;
+pub mod retime;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

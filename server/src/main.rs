@@ -121,6 +121,10 @@ struct PlanArgs {
     /// paper's pipeline; see `kinematic_fit`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     fit: String,
+    /// Retiming of each candidate that meets a moving box: the same path, a speed profile that lets
+    /// the box pass (off = without it; see `retime`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    retime: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -265,6 +269,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
         settle: args.settle,
         fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
+        retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

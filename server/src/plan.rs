@@ -286,6 +286,9 @@ pub struct PlanSettings {
     /// Kinematic fit of each settled candidate before the filter ([`crate::kinematic_fit`]; ours):
     /// the nearest trajectory the car can drive. `enabled = false`: the paper's pipeline.
     pub fit: crate::kinematic_fit::FitSettings,
+    /// Retiming of each sample and fit that meets a moving box ([`crate::retime`]; ours): the same
+    /// path with a speed profile that lets the box pass. `enabled = false`: not retimed.
+    pub retime: crate::retime::RetimeSettings,
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
@@ -308,6 +311,7 @@ impl Default for PlanSettings {
             repair: crate::repair::RepairSettings::default(),
             settle: crate::settle::DEFAULT_RADIUS,
             fit: crate::kinematic_fit::FitSettings::default(),
+            retime: crate::retime::RetimeSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
             batches: None,
         }
@@ -362,6 +366,9 @@ pub struct Chosen {
     pub index: usize,
     /// The sampled candidate (index in the batch) whose kinematic fit it is; `None`: a sample.
     pub fit_of: Option<usize>,
+    /// The candidate (index in the batch, a sample or a fit) whose retiming it is; `None`: not
+    /// retimed.
+    pub retime_of: Option<usize>,
 }
 
 /// The result of one planning request.
@@ -385,11 +392,62 @@ pub struct PlanResult {
     /// Per batch and candidate (as `candidates`): the sampled candidate whose kinematic fit it is,
     /// `None` for the samples themselves.
     pub fit_of: Vec<Vec<Option<usize>>>,
+    /// Per batch and candidate (as `candidates`): the candidate whose retiming it is ([`crate::retime`]),
+    /// `None` for the others.
+    pub retime_of: Vec<Vec<Option<usize>>>,
     pub timing_ms: TimingMs,
     /// Moving obstacles composed (one term each).
     pub obstacle_terms: usize,
     /// The models' time step (s).
     pub dt: f64,
+}
+
+/// One sampled candidate after the per-candidate steps: the settled sample, its kinematic fit
+/// (when used), and the retimings of both (when they met a box and a time law was found).
+struct Processed {
+    sample: Vec<Pose>,
+    fit: Option<Vec<Pose>>,
+    retimed_sample: Option<Vec<Pose>>,
+    retimed_fit: Option<Vec<Pose>>,
+}
+
+/// The batch the filter sees: the samples in their order, then the fits (each after the samples,
+/// in its sample's order), then the retimings (of a sample or of a fit, in the same order), with
+/// each added candidate's origin: `fit_of[i]`, the sample whose fit it is (a retimed fit keeps its
+/// sample), and `retime_of[i]`, the candidate whose retiming it is. A fit or retiming that was
+/// dropped is not added: its candidate is already there.
+#[allow(clippy::type_complexity)]
+fn assemble_batch(processed: Vec<Processed>) -> (Vec<Vec<Pose>>, Vec<Option<usize>>, Vec<Option<usize>>) {
+    let n = processed.len();
+    let mut poses: Vec<Vec<Pose>> = Vec::with_capacity(4 * n);
+    let mut fit_of: Vec<Option<usize>> = vec![None; n];
+    let mut retime_of: Vec<Option<usize>> = vec![None; n];
+    let mut fits = Vec::new();
+    let mut retimes = Vec::new();
+    for (i, p) in processed.into_iter().enumerate() {
+        poses.push(p.sample);
+        if let Some(f) = p.fit {
+            fits.push((i, f, p.retimed_fit));
+        }
+        if let Some(r) = p.retimed_sample {
+            retimes.push((None, i, r));
+        }
+    }
+    for (i, f, r) in fits {
+        let at = poses.len();
+        poses.push(f);
+        fit_of.push(Some(i));
+        retime_of.push(None);
+        if let Some(r) = r {
+            retimes.push((Some(i), at, r));
+        }
+    }
+    for (fit, of, r) in retimes {
+        poses.push(r);
+        fit_of.push(fit);
+        retime_of.push(Some(of));
+    }
+    (poses, fit_of, retime_of)
 }
 
 /// Checks a start pose against the scene (finite, inside the bounds, clear of the map and of the
@@ -605,6 +663,8 @@ impl RstpPlanner {
         let settle = settings.settle;
         // Without the filter (RSTP-NSF) the first candidate is taken as sampled: no fits to add.
         let fit = crate::kinematic_fit::FitSettings { enabled: settings.fit.enabled && filter.enabled, ..settings.fit };
+        let retime = crate::retime::RetimeSettings { enabled: settings.retime.enabled && filter.enabled, ..settings.retime };
+        let retime_limits = crate::retime::Limits { max_yaw_step: filter.r_max * filter.dt, dt };
         let norm = *self.sampler.normalisation();
         let horizon = self.sampler.horizon();
         let guide = crate::guidance::ClearanceGuide {
@@ -618,6 +678,7 @@ impl RstpPlanner {
 
         let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
         let mut fit_of: Vec<Vec<Option<usize>>> = Vec::new();
+        let mut retime_of: Vec<Vec<Option<usize>>> = Vec::new();
         let mut inference_ms = 0.0;
         let sampler = &mut self.sampler;
         let t_cycle = Instant::now();
@@ -635,8 +696,9 @@ impl RstpPlanner {
                 )?;
                 inference_ms += c.timings.total_ms;
                 // Each candidate on its own (in parallel, the results in the batch's order):
-                // smoothed, repaired, settled, and its kinematic fit.
-                let processed: Vec<(Vec<Pose>, crate::kinematic_fit::Fit)> = c
+                // smoothed, repaired, settled, its kinematic fit, and the retimings of both.
+                let retimed = |p: &[Pose]| crate::retime::retime(p, t0, &obstacles, &scene.vehicle, &retime_limits, &retime);
+                let processed: Vec<Processed> = c
                     .poses
                     .par_iter()
                     .map(|p| {
@@ -645,18 +707,14 @@ impl RstpPlanner {
                             crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair);
                         let settled = crate::settle::settle(&repaired, settle);
                         let fitted = crate::kinematic_fit::fit(&settled, &scene.vehicle, dt, &fit);
-                        (settled, fitted)
+                        let retimed_sample = retimed(&settled);
+                        let retimed_fit = if fitted.used { retimed(&fitted.poses) } else { None };
+                        Processed { sample: settled, fit: fitted.used.then_some(fitted.poses), retimed_sample, retimed_fit }
                     })
                     .collect();
-                // The fits join the batch after the candidates they were fitted to (a fit that
-                // was dropped is not added: its candidate is already there).
-                let (mut poses, fits): (Vec<Vec<Pose>>, Vec<crate::kinematic_fit::Fit>) = processed.into_iter().unzip();
-                let mut origin: Vec<Option<usize>> = vec![None; poses.len()];
-                for (i, f) in fits.into_iter().enumerate().filter(|(_, f)| f.used) {
-                    poses.push(f.poses);
-                    origin.push(Some(i));
-                }
-                fit_of.push(origin);
+                let (poses, fits, retimes) = assemble_batch(processed);
+                fit_of.push(fits);
+                retime_of.push(retimes);
                 candidates.push(poses.clone());
                 Ok(poses)
             },
@@ -702,7 +760,12 @@ impl RstpPlanner {
                     PlanStatus::Ok,
                     Some(traj),
                     costs,
-                    Some(Chosen { batch, index, fit_of: fit_of.get(batch).and_then(|o| o.get(index).copied().flatten()) }),
+                    Some(Chosen {
+                        batch,
+                        index,
+                        fit_of: fit_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
+                        retime_of: retime_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
+                    }),
                     Vec::new(),
                 )
             }
@@ -739,6 +802,7 @@ impl RstpPlanner {
             rejections,
             candidates,
             fit_of,
+            retime_of,
             timing_ms,
             obstacle_terms: comp.terms.len(),
             dt,
@@ -778,6 +842,8 @@ pub struct PlanReport {
     pub settle: f64,
     /// Kinematic fit of each candidate before the filter (false: the paper's pipeline).
     pub fit: bool,
+    /// Retiming of the candidates that meet a moving box (false: not retimed).
+    pub retime: bool,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
     /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
@@ -826,6 +892,7 @@ impl PlanReport {
             repair: settings.repair.iterations,
             settle: settings.settle,
             fit: settings.fit.enabled,
+            retime: settings.retime.enabled,
             guidance: settings.guidance.push.iterations,
             slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,
@@ -1187,7 +1254,7 @@ mod tests {
         };
         let a = p.plan(&ss, &start, &s).unwrap();
         assert_eq!(a.status, PlanStatus::Ok);
-        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None }));
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None }));
         assert_eq!(
             (
                 a.batches,

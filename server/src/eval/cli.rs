@@ -91,6 +91,9 @@ pub struct EvalArgs {
     /// `kinematic_fit`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     pub fit: String,
+    /// Retiming of each RSTP candidate that meets a moving box (off = without it; see `retime`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub retime: String,
     /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
     #[arg(long, default_value_t = crate::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     pub batches: usize,
@@ -120,6 +123,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
     cfg.plan.settle = args.settle;
     cfg.plan.fit = crate::kinematic_fit::FitSettings::switched(args.fit == "on");
+    cfg.plan.retime = crate::retime::RetimeSettings::switched(args.retime == "on");
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())

@@ -1,0 +1,545 @@
+//! Retiming (ours, not in the paper): a candidate whose path is clear of the map but meets a
+//! moving box at the wrong moment gets a new speed profile along the *same path*, one that lets
+//! the box pass (or slips by it first), which the safety filter then sees beside the candidate.
+//!
+//! This is the path-velocity decomposition of motion planning among moving obstacles (Kant and
+//! Zucker, 1986): the path fixes where the car goes, a time law `s(t)` (arc length along the path
+//! at each of the trajectory's times) fixes when. In the composed scenes most candidates that the
+//! filter rejects cut the moving box's sweep at the wrong time: session 19's `plan --explain` over
+//! the 27 CS_1 starts that stopped found 282 of 2,170 candidates (117 samples and 165 kinematic
+//! fits) clear of the map and touching only the box.
+//!
+//! **The time law.** Arc length is cut into cells `ds` apart (a cusp of the path, where the gear
+//! changes, gets a cell of its own); the trajectory's pose `j` (time `t0 + j dt`) sits on cell
+//! `c_j`, so its speed is `(c_{j+1} - c_j) ds / dt`. A dynamic programme over (time, cell, last
+//! step) finds the `c_0 = 0, ..., c_{n-1} = last cell` that minimises
+//!
+//! ```text
+//! sum_j (s(c_j) - s~_j)^2 + w_accel (v_j - v_{j-1})^2
+//! ```
+//!
+//! (`s~_j`: the candidate's own arc length at pose `j`, so the retimed trajectory keeps as close to
+//! the candidate's timing as the box allows) subject to
+//! * the car's acceleration, `|v_j - v_{j-1}| <= max_accel dt` (a gear change counts both sides'
+//!   speeds: the car stops at a cusp), starting at rest, and arriving at the goal at most one
+//!   acceleration step from rest;
+//! * a top speed `max_speed`, and near every stop (cusp, goal) the speed from which the car can
+//!   still brake there, `sqrt(2 max_accel d) + max_accel dt`;
+//! * the filter's yaw-increment bound `|dphi| <= r_max dt` between consecutive poses;
+//! * every pose at least `box_margin` from every moving box at its time.
+//!
+//! The cells lie on the candidate's path (positions interpolated linearly between its poses, the
+//! heading along the shorter arc), so the map clearance is the path's own: a path that touches the
+//! map anywhere is not retimed. With `ds = 0.02 m` and `dt = 0.1 s` speeds come in steps of
+//! 0.2 m/s and one step of 0.2 m/s per 0.1 s is the F1TENTH car's 2 m/s^2; a 10 m path has about
+//! 500 cells and the programme visits at most `n x cells x speeds` states (tested against brute
+//! force on small grids).
+//!
+//! **In the planner** ([`crate::plan`]) each sample and each kinematic fit that meets a box joins
+//! the batch with its retimed version beside it; as with the fits, nothing is taken on trust: the
+//! filter checks a retimed candidate like any other (clearance, speed, yaw increments, the tracking
+//! check). Scenes without moving boxes never retime. [`RetimeSettings::enabled`] false
+//! (`--retime off`) is the pipeline without it.
+
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::pose::wrap_angle;
+use rstp_proto::{Pose, Vehicle};
+
+/// Grid and limits of the retiming.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetimeSettings {
+    /// Off: no candidate is retimed.
+    pub enabled: bool,
+    /// Arc-length cell size (m); speeds are whole multiples of `ds / dt`.
+    pub ds: f64,
+    /// Clearance (m) that every retimed pose keeps from every moving box at its time.
+    pub box_margin: f64,
+    /// Top speed along the path (m/s); the car's own top speed caps it.
+    pub max_speed: f64,
+    /// Weight of the speed increments ((m/s)^-2) against the timing deviation (m^-2).
+    pub w_accel: f64,
+}
+
+impl Default for RetimeSettings {
+    fn default() -> Self {
+        Self { enabled: true, ds: 0.02, box_margin: 0.1, max_speed: 1.6, w_accel: 1.0 }
+    }
+}
+
+impl RetimeSettings {
+    /// The default retiming, on or off.
+    pub fn switched(on: bool) -> Self {
+        Self { enabled: on, ..Self::default() }
+    }
+}
+
+/// The limits the retimed trajectory must keep besides the boxes: the filter's yaw-increment bound
+/// per step (`r_max dt`, rad) and the step `dt` (s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub max_yaw_step: f64,
+    pub dt: f64,
+}
+
+/// Motion shorter than this (m) between two poses counts as standing still.
+const REST_STEP_M: f64 = 1e-4;
+
+/// The candidate's path: cumulative arc length at each pose and the gear of each step.
+struct Path<'a> {
+    poses: &'a [Pose],
+    /// `s[j]`: arc length at pose `j` (non-decreasing, `s[0] = 0`).
+    s: Vec<f64>,
+    /// Gear of the step `j -> j + 1`: +1 forward, -1 reverse, 0 standing still.
+    gear: Vec<i8>,
+}
+
+impl<'a> Path<'a> {
+    fn new(poses: &'a [Pose]) -> Self {
+        let mut s = Vec::with_capacity(poses.len());
+        let mut gear = Vec::with_capacity(poses.len().saturating_sub(1));
+        let mut acc = 0.0;
+        s.push(0.0);
+        for w in poses.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let d = a.distance(&b);
+            let mid = a.yaw + 0.5 * wrap_angle(b.yaw - a.yaw);
+            let along = (b.x - a.x) * mid.cos() + (b.y - a.y) * mid.sin();
+            gear.push(if d < REST_STEP_M { 0 } else if along >= 0.0 { 1 } else { -1 });
+            acc += d;
+            s.push(acc);
+        }
+        Self { poses, s, gear }
+    }
+
+    fn length(&self) -> f64 {
+        self.s.last().copied().unwrap_or(0.0)
+    }
+
+    /// Arc lengths where the gear changes (between two moving steps, standing still between them
+    /// or not).
+    fn cusps(&self) -> Vec<f64> {
+        let mut out = Vec::new();
+        let mut last: i8 = 0;
+        for (j, &g) in self.gear.iter().enumerate() {
+            if g == 0 {
+                continue;
+            }
+            if last != 0 && g != last {
+                out.push(self.s[j]);
+            }
+            last = g;
+        }
+        out
+    }
+
+    /// The pose at arc length `s`: on the moving step that contains it, positions linear and the
+    /// heading along the shorter arc; the first pose at 0 and the last at the end.
+    fn at(&self, s: f64) -> Pose {
+        let n = self.poses.len();
+        if s <= 0.0 {
+            return self.poses[0];
+        }
+        if s >= self.length() {
+            return self.poses[n - 1];
+        }
+        // The step j with s[j] <= s < s[j + 1] (zero-length steps are skipped by construction).
+        let j = self.s.partition_point(|&x| x <= s).saturating_sub(1).min(n - 2);
+        let (a, b) = (self.poses[j], self.poses[j + 1]);
+        let f = ((s - self.s[j]) / (self.s[j + 1] - self.s[j])).clamp(0.0, 1.0);
+        Pose::new(a.x + f * (b.x - a.x), a.y + f * (b.y - a.y), a.yaw + f * wrap_angle(b.yaw - a.yaw))
+    }
+}
+
+/// The retimed trajectory of `poses` (pose `j` at scene time `t0 + j dt`), or `None` when there is
+/// nothing to retime or no time law works: retiming is off, there are no moving boxes, the
+/// candidate already keeps `box_margin` from them, its path touches the map, or no speed profile
+/// within the limits avoids the boxes and reaches the goal in time.
+pub fn retime(
+    poses: &[Pose],
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    limits: &Limits,
+    settings: &RetimeSettings,
+) -> Option<Vec<Pose>> {
+    let n = poses.len();
+    let dt = limits.dt;
+    let ok = settings.enabled
+        && !obstacles.boxes.is_empty()
+        && n >= 2
+        && settings.ds > 0.0
+        && settings.box_margin >= 0.0
+        && dt > 0.0
+        && t0.is_finite()
+        && poses.iter().all(Pose::is_finite);
+    if !ok {
+        return None;
+    }
+    let margin = settings.box_margin;
+    let cap = margin + 1e-3;
+    let box_clear = |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
+    if poses.iter().enumerate().all(|(j, p)| box_clear(p, t0 + j as f64 * dt)) {
+        return None;
+    }
+
+    let path = Path::new(poses);
+    let length = path.length();
+    // Cells every ds, the last one at the goal; each cusp moves its nearest cell onto it.
+    let cells = ((length / settings.ds).ceil() as usize).max(1) + 1;
+    let mut cell_s: Vec<f64> = (0..cells).map(|i| (i as f64 * settings.ds).min(length)).collect();
+    let mut stop = vec![false; cells];
+    stop[cells - 1] = true;
+    let mut cusp = vec![false; cells];
+    for c in path.cusps() {
+        let i = ((c / settings.ds).round() as usize).clamp(1, cells - 2);
+        cell_s[i] = c;
+        cusp[i] = true;
+        stop[i] = true;
+    }
+    if cell_s.windows(2).any(|w| w[1] < w[0]) {
+        tracing::debug!("not retimed: two cusps closer than a cell");
+        return None; // two cusps closer than a cell: not representable on this grid
+    }
+    let cell_pose: Vec<Pose> = cell_s.iter().map(|&s| path.at(s)).collect();
+    let world = obstacles.world();
+    if cell_pose.iter().any(|p| world.clearance(vehicle, p, 1e-6) <= 0.0) {
+        tracing::debug!("not retimed: the path touches the map");
+        return None;
+    }
+
+    // Speed limit of each cell in whole cells per step: the top speed, and near a stop the speed
+    // from which the car still brakes there.
+    let a = vehicle.max_accel;
+    let v_top = settings.max_speed.min(vehicle.max_speed.max(-vehicle.min_speed));
+    let per_step = dt / settings.ds;
+    let dk = ((a * dt * per_step) + 1e-9).floor().max(1.0) as usize;
+    let kmax = ((v_top * per_step) + 1e-9).floor().max(1.0) as usize;
+    let stops: Vec<f64> = (0..cells).filter(|&i| stop[i]).map(|i| cell_s[i]).collect();
+    let vlim: Vec<usize> = cell_s
+        .iter()
+        .map(|&s| {
+            let d = stops.iter().map(|&c| (c - s).abs()).fold(f64::INFINITY, f64::min);
+            let v = v_top.min((2.0 * a * d).sqrt() + a * dt);
+            ((v * per_step) + 1e-9).floor() as usize
+        })
+        .collect();
+    // cusps_below[i]: cusp cells with index < i (a step must not run through a cusp).
+    let mut cusps_below = vec![0usize; cells + 1];
+    for i in 0..cells {
+        cusps_below[i + 1] = cusps_below[i] + usize::from(cusp[i]);
+    }
+    let step_ok = |i: usize, k: usize| {
+        let i2 = i + k;
+        k == 0
+            || (k <= vlim[i]
+                && k <= vlim[i2]
+                && cusps_below[i2] - cusps_below[i + 1] == 0
+                && wrap_angle(cell_pose[i2].yaw - cell_pose[i].yaw).abs() <= limits.max_yaw_step)
+    };
+    let next_steps = |i: usize, k: usize| {
+        if cusp[i] {
+            // Through a gear change the speed goes from +k ds/dt to -k2 ds/dt.
+            if k > dk {
+                1..=0
+            } else {
+                0..=(dk - k).min(kmax)
+            }
+        } else {
+            k.saturating_sub(dk)..=(k + dk).min(kmax)
+        }
+    };
+    let mut free_memo: Vec<u8> = vec![0; n * cells];
+    let mut free = |j: usize, i: usize| {
+        let m = &mut free_memo[j * cells + i];
+        if *m == 0 {
+            *m = if box_clear(&cell_pose[i], t0 + j as f64 * dt) { 1 } else { 2 };
+        }
+        *m == 1
+    };
+    let dv = settings.ds / dt;
+    let cost = |j: usize, i: usize, k_prev: usize, k: usize| {
+        let e = cell_s[i] - path.s[j];
+        let acc = (k as f64 - k_prev as f64) * dv;
+        e * e + settings.w_accel * acc * acc
+    };
+    let grid = Grid { steps: n, cells, kmax, end_k: dk };
+    let Some(plan) = solve(&grid, &mut free, &step_ok, &next_steps, &cost) else {
+        tracing::debug!(cells, kmax, length, "not retimed: no time law avoids the boxes");
+        return None;
+    };
+    Some(plan.into_iter().map(|i| cell_pose[i]).collect())
+}
+
+/// The time-law grid: `steps` poses, `cells` arc-length cells, steps of at most `kmax` cells, and
+/// the last step into the final cell at most `end_k` cells.
+struct Grid {
+    steps: usize,
+    cells: usize,
+    kmax: usize,
+    end_k: usize,
+}
+
+/// The dynamic programme: the least-cost cell sequence `c_0 = 0, c_1, ..., c_{steps-1} = cells-1`
+/// with steps `k_j = c_j - c_{j-1}` (`k_0 = 0`: from rest), each `k_j` in `next_steps(c_{j-1},
+/// k_{j-1})`, `step_ok(c_{j-1}, k_j)`, `free(j, c_j)`, the last step at most `end_k`, minimising
+/// `sum_j cost(j, c_j, k_{j-1}, k_j)` over `j >= 1`. `None` when no sequence exists.
+fn solve<F, S, N, C>(g: &Grid, free: &mut F, step_ok: &S, next_steps: &N, cost: &C) -> Option<Vec<usize>>
+where
+    F: FnMut(usize, usize) -> bool,
+    S: Fn(usize, usize) -> bool,
+    N: Fn(usize, usize) -> std::ops::RangeInclusive<usize>,
+    C: Fn(usize, usize, usize, usize) -> f64,
+{
+    let (n, cells, nk) = (g.steps, g.cells, g.kmax + 1);
+    if n < 2 || cells == 0 || (cells - 1) > (n - 1) * g.kmax {
+        return None;
+    }
+    let idx = |i: usize, k: usize| i * nk + k;
+    let mut cur = vec![f64::INFINITY; cells * nk];
+    let mut next = vec![f64::INFINITY; cells * nk];
+    // parent[j][i][k]: the step before arriving at cell i at time j with step k.
+    let mut parent = vec![u8::MAX; n * cells * nk];
+    if !free(0, 0) {
+        return None;
+    }
+    cur[idx(0, 0)] = 0.0;
+    for j in 0..n - 1 {
+        next.fill(f64::INFINITY);
+        let left = n - 1 - (j + 1); // steps left after this one
+        for i in 0..cells {
+            for k in 0..nk {
+                let c0 = cur[idx(i, k)];
+                if !c0.is_finite() {
+                    continue;
+                }
+                for k2 in next_steps(i, k) {
+                    let i2 = i + k2;
+                    if i2 >= cells {
+                        break;
+                    }
+                    // The goal must stay reachable in the steps left.
+                    if (cells - 1 - i2) > left * g.kmax {
+                        continue;
+                    }
+                    if !step_ok(i, k2) || !free(j + 1, i2) {
+                        continue;
+                    }
+                    let c = c0 + cost(j + 1, i2, k, k2);
+                    let slot = idx(i2, k2);
+                    if c < next[slot] {
+                        next[slot] = c;
+                        parent[(j + 1) * cells * nk + slot] = k as u8;
+                    }
+                }
+            }
+        }
+        std::mem::swap(&mut cur, &mut next);
+    }
+    let last = cells - 1;
+    let (mut k, best) = (0..=g.end_k.min(g.kmax))
+        .map(|k| (k, cur[idx(last, k)]))
+        .fold((0, f64::INFINITY), |b, x| if x.1 < b.1 { x } else { b });
+    if !best.is_finite() {
+        return None;
+    }
+    let mut out = vec![0usize; n];
+    let mut i = last;
+    for j in (1..n).rev() {
+        out[j] = i;
+        let p = parent[j * cells * nk + idx(i, k)] as usize;
+        i -= k;
+        k = p;
+    }
+    out[0] = i;
+    debug_assert_eq!(i, 0);
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::geometry::StaticWorld;
+    use rstp_proto::map::StaticMap;
+    use rstp_proto::MovingBox;
+
+    /// Every sequence the programme may choose from, by brute force (tiny grids only).
+    #[allow(clippy::too_many_arguments)]
+    fn brute<F, S, N, C>(g: &Grid, free: &F, step_ok: &S, next_steps: &N, cost: &C, j: usize, i: usize, k: usize, acc: f64, best: &mut f64)
+    where
+        F: Fn(usize, usize) -> bool,
+        S: Fn(usize, usize) -> bool,
+        N: Fn(usize, usize) -> std::ops::RangeInclusive<usize>,
+        C: Fn(usize, usize, usize, usize) -> f64,
+    {
+        if j == g.steps - 1 {
+            if i == g.cells - 1 && k <= g.end_k && acc < *best {
+                *best = acc;
+            }
+            return;
+        }
+        for k2 in next_steps(i, k) {
+            let i2 = i + k2;
+            if i2 < g.cells && step_ok(i, k2) && free(j + 1, i2) {
+                brute(g, free, step_ok, next_steps, cost, j + 1, i2, k2, acc + cost(j + 1, i2, k, k2), best);
+            }
+        }
+    }
+
+    #[test]
+    fn dynamic_programme_matches_brute_force() {
+        // Pseudo-random blocked cells and costs on small grids; the DP's optimum must equal the
+        // exhaustive search's, and its sequence must be feasible and cost exactly that.
+        let mut seed = 12345u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut feasible = 0;
+        for case in 0..40 {
+            let g = Grid { steps: 9, cells: 7 + case % 4, kmax: 3, end_k: 1 };
+            let blocked: Vec<bool> = (0..g.steps * g.cells).map(|_| rnd() < 0.15).collect();
+            let weights: Vec<f64> = (0..g.steps * g.cells).map(|_| rnd()).collect();
+            let cusp = 4;
+            let free = |j: usize, i: usize| !blocked[j * g.cells + i] || (j == 0 && i == 0);
+            let step_ok = |i: usize, k: usize| k == 0 || !(i < cusp && i + k > cusp);
+            let next_steps = |i: usize, k: usize| {
+                if i == cusp {
+                    if k > 1 {
+                        1..=0
+                    } else {
+                        0..=(1 - k)
+                    }
+                } else {
+                    k.saturating_sub(1)..=(k + 1).min(g.kmax)
+                }
+            };
+            let cost = |j: usize, i: usize, kp: usize, k: usize| weights[j * g.cells + i] + 0.3 * (k as f64 - kp as f64).powi(2);
+            let mut best = f64::INFINITY;
+            brute(&g, &free, &step_ok, &next_steps, &cost, 0, 0, 0, 0.0, &mut best);
+            let mut f = free;
+            let got = solve(&g, &mut f, &step_ok, &next_steps, &cost);
+            match got {
+                None => assert!(best.is_infinite(), "case {case}: brute force found {best}"),
+                Some(seq) => {
+                    feasible += 1;
+                    assert_eq!(seq[0], 0);
+                    assert_eq!(*seq.last().unwrap(), g.cells - 1);
+                    let mut total = 0.0;
+                    let mut k = 0;
+                    for j in 1..g.steps {
+                        let k2 = seq[j] - seq[j - 1];
+                        assert!(next_steps(seq[j - 1], k).contains(&k2), "case {case}");
+                        assert!(step_ok(seq[j - 1], k2) && free(j, seq[j]), "case {case}");
+                        total += cost(j, seq[j], k, k2);
+                        k = k2;
+                    }
+                    assert!(k <= g.end_k);
+                    assert!((total - best).abs() < 1e-9, "case {case}: DP {total}, brute force {best}");
+                }
+            }
+        }
+        assert!(feasible >= 10, "only {feasible} feasible cases: the test exercises too little");
+    }
+
+    fn open_world() -> StaticWorld {
+        StaticWorld::new(&StaticMap::default()).unwrap()
+    }
+
+    /// A straight run east from (0, 0) at `v` m/s for `n` poses every 0.1 s, then standing.
+    fn straight(v: f64, moving: usize, n: usize) -> Vec<Pose> {
+        (0..n).map(|j| Pose::new(v * 0.1 * j.min(moving) as f64, 0.0, 0.0)).collect()
+    }
+
+    fn limits() -> Limits {
+        Limits { max_yaw_step: 0.153, dt: 0.1 }
+    }
+
+    /// Distance from `p` to the polyline through `poses`.
+    fn off_path(p: &Pose, poses: &[Pose]) -> f64 {
+        poses
+            .windows(2)
+            .map(|w| {
+                let (a, b) = (w[0], w[1]);
+                let (dx, dy) = (b.x - a.x, b.y - a.y);
+                let l2 = dx * dx + dy * dy;
+                let f = if l2 > 0.0 { (((p.x - a.x) * dx + (p.y - a.y) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+                (p.x - a.x - f * dx).hypot(p.y - a.y - f * dy)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn a_box_crossing_the_path_is_let_through() {
+        // The car drives 6 m east at 1 m/s in 6 s; a box crosses its path northwards at x = 3 m
+        // just when the car gets there (t = 3 s).
+        let v = Vehicle::f1tenth();
+        let poses = straight(1.0, 60, 128);
+        let world = open_world();
+        let boxes = [MovingBox { length: 0.6, width: 0.4, x: 3.2, y: -2.0, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
+        let obs = Obstacles::new(&world, &boxes);
+        let s = RetimeSettings::default();
+        let min_box = |p: &[Pose]| (0..p.len()).map(|j| obs.box_clearance(&v, &p[j], j as f64 * 0.1, 10.0)).fold(f64::INFINITY, f64::min);
+        assert_eq!(min_box(&poses), 0.0, "the fixture must collide");
+        let r = retime(&poses, 0.0, &obs, &v, &limits(), &s).expect("a time law exists: wait or go first");
+        assert_eq!(r.len(), poses.len());
+        assert_eq!(r[0], poses[0]);
+        assert_eq!(*r.last().unwrap(), *poses.last().unwrap());
+        assert!(min_box(&r) >= s.box_margin - 1e-9, "box clearance {}", min_box(&r));
+        let mut prev_v = 0.0;
+        for (j, w) in r.windows(2).enumerate() {
+            assert!(off_path(&w[1], &poses) < 1e-9, "pose {j} leaves the path");
+            let speed = w[0].distance(&w[1]) / 0.1;
+            assert!(speed <= s.max_speed + 1e-9, "step {j}: {speed} m/s");
+            assert!((speed - prev_v).abs() <= v.max_accel * 0.1 + 1e-9, "step {j}: {prev_v} -> {speed} m/s");
+            assert!(w[1].x >= w[0].x - 1e-12, "step {j} goes backwards");
+            prev_v = speed;
+        }
+    }
+
+    #[test]
+    fn nothing_to_do_or_nothing_possible_gives_none() {
+        let v = Vehicle::f1tenth();
+        let poses = straight(1.0, 60, 128);
+        let world = open_world();
+        // No boxes.
+        let none: [MovingBox; 0] = [];
+        assert!(retime(&poses, 0.0, &Obstacles::new(&world, &none), &v, &limits(), &RetimeSettings::default()).is_none());
+        // A box far away.
+        let far = [MovingBox { length: 0.6, width: 0.4, x: 3.0, y: 5.0, yaw: 0.0, speed: 0.4, t_start: 0.0, t_end: 7.0 }];
+        assert!(retime(&poses, 0.0, &Obstacles::new(&world, &far), &v, &limits(), &RetimeSettings::default()).is_none());
+        // A box parked on the path for good: no timing gets past it.
+        let parked = [MovingBox { length: 0.6, width: 0.4, x: 3.0, y: 0.0, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 0.0 }];
+        assert!(retime(&poses, 0.0, &Obstacles::new(&world, &parked), &v, &limits(), &RetimeSettings::default()).is_none());
+        // Off.
+        let crossing = [MovingBox { length: 0.6, width: 0.4, x: 3.2, y: -2.0, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
+        assert!(retime(&poses, 0.0, &Obstacles::new(&world, &crossing), &v, &limits(), &RetimeSettings::switched(false)).is_none());
+        // A path through a wall is not retimed.
+        let wall = StaticMap { polygons: vec![vec![[4.5, -1.0], [5.0, -1.0], [5.0, 1.0], [4.5, 1.0]]] };
+        let walled = StaticWorld::new(&wall).unwrap();
+        assert!(retime(&poses, 0.0, &Obstacles::new(&walled, &crossing), &v, &limits(), &RetimeSettings::default()).is_none());
+    }
+
+    #[test]
+    fn the_car_stops_at_a_cusp() {
+        // 2 m east, then 1.5 m back west in reverse (heading east throughout), a box crossing the
+        // first leg when the car is there.
+        let v = Vehicle::f1tenth();
+        let mut poses: Vec<Pose> = (0..=20).map(|j| Pose::new(0.1 * j as f64, 0.0, 0.0)).collect();
+        poses.extend((1..=15).map(|j| Pose::new(2.0 - 0.1 * j as f64, 0.0, 0.0)));
+        while poses.len() < 128 {
+            poses.push(*poses.last().unwrap());
+        }
+        let world = open_world();
+        let boxes = [MovingBox { length: 0.6, width: 0.4, x: 1.0, y: -1.5, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
+        let obs = Obstacles::new(&world, &boxes);
+        let r = retime(&poses, 0.0, &obs, &v, &limits(), &RetimeSettings::default()).expect("waiting works");
+        // Signed speeds along the heading: where the sign flips, both sides are within one
+        // acceleration step of each other (the car passes through rest).
+        let speeds: Vec<f64> = r.windows(2).map(|w| (w[1].x - w[0].x) / 0.1).collect();
+        for w in speeds.windows(2) {
+            assert!((w[1] - w[0]).abs() <= v.max_accel * 0.1 + 1e-9, "{} -> {} m/s", w[0], w[1]);
+        }
+        assert!(speeds.iter().any(|&s| s < -0.05), "the reverse leg is driven");
+        assert!((r.last().unwrap().x - 0.5).abs() < 1e-9);
+    }
+}
