@@ -16,10 +16,13 @@
 //!    ([`crate::settle`], ours: `PlanSettings::settle`, radius 0 = the paper's pipeline), then adds
 //!    each candidate's kinematic fit, the nearest trajectory the car can drive, to the batch beside
 //!    it ([`crate::kinematic_fit`], ours: `PlanSettings::fit`, off = the paper's pipeline);
-//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_verified` with
+//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_extended` with
 //!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
 //!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
-//!    at `t0 + j dt`; with the filter disabled (RSTP-NSF) the first candidate of the first batch is
+//!    at `t0 + j dt`; a batch without an acceptable candidate is extended once, before the next
+//!    batch is drawn, by the retimings of its samples and fits that meet a moving box (the same path,
+//!    a speed profile that lets the box pass: [`crate::retime`], ours: `PlanSettings::retime`, off =
+//!    not retimed). With the filter disabled (RSTP-NSF) the first candidate of the first batch is
 //!    taken as it is.
 //!
 //! **Weights.** [`Weights::base`] is `nu_base` and [`Weights::obstacle`] the `nu_i` of every
@@ -39,6 +42,7 @@
 //! and clear of the moving boxes at `t0`; `t0` and the weights must be finite. Violations are
 //! [`PlanError::BadStart`] / [`PlanError::BadInput`] and nothing is sampled.
 
+use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -286,8 +290,9 @@ pub struct PlanSettings {
     /// Kinematic fit of each settled candidate before the filter ([`crate::kinematic_fit`]; ours):
     /// the nearest trajectory the car can drive. `enabled = false`: the paper's pipeline.
     pub fit: crate::kinematic_fit::FitSettings,
-    /// Retiming of each sample and fit that meets a moving box ([`crate::retime`]; ours): the same
-    /// path with a speed profile that lets the box pass. `enabled = false`: not retimed.
+    /// Retiming of the samples and fits that meet a moving box, in a batch without an acceptable
+    /// candidate ([`crate::retime`]; ours): the same path with a speed profile that lets the box
+    /// pass. `enabled = false`: not retimed.
     pub retime: crate::retime::RetimeSettings,
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
@@ -402,52 +407,33 @@ pub struct PlanResult {
     pub dt: f64,
 }
 
-/// One sampled candidate after the per-candidate steps: the settled sample, its kinematic fit
-/// (when used), and the retimings of both (when they met a box and a time law was found).
-struct Processed {
-    sample: Vec<Pose>,
-    fit: Option<Vec<Pose>>,
-    retimed_sample: Option<Vec<Pose>>,
-    retimed_fit: Option<Vec<Pose>>,
+/// Every batch drawn in one request, with each candidate's origin (see [`PlanResult`]).
+#[derive(Default)]
+struct Drawn {
+    candidates: Vec<Vec<Vec<Pose>>>,
+    fit_of: Vec<Vec<Option<usize>>>,
+    retime_of: Vec<Vec<Option<usize>>>,
 }
 
-/// The batch the filter sees: the samples in their order, then the fits (each after the samples,
-/// in its sample's order), then the retimings (of a sample or of a fit, in the same order), with
-/// each added candidate's origin: `fit_of[i]`, the sample whose fit it is (a retimed fit keeps its
-/// sample), and `retime_of[i]`, the candidate whose retiming it is. A fit or retiming that was
-/// dropped is not added: its candidate is already there.
-#[allow(clippy::type_complexity)]
-fn assemble_batch(processed: Vec<Processed>) -> (Vec<Vec<Pose>>, Vec<Option<usize>>, Vec<Option<usize>>) {
-    let n = processed.len();
-    let mut poses: Vec<Vec<Pose>> = Vec::with_capacity(4 * n);
-    let mut fit_of: Vec<Option<usize>> = vec![None; n];
-    let mut retime_of: Vec<Option<usize>> = vec![None; n];
-    let mut fits = Vec::new();
-    let mut retimes = Vec::new();
-    for (i, p) in processed.into_iter().enumerate() {
-        poses.push(p.sample);
-        if let Some(f) = p.fit {
-            fits.push((i, f, p.retimed_fit));
-        }
-        if let Some(r) = p.retimed_sample {
-            retimes.push((None, i, r));
+impl Drawn {
+    /// A new batch: the samples and their fits (`fit_of`), nothing retimed yet.
+    fn push(&mut self, poses: Vec<Vec<Pose>>, fit_of: Vec<Option<usize>>) {
+        self.retime_of.push(vec![None; poses.len()]);
+        self.candidates.push(poses);
+        self.fit_of.push(fit_of);
+    }
+
+    /// The last batch's extension: `(i, poses)`, the retiming of its candidate `i`.
+    fn extend(&mut self, retimed: &[(usize, Vec<Pose>)]) {
+        let (Some(c), Some(f), Some(r)) = (self.candidates.last_mut(), self.fit_of.last_mut(), self.retime_of.last_mut()) else {
+            return;
+        };
+        for (i, poses) in retimed {
+            f.push(f.get(*i).copied().flatten());
+            r.push(Some(*i));
+            c.push(poses.clone());
         }
     }
-    for (i, f, r) in fits {
-        let at = poses.len();
-        poses.push(f);
-        fit_of.push(Some(i));
-        retime_of.push(None);
-        if let Some(r) = r {
-            retimes.push((Some(i), at, r));
-        }
-    }
-    for (fit, of, r) in retimes {
-        poses.push(r);
-        fit_of.push(fit);
-        retime_of.push(Some(of));
-    }
-    (poses, fit_of, retime_of)
 }
 
 /// Checks a start pose against the scene (finite, inside the bounds, clear of the map and of the
@@ -676,14 +662,13 @@ impl RstpPlanner {
             settings: settings.guidance,
         };
 
-        let mut candidates: Vec<Vec<Vec<Pose>>> = Vec::new();
-        let mut fit_of: Vec<Vec<Option<usize>>> = Vec::new();
-        let mut retime_of: Vec<Vec<Option<usize>>> = Vec::new();
+        // Every batch's candidates with their origins, shared by the sampling and the extension.
+        let drawn: RefCell<Drawn> = RefCell::new(Drawn::default());
         let mut inference_ms = 0.0;
         let sampler = &mut self.sampler;
         let t_cycle = Instant::now();
         let margin = filter.tracking_margin.unwrap_or(0.0);
-        let outcome = safety_filter::run_filter_verified(
+        let outcome = safety_filter::run_filter_extended(
             |k| -> Result<Vec<Vec<Pose>>, DdimError> {
                 let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
                 let c = sampler.sample_guided(
@@ -696,9 +681,8 @@ impl RstpPlanner {
                 )?;
                 inference_ms += c.timings.total_ms;
                 // Each candidate on its own (in parallel, the results in the batch's order):
-                // smoothed, repaired, settled, its kinematic fit, and the retimings of both.
-                let retimed = |p: &[Pose]| crate::retime::retime(p, t0, &obstacles, &scene.vehicle, &retime_limits, &retime);
-                let processed: Vec<Processed> = c
+                // smoothed, repaired, settled, and its kinematic fit.
+                let processed: Vec<(Vec<Pose>, crate::kinematic_fit::Fit)> = c
                     .poses
                     .par_iter()
                     .map(|p| {
@@ -707,16 +691,33 @@ impl RstpPlanner {
                             crate::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair);
                         let settled = crate::settle::settle(&repaired, settle);
                         let fitted = crate::kinematic_fit::fit(&settled, &scene.vehicle, dt, &fit);
-                        let retimed_sample = retimed(&settled);
-                        let retimed_fit = if fitted.used { retimed(&fitted.poses) } else { None };
-                        Processed { sample: settled, fit: fitted.used.then_some(fitted.poses), retimed_sample, retimed_fit }
+                        (settled, fitted)
                     })
                     .collect();
-                let (poses, fits, retimes) = assemble_batch(processed);
-                fit_of.push(fits);
-                retime_of.push(retimes);
-                candidates.push(poses.clone());
+                // The fits join the batch after the candidates they were fitted to (a fit that
+                // was dropped is not added: its candidate is already there).
+                let (mut poses, fits): (Vec<Vec<Pose>>, Vec<crate::kinematic_fit::Fit>) = processed.into_iter().unzip();
+                let mut origin: Vec<Option<usize>> = vec![None; poses.len()];
+                for (i, f) in fits.into_iter().enumerate().filter(|(_, f)| f.used) {
+                    poses.push(f.poses);
+                    origin.push(Some(i));
+                }
+                drawn.borrow_mut().push(poses.clone(), origin);
                 Ok(poses)
+            },
+            // A batch without an acceptable candidate gets a second chance before the next one is
+            // drawn: the retimings of its samples and fits that meet a box (in parallel, in the
+            // batch's order; each names its candidate, and a retimed fit keeps its sample).
+            |_, batch: &[Vec<Pose>]| {
+                let retimed: Vec<(usize, Vec<Pose>)> = batch
+                    .par_iter()
+                    .enumerate()
+                    .filter_map(|(i, p)| {
+                        crate::retime::retime(p, t0, &obstacles, &scene.vehicle, &retime_limits, &retime).map(|r| (i, r))
+                    })
+                    .collect();
+                drawn.borrow_mut().extend(&retimed);
+                retimed.into_iter().map(|(_, r)| r).collect()
             },
             |poses: &[Pose]| safety_filter::tracking_check(scene, t0, poses, dt, margin),
             t0,
@@ -724,6 +725,7 @@ impl RstpPlanner {
             &scene.vehicle,
             &filter,
         )?;
+        let Drawn { candidates, fit_of, retime_of } = drawn.into_inner();
         let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;
         let mut filter_ms = (cycle_ms - inference_ms).max(0.0);
 

@@ -43,26 +43,43 @@
 //! repair ([`crate::repair`], against the map and the boxes parked there, `rest_repair`), then
 //! retimed; if it cannot be pushed clear it is not retimed.
 //!
-//! **In the planner** ([`crate::plan`]) each sample and each kinematic fit that meets a box joins
-//! the batch with its retimed version beside it; as with the fits, nothing is taken on trust: the
-//! filter checks a retimed candidate like any other (clearance, speed, yaw increments, the tracking
-//! check). Scenes without moving boxes never retime. [`RetimeSettings::enabled`] false
-//! (`--retime off`) is the pipeline without it.
+//! **Timing slack.** The car never runs exactly on time (tracking lag, the plan's latency), and a
+//! time law that slips past the box by the margin at the planned instant is one a late car meets.
+//! So every retimed pose keeps the margin from `early_s` before its time to `late_s` after it.
+//!
+//! **In the planner** ([`crate::plan`]) a batch that has no acceptable candidate is extended, before
+//! the next batch is drawn, by the retimings of its samples and kinematic fits that meet a box
+//! (`safety_filter::run_filter_extended`), and the filter chooses again among them all. A batch
+//! that already has an acceptable candidate is not retimed: the retimings are for the requests
+//! that would otherwise stop, and a plan timed close behind the box is not preferred over one that
+//! keeps clear of it anyway. As with the fits nothing is taken on trust: the filter checks a
+//! retimed candidate like any other (clearance, speed, yaw increments, the tracking check). Scenes
+//! without moving boxes never retime. [`RetimeSettings::enabled`] false (`--retime off`) is the
+//! pipeline without it.
 //!
 //! **Measured** (`rstp-server eval --scene scenes/cs1.toml|cs2.toml --starts data/test_sets/d_c.json
 //! --planner rstp --tracker pure-pursuit --seed 0 [--retime off]`, shipped models, shared rule at
-//! nu 0.3, N_retry 5, idle 2-core machine): failures over the 79 D_C starts CS_1 27 -> **22**,
-//! CS_2 16 -> **11**, no tracked collision; 12 / 14 of the plans are retimings; C.T mean 0.63 /
-//! 0.48 s. Tried: `box_margin` 0.1 m (CS_1 24, CS_2 12; the parked box and the corridor's walls
-//! leave 0.5 m for a 0.25 m car, so the rest repair could not clear 0.1 m), top speed 0.9 / 1.2 /
-//! 2.2 m/s (25 / 22 / 24 on CS_1; 0.9 is too slow to get out of the box's way), 30 rounds of rest
-//! repair (CS_2 12), and fitting each retimed sample onto the bicycle model (no change, slower).
-//! What still fails is mostly the start: the tracking check vetoes every retimed candidate of the
-//! failed starts, three in four of them at the map (a start facing a wall, a sample that slides).
+//! nu 0.3, N_retry 5, idle 2-core machine, back to back): failures over the 79 D_C starts CS_1
+//! 27 -> **23**, CS_2 16 -> **11**, no tracked collision either way; 8 / 10 of the plans are
+//! retimings; C.T mean 0.61 -> 0.65 s / 0.55 -> 0.48 s (fewer requests draw all five batches).
+//! Closed loop (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach
+//! the goal without a collision.
+//!
+//! Tried on the way (same command): retiming every sample and fit of every batch (eager) instead of
+//! only the rejected batches gave the same failure counts, but on CS_2's own start the filter then
+//! chose a retimed plan that crosses just behind the box (its planned clearance 0.079 m beat the
+//! sample's 0.058 m), and in the closed-loop demo the late car met the box in all three seeds;
+//! hence the lazy extension and the timing slack. `box_margin` 0.1 m (CS_1 24, CS_2 12; the parked
+//! box and the corridor's walls leave 0.5 m for a 0.25 m wide car, so the rest repair could not
+//! clear 0.1 m); top speed 0.9 / 1.2 / 2.2 m/s (25 / 22 / 24 on CS_1: 0.9 is too slow to get out
+//! of the box's way); 30 rounds of rest repair (CS_2 12); fitting each retimed sample onto the
+//! bicycle model (no change, slower). What still fails is mostly the start: in the failed starts
+//! the tracking check vetoes every retimed candidate, three in four of them at the map (a start
+//! facing a wall, a sample that slides sideways).
 
+use crate::repair::RepairSettings;
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::pose::wrap_angle;
-use crate::repair::RepairSettings;
 use rstp_proto::{MovingBox, Pose, Vehicle};
 
 /// Grid and limits of the retiming.
@@ -78,6 +95,11 @@ pub struct RetimeSettings {
     pub max_speed: f64,
     /// Weight of the speed increments ((m/s)^-2) against the timing deviation (m^-2).
     pub w_accel: f64,
+    /// Each retimed pose keeps `box_margin` from the boxes also this long (s) before its time ...
+    pub early_s: f64,
+    /// ... and this long after it: a car that runs late by up to `late_s` (tracking lag, the
+    /// plan's latency) or early by up to `early_s` still keeps the margin.
+    pub late_s: f64,
     /// The clearance repair ([`crate::repair`]) of a path that passes where a box stands at the
     /// horizon's end, against the map and the boxes parked there, aiming for `box_margin +`
     /// [`REST_REPAIR_EXTRA_M`]; `iterations = 0`: such a path is not retimed.
@@ -90,7 +112,7 @@ pub const REST_REPAIR_EXTRA_M: f64 = 0.02;
 
 impl Default for RetimeSettings {
     fn default() -> Self {
-        Self { enabled: true, ds: 0.02, box_margin: 0.06, max_speed: 1.6, w_accel: 1.0, rest_repair: RepairSettings::with_iterations(100) }
+        Self { enabled: true, ds: 0.02, box_margin: 0.06, max_speed: 1.6, w_accel: 1.0, early_s: 0.2, late_s: 0.5, rest_repair: RepairSettings::with_iterations(100) }
     }
 }
 
@@ -107,6 +129,15 @@ impl RetimeSettings {
 pub struct Limits {
     pub max_yaw_step: f64,
     pub dt: f64,
+}
+
+/// Whole steps of `dt` in `s` seconds (0 for a non-positive or non-finite `s`).
+fn steps_of(s: f64, dt: f64) -> usize {
+    if s.is_finite() && s > 0.0 {
+        (s / dt).round() as usize
+    } else {
+        0
+    }
 }
 
 /// Motion shorter than this (m) between two poses counts as standing still.
@@ -206,7 +237,12 @@ pub fn retime(
     let margin = settings.box_margin;
     let cap = margin + 1e-3;
     let box_clear = |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
-    if poses.iter().enumerate().all(|(j, p)| box_clear(p, t0 + j as f64 * dt)) {
+    // A pose must be clear from `early` steps before its time to `late` steps after it: the car
+    // that runs late or early by that much still keeps the margin.
+    let (early, late) = (steps_of(settings.early_s, dt), steps_of(settings.late_s, dt));
+    let window = |j: usize| j.saturating_sub(early)..=j + late;
+    let clear_around = |p: &Pose, j: usize| window(j).all(|k| box_clear(p, t0 + k as f64 * dt));
+    if poses.iter().enumerate().all(|(j, p)| clear_around(p, j)) {
         return None;
     }
 
@@ -297,7 +333,7 @@ pub fn retime(
         if cusp[i] {
             // Through a gear change the speed goes from +k ds/dt to -k2 ds/dt.
             if k > dk {
-                1..=0
+                std::ops::RangeInclusive::new(1, 0) // empty
             } else {
                 0..=(dk - k).min(kmax)
             }
@@ -305,13 +341,17 @@ pub fn retime(
             k.saturating_sub(dk)..=(k + dk).min(kmax)
         }
     };
-    let mut free_memo: Vec<u8> = vec![0; n * cells];
+    // free(j, i): cell i clear of every box over the window around time j (each time's check
+    // computed once).
+    let mut memo: Vec<u8> = vec![0; (n + late) * cells];
     let mut free = |j: usize, i: usize| {
-        let m = &mut free_memo[j * cells + i];
-        if *m == 0 {
-            *m = if box_clear(&cell_pose[i], t0 + j as f64 * dt) { 1 } else { 2 };
-        }
-        *m == 1
+        window(j).all(|k| {
+            let m = &mut memo[k * cells + i];
+            if *m == 0 {
+                *m = if box_clear(&cell_pose[i], t0 + k as f64 * dt) { 1 } else { 2 };
+            }
+            *m == 1
+        })
     };
     let dv = settings.ds / dt;
     let cost = |j: usize, i: usize, k_prev: usize, k: usize| {
@@ -462,7 +502,7 @@ mod tests {
             let next_steps = |i: usize, k: usize| {
                 if i == cusp {
                     if k > 1 {
-                        1..=0
+                        std::ops::RangeInclusive::new(1, 0) // empty
                     } else {
                         0..=(1 - k)
                     }

@@ -613,7 +613,29 @@ where
 /// `Err(why)` vetoes it and the next least-cost candidate of the batch that passes the checks is
 /// tried, then the next batch. The planner passes [`tracking_check`].
 pub fn run_filter_verified<F, V, E>(
+    sample_batch: F,
+    verify: V,
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    settings: &SafetyFilterSettings,
+) -> Result<FilterOutcome, E>
+where
+    F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
+    V: FnMut(&[Pose]) -> Result<(), String>,
+{
+    run_filter_extended(sample_batch, |_: usize, _: &[Vec<Pose>]| Vec::new(), verify, t0, obstacles, vehicle, settings)
+}
+
+/// [`run_filter_verified`] with a second chance per batch: when batch `k` has no acceptable
+/// candidate, `extend(k, batch)` may add candidates derived from it (the planner's retimings,
+/// [`crate::retime`]); the extended batch is evaluated again as one batch (the candidates the
+/// tracking check vetoed stay vetoed, without being driven again) before the next batch is
+/// drawn. An empty extension rejects the batch as before. The reported verdict of a rejected
+/// batch is the extended batch's.
+pub fn run_filter_extended<F, X, V, E>(
     mut sample_batch: F,
+    mut extend: X,
     mut verify: V,
     t0: f64,
     obstacles: &Obstacles<'_>,
@@ -622,6 +644,7 @@ pub fn run_filter_verified<F, V, E>(
 ) -> Result<FilterOutcome, E>
 where
     F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
+    X: FnMut(usize, &[Vec<Pose>]) -> Vec<Vec<Pose>>,
     V: FnMut(&[Pose]) -> Result<(), String>,
 {
     if let Err(e) = settings.validate() {
@@ -632,22 +655,35 @@ where
     let mut batches = Vec::with_capacity(settings.n_retry);
     for k in 0..settings.n_retry {
         let mut batch = sample_batch(k)?;
-        let mut verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
-        while let Some(index) = verdict.chosen {
-            let veto = if checked { verify(&batch[index]).err() } else { None };
-            match veto {
-                None => {
-                    let poses = batch.swap_remove(index);
-                    return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
-                }
-                Some(why) => {
-                    vetoes[index] = Some(why);
-                    verdict = decide(verdict.costs, t0, settings, &vetoes);
+        let mut extended = false;
+        loop {
+            let mut verdict = evaluate_batch(&batch, t0, obstacles, vehicle, settings);
+            if vetoes.iter().any(Option::is_some) {
+                verdict = decide(verdict.costs, t0, settings, &vetoes);
+            }
+            while let Some(index) = verdict.chosen {
+                let veto = if checked { verify(&batch[index]).err() } else { None };
+                match veto {
+                    None => {
+                        let poses = batch.swap_remove(index);
+                        return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
+                    }
+                    Some(why) => {
+                        vetoes[index] = Some(why);
+                        verdict = decide(verdict.costs, t0, settings, &vetoes);
+                    }
                 }
             }
+            let more = if extended || !settings.enabled { Vec::new() } else { extend(k, &batch) };
+            extended = true;
+            if more.is_empty() {
+                batches.push(verdict);
+                break;
+            }
+            batch.extend(more);
+            vetoes.resize(batch.len(), None);
         }
-        batches.push(verdict);
     }
     Ok(FilterOutcome::Stop { batches })
 }
@@ -1241,6 +1277,63 @@ mod tests {
         }
         assert!(SafetyFilterSettings { tracking_margin: Some(-0.1), ..s.clone() }.validate().is_err());
         assert!(SafetyFilterSettings { tracking_margin: Some(f64::NAN), ..s }.validate().is_err());
+    }
+
+    #[test]
+    fn a_rejected_batch_is_extended_once_before_the_next_batch_is_drawn() {
+        // Batch: only the arc (vetoed). The extension adds the straight line, which is accepted
+        // within the same batch; the vetoed arc is not driven again.
+        let w = empty();
+        let obs = Obstacles::new(&w, &[]);
+        let s = SafetyFilterSettings { tracking_margin: Some(0.0), yaw_check_all: true, ..settings() };
+        let (mut drawn, mut extended, mut driven) = (0, 0, Vec::new());
+        let out = run_filter_extended(
+            |_| {
+                drawn += 1;
+                Ok::<_, String>(vec![arc()])
+            },
+            |k, b: &[Vec<Pose>]| {
+                extended += 1;
+                assert_eq!((k, b.len()), (0, 1));
+                vec![line(&[0.0, 0.1, 0.3, 0.6])]
+            },
+            |p: &[Pose]| {
+                driven.push(p.to_vec());
+                if p == arc().as_slice() { Err("cuts the corner".to_string()) } else { Ok(()) }
+            },
+            0.0,
+            &obs,
+            &car(),
+            &s,
+        )
+        .unwrap();
+        match out {
+            FilterOutcome::Accepted { batch: 0, index: 1, poses, .. } => assert_eq!(poses, line(&[0.0, 0.1, 0.3, 0.6])),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!((drawn, extended), (1, 1));
+        assert_eq!(driven, vec![arc(), line(&[0.0, 0.1, 0.3, 0.6])]);
+        // An extension that does not help: every batch is extended once, then rejected.
+        let (mut drawn, mut extended) = (0, 0);
+        let out = run_filter_extended(
+            |_| {
+                drawn += 1;
+                Ok::<_, String>(vec![arc()])
+            },
+            |_, _: &[Vec<Pose>]| {
+                extended += 1;
+                vec![arc()]
+            },
+            |_: &[Pose]| Err("collides".to_string()),
+            0.0,
+            &obs,
+            &car(),
+            &s,
+        )
+        .unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        assert_eq!((drawn, extended, batches.len()), (s.n_retry, s.n_retry, s.n_retry));
+        assert_eq!(batches[0].costs.len(), 2, "the rejected verdict is the extended batch's");
     }
 
     #[test]
