@@ -321,14 +321,22 @@ pub fn retime(
     for i in 0..cells {
         cusps_below[i + 1] = cusps_below[i] + usize::from(cusp[i]);
     }
-    let step_ok = |i: usize, k: usize| {
-        let i2 = i + k;
-        k == 0
-            || (k <= vlim[i]
-                && k <= vlim[i2]
-                && cusps_below[i2] - cusps_below[i + 1] == 0
-                && wrap_angle(cell_pose[i2].yaw - cell_pose[i].yaw).abs() <= limits.max_yaw_step)
-    };
+    // step_ok(i, k): the step of k cells from cell i keeps the speed limits of both cells, does not
+    // run through a cusp, and keeps the yaw-increment bound (a table: the programme asks often).
+    let nk = kmax + 1;
+    let ok_table: Vec<bool> = (0..cells * nk)
+        .map(|x| {
+            let (i, k) = (x / nk, x % nk);
+            let i2 = i + k;
+            k == 0
+                || (i2 < cells
+                    && k <= vlim[i]
+                    && k <= vlim[i2]
+                    && cusps_below[i2] - cusps_below[i + 1] == 0
+                    && wrap_angle(cell_pose[i2].yaw - cell_pose[i].yaw).abs() <= limits.max_yaw_step)
+        })
+        .collect();
+    let step_ok = |i: usize, k: usize| ok_table[i * nk + k];
     let next_steps = |i: usize, k: usize| {
         if cusp[i] {
             // Through a gear change the speed goes from +k ds/dt to -k2 ds/dt.
@@ -341,17 +349,20 @@ pub fn retime(
             k.saturating_sub(dk)..=(k + dk).min(kmax)
         }
     };
-    // free(j, i): cell i clear of every box over the window around time j (each time's check
-    // computed once).
-    let mut memo: Vec<u8> = vec![0; (n + late) * cells];
+    // free(j, i): cell i clear of every box over the window around time j. The boxes are checked
+    // once per (time, cell) and the windows read off a running count of the blocked times.
+    let times = n + late;
+    let mut blocked_before = vec![0u16; (times + 1) * cells];
+    for k in 0..times {
+        let t = t0 + k as f64 * dt;
+        for i in 0..cells {
+            let b = u16::from(!box_clear(&cell_pose[i], t));
+            blocked_before[(k + 1) * cells + i] = blocked_before[k * cells + i] + b;
+        }
+    }
     let mut free = |j: usize, i: usize| {
-        window(j).all(|k| {
-            let m = &mut memo[k * cells + i];
-            if *m == 0 {
-                *m = if box_clear(&cell_pose[i], t0 + k as f64 * dt) { 1 } else { 2 };
-            }
-            *m == 1
-        })
+        let (lo, hi) = (j.saturating_sub(early), (j + late).min(times - 1));
+        blocked_before[(hi + 1) * cells + i] == blocked_before[lo * cells + i]
     };
     let dv = settings.ds / dt;
     let cost = |j: usize, i: usize, k_prev: usize, k: usize| {
@@ -403,7 +414,9 @@ where
     for j in 0..n - 1 {
         next.fill(f64::INFINITY);
         let left = n - 1 - (j + 1); // steps left after this one
-        for i in 0..cells {
+        // Only cells reachable from the start in j steps and from which the goal stays reachable.
+        let (lo, hi) = ((cells - 1).saturating_sub((left + 1) * g.kmax), (j * g.kmax).min(cells - 1));
+        for i in lo..=hi {
             for k in 0..nk {
                 let c0 = cur[idx(i, k)];
                 if !c0.is_finite() {
