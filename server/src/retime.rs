@@ -33,7 +33,8 @@
 //! map anywhere is not retimed. With `ds = 0.02 m` and `dt = 0.1 s` speeds come in steps of
 //! 0.2 m/s and one step of 0.2 m/s per 0.1 s is the F1TENTH car's 2 m/s^2; a 10 m path has about
 //! 500 cells and the programme visits at most `n x cells x speeds` states (tested against brute
-//! force on small grids).
+//! force on small grids). One retiming of a 6 m path takes 6.5 ms, 9.1 ms with the rest repair
+//! below (`cargo bench -p rstp-server --bench retime`).
 //!
 //! **Where a box comes to rest.** A box that stops (after `t_end`, or where it is at the horizon's
 //! end) blocks its resting place for good, and waiting only makes the car arrive later. Session
