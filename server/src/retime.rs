@@ -278,13 +278,22 @@ pub fn retime(
     };
     let path = Path::new(poses);
     let length = path.length();
-    // Cells every ds, the last one at the goal; each cusp moves its nearest cell onto it.
+    let a = vehicle.max_accel;
+    let v_top = settings.max_speed.min(vehicle.max_speed.max(-vehicle.min_speed));
+    let per_step = dt / settings.ds;
+    let kmax = ((v_top * per_step) + 1e-9).floor().max(1.0) as usize;
+    // Cells every ds, the last one at the goal; each cusp moves its nearest cell onto it. A path
+    // longer than the top speed covers in the horizon has no time law (and is not gridded).
     let cells = ((length / settings.ds).ceil() as usize).max(1) + 1;
+    let cusps = path.cusps();
+    if !(a > 0.0 && v_top > 0.0) || cells - 1 > (n - 1) * kmax || (cells < 3 && !cusps.is_empty()) {
+        return None;
+    }
     let mut cell_s: Vec<f64> = (0..cells).map(|i| (i as f64 * settings.ds).min(length)).collect();
     let mut stop = vec![false; cells];
     stop[cells - 1] = true;
     let mut cusp = vec![false; cells];
-    for c in path.cusps() {
+    for c in cusps {
         let i = ((c / settings.ds).round() as usize).clamp(1, cells - 2);
         cell_s[i] = c;
         cusp[i] = true;
@@ -303,11 +312,7 @@ pub fn retime(
 
     // Speed limit of each cell in whole cells per step: the top speed, and near a stop the speed
     // from which the car still brakes there.
-    let a = vehicle.max_accel;
-    let v_top = settings.max_speed.min(vehicle.max_speed.max(-vehicle.min_speed));
-    let per_step = dt / settings.ds;
     let dk = ((a * dt * per_step) + 1e-9).floor().max(1.0) as usize;
-    let kmax = ((v_top * per_step) + 1e-9).floor().max(1.0) as usize;
     let stops: Vec<f64> = (0..cells).filter(|&i| stop[i]).map(|i| cell_s[i]).collect();
     let vlim: Vec<usize> = cell_s
         .iter()
@@ -628,6 +633,14 @@ mod tests {
         let wall = StaticMap { polygons: vec![vec![[4.5, -1.0], [5.0, -1.0], [5.0, 1.0], [4.5, 1.0]]] };
         let walled = StaticWorld::new(&wall).unwrap();
         assert!(retime(&poses, 0.0, &Obstacles::new(&walled, &crossing), &v, &limits(), &RetimeSettings::default()).is_none());
+        // Degenerate paths meeting a box: 1 cm forward and back (a cusp within one cell), and a
+        // path longer than the top speed covers in the horizon.
+        let jitter: Vec<Pose> = (0..128).map(|j| Pose::new(if j == 1 { 0.01 } else { 0.0 }, 0.0, 0.0)).collect();
+        let onto = [MovingBox { length: 0.6, width: 0.4, x: 1.0, y: 0.0, yaw: std::f64::consts::PI, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
+        assert!(retime(&jitter, 0.0, &Obstacles::new(&world, &onto), &v, &limits(), &RetimeSettings::default()).is_none());
+        let far: Vec<Pose> = (0..128).map(|j| Pose::new(0.5 * j as f64, 0.0, 0.0)).collect();
+        let mid = [MovingBox { length: 0.6, width: 0.4, x: 30.0, y: -2.0, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
+        assert!(retime(&far, 0.0, &Obstacles::new(&world, &mid), &v, &limits(), &RetimeSettings::default()).is_none());
     }
 
     #[test]
