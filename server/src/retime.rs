@@ -290,14 +290,11 @@ pub fn retime(
         return None;
     }
     let mut cell_s: Vec<f64> = (0..cells).map(|i| (i as f64 * settings.ds).min(length)).collect();
-    let mut stop = vec![false; cells];
-    stop[cells - 1] = true;
     let mut cusp = vec![false; cells];
     for c in cusps {
         let i = ((c / settings.ds).round() as usize).clamp(1, cells - 2);
         cell_s[i] = c;
         cusp[i] = true;
-        stop[i] = true;
     }
     if cell_s.windows(2).any(|w| w[1] < w[0]) {
         tracing::debug!("not retimed: two cusps closer than a cell");
@@ -313,7 +310,8 @@ pub fn retime(
     // Speed limit of each cell in whole cells per step: the top speed, and near a stop the speed
     // from which the car still brakes there.
     let dk = ((a * dt * per_step) + 1e-9).floor().max(1.0) as usize;
-    let stops: Vec<f64> = (0..cells).filter(|&i| stop[i]).map(|i| cell_s[i]).collect();
+    // The car stops at every cusp and at the goal (the last cell).
+    let stops: Vec<f64> = (0..cells).filter(|&i| cusp[i] || i == cells - 1).map(|i| cell_s[i]).collect();
     let vlim: Vec<usize> = cell_s
         .iter()
         .map(|&s| {
@@ -570,6 +568,11 @@ mod tests {
         Limits { max_yaw_step: 0.153, dt: 0.1 }
     }
 
+    /// The least clearance to the boxes along `p` (pose `j` at `j * 0.1` s), capped at 10 m.
+    fn least_box_clearance(obs: &Obstacles<'_>, v: &Vehicle, p: &[Pose]) -> f64 {
+        p.iter().enumerate().map(|(j, q)| obs.box_clearance(v, q, j as f64 * 0.1, 10.0)).fold(f64::INFINITY, f64::min)
+    }
+
     /// Distance from `p` to the polyline through `poses`.
     fn off_path(p: &Pose, poses: &[Pose]) -> f64 {
         poses
@@ -594,7 +597,7 @@ mod tests {
         let boxes = [MovingBox { length: 0.6, width: 0.4, x: 3.2, y: -2.0, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 12.7 }];
         let obs = Obstacles::new(&world, &boxes);
         let s = RetimeSettings::default();
-        let min_box = |p: &[Pose]| (0..p.len()).map(|j| obs.box_clearance(&v, &p[j], j as f64 * 0.1, 10.0)).fold(f64::INFINITY, f64::min);
+        let min_box = |p: &[Pose]| least_box_clearance(&obs, &v, p);
         assert_eq!(min_box(&poses), 0.0, "the fixture must collide");
         let r = retime(&poses, 0.0, &obs, &v, &limits(), &s).expect("a time law exists: wait or go first");
         assert_eq!(r.len(), poses.len());
@@ -654,7 +657,7 @@ mod tests {
         let boxes = [MovingBox { length: 0.6, width: 0.4, x: 3.0, y: -1.95, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 3.0 }];
         let obs = Obstacles::new(&world, &boxes);
         let s = RetimeSettings::default();
-        let clear = |p: &[Pose]| (0..p.len()).map(|j| obs.box_clearance(&v, &p[j], j as f64 * 0.1, 10.0)).fold(f64::INFINITY, f64::min);
+        let clear = |p: &[Pose]| least_box_clearance(&obs, &v, p);
         assert!(clear(&poses) < s.box_margin);
         let without = RetimeSettings { rest_repair: RepairSettings::with_iterations(0), ..s };
         assert!(retime(&poses, 0.0, &obs, &v, &limits(), &without).is_none(), "without the repair the path stays blocked");
