@@ -308,6 +308,8 @@ pub struct StartRecord {
     pub plan_from_fit: bool,
     /// The plan is a retiming of a sample or fit (RSTP, `crate::retime`).
     pub plan_from_retime: bool,
+    /// The plan is a start splice of a sample or fit (RSTP, `crate::splice`).
+    pub plan_from_splice: bool,
     /// Why each batch of a failed request was rejected (RSTP: the safety filter's reasons).
     #[serde(skip)]
     pub batch_rejections: Vec<String>,
@@ -364,6 +366,8 @@ pub struct Summary {
     pub plans_from_fits: usize,
     /// Planned starts whose plan is a retiming (RSTP).
     pub plans_from_retimes: usize,
+    /// Planned starts whose plan is a start splice (RSTP).
+    pub plans_from_splices: usize,
     pub seed: u64,
     pub limit: Option<usize>,
     /// How the failures split by reason (first words of the message).
@@ -440,6 +444,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         tracking_goal_yaw_error_deg: f64::NAN,
         plan_from_fit: out.stats.get("chosen_fit").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_retime: out.stats.get("chosen_retime").and_then(|v| v.as_bool()).unwrap_or(false),
+        plan_from_splice: out.stats.get("chosen_splice").and_then(|v| v.as_bool()).unwrap_or(false),
         batch_rejections: out
             .stats
             .get("rejections")
@@ -615,6 +620,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         tracked: te.len(),
         plans_from_fits: records.iter().filter(|r| r.planned && r.plan_from_fit).count(),
         plans_from_retimes: records.iter().filter(|r| r.planned && r.plan_from_retime).count(),
+        plans_from_splices: records.iter().filter(|r| r.planned && r.plan_from_splice).count(),
         seed: cfg.seed,
         limit,
         failure_reasons,
@@ -644,12 +650,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
     let mut out = String::from(
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
-         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime\n",
+         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -674,6 +680,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             num(r.tracking_goal_yaw_error_deg),
             r.plan_from_fit,
             r.plan_from_retime,
+            r.plan_from_splice,
         );
     }
     out
@@ -746,6 +753,9 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     }
     if s.plans_from_retimes > 0 {
         let _ = writeln!(out, "\nPlans that are a retimed sample or fit: {} of {}.", s.plans_from_retimes, s.n - s.failures);
+    }
+    if s.plans_from_splices > 0 {
+        let _ = writeln!(out, "\nPlans that are a start splice of a sample or fit: {} of {}.", s.plans_from_splices, s.n - s.failures);
     }
     for (title, counts) in [
         ("Planning failures by reason", &s.failure_reasons),
@@ -864,14 +874,15 @@ mod tests {
             assert_eq!(csv.lines().count(), 4);
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
-            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime"), "{header}");
-            // A* makes no kinematic fits and no retimings.
+            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice"), "{header}");
+            // A* makes no kinematic fits, no retimings and no splices.
             assert!(records.iter().all(|r| !r.plan_from_fit) && s.plans_from_fits == 0);
             assert!(records.iter().all(|r| !r.plan_from_retime) && s.plans_from_retimes == 0);
+            assert!(records.iter().all(|r| !r.plan_from_splice) && s.plans_from_splices == 0);
             // The planned starts' rows (the blocked start's failure text is quoted and has commas).
             assert!(csv.lines().skip(1).take(2).all(|l| columns(l) == columns(header)), "{csv}");
             let json = serde_json::to_value(&s).unwrap();
-            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n", "plans_from_fits", "plans_from_retimes"] {
+            for key in ["f_rate", "c_rate", "ct_s", "tracking_error_m", "n", "plans_from_fits", "plans_from_retimes", "plans_from_splices"] {
                 assert!(json.get(key).is_some(), "{key}");
             }
             for key in ["max", "min", "mean", "var"] {

@@ -84,6 +84,8 @@ pub struct CandidateExplain {
     pub fit_of: Option<usize>,
     /// The candidate whose retiming it is (`crate::retime`); `None`: not retimed.
     pub retime_of: Option<usize>,
+    /// The candidate whose start splice it is (`crate::splice`); `None`: not spliced.
+    pub splice_of: Option<usize>,
     pub class: Class,
     /// The filter's total cost `J_i` (`null` in JSON when infinite).
     pub cost: f64,
@@ -99,6 +101,9 @@ pub struct CandidateExplain {
     pub why: Option<String>,
     /// The planner chose it.
     pub chosen: bool,
+    /// The candidate as the filter saw it: `[x, y, yaw]` of pose `j` at `j dt` after the start
+    /// (JSON only, so that an operator can draw or drive a vetoed candidate).
+    pub poses: Vec<[f64; 3]>,
 }
 
 /// Every candidate of a request, with the counts per class.
@@ -135,16 +140,17 @@ impl Explanation {
             self.yaw_bound,
             self.tracking_margin.map_or("none".to_string(), |m| format!("{m} m"))
         );
-        let _ = writeln!(s, "    batch cand  fit of  retime of  cost        clearance  map at   box at   yaw step  class");
+        let _ = writeln!(s, "    batch cand  fit of  retime of  splice of  cost        clearance  map at   box at   yaw step  class");
         for c in &self.candidates {
             let at = |t: Option<f64>| t.map_or("-".to_string(), |t| format!("{t:.1} s"));
             let _ = writeln!(
                 s,
-                "    {:>5} {:>4}  {:>6}  {:>9}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
+                "    {:>5} {:>4}  {:>6}  {:>9}  {:>9}  {:<10}  {:>7.3} m  {:>7}  {:>7}  {:>6.4}    {}{}{}",
                 c.batch,
                 c.index,
                 c.fit_of.map_or("-".to_string(), |i| i.to_string()),
                 c.retime_of.map_or("-".to_string(), |i| i.to_string()),
+                c.splice_of.map_or("-".to_string(), |i| i.to_string()),
                 if c.cost < self.v_inf { format!("{:.4}", c.cost) } else { ">= V_inf".to_string() },
                 c.clearance,
                 at(c.map_contact_s),
@@ -220,6 +226,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                 index: i,
                 fit_of: result.fit_of.get(b).and_then(|o| o.get(i).copied().flatten()),
                 retime_of: result.retime_of.get(b).and_then(|o| o.get(i).copied().flatten()),
+                splice_of: result.splice_of.get(b).and_then(|o| o.get(i).copied().flatten()),
                 class,
                 cost: c.map_or(f64::INFINITY, |c| c.total),
                 clearance: c.map_or(0.0, |c| c.clearance),
@@ -228,6 +235,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                 max_yaw_step: c.map_or(f64::NAN, |c| c.max_yaw_step),
                 why,
                 chosen: result.chosen.is_some_and(|ch| ch.batch == b && ch.index == i),
+                poses: poses.iter().map(|p| [p.x, p.y, p.yaw]).collect(),
             });
         }
     }
@@ -262,10 +270,11 @@ mod tests {
         let mut planner = RstpPlanner::load(&paths, &LoadOptions::default(), settings.ddim).unwrap();
         let world = scene.static_world().unwrap();
         let obstacles = Obstacles::new(&world, &scene.obstacles);
-        let (mut stops, mut oks, mut vetoes) = (0, 0, 0);
-        // D_C starts 2, 3 and 10 of CS_1: with seed 0 one plans after tracking vetoes, two stop
-        // (every candidate squeezed between the box and a wall; yaw and tracking rejections).
-        for k in [2, 3, 10] {
+        let (mut stops, mut oks, mut vetoes, mut splices) = (0, 0, 0, 0);
+        // D_C starts 2, 3, 4 and 10 of CS_1: with seed 0 one plans after tracking vetoes, two stop
+        // (every candidate squeezed between the box and a wall; yaw and tracking rejections), and
+        // start 4 (parked across the bottom corridor, facing its wall) gets start splices.
+        for k in [2, 3, 4, 10] {
             let start = starts[k];
             let r = planner.plan(&scene, &start, &settings).unwrap();
             let e = explain(&scene, &settings, &r).unwrap();
@@ -278,9 +287,9 @@ mod tests {
                 let at = |t: f64| (t / r.dt).round() as usize;
                 // The batch's samples come first, then the kinematic fits, each naming its sample,
                 // which it starts with and ends near (the fit's goal tolerance), then the
-                // retimings, each naming an earlier candidate with the same start and goal (and
-                // the same sample, for a retimed fit).
-                match (c.fit_of, c.retime_of) {
+                // retimings and the start splices, each naming an earlier candidate with the same
+                // start and goal (and the same sample, for a retimed or spliced fit).
+                match (c.fit_of, c.retime_of.or(c.splice_of)) {
                     (None, None) => assert!(c.index < sampled, "{k}: {c:?}"),
                     (Some(i), None) => {
                         assert!(c.index >= sampled && i < sampled, "{k}: {c:?}");
@@ -292,7 +301,8 @@ mod tests {
                     (fit, Some(o)) => {
                         assert!(c.index >= sampled && o < c.index, "{k}: {c:?}");
                         let of = e.candidates.iter().find(|x| x.batch == c.batch && x.index == o).unwrap();
-                        assert_eq!((of.fit_of, of.retime_of), (fit, None), "{k}: {c:?}");
+                        assert!(c.retime_of.is_none() || c.splice_of.is_none(), "{k}: {c:?}");
+                        assert_eq!((of.fit_of, of.retime_of, of.splice_of), (fit, None, None), "{k}: {c:?}");
                         let orig = &r.candidates[c.batch][o];
                         assert_eq!((poses[0], poses[poses.len() - 1]), (orig[0], orig[orig.len() - 1]), "{k}");
                     }
@@ -316,6 +326,7 @@ mod tests {
                     Class::Invalid | Class::TooFast => {}
                 }
                 vetoes += usize::from(c.class == Class::Tracking);
+                splices += usize::from(c.splice_of.is_some());
             }
             let passes = |b: usize| e.candidates.iter().filter(move |c| c.batch == b && c.class == Class::Passes);
             match r.status {
@@ -344,8 +355,14 @@ mod tests {
             assert!(text.contains(&format!("{} candidates", e.candidates.len())));
             let v = serde_json::to_value(&e).unwrap();
             assert_eq!(v["candidates"].as_array().unwrap().len(), e.candidates.len());
+            // Each candidate's poses are in the JSON as [x, y, yaw], as the filter saw them.
+            for (c, j) in e.candidates.iter().zip(v["candidates"].as_array().unwrap()) {
+                let poses = &r.candidates[c.batch][c.index];
+                assert_eq!(j["poses"].as_array().unwrap().len(), poses.len());
+                assert_eq!(j["poses"][3][1].as_f64(), Some(poses[3].y));
+            }
         }
-        assert!(stops >= 1 && oks >= 1 && vetoes >= 1, "stops {stops}, oks {oks}, tracking vetoes {vetoes}");
+        assert!(stops >= 1 && oks >= 1 && vetoes >= 1 && splices >= 1, "stops {stops}, oks {oks}, tracking vetoes {vetoes}, splices {splices}");
     }
 
     #[test]

@@ -21,6 +21,7 @@ pub mod smoothing;
 pub mod settle;
 pub mod kinematic_fit;
 pub mod retime;
+pub mod splice;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

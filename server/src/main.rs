@@ -125,6 +125,10 @@ struct PlanArgs {
     /// the box pass (off = without it; see `retime`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     retime: String,
+    /// Start splice of each candidate of a rejected batch: a drivable start manoeuvre from Hybrid
+    /// A* joined onto its path (off = without it; see `splice`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    splice: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -270,6 +274,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         settle: args.settle,
         fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
         retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
+        splice: rstp_server::splice::SpliceSettings::switched(args.splice == "on"),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

@@ -294,6 +294,10 @@ pub struct PlanSettings {
     /// candidate ([`crate::retime`]; ours): the same path with a speed profile that lets the box
     /// pass. `enabled = false`: not retimed.
     pub retime: crate::retime::RetimeSettings,
+    /// Start splice of the samples and fits in a batch without an acceptable candidate
+    /// ([`crate::splice`]; ours): a drivable start manoeuvre from Hybrid A* joined onto the
+    /// candidate's path. `enabled = false`: not spliced.
+    pub splice: crate::splice::SpliceSettings,
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
@@ -317,6 +321,7 @@ impl Default for PlanSettings {
             settle: crate::settle::DEFAULT_RADIUS,
             fit: crate::kinematic_fit::FitSettings::default(),
             retime: crate::retime::RetimeSettings::default(),
+            splice: crate::splice::SpliceSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
             batches: None,
         }
@@ -374,6 +379,9 @@ pub struct Chosen {
     /// The candidate (index in the batch, a sample or a fit) whose retiming it is; `None`: not
     /// retimed.
     pub retime_of: Option<usize>,
+    /// The candidate (index in the batch, a sample or a fit) whose start splice it is; `None`: not
+    /// spliced.
+    pub splice_of: Option<usize>,
 }
 
 /// The result of one planning request.
@@ -400,6 +408,9 @@ pub struct PlanResult {
     /// Per batch and candidate (as `candidates`): the candidate whose retiming it is ([`crate::retime`]),
     /// `None` for the others.
     pub retime_of: Vec<Vec<Option<usize>>>,
+    /// Per batch and candidate (as `candidates`): the candidate whose start splice it is
+    /// ([`crate::splice`]), `None` for the others.
+    pub splice_of: Vec<Vec<Option<usize>>>,
     pub timing_ms: TimingMs,
     /// Moving obstacles composed (one term each).
     pub obstacle_terms: usize,
@@ -413,24 +424,30 @@ struct Drawn {
     candidates: Vec<Vec<Vec<Pose>>>,
     fit_of: Vec<Vec<Option<usize>>>,
     retime_of: Vec<Vec<Option<usize>>>,
+    splice_of: Vec<Vec<Option<usize>>>,
 }
 
 impl Drawn {
-    /// A new batch: the samples and their fits (`fit_of`), nothing retimed yet.
+    /// A new batch: the samples and their fits (`fit_of`), nothing retimed or spliced yet.
     fn push(&mut self, poses: Vec<Vec<Pose>>, fit_of: Vec<Option<usize>>) {
         self.retime_of.push(vec![None; poses.len()]);
+        self.splice_of.push(vec![None; poses.len()]);
         self.candidates.push(poses);
         self.fit_of.push(fit_of);
     }
 
-    /// The last batch's extension: `(i, poses)`, the retiming of its candidate `i`.
-    fn extend(&mut self, retimed: &[(usize, Vec<Pose>)]) {
-        let (Some(c), Some(f), Some(r)) = (self.candidates.last_mut(), self.fit_of.last_mut(), self.retime_of.last_mut()) else {
+    /// The last batch's extension: `(i, poses)`, the retiming of its candidate `i`, then
+    /// `(i, poses)`, the start splice of its candidate `i`.
+    fn extend(&mut self, retimed: &[(usize, Vec<Pose>)], spliced: &[(usize, Vec<Pose>)]) {
+        let (Some(c), Some(f), Some(r), Some(sp)) =
+            (self.candidates.last_mut(), self.fit_of.last_mut(), self.retime_of.last_mut(), self.splice_of.last_mut())
+        else {
             return;
         };
-        for (i, poses) in retimed {
+        for (is_splice, (i, poses)) in retimed.iter().map(|x| (false, x)).chain(spliced.iter().map(|x| (true, x))) {
             f.push(f.get(*i).copied().flatten());
-            r.push(Some(*i));
+            r.push((!is_splice).then_some(*i));
+            sp.push(is_splice.then_some(*i));
             c.push(poses.clone());
         }
     }
@@ -479,6 +496,43 @@ pub struct RstpPlanner {
     base: ModelId,
     obstacle: Option<ModelId>,
     paths: ModelPaths,
+    /// The start splicer of the last scene planned in (its distance field is built once per map).
+    splicer: Option<CachedSplicer>,
+}
+
+/// A splicer with what it was built for.
+#[derive(Debug)]
+struct CachedSplicer {
+    map: rstp_proto::map::StaticMap,
+    vehicle: rstp_proto::Vehicle,
+    bounds: rstp_proto::scene::Bounds,
+    splicer: crate::splice::Splicer,
+}
+
+/// The start splicer for `scene` with `settings` from `cache` (built on first use and kept while
+/// the map, the vehicle, the bounds and the settings stay the same); `None` when splicing is off
+/// or Hybrid A* cannot be set up on the map (logged: the plan goes on without splices).
+fn cached_splicer<'a>(
+    cache: &'a mut Option<CachedSplicer>,
+    scene: &Scene,
+    settings: &crate::splice::SpliceSettings,
+) -> Option<&'a crate::splice::Splicer> {
+    if !settings.enabled {
+        return None;
+    }
+    let fresh = cache.as_ref().is_some_and(|c| {
+        c.map == scene.map && c.vehicle == scene.vehicle && c.bounds == scene.bounds && c.splicer.settings() == settings
+    });
+    if !fresh {
+        *cache = match crate::splice::Splicer::new(scene, settings.clone()) {
+            Ok(splicer) => Some(CachedSplicer { map: scene.map.clone(), vehicle: scene.vehicle.clone(), bounds: scene.bounds, splicer }),
+            Err(e) => {
+                tracing::warn!(error = %e, scene = %scene.name, "no start splices in this scene");
+                None
+            }
+        };
+    }
+    cache.as_ref().map(|c| &c.splicer)
 }
 
 impl RstpPlanner {
@@ -536,6 +590,7 @@ impl RstpPlanner {
             base,
             obstacle,
             paths: paths.clone(),
+            splicer: None,
         })
     }
 
@@ -651,6 +706,10 @@ impl RstpPlanner {
         let fit = crate::kinematic_fit::FitSettings { enabled: settings.fit.enabled && filter.enabled, ..settings.fit };
         let retime = crate::retime::RetimeSettings { enabled: settings.retime.enabled && filter.enabled, ..settings.retime };
         let retime_limits = crate::retime::Limits { max_yaw_step: filter.r_max * filter.dt, dt };
+        // Splices are timed with the retiming's grid and limits, whether retiming is on or not.
+        let splice_timing = crate::retime::RetimeSettings { enabled: true, ..settings.retime };
+        let splice = crate::splice::SpliceSettings { enabled: settings.splice.enabled && filter.enabled, ..settings.splice.clone() };
+        let splicer = cached_splicer(&mut self.splicer, scene, &splice);
         let norm = *self.sampler.normalisation();
         let horizon = self.sampler.horizon();
         let guide = crate::guidance::ClearanceGuide {
@@ -708,6 +767,7 @@ impl RstpPlanner {
             // A batch without an acceptable candidate gets a second chance before the next one is
             // drawn: the retimings of its samples and fits that meet a box (in parallel, in the
             // batch's order; each names its candidate, and a retimed fit keeps its sample).
+            // Then their start splices: a drivable start manoeuvre joined onto each one's path.
             |_, batch: &[Vec<Pose>]| {
                 let retimed: Vec<(usize, Vec<Pose>)> = batch
                     .par_iter()
@@ -716,8 +776,18 @@ impl RstpPlanner {
                         crate::retime::retime(p, t0, &obstacles, &scene.vehicle, &retime_limits, &retime).map(|r| (i, r))
                     })
                     .collect();
-                drawn.borrow_mut().extend(&retimed);
-                retimed.into_iter().map(|(_, r)| r).collect()
+                let spliced: Vec<(usize, Vec<Pose>)> = match splicer {
+                    Some(sp) => batch
+                        .par_iter()
+                        .enumerate()
+                        .filter_map(|(i, p)| {
+                            sp.splice(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing).map(|r| (i, r))
+                        })
+                        .collect(),
+                    None => Vec::new(),
+                };
+                drawn.borrow_mut().extend(&retimed, &spliced);
+                retimed.into_iter().chain(spliced).map(|(_, r)| r).collect()
             },
             |poses: &[Pose]| safety_filter::tracking_check(scene, t0, poses, dt, margin),
             t0,
@@ -725,7 +795,7 @@ impl RstpPlanner {
             &scene.vehicle,
             &filter,
         )?;
-        let Drawn { candidates, fit_of, retime_of } = drawn.into_inner();
+        let Drawn { candidates, fit_of, retime_of, splice_of } = drawn.into_inner();
         let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;
         let mut filter_ms = (cycle_ms - inference_ms).max(0.0);
 
@@ -767,6 +837,7 @@ impl RstpPlanner {
                         index,
                         fit_of: fit_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
                         retime_of: retime_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
+                        splice_of: splice_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
                     }),
                     Vec::new(),
                 )
@@ -805,6 +876,7 @@ impl RstpPlanner {
             candidates,
             fit_of,
             retime_of,
+            splice_of,
             timing_ms,
             obstacle_terms: comp.terms.len(),
             dt,
@@ -846,6 +918,8 @@ pub struct PlanReport {
     pub fit: bool,
     /// Retiming of the candidates that meet a moving box (false: not retimed).
     pub retime: bool,
+    /// Start splices of the candidates of a rejected batch (false: not spliced).
+    pub splice: bool,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
     /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
@@ -895,6 +969,7 @@ impl PlanReport {
             settle: settings.settle,
             fit: settings.fit.enabled,
             retime: settings.retime.enabled,
+            splice: settings.splice.enabled,
             guidance: settings.guidance.push.iterations,
             slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,
@@ -1256,7 +1331,7 @@ mod tests {
         };
         let a = p.plan(&ss, &start, &s).unwrap();
         assert_eq!(a.status, PlanStatus::Ok);
-        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None }));
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None, splice_of: None }));
         assert_eq!(
             (
                 a.batches,

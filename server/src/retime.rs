@@ -246,6 +246,42 @@ pub fn retime(
     if poses.iter().enumerate().all(|(j, p)| clear_around(p, j)) {
         return None;
     }
+    time_along(poses, &Path::new(poses).s, t0, obstacles, vehicle, limits, settings)
+}
+
+/// A time law along the path `path` (poses in driving order, any spacing, the first one the start
+/// and the last one the goal): `s_ref.len()` poses at scene times `t0 + j dt`, the arc length at
+/// pose `j` as close to `s_ref[j]` as the limits and the boxes allow (see the module docs; the
+/// path is first pushed clear of where a box comes to rest). `None` when no time law works or the
+/// path touches the map. Unlike [`retime`] it does not look at `settings.enabled`, nor whether the
+/// path already keeps clear of the boxes: [`crate::splice`] times new paths with it.
+pub fn time_along(
+    path: &[Pose],
+    s_ref: &[f64],
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    limits: &Limits,
+    settings: &RetimeSettings,
+) -> Option<Vec<Pose>> {
+    let n = s_ref.len();
+    let dt = limits.dt;
+    let ok = n >= 2
+        && path.len() >= 2
+        && settings.ds > 0.0
+        && settings.box_margin >= 0.0
+        && dt > 0.0
+        && t0.is_finite()
+        && path.iter().all(Pose::is_finite)
+        && s_ref.iter().all(|s| s.is_finite());
+    if !ok {
+        return None;
+    }
+    let margin = settings.box_margin;
+    let cap = margin + 1e-3;
+    let box_clear = |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
+    let (early, late) = (steps_of(settings.early_s, dt), steps_of(settings.late_s, dt));
+    let poses = path;
 
     // Where each box stands at the horizon's end: a path through there is blocked for good once
     // the box has arrived, and waiting only makes the car arrive later. Such a path is first
@@ -370,7 +406,7 @@ pub fn retime(
     };
     let dv = settings.ds / dt;
     let cost = |j: usize, i: usize, k_prev: usize, k: usize| {
-        let e = cell_s[i] - path.s[j];
+        let e = cell_s[i] - s_ref[j];
         let acc = (k as f64 - k_prev as f64) * dv;
         e * e + settings.w_accel * acc * acc
     };

@@ -189,7 +189,7 @@ fn plan_cli_without_filter_takes_the_first_candidate_from_start_to_goal() {
     assert_eq!(v["retries"], 0);
     assert_eq!(v["filter"], false);
     assert_eq!(v["obstacle_terms"], 1);
-    assert_eq!(v["chosen"], serde_json::json!({"batch": 0, "index": 0, "fit_of": null, "retime_of": null}));
+    assert_eq!(v["chosen"], serde_json::json!({"batch": 0, "index": 0, "fit_of": null, "retime_of": null, "splice_of": null}));
     assert!(
         v["costs"].is_object(),
         "report-only costs of the chosen candidate"

@@ -1,0 +1,247 @@
+//! Start splice (ours, not in the paper): a candidate whose route is right but whose first metre
+//! the car cannot drive gets a drivable start manoeuvre from the Hybrid A* planner, joined onto
+//! the candidate's own path, and a new time law; the safety filter sees it beside the candidate.
+//!
+//! Where RSTP stops, the start is usually the reason: the car stands close to a wall, across the
+//! bottom corridor or facing it, and the samples turn on the spot or slide sideways out of it
+//! (session 19: in the composed scenes' failed requests three in four retimed candidates that the
+//! tracking check vetoed hit the map near the start). The kinematic fit ([`crate::kinematic_fit`])
+//! follows such a sample as closely as the steering allows and so cuts into the wall it turned
+//! away from. The rest of the sample, the route through the map, is usually fine.
+//!
+//! **The splice.** For a candidate `p_0, ..., p_{n-1}` and each join distance `d` in
+//! [`SpliceSettings::join_m`] (shortest first):
+//! 1. the join pose `p_k` is the first pose at least `d` along the candidate's path from the start
+//!    (not the goal) whose footprint keeps [`SpliceSettings::margin`] from the map, and the
+//!    candidate's path from `p_k` on must be clear of the map;
+//! 2. Hybrid A* ([`crate::hybrid_astar`], the BLM baseline's planner with its Reeds–Shepp shots,
+//!    the car's turning radius, forward and reverse) plans from `p_0` to `p_k` in the static map,
+//!    keeping `margin`, within [`SpliceSettings::max_expansions`];
+//! 3. the path `manoeuvre + p_{k+1}, ..., p_{n-1}` gets a time law ([`crate::retime::time_along`]:
+//!    the car's speed and acceleration limits, a stop at every cusp and at the goal, the filter's
+//!    yaw-increment bound, the margin from every moving box over a time window, a path through a
+//!    box's resting place pushed clear first) that follows the candidate's own timing from `p_k`
+//!    on, shifted by what the manoeuvre costs.
+//!
+//! The first join distance that gives a time law is the splice. The result is an ordinary candidate
+//! of `n` poses at the model's `dt`; nothing is taken on trust: the filter checks it like any
+//! other (clearance, speed, yaw increments, the tracking check).
+//!
+//! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
+//! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
+//! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
+
+use crate::hybrid_astar::{HybridAStar, HybridAStarConfig, HybridAStarError};
+use crate::retime::{Limits, RetimeSettings};
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::{Pose, Scene, Vehicle};
+
+/// Where and how a start manoeuvre is planned.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpliceSettings {
+    /// Off: no candidate is spliced.
+    pub enabled: bool,
+    /// Arc lengths (m) along the candidate at which the manoeuvre may join it, tried in order.
+    pub join_m: Vec<f64>,
+    /// Clearance (m) of the manoeuvre and of the join pose from the map.
+    pub margin: f64,
+    /// Hybrid A* gives up on one manoeuvre after this many expansions.
+    pub max_expansions: usize,
+}
+
+impl Default for SpliceSettings {
+    fn default() -> Self {
+        Self { enabled: true, join_m: vec![0.6, 1.2], margin: 0.05, max_expansions: 4000 }
+    }
+}
+
+impl SpliceSettings {
+    /// The default splice, on or off.
+    pub fn switched(on: bool) -> Self {
+        Self { enabled: on, ..Self::default() }
+    }
+}
+
+/// The splicer of one scene's static map (the distance field of Hybrid A* is built once).
+pub struct Splicer {
+    astar: HybridAStar,
+    settings: SpliceSettings,
+}
+
+impl std::fmt::Debug for Splicer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Splicer").field("settings", &self.settings).finish_non_exhaustive()
+    }
+}
+
+impl Splicer {
+    /// A splicer for `scene`'s static map and vehicle.
+    pub fn new(scene: &Scene, settings: SpliceSettings) -> Result<Self, HybridAStarError> {
+        let config = HybridAStarConfig {
+            safety_margin: settings.margin,
+            max_expansions: settings.max_expansions,
+            // One manoeuvre must not hold up the request: the expansions bound it, not the clock.
+            time_limit_s: 0.0,
+            refine_below: 0,
+            ..HybridAStarConfig::default()
+        };
+        Ok(Self { astar: HybridAStar::new(scene, config)?, settings })
+    }
+
+    pub fn settings(&self) -> &SpliceSettings {
+        &self.settings
+    }
+
+    /// The spliced candidate of `poses` (pose `j` at scene time `t0 + j dt`), or `None` when
+    /// splicing is off, no join pose works, Hybrid A* finds no manoeuvre, or no time law fits the
+    /// horizon (see the module docs).
+    pub fn splice(
+        &self,
+        poses: &[Pose],
+        t0: f64,
+        obstacles: &Obstacles<'_>,
+        vehicle: &Vehicle,
+        limits: &Limits,
+        timing: &RetimeSettings,
+    ) -> Option<Vec<Pose>> {
+        let n = poses.len();
+        if !self.settings.enabled || n < 3 || !poses.iter().all(Pose::is_finite) {
+            return None;
+        }
+        let world = obstacles.world();
+        // Arc length along the candidate.
+        let mut s = Vec::with_capacity(n);
+        s.push(0.0);
+        for w in poses.windows(2) {
+            s.push(s[s.len() - 1] + w[0].distance(&w[1]));
+        }
+        // clear_from[k]: the candidate's poses from k on are all clear of the map.
+        let mut clear_from = vec![true; n + 1];
+        for k in (0..n).rev() {
+            clear_from[k] = clear_from[k + 1] && !world.collides(vehicle, &poses[k]);
+        }
+        let mut tried = Vec::new();
+        for &d in &self.settings.join_m {
+            let Some(k) = (1..n - 1).find(|&k| {
+                s[k] >= d && clear_from[k] && world.clearance(vehicle, &poses[k], self.settings.margin + 1e-3) >= self.settings.margin
+            }) else {
+                continue;
+            };
+            if tried.contains(&k) {
+                continue;
+            }
+            tried.push(k);
+            let Ok(planner) = self.astar.for_goal(poses[k]) else { continue };
+            let Ok(found) = planner.plan(&poses[0]) else {
+                tracing::debug!(k, "not spliced: no manoeuvre to the join pose");
+                continue;
+            };
+            let mut path: Vec<Pose> = found.path.points.iter().map(|p| p.pose()).collect();
+            if path.len() < 2 {
+                continue;
+            }
+            // The manoeuvre ends on the join pose; the candidate's path goes on from there.
+            if let Some(last) = path.last_mut() {
+                *last = poses[k];
+            }
+            path.extend_from_slice(&poses[k + 1..]);
+            let l_man = found.path.length();
+            let s_ref: Vec<f64> = (0..n)
+                .map(|j| if j <= k { l_man * j as f64 / k as f64 } else { l_man + s[j] - s[k] })
+                .collect();
+            if let Some(timed) = crate::retime::time_along(&path, &s_ref, t0, obstacles, vehicle, limits, timing) {
+                return Some(timed);
+            }
+            tracing::debug!(k, "not spliced: no time law for the spliced path");
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::safety_filter::{tracking_check, RSTP_TRACKING_MARGIN};
+    use rstp_proto::pose::wrap_angle;
+    use std::path::Path;
+
+    fn lab() -> Scene {
+        Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap()
+    }
+
+    fn limits() -> Limits {
+        Limits { max_yaw_step: 0.1531, dt: 0.1 }
+    }
+
+    /// The car parked across the lab map's bottom corridor, its nose 0.15 m from the south wall,
+    /// and a candidate that turns on the spot to face east, then drives 1.4 m along the corridor
+    /// and stands: the route is fine, the turn is one the car cannot make.
+    fn turn_on_the_spot() -> Vec<Pose> {
+        let start = Pose::new(0.85, 0.14, -1.62);
+        let mut p = Vec::new();
+        for j in 0..10 {
+            p.push(Pose::new(start.x, start.y, start.yaw + (0.0 - start.yaw) * j as f64 / 9.0));
+        }
+        for j in 1..=28 {
+            p.push(Pose::new(start.x + 0.05 * j as f64, start.y, 0.0));
+        }
+        let last = p[p.len() - 1];
+        p.resize(128, last);
+        p
+    }
+
+    #[test]
+    fn a_start_the_car_cannot_drive_gets_a_manoeuvre_it_can() {
+        let scene = lab();
+        let world = scene.static_world().unwrap();
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let v = &scene.vehicle;
+        let cand = turn_on_the_spot();
+        assert!(cand.iter().all(|p| !world.collides(v, p)), "the candidate itself is clear of the map");
+        assert!(tracking_check(&scene, 0.0, &cand, 0.1, RSTP_TRACKING_MARGIN).is_err(), "but the car cannot follow it");
+
+        let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
+        let timing = RetimeSettings::default();
+        let out = splicer.splice(&cand, 0.0, &obstacles, v, &limits(), &timing).expect("a splice");
+        assert_eq!(out.len(), cand.len());
+        assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9);
+        let (a, b) = (out[out.len() - 1], cand[cand.len() - 1]);
+        assert!(a.distance(&b) < 1e-9 && wrap_angle(a.yaw - b.yaw).abs() < 1e-9, "it ends where the candidate ends");
+        for w in out.windows(2) {
+            assert!(w[0].distance(&w[1]) / 0.1 <= timing.max_speed + 1e-6, "top speed");
+            assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
+        }
+        assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+        assert_eq!(tracking_check(&scene, 0.0, &out, 0.1, RSTP_TRACKING_MARGIN), Ok(()), "the car's pure pursuit drives it");
+        // It reverses out of the wall's way first: the spliced plan backs up before it turns.
+        let backs_up = out.windows(2).any(|w| {
+            let d = (w[1].x - w[0].x) * w[0].yaw.cos() + (w[1].y - w[0].y) * w[0].yaw.sin();
+            d < -1e-3
+        });
+        assert!(backs_up);
+    }
+
+    #[test]
+    fn no_splice_when_off_or_when_the_route_itself_is_blocked() {
+        let scene = lab();
+        let world = scene.static_world().unwrap();
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let v = &scene.vehicle;
+        let timing = RetimeSettings::default();
+        let cand = turn_on_the_spot();
+        let off = Splicer::new(&scene, SpliceSettings::switched(false)).unwrap();
+        assert_eq!(off.splice(&cand, 0.0, &obstacles, v, &limits(), &timing), None);
+        // A route that runs south through the bottom wall after the start: no join pose has a
+        // clear path beyond it.
+        let mut blocked = cand.clone();
+        for (j, p) in blocked.iter_mut().enumerate().skip(10) {
+            *p = Pose::new(0.85, 0.14 - 0.04 * (j - 9) as f64, -1.62);
+        }
+        let on = Splicer::new(&scene, SpliceSettings::default()).unwrap();
+        assert_eq!(on.splice(&blocked, 0.0, &obstacles, v, &limits(), &timing), None);
+        // NaN poses are refused.
+        let mut nan = cand;
+        nan[5].x = f64::NAN;
+        assert_eq!(on.splice(&nan, 0.0, &obstacles, v, &limits(), &timing), None);
+    }
+}
