@@ -780,8 +780,10 @@ impl RstpPlanner {
                     Some(sp) => batch
                         .par_iter()
                         .enumerate()
-                        .filter_map(|(i, p)| {
-                            sp.splice(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing).map(|r| (i, r))
+                        .flat_map_iter(|(i, p)| {
+                            sp.splices(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing)
+                                .into_iter()
+                                .map(move |r| (i, r))
                         })
                         .collect(),
                     None => Vec::new(),

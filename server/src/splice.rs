@@ -51,7 +51,7 @@ pub struct SpliceSettings {
 
 impl Default for SpliceSettings {
     fn default() -> Self {
-        Self { enabled: true, join_m: vec![0.6, 1.2], margin: 0.05, max_expansions: 4000 }
+        Self { enabled: true, join_m: vec![1.0, 2.0, 3.0], margin: 0.05, max_expansions: 4000 }
     }
 }
 
@@ -92,10 +92,11 @@ impl Splicer {
         &self.settings
     }
 
-    /// The spliced candidate of `poses` (pose `j` at scene time `t0 + j dt`), or `None` when
+    /// The spliced candidates of `poses` (pose `j` at scene time `t0 + j dt`), one per join
+    /// distance that gives one, shortest join first. Empty when
     /// splicing is off, no join pose works, Hybrid A* finds no manoeuvre, or no time law fits the
     /// horizon (see the module docs).
-    pub fn splice(
+    pub fn splices(
         &self,
         poses: &[Pose],
         t0: f64,
@@ -103,10 +104,11 @@ impl Splicer {
         vehicle: &Vehicle,
         limits: &Limits,
         timing: &RetimeSettings,
-    ) -> Option<Vec<Pose>> {
+    ) -> Vec<Vec<Pose>> {
         let n = poses.len();
+        let mut out = Vec::new();
         if !self.settings.enabled || n < 3 || !poses.iter().all(Pose::is_finite) {
-            return None;
+            return out;
         }
         let world = obstacles.world();
         // Arc length along the candidate.
@@ -120,11 +122,11 @@ impl Splicer {
         for k in (0..n).rev() {
             clear_from[k] = clear_from[k + 1] && !world.collides(vehicle, &poses[k]);
         }
+        let margin = self.settings.margin;
         let mut tried = Vec::new();
         for &d in &self.settings.join_m {
-            let Some(k) = (1..n - 1).find(|&k| {
-                s[k] >= d && clear_from[k] && world.clearance(vehicle, &poses[k], self.settings.margin + 1e-3) >= self.settings.margin
-            }) else {
+            let Some(k) = (1..n - 1).find(|&k| s[k] >= d && clear_from[k] && world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin)
+            else {
                 continue;
             };
             if tried.contains(&k) {
@@ -145,17 +147,17 @@ impl Splicer {
                 *last = poses[k];
             }
             path.extend_from_slice(&poses[k + 1..]);
+            // The candidate's own timing from the join on, shifted by the manoeuvre's length.
             let l_man = found.path.length();
-            let s_ref: Vec<f64> = (0..n)
-                .map(|j| if j <= k { l_man * j as f64 / k as f64 } else { l_man + s[j] - s[k] })
-                .collect();
-            if let Some(timed) = crate::retime::time_along(&path, &s_ref, t0, obstacles, vehicle, limits, timing) {
-                return Some(timed);
+            let s_ref: Vec<f64> = (0..n).map(|j| if j <= k { l_man * j as f64 / k as f64 } else { l_man + s[j] - s[k] }).collect();
+            match crate::retime::time_along(&path, &s_ref, t0, obstacles, vehicle, limits, timing) {
+                Some(timed) => out.push(timed),
+                None => tracing::debug!(k, "not spliced: no time law for the spliced path"),
             }
-            tracing::debug!(k, "not spliced: no time law for the spliced path");
         }
-        None
+        out
     }
+
 }
 
 #[cfg(test)]
@@ -202,23 +204,26 @@ mod tests {
 
         let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
         let timing = RetimeSettings::default();
-        let out = splicer.splice(&cand, 0.0, &obstacles, v, &limits(), &timing).expect("a splice");
-        assert_eq!(out.len(), cand.len());
-        assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9);
-        let (a, b) = (out[out.len() - 1], cand[cand.len() - 1]);
-        assert!(a.distance(&b) < 1e-9 && wrap_angle(a.yaw - b.yaw).abs() < 1e-9, "it ends where the candidate ends");
-        for w in out.windows(2) {
-            assert!(w[0].distance(&w[1]) / 0.1 <= timing.max_speed + 1e-6, "top speed");
-            assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
+        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        assert!(!all.is_empty(), "a splice");
+        for out in &all {
+            assert_eq!(out.len(), cand.len());
+            assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9);
+            let (a, b) = (out[out.len() - 1], cand[cand.len() - 1]);
+            assert!(a.distance(&b) < 1e-9 && wrap_angle(a.yaw - b.yaw).abs() < 1e-9, "it ends where the candidate ends");
+            for w in out.windows(2) {
+                assert!(w[0].distance(&w[1]) / 0.1 <= timing.max_speed + 1e-6, "top speed");
+                assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
+            }
+            assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+            assert_eq!(tracking_check(&scene, 0.0, out, 0.1, RSTP_TRACKING_MARGIN), Ok(()), "the car's pure pursuit drives it");
+            // It reverses out of the wall's way first: the spliced plan backs up before it turns.
+            let backs_up = out.windows(2).any(|w| {
+                let d = (w[1].x - w[0].x) * w[0].yaw.cos() + (w[1].y - w[0].y) * w[0].yaw.sin();
+                d < -1e-3
+            });
+            assert!(backs_up);
         }
-        assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
-        assert_eq!(tracking_check(&scene, 0.0, &out, 0.1, RSTP_TRACKING_MARGIN), Ok(()), "the car's pure pursuit drives it");
-        // It reverses out of the wall's way first: the spliced plan backs up before it turns.
-        let backs_up = out.windows(2).any(|w| {
-            let d = (w[1].x - w[0].x) * w[0].yaw.cos() + (w[1].y - w[0].y) * w[0].yaw.sin();
-            d < -1e-3
-        });
-        assert!(backs_up);
     }
 
     #[test]
@@ -230,7 +235,7 @@ mod tests {
         let timing = RetimeSettings::default();
         let cand = turn_on_the_spot();
         let off = Splicer::new(&scene, SpliceSettings::switched(false)).unwrap();
-        assert_eq!(off.splice(&cand, 0.0, &obstacles, v, &limits(), &timing), None);
+        assert_eq!(off.splices(&cand, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
         // A route that runs south through the bottom wall after the start: no join pose has a
         // clear path beyond it.
         let mut blocked = cand.clone();
@@ -238,10 +243,10 @@ mod tests {
             *p = Pose::new(0.85, 0.14 - 0.04 * (j - 9) as f64, -1.62);
         }
         let on = Splicer::new(&scene, SpliceSettings::default()).unwrap();
-        assert_eq!(on.splice(&blocked, 0.0, &obstacles, v, &limits(), &timing), None);
+        assert_eq!(on.splices(&blocked, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
         // NaN poses are refused.
         let mut nan = cand;
         nan[5].x = f64::NAN;
-        assert_eq!(on.splice(&nan, 0.0, &obstacles, v, &limits(), &timing), None);
+        assert_eq!(on.splices(&nan, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
     }
 }
