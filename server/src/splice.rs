@@ -23,13 +23,44 @@
 //!    box's resting place pushed clear first) that follows the candidate's own timing from `p_k`
 //!    on, shifted by what the manoeuvre costs.
 //!
-//! The first join distance that gives a time law is the splice. The result is an ordinary candidate
-//! of `n` poses at the model's `dt`; nothing is taken on trust: the filter checks it like any
-//! other (clearance, speed, yaw increments, the tracking check).
+//! Every join distance that gives a time law gives one splice (different joins keep more or less
+//! of the sample's own start). Each is an ordinary candidate of `n` poses at the model's `dt`;
+//! nothing is taken on trust: the filter checks it like any other (clearance, speed, yaw
+//! increments, the tracking check).
 //!
 //! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
 //! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
+//! The splicer is built once per map (Hybrid A*'s distance field, 22.5 ms) and kept by the
+//! planner; one candidate's splices on the lab map take 10.2 ms for two joins (`cargo bench -p
+//! rstp-server --bench splice`).
+//!
+//! **Measured** (session 20; `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0
+//! [--splice off]`, shipped models, shared rule at nu 0.3, N_retry 5, idle 2-core machine):
+//!
+//! | | `--splice off` | splice (default) |
+//! |---|---|---|
+//! | CS_1, 79 D_C starts: failures | 23 | **14** |
+//! | CS_2, 79 D_C starts: failures | 11 | **4** |
+//! | CS_1 / CS_2: tracked plans that reach the goal | 53 / 64 | 62 / 71 |
+//! | CS_1 / CS_2: C.T mean (median) | 0.63 (0.24) / 0.48 (0.23) s | 0.89 (0.23) / 0.65 (0.23) s |
+//! | SS, all 1045 D_A starts: failures | 9 (sessions 18-19) | **6** (0.57 %) |
+//!
+//! No tracked collision in any of them, and no start that planned without splices stops with
+//! them. The median computation time does not move; the mean rises because the requests that used
+//! to stop after five batches now plan late in them, and the requests that still stop make splices
+//! in all five. 14 / 14 of the CS plans and 22 of SS's 1039 are splices. Closed loop
+//! (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach the goal
+//! without a collision.
+//!
+//! Tried on the way (same command, CS_1 / CS_2 failures): join distances 0.6 and 1.2 m, the first
+//! that works only (17 / 6); 0.4 and 1.0 m (17 / 8); 0.6, 1.2 and 2.0 m (16 / 4); 1, 2 and 3 m, the
+//! first only (15 / 4); a top speed of 1.0 or 1.2 m/s for the spliced time law instead of the
+//! retiming's 1.6 (20 / 8, 19 / 7: the manoeuvre makes the car late, and a slower car cannot make
+//! up for it before the box arrives); a kinematic fit of every splice beside it (no change). What
+//! still fails: the tracking check vetoes the splices further on, mostly at the north-west bend
+//! (0.3, 2.7) where the samples turn tighter than pure pursuit follows at speed, and SS's six stops
+//! are starts in the bottom-left corner or facing the bottom wall where no sample's route is clear.
 
 use crate::hybrid_astar::{HybridAStar, HybridAStarConfig, HybridAStarError};
 use crate::retime::{Limits, RetimeSettings};
