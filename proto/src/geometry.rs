@@ -38,7 +38,16 @@ fn aabb_of(points: &[[f64; 2]]) -> Aabb {
 fn point_aabb_distance(x: f64, y: f64, a: &Aabb) -> f64 {
     let dx = (a[0] - x).max(0.0).max(x - a[2]);
     let dy = (a[1] - y).max(0.0).max(y - a[3]);
-    dx.hypot(dy)
+    // Not `hypot`: glibc's is overflow-safe and several times slower, and this culling test runs
+    // for every map piece at every pose the repair, the guidance and the filter look at (metres,
+    // far from overflow).
+    (dx * dx + dy * dy).sqrt()
+}
+
+/// Distance (m) between two points, without `hypot`'s overflow care (see [`point_aabb_distance`]).
+fn point_distance_fast(ax: f64, ay: f64, bx: f64, by: f64) -> f64 {
+    let (dx, dy) = (ax - bx, ay - by);
+    (dx * dx + dy * dy).sqrt()
 }
 
 /// Split a simple polygon into triangles by ear clipping (O(n^2), maps have few vertices).
@@ -271,7 +280,7 @@ impl<'a> Obstacles<'a> {
         let mut best = cap;
         for b in self.boxes {
             let c = b.pose_at(t);
-            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= best {
+            if point_distance_fast(c.x, c.y, cx, cy) - car.radius - b.radius() >= best {
                 continue;
             }
             best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
@@ -302,7 +311,7 @@ impl<'a> Obstacles<'a> {
         }
         for b in self.boxes {
             let c = b.pose_at(t);
-            if (c.x - cx).hypot(c.y - cy) - car.radius - b.radius() >= within {
+            if point_distance_fast(c.x, c.y, cx, cy) - car.radius - b.radius() >= within {
                 continue;
             }
             let (cuboid, biso) = box_shape(&c, b.length, b.width);

@@ -107,6 +107,10 @@ pub struct RetimeSettings {
     pub rest_repair: RepairSettings,
 }
 
+/// The rest repair works on the poses within this distance (m) of a parked box (and the repair's
+/// spread either side of them).
+pub const REST_REACH_M: f64 = 0.5;
+
 /// How much further than `box_margin` the repair of a path through a box's resting place pushes
 /// (m), so that the repaired path keeps the margin after the repair's last partial step.
 pub const REST_REPAIR_EXTRA_M: f64 = 0.02;
@@ -303,7 +307,19 @@ pub fn time_along(
             return None;
         }
         let r = RepairSettings { margin: margin + REST_REPAIR_EXTRA_M, ..settings.rest_repair };
-        pushed = crate::repair::repair(poses, t0, dt, &at_rest, vehicle, &r);
+        // Only the stretch that passes the parked boxes is repaired (within REST_REACH_M of one,
+        // and as many poses again either side as the repair spreads a push over); the rest of the
+        // path stays as it is, and the stretch's two ends stay fixed.
+        let near = |p: &Pose| at_rest.box_clearance(vehicle, p, t_last, REST_REACH_M) < REST_REACH_M;
+        let (Some(first), Some(last)) = (poses.iter().position(near), poses.iter().rposition(near)) else {
+            return None; // unreachable: a blocked pose is near
+        };
+        let pad = r.spread + 4;
+        let (lo, hi) = (first.saturating_sub(pad), (last + pad).min(poses.len() - 1));
+        let mut v = poses.to_vec();
+        let part = crate::repair::repair(&poses[lo..=hi], t0 + lo as f64 * dt, dt, &at_rest, vehicle, &r);
+        v[lo..=hi].copy_from_slice(&part);
+        pushed = v;
         if blocked(&pushed) {
             tracing::debug!("not retimed: the path keeps passing where a box stands at the end");
             return None;

@@ -63,9 +63,36 @@
 //! are starts in the bottom-left corner or facing the bottom wall where no sample's route is clear.
 
 use crate::hybrid_astar::{HybridAStar, HybridAStarConfig, HybridAStarError};
+use crate::reference_path::PathPoint;
 use crate::retime::{Limits, RetimeSettings};
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene, Vehicle};
+
+/// Spacing (m) of the manoeuvre's poses in the spliced path. Hybrid A* samples its path every
+/// 2 cm; the time law interpolates between poses anyway, and on the car's tightest arc (0.76 m)
+/// a 10 cm chord is 1.6 mm off the arc, so fewer poses make the same path at a fifth of the cost
+/// of the rest repair and the time law's gridding.
+pub const MANOEUVRE_SPACING_M: f64 = 0.1;
+
+/// `points` thinned to poses at least `spacing` apart along the path, keeping the first and the
+/// last point and every gear change (a cusp stays exactly where it is).
+fn thin(points: &[PathPoint], spacing: f64) -> Vec<Pose> {
+    let mut out: Vec<Pose> = Vec::with_capacity(points.len());
+    let mut since = 0.0;
+    for (i, p) in points.iter().enumerate() {
+        if i > 0 {
+            let q = &points[i - 1];
+            since += (p.x - q.x).hypot(p.y - q.y);
+        }
+        let last = i + 1 == points.len();
+        let cusp = i > 0 && !last && points[i + 1].gear != p.gear;
+        if i == 0 || last || cusp || since >= spacing - 1e-9 {
+            out.push(p.pose());
+            since = 0.0;
+        }
+    }
+    out
+}
 
 /// Where and how a start manoeuvre is planned.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,6 +141,9 @@ impl Splicer {
             // One manoeuvre must not hold up the request: the expansions bound it, not the clock.
             time_limit_s: 0.0,
             refine_below: 0,
+            // A manoeuvre of a few metres: a coarser holonomic grid than the planner's (0.05 m)
+            // is a quarter of the cost per join and guides the search as well.
+            heuristic_resolution: 0.1,
             ..HybridAStarConfig::default()
         };
         Ok(Self { astar: HybridAStar::new(scene, config)?, settings })
@@ -169,7 +199,7 @@ impl Splicer {
                 tracing::debug!(k, "not spliced: no manoeuvre to the join pose");
                 continue;
             };
-            let mut path: Vec<Pose> = found.path.points.iter().map(|p| p.pose()).collect();
+            let mut path = thin(&found.path.points, MANOEUVRE_SPACING_M);
             if path.len() < 2 {
                 continue;
             }
@@ -255,6 +285,24 @@ mod tests {
             });
             assert!(backs_up);
         }
+    }
+
+    #[test]
+    fn thinning_keeps_the_ends_and_the_cusps() {
+        use crate::reference_path::Gear;
+        // 1 m forward every 2 cm, then 0.5 m back: the cusp at x = 1 must stay.
+        let mut pts: Vec<PathPoint> =
+            (0..=50).map(|i| PathPoint { x: 0.02 * i as f64, y: 0.0, yaw: 0.0, gear: Gear::Forward }).collect();
+        pts.extend((1..=25).map(|i| PathPoint { x: 1.0 - 0.02 * i as f64, y: 0.0, yaw: 0.0, gear: Gear::Reverse }));
+        let t = thin(&pts, 0.1);
+        assert_eq!(t[0].x, 0.0);
+        assert!((t[t.len() - 1].x - 0.5).abs() < 1e-12);
+        assert!(t.iter().any(|p| (p.x - 1.0).abs() < 1e-12), "the cusp: {t:?}");
+        for w in t.windows(2) {
+            let d = w[0].distance(&w[1]);
+            assert!(d <= 0.1 + 1e-9 && d > 0.02, "{d}");
+        }
+        assert!(t.len() <= 17, "{}", t.len());
     }
 
     #[test]
