@@ -31,25 +31,29 @@
 //! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
 //! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
-//! The splicer is built once per map (Hybrid A*'s distance field, 22.5 ms) and kept by the
-//! planner; one candidate's splices on the lab map take 10.2 ms for two joins (`cargo bench -p
-//! rstp-server --bench splice`).
+//! The splicer is built once per map (Hybrid A*'s distance field, 21.3 ms) and kept by the
+//! planner; one candidate's splices on the lab map take 6.1 ms for two joins (`cargo bench -p
+//! rstp-server --bench splice`; 10.2 ms before the manoeuvre was thinned to 10 cm poses, the rest
+//! repair limited to the stretch near the parked box and the map culling freed of `hypot`).
 //!
 //! **Measured** (session 20; `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0
 //! [--splice off]`, shipped models, shared rule at nu 0.3, N_retry 5, idle 2-core machine):
 //!
 //! | | `--splice off` | splice (default) |
 //! |---|---|---|
-//! | CS_1, 79 D_C starts: failures | 23 | **14** |
+//! | CS_1, 79 D_C starts: failures | 22 | **14** |
 //! | CS_2, 79 D_C starts: failures | 11 | **4** |
-//! | CS_1 / CS_2: tracked plans that reach the goal | 53 / 64 | 62 / 71 |
-//! | CS_1 / CS_2: C.T mean (median) | 0.63 (0.24) / 0.48 (0.23) s | 0.89 (0.23) / 0.65 (0.23) s |
+//! | CS_1 / CS_2: tracked plans that reach the goal | 55 / 64 | 63 / 71 |
+//! | CS_1 / CS_2: C.T mean (median, max) | 0.60 (0.25, 1.49) / 0.45 (0.23, 1.38) s | 0.76 (0.28, 3.54) / 0.49 (0.25, 2.54) s |
 //! | SS, all 1045 D_A starts: failures | 9 (sessions 18-19) | **6** (0.57 %) |
+//! | SS: C.T mean (max) | 0.167 s (session 18) | 0.135 (0.83) s |
 //!
 //! No tracked collision in any of them, and no start that planned without splices stops with
-//! them. The median computation time does not move; the mean rises because the requests that used
-//! to stop after five batches now plan late in them, and the requests that still stop make splices
-//! in all five. 14 / 14 of the CS plans and 22 of SS's 1039 are splices. Closed loop
+//! them. The median computation time hardly moves; the mean and the maximum rise because the
+//! requests that used to stop after five batches now plan late in them, and the requests that
+//! still stop make splices in all five (a stop takes up to 3.5 s; the car has stopped long before,
+//! its plan being older than the deadline). 15 / 18 of the CS plans and 22 of SS's 1039 are
+//! splices. Closed loop
 //! (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach the goal
 //! without a collision.
 //!
