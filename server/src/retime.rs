@@ -226,16 +226,9 @@ pub fn retime(
     limits: &Limits,
     settings: &RetimeSettings,
 ) -> Option<Vec<Pose>> {
-    let n = poses.len();
     let dt = limits.dt;
-    let ok = settings.enabled
-        && !obstacles.boxes.is_empty()
-        && n >= 2
-        && settings.ds > 0.0
-        && settings.box_margin >= 0.0
-        && dt > 0.0
-        && t0.is_finite()
-        && poses.iter().all(Pose::is_finite);
+    // The grid's own preconditions are `time_along`'s.
+    let ok = settings.enabled && !obstacles.boxes.is_empty() && t0.is_finite() && poses.iter().all(Pose::is_finite);
     if !ok {
         return None;
     }
