@@ -214,6 +214,21 @@ impl<'a> Path<'a> {
     }
 }
 
+/// The time law's box test: `clear(p, t)` when the footprint at `p` keeps `box_margin` from every
+/// moving box at time `t`, and how many steps before (`early`) and after (`late`) its own time a
+/// pose must keep it: the car that runs early or late by that much still keeps the margin.
+fn box_test<'a>(
+    obstacles: &'a Obstacles<'a>,
+    vehicle: &'a Vehicle,
+    settings: &RetimeSettings,
+    dt: f64,
+) -> (impl Fn(&Pose, f64) -> bool + 'a, usize, usize) {
+    let margin = settings.box_margin;
+    let cap = margin + 1e-3;
+    let clear = move |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
+    (clear, steps_of(settings.early_s, dt), steps_of(settings.late_s, dt))
+}
+
 /// The retimed trajectory of `poses` (pose `j` at scene time `t0 + j dt`), or `None` when there is
 /// nothing to retime or no time law works: retiming is off, there are no moving boxes, the
 /// candidate already keeps `box_margin` from them, its path touches the map, or no speed profile
@@ -232,12 +247,7 @@ pub fn retime(
     if !ok {
         return None;
     }
-    let margin = settings.box_margin;
-    let cap = margin + 1e-3;
-    let box_clear = |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
-    // A pose must be clear from `early` steps before its time to `late` steps after it: the car
-    // that runs late or early by that much still keeps the margin.
-    let (early, late) = (steps_of(settings.early_s, dt), steps_of(settings.late_s, dt));
+    let (box_clear, early, late) = box_test(obstacles, vehicle, settings, dt);
     let window = |j: usize| j.saturating_sub(early)..=j + late;
     let clear_around = |p: &Pose, j: usize| window(j).all(|k| box_clear(p, t0 + k as f64 * dt));
     if poses.iter().enumerate().all(|(j, p)| clear_around(p, j)) {
@@ -246,14 +256,14 @@ pub fn retime(
     time_along(poses, &Path::new(poses).s, t0, obstacles, vehicle, limits, settings)
 }
 
-/// A time law along the path `path` (poses in driving order, any spacing, the first one the start
+/// A time law along the path `poses` (in driving order, any spacing, the first one the start
 /// and the last one the goal): `s_ref.len()` poses at scene times `t0 + j dt`, the arc length at
 /// pose `j` as close to `s_ref[j]` as the limits and the boxes allow (see the module docs; the
 /// path is first pushed clear of where a box comes to rest). `None` when no time law works or the
 /// path touches the map. Unlike [`retime`] it does not look at `settings.enabled`, nor whether the
 /// path already keeps clear of the boxes: [`crate::splice`] times new paths with it.
 pub fn time_along(
-    path: &[Pose],
+    poses: &[Pose],
     s_ref: &[f64],
     t0: f64,
     obstacles: &Obstacles<'_>,
@@ -264,21 +274,19 @@ pub fn time_along(
     let n = s_ref.len();
     let dt = limits.dt;
     let ok = n >= 2
-        && path.len() >= 2
+        && poses.len() >= 2
         && settings.ds > 0.0
         && settings.box_margin >= 0.0
         && dt > 0.0
         && t0.is_finite()
-        && path.iter().all(Pose::is_finite)
+        && poses.iter().all(Pose::is_finite)
         && s_ref.iter().all(|s| s.is_finite());
     if !ok {
         return None;
     }
     let margin = settings.box_margin;
     let cap = margin + 1e-3;
-    let box_clear = |p: &Pose, t: f64| obstacles.box_clearance(vehicle, p, t, cap) >= margin;
-    let (early, late) = (steps_of(settings.early_s, dt), steps_of(settings.late_s, dt));
-    let poses = path;
+    let (box_clear, early, late) = box_test(obstacles, vehicle, settings, dt);
 
     // Where each box stands at the horizon's end: a path through there is blocked for good once
     // the box has arrived, and waiting only makes the car arrive later. Such a path is first
