@@ -70,8 +70,9 @@
 //! driven, before it is accepted, by the car's own controller: `rstp_onboard`'s pure pursuit in the
 //! simulated car (kinematic bicycle, steering-rate limit, 50 Hz, no noise), from rest at its first
 //! pose, against the map and the moving boxes at their times ([`tracking_check`]). A candidate whose
-//! tracked run comes closer than `m` to an obstacle is vetoed and the next least-cost candidate that
-//! passes the checks is tried, then the next batch. Diffusion samples are not exactly kinematically
+//! tracked run comes closer than `m` to an obstacle, or that does not end within the car's goal
+//! tolerances (0.15 m, 20 degrees, at rest: `rstp_onboard::track::TrackOptions`), is vetoed and the
+//! next least-cost candidate that passes the checks is tried, then the next batch. Diffusion samples are not exactly kinematically
 //! consistent (the heading and the motion disagree a little from pose to pose), and the car cuts and
 //! overshoots them where they wiggle: plans with 0.08-0.16 m clearance collided when tracked. The
 //! check costs one simulated run per tried candidate (`benches/safety_filter.rs`,
@@ -719,6 +720,15 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
     if r.min_clearance_m < margin {
         return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle (margin {margin} m)", r.min_clearance_m));
     }
+    // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
+    // goal's heading, would leave the car short of it and the next request from about the same
+    // pose (a sample that turns on the spot next to the goal is driven as standing still).
+    if !r.reached_goal {
+        return Err(format!(
+            "tracked by the car's pure pursuit it ends {:.2} m and {:.0} deg from the goal (tolerances {} m, {} deg)",
+            r.goal_distance_m, r.goal_yaw_error_deg, opts.goal_tolerance_m, opts.goal_yaw_tolerance_deg
+        ));
+    }
     Ok(())
 }
 
@@ -1363,7 +1373,17 @@ mod tests {
         // 1.5 m east along the bottom corridor from the scene's start at 0.5 m/s (0.05 m per 0.1 s).
         let start = scene.start.unwrap();
         let poses: Vec<Pose> = (0..31).map(|j| Pose::new(start.x + 0.05 * j as f64, start.y, 0.0)).collect();
+        // It ends 1.5 m along, not on the scene's goal: the car would stop short of the goal.
+        let e = tracking_check(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN).unwrap_err();
+        assert!(e.contains("from the goal"), "{e}");
+        // The plan's own end as the goal: driven there.
+        scene.goal = poses[poses.len() - 1];
         assert_eq!(tracking_check(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
+        // Ending on the goal's position but 30 degrees off its heading is not reaching it.
+        let mut turned = scene.clone();
+        turned.goal.yaw = 30f64.to_radians();
+        let e = tracking_check(&turned, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN).unwrap_err();
+        assert!(e.contains("30 deg from the goal"), "{e}");
         // A margin wider than the corridor's clearance is not met.
         let e = tracking_check(&scene, 0.0, &poses, 0.1, 0.6).unwrap_err();
         assert!(e.contains("comes") && e.contains("margin"), "{e}");

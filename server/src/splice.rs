@@ -13,7 +13,9 @@
 //! [`SpliceSettings::join_m`] (shortest first):
 //! 1. the join pose `p_k` is the first pose at least `d` along the candidate's path from the start
 //!    (not the goal) whose footprint keeps [`SpliceSettings::margin`] from the map, and the
-//!    candidate's path from `p_k` on must be clear of the map;
+//!    candidate's path from `p_k` on must be clear of the map; on a candidate shorter than `d`
+//!    the join pose is its last one, the goal (the car next to the goal with the wrong heading,
+//!    where the samples turn on the spot: the manoeuvre is the whole plan);
 //! 2. Hybrid A* ([`crate::hybrid_astar`], the BLM baseline's planner with its Reeds–Shepp shots,
 //!    the car's turning radius, forward and reverse) plans from `p_0` to `p_k` in the static map,
 //!    keeping `margin`, within [`SpliceSettings::max_expansions`];
@@ -189,9 +191,13 @@ impl Splicer {
         }
         let margin = self.settings.margin;
         let mut tried = Vec::new();
+        let joinable = |k: usize| clear_from[k] && world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin;
         for &d in &self.settings.join_m {
-            let Some(k) = (1..n - 1).find(|&k| s[k] >= d && clear_from[k] && world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin)
-            else {
+            // A candidate shorter than `d` joins at its last pose, the goal: the manoeuvre is the
+            // whole plan (the car next to the goal with the wrong heading, where the samples turn
+            // on the spot).
+            let join = (1..n - 1).find(|&k| s[k] >= d && joinable(k));
+            let Some(k) = join.or_else(|| (s[n - 1] < d && joinable(n - 1)).then_some(n - 1)) else {
                 continue;
             };
             if tried.contains(&k) {
@@ -289,6 +295,47 @@ mod tests {
             });
             assert!(backs_up);
         }
+    }
+
+    #[test]
+    fn a_car_at_the_goal_with_the_wrong_heading_gets_a_manoeuvre_onto_it() {
+        // Where a CI run's car stood for 40 s (CS_2 at seed 1): 4.5 cm from the goal, 22 degrees
+        // off its heading (the car's tolerance is 20). The samples turn on the spot; the candidate
+        // is shorter than every join distance, so the splice joins at the goal itself.
+        use rstp_onboard::track::{run_tracking, TrackOptions};
+        let scene = lab();
+        let world = scene.static_world().unwrap();
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let v = &scene.vehicle;
+        let goal = scene.goal;
+        let start = Pose::new(2.751, 3.393, -0.47);
+        let mut cand: Vec<Pose> = (0..10)
+            .map(|j| {
+                let a = j as f64 / 9.0;
+                Pose::new(start.x + (goal.x - start.x) * a, start.y + (goal.y - start.y) * a, start.yaw + (goal.yaw - start.yaw) * a)
+            })
+            .collect();
+        cand.resize(48, goal);
+        assert!(tracking_check(&scene, 0.0, &cand, 0.1, RSTP_TRACKING_MARGIN).is_err(), "the car cannot turn on the spot");
+
+        let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
+        let timing = RetimeSettings::default();
+        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        assert_eq!(all.len(), 1, "one join, the goal, whatever the join distance");
+        let out = &all[0];
+        assert_eq!(out.len(), cand.len());
+        assert!(out[0].distance(&start) < 1e-9 && wrap_angle(out[0].yaw - start.yaw).abs() < 1e-9);
+        let end = out[out.len() - 1];
+        assert!(end.distance(&goal) < 1e-9 && wrap_angle(end.yaw - goal.yaw).abs() < 1e-9, "it ends on the goal");
+        for w in out.windows(2) {
+            assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
+        }
+        assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+        assert_eq!(tracking_check(&scene, 0.0, out, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
+        // The car's own pure pursuit (localisation noise off) ends within its goal tolerances.
+        let traj = crate::safety_filter::to_trajectory(out, 0.1).unwrap();
+        let r = run_tracking(&scene, &traj, &TrackOptions::default()).unwrap();
+        assert!(r.reached_goal, "{:?} {:.3} m {:.1} deg", r.outcome, r.goal_distance_m, r.goal_yaw_error_deg);
     }
 
     #[test]
