@@ -265,7 +265,9 @@ mod tests {
 
     #[test]
     fn a_start_the_car_cannot_drive_gets_a_manoeuvre_it_can() {
-        let scene = lab();
+        let mut scene = lab();
+        // The candidate's end is the goal, as in the planner (inpainted).
+        scene.goal = turn_on_the_spot()[127];
         let world = scene.static_world().unwrap();
         let obstacles = Obstacles::new(&world, &scene.obstacles);
         let v = &scene.vehicle;
