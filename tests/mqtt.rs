@@ -577,6 +577,28 @@ fn udp_backend_commands_the_car_from_plans_and_stops_when_the_pose_stops() {
 }
 
 #[test]
+fn a_request_that_outlasts_the_planning_budget_gets_a_stop_that_says_so() {
+    // RSTP with a 1 ms budget and a goal inside the map: batch 0 is drawn and rejected (every
+    // candidate ends in the wall), and instead of four more batches the car gets a stop at once.
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/status"]);
+    let args: Vec<String> =
+        ["serve", "--broker", &m.url(), "--scene", &scene("ss.toml").display().to_string(), "--planner", "rstp", "--budget-ms", "1"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+    let _srv = Proc::spawn("rstp-server", &bin("rstp-server", "rstp-server"), &args);
+    let mut c = car(&m, "car1", "ss.toml", &["--goal", "0.5,3.0,0", "--timeout", "8"]);
+    let r = report(&mut c, Duration::from_secs(40));
+    assert!(r["plans_stop"].as_u64().unwrap() >= 1 && r["plans_stop"] == r["plans"], "{r}");
+    assert_eq!(r["plans_adopted"], 0);
+    let said = probe.on("rstp/v1/car1/status").into_iter().filter_map(|(p, _)| wire::decode::<StatusMsg>(&p).ok()).any(|s| {
+        s.state == VehicleState::Stopped && s.reason.as_deref().is_some_and(|r| r.contains("the planning budget was spent"))
+    });
+    assert!(said, "no stopped status that names the budget");
+}
+
+#[test]
 fn a_stop_plan_holds_the_car_and_its_status_says_why() {
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/status"]);

@@ -304,6 +304,12 @@ pub struct PlanSettings {
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
+    /// Wall-clock budget of one planning call: once spent, no rejected batch is extended and no
+    /// further batch drawn (batch 0 always is), and the request stops with that reason. The
+    /// server sets it (`serve --budget-ms`): a plan later than the car's lead and deadline is
+    /// refused as stale anyway. `None` (default; `plan`, `eval`, `tables`): no budget, so the
+    /// results do not depend on the machine's speed.
+    pub budget: Option<std::time::Duration>,
 }
 
 impl Default for PlanSettings {
@@ -324,6 +330,7 @@ impl Default for PlanSettings {
             splice: crate::splice::SpliceSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
             batches: None,
+            budget: None,
         }
     }
 }
@@ -796,6 +803,7 @@ impl RstpPlanner {
             &obstacles,
             &scene.vehicle,
             &filter,
+            settings.budget.map(|b| t_all + b),
         )?;
         let Drawn { candidates, fit_of, retime_of, splice_of } = drawn.into_inner();
         let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;

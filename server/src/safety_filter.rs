@@ -625,7 +625,7 @@ where
     F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
     V: FnMut(&[Pose]) -> Result<(), String>,
 {
-    run_filter_extended(sample_batch, |_: usize, _: &[Vec<Pose>]| Vec::new(), verify, t0, obstacles, vehicle, settings)
+    run_filter_extended(sample_batch, |_: usize, _: &[Vec<Pose>]| Vec::new(), verify, t0, obstacles, vehicle, settings, None)
 }
 
 /// [`run_filter_verified`] with a second chance per batch: when batch `k` has no acceptable
@@ -634,6 +634,11 @@ where
 /// tracking check vetoed stay vetoed, without being driven again) before the next batch is
 /// drawn. An empty extension rejects the batch as before. The reported verdict of a rejected
 /// batch is the extended batch's.
+///
+/// `deadline` (the server's planning budget): once it has passed, no batch is extended and no
+/// further batch drawn (batch 0 is always drawn and evaluated); the cycle stops and the last
+/// verdict's reason says so.
+#[allow(clippy::too_many_arguments)]
 pub fn run_filter_extended<F, X, V, E>(
     mut sample_batch: F,
     mut extend: X,
@@ -642,6 +647,7 @@ pub fn run_filter_extended<F, X, V, E>(
     obstacles: &Obstacles<'_>,
     vehicle: &Vehicle,
     settings: &SafetyFilterSettings,
+    deadline: Option<std::time::Instant>,
 ) -> Result<FilterOutcome, E>
 where
     F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
@@ -653,8 +659,16 @@ where
         return Ok(FilterOutcome::Stop { batches: vec![v] });
     }
     let checked = settings.enabled && settings.tracking_margin.is_some();
-    let mut batches = Vec::with_capacity(settings.n_retry);
+    let spent = || deadline.is_some_and(|d| std::time::Instant::now() >= d);
+    let mut batches: Vec<BatchVerdict> = Vec::with_capacity(settings.n_retry);
     for k in 0..settings.n_retry {
+        if k > 0 && spent() {
+            if let Some(last) = batches.last_mut() {
+                let why = last.reason.take().unwrap_or_default();
+                last.reason = Some(format!("{why}; the planning budget was spent: no further batch drawn"));
+            }
+            break;
+        }
         let mut batch = sample_batch(k)?;
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
         let mut extended = false;
@@ -676,7 +690,7 @@ where
                     }
                 }
             }
-            let more = if extended || !settings.enabled { Vec::new() } else { extend(k, &batch) };
+            let more = if extended || !settings.enabled || spent() { Vec::new() } else { extend(k, &batch) };
             extended = true;
             if more.is_empty() {
                 batches.push(verdict);
@@ -1315,6 +1329,7 @@ mod tests {
             &obs,
             &car(),
             &s,
+            None,
         )
         .unwrap();
         match out {
@@ -1339,11 +1354,40 @@ mod tests {
             &obs,
             &car(),
             &s,
+            None,
         )
         .unwrap();
         let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
         assert_eq!((drawn, extended, batches.len()), (s.n_retry, s.n_retry, s.n_retry));
         assert_eq!(batches[0].costs.len(), 2, "the rejected verdict is the extended batch's");
+        // A spent planning budget: batch 0 is drawn and evaluated, neither extended nor followed
+        // by another, and the reason says why the cycle ended early.
+        let (mut drawn, mut extended) = (0, 0);
+        let out = run_filter_extended(
+            |_| {
+                drawn += 1;
+                Ok::<_, String>(vec![arc()])
+            },
+            |_, _: &[Vec<Pose>]| {
+                extended += 1;
+                vec![line(&[0.0, 0.1, 0.3, 0.6])]
+            },
+            |_: &[Pose]| Err("collides".to_string()),
+            0.0,
+            &obs,
+            &car(),
+            &s,
+            Some(std::time::Instant::now()),
+        )
+        .unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        assert_eq!((drawn, extended, batches.len()), (1, 0, 1));
+        let why = batches[0].reason.clone().unwrap_or_default();
+        assert!(why.starts_with("every candidate") && why.ends_with("the planning budget was spent: no further batch drawn"), "{why}");
+        // A budget not yet spent changes nothing.
+        let far = std::time::Instant::now() + std::time::Duration::from_secs(3600);
+        let out = run_filter_extended(|_| Ok::<_, String>(vec![arc()]), |_, _: &[Vec<Pose>]| vec![arc()], |_: &[Pose]| Err("x".into()), 0.0, &obs, &car(), &s, Some(far)).unwrap();
+        assert!(matches!(out, FilterOutcome::Stop { ref batches } if batches.len() == s.n_retry));
     }
 
     #[test]

@@ -87,6 +87,12 @@ pub enum ServeError {
     Client(String),
 }
 
+/// Default planning budget of a request, from its stamp (ms): the car's automatic lead is at
+/// most 2 s (`rstp_onboard::plan_lead`) and it refuses a plan that arrives more than its 0.5 s
+/// plan deadline after the plan's start, so a later answer is never driven; meanwhile the car's
+/// newer requests wait behind it.
+pub const DEFAULT_BUDGET_MS: f64 = 2500.0;
+
 /// Settings of the service.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
@@ -97,6 +103,9 @@ pub struct ServeOptions {
     pub replan_hz: f64,
     /// Requests older than this (request stamp to the start of planning) are dropped (ms).
     pub deadline_ms: f64,
+    /// Planning of a request ends this long after its stamp (ms): no further batch or extension
+    /// starts, and the answer is a stop that says so. Default [`DEFAULT_BUDGET_MS`].
+    pub budget_ms: f64,
     /// MQTT v5 shared-subscription group (`$share/{group}/rstp/v1/+/request`).
     pub share_group: Option<String>,
     /// Only these vehicles are served (None: any).
@@ -124,6 +133,7 @@ impl ServeOptions {
             planner,
             replan_hz: 5.0,
             deadline_ms: 300.0,
+            budget_ms: DEFAULT_BUDGET_MS,
             share_group: None,
             vehicles: None,
             workers: 1,
@@ -141,6 +151,9 @@ impl ServeOptions {
         }
         if !(self.deadline_ms.is_finite() && self.deadline_ms > 0.0) {
             return Err(ServeError::Config(format!("--deadline-ms must be a positive number, got {}", self.deadline_ms)));
+        }
+        if !(self.budget_ms.is_finite() && self.budget_ms > 0.0) {
+            return Err(ServeError::Config(format!("--budget-ms must be a positive number, got {}", self.budget_ms)));
         }
         if self.workers == 0 || self.workers > 64 {
             return Err(ServeError::Config(format!("--workers must be 1 ..= 64, got {}", self.workers)));
@@ -440,6 +453,10 @@ pub struct ServeArgs {
     /// Drop requests older than this when planning would start (ms).
     #[arg(long, default_value_t = 300.0)]
     pub deadline_ms: f64,
+    /// Stop planning a request this long after its stamp (ms) and answer stop: a later plan is
+    /// stale at the car (its lead is at most 2 s, its plan deadline 0.5 s).
+    #[arg(long, default_value_t = DEFAULT_BUDGET_MS)]
+    pub budget_ms: f64,
     /// Share the requests with other instances of this group (MQTT v5 `$share/NAME/...`).
     #[arg(long)]
     pub share_group: Option<String>,
@@ -499,6 +516,7 @@ impl ServeArgs {
         let mut o = ServeOptions::new(b, scene, planner);
         o.replan_hz = self.replan_hz;
         o.deadline_ms = self.deadline_ms;
+        o.budget_ms = self.budget_ms;
         o.share_group = self.share_group.clone();
         o.vehicles = self.vehicles.clone();
         o.workers = self.workers;

@@ -166,7 +166,10 @@ pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings 
         (crate::compose::Rule::Sum, None) => weights.base,
         _ => 1.0,
     };
-    PlanSettings { seed: req.request_id, rule, weights, ..PlanSettings::default() }
+    // The budget runs from the request's stamp (a request that waited has less of it left).
+    let left_s = (opts.budget_ms / 1e3 - (wire::now_stamp() - req.stamp)).max(0.0);
+    let budget = Some(std::time::Duration::from_secs_f64(left_s));
+    PlanSettings { seed: req.request_id, rule, weights, budget, ..PlanSettings::default() }
 }
 
 /// The running planning threads and the confirmer (see [`start`]).
@@ -531,5 +534,35 @@ mod tests {
         assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
         assert!(s.weights.check(s.rule).is_ok());
         assert_eq!(request_settings(&o5, &req(1, None)).weights.base, 5.0);
+    }
+
+    #[test]
+    fn the_planning_budget_runs_from_the_requests_stamp() {
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        let req = |age_s: f64| PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: 1,
+            stamp: wire::now_stamp() - age_s,
+            scene: scene.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
+            goal: None,
+            obstacles: vec![],
+            composition: None,
+            tracked: None,
+        };
+        let full = request_settings(&o, &req(0.0)).budget.unwrap().as_secs_f64();
+        assert!(full <= o.budget_ms / 1e3 && full > o.budget_ms / 1e3 - 0.05, "{full}");
+        let waited = request_settings(&o, &req(1.0)).budget.unwrap().as_secs_f64();
+        assert!((full - waited - 1.0).abs() < 0.05, "{full} {waited}");
+        assert_eq!(request_settings(&o, &req(10.0)).budget, Some(std::time::Duration::ZERO));
+        // The planner's own default (plan, eval): no budget.
+        assert_eq!(PlanSettings::default().budget, None);
     }
 }
