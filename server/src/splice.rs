@@ -50,6 +50,10 @@
 //! | SS, all 1045 D_A starts: failures | 9 (sessions 18-19) | **6** (0.57 %) |
 //! | SS: C.T mean (max) | 0.167 s (session 18) | 0.135 (0.83) s |
 //!
+//! Session 21 (the tracking check's goal criterion, the goal join; a machine about 2.3x slower):
+//! the same 14 / 4 D_C failures, every tracked plan at the goal (CS_1 65 of 65, CS_2 75 of 75), and
+//! 7 D_A stops (start 154's splices end 30-39 degrees off the goal heading under pure pursuit).
+//!
 //! No tracked collision in any of them, and no start that planned without splices stops with
 //! them. The median computation time hardly moves; the mean and the maximum rise because the
 //! requests that used to stop after five batches now plan late in them, and the requests that
