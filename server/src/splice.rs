@@ -308,7 +308,6 @@ mod tests {
         // Where a CI run's car stood for 40 s (CS_2 at seed 1): 4.5 cm from the goal, 22 degrees
         // off its heading (the car's tolerance is 20). The samples turn on the spot; the candidate
         // is shorter than every join distance, so the splice joins at the goal itself.
-        use rstp_onboard::track::{run_tracking, TrackOptions};
         let scene = lab();
         let world = scene.static_world().unwrap();
         let obstacles = Obstacles::new(&world, &scene.obstacles);
@@ -337,11 +336,8 @@ mod tests {
             assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
         }
         assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+        // The car's own pure pursuit drives it clear of the map and ends within its goal tolerances.
         assert_eq!(tracking_check(&scene, 0.0, out, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
-        // The car's own pure pursuit (localisation noise off) ends within its goal tolerances.
-        let traj = crate::safety_filter::to_trajectory(out, 0.1).unwrap();
-        let r = run_tracking(&scene, &traj, &TrackOptions::default()).unwrap();
-        assert!(r.reached_goal, "{:?} {:.3} m {:.1} deg", r.outcome, r.goal_distance_m, r.goal_yaw_error_deg);
     }
 
     #[test]
