@@ -637,7 +637,8 @@ where
 ///
 /// `deadline` (the server's planning budget): once it has passed, no batch is extended and no
 /// further batch drawn (batch 0 is always drawn and evaluated); the cycle stops and the last
-/// verdict's reason says so.
+/// verdict's reason says so ("not extended" when the budget ran out before the extension of the
+/// batch, "no further batch drawn" when batches were left).
 #[allow(clippy::too_many_arguments)]
 pub fn run_filter_extended<F, X, V, E>(
     mut sample_batch: F,
@@ -660,15 +661,21 @@ where
     }
     let checked = settings.enabled && settings.tracking_margin.is_some();
     let spent = || deadline.is_some_and(|d| std::time::Instant::now() >= d);
+    // The last verdict's reason, when the budget cut the cycle short (a batch not extended, or
+    // no further batch drawn).
+    let note_spent = |batches: &mut Vec<BatchVerdict>, what: &str| {
+        if let Some(last) = batches.last_mut() {
+            let why = last.reason.take().unwrap_or_default();
+            last.reason = Some(format!("{why}; the planning budget was spent: {what}"));
+        }
+    };
     let mut batches: Vec<BatchVerdict> = Vec::with_capacity(settings.n_retry);
     for k in 0..settings.n_retry {
         if k > 0 && spent() {
-            if let Some(last) = batches.last_mut() {
-                let why = last.reason.take().unwrap_or_default();
-                last.reason = Some(format!("{why}; the planning budget was spent: no further batch drawn"));
-            }
+            note_spent(&mut batches, "no further batch drawn");
             break;
         }
+        let mut budget_cut = false;
         let mut batch = sample_batch(k)?;
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
         let mut extended = false;
@@ -690,7 +697,14 @@ where
                     }
                 }
             }
-            let more = if extended || !settings.enabled || spent() { Vec::new() } else { extend(k, &batch) };
+            let more = if extended || !settings.enabled {
+                Vec::new()
+            } else if spent() {
+                budget_cut = true;
+                Vec::new()
+            } else {
+                extend(k, &batch)
+            };
             extended = true;
             if more.is_empty() {
                 batches.push(verdict);
@@ -698,6 +712,11 @@ where
             }
             batch.extend(more);
             vetoes.resize(batch.len(), None);
+        }
+        if budget_cut {
+            let what = if k + 1 < settings.n_retry { "not extended, no further batch drawn" } else { "not extended" };
+            note_spent(&mut batches, what);
+            break;
         }
     }
     Ok(FilterOutcome::Stop { batches })
@@ -1383,7 +1402,13 @@ mod tests {
         let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
         assert_eq!((drawn, extended, batches.len()), (1, 0, 1));
         let why = batches[0].reason.clone().unwrap_or_default();
-        assert!(why.starts_with("every candidate") && why.ends_with("the planning budget was spent: no further batch drawn"), "{why}");
+        assert!(why.starts_with("every candidate") && why.ends_with("the planning budget was spent: not extended, no further batch drawn"), "{why}");
+        // Spent during the last batch: its extension is skipped, and the reason says so too.
+        let one = SafetyFilterSettings { n_retry: 1, ..s.clone() };
+        let out = run_filter_extended(|_| Ok::<_, String>(vec![arc()]), |_, _: &[Vec<Pose>]| vec![arc()], |_: &[Pose]| Err("x".into()), 0.0, &obs, &car(), &one, Some(std::time::Instant::now())).unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        let why = batches[0].reason.clone().unwrap_or_default();
+        assert!(why.ends_with("the planning budget was spent: not extended"), "{why}");
         // A budget not yet spent changes nothing.
         let far = std::time::Instant::now() + std::time::Duration::from_secs(3600);
         let out = run_filter_extended(|_| Ok::<_, String>(vec![arc()]), |_, _: &[Vec<Pose>]| vec![arc()], |_: &[Pose]| Err("x".into()), 0.0, &obs, &car(), &s, Some(far)).unwrap();
