@@ -129,6 +129,10 @@ struct PlanArgs {
     /// A* joined onto its path (off = without it; see `splice`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     splice: String,
+    /// Bend splices too (with `--splice on`): a stretch that turns tighter than the car can gets a
+    /// gentler Hybrid A* manoeuvre (off = start splices only; see `splice`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    bend: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -274,7 +278,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         settle: args.settle,
         fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
         retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
-        splice: rstp_server::splice::SpliceSettings::switched(args.splice == "on"),
+        splice: rstp_server::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::splice::SpliceSettings::switched(args.splice == "on") },
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

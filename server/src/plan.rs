@@ -784,15 +784,27 @@ impl RstpPlanner {
                     })
                     .collect();
                 let spliced: Vec<(usize, Vec<Pose>)> = match splicer {
-                    Some(sp) => batch
-                        .par_iter()
-                        .enumerate()
-                        .flat_map_iter(|(i, p)| {
-                            sp.splices(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing)
-                                .into_iter()
-                                .map(move |r| (i, r))
-                        })
-                        .collect(),
+                    Some(sp) => {
+                        let mut all: Vec<(usize, Vec<Pose>)> = batch
+                            .par_iter()
+                            .enumerate()
+                            .flat_map_iter(|(i, p)| {
+                                sp.splices(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing)
+                                    .into_iter()
+                                    .map(move |r| (i, r))
+                            })
+                            .collect();
+                        // And the retimings' bends the car cannot make (their push off where a
+                        // box comes to rest can tighten a bend).
+                        let bends: Vec<(usize, Vec<Pose>)> = retimed
+                            .par_iter()
+                            .filter_map(|(i, r)| {
+                                sp.bend_splice(r, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing).map(|b| (*i, b))
+                            })
+                            .collect();
+                        all.extend(bends);
+                        all
+                    }
                     None => Vec::new(),
                 };
                 drawn.borrow_mut().extend(&retimed, &spliced);
@@ -930,6 +942,8 @@ pub struct PlanReport {
     pub retime: bool,
     /// Start splices of the candidates of a rejected batch (false: not spliced).
     pub splice: bool,
+    /// Bend splices of them and of their retimings (false: none; always false without splices).
+    pub bend: bool,
     /// Clearance-guidance rounds per DDIM step (0: the paper's sampler).
     pub guidance: usize,
     /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
@@ -980,6 +994,7 @@ impl PlanReport {
             fit: settings.fit.enabled,
             retime: settings.retime.enabled,
             splice: settings.splice.enabled,
+            bend: settings.splice.enabled && settings.splice.bend,
             guidance: settings.guidance.push.iterations,
             slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,

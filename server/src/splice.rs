@@ -115,12 +115,81 @@ pub struct SpliceSettings {
     pub margin: f64,
     /// Hybrid A* gives up on one manoeuvre after this many expansions.
     pub max_expansions: usize,
+    /// Bend splices too: a stretch further along that turns tighter than the car can
+    /// ([`BEND_CURVATURE_FACTOR`] times its tightest curvature) is replaced by a manoeuvre.
+    pub bend: bool,
 }
 
 impl Default for SpliceSettings {
     fn default() -> Self {
-        Self { enabled: true, join_m: vec![1.0, 2.0, 3.0], margin: 0.05, max_expansions: 4000 }
+        Self { enabled: true, join_m: vec![1.0, 2.0, 3.0], margin: 0.05, max_expansions: 4000, bend: true }
     }
+}
+
+/// A stretch of a candidate whose yaw changes by more than this factor times the car's tightest
+/// curvature (`tan(max_steer) / wheelbase`) per metre gets a bend splice. Above 1: Hybrid A*'s
+/// own full-lock arcs and the kinematic fits never count, only turns the car cannot make.
+pub const BEND_CURVATURE_FACTOR: f64 = 1.1;
+
+/// Path length (m) over which the curvature at a pose is measured (centred on it).
+pub const BEND_WINDOW_M: f64 = 0.2;
+
+/// The bend manoeuvre starts at least this far (m) along the path before the tight stretch and
+/// joins the candidate again at least this far after it.
+pub const BEND_REACH_M: f64 = 0.6;
+
+/// At most this many bends of one candidate are spliced.
+pub const MAX_BENDS: usize = 3;
+
+/// A bend's manoeuvre turns at most this fraction of the car's tightest curvature.
+pub const BEND_MANOEUVRE_CURVATURE: f64 = 0.8;
+
+/// Tight stretches closer than this (m) along the path are one stretch.
+const BEND_GAP_M: f64 = 0.3;
+
+/// Arc length along `poses` at each pose (m).
+fn arc_length(poses: &[Pose]) -> Vec<f64> {
+    let mut s = Vec::with_capacity(poses.len());
+    s.push(0.0);
+    for w in poses.windows(2) {
+        s.push(s[s.len() - 1] + w[0].distance(&w[1]));
+    }
+    s
+}
+
+/// The yaw change per metre of path around each pose (rad/m), over [`BEND_WINDOW_M`] of path
+/// centred on it; 0 where less path than 90 % of the window lies around it (a car that stands).
+fn path_curvature(poses: &[Pose], s: &[f64]) -> Vec<f64> {
+    let n = poses.len();
+    let half = BEND_WINDOW_M / 2.0;
+    (0..n)
+        .map(|j| {
+            let i = (0..=j).rev().find(|&i| s[j] - s[i] >= half).unwrap_or(0);
+            let k = (j..n).find(|&k| s[k] - s[j] >= half).unwrap_or(n - 1);
+            let len = s[k] - s[i];
+            if len < 0.9 * BEND_WINDOW_M {
+                0.0
+            } else {
+                rstp_proto::pose::wrap_angle(poses[k].yaw - poses[i].yaw).abs() / len
+            }
+        })
+        .collect()
+}
+
+/// The first stretch `(j0, j1)` (pose indices) that starts at least `from` along the path and
+/// whose curvature exceeds `limit` (stretches less than [`BEND_GAP_M`] apart merged).
+fn tight_stretch(kappa: &[f64], s: &[f64], from: f64, limit: f64) -> Option<(usize, usize)> {
+    let j0 = (0..kappa.len()).find(|&j| s[j] >= from && kappa[j] > limit)?;
+    let mut j1 = j0;
+    for j in j0..kappa.len() {
+        if s[j] - s[j1] > BEND_GAP_M {
+            break;
+        }
+        if kappa[j] > limit {
+            j1 = j;
+        }
+    }
+    Some((j0, j1))
 }
 
 impl SpliceSettings {
@@ -133,6 +202,8 @@ impl SpliceSettings {
 /// The splicer of one scene's static map (the distance field of Hybrid A* is built once).
 pub struct Splicer {
     astar: HybridAStar,
+    /// The bends' planner: the car with [`BEND_MANOEUVRE_CURVATURE`] of its tightest curvature.
+    bend_astar: HybridAStar,
     settings: SpliceSettings,
 }
 
@@ -156,7 +227,12 @@ impl Splicer {
             heuristic_resolution: 0.1,
             ..HybridAStarConfig::default()
         };
-        Ok(Self { astar: HybridAStar::new(scene, config)?, settings })
+        // The bends' manoeuvres keep below the car's tightest turn, so its pure pursuit has
+        // steering left to correct with where the car came out of the bend a little wide.
+        let mut gentle = scene.clone();
+        gentle.vehicle.max_steer = (BEND_MANOEUVRE_CURVATURE * scene.vehicle.max_steer.tan()).atan();
+        let bend_astar = HybridAStar::new(&gentle, config.clone())?;
+        Ok(Self { astar: HybridAStar::new(scene, config)?, bend_astar, settings })
     }
 
     pub fn settings(&self) -> &SpliceSettings {
@@ -181,21 +257,9 @@ impl Splicer {
         if !self.settings.enabled || n < 3 || !poses.iter().all(Pose::is_finite) {
             return out;
         }
-        let world = obstacles.world();
-        // Arc length along the candidate.
-        let mut s = Vec::with_capacity(n);
-        s.push(0.0);
-        for w in poses.windows(2) {
-            s.push(s[s.len() - 1] + w[0].distance(&w[1]));
-        }
-        // clear_from[k]: the candidate's poses from k on are all clear of the map.
-        let mut clear_from = vec![true; n + 1];
-        for k in (0..n).rev() {
-            clear_from[k] = clear_from[k + 1] && !world.collides(vehicle, &poses[k]);
-        }
-        let margin = self.settings.margin;
+        let s = arc_length(poses);
+        let joinable = self.joinable(poses, obstacles.world(), vehicle);
         let mut tried = Vec::new();
-        let joinable = |k: usize| clear_from[k] && world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin;
         for &d in &self.settings.join_m {
             // A candidate shorter than `d` joins at its last pose, the goal: the manoeuvre is the
             // whole plan (the car next to the goal with the wrong heading, where the samples turn
@@ -208,29 +272,135 @@ impl Splicer {
                 continue;
             }
             tried.push(k);
-            let Ok(planner) = self.astar.for_goal(poses[k]) else { continue };
-            let Ok(found) = planner.plan(&poses[0]) else {
-                tracing::debug!(k, "not spliced: no manoeuvre to the join pose");
-                continue;
-            };
-            let mut path = thin(&found.path.points, MANOEUVRE_SPACING_M);
-            if path.len() < 2 {
-                continue;
-            }
+            let Some((mut path, l_man)) = self.manoeuvre(&self.astar, &poses[0], poses[k]) else { continue };
             // The manoeuvre ends on the join pose; the candidate's path goes on from there.
-            if let Some(last) = path.last_mut() {
-                *last = poses[k];
-            }
             path.extend_from_slice(&poses[k + 1..]);
             // The candidate's own timing from the join on, shifted by the manoeuvre's length.
-            let l_man = found.path.length();
             let s_ref: Vec<f64> = (0..n).map(|j| if j <= k { l_man * j as f64 / k as f64 } else { l_man + s[j] - s[k] }).collect();
             match crate::retime::time_along(&path, &s_ref, t0, obstacles, vehicle, limits, timing) {
                 Some(timed) => out.push(timed),
                 None => tracing::debug!(k, "not spliced: no time law for the spliced path"),
             }
         }
+        if self.settings.bend {
+            // The candidate's and its start splices' first bend the car cannot make.
+            let bends: Vec<Vec<Pose>> = std::iter::once(poses)
+                .chain(out.iter().map(Vec::as_slice))
+                .filter_map(|p| self.bend_splice(p, t0, obstacles, vehicle, limits, timing))
+                .collect();
+            out.extend(bends);
+        }
         out
+    }
+
+    /// Whether the manoeuvre may join `poses` at pose `k`: its footprint keeps the margin from
+    /// the map, and the path from there on is clear of the map.
+    fn joinable<'a>(&self, poses: &'a [Pose], world: &'a rstp_proto::geometry::StaticWorld, vehicle: &'a Vehicle) -> impl Fn(usize) -> bool + 'a {
+        let n = poses.len();
+        // clear_from[k]: the poses from k on are all clear of the map.
+        let mut clear_from = vec![true; n + 1];
+        for k in (0..n).rev() {
+            clear_from[k] = clear_from[k + 1] && !world.collides(vehicle, &poses[k]);
+        }
+        let margin = self.settings.margin;
+        move |k: usize| clear_from[k] && world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin
+    }
+
+    /// Hybrid A*'s manoeuvre from `from` to `to` in the static map, thinned, ending exactly on
+    /// `to`, with its length (m).
+    fn manoeuvre(&self, astar: &HybridAStar, from: &Pose, to: Pose) -> Option<(Vec<Pose>, f64)> {
+        let planner = astar.for_goal(to).ok()?;
+        let Ok(found) = planner.plan(from) else {
+            tracing::debug!(?from, ?to, "not spliced: no manoeuvre to the join pose");
+            return None;
+        };
+        let mut path = thin(&found.path.points, MANOEUVRE_SPACING_M);
+        if path.len() < 2 {
+            return None;
+        }
+        if let Some(last) = path.last_mut() {
+            *last = to;
+        }
+        Some((path, found.path.length()))
+    }
+
+    /// The bend splice of `poses` (pose `j` at scene time `t0 + j dt`): its first stretch at least
+    /// the first join distance along that turns tighter than the car can (more than
+    /// [`BEND_CURVATURE_FACTOR`] times its tightest curvature per metre, measured over
+    /// [`BEND_WINDOW_M`]) is replaced by a Hybrid A* manoeuvre from the pose [`BEND_REACH_M`]
+    /// before it (or the start) to the first joinable pose [`BEND_REACH_M`] after it (or the
+    /// goal), timed like a start splice: the candidate's own timing before the manoeuvre, and
+    /// after it shifted by what the manoeuvre costs. `None` when no stretch is too tight, no join
+    /// works, Hybrid A* finds no manoeuvre or no time law fits.
+    pub fn bend_splice(
+        &self,
+        poses: &[Pose],
+        t0: f64,
+        obstacles: &Obstacles<'_>,
+        vehicle: &Vehicle,
+        limits: &Limits,
+        timing: &RetimeSettings,
+    ) -> Option<Vec<Pose>> {
+        // One bend after the other: each splice's next tight stretch (the manoeuvres themselves
+        // keep to the car's curvature), as long as one gives a time law.
+        let mut out = self.one_bend(poses, t0, obstacles, vehicle, limits, timing)?;
+        for _ in 1..MAX_BENDS {
+            match self.one_bend(&out, t0, obstacles, vehicle, limits, timing) {
+                Some(next) => out = next,
+                None => break,
+            }
+        }
+        Some(out)
+    }
+
+    /// One bend splice (see [`Self::bend_splice`]).
+    fn one_bend(
+        &self,
+        poses: &[Pose],
+        t0: f64,
+        obstacles: &Obstacles<'_>,
+        vehicle: &Vehicle,
+        limits: &Limits,
+        timing: &RetimeSettings,
+    ) -> Option<Vec<Pose>> {
+        let n = poses.len();
+        if !self.settings.enabled || !self.settings.bend || n < 3 || !poses.iter().all(Pose::is_finite) {
+            return None;
+        }
+        let s = arc_length(poses);
+        let kappa = path_curvature(poses, &s);
+        let kappa_max = vehicle.max_steer.tan() / vehicle.wheelbase;
+        let from = self.settings.join_m.first().copied().unwrap_or(0.0);
+        let (j0, j1) = tight_stretch(&kappa, &s, from, BEND_CURVATURE_FACTOR * kappa_max)?;
+        tracing::debug!(j0, j1, s0 = s[j0], s1 = s[j1], kappa = kappa[j0..=j1].iter().fold(0.0_f64, |m, &k| m.max(k)), "tight bend");
+        let world = obstacles.world();
+        let margin = self.settings.margin;
+        let keeps_margin = |k: usize| world.clearance(vehicle, &poses[k], margin + 1e-3) >= margin;
+        let a = (0..=j0).rev().find(|&k| s[j0] - s[k] >= BEND_REACH_M && keeps_margin(k)).unwrap_or(0);
+        let joinable = self.joinable(poses, world, vehicle);
+        let Some(b) = (j1..n - 1).find(|&k| s[k] - s[j1] >= BEND_REACH_M && joinable(k)).or_else(|| joinable(n - 1).then_some(n - 1)) else {
+            tracing::debug!(j1, "no bend splice: no join pose after the bend");
+            return None;
+        };
+        if b <= a {
+            return None;
+        }
+        let (manoeuvre, l_man) = self.manoeuvre(&self.bend_astar, &poses[a], poses[b])?;
+        let mut path = poses[..a].to_vec();
+        path.extend(manoeuvre);
+        path.extend_from_slice(&poses[b + 1..]);
+        let s_ref: Vec<f64> = (0..n)
+            .map(|j| match j {
+                j if j <= a => s[j],
+                j if j <= b => s[a] + l_man * (j - a) as f64 / (b - a) as f64,
+                j => s[a] + l_man + s[j] - s[b],
+            })
+            .collect();
+        let timed = crate::retime::time_along(&path, &s_ref, t0, obstacles, vehicle, limits, timing);
+        if timed.is_none() {
+            tracing::debug!(a, b, "no bend splice: no time law for the spliced path");
+        }
+        timed
     }
 
 }
@@ -380,5 +550,89 @@ mod tests {
         let mut nan = cand;
         nan[5].x = f64::NAN;
         assert_eq!(on.splices(&nan, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
+    }
+
+    #[test]
+    fn path_curvature_measures_the_yaw_change_per_metre() {
+        // An arc of radius 0.5 m at 5 cm spacing: 2 /m inside; a straight line: 0; a car that
+        // stands or turns on the spot: 0 (no path to measure it over).
+        let arc: Vec<Pose> = (0..40).map(|j| {
+            let th = 0.1 * j as f64;
+            Pose::new(0.5 * th.sin(), 0.5 * (1.0 - th.cos()), th)
+        }).collect();
+        let k = path_curvature(&arc, &arc_length(&arc));
+        for &kj in &k[3..37] {
+            assert!((kj - 2.0).abs() < 0.01, "{kj}");
+        }
+        let line: Vec<Pose> = (0..40).map(|j| Pose::new(0.05 * j as f64, 0.0, 0.0)).collect();
+        assert!(path_curvature(&line, &arc_length(&line)).iter().all(|&k| k == 0.0));
+        let spot: Vec<Pose> = (0..40).map(|j| Pose::new(1.0, 1.0, 0.1 * j as f64)).collect();
+        assert!(path_curvature(&spot, &arc_length(&spot)).iter().all(|&k| k == 0.0));
+        // The first tight stretch from a given arc length on, gaps under 0.3 m merged.
+        let kappa = [0.0, 3.0, 0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 3.0];
+        let s: Vec<f64> = (0..9).map(|j| 0.1 * j as f64).collect();
+        assert_eq!(tight_stretch(&kappa, &s, 0.0, 1.0), Some((1, 3)));
+        assert_eq!(tight_stretch(&kappa, &s, 0.25, 1.0), Some((3, 3)));
+        assert_eq!(tight_stretch(&kappa, &s, 0.0, 5.0), None);
+    }
+
+    /// East along the lab map's middle corridor (y 1.2), a lane change of 0.3 m over 0.4 m (far
+    /// tighter than the car can turn), on east, and standing at the end.
+    fn jog() -> Vec<Pose> {
+        let mut p = Vec::new();
+        let (x0, y0, h, l): (f64, f64, f64, f64) = (0.9, 1.2, 0.3, 0.4);
+        let mut x = x0;
+        while p.len() < 60 {
+            let u = ((x - (x0 + 1.2)) / l).clamp(0.0, 1.0);
+            let y = y0 + h * (3.0 * u * u - 2.0 * u * u * u);
+            let slope = if (0.0..1.0).contains(&u) { h * (6.0 * u - 6.0 * u * u) / l } else { 0.0 };
+            p.push(Pose::new(x, y, slope.atan()));
+            x += 0.04;
+        }
+        let last = p[p.len() - 1];
+        p.resize(128, last);
+        p
+    }
+
+    #[test]
+    fn a_bend_tighter_than_the_car_can_turn_gets_a_gentler_manoeuvre() {
+        let mut scene = lab();
+        let cand = jog();
+        scene.goal = cand[127];
+        let world = scene.static_world().unwrap();
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let v = &scene.vehicle;
+        let hit = cand.iter().find(|p| world.collides(v, p));
+        assert!(hit.is_none(), "the candidate itself is clear of the map: {hit:?}");
+        let kappa_max = v.max_steer.tan() / v.wheelbase;
+        let peak = |p: &[Pose]| path_curvature(p, &arc_length(p)).into_iter().fold(0.0_f64, f64::max);
+        assert!(peak(&cand) > 2.0 * kappa_max, "the lane change is far too tight: {}", peak(&cand));
+
+        let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
+        let timing = RetimeSettings::default();
+        let out = splicer.bend_splice(&cand, 0.0, &obstacles, v, &limits(), &timing).expect("a bend splice");
+        assert_eq!(out.len(), cand.len());
+        assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9, "it starts at the start");
+        let (a, b) = (out[127], cand[127]);
+        assert!(a.distance(&b) < 1e-9 && wrap_angle(a.yaw - b.yaw).abs() < 1e-9, "it ends at the goal");
+        assert!(peak(&out) <= BEND_CURVATURE_FACTOR * kappa_max, "no bend tighter than the car's: {}", peak(&out));
+        for w in out.windows(2) {
+            assert!(w[0].distance(&w[1]) / 0.1 <= timing.max_speed + 1e-6, "top speed");
+            assert!(wrap_angle(w[1].yaw - w[0].yaw).abs() <= limits().max_yaw_step + 1e-9, "yaw increments");
+        }
+        assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+        // The lane change still happens: the splice ends 0.3 m north of where it set out.
+        assert!(out.iter().any(|p| p.y > 1.45) && out[0].y < 1.21);
+        assert_eq!(tracking_check(&scene, 0.0, &out, 0.1, RSTP_TRACKING_MARGIN), Ok(()), "the car's pure pursuit drives it");
+        // The candidate's splices carry the bend splice (after the start splices, which may get
+        // bend splices of their own); without bends there is none.
+        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        assert!(all.contains(&out), "the bend splice is among the splices");
+        let no_bend = Splicer::new(&scene, SpliceSettings { bend: false, ..SpliceSettings::default() }).unwrap();
+        assert_eq!(no_bend.bend_splice(&cand, 0.0, &obstacles, v, &limits(), &timing), None);
+        let starts = no_bend.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        assert!(!starts.contains(&out) && all.starts_with(&starts), "{} of {}", starts.len(), all.len());
+        // A candidate without a tight bend gets none.
+        assert_eq!(splicer.bend_splice(&out, 0.0, &obstacles, v, &limits(), &timing), None);
     }
 }
