@@ -5,8 +5,9 @@
 //! path.
 //!
 //! `cargo bench -p rstp-server --bench splice`: `splice/build` (the splicer of a map: Hybrid A*'s
-//! distance field, once per map) and `splice/turn_on_the_spot` (one candidate's splices). Prints
-//! how many splices the candidate got.
+//! distance fields, once per map), `splice/turn_on_the_spot` (one candidate's splices) and
+//! `splice/bend` (the bend splice of a candidate that changes lane by 0.3 m over 0.4 m in the
+//! middle corridor, far tighter than the car can turn). Prints how many splices the candidate got.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::Obstacles;
@@ -20,6 +21,21 @@ fn turn_on_the_spot() -> Vec<Pose> {
     let start = Pose::new(0.85, 0.14, -1.62);
     let mut p: Vec<Pose> = (0..10).map(|j| Pose::new(start.x, start.y, start.yaw * (1.0 - j as f64 / 9.0))).collect();
     p.extend((1..=45).map(|j| Pose::new(start.x + 0.05 * j as f64, start.y, 0.0)));
+    let last = p[p.len() - 1];
+    p.resize(128, last);
+    p
+}
+
+fn jog() -> Vec<Pose> {
+    let (x0, y0, h, l) = (0.9_f64, 1.2_f64, 0.3_f64, 0.4_f64);
+    let mut p: Vec<Pose> = (0..60)
+        .map(|j| {
+            let x = x0 + 0.04 * j as f64;
+            let u = ((x - (x0 + 1.2)) / l).clamp(0.0, 1.0);
+            let slope = if (0.0..1.0).contains(&u) { h * (6.0 * u - 6.0 * u * u) / l } else { 0.0 };
+            Pose::new(x, y0 + h * (3.0 * u * u - 2.0 * u * u * u), slope.atan())
+        })
+        .collect();
     let last = p[p.len() - 1];
     p.resize(128, last);
     p
@@ -43,6 +59,12 @@ fn bench(c: &mut Criterion) {
     println!("splice/turn_on_the_spot: {n} splices");
     c.bench_function("splice/turn_on_the_spot", |b| {
         b.iter(|| splicer.splices(black_box(&cand), 0.0, &obstacles, &scene.vehicle, &limits, &timing))
+    });
+    let jog = jog();
+    let got = splicer.bend_splice(&jog, 0.0, &obstacles, &scene.vehicle, &limits, &timing).is_some();
+    println!("splice/bend: bend splice found: {got}");
+    c.bench_function("splice/bend", |b| {
+        b.iter(|| splicer.bend_splice(black_box(&jog), 0.0, &obstacles, &scene.vehicle, &limits, &timing))
     });
 }
 

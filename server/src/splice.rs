@@ -30,6 +30,36 @@
 //! nothing is taken on trust: the filter checks it like any other (clearance, speed, yaw
 //! increments, the tracking check).
 //!
+//! **Bend splices** (session 22, [`SpliceSettings::bend`], `--bend off` drops them). The
+//! tracking check vetoed most of CS_1's remaining candidates at the west end of the middle
+//! corridor, where the route turns north round the box's resting place: there the samples' yaw
+//! changes by 2.0-2.2 rad per metre of path against the car's 1.32 (measured over 0.2 m of path),
+//! mostly after the retiming's push off the parked box, and every fit and start splice inherits
+//! that bend. Pure pursuit comes out of it wide, cannot turn back in time and meets the outer
+//! wall at the north-west bend (0.3, 2.7). Hybrid A*'s own manoeuvres, at full lock all the
+//! way, left the car no steering to correct with. So for each sample, fit, start splice and
+//! retiming of a rejected batch, its first stretch at least the first join distance along that
+//! turns more than [`BEND_CURVATURE_FACTOR`] times the car's tightest curvature is replaced by a
+//! manoeuvre from the pose [`BEND_REACH_M`] before it (or the start) to the first joinable pose
+//! [`BEND_REACH_M`] after it (or the goal), planned by a second Hybrid A* for the car at
+//! [`BEND_MANOEUVRE_CURVATURE`] of its tightest turn; the next tight stretch of the result is
+//! spliced the same way, up to [`MAX_BENDS`] in all, and the last result that gets a time law is
+//! the bend splice. It is timed like a start splice: the candidate's own timing up to the
+//! manoeuvre, after it shifted by what the manoeuvre costs.
+//!
+//! Measured (session 22, `rstp-server eval --scene scenes/cs1.toml|cs2.toml --starts
+//! data/test_sets/d_c.json --planner rstp --tracker pure-pursuit --seed 0 --bend on|off`, back to
+//! back on one machine): CS_1 failures 14 -> **6**, CS_2 4 -> **3** of 79, no start newly failing,
+//! no tracked collision, every tracked plan at the goal; all 1045 D_A starts: the same 7 stops. A
+//! bend splice takes 6.0 ms (`splice/bend`); the splicer's build, now two distance fields, 72 ms
+//! (`splice/build`, same slow machine). On the way: a first version (one bend, of the samples,
+//! fits and start splices but not of the retimings, planned at the car's full curvature) failed
+//! 13 of CS_1's starts; with the retimings' bends and up to three bends, but still at full lock,
+//! CS_1's start 1 still stopped (its splices drove the next bend at full lock and pure pursuit came
+//! out wide again), and planned once the manoeuvres kept to 0.8 of the curvature. Also tried, and
+//! not kept: the repair's margin 0.10 m instead of 0.06 (CS_1 13, CS_2 6), the kinematic fit at
+//! 0.85 of the steering (CS_1 14), and 12 batches instead of 5 (CS_1 11).
+//!
 //! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
 //! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
