@@ -269,10 +269,11 @@ impl Splicer {
         &self.settings
     }
 
-    /// The spliced candidates of `poses` (pose `j` at scene time `t0 + j dt`), one per join
-    /// distance that gives one, shortest join first. Empty when
-    /// splicing is off, no join pose works, Hybrid A* finds no manoeuvre, or no time law fits the
-    /// horizon (see the module docs).
+    /// The spliced candidates of `poses` (pose `j` at scene time `t0 + j dt`): one start splice
+    /// per join distance that gives one, shortest join first, then (with
+    /// [`SpliceSettings::bend`]) the bend splices of `poses` and of each start splice
+    /// ([`Self::bend_splice`]). Empty when splicing is off, no join pose works, Hybrid A* finds no
+    /// manoeuvre, or no time law fits the horizon (see the module docs).
     pub fn splices(
         &self,
         poses: &[Pose],
