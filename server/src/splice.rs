@@ -50,7 +50,8 @@
 //! Measured (session 22, `rstp-server eval --scene scenes/cs1.toml|cs2.toml --starts
 //! data/test_sets/d_c.json --planner rstp --tracker pure-pursuit --seed 0 --bend on|off`, back to
 //! back on one machine): CS_1 failures 14 -> **6**, CS_2 4 -> **3** of 79, no start newly failing,
-//! no tracked collision, every tracked plan at the goal; all 1045 D_A starts: the same 7 stops. A
+//! no tracked collision, every tracked plan at the goal (`--seed 1`: CS_1 14 -> 6 as well); all
+//! 1045 D_A starts: the same 7 stops, C.T mean 0.315 -> 0.324 s on that machine. A
 //! bend splice takes 6.0 ms (`splice/bend`); the splicer's build, now two distance fields, 72 ms
 //! (`splice/build`, same slow machine). On the way: a first version (one bend, of the samples,
 //! fits and start splices but not of the retimings, planned at the car's full curvature) failed
