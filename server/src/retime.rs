@@ -148,6 +148,19 @@ fn steps_of(s: f64, dt: f64) -> usize {
 /// Motion shorter than this (m) between two poses counts as standing still.
 const REST_STEP_M: f64 = 1e-4;
 
+/// Arc length along `poses` at each pose (m): 0 at the first, the path's length at the last.
+pub(crate) fn arc_length(poses: &[Pose]) -> Vec<f64> {
+    let mut s = Vec::with_capacity(poses.len());
+    if poses.is_empty() {
+        return s;
+    }
+    s.push(0.0);
+    for w in poses.windows(2) {
+        s.push(s[s.len() - 1] + w[0].distance(&w[1]));
+    }
+    s
+}
+
 /// The candidate's path: cumulative arc length at each pose and the gear of each step.
 struct Path<'a> {
     poses: &'a [Pose],
@@ -159,20 +172,16 @@ struct Path<'a> {
 
 impl<'a> Path<'a> {
     fn new(poses: &'a [Pose]) -> Self {
-        let mut s = Vec::with_capacity(poses.len());
-        let mut gear = Vec::with_capacity(poses.len().saturating_sub(1));
-        let mut acc = 0.0;
-        s.push(0.0);
-        for w in poses.windows(2) {
-            let (a, b) = (w[0], w[1]);
-            let d = a.distance(&b);
-            let mid = a.yaw + 0.5 * wrap_angle(b.yaw - a.yaw);
-            let along = (b.x - a.x) * mid.cos() + (b.y - a.y) * mid.sin();
-            gear.push(if d < REST_STEP_M { 0 } else if along >= 0.0 { 1 } else { -1 });
-            acc += d;
-            s.push(acc);
-        }
-        Self { poses, s, gear }
+        let gear = poses
+            .windows(2)
+            .map(|w| {
+                let (a, b) = (w[0], w[1]);
+                let mid = a.yaw + 0.5 * wrap_angle(b.yaw - a.yaw);
+                let along = (b.x - a.x) * mid.cos() + (b.y - a.y) * mid.sin();
+                if a.distance(&b) < REST_STEP_M { 0 } else if along >= 0.0 { 1 } else { -1 }
+            })
+            .collect();
+        Self { poses, s: arc_length(poses), gear }
     }
 
     fn length(&self) -> f64 {

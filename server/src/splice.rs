@@ -17,8 +17,10 @@
 //!    the join pose is its last one, the goal (the car next to the goal with the wrong heading,
 //!    where the samples turn on the spot: the manoeuvre is the whole plan);
 //! 2. Hybrid A* ([`crate::hybrid_astar`], the BLM baseline's planner with its Reeds–Shepp shots,
-//!    the car's turning radius, forward and reverse) plans from `p_0` to `p_k` in the static map,
-//!    keeping `margin`, within [`SpliceSettings::max_expansions`];
+//!    forward and reverse, for the car at [`MANOEUVRE_CURVATURE`] of its tightest curvature)
+//!    plans from `p_0` to `p_k` in the static map, keeping [`SpliceSettings::manoeuvre_margin`],
+//!    within [`SpliceSettings::max_expansions`], once more on the half lattice when the first
+//!    search exhausts its lattice within [`REFINE_BELOW`] expansions (see "Corner starts");
 //! 3. the path `manoeuvre + p_{k+1}, ..., p_{n-1}` gets a time law ([`crate::retime::time_along`]:
 //!    the car's speed and acceleration limits, a stop at every cusp and at the goal, the filter's
 //!    yaw-increment bound, the margin from every moving box over a time window, a path through a
@@ -41,8 +43,9 @@
 //! retiming of a rejected batch, its first stretch at least the first join distance along that
 //! turns more than [`BEND_CURVATURE_FACTOR`] times the car's tightest curvature is replaced by a
 //! manoeuvre from the pose [`BEND_REACH_M`] before it (or the start) to the first joinable pose
-//! [`BEND_REACH_M`] after it (or the goal), planned by a second Hybrid A* for the car at
-//! [`BEND_MANOEUVRE_CURVATURE`] of its tightest turn; the next tight stretch of the result is
+//! [`BEND_REACH_M`] after it (or the goal), planned by the splicer's Hybrid A* for the car at
+//! [`MANOEUVRE_CURVATURE`] of its tightest turn (in session 22 a second planner beside the start
+//! splices' full-lock one; since session 23 the start splices use it too); the next tight stretch of the result is
 //! spliced the same way, up to [`MAX_BENDS`] in all, and the last result that gets a time law is
 //! the bend splice. It is timed like a start splice: the candidate's own timing up to the
 //! manoeuvre, after it shifted by what the manoeuvre costs.
@@ -60,6 +63,18 @@
 //! out wide again), and planned once the manoeuvres kept to 0.8 of the curvature. Also tried, and
 //! not kept: the repair's margin 0.10 m instead of 0.06 (CS_1 13, CS_2 6), the kinematic fit at
 //! 0.85 of the steering (CS_1 14), and 12 batches instead of 5 (CS_1 11).
+//!
+//! **Corner starts** (session 23). SS's bottom-left corner (x < 0.45 m, y < 0.21 m, the car
+//! facing a wall) held five of the seven D_A starts that still stopped: there every start splice
+//! failed at once, in about 2 ms, because the manoeuvre's search ran out of lattice (every 0.15 m
+//! primitive from the start touches a wall) and, unlike the BLM baseline, the splicer did not
+//! retry on the half lattice; and the splices that the retry then found, at the car's full lock
+//! and 0.05 m from the map, the car's pure pursuit tracked into the bottom wall when it reversed
+//! out of the corner. Now every manoeuvre, start and bend alike, is planned by one Hybrid A* for
+//! the car at 0.8 of its curvature (as the bends were), keeping the baseline's 0.03 m from the map
+//! (the join pose keeps 0.05 m), with the baseline's half-lattice retry below 300 expansions.
+//! Measured on the seven stopped starts (`eval --starts` of those seven, seed 0): the retry alone
+//! plans 5 of 7, with 0.03 m 6, with the gentler curvature 6, all three together 7.
 //!
 //! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
@@ -105,7 +120,7 @@
 
 use crate::hybrid_astar::{HybridAStar, HybridAStarConfig, HybridAStarError};
 use crate::reference_path::PathPoint;
-use crate::retime::{Limits, RetimeSettings};
+use crate::retime::{arc_length, Limits, RetimeSettings};
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene, Vehicle};
 
@@ -142,8 +157,10 @@ pub struct SpliceSettings {
     pub enabled: bool,
     /// Arc lengths (m) along the candidate at which the manoeuvre may join it, tried in order.
     pub join_m: Vec<f64>,
-    /// Clearance (m) of the manoeuvre and of the join pose from the map.
+    /// Clearance (m) of the join pose from the map.
     pub margin: f64,
+    /// Clearance (m) that Hybrid A* keeps along the manoeuvre (the BLM baseline's own 0.03).
+    pub manoeuvre_margin: f64,
     /// Hybrid A* gives up on one manoeuvre after this many expansions.
     pub max_expansions: usize,
     /// Bend splices too: a stretch further along that turns tighter than the car can
@@ -153,7 +170,7 @@ pub struct SpliceSettings {
 
 impl Default for SpliceSettings {
     fn default() -> Self {
-        Self { enabled: true, join_m: vec![1.0, 2.0, 3.0], margin: 0.05, max_expansions: 4000, bend: true }
+        Self { enabled: true, join_m: vec![1.0, 2.0, 3.0], margin: 0.05, manoeuvre_margin: 0.03, max_expansions: 4000, bend: true }
     }
 }
 
@@ -172,21 +189,16 @@ pub const BEND_REACH_M: f64 = 0.6;
 /// At most this many bends of one candidate are spliced.
 pub const MAX_BENDS: usize = 3;
 
-/// A bend's manoeuvre turns at most this fraction of the car's tightest curvature.
-pub const BEND_MANOEUVRE_CURVATURE: f64 = 0.8;
+/// A manoeuvre (start or bend) turns at most this fraction of the car's tightest curvature.
+pub const MANOEUVRE_CURVATURE: f64 = 0.8;
+
+/// A manoeuvre search that exhausts its lattice within this many expansions (a start wedged in a
+/// corner, where every 0.15 m primitive touches a wall) is repeated once on the half lattice
+/// ([`HybridAStarConfig::refine_below`], the BLM baseline's own 300).
+pub const REFINE_BELOW: usize = 300;
 
 /// Tight stretches closer than this (m) along the path are one stretch.
 const BEND_GAP_M: f64 = 0.3;
-
-/// Arc length along `poses` at each pose (m).
-fn arc_length(poses: &[Pose]) -> Vec<f64> {
-    let mut s = Vec::with_capacity(poses.len());
-    s.push(0.0);
-    for w in poses.windows(2) {
-        s.push(s[s.len() - 1] + w[0].distance(&w[1]));
-    }
-    s
-}
 
 /// The yaw change per metre of path around each pose (rad/m), over [`BEND_WINDOW_M`] of path
 /// centred on it; 0 where less path than 90 % of the window lies around it (a car that stands).
@@ -232,9 +244,8 @@ impl SpliceSettings {
 
 /// The splicer of one scene's static map (the distance field of Hybrid A* is built once).
 pub struct Splicer {
+    /// The manoeuvres' planner: the car with [`MANOEUVRE_CURVATURE`] of its tightest curvature.
     astar: HybridAStar,
-    /// The bends' planner: the car with [`BEND_MANOEUVRE_CURVATURE`] of its tightest curvature.
-    bend_astar: HybridAStar,
     settings: SpliceSettings,
 }
 
@@ -248,22 +259,22 @@ impl Splicer {
     /// A splicer for `scene`'s static map and vehicle.
     pub fn new(scene: &Scene, settings: SpliceSettings) -> Result<Self, HybridAStarError> {
         let config = HybridAStarConfig {
-            safety_margin: settings.margin,
+            safety_margin: settings.manoeuvre_margin,
             max_expansions: settings.max_expansions,
             // One manoeuvre must not hold up the request: the expansions bound it, not the clock.
             time_limit_s: 0.0,
-            refine_below: 0,
+            refine_below: REFINE_BELOW,
             // A manoeuvre of a few metres: a coarser holonomic grid than the planner's (0.05 m)
             // is a quarter of the cost per join and guides the search as well.
             heuristic_resolution: 0.1,
             ..HybridAStarConfig::default()
         };
-        // The bends' manoeuvres keep below the car's tightest turn, so its pure pursuit has
-        // steering left to correct with where the car came out of the bend a little wide.
+        // The manoeuvres keep below the car's tightest turn, so its pure pursuit has steering
+        // left to correct with where the car came out of a bend a little wide or started a
+        // reverse turn out of a corner late.
         let mut gentle = scene.clone();
-        gentle.vehicle.max_steer = (BEND_MANOEUVRE_CURVATURE * scene.vehicle.max_steer.tan()).atan();
-        let bend_astar = HybridAStar::new(&gentle, config.clone())?;
-        Ok(Self { astar: HybridAStar::new(scene, config)?, bend_astar, settings })
+        gentle.vehicle.max_steer = (MANOEUVRE_CURVATURE * scene.vehicle.max_steer.tan()).atan();
+        Ok(Self { astar: HybridAStar::new(&gentle, config)?, settings })
     }
 
     pub fn settings(&self) -> &SpliceSettings {
@@ -304,7 +315,7 @@ impl Splicer {
                 continue;
             }
             tried.push(k);
-            let Some((mut path, l_man)) = self.manoeuvre(&self.astar, &poses[0], poses[k]) else { continue };
+            let Some((mut path, l_man)) = self.manoeuvre(&poses[0], poses[k]) else { continue };
             // The manoeuvre ends on the join pose; the candidate's path goes on from there.
             path.extend_from_slice(&poses[k + 1..]);
             // The candidate's own timing from the join on, shifted by the manoeuvre's length.
@@ -340,8 +351,8 @@ impl Splicer {
 
     /// Hybrid A*'s manoeuvre from `from` to `to` in the static map, thinned, ending exactly on
     /// `to`, with its length (m).
-    fn manoeuvre(&self, astar: &HybridAStar, from: &Pose, to: Pose) -> Option<(Vec<Pose>, f64)> {
-        let planner = astar.for_goal(to).ok()?;
+    fn manoeuvre(&self, from: &Pose, to: Pose) -> Option<(Vec<Pose>, f64)> {
+        let planner = self.astar.for_goal(to).ok()?;
         let Ok(found) = planner.plan(from) else {
             tracing::debug!(?from, ?to, "not spliced: no manoeuvre to the join pose");
             return None;
@@ -417,7 +428,7 @@ impl Splicer {
         if b <= a {
             return None;
         }
-        let (manoeuvre, l_man) = self.manoeuvre(&self.bend_astar, &poses[a], poses[b])?;
+        let (manoeuvre, l_man) = self.manoeuvre(&poses[a], poses[b])?;
         let mut path = poses[..a].to_vec();
         path.extend(manoeuvre);
         path.extend_from_slice(&poses[b + 1..]);
@@ -442,6 +453,7 @@ mod tests {
     use super::*;
     use crate::safety_filter::{tracking_check, RSTP_TRACKING_MARGIN};
     use rstp_proto::pose::wrap_angle;
+    use std::f64::consts::PI;
     use std::path::Path;
 
     fn lab() -> Scene {
@@ -503,6 +515,73 @@ mod tests {
             });
             assert!(backs_up);
         }
+    }
+
+    /// D_A start 390 of SS, in the bottom-left corner facing its north-west wall (0.07 m clear),
+    /// and a candidate that slides sideways and turns on the spot into the bottom corridor, then
+    /// backs east along it (facing west) and stands, as that start's samples do.
+    fn out_of_the_corner() -> Vec<Pose> {
+        let start = Pose::new(0.0670, -0.0799, 2.0491);
+        let turned = Pose::new(0.6, 0.03, PI);
+        let mut p = Vec::new();
+        for j in 0..12 {
+            let f = j as f64 / 11.0;
+            p.push(Pose::new(start.x + f * (turned.x - start.x), start.y + f * (turned.y - start.y), start.yaw + f * (PI - start.yaw)));
+        }
+        for j in 1..=28 {
+            p.push(Pose::new(turned.x + 0.05 * j as f64, turned.y, PI));
+        }
+        let last = p[p.len() - 1];
+        p.resize(128, last);
+        p
+    }
+
+    #[test]
+    fn a_start_wedged_in_a_corner_gets_a_manoeuvre_out_of_it() {
+        let mut scene = lab();
+        let cand = out_of_the_corner();
+        scene.goal = cand[127];
+        let world = scene.static_world().unwrap();
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let v = &scene.vehicle;
+        assert!(cand[12..].iter().all(|p| !world.collides(v, p)), "the route along the corridor is clear");
+        assert!(tracking_check(&scene, 0.0, &cand, 0.1, RSTP_TRACKING_MARGIN).is_err(), "the car cannot follow the turn");
+        // The manoeuvre's search runs out of lattice from this start at once (every 0.15 m
+        // primitive touches a wall); without the half-lattice retry there is no manoeuvre.
+        let settings = SpliceSettings::default();
+        let gentle = {
+            let mut g = scene.clone();
+            g.vehicle.max_steer = (MANOEUVRE_CURVATURE * v.max_steer.tan()).atan();
+            g
+        };
+        let coarse = HybridAStarConfig {
+            safety_margin: settings.manoeuvre_margin,
+            max_expansions: settings.max_expansions,
+            time_limit_s: 0.0,
+            refine_below: 0,
+            heuristic_resolution: 0.1,
+            ..HybridAStarConfig::default()
+        };
+        let join = cand[(1..127).find(|&k| world.clearance(v, &cand[k], 0.051) >= 0.05 && k >= 12).unwrap()];
+        let astar = HybridAStar::new(&gentle, coarse.clone()).unwrap();
+        assert!(astar.for_goal(join).unwrap().plan(&cand[0]).is_err(), "the coarse lattice alone finds no way out");
+        let refined = HybridAStar::new(&gentle, HybridAStarConfig { refine_below: REFINE_BELOW, ..coarse }).unwrap();
+        assert!(refined.for_goal(join).unwrap().plan(&cand[0]).is_ok(), "the half lattice does");
+
+        let splicer = Splicer::new(&scene, settings).unwrap();
+        let timing = RetimeSettings::default();
+        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        assert!(!all.is_empty(), "a splice");
+        for out in &all {
+            assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9);
+            let (a, b) = (out[out.len() - 1], cand[cand.len() - 1]);
+            assert!(a.distance(&b) < 1e-9 && wrap_angle(a.yaw - b.yaw).abs() < 1e-9, "it ends where the candidate ends");
+            assert!(out.iter().all(|p| !world.collides(v, p)), "clear of the map");
+        }
+        assert!(
+            all.iter().any(|out| tracking_check(&scene, 0.0, out, 0.1, RSTP_TRACKING_MARGIN).is_ok()),
+            "the car's pure pursuit drives one of them out of the corner"
+        );
     }
 
     #[test]
