@@ -73,13 +73,25 @@
 //! out of the corner. Now every manoeuvre, start and bend alike, is planned by one Hybrid A* for
 //! the car at 0.8 of its curvature (as the bends were), keeping the baseline's 0.03 m from the map
 //! (the join pose keeps 0.05 m), with the baseline's half-lattice retry below 300 expansions.
-//! Measured on the seven stopped starts (`eval --starts` of those seven, seed 0): the retry alone
-//! plans 5 of 7, with 0.03 m 6, with the gentler curvature 6, all three together 7.
+//! Tried on those seven starts alone (`eval --starts` of a file of the seven, seed 0; before:
+//! 0 of 7 planned): the retry alone planned 5, with 0.03 m as well 6, with the gentler curvature
+//! as well 6, all three together 7 (without the retry: a margin of 0.08 m planned 1, the gentler
+//! curvature 0, both 0). Measured with all three (`rstp-server eval --planner rstp --tracker pure-pursuit --seed
+//! 0`): **all 1045 D_A starts plan** (7 stops before), every tracked plan reaches the goal, none
+//! comes closer than 0.020 m to the map, C.T mean 0.322 s (median 0.300, max 1.29); D_C failures
+//! CS_1 6 -> **5**, CS_2 3 -> **2** of 79 (in both start 42 now plans), no start newly failing, no
+//! tracked collision, every tracked plan at the goal. Back to back with the session-22 binary on
+//! one machine: the first 300 D_A starts 2 -> 0 stops, C.T mean 0.320 -> 0.312 s (median 0.293 ->
+//! 0.300); CS_1 C.T mean 1.359 -> 1.264 s (median 0.717 -> 0.596). `splice/corner` (the corner
+//! start's splices, two of them) 25.4 ms; `splice/build` 40.0 ms (one distance field again, 71.6 ms
+//! with two); `splice/turn_on_the_spot` 28.5 ms, `splice/bend` 8.9 ms (same machine, other jobs
+//! idle).
 //!
 //! **In the planner** ([`crate::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
 //! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
-//! The splicer is built once per map (Hybrid A*'s distance field, 21.3 ms) and kept by the
+//! The splicer is built once per map (Hybrid A*'s distance field, 21.3 ms; 40 ms in session 23)
+//! and kept by the
 //! planner; one candidate's splices on the lab map take 6.1 ms for two joins (`cargo bench -p
 //! rstp-server --bench splice`; 10.2 ms before the manoeuvre was thinned to 10 cm poses, the rest
 //! repair limited to the stretch near the parked box and the map culling freed of `hypot`).
