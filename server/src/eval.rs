@@ -310,6 +310,10 @@ pub struct StartRecord {
     pub plan_from_retime: bool,
     /// The plan is a start splice of a sample or fit (RSTP, `crate::splice`).
     pub plan_from_splice: bool,
+    /// When a moving box first touches the car standing at its start (s after the plan's start,
+    /// [`box_reaches_standing`]; NaN when none ever does): how long a start in a box's way has
+    /// to get out of it, whatever the planner.
+    pub box_reaches_start_s: f64,
     /// Why each batch of a failed request was rejected (RSTP: the safety filter's reasons).
     #[serde(skip)]
     pub batch_rejections: Vec<String>,
@@ -368,6 +372,10 @@ pub struct Summary {
     pub plans_from_retimes: usize,
     /// Planned starts whose plan is a start splice (RSTP).
     pub plans_from_splices: usize,
+    /// Failed starts that a moving box reaches while the car stands there, and the times (s)
+    /// at which it does, soonest first ([`StartRecord::box_reaches_start_s`]).
+    #[serde(default)]
+    pub failures_box_reaches_start_s: Vec<f64>,
     pub seed: u64,
     pub limit: Option<usize>,
     /// How the failures split by reason (first words of the message).
@@ -415,6 +423,24 @@ struct Planned {
     traj: Option<Trajectory>,
 }
 
+/// Step (s) of the scan of [`box_reaches_standing`].
+pub const BOX_REACH_STEP_S: f64 = 0.01;
+
+/// The first time (s, a multiple of [`BOX_REACH_STEP_S`] from scene time 0) at which one of
+/// `scene`'s moving boxes touches the footprint of the car standing at `pose`, scanned until the
+/// last box has come to rest; `None` when none ever does.
+pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> Option<f64> {
+    let obstacles = Obstacles::new(world, &scene.obstacles);
+    let t_end = scene.obstacles.iter().map(|b| b.t_end).fold(0.0_f64, f64::max);
+    if scene.obstacles.is_empty() || !t_end.is_finite() || !pose.is_finite() {
+        return None;
+    }
+    let steps = (t_end / BOX_REACH_STEP_S).ceil() as usize;
+    (0..=steps)
+        .map(|i| i as f64 * BOX_REACH_STEP_S)
+        .find(|&t| obstacles.box_clearance(&scene.vehicle, pose, t, 1e-3) <= 0.0)
+}
+
 fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start) -> Planned {
     let out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0 });
     let ct = out.planning_time.as_secs_f64();
@@ -445,6 +471,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         plan_from_fit: out.stats.get("chosen_fit").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_retime: out.stats.get("chosen_retime").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_splice: out.stats.get("chosen_splice").and_then(|v| v.as_bool()).unwrap_or(false),
+        box_reaches_start_s: box_reaches_standing(scene, world, &start.pose).unwrap_or(f64::NAN),
         batch_rejections: out
             .stats
             .get("rejections")
@@ -597,6 +624,9 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
     for m in records.iter().filter(|r| !r.planned).flat_map(|r| &r.batch_rejections) {
         *batch_rejections.entry(reason_key(m)).or_insert(0) += 1;
     }
+    let mut failures_box_reaches_start_s: Vec<f64> =
+        records.iter().filter(|r| !r.planned && r.box_reaches_start_s.is_finite()).map(|r| r.box_reaches_start_s).collect();
+    failures_box_reaches_start_s.sort_by(f64::total_cmp);
     let mut tracking_outcomes = std::collections::BTreeMap::new();
     for r in records.iter().filter(|r| r.tracked) {
         *tracking_outcomes.entry(r.tracking_outcome.clone()).or_insert(0) += 1;
@@ -621,6 +651,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         plans_from_fits: records.iter().filter(|r| r.planned && r.plan_from_fit).count(),
         plans_from_retimes: records.iter().filter(|r| r.planned && r.plan_from_retime).count(),
         plans_from_splices: records.iter().filter(|r| r.planned && r.plan_from_splice).count(),
+        failures_box_reaches_start_s,
         seed: cfg.seed,
         limit,
         failure_reasons,
@@ -650,12 +681,13 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
     let mut out = String::from(
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
-         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice\n",
+         reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,\
+         box_reaches_start_s\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -681,6 +713,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             r.plan_from_fit,
             r.plan_from_retime,
             r.plan_from_splice,
+            num(r.box_reaches_start_s),
         );
     }
     out
@@ -757,6 +790,16 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     if s.plans_from_splices > 0 {
         let _ = writeln!(out, "\nPlans that are a start splice of a sample or fit: {} of {}.", s.plans_from_splices, s.n - s.failures);
     }
+    if !s.failures_box_reaches_start_s.is_empty() {
+        let times: Vec<String> = s.failures_box_reaches_start_s.iter().map(|t| format!("{t:.2}")).collect();
+        let _ = writeln!(
+            out,
+            "\nFailed starts that a moving box reaches while the car stands there: {} of {} (after {} s).",
+            times.len(),
+            s.failures,
+            times.join(", ")
+        );
+    }
     for (title, counts) in [
         ("Planning failures by reason", &s.failure_reasons),
         ("Rejected batches of the failed requests by reason", &s.batch_rejections),
@@ -785,6 +828,24 @@ pub fn write_file(path: &Path, text: &str) -> Result<(), EvalError> {
 mod tests {
     use super::*;
     use crate::hybrid_astar::tests::lab_scene;
+
+    #[test]
+    fn a_start_in_a_box_way_is_reached_when_the_box_touches_the_standing_car() {
+        let scene = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let world = scene.static_world().unwrap();
+        // CS_1's box (0.6 x 0.4 m, from (3.5, 1.2) west at 0.4 m/s): D_C start 72 stands across its
+        // lane facing south, 0.2 m west of the box's front; the scene's own start is far off.
+        let t = box_reaches_standing(&scene, &world, &Pose::new(3.0062, 1.5064, -1.5585)).unwrap();
+        assert!((0.1..0.3).contains(&t), "{t}");
+        assert_eq!(box_reaches_standing(&scene, &world, &scene.start.unwrap()), None);
+        // Across the lane (facing south, its east side 0.875 m west of the box's front), the box
+        // arrives after 0.875 m / 0.4 m/s.
+        let t = box_reaches_standing(&scene, &world, &Pose::new(2.2, 1.2, -std::f64::consts::FRAC_PI_2)).unwrap();
+        let gap = 3.2 - (2.2 + scene.vehicle.width / 2.0);
+        assert!((t - gap / 0.4).abs() <= 2.0 * BOX_REACH_STEP_S + 1e-9, "{t} vs {}", gap / 0.4);
+        // A start the box parks on is reached no later than the box's last move.
+        assert!(box_reaches_standing(&scene, &world, &Pose::new(0.66, 1.2, 0.0)).unwrap() <= 7.1 + 1e-9);
+    }
 
     #[test]
     fn names_round_trip() {
@@ -874,7 +935,12 @@ mod tests {
             assert_eq!(csv.lines().count(), 4);
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
-            assert!(header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice"), "{header}");
+            assert!(
+                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s"),
+                "{header}"
+            );
+            // SS has no moving box: no start is in one's way.
+            assert!(records.iter().all(|r| r.box_reaches_start_s.is_nan()) && s.failures_box_reaches_start_s.is_empty());
             // A* makes no kinematic fits, no retimings and no splices.
             assert!(records.iter().all(|r| !r.plan_from_fit) && s.plans_from_fits == 0);
             assert!(records.iter().all(|r| !r.plan_from_retime) && s.plans_from_retimes == 0);
