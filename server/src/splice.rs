@@ -476,6 +476,14 @@ mod tests {
         Limits { max_yaw_step: 0.1531, dt: 0.1 }
     }
 
+    /// `p` held at its last pose up to the planner's horizon of 128 poses (a candidate that
+    /// arrives early stands on the goal).
+    fn standing_to_the_horizon(mut p: Vec<Pose>) -> Vec<Pose> {
+        let last = p[p.len() - 1];
+        p.resize(128, last);
+        p
+    }
+
     /// The car parked across the lab map's bottom corridor, its nose 0.15 m from the south wall,
     /// and a candidate that turns on the spot to face east, then drives 1.4 m along the corridor
     /// and stands: the route is fine, the turn is one the car cannot make.
@@ -488,9 +496,7 @@ mod tests {
         for j in 1..=28 {
             p.push(Pose::new(start.x + 0.05 * j as f64, start.y, 0.0));
         }
-        let last = p[p.len() - 1];
-        p.resize(128, last);
-        p
+        standing_to_the_horizon(p)
     }
 
     #[test]
@@ -543,9 +549,7 @@ mod tests {
         for j in 1..=28 {
             p.push(Pose::new(turned.x + 0.05 * j as f64, turned.y, PI));
         }
-        let last = p[p.len() - 1];
-        p.resize(128, last);
-        p
+        standing_to_the_horizon(p)
     }
 
     #[test]
@@ -712,9 +716,7 @@ mod tests {
             p.push(Pose::new(x, y, slope.atan()));
             x += 0.04;
         }
-        let last = p[p.len() - 1];
-        p.resize(128, last);
-        p
+        standing_to_the_horizon(p)
     }
 
     #[test]
