@@ -267,25 +267,32 @@ impl std::fmt::Debug for Splicer {
     }
 }
 
+/// The Hybrid A* search every manoeuvre is planned with: `scene` with its car at
+/// [`MANOEUVRE_CURVATURE`] of its tightest turn, and the search's configuration.
+fn manoeuvre_search(scene: &Scene, settings: &SpliceSettings) -> (Scene, HybridAStarConfig) {
+    let config = HybridAStarConfig {
+        safety_margin: settings.manoeuvre_margin,
+        max_expansions: settings.max_expansions,
+        // One manoeuvre must not hold up the request: the expansions bound it, not the clock.
+        time_limit_s: 0.0,
+        refine_below: REFINE_BELOW,
+        // A manoeuvre of a few metres: a coarser holonomic grid than the planner's (0.05 m)
+        // is a quarter of the cost per join and guides the search as well.
+        heuristic_resolution: 0.1,
+        ..HybridAStarConfig::default()
+    };
+    // The manoeuvres keep below the car's tightest turn, so its pure pursuit has steering
+    // left to correct with where the car came out of a bend a little wide or started a
+    // reverse turn out of a corner late.
+    let mut gentle = scene.clone();
+    gentle.vehicle.max_steer = (MANOEUVRE_CURVATURE * scene.vehicle.max_steer.tan()).atan();
+    (gentle, config)
+}
+
 impl Splicer {
     /// A splicer for `scene`'s static map and vehicle.
     pub fn new(scene: &Scene, settings: SpliceSettings) -> Result<Self, HybridAStarError> {
-        let config = HybridAStarConfig {
-            safety_margin: settings.manoeuvre_margin,
-            max_expansions: settings.max_expansions,
-            // One manoeuvre must not hold up the request: the expansions bound it, not the clock.
-            time_limit_s: 0.0,
-            refine_below: REFINE_BELOW,
-            // A manoeuvre of a few metres: a coarser holonomic grid than the planner's (0.05 m)
-            // is a quarter of the cost per join and guides the search as well.
-            heuristic_resolution: 0.1,
-            ..HybridAStarConfig::default()
-        };
-        // The manoeuvres keep below the car's tightest turn, so its pure pursuit has steering
-        // left to correct with where the car came out of a bend a little wide or started a
-        // reverse turn out of a corner late.
-        let mut gentle = scene.clone();
-        gentle.vehicle.max_steer = (MANOEUVRE_CURVATURE * scene.vehicle.max_steer.tan()).atan();
+        let (gentle, config) = manoeuvre_search(scene, &settings);
         Ok(Self { astar: HybridAStar::new(&gentle, config)?, settings })
     }
 
@@ -565,23 +572,13 @@ mod tests {
         // The manoeuvre's search runs out of lattice from this start at once (every 0.15 m
         // primitive touches a wall); without the half-lattice retry there is no manoeuvre.
         let settings = SpliceSettings::default();
-        let gentle = {
-            let mut g = scene.clone();
-            g.vehicle.max_steer = (MANOEUVRE_CURVATURE * v.max_steer.tan()).atan();
-            g
-        };
-        let coarse = HybridAStarConfig {
-            safety_margin: settings.manoeuvre_margin,
-            max_expansions: settings.max_expansions,
-            time_limit_s: 0.0,
-            refine_below: 0,
-            heuristic_resolution: 0.1,
-            ..HybridAStarConfig::default()
-        };
+        let (gentle, refining) = manoeuvre_search(&scene, &settings);
+        assert_eq!(refining.refine_below, REFINE_BELOW);
+        let coarse = HybridAStarConfig { refine_below: 0, ..refining.clone() };
         let join = cand[(1..127).find(|&k| world.clearance(v, &cand[k], 0.051) >= 0.05 && k >= 12).unwrap()];
         let astar = HybridAStar::new(&gentle, coarse.clone()).unwrap();
         assert!(astar.for_goal(join).unwrap().plan(&cand[0]).is_err(), "the coarse lattice alone finds no way out");
-        let refined = HybridAStar::new(&gentle, HybridAStarConfig { refine_below: REFINE_BELOW, ..coarse }).unwrap();
+        let refined = HybridAStar::new(&gentle, refining).unwrap();
         assert!(refined.for_goal(join).unwrap().plan(&cand[0]).is_ok(), "the half lattice does");
 
         let splicer = Splicer::new(&scene, settings).unwrap();
