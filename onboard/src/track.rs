@@ -95,6 +95,9 @@ pub struct TrackReport {
     pub collision: Option<CollisionReport>,
     /// Minimum clearance over the run (m, capped).
     pub min_clearance_m: f64,
+    /// Clearance of the car standing at the trajectory's first pose, before it moves (m, capped):
+    /// `min_clearance_m` is never above it.
+    pub start_clearance_m: f64,
     /// Cross-track error of the true pose to the trajectory (m).
     pub tracking_error_m: ErrorStats,
     /// Sim time when the run ended (s).
@@ -159,6 +162,7 @@ pub fn run_tracking(scene: &Scene, traj: &Trajectory, opts: &TrackOptions) -> Re
         return Err(TrackError::Options(format!("the timeout must be a positive number of seconds, got {timeout}")));
     }
     let mut car = SimCar::new(scene, State::from_pose(first.pose(), 0.0), opts.sim)?;
+    let start_clearance = car.clearance();
     let mut pp = PurePursuit::new(traj.clone(), scene.vehicle.clone(), opts.pure_pursuit);
     tracing::debug!(
         scene = %scene.name,
@@ -218,6 +222,7 @@ pub fn run_tracking(scene: &Scene, traj: &Trajectory, opts: &TrackOptions) -> Re
         reached_goal,
         collision,
         min_clearance_m: car.min_clearance(),
+        start_clearance_m: start_clearance,
         tracking_error_m: ErrorStats { mean: if n > 0 { err_sum / n as f64 } else { 0.0 }, max: err_max },
         duration_s: car.time(),
         outcome,

@@ -242,10 +242,20 @@ fn picture(scene: &Scene, r: &RunReport, path: &std::path::Path) -> Result<(), D
     let plan = r.first_plan.clone().unwrap_or_else(|| executed.clone());
     let duration = executed.points.last().map_or(0.0, |p| p.t);
     let goal = scene.goal;
+    // Where the car stood before it moved (the run's first executed pose).
+    let start_clearance_m = match executed.points.first() {
+        Some(p) => {
+            let world = scene.static_world().map_err(|e| DemoError::Picture(e.to_string()))?;
+            let cap = SimConfig::default().clearance_cap;
+            rstp_proto::geometry::Obstacles::new(&world, &scene.obstacles).clearance(&scene.vehicle, &rstp_proto::Pose::new(p.x, p.y, p.yaw), p.t, cap)
+        }
+        None => r.min_clearance_m,
+    };
     let track = TrackReport {
         reached_goal: r.reached_goal,
         collision: r.collision.map(|c| rstp_onboard::track::CollisionReport { t: c[0], x: c[1], y: c[2] }),
         min_clearance_m: r.min_clearance_m,
+        start_clearance_m,
         tracking_error_m: ErrorStats::default(),
         duration_s: duration,
         outcome: if r.collision.is_some() { Outcome::Collision } else if r.reached_goal { Outcome::Finished } else { Outcome::Timeout },

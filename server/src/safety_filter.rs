@@ -70,7 +70,8 @@
 //! driven, before it is accepted, by the car's own controller: `rstp_onboard`'s pure pursuit in the
 //! simulated car (kinematic bicycle, steering-rate limit, 50 Hz, no noise), from rest at its first
 //! pose, against the map and the moving boxes at their times ([`tracking_check`]). A candidate whose
-//! tracked run comes closer than `m` to an obstacle, or that does not end within the car's goal
+//! tracked run comes closer than `m` to an obstacle (closer than it starts, where the car stands
+//! closer than `m` already: it cannot do better than where it is), or that does not end within the car's goal
 //! tolerances (0.15 m, 20 degrees, at rest: `rstp_onboard::track::TrackOptions`), is vetoed and the
 //! next least-cost candidate that passes the checks is tried, then the next batch. Diffusion samples are not exactly kinematically
 //! consistent (the heading and the motion disagree a little from pose to pose), and the car cuts and
@@ -725,8 +726,9 @@ where
 /// The tracking check of one candidate (see the module docs): `poses` (pose `j` at scene time
 /// `t0 + j dt`) as a timed trajectory, driven by `rstp_onboard`'s pure pursuit in the simulated car
 /// from rest at its first pose, against `scene`'s map and moving boxes (shifted so that the run's
-/// time 0 is scene time `t0`). `Err` says why it fails: a collision, a clearance below `margin`,
-/// or a trajectory the car cannot start.
+/// time 0 is scene time `t0`). `Err` says why it fails: a collision, a clearance below `margin`
+/// (below the start's own clearance, for a car that stands closer than `margin` to an obstacle),
+/// a run that ends off the goal, or a trajectory the car cannot start.
 pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64) -> Result<(), String> {
     use rstp_onboard::track::{run_tracking, TrackOptions};
     let traj = to_trajectory(poses, dt).map_err(|e| format!("not a trajectory: {e}"))?;
@@ -750,8 +752,16 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
     if let Some(c) = r.collision {
         return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
     }
-    if r.min_clearance_m < margin {
-        return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle (margin {margin} m)", r.min_clearance_m));
+    // A car that stands closer than the margin already cannot keep it: it may not come closer
+    // than it stands (the start is part of the run, so the run's minimum never exceeds it).
+    let required = margin.min(r.start_clearance_m);
+    if r.min_clearance_m < required {
+        let why = if required < margin {
+            format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
+        } else {
+            format!("margin {margin} m")
+        };
+        return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle ({why})", r.min_clearance_m));
     }
     // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
     // goal's heading, would leave the car short of it and the next request from about the same
@@ -1453,9 +1463,30 @@ mod tests {
         turned.goal.yaw = 30f64.to_radians();
         let e = tracking_check(&turned, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN).unwrap_err();
         assert!(e.contains("30 deg from the goal"), "{e}");
-        // A margin wider than the corridor's clearance is not met.
-        let e = tracking_check(&scene, 0.0, &poses, 0.1, 0.6).unwrap_err();
+        // A plan that drifts 0.2 m towards the corridor's south wall: with a margin between its
+        // start's clearance and its end's, the car starts clear of the margin and then comes
+        // closer than it: vetoed. With a margin wider than where the car stands, the car may not
+        // come closer than it stands (it cannot do better than where it is): the straight run
+        // passes, the drift does not.
+        let drift: Vec<Pose> = (0..31)
+            .map(|j| {
+                let f = j as f64 / 30.0;
+                let slope = -0.2 * (6.0 * f - 6.0 * f * f) / 1.5;
+                Pose::new(start.x + 0.05 * j as f64, start.y - 0.2 * (3.0 * f * f - 2.0 * f * f * f), slope.atan())
+            })
+            .collect();
+        let world = scene.static_world().unwrap();
+        let clear = |p: &Pose| Obstacles::new(&world, &[]).clearance(&scene.vehicle, p, 0.0, 2.0);
+        let (c0, c1) = (clear(&drift[0]), clear(&drift[30]));
+        assert!(c0 - c1 > 0.1, "{c0} {c1}");
+        let mut drifting = scene.clone();
+        drifting.goal = drift[30];
+        assert_eq!(tracking_check(&drifting, 0.0, &drift, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
+        let e = tracking_check(&drifting, 0.0, &drift, 0.1, 0.5 * (c0 + c1)).unwrap_err();
         assert!(e.contains("comes") && e.contains("margin"), "{e}");
+        let e = tracking_check(&drifting, 0.0, &drift, 0.1, 0.6).unwrap_err();
+        assert!(e.contains("comes") && e.contains("stands"), "{e}");
+        assert_eq!(tracking_check(&scene, 0.0, &poses, 0.1, 0.6), Ok(()));
         // A box that comes down from 3 m north between scene times 7 and 10 s and then stands on
         // the path: a plan made at t0 = 0 is driven long before; the same plan made at t0 = 9.5 s
         // meets it (the run's time 0 is the scene's t0).
@@ -1468,5 +1499,28 @@ mod tests {
         assert!(e.contains("collides") || e.contains("comes"), "{e}");
         // Not a trajectory: refused with the reason.
         assert!(tracking_check(&scene, 0.0, &poses[..1], 0.1, 0.0).unwrap_err().contains("not a trajectory"));
+    }
+
+    #[test]
+    fn a_car_standing_closer_than_the_margin_may_drive_away_but_not_closer() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut scene = rstp_proto::Scene::load(&root.join("scenes/cs1.toml")).unwrap();
+        scene.obstacles.clear();
+        // Table IV's second CS_1 start at heading 0: the front bumper's right corner stands 2 mm
+        // from the diagonal wall at (3.55, -0.14), inside the margin before the car moves.
+        let start = Pose::new(3.03, -0.07, 0.0);
+        let world = scene.static_world().unwrap();
+        let standing = Obstacles::new(&world, &[]).clearance(&scene.vehicle, &start, 0.0, 1.0);
+        assert!(standing > 0.0 && standing < 0.005, "{standing}");
+        // Backing straight out west, 0.4 m at 0.2 m/s, and standing there: the car only gets
+        // further from the wall, so the check passes although the run starts inside the margin.
+        let back: Vec<Pose> = (0..31).map(|j| Pose::new(start.x - 0.02 * j.min(20) as f64, start.y, 0.0)).collect();
+        scene.goal = back[30];
+        assert_eq!(tracking_check(&scene, 0.0, &back, 0.1, RSTP_TRACKING_MARGIN), Ok(()));
+        // Creeping forward, towards the wall: vetoed (it collides).
+        let on: Vec<Pose> = (0..21).map(|j| Pose::new(start.x + 0.01 * j.min(10) as f64, start.y, 0.0)).collect();
+        scene.goal = on[20];
+        let e = tracking_check(&scene, 0.0, &on, 0.1, RSTP_TRACKING_MARGIN).unwrap_err();
+        assert!(e.contains("collides") || e.contains("comes"), "{e}");
     }
 }
