@@ -99,12 +99,16 @@ def test_zero_weights_reduce_to_the_base_model(rule):
     zero = ddim_sample(base, [Term(cond, obs[0], 0.0), Term(cond, obs[1], 0.0)], x_T, start, goal, sched, rule=rule)
     assert torch.equal(alone, zero)
     # a conditional model used as its own base (mask 0): weights 0 == the masked model alone. Its call
-    # is batched with the term's, so compare one eps (float32 batch effects ~1e-6; the first DDIM step
-    # multiplies eps by c2 = sqrt(1/abar_99 - 1) ~ 1e3, so whole samples are not compared here)
+    # is batched with the term's, so compare one eps (the first DDIM step multiplies eps by
+    # c2 = sqrt(1/abar_99 - 1) ~ 1e3, so whole samples are not compared here). float32 batch effects
+    # (the convolutions pick other kernels for a batch of 6 than of 3) are ~1e-6 on some CPUs and
+    # 1.3e-5 on an AMD EPYC build machine (|eps| up to 1.8); a weight that is not 0 moves eps by ~3.
     time = torch.full((3,), 99, dtype=torch.int64)
     alone_c = composed_eps(inpaint(x_T, start, goal), time, cond, [], rule)
     zero_c = composed_eps(inpaint(x_T, start, goal), time, cond, [Term(cond, obs[0], 0.0)], rule)
-    assert torch.allclose(alone_c, zero_c, atol=1e-5)
+    one_c = composed_eps(inpaint(x_T, start, goal), time, cond, [Term(cond, obs[0], 1.0)], rule)
+    assert (alone_c - zero_c).abs().max() <= 1e-4
+    assert (alone_c - one_c).abs().max() > 0.1
     some = ddim_sample(base, [Term(cond, obs[0], 1.0)], x_T, start, goal, sched, rule=rule)
     assert not torch.allclose(alone, some)
 
