@@ -1476,7 +1476,7 @@ mod tests {
             })
             .collect();
         let world = scene.static_world().unwrap();
-        let clear = |p: &Pose| Obstacles::new(&world, &[]).clearance(&scene.vehicle, p, 0.0, 2.0);
+        let clear = |p: &Pose| world.clearance(&scene.vehicle, p, 2.0);
         let (c0, c1) = (clear(&drift[0]), clear(&drift[30]));
         assert!(c0 - c1 > 0.1, "{c0} {c1}");
         let mut drifting = scene.clone();
@@ -1510,7 +1510,7 @@ mod tests {
         // from the diagonal wall at (3.55, -0.14), inside the margin before the car moves.
         let start = Pose::new(3.03, -0.07, 0.0);
         let world = scene.static_world().unwrap();
-        let standing = Obstacles::new(&world, &[]).clearance(&scene.vehicle, &start, 0.0, 1.0);
+        let standing = world.clearance(&scene.vehicle, &start, 1.0);
         assert!(standing > 0.0 && standing < 0.005, "{standing}");
         // Backing straight out west, 0.4 m at 0.2 m/s, and standing there: the car only gets
         // further from the wall, so the check passes although the run starts inside the margin.
