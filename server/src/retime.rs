@@ -42,7 +42,10 @@
 //! turn north at the corridor's west end, where CS_1's box parks at 7.1 s. So a path that passes
 //! closer than `box_margin` to a box's resting place is first pushed clear of it by the clearance
 //! repair ([`crate::repair`], against the map and the boxes parked there, `rest_repair`), then
-//! retimed; if it cannot be pushed clear it is not retimed.
+//! retimed. A path that cannot be pushed clear is timed as it is (session 25): the programme
+//! knows when each box gets to its resting place, so a car that passes there before the box
+//! arrives keeps its time law (session 19 gave such a path up; in CS_3, whose three boxes all
+//! park on the car's routes, 101 of one failed start's 150 attempts ended there).
 //!
 //! **Timing slack.** The car never runs exactly on time (tracking lag, the plan's latency), and a
 //! time law that slips past the box by the margin at the planned instant is one a late car meets.
@@ -331,10 +334,13 @@ pub fn time_along(
         v[lo..=hi].copy_from_slice(&part);
         pushed = v;
         if blocked(&pushed) {
-            tracing::debug!("not retimed: the path keeps passing where a box stands at the end");
-            return None;
+            // Still the path itself: the programme below knows when each box gets to its resting
+            // place, so it finds the time laws that pass there before the box arrives.
+            tracing::debug!("the path keeps passing where a box stands at the end: timed to pass before it arrives");
+            poses
+        } else {
+            &pushed[..]
         }
-        &pushed[..]
     } else {
         poses
     };
@@ -534,7 +540,7 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rstp_proto::geometry::StaticWorld;
+    use rstp_proto::geometry::{footprint_box_clearance, StaticWorld};
     use rstp_proto::map::StaticMap;
 
 
@@ -728,6 +734,39 @@ mod tests {
         assert_eq!((r[0], r[r.len() - 1]), (poses[0], poses[poses.len() - 1]));
         let north = r.iter().map(|p| p.y).fold(f64::NEG_INFINITY, f64::max);
         assert!(north > 0.02 && north < 0.3, "pushed {north} m north");
+    }
+
+    #[test]
+    fn a_path_through_where_a_box_comes_to_rest_is_timed_to_pass_before_it_arrives() {
+        // A corridor 0.7 m wide with a side door at x = 4 m: a box comes in through the door from
+        // the south and parks across the corridor at t = 6 s, where no push can take the path
+        // round it. The car's candidate, 6 m east at 0.5 m/s, gets to the door at 8 s; a car that
+        // drives faster is past it before the box comes in (before session 25 such a path was
+        // given up: no push clears it).
+        let v = Vehicle::f1tenth();
+        let poses = straight(0.5, 120, 128);
+        let corridor = StaticMap {
+            polygons: vec![
+                vec![[-1.0, 0.35], [10.0, 0.35], [10.0, 1.0], [-1.0, 1.0]],
+                vec![[-1.0, -1.0], [3.6, -1.0], [3.6, -0.35], [-1.0, -0.35]],
+                vec![[4.4, -1.0], [10.0, -1.0], [10.0, -0.35], [4.4, -0.35]],
+            ],
+        };
+        let world = StaticWorld::new(&corridor).unwrap();
+        let boxes = [MovingBox { length: 0.6, width: 0.4, x: 4.0, y: -3.0, yaw: std::f64::consts::FRAC_PI_2, speed: 0.5, t_start: 0.0, t_end: 6.0 }];
+        let obs = Obstacles::new(&world, &boxes);
+        let s = RetimeSettings::default();
+        // The box at rest blocks the corridor: the path passes through it.
+        let rest = boxes[0].pose_at(100.0);
+        assert!(poses.iter().any(|p| footprint_box_clearance(&v, p, &rest, 0.6, 0.4) <= 0.0));
+        assert_eq!(least_box_clearance(&obs, &v, &poses), 0.0, "the candidate meets the box");
+        let r = retime(&poses, 0.0, &obs, &v, &limits(), &s).expect("pass before the box arrives");
+        let clear = least_box_clearance(&obs, &v, &r);
+        assert!(clear >= s.box_margin - 1e-9, "{clear}");
+        assert!(r.iter().all(|p| off_path(p, &poses) < 1e-9), "the path itself, not pushed");
+        // The car's rear axle is past the door and its footprint beyond the box when the box enters.
+        let j = r.iter().position(|p| p.x > 4.2 + v.rear_overhang + s.box_margin).expect("past the door");
+        assert!((j as f64) * 0.1 < 5.0, "past at {} s", j as f64 * 0.1);
     }
 
     #[test]
