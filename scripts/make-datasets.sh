@@ -6,6 +6,12 @@ cd "$(dirname "$0")/.."
 cargo build --release -p rstp-server
 bin=target/release/rstp-server
 $bin testsets --scene scenes/ss.toml --composed scenes/cs1.toml scenes/cs2.toml --seed 2026 --out data/test_sets
+# D_C3: the starts of D_A whose routes meet CS_3's three boxes (the same D_A, same selection rule).
+tmp=$(mktemp -d)
+$bin testsets --scene scenes/ss.toml --composed scenes/cs3.toml --seed 2026 --out "$tmp"
+cmp "$tmp/d_a.json" data/test_sets/d_a.json
+cp "$tmp/d_c.json" data/test_sets/d_c3.json
+rm -rf "$tmp"
 $bin datagen --scene scenes/ss.toml --mode static --count 10000 --seed 1 \
   --exclude data/test_sets/d_a.json --out data/demos/static --svg data/demos/static/sample.svg
 $bin datagen --scene scenes/ss.toml --mode dynamic --count 10000 --seed 2 \

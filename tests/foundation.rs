@@ -71,6 +71,45 @@ fn composed_scenes_have_the_papers_boxes() {
     }
 }
 
+#[test]
+fn the_three_box_scene_keeps_its_boxes_in_free_space_and_apart() {
+    // CS_3 (ours): a box in each of the bottom corridor, the right passage and the top region,
+    // none of them CS_1's or CS_2's; the planner composes one DyM term per box.
+    let s = rstp_proto::Scene::load(&scene("cs3.toml")).unwrap();
+    assert_eq!(s.name, "CS_3");
+    assert_eq!(s.obstacles.len(), 3);
+    let world = s.static_world().unwrap();
+    // CS_1's and CS_2's boxes: start and heading.
+    let paper = [(3.5, 1.2, std::f64::consts::PI), (3.5, 2.0, -2.741592653589793)];
+    for b in &s.obstacles {
+        assert_eq!((b.length, b.width), (0.6, 0.4), "the box size DyM was trained with");
+        let like = |&(x, y, yaw): &(f64, f64, f64)| {
+            (b.x - x).hypot(b.y - y) < 0.5 && rstp_proto::pose::wrap_angle(b.yaw - yaw).abs() < 0.5
+        };
+        assert!(!paper.iter().any(like), "{b:?} is like a paper box");
+        assert!(b.speed > 0.0 && b.t_end > b.t_start, "{b:?} must move");
+    }
+    for k in 0..=200 {
+        let t = 8.0 * k as f64 / 200.0;
+        let at: Vec<_> = s.obstacles.iter().map(|b| b.pose_at(t)).collect();
+        for (b, c) in s.obstacles.iter().zip(&at) {
+            assert!(world.box_clearance(c, b.length, b.width, 1.0) > 0.0, "box hits a wall at {c:?}, t = {t}");
+        }
+        // The boxes never touch each other: each lies within 0.361 m (half its diagonal) of its
+        // centre, so centres more than 0.75 m apart keep them apart.
+        for i in 0..at.len() {
+            for j in i + 1..at.len() {
+                let d = (at[i].x - at[j].x).hypot(at[i].y - at[j].y);
+                assert!(d > 0.75, "boxes {i} and {j} come {d:.2} m apart at t = {t}");
+            }
+        }
+    }
+    // The default start is in the bottom corridor, ahead of the bottom box.
+    let start = s.start.unwrap();
+    let b0 = s.obstacles[0].pose_at(0.0);
+    assert!(start.x > b0.x + 0.5 && (start.y - b0.y).abs() < 0.2, "{start:?}");
+}
+
 fn check_fails_with(body: &str, expected: &str) {
     let dir = tempfile::tempdir().unwrap();
     let p = write_scene(dir.path(), "bad.toml", body);

@@ -1304,8 +1304,15 @@ mod tests {
         let l = p.sampler.horizon();
         let x_last = pos.x + vx * (l - 1) as f64 * p.dt();
         assert!((comp.terms[0].cond[l - 1] - n.normalise(x_last, pos.y).0 as f32).abs() < 1e-6);
-        // static scene: the base alone
+        // static scene: the base alone; CS_3: one term per box, each on its own box
         assert!(p.composition(&scene("ss"), &s).unwrap().terms.is_empty());
+        let cs3 = scene("cs3");
+        let comp3 = p.composition(&cs3, &s).unwrap();
+        assert_eq!(comp3.terms.len(), 3);
+        for (term, b) in comp3.terms.iter().zip(&cs3.obstacles) {
+            assert_eq!(term.cond[0], n.normalise(b.x, b.y).0 as f32);
+            assert_eq!(term.weight, Weights::default().obstacle);
+        }
         // a base weight means nothing under the shared rule; under sum it is nu_base
         let w = Weights {
             base: 5.0,

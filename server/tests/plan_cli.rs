@@ -420,3 +420,36 @@ fn plan_cli_refuses_bad_starts_and_settings_with_exit_code_2() {
     assert_eq!(o.code, Some(2));
     assert!(o.stderr.contains("--rule"), "{}", o.stderr);
 }
+
+#[test]
+fn plan_cli_composes_one_term_per_box_and_keeps_clear_of_all_three_boxes_of_cs3() {
+    // The shipped models (models/stm, models/dym: one DyM trained with one box at a time),
+    // composed with one term per box of CS_3, none of whose three boxes it saw in training.
+    let cs3 = rstp_proto::Scene::load(&scene("cs3")).unwrap();
+    assert_eq!(cs3.obstacles.len(), 3);
+    let models = root().join("models");
+    let o = plan(&["--scene", scene("cs3").to_str().unwrap(), "--models", models.to_str().unwrap(), "--json", "--seed", "0"]);
+    let v = json(&o);
+    check_schema(&v);
+    assert_eq!(v["obstacle_terms"], 3);
+    assert_eq!(v["status"], "ok", "{}", v["rejections"]);
+    let traj = rstp_proto::Trajectory::from_json(&o.stdout).unwrap();
+    let start = cs3.start.unwrap();
+    let first = traj.points[0].pose();
+    assert!((first.x - start.x).abs() < 1e-4 && (first.y - start.y).abs() < 1e-4, "{first:?}");
+    let last = traj.points[traj.len() - 1].pose();
+    assert!((last.x - cs3.goal.x).hypot(last.y - cs3.goal.y) < 0.05, "ends at {last:?}");
+    // Every pose keeps clear of the map and of every box where that box is at the pose's time:
+    // at least the filter's clearance (the plan was chosen with J_safe finite).
+    let world = cs3.static_world().unwrap();
+    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs3.obstacles);
+    let mut closest = f64::INFINITY;
+    for p in &traj.points {
+        for b in &cs3.obstacles {
+            let c = b.pose_at(p.t);
+            closest = closest.min(rstp_proto::geometry::footprint_box_clearance(&cs3.vehicle, &p.pose(), &c, b.length, b.width));
+        }
+        assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
+    }
+    assert!(closest > 0.0, "closest approach to a box {closest} m");
+}
