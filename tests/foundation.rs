@@ -90,7 +90,7 @@ fn the_three_box_scene_keeps_its_boxes_in_free_space_and_apart() {
         assert!(b.speed > 0.0 && b.t_end > b.t_start, "{b:?} must move");
     }
     for k in 0..=200 {
-        let t = 8.0 * k as f64 / 200.0;
+        let t = 12.0 * k as f64 / 200.0;
         let at: Vec<_> = s.obstacles.iter().map(|b| b.pose_at(t)).collect();
         for (b, c) in s.obstacles.iter().zip(&at) {
             assert!(world.box_clearance(c, b.length, b.width, 1.0) > 0.0, "box hits a wall at {c:?}, t = {t}");

@@ -113,7 +113,8 @@ fn composed_scenes_reach_the_goal_with_the_rstp_planner() {
     // waiting at the start drives them on schedule against the box), and the server confirming
     // the tracked trajectory while it stays safe (a composed plan takes 0.35-1.3 s on two cores,
     // longer than the deadline: without confirmations the car drives stop-and-go).
-    for s in ["ss.toml", "cs1.toml", "cs2.toml"] {
+    // CS_3 composes three terms, one per box, none of which DyM saw in training.
+    for s in ["ss.toml", "cs1.toml", "cs2.toml", "cs3.toml"] {
         let m = Mosquitto::start();
         let args: Vec<String> =
             ["serve", "--broker", &m.url(), "--scene", &scene(s).display().to_string(), "--planner", "rstp"].iter().map(|s| s.to_string()).collect();
