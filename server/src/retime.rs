@@ -45,7 +45,8 @@
 //! retimed. A path that cannot be pushed clear is timed as it is (session 25): the programme
 //! knows when each box gets to its resting place, so a car that passes there before the box
 //! arrives keeps its time law (session 19 gave such a path up; in CS_3, whose three boxes all
-//! park on the car's routes, 101 of one failed start's 150 attempts ended there).
+//! park on the car's routes, 101 of the 143 logged retimings and splices of one failed start ended
+//! there).
 //!
 //! **Timing slack.** The car never runs exactly on time (tracking lag, the plan's latency), and a
 //! time law that slips past the box by the margin at the planned instant is one a late car meets.
@@ -68,6 +69,11 @@
 //! retimings; C.T mean 0.61 -> 0.65 s / 0.55 -> 0.48 s (fewer requests draw all five batches).
 //! Closed loop (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach
 //! the goal without a collision.
+//!
+//! Session 25, timing a path that no push clears (`rstp-server eval --scene scenes/cs3.toml --starts
+//! data/test_sets/d_c3.json --planner rstp --tracker pure-pursuit --seed 0`, idle 2-core machine):
+//! CS_3's failures 25 -> **5** of 79, C.T mean 2.61 -> 2.01 s, no tracked collision; CS_1 and CS_2
+//! keep their 4 and 2 failures (D_C), none newly failing.
 //!
 //! Tried on the way (same command): retiming every sample and fit of every batch (eager) instead of
 //! only the rejected batches gave the same failure counts, but on CS_2's own start the filter then
