@@ -1,5 +1,6 @@
 //! Benchmark of one full RSTP planning call (issue 5, item 7): 8 candidates, 8 DDIM steps, the
-//! safety filter, on the checked-in models — SS with StM alone, CS_1 with StM + one DyM term — for
+//! safety filter, on the checked-in models — SS with StM alone, CS_1 with StM + one DyM term, CS_3
+//! with StM + three DyM terms (one per box) — for
 //! 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`), so
 //! the figure is the paper's "one planning cycle" whether the filter accepts or not.
 //!
@@ -23,7 +24,7 @@ fn bench(c: &mut Criterion) {
         let mut planner = RstpPlanner::load(&paths, &opts, DdimConfig::default()).expect("load models");
         let mut g = c.benchmark_group(format!("plan_8x8_sessions{sessions}"));
         g.sample_size(10);
-        for (name, file) in [("ss_stm", "scenes/ss.toml"), ("cs1_stm+dym", "scenes/cs1.toml")] {
+        for (name, file) in [("ss_stm", "scenes/ss.toml"), ("cs1_stm+dym", "scenes/cs1.toml"), ("cs3_stm+3dym", "scenes/cs3.toml")] {
             let scene = Scene::load(&root.join(file)).expect("scene");
             let start = scene.start.expect("scene start");
             let mut filter = SafetyFilterSettings::paper(&scene.vehicle);
