@@ -770,7 +770,7 @@ mod tests {
         let clear = least_box_clearance(&obs, &v, &r);
         assert!(clear >= s.box_margin - 1e-9, "{clear}");
         assert!(r.iter().all(|p| off_path(p, &poses) < 1e-9), "the path itself, not pushed");
-        // The car's rear axle is past the door and its footprint beyond the box when the box enters.
+        // The car's footprint is past the door, by the margin, before the box comes in (5.0 s).
         let j = r.iter().position(|p| p.x > 4.2 + v.rear_overhang + s.box_margin).expect("past the door");
         assert!((j as f64) * 0.1 < 5.0, "past at {} s", j as f64 * 0.1);
     }

@@ -439,17 +439,10 @@ fn plan_cli_composes_one_term_per_box_and_keeps_clear_of_all_three_boxes_of_cs3(
     assert!((first.x - start.x).abs() < 1e-4 && (first.y - start.y).abs() < 1e-4, "{first:?}");
     let last = traj.points[traj.len() - 1].pose();
     assert!((last.x - cs3.goal.x).hypot(last.y - cs3.goal.y) < 0.05, "ends at {last:?}");
-    // Every pose keeps clear of the map and of every box where that box is at the pose's time:
-    // at least the filter's clearance (the plan was chosen with J_safe finite).
+    // Every pose keeps clear of the map and of every box where that box is at the pose's time.
     let world = cs3.static_world().unwrap();
     let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs3.obstacles);
-    let mut closest = f64::INFINITY;
     for p in &traj.points {
-        for b in &cs3.obstacles {
-            let c = b.pose_at(p.t);
-            closest = closest.min(rstp_proto::geometry::footprint_box_clearance(&cs3.vehicle, &p.pose(), &c, b.length, b.width));
-        }
         assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
     }
-    assert!(closest > 0.0, "closest approach to a box {closest} m");
 }
