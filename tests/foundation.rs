@@ -79,18 +79,20 @@ fn the_three_box_scene_keeps_its_boxes_in_free_space_and_apart() {
     assert_eq!(s.name, "CS_3");
     assert_eq!(s.obstacles.len(), 3);
     let world = s.static_world().unwrap();
-    // CS_1's and CS_2's boxes: start and heading.
-    let paper = [(3.5, 1.2, std::f64::consts::PI), (3.5, 2.0, -2.741592653589793)];
+    // CS_1's and CS_2's boxes, as their scene files have them.
+    let paper: Vec<rstp_proto::MovingBox> =
+        ["cs1.toml", "cs2.toml"].iter().map(|f| rstp_proto::Scene::load(&scene(f)).unwrap().obstacles[0]).collect();
     for b in &s.obstacles {
         assert_eq!((b.length, b.width), (0.6, 0.4), "the box size DyM was trained with");
-        let like = |&(x, y, yaw): &(f64, f64, f64)| {
-            (b.x - x).hypot(b.y - y) < 0.5 && rstp_proto::pose::wrap_angle(b.yaw - yaw).abs() < 0.5
+        let like = |p: &rstp_proto::MovingBox| {
+            (b.x - p.x).hypot(b.y - p.y) < 0.5 && rstp_proto::pose::wrap_angle(b.yaw - p.yaw).abs() < 0.5
         };
         assert!(!paper.iter().any(like), "{b:?} is like a paper box");
         assert!(b.speed > 0.0 && b.t_end > b.t_start, "{b:?} must move");
     }
+    let t_end = s.obstacles_end_time();
     for k in 0..=200 {
-        let t = 12.0 * k as f64 / 200.0;
+        let t = t_end * k as f64 / 200.0;
         let at: Vec<_> = s.obstacles.iter().map(|b| b.pose_at(t)).collect();
         for (b, c) in s.obstacles.iter().zip(&at) {
             assert!(world.box_clearance(c, b.length, b.width, 1.0) > 0.0, "box hits a wall at {c:?}, t = {t}");
