@@ -28,9 +28,12 @@ use sha2::{Digest, Sha256};
 
 /// The manifest format this loader reads.
 pub const BUNDLE_FORMAT: &str = "rstp-model-bundle/1";
-/// Where `scripts/install-deps.sh` puts the onnxruntime wheel, relative to the repository root.
-pub const VENV_ORT_DIR: &str = ".venv/lib/python3.11/site-packages/onnxruntime/capi";
-/// The library file name inside [`VENV_ORT_DIR`].
+/// Where `scripts/install-deps.sh` (or `scripts/demo.sh`) puts the onnxruntime wheel, relative to
+/// the repository root: `.venv/lib/<python3.N>/site-packages/onnxruntime/capi`, whatever the
+/// machine's Python 3 minor version (Debian 12 has 3.11, Debian 13 has 3.13).
+pub const VENV_ORT_SUBDIR: &str = "site-packages/onnxruntime/capi";
+/// The library file name inside the wheel (`scripts/requirements-learn.txt` pins onnxruntime 1.32.0,
+/// the API version `ort` 2.0.0-rc.15 is built against).
 pub const VENV_ORT_LIB: &str = "libonnxruntime.so.1.32.0";
 
 /// Errors of loading and running a model bundle.
@@ -454,10 +457,28 @@ pub fn ort_library_candidates() -> Vec<PathBuf> {
     if let Ok(cwd) = std::env::current_dir() {
         roots.extend(cwd.ancestors().map(Path::to_path_buf));
     }
-    roots
-        .into_iter()
-        .map(|r| r.join(VENV_ORT_DIR).join(VENV_ORT_LIB))
-        .collect()
+    roots.iter().flat_map(|r| venv_ort_libraries(r)).collect()
+}
+
+/// The onnxruntime wheel's library in `root/.venv`, one path per `lib/python3*` folder there (the
+/// venv's Python minor version is the machine's), or the Python 3.11 path when there is no venv yet,
+/// so that the error message names where the library is expected.
+pub fn venv_ort_libraries(root: &Path) -> Vec<PathBuf> {
+    let lib = root.join(".venv").join("lib");
+    let mut found: Vec<PathBuf> = std::fs::read_dir(&lib)
+        .map(|entries| {
+            entries
+                .filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with("python3"))
+                .map(|e| e.path().join(VENV_ORT_SUBDIR).join(VENV_ORT_LIB))
+                .collect()
+        })
+        .unwrap_or_default();
+    found.sort();
+    if found.is_empty() {
+        found.push(lib.join("python3.11").join(VENV_ORT_SUBDIR).join(VENV_ORT_LIB));
+    }
+    found
 }
 
 static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
@@ -907,6 +928,34 @@ pub(crate) mod tests {
             Ok(_) => panic!("{} loaded but should be refused", p.display()),
             Err(e) => e.to_string(),
         }
+    }
+
+    #[test]
+    fn the_runtime_library_is_found_in_a_venv_of_any_python_3_minor_version() {
+        let root = tempfile::tempdir().unwrap();
+        // No venv yet: the expected place is named (for the error message), and it does not exist.
+        let none = venv_ort_libraries(root.path());
+        assert_eq!(none.len(), 1);
+        assert!(!none[0].exists());
+        // A Debian 13 venv (Python 3.13) with the wheel installed: that library is the candidate.
+        let capi = root.path().join(".venv/lib/python3.13").join(VENV_ORT_SUBDIR);
+        std::fs::create_dir_all(&capi).unwrap();
+        std::fs::write(capi.join(VENV_ORT_LIB), b"").unwrap();
+        std::fs::create_dir_all(root.path().join(".venv/lib/pkgconfig")).unwrap();
+        let found = venv_ort_libraries(root.path());
+        assert_eq!(found, vec![capi.join(VENV_ORT_LIB)]);
+        assert!(found[0].exists());
+    }
+
+    #[test]
+    fn the_library_name_looked_for_is_the_version_the_scripts_install() {
+        let req = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/requirements-learn.txt");
+        let text = std::fs::read_to_string(&req).unwrap();
+        let pin = text
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("onnxruntime=="))
+            .expect("requirements-learn.txt pins onnxruntime");
+        assert_eq!(VENV_ORT_LIB, format!("libonnxruntime.so.{pin}"));
     }
 
     #[test]
