@@ -490,7 +490,7 @@ pub fn environment() -> Result<&'static Environment, EnergyError> {
         let cands = ort_library_candidates();
         let lib = cands.iter().find(|p| p.exists()).cloned().ok_or_else(|| {
             format!(
-                "libonnxruntime not found (set ORT_DYLIB_PATH or run scripts/install-deps.sh); looked at {}",
+                "libonnxruntime not found (run scripts/demo.sh or scripts/install-deps.sh, which install the pinned onnxruntime wheel into .venv, or set ORT_DYLIB_PATH to a libonnxruntime.so.1.32.0); looked at {}",
                 cands.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
             )
         })?;

@@ -25,10 +25,15 @@ struct Out {
 }
 
 fn plan(args: &[&str]) -> Out {
+    plan_env(args, &[])
+}
+
+fn plan_env(args: &[&str], env: &[(&str, &str)]) -> Out {
     let o = Command::new(env!("CARGO_BIN_EXE_rstp-server"))
         .arg("plan")
         .args(args)
         .env("RUST_LOG", "warn")
+        .envs(env.iter().copied())
         .output()
         .expect("run rstp-server");
     Out {
@@ -299,6 +304,26 @@ fn plan_cli_refuses_a_corrupt_model_with_the_loaders_message() {
         o.stderr.contains("stm_fixture.onnx")
             && o.stderr.contains("sha256")
             && o.stderr.contains("corrupt"),
+        "{}",
+        o.stderr
+    );
+}
+
+#[test]
+fn plan_cli_without_the_runtime_library_says_where_it_looked_and_how_to_install_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = dir.path().join("libonnxruntime.so.1.32.0");
+    let stm = fixture("stm_fixture.manifest.json");
+    let o = plan_env(
+        &["--scene", scene("ss").to_str().unwrap(), "--base", stm.to_str().unwrap(), "--json"],
+        &[("ORT_DYLIB_PATH", lib.to_str().unwrap())],
+    );
+    assert_eq!(o.code, Some(2));
+    assert!(o.stdout.is_empty(), "no plan: {}", o.stdout);
+    assert!(
+        o.stderr.contains("libonnxruntime not found")
+            && o.stderr.contains(lib.to_str().unwrap())
+            && o.stderr.contains("scripts/demo.sh"),
         "{}",
         o.stderr
     );
