@@ -4,7 +4,8 @@
 #     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests);
 #   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
 #     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root).
-# Later parts add the ONNX Runtime library here.
+# The ONNX Runtime library that the server loads is the onnxruntime wheel's (pinned in
+# scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
