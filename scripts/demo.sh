@@ -16,9 +16,8 @@ pin=$(grep -E '^onnxruntime==' scripts/requirements-learn.txt)
 if [ -z "${ORT_DYLIB_PATH:-}" ] \
   && ! ls .venv/lib/python3*/site-packages/onnxruntime/capi/"libonnxruntime.so.${pin#onnxruntime==}" >/dev/null 2>&1; then
   echo "demo: installing the ONNX Runtime library ($pin wheel) into .venv"
-  if [ ! -x .venv/bin/python ]; then
-    python3 -m venv .venv
-  fi
+  source scripts/venv.sh
+  ensure_venv
   .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir "$pin"
 fi
 exec cargo run --release -p rstp-server -- demo "${args[@]}"

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything the demo and the tests need on a fresh machine (idempotent):
-#   * the Python virtual environment in .venv with CasADi (the MPC cross-check against IPOPT) and
+#   * the Python virtual environment in .venv (scripts/venv.sh: with apt-get's python3-venv where
+#     Debian's python3 cannot make one) with CasADi (the MPC cross-check against IPOPT) and
 #     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests);
 #   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
 #     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root).
@@ -8,9 +9,8 @@
 # scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ ! -x .venv/bin/python ]; then
-  python3 -m venv .venv
-fi
+source scripts/venv.sh
+ensure_venv
 # --no-cache-dir: PyTorch's CUDA wheels are about 3 GB; pip's HTTP cache would hold a second copy
 # (and a third while it writes it), which once filled a CI machine's disk.
 for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt; do
