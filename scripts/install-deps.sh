@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything the demo and the tests need on a fresh machine (idempotent):
-#   * the Python virtual environment in .venv (scripts/venv.sh: with apt-get's python3-venv where
+#   * the Python virtual environment in .venv (scripts/setup-common.sh: with apt-get's python3-venv where
 #     Debian's python3 cannot make one) with CasADi (the MPC cross-check against IPOPT) and
 #     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests);
 #   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
@@ -9,7 +9,7 @@
 # scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/venv.sh
+source scripts/setup-common.sh
 ensure_venv
 # --no-cache-dir: PyTorch's CUDA wheels are about 3 GB; pip's HTTP cache would hold a second copy
 # (and a third while it writes it), which once filled a CI machine's disk.
@@ -20,11 +20,6 @@ for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt
 done
 if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
   echo "install-deps: installing mosquitto (apt-get)"
-  SUDO=""
-  if [ "$(id -u)" -ne 0 ]; then
-    SUDO="sudo"
-  fi
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mosquitto
+  apt_install mosquitto
 fi
 echo "install-deps: ok"

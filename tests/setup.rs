@@ -1,7 +1,7 @@
-//! The set-up scripts' venv step (`scripts/venv.sh`, used by `scripts/install-deps.sh` and
-//! `scripts/demo.sh`) on a fresh Debian machine, whose python3 cannot make a virtual environment
-//! until apt-get installs python3-venv. `python3`, `apt-get` and `sudo` are stand-ins on PATH that
-//! record their calls; the script itself is the real one.
+//! The set-up scripts' venv step (`ensure_venv` of `scripts/setup-common.sh`, used by
+//! `scripts/install-deps.sh` and `scripts/demo.sh`) on a fresh Debian machine, whose python3 cannot
+//! make a virtual environment until apt-get installs python3-venv. `python3`, `apt-get` and `sudo`
+//! are stand-ins on PATH that record their calls; the script itself is the real one.
 
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
@@ -56,7 +56,7 @@ fn stand_ins(dir: &Path, venv_works: bool) -> PathBuf {
 }
 
 fn ensure_venv(work: &Path, bin: &Path) -> std::process::Output {
-    let script = repo().join("scripts/venv.sh");
+    let script = repo().join("scripts/setup-common.sh");
     let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default());
     Command::new("bash")
         .arg("-c")
