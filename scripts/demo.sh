@@ -14,10 +14,13 @@ if [ ${#args[@]} -eq 0 ]; then
 fi
 if [ -z "${ORT_DYLIB_PATH:-}" ]; then
   # pip leaves an installed wheel as it is (no download), so only a fresh machine pays for this.
-  echo "demo: the ONNX Runtime library (the pinned onnxruntime wheel in .venv)"
-  source scripts/setup-common.sh
-  ensure_venv
-  .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir \
-    "$(grep -E '^onnxruntime==' scripts/requirements-learn.txt)"
+  # Set-up messages go to stderr: stdout is the demo's (its --json object).
+  {
+    echo "demo: the ONNX Runtime library (the pinned onnxruntime wheel in .venv)"
+    source scripts/setup-common.sh
+    ensure_venv
+    .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir \
+      "$(grep -E '^onnxruntime==' scripts/requirements-learn.txt)"
+  } >&2
 fi
 exec cargo run --release -p rstp-server -- demo "${args[@]}"
