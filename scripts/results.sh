@@ -53,9 +53,9 @@ if [ "$LEARNED_ONLY" = 1 ]; then
   fi
 fi
 if [ "$QUICK" = 1 ]; then
-  DA_LIMIT=(--limit 100); DC_LIMIT=(--limit 20); MODE="quick (seeded subset: 100 of 1045 D_A starts, 20 of 79 D_C starts, seed $SEED)"
+  DA_LIMIT=(--limit 100); DC_LIMIT=(--limit 20); MODE="quick (seeded subset: 100 of 1045 D_A starts, 20 of 79 D_C and of 79 D_C3 starts, seed $SEED)"
 else
-  DA_LIMIT=(); DC_LIMIT=(); MODE="full (all 1045 D_A starts, all 79 D_C starts)"
+  DA_LIMIT=(); DC_LIMIT=(); MODE="full (all 1045 D_A starts, all 79 D_C starts, all 79 D_C3 starts)"
 fi
 OMPL_BUDGET=${OMPL_BUDGET:-1.0}
 OUT=out/results
@@ -154,7 +154,14 @@ cs3_eval hybrid-astar hybrid-astar
 echo "== figures" >&2
 fig_planners=$(IFS=,; echo "${PLANNERS[*]}")
 csvs=(); for p in "${PLANNERS[@]}"; do csvs+=(--csv "$OUT/mpc_$p.csv"); done
-"$BIN" tables figures --out "$FIG" --planners "$fig_planners" --ompl-budget "$OMPL_BUDGET" "${csvs[@]}" > "$OUT/figures.txt"
+DIFFUSER=${DIFFUSER:-}
+if [ -z "$DIFFUSER" ]; then
+  for f in models/diffuser/diffuser.manifest.json models/diffuser.manifest.json; do
+    if [ -f "$f" ]; then DIFFUSER="$f"; break; fi
+  done
+fi
+fig_extra=(); if [ -n "$DIFFUSER" ]; then fig_extra=(--diffuser "$DIFFUSER"); fi
+"$BIN" tables figures --out "$FIG" --planners "$fig_planners" --ompl-budget "$OMPL_BUDGET" "${csvs[@]}" "${fig_extra[@]}" > "$OUT/figures.txt"
 if [ "$LEARNED_ONLY" = 1 ]; then
   { echo "LEARNED_TIME=$LEARNED_TIME"; echo "LEARNED_COMMIT=$LEARNED_COMMIT"; echo "LEARNED_ELAPSED=$SECONDS"
     echo "MODELS_NOTE=$(printf '%q' "$(models_note)")"; } >> "$OUT/run.env"

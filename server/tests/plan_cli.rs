@@ -471,3 +471,33 @@ fn plan_cli_composes_one_term_per_box_and_keeps_clear_of_all_three_boxes_of_cs3(
         assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
     }
 }
+
+#[test]
+fn tables_figures_draws_the_diffuser_baseline_when_given_its_bundle() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_rstp-server"))
+            .args(["tables", "figures", "--out"])
+            .arg(dir.path())
+            .arg("--scene")
+            .arg(scene("ss"))
+            .args(["--planners", "hybrid-astar,diffuser", "--models"])
+            .arg(dir.path().join("no-models"))
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .output()
+            .expect("run rstp-server");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    // Without the bundle the figure says why the Diffuser is missing ...
+    let without = run(&[]);
+    assert!(without.contains("Diffuser: not available"), "{without}");
+    // ... with it (the checked-in plain model), the Diffuser's trajectory is drawn.
+    let bundle = root().join("models/diffuser/diffuser.manifest.json");
+    let with = run(&["--diffuser", &bundle.display().to_string()]);
+    assert!(!with.contains("not available"), "{with}");
+    assert!(with.contains("Diffuser: ") && with.contains("s planning"), "{with}");
+    let svg = std::fs::read_to_string(dir.path().join("trajectories_SS.svg")).expect("figure written");
+    assert!(svg.contains("Diffuser"), "the figure's legend names the Diffuser");
+}

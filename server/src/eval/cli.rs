@@ -303,6 +303,9 @@ pub struct FiguresArgs {
     pub ompl_budget: f64,
     #[command(flatten)]
     pub models: ModelArgs,
+    /// The plain Diffuser's bundle (for `diffuser` in --planners).
+    #[arg(long)]
+    pub diffuser: Option<PathBuf>,
 }
 
 /// `rstp-server tables ...`.
@@ -432,6 +435,7 @@ fn figures_cli(a: &FiguresArgs) -> Result<String, EvalError> {
     let mut cfg = EvalConfig::new(PlannerName::HybridAStar, Tracker::Mpc);
     cfg.ompl.time_budget_s = a.ompl_budget;
     cfg.models.rstp = models.clone();
+    cfg.models.diffuser = a.diffuser.clone();
     let planners = a.planners.iter().map(|p| p.parse::<PlannerName>()).collect::<Result<Vec<_>, _>>()?;
     let (pic, n) = trajectories_figure(&scene, &start, &cfg, &planners)?;
     let path = a.out.join(format!("trajectories_{}.svg", scene.name));
