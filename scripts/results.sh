@@ -61,6 +61,11 @@ OMPL_BUDGET=${OMPL_BUDGET:-1.0}
 OUT=out/results
 FIG=docs/figures
 mkdir -p "$OUT" "$FIG"
+# The plain Diffuser's bundle, for its Table II rows and the trajectories figure (none: both left out).
+DIFFUSER=""
+for f in models/diffuser/diffuser.manifest.json models/diffuser.manifest.json; do
+  if [ -f "$f" ]; then DIFFUSER="$f"; break; fi
+done
 # The run uses a copy of the binary, so that rebuilding target/ while it runs (hours in full mode)
 # cannot change the planner half-way through; the commit recorded is the one it was built from.
 build_bin() {
@@ -89,10 +94,6 @@ SECONDS=0
 
 HAVE_MODELS=0
 if [ -f models/stm/stm.manifest.json ] || [ -f models/stm.manifest.json ]; then HAVE_MODELS=1; fi
-DIFFUSER=""
-for f in models/diffuser/diffuser.manifest.json models/diffuser.manifest.json; do
-  if [ -f "$f" ]; then DIFFUSER="$f"; break; fi
-done
 HAVE_OMPL=0
 if .venv/bin/python -c "import os, ompl.base; os._exit(0)" 2>/dev/null; then HAVE_OMPL=1; fi
 
@@ -154,12 +155,6 @@ cs3_eval hybrid-astar hybrid-astar
 echo "== figures" >&2
 fig_planners=$(IFS=,; echo "${PLANNERS[*]}")
 csvs=(); for p in "${PLANNERS[@]}"; do csvs+=(--csv "$OUT/mpc_$p.csv"); done
-DIFFUSER=${DIFFUSER:-}
-if [ -z "$DIFFUSER" ]; then
-  for f in models/diffuser/diffuser.manifest.json models/diffuser.manifest.json; do
-    if [ -f "$f" ]; then DIFFUSER="$f"; break; fi
-  done
-fi
 fig_extra=(); if [ -n "$DIFFUSER" ]; then fig_extra=(--diffuser "$DIFFUSER"); fi
 "$BIN" tables figures --out "$FIG" --planners "$fig_planners" --ompl-budget "$OMPL_BUDGET" "${csvs[@]}" "${fig_extra[@]}" > "$OUT/figures.txt"
 if [ "$LEARNED_ONLY" = 1 ]; then
