@@ -29,8 +29,12 @@ fn plan(args: &[&str]) -> Out {
 }
 
 fn plan_env(args: &[&str], env: &[(&str, &str)]) -> Out {
+    server(&[&["plan"], args].concat(), env)
+}
+
+/// `rstp-server ARGS` with extra environment variables.
+fn server(args: &[&str], env: &[(&str, &str)]) -> Out {
     let o = Command::new(env!("CARGO_BIN_EXE_rstp-server"))
-        .arg("plan")
         .args(args)
         .env("RUST_LOG", "warn")
         .envs(env.iter().copied())
@@ -475,20 +479,16 @@ fn plan_cli_composes_one_term_per_box_and_keeps_clear_of_all_three_boxes_of_cs3(
 #[test]
 fn tables_figures_draws_the_diffuser_baseline_when_given_its_bundle() {
     let dir = tempfile::tempdir().expect("tempdir");
+    let (out, ss, no_models) = (
+        dir.path().display().to_string(),
+        scene("ss").display().to_string(),
+        dir.path().join("no-models").display().to_string(),
+    );
     let run = |extra: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_rstp-server"))
-            .args(["tables", "figures", "--out"])
-            .arg(dir.path())
-            .arg("--scene")
-            .arg(scene("ss"))
-            .args(["--planners", "hybrid-astar,diffuser", "--models"])
-            .arg(dir.path().join("no-models"))
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .output()
-            .expect("run rstp-server");
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        String::from_utf8_lossy(&o.stdout).to_string()
+        let args = ["tables", "figures", "--out", &out, "--scene", &ss, "--planners", "hybrid-astar,diffuser", "--models", &no_models];
+        let o = server(&[&args[..], extra].concat(), &[]);
+        assert_eq!(o.code, Some(0), "{}", o.stderr);
+        o.stdout
     };
     // Without the bundle the figure says why the Diffuser is missing ...
     let without = run(&[]);
