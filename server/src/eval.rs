@@ -310,6 +310,8 @@ pub struct StartRecord {
     pub plan_from_retime: bool,
     /// The plan is a start splice of a sample or fit (RSTP, `crate::splice`).
     pub plan_from_splice: bool,
+    /// The plan begins with an escape from a moving box's way (RSTP, `crate::escape`).
+    pub plan_from_escape: bool,
     /// When a moving box first touches the car standing at its start (s after the plan's start,
     /// [`box_reaches_standing`]; NaN when none ever does): how long a start in a box's way has
     /// to get out of it, whatever the planner.
@@ -372,6 +374,9 @@ pub struct Summary {
     pub plans_from_retimes: usize,
     /// Planned starts whose plan is a start splice (RSTP).
     pub plans_from_splices: usize,
+    /// Planned starts whose plan begins with an escape from a moving box's way (RSTP).
+    #[serde(default)]
+    pub plans_from_escapes: usize,
     /// Failed starts that a moving box reaches while the car stands there, and the times (s)
     /// at which it does, soonest first ([`StartRecord::box_reaches_start_s`]).
     #[serde(default)]
@@ -424,21 +429,13 @@ struct Planned {
 }
 
 /// Step (s) of the scan of [`box_reaches_standing`].
-pub const BOX_REACH_STEP_S: f64 = 0.01;
+pub const BOX_REACH_STEP_S: f64 = crate::escape::STANDING_SCAN_S;
 
 /// The first time (s, a multiple of [`BOX_REACH_STEP_S`] from scene time 0) at which one of
 /// `scene`'s moving boxes touches the footprint of the car standing at `pose`, scanned until the
-/// last box has come to rest; `None` when none ever does.
+/// last box has come to rest; `None` when none ever does ([`crate::escape::standing_threat`]).
 pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> Option<f64> {
-    let obstacles = Obstacles::new(world, &scene.obstacles);
-    let t_end = scene.obstacles.iter().map(|b| b.t_end).fold(0.0_f64, f64::max);
-    if scene.obstacles.is_empty() || !t_end.is_finite() || !pose.is_finite() {
-        return None;
-    }
-    let steps = (t_end / BOX_REACH_STEP_S).ceil() as usize;
-    (0..=steps)
-        .map(|i| i as f64 * BOX_REACH_STEP_S)
-        .find(|&t| obstacles.box_clearance(&scene.vehicle, pose, t, 1e-3) <= 0.0)
+    crate::escape::standing_threat(&Obstacles::new(world, &scene.obstacles), &scene.vehicle, pose, 0.0, 0.0)
 }
 
 fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start) -> Planned {
@@ -471,6 +468,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         plan_from_fit: out.stats.get("chosen_fit").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_retime: out.stats.get("chosen_retime").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_splice: out.stats.get("chosen_splice").and_then(|v| v.as_bool()).unwrap_or(false),
+        plan_from_escape: out.stats.get("escape").is_some_and(|v| !v.is_null()),
         box_reaches_start_s: box_reaches_standing(scene, world, &start.pose).unwrap_or(f64::NAN),
         batch_rejections: out
             .stats
@@ -651,6 +649,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         plans_from_fits: records.iter().filter(|r| r.planned && r.plan_from_fit).count(),
         plans_from_retimes: records.iter().filter(|r| r.planned && r.plan_from_retime).count(),
         plans_from_splices: records.iter().filter(|r| r.planned && r.plan_from_splice).count(),
+        plans_from_escapes: records.iter().filter(|r| r.planned && r.plan_from_escape).count(),
         failures_box_reaches_start_s,
         seed: cfg.seed,
         limit,
@@ -682,12 +681,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
          reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,\
-         box_reaches_start_s\n",
+         box_reaches_start_s,plan_from_escape\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -714,6 +713,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             r.plan_from_retime,
             r.plan_from_splice,
             num(r.box_reaches_start_s),
+            r.plan_from_escape,
         );
     }
     out
@@ -789,6 +789,14 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
     }
     if s.plans_from_splices > 0 {
         let _ = writeln!(out, "\nPlans that are a start splice of a sample or fit: {} of {}.", s.plans_from_splices, s.n - s.failures);
+    }
+    if s.plans_from_escapes > 0 {
+        let _ = writeln!(
+            out,
+            "\nPlans that begin with an escape from a moving box's way: {} of {}.",
+            s.plans_from_escapes,
+            s.n - s.failures
+        );
     }
     if !s.failures_box_reaches_start_s.is_empty() {
         let times: Vec<String> = s.failures_box_reaches_start_s.iter().map(|t| format!("{t:.2}")).collect();
@@ -936,7 +944,7 @@ mod tests {
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
             assert!(
-                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s"),
+                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape"),
                 "{header}"
             );
             // SS has no moving box: no start is in one's way.

@@ -22,6 +22,7 @@ pub mod settle;
 pub mod kinematic_fit;
 pub mod retime;
 pub mod splice;
+pub mod escape;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

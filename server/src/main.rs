@@ -133,6 +133,10 @@ struct PlanArgs {
     /// gentler Hybrid A* manoeuvre (off = start splices only; see `splice`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     bend: String,
+    /// Escape of a car standing in a moving box's way, where every batch was rejected: a drive to a
+    /// refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    escape: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -279,6 +283,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
         retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
         splice: rstp_server::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::splice::SpliceSettings::switched(args.splice == "on") },
+        escape: rstp_server::escape::EscapeSettings::switched(args.escape == "on"),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

@@ -301,6 +301,10 @@ pub struct PlanSettings {
     /// Clearance guidance of the sampler's x0 predictions ([`crate::guidance`]; ours).
     /// `push.iterations = 0`: off (the paper's sampler).
     pub guidance: crate::guidance::GuidanceSettings,
+    /// Escape of a car standing in a moving box's way, where every batch was rejected
+    /// ([`crate::escape`]; ours): a drive to a refuge no box reaches, then the plan from there.
+    /// `enabled = false`: the car stops.
+    pub escape: crate::escape::EscapeSettings,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
@@ -329,6 +333,7 @@ impl Default for PlanSettings {
             retime: crate::retime::RetimeSettings::default(),
             splice: crate::splice::SpliceSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
+            escape: crate::escape::EscapeSettings::default(),
             batches: None,
             budget: None,
         }
@@ -423,6 +428,27 @@ pub struct PlanResult {
     pub obstacle_terms: usize,
     /// The models' time step (s).
     pub dt: f64,
+    /// The escape the trajectory begins with ([`crate::escape`]); `None`: planned from the start.
+    pub escape: Option<EscapeReport>,
+    /// On stop: why no escape helped, where one was tried (a box reaches the standing car).
+    pub escape_failure: Option<String>,
+}
+
+/// The escape a plan begins with: the car drives to `refuge`, stands there, and follows the plan
+/// made from there at scene time `t0 + duration_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EscapeReport {
+    pub refuge: Pose,
+    /// Drive time to the refuge (s).
+    pub duration_s: f64,
+    /// How long the car could have stood at the start before a box reached it (s).
+    pub threat_s: f64,
+    /// The escape search's margin from the map and the boxes (m), [`crate::escape::Margins`].
+    pub margin: f64,
+    /// The escape search's wall time (ms).
+    pub search_ms: f64,
+    /// Refuges tried before this one (their plans were empty or failed the tracking check).
+    pub refuges_tried: usize,
 }
 
 /// Every batch drawn in one request, with each candidate's origin (see [`PlanResult`]).
@@ -671,6 +697,110 @@ impl RstpPlanner {
         settings: &PlanSettings,
     ) -> Result<PlanResult, PlanError> {
         let t_all = Instant::now();
+        let first = self.plan_once(scene, start, settings)?;
+        if first.status == PlanStatus::Ok || !settings.escape.enabled {
+            return Ok(first);
+        }
+        let filter = settings.filter_settings(&scene.vehicle, first.dt);
+        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
+        if !filter.enabled || spent(Instant::now()) {
+            return Ok(first);
+        }
+        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let dt = first.dt;
+        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
+        let threat = match crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0) {
+            Some(t) if t <= horizon_s => t,
+            _ => return Ok(first),
+        };
+        let margin = filter.tracking_margin.unwrap_or(0.0);
+        let mut search_ms = 0.0;
+        let mut tried = 0usize;
+        for tier in &settings.escape.tiers {
+            if spent(Instant::now()) {
+                break;
+            }
+            let t_search = Instant::now();
+            let escapes = crate::escape::search(&obstacles, &scene.vehicle, start, settings.t0, dt, &settings.escape, tier);
+            search_ms += t_search.elapsed().as_secs_f64() * 1e3;
+            tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
+            for esc in &escapes {
+                if spent(Instant::now()) {
+                    break;
+                }
+                tried += 1;
+                let then_settings = PlanSettings {
+                    t0: settings.t0 + esc.duration_s,
+                    escape: crate::escape::EscapeSettings::switched(false),
+                    budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
+                    ..settings.clone()
+                };
+                let then = match self.plan_once(scene, &esc.refuge, &then_settings) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        tracing::debug!(refuge = ?esc.refuge, error = %e, "no plan from the refuge");
+                        continue;
+                    }
+                };
+                let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { continue };
+                let mut poses = esc.poses.clone();
+                poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
+                if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, margin) {
+                    tracing::debug!(refuge = ?esc.refuge, why, "the escape and its plan fail the tracking check");
+                    continue;
+                }
+                let trajectory = safety_filter::to_trajectory(&poses, dt)?;
+                let offset = first.batches;
+                let mut all = first;
+                all.candidates.extend(then.candidates);
+                all.fit_of.extend(then.fit_of);
+                all.retime_of.extend(then.retime_of);
+                all.splice_of.extend(then.splice_of);
+                all.batches += then.batches;
+                all.retries = all.batches.saturating_sub(1);
+                all.status = PlanStatus::Ok;
+                all.trajectory = Some(trajectory);
+                all.costs = then.costs;
+                all.chosen = then.chosen.map(|c| Chosen { batch: c.batch + offset, ..c });
+                all.timing_ms = TimingMs {
+                    inference: all.timing_ms.inference + then.timing_ms.inference,
+                    filter: all.timing_ms.filter + then.timing_ms.filter,
+                    total: t_all.elapsed().as_secs_f64() * 1e3,
+                };
+                all.escape = Some(EscapeReport {
+                    refuge: esc.refuge,
+                    duration_s: esc.duration_s,
+                    threat_s: threat,
+                    margin: tier.margin,
+                    search_ms,
+                    refuges_tried: tried - 1,
+                });
+                return Ok(all);
+            }
+        }
+        let mut stopped = first;
+        stopped.escape_failure = Some(format!(
+            "a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {}",
+            if tried == 0 {
+                "every drive the escape search holds meets a wall or a box".to_string()
+            } else {
+                format!("the plans from its {tried} refuge(s) were empty or failed the tracking check")
+            }
+        ));
+        stopped.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
+        Ok(stopped)
+    }
+
+    /// One planning cycle from `start` at `settings.t0` (the module docs' steps 1-3), without the
+    /// escape.
+    fn plan_once(
+        &mut self,
+        scene: &Scene,
+        start: &Pose,
+        settings: &PlanSettings,
+    ) -> Result<PlanResult, PlanError> {
+        let t_all = Instant::now();
         check_start(scene, start, settings.t0)?;
         if !(settings.settle.is_finite() && settings.settle >= 0.0) {
             return Err(PlanError::BadInput(format!(
@@ -902,6 +1032,8 @@ impl RstpPlanner {
             timing_ms,
             obstacle_terms: comp.terms.len(),
             dt,
+            escape: None,
+            escape_failure: None,
         })
     }
 }
@@ -949,6 +1081,11 @@ pub struct PlanReport {
     /// Slip-reduction rounds per DDIM step (0: the paper's sampler).
     pub slip: usize,
     pub obstacle_terms: usize,
+    /// The escape the trajectory begins with (`null`: planned from the start; see `escape`).
+    pub escape: Option<EscapeReport>,
+    /// On stop: why no escape helped, where a box reaches the standing car (absent otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub escape_failure: Option<String>,
     pub models: ReportModels,
     /// Every candidate's class (`plan --explain`, [`crate::explain`]); absent otherwise.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -998,6 +1135,8 @@ impl PlanReport {
             guidance: settings.guidance.push.iterations,
             slip: settings.guidance.slip.rounds,
             obstacle_terms: r.obstacle_terms,
+            escape: r.escape,
+            escape_failure: r.escape_failure.clone(),
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),
                 obstacle: if r.obstacle_terms > 0 {
@@ -1065,6 +1204,16 @@ impl PlanReport {
         );
         for (k, r) in self.rejections.iter().enumerate() {
             let _ = writeln!(s, "  rejected:    batch {k}: {r}");
+        }
+        if let Some(e) = &self.escape {
+            let _ = writeln!(
+                s,
+                "  escape:      a box reaches the car standing at the start after {:.2} s: {:.1} s drive to the refuge ({:.3}, {:.3}, {:.3}), margin {} m, {} refuge(s) tried before, search {:.1} ms; batches {}.. plan from there",
+                e.threat_s, e.duration_s, e.refuge.x, e.refuge.y, e.refuge.yaw, e.margin, e.refuges_tried, e.search_ms, self.rejections.len()
+            );
+        }
+        if let Some(why) = &self.escape_failure {
+            let _ = writeln!(s, "  escape:      {why}");
         }
         let _ = writeln!(
             s,

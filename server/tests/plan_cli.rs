@@ -501,3 +501,49 @@ fn tables_figures_draws_the_diffuser_baseline_when_given_its_bundle() {
     let svg = std::fs::read_to_string(dir.path().join("trajectories_SS.svg")).expect("figure written");
     assert!(svg.contains("Diffuser"), "the figure's legend names the Diffuser");
 }
+
+#[test]
+fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can() {
+    // D_C's start 72 with the shipped models: CS_2's box reaches the car standing there after
+    // 0.44 s, and every batch drawn from the start is rejected; the plan is a drive out of the
+    // box's way to a refuge, then the route from there. CS_1's box arrives after 0.16 s, before
+    // the car can leave its lane: the car stops, and says why.
+    let models = root().join("models");
+    let start = "3.0061636208017957,1.5064106373069774,-1.5584805904115626";
+    let run = |scene_name: &str, extra: &[&str]| {
+        let sc = scene(scene_name);
+        let args = ["--scene", sc.to_str().unwrap(), "--models", models.to_str().unwrap(), "--start", start, "--json", "--seed", "0"];
+        json(&plan(&[&args[..], extra].concat()))
+    };
+    let v = run("cs2", &[]);
+    check_schema(&v);
+    assert_eq!(v["status"], "ok", "{}", v["rejections"]);
+    let escape = &v["escape"];
+    assert!(escape["duration_s"].as_f64().is_some_and(|d| d > 0.0 && d <= 3.0), "{escape}");
+    assert!(escape["threat_s"].as_f64().is_some_and(|t| t < 0.5), "{escape}");
+    let cs2 = rstp_proto::Scene::load(&scene("cs2")).unwrap();
+    let traj = rstp_proto::Trajectory::from_json(&serde_json::to_string(&v).unwrap()).unwrap();
+    let first = traj.points[0].pose();
+    assert!((first.x - 3.0061636208017957).abs() < 1e-6 && (first.y - 1.5064106373069774).abs() < 1e-6, "{first:?}");
+    let last = traj.points[traj.len() - 1].pose();
+    assert!((last.x - cs2.goal.x).hypot(last.y - cs2.goal.y) < 0.05, "ends at {last:?}");
+    // The refuge is on the trajectory, at the escape's end, and every pose keeps clear of the map
+    // and of the box where it is at that pose's time.
+    let k = (escape["duration_s"].as_f64().unwrap() / 0.1).round() as usize;
+    let refuge = traj.points[k].pose();
+    assert!((refuge.x - escape["refuge"]["x"].as_f64().unwrap()).abs() < 1e-9, "{refuge:?} vs {escape}");
+    let world = cs2.static_world().unwrap();
+    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs2.obstacles);
+    for p in &traj.points {
+        assert!(!obstacles.collides(&cs2.vehicle, &p.pose(), p.t), "touches the map or the box at t = {}", p.t);
+    }
+    // Without the escape the car stops there.
+    let off = run("cs2", &["--escape", "off"]);
+    assert_eq!(off["status"], "stop");
+    assert!(off["escape"].is_null() && off.get("escape_failure").is_none(), "{off}");
+    // CS_1: no escape, and the report says so.
+    let cs1 = run("cs1", &[]);
+    assert_eq!(cs1["status"], "stop");
+    let why = cs1["escape_failure"].as_str().unwrap_or_default();
+    assert!(why.contains("after 0.16 s") && why.contains("meets a wall or a box"), "{cs1}");
+}

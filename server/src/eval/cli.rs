@@ -102,6 +102,10 @@ pub struct EvalArgs {
     /// gentler Hybrid A* manoeuvre (off = start splices only; see `splice`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     pub bend: String,
+    /// Escape of an RSTP start standing in a moving box's way, where every batch was rejected: a
+    /// drive to a refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub escape: String,
     /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
     #[arg(long, default_value_t = crate::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     pub batches: usize,
@@ -133,6 +137,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.fit = crate::kinematic_fit::FitSettings::switched(args.fit == "on");
     cfg.plan.retime = crate::retime::RetimeSettings::switched(args.retime == "on");
     cfg.plan.splice = crate::splice::SpliceSettings { bend: args.bend == "on", ..crate::splice::SpliceSettings::switched(args.splice == "on") };
+    cfg.plan.escape = crate::escape::EscapeSettings::switched(args.escape == "on");
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())

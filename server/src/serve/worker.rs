@@ -82,11 +82,17 @@ impl Backend {
             Backend::Rstp(p) => match p.plan(scene, start, settings) {
                 Ok(r) => match (r.status, r.trajectory) {
                     (crate::plan::PlanStatus::Ok, Some(t)) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
-                    _ => Ok(Answer::Stop(if r.rejections.is_empty() {
-                        "no acceptable candidate".into()
-                    } else {
-                        format!("safety filter rejected every batch: {}", r.rejections.join("; "))
-                    })),
+                    _ => {
+                        let why = if r.rejections.is_empty() {
+                            "no acceptable candidate".to_string()
+                        } else {
+                            format!("safety filter rejected every batch: {}", r.rejections.join("; "))
+                        };
+                        Ok(Answer::Stop(match r.escape_failure {
+                            Some(e) => format!("{why}; {e}"),
+                            None => why,
+                        }))
+                    }
                 },
                 Err(crate::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
                 Err(crate::plan::PlanError::BadInput(why)) => Err(why),
