@@ -93,7 +93,8 @@ pub struct CandidateExplain {
     pub clearance: f64,
     /// Time (s after the start) of the first pose touching the static map.
     pub map_contact_s: Option<f64>,
-    /// Time (s after the start) of the first pose touching a moving box.
+    /// Time (s after the candidate's start: for the batches drawn from an escape's refuge, after the
+    /// arrival there) of the first pose touching a moving box.
     pub box_contact_s: Option<f64>,
     /// Largest yaw increment (rad) against the bound `r_max dt`.
     pub max_yaw_step: f64,
@@ -185,6 +186,11 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
     let tracking = if filter.enabled { filter.tracking_margin } else { None };
     let mut out = Vec::new();
     for (b, batch) in result.candidates.iter().enumerate() {
+        // The batches drawn from an escape's refuge start where the escape ends.
+        let t0 = match &result.escape {
+            Some(e) if b >= e.first_batch => t0 + e.duration_s,
+            _ => t0,
+        };
         let verdict = safety_filter::evaluate_batch(batch, t0, &obstacles, vehicle, &costing);
         for (i, poses) in batch.iter().enumerate() {
             let c: Option<&CandidateCosts> = verdict.costs.get(i);
@@ -270,13 +276,15 @@ mod tests {
         let mut planner = RstpPlanner::load(&paths, &LoadOptions::default(), settings.ddim).unwrap();
         let world = scene.static_world().unwrap();
         let obstacles = Obstacles::new(&world, &scene.obstacles);
-        let (mut stops, mut oks, mut vetoes, mut splices) = (0, 0, 0, 0);
-        // D_C starts 2, 3, 4 and 10 of CS_1: with seed 0 one plans after tracking vetoes, two stop
-        // (every candidate squeezed between the box and a wall; yaw and tracking rejections), and
-        // start 4 (parked across the bottom corridor, facing its wall) gets start splices.
-        for k in [2, 3, 4, 10] {
+        let (mut stops, mut oks, mut vetoes, mut splices, mut escapes) = (0, 0, 0, 0, 0);
+        // D_C starts 2, 3, 4, 10 and 72 of CS_1: with seed 0 they plan after tracking vetoes, start
+        // 4 (parked across the bottom corridor, facing its wall) with start splices, start 10 (in
+        // the box's way) after an escape (`escape`), whose batches from the refuge are classified
+        // at the scene time of arrival; start 72 stops (the box reaches it before any escape).
+        for k in [2, 3, 4, 10, 72] {
             let start = starts[k];
             let r = planner.plan(&scene, &start, &settings).unwrap();
+            escapes += usize::from(r.escape.is_some());
             let e = explain(&scene, &settings, &r).unwrap();
             assert_eq!(e.candidates.len(), r.candidates.iter().map(Vec::len).sum::<usize>());
             assert_eq!(e.counts.iter().map(|(_, n)| n).sum::<usize>(), e.candidates.len());
@@ -312,7 +320,9 @@ mod tests {
                     assert!(world.collides(&scene.vehicle, &poses[at(t)]), "{k}: {c:?}");
                 }
                 if let Some(t) = c.box_contact_s {
-                    assert!(obstacles.box_clearance(&scene.vehicle, &poses[at(t)], t, 1e-6) <= 0.0, "{k}: {c:?}");
+                    // (from the candidate's own start: an escape's refuge is reached later)
+                    let t_start = r.escape.filter(|e| c.batch >= e.first_batch).map_or(0.0, |e| e.duration_s);
+                    assert!(obstacles.box_clearance(&scene.vehicle, &poses[at(t)], t_start + t, 1e-6) <= 0.0, "{k}: {c:?}");
                 }
                 let touches = c.map_contact_s.is_some() || c.box_contact_s.is_some();
                 match c.class {
@@ -362,7 +372,10 @@ mod tests {
                 assert_eq!(j["poses"][3][1].as_f64(), Some(poses[3].y));
             }
         }
-        assert!(stops >= 1 && oks >= 1 && vetoes >= 1 && splices >= 1, "stops {stops}, oks {oks}, tracking vetoes {vetoes}, splices {splices}");
+        assert!(
+            stops >= 1 && oks >= 1 && vetoes >= 1 && splices >= 1 && escapes >= 1,
+            "stops {stops}, oks {oks}, tracking vetoes {vetoes}, splices {splices}, escapes {escapes}"
+        );
     }
 
     #[test]

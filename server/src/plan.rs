@@ -449,6 +449,8 @@ pub struct EscapeReport {
     pub search_ms: f64,
     /// Refuges tried before this one (their plans were empty or failed the tracking check).
     pub refuges_tried: usize,
+    /// The first batch drawn from the refuge (the batches before it were drawn from the start).
+    pub first_batch: usize,
 }
 
 /// Every batch drawn in one request, with each candidate's origin (see [`PlanResult`]).
@@ -775,6 +777,7 @@ impl RstpPlanner {
                     margin: tier.margin,
                     search_ms,
                     refuges_tried: tried - 1,
+                    first_batch: offset,
                 });
                 return Ok(all);
             }
