@@ -31,6 +31,17 @@
 //! arrival, and the plan is the escape followed by that plan. Nothing is taken on trust: the
 //! whole of it passes the safety filter's tracking check (the car's pure pursuit from the start,
 //! against the map and the moving boxes), or the car stops.
+//!
+//! **Measured** (session 28, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
+//! shipped models, all 79 starts; before = the same binary's run before the escape existed): CS_1
+//! on D_C 4 -> **2** failures (starts 10 and 33 now plan; F.Rate 5.06 -> 2.53 %), CS_2 2 -> **1**
+//! (start 72; 2.53 -> 1.27 %), CS_3 on D_C3 5 -> **3** (starts 3 and 72; 6.33 -> 3.80 %), no
+//! tracked collision, every tracked plan at the goal. A search takes 0.01-65 ms. What is left:
+//! CS_1's starts 72 and 65, whose nose stands in the box's lane 0.16 and 0.22 s before it arrives
+//! (backing out of the lane takes 0.58 s at full acceleration: no search from rest finds a way out,
+//! at any margin), and CS_2's start 40, whose escapes (reversing 0.8 m at up to 1.3 m/s, the box
+//! following) the car's pure pursuit drives about 0.05 s behind schedule, into the box. The
+//! search assumes the car at rest at the start, as the planner does.
 
 use std::collections::HashSet;
 
