@@ -26,22 +26,32 @@
 //! allows. [`EscapeSettings::tiers`] gives the margins of one search after the other.
 //!
 //! **Use.** The planner (`plan::RstpPlanner::plan`, `PlanSettings::escape`) tries it only where
-//! every batch was rejected and a box reaches the car standing at the start
-//! ([`standing_threat`]); for each refuge it plans again from there, at the scene time of
-//! arrival, and the plan is the escape followed by that plan. Nothing is taken on trust: the
+//! a box reaches the car standing at the start within the plan's horizon ([`standing_threat`])
+//! and the batches drawn from the start were all rejected: the first
+//! [`EscapeSettings::after_batches`] of them where the box comes within
+//! [`EscapeSettings::imminent_s`] (then, if no escape helps, the rest of N_retry from the start),
+//! all N_retry otherwise. For each refuge (at most [`EscapeSettings::max_plans`]) it plans again
+//! from there, at the scene time of arrival, with at most [`EscapeSettings::refuge_batches`]
+//! batches, and the plan is the escape followed by that plan. Nothing is taken on trust: the
 //! whole of it passes the safety filter's tracking check (the car's pure pursuit from the start,
 //! against the map and the moving boxes), or the car stops.
 //!
 //! **Measured** (session 28, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
-//! shipped models, all 79 starts; before = the same binary's run before the escape existed): CS_1
-//! on D_C 4 -> **2** failures (starts 10 and 33 now plan; F.Rate 5.06 -> 2.53 %), CS_2 2 -> **1**
-//! (start 72; 2.53 -> 1.27 %), CS_3 on D_C3 5 -> **3** (starts 3 and 72; 6.33 -> 3.80 %), no
-//! tracked collision, every tracked plan at the goal. A search takes 0.01-65 ms. What is left:
-//! CS_1's starts 72 and 65, whose nose stands in the box's lane 0.16 and 0.22 s before it arrives
-//! (backing out of the lane takes 0.58 s at full acceleration: no search from rest finds a way out,
-//! at any margin), and CS_2's start 40, whose escapes (reversing 0.8 m at up to 1.3 m/s, the box
-//! following) the car's pure pursuit drives about 0.05 s behind schedule, into the box. The
-//! search assumes the car at rest at the start, as the planner does.
+//! shipped models, all 79 starts, against `--escape off`): CS_1 on D_C 4 -> **2** failures (starts
+//! 10 and 33 now plan; F.Rate 5.06 -> 2.53 %), CS_2 2 -> **1** (start 72; 2.53 -> 1.27 %), CS_3 on
+//! D_C3 5 -> **3** (starts 3 and 72; 6.33 -> 3.80 %), no tracked collision, every tracked plan at
+//! the goal; no start newly fails. A search takes 0.01-65 ms. A first version tried the escape
+//! only after all N_retry batches (the same failures), but a request in a box's way then spent
+//! 1.5-2.5 s on rejected batches first, most of the server's 2.5 s budget; drawing only two first
+//! where the box is imminent brought CS_2's start 72 from 2.50 to 1.82 s and CS_1's 33 from 1.80 to
+//! 1.49 s (on a slower machine state). Trying it after two batches for every start a box reaches
+//! within the horizon (CS_3: 28 of 79 starts) cost seconds on starts whose later batches plan, hence
+//! [`EscapeSettings::imminent_s`]. What is left: CS_1's starts 72 and 65, whose nose stands in the
+//! box's lane 0.16 and 0.22 s before it arrives (backing out of the lane takes 0.58 s at full
+//! acceleration: no search from rest finds a way out, at any margin), and CS_2's start 40, whose
+//! escapes (reversing 0.8 m at up to 1.3 m/s, the box following) the car's pure pursuit drives about
+//! 0.05 s behind schedule, into the box. The search assumes the car at rest at the start, as the
+//! planner does.
 
 use std::collections::HashSet;
 
@@ -75,6 +85,18 @@ pub struct EscapeSettings {
     /// Largest change of the steering angle from one period to the next, as a share of full lock
     /// (the car's pure pursuit cannot follow a jump from lock to lock). Default 0.5.
     pub max_steer_step: f64,
+    /// Batches drawn from the start before the escape is tried where the box reaches the standing
+    /// car within [`EscapeSettings::imminent_s`] (the rest of N_retry after it, if it fails): the
+    /// box is on its way, and every batch costs about 0.4 s. Default 2.
+    pub after_batches: usize,
+    /// A box that reaches the standing car within this time (s) is imminent: the escape is tried
+    /// after [`EscapeSettings::after_batches`] batches; a later one only after all N_retry were
+    /// rejected. Default 1.5.
+    pub imminent_s: f64,
+    /// Batches drawn at most from each refuge. Default 2.
+    pub refuge_batches: usize,
+    /// Refuges planned from at most, over all tiers. Default 6.
+    pub max_plans: usize,
     /// Refuges returned at most, nearest in time first. Default 3.
     pub max_refuges: usize,
     /// Layers searched after the first with a refuge. Default 2.
@@ -94,6 +116,10 @@ impl Default for EscapeSettings {
             max_layer: 20_000,
             cell: [0.02, 0.02, 0.05, 0.2],
             max_steer_step: 0.5,
+            after_batches: 2,
+            imminent_s: 1.5,
+            refuge_batches: 2,
+            max_plans: 6,
             max_refuges: 3,
             extra_layers: 2,
         }
@@ -114,7 +140,10 @@ impl EscapeSettings {
                 return Err(format!("escape margins must be finite and >= 0 m, got {} and {}", m.margin, m.refuge_margin));
             }
         }
-        if !positive(self.max_time_s) || !positive(self.max_steer_step) || self.max_layer == 0 || !self.cell.iter().all(|&c| positive(c)) {
+        if !(self.imminent_s.is_finite() && self.imminent_s >= 0.0) {
+            return Err(format!("escape: imminent_s must be a finite number >= 0 (s), got {}", self.imminent_s));
+        }
+        if !positive(self.max_time_s) || !positive(self.max_steer_step) || self.max_layer == 0 || self.refuge_batches == 0 || !self.cell.iter().all(|&c| positive(c)) {
             return Err("escape search: max_time_s, max_layer and every cell size must be > 0".into());
         }
         Ok(())
@@ -422,5 +451,7 @@ mod tests {
         assert!(bad(&|s| s.max_layer = 0));
         assert!(bad(&|s| s.cell[2] = 0.0));
         assert!(bad(&|s| s.max_steer_step = f64::INFINITY));
+        assert!(bad(&|s| s.imminent_s = f64::NAN));
+        assert!(bad(&|s| s.refuge_batches = 0));
     }
 }

@@ -691,7 +691,13 @@ impl RstpPlanner {
     }
 
     /// One planning cycle from `start` to the scene's goal. Never panics; bad input is an error,
-    /// a plan without an acceptable candidate is `status = Stop`.
+    /// a plan without an acceptable candidate is `status = Stop`. Where a moving box reaches the
+    /// car standing at the start within the plan's horizon ([`crate::escape::standing_threat`]),
+    /// the escape is tried once the batches drawn from the start were all rejected
+    /// ([`crate::escape`]: a drive to a refuge and the plan from there, the whole of it through the
+    /// tracking check): after the first [`crate::escape::EscapeSettings::after_batches`] of them
+    /// where the box comes within [`crate::escape::EscapeSettings::imminent_s`] (then the rest of
+    /// the N_retry batches from the start, if no escape helps), after all of them otherwise.
     pub fn plan(
         &mut self,
         scene: &Scene,
@@ -699,28 +705,83 @@ impl RstpPlanner {
         settings: &PlanSettings,
     ) -> Result<PlanResult, PlanError> {
         let t_all = Instant::now();
-        let first = self.plan_once(scene, start, settings)?;
-        if first.status == PlanStatus::Ok || !settings.escape.enabled {
-            return Ok(first);
+        if settings.escape.enabled {
+            settings.escape.validate().map_err(PlanError::BadInput)?;
         }
-        let filter = settings.filter_settings(&scene.vehicle, first.dt);
+        let dt = self.sampler.dt();
+        let filter = settings.filter_settings(&scene.vehicle, dt);
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
-        if !filter.enabled || spent(Instant::now()) {
+        // A box that reaches the car standing at the start within the plan's horizon: the escape
+        // is tried after the first `escape.after_batches` rejected batches, before the rest.
+        let threat = if settings.escape.enabled && filter.enabled {
+            check_start(scene, start, settings.t0)?;
+            let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
+            let obstacles = Obstacles::new(&world, &scene.obstacles);
+            let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
+            crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s)
+        } else {
+            None
+        };
+        let Some(threat) = threat else { return self.plan_once(scene, start, settings) };
+        let n = filter.n_retry.max(1);
+        let before = if threat <= settings.escape.imminent_s { settings.escape.after_batches.clamp(1, n) } else { n };
+        let first = self.plan_once(scene, start, &PlanSettings { batches: Some(before), ..settings.clone() })?;
+        if first.status == PlanStatus::Ok || spent(Instant::now()) {
             return Ok(first);
         }
+        let escaped = self.escape(scene, start, settings, &filter, threat, t_all)?;
+        let (first, why) = match escaped {
+            Ok((esc, mut report, then)) => {
+                report.first_batch = first.batches;
+                let mut all = append(first, then, t_all);
+                all.trajectory = Some(safety_filter::to_trajectory(&esc, dt)?);
+                all.escape = Some(report);
+                return Ok(all);
+            }
+            Err(why) => (first, why),
+        };
+        // No escape: the rest of the batches from the start, as without one.
+        let mut out = if before < n && !spent(Instant::now()) {
+            let rest = PlanSettings {
+                seed: settings.seed.wrapping_add(before as u64),
+                batches: Some(n - before),
+                budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
+                ..settings.clone()
+            };
+            let then = self.plan_once(scene, start, &rest)?;
+            append(first, then, t_all)
+        } else {
+            first
+        };
+        if out.status == PlanStatus::Stop {
+            out.escape_failure = Some(format!("a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {why}"));
+        }
+        Ok(out)
+    }
+
+    /// The escape of a car standing at `start` in a moving box's way ([`crate::escape`]): for each
+    /// margin tier and each refuge, the plan from the refuge at the time of arrival; the first
+    /// whose escape and plan together pass the tracking check gives `Ok((poses, report, plan))`
+    /// (the poses of the whole trajectory, from the start), else `Err(why)`.
+    #[allow(clippy::type_complexity)]
+    fn escape(
+        &mut self,
+        scene: &Scene,
+        start: &Pose,
+        settings: &PlanSettings,
+        filter: &SafetyFilterSettings,
+        threat: f64,
+        t_all: Instant,
+    ) -> Result<Result<(Vec<Pose>, EscapeReport, PlanResult), String>, PlanError> {
+        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
+        let dt = self.sampler.dt();
         let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
         let obstacles = Obstacles::new(&world, &scene.obstacles);
-        let dt = first.dt;
-        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
-        let threat = match crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0) {
-            Some(t) if t <= horizon_s => t,
-            _ => return Ok(first),
-        };
         let margin = filter.tracking_margin.unwrap_or(0.0);
         let mut search_ms = 0.0;
         let mut tried = 0usize;
         for tier in &settings.escape.tiers {
-            if spent(Instant::now()) {
+            if spent(Instant::now()) || tried >= settings.escape.max_plans {
                 break;
             }
             let t_search = Instant::now();
@@ -728,13 +789,14 @@ impl RstpPlanner {
             search_ms += t_search.elapsed().as_secs_f64() * 1e3;
             tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
             for esc in &escapes {
-                if spent(Instant::now()) {
+                if spent(Instant::now()) || tried >= settings.escape.max_plans {
                     break;
                 }
                 tried += 1;
                 let then_settings = PlanSettings {
                     t0: settings.t0 + esc.duration_s,
                     escape: crate::escape::EscapeSettings::switched(false),
+                    batches: Some(settings.escape.refuge_batches.min(filter.n_retry.max(1))),
                     budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
                     ..settings.clone()
                 };
@@ -752,47 +814,23 @@ impl RstpPlanner {
                     tracing::debug!(refuge = ?esc.refuge, why, "the escape and its plan fail the tracking check");
                     continue;
                 }
-                let trajectory = safety_filter::to_trajectory(&poses, dt)?;
-                let offset = first.batches;
-                let mut all = first;
-                all.candidates.extend(then.candidates);
-                all.fit_of.extend(then.fit_of);
-                all.retime_of.extend(then.retime_of);
-                all.splice_of.extend(then.splice_of);
-                all.batches += then.batches;
-                all.retries = all.batches.saturating_sub(1);
-                all.status = PlanStatus::Ok;
-                all.trajectory = Some(trajectory);
-                all.costs = then.costs;
-                all.chosen = then.chosen.map(|c| Chosen { batch: c.batch + offset, ..c });
-                all.timing_ms = TimingMs {
-                    inference: all.timing_ms.inference + then.timing_ms.inference,
-                    filter: all.timing_ms.filter + then.timing_ms.filter,
-                    total: t_all.elapsed().as_secs_f64() * 1e3,
-                };
-                all.escape = Some(EscapeReport {
+                let report = EscapeReport {
                     refuge: esc.refuge,
                     duration_s: esc.duration_s,
                     threat_s: threat,
                     margin: tier.margin,
                     search_ms,
                     refuges_tried: tried - 1,
-                    first_batch: offset,
-                });
-                return Ok(all);
+                    first_batch: 0, // the caller's: the batches drawn before it
+                };
+                return Ok(Ok((poses, report, then)));
             }
         }
-        let mut stopped = first;
-        stopped.escape_failure = Some(format!(
-            "a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {}",
-            if tried == 0 {
-                "every drive the escape search holds meets a wall or a box".to_string()
-            } else {
-                format!("the plans from its {tried} refuge(s) were empty or failed the tracking check")
-            }
-        ));
-        stopped.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
-        Ok(stopped)
+        Ok(Err(if tried == 0 {
+            "every drive the escape search holds meets a wall or a box".to_string()
+        } else {
+            format!("the plans from its {tried} refuge(s) were empty or failed the tracking check")
+        }))
     }
 
     /// One planning cycle from `start` at `settings.t0` (the module docs' steps 1-3), without the
@@ -1039,6 +1077,31 @@ impl RstpPlanner {
             escape_failure: None,
         })
     }
+}
+
+/// `a` followed by `b`, a later request of the same planning call: `b`'s batches after `a`'s (its
+/// chosen batch renumbered), `b`'s outcome, both timings (the total from `t_all`). An escape
+/// report of `b`'s is not kept.
+fn append(mut a: PlanResult, b: PlanResult, t_all: Instant) -> PlanResult {
+    let offset = a.batches;
+    a.candidates.extend(b.candidates);
+    a.fit_of.extend(b.fit_of);
+    a.retime_of.extend(b.retime_of);
+    a.splice_of.extend(b.splice_of);
+    a.rejections.extend(b.rejections);
+    a.batches += b.batches;
+    a.retries = a.batches.saturating_sub(1);
+    a.status = b.status;
+    a.trajectory = b.trajectory;
+    a.costs = b.costs;
+    a.chosen = b.chosen.map(|c| Chosen { batch: c.batch + offset, ..c });
+    a.timing_ms = TimingMs {
+        inference: a.timing_ms.inference + b.timing_ms.inference,
+        filter: a.timing_ms.filter + b.timing_ms.filter,
+        total: t_all.elapsed().as_secs_f64() * 1e3,
+    };
+    a.escape_failure = b.escape_failure;
+    a
 }
 
 /// The `--json` object (keys `status`, `trajectory`, `costs`, `retries`, `timing_ms` are the

@@ -519,6 +519,10 @@ fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can
     check_schema(&v);
     assert_eq!(v["status"], "ok", "{}", v["rejections"]);
     let escape = &v["escape"];
+    // Tried after the first two batches from the start were rejected; the plan is from a batch
+    // drawn from the refuge.
+    assert_eq!(escape["first_batch"], 2, "{escape}");
+    assert!(v["chosen"]["batch"].as_u64().is_some_and(|b| b >= 2), "{}", v["chosen"]);
     assert!(escape["duration_s"].as_f64().is_some_and(|d| d > 0.0 && d <= 3.0), "{escape}");
     assert!(escape["threat_s"].as_f64().is_some_and(|t| t < 0.5), "{escape}");
     let cs2 = rstp_proto::Scene::load(&scene("cs2")).unwrap();
@@ -541,9 +545,12 @@ fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can
     let off = run("cs2", &["--escape", "off"]);
     assert_eq!(off["status"], "stop");
     assert!(off["escape"].is_null() && off.get("escape_failure").is_none(), "{off}");
-    // CS_1: no escape, and the report says so.
+    // CS_1: no escape, and the report says so; the rest of the N_retry batches were drawn from
+    // the start all the same.
     let cs1 = run("cs1", &[]);
     assert_eq!(cs1["status"], "stop");
+    let n = rstp_server::safety_filter::DEFAULT_N_RETRY;
+    assert_eq!((cs1["batches"].as_u64(), cs1["rejections"].as_array().map(Vec::len)), (Some(n as u64), Some(n)), "{cs1}");
     let why = cs1["escape_failure"].as_str().unwrap_or_default();
     assert!(why.contains("after 0.16 s") && why.contains("meets a wall or a box"), "{cs1}");
 }
