@@ -223,18 +223,14 @@ pub fn search(
     settings: &EscapeSettings,
     margins: &Margins,
 ) -> Vec<Escape> {
-    let Some(end) = last_move(obstacles) else { return Vec::new() };
-    if !settings.enabled || !start.is_finite() || !t0.is_finite() || !(dt.is_finite() && dt > 0.0) || settings.validate().is_err() {
+    let searchable = settings.enabled && start.is_finite() && t0.is_finite() && dt.is_finite() && dt > 0.0;
+    if last_move(obstacles).is_none() || !searchable || settings.validate().is_err() {
         return Vec::new();
     }
     let h = dt / SUBSTEPS as f64;
     let cap = margins.margin + 1e-3;
     let clear = |p: &Pose, t: f64| obstacles.clearance(vehicle, p, t, cap) > margins.margin;
-    let refuge = |p: &Pose, t: f64| {
-        let steps = ((end - t).max(0.0) / STANDING_SCAN_S).ceil() as usize;
-        let rcap = margins.refuge_margin + 1e-3;
-        (0..=steps).all(|i| obstacles.box_clearance(vehicle, p, t + i as f64 * STANDING_SCAN_S, rcap) > margins.refuge_margin)
-    };
+    let refuge = |p: &Pose, t: f64| standing_threat(obstacles, vehicle, p, t, margins.refuge_margin).is_none();
     let accels = [vehicle.max_accel, 0.0, -vehicle.max_accel];
     let m = vehicle.max_steer;
     let steers = [m, 0.5 * m, 0.0, -0.5 * m, -m];
@@ -324,7 +320,7 @@ pub fn search(
 
 /// Two refuges count as one closer than 5 cm and 0.1 rad.
 fn distinct(a: &Pose, b: &Pose) -> bool {
-    (a.x - b.x).hypot(a.y - b.y) >= 0.05 || rstp_proto::pose::wrap_angle(a.yaw - b.yaw).abs() >= 0.1
+    a.distance(b) >= 0.05 || a.yaw_error(b) >= 0.1
 }
 
 #[cfg(test)]
@@ -390,19 +386,19 @@ mod tests {
                 let mut speed = 0.0_f64; // mean speed of the period before (from rest)
                 for (j, w) in e.poses.windows(2).enumerate() {
                     // Each period's chord: within the car's speed, acceleration and turning.
-                    let ds = (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
+                    let ds = w[1].distance(&w[0]);
                     let avg = ds / dt;
                     assert!(avg <= v.max_speed + 1e-9, "pose {j}: {avg} m/s");
                     assert!((avg - speed).abs() <= v.max_accel * dt + 1e-3, "pose {j}: {speed} -> {avg} m/s"); // chords, not arcs
                     speed = avg;
-                    let dyaw = rstp_proto::pose::wrap_angle(w[1].yaw - w[0].yaw).abs();
+                    let dyaw = w[1].yaw_error(&w[0]);
                     assert!(dyaw <= ds * curvature * 1.01 + 1e-9, "pose {j}: yaw step {dyaw} over {ds} m");
                     // Clear of the map and of the box where it is then, by the margin.
                     let t = (j + 1) as f64 * dt;
                     assert!(obs.clearance(v, &w[1], t, 1.0) > m.margin, "pose {} at {t} s", j + 1);
                 }
                 // At rest at the end: the last period brakes to 0 (at most a dt^2 / 2 of travel).
-                let last = (e.poses[n - 1].x - e.poses[n - 2].x).hypot(e.poses[n - 1].y - e.poses[n - 2].y);
+                let last = e.poses[n - 1].distance(&e.poses[n - 2]);
                 assert!(last <= 0.5 * v.max_accel * dt * dt + 1e-9, "{last}");
                 // And no box ever comes within the refuge margin of the car standing there.
                 assert_eq!(standing_threat(&obs, v, &e.refuge, e.duration_s, m.refuge_margin), None, "{:?}", e.refuge);

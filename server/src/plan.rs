@@ -713,15 +713,14 @@ impl RstpPlanner {
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         // A box that reaches the car standing at the start within the plan's horizon: the escape
         // is tried after the first `escape.after_batches` rejected batches, before the rest.
-        let threat = if settings.escape.enabled && filter.enabled {
-            check_start(scene, start, settings.t0)?;
-            let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
-            let obstacles = Obstacles::new(&world, &scene.obstacles);
-            let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
-            crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s)
-        } else {
-            None
-        };
+        // (A bad start is refused by `plan_once`, whichever way the request goes.)
+        if !(settings.escape.enabled && filter.enabled) || scene.obstacles.is_empty() {
+            return self.plan_once(scene, start, settings);
+        }
+        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
+        let threat = crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s);
         let Some(threat) = threat else { return self.plan_once(scene, start, settings) };
         let n = filter.n_retry.max(1);
         let before = if threat <= settings.escape.imminent_s { settings.escape.after_batches.clamp(1, n) } else { n };
@@ -729,10 +728,9 @@ impl RstpPlanner {
         if first.status == PlanStatus::Ok || spent(Instant::now()) {
             return Ok(first);
         }
-        let escaped = self.escape(scene, start, settings, &filter, threat, t_all)?;
+        let escaped = self.escape(scene, &obstacles, start, settings, &filter, threat, first.batches, t_all)?;
         let (first, why) = match escaped {
-            Ok((esc, mut report, then)) => {
-                report.first_batch = first.batches;
+            Ok((esc, report, then)) => {
                 let mut all = append(first, then, t_all);
                 all.trajectory = Some(safety_filter::to_trajectory(&esc, dt)?);
                 all.escape = Some(report);
@@ -762,21 +760,22 @@ impl RstpPlanner {
     /// The escape of a car standing at `start` in a moving box's way ([`crate::escape`]): for each
     /// margin tier and each refuge, the plan from the refuge at the time of arrival; the first
     /// whose escape and plan together pass the tracking check gives `Ok((poses, report, plan))`
-    /// (the poses of the whole trajectory, from the start), else `Err(why)`.
-    #[allow(clippy::type_complexity)]
+    /// (the poses of the whole trajectory, from the start), else `Err(why)`. `first_batch`: the
+    /// batches already drawn from the start.
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
     fn escape(
         &mut self,
         scene: &Scene,
+        obstacles: &Obstacles<'_>,
         start: &Pose,
         settings: &PlanSettings,
         filter: &SafetyFilterSettings,
         threat: f64,
+        first_batch: usize,
         t_all: Instant,
     ) -> Result<Result<(Vec<Pose>, EscapeReport, PlanResult), String>, PlanError> {
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         let dt = self.sampler.dt();
-        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
-        let obstacles = Obstacles::new(&world, &scene.obstacles);
         let margin = filter.tracking_margin.unwrap_or(0.0);
         let mut search_ms = 0.0;
         let mut tried = 0usize;
@@ -785,7 +784,7 @@ impl RstpPlanner {
                 break;
             }
             let t_search = Instant::now();
-            let escapes = crate::escape::search(&obstacles, &scene.vehicle, start, settings.t0, dt, &settings.escape, tier);
+            let escapes = crate::escape::search(obstacles, &scene.vehicle, start, settings.t0, dt, &settings.escape, tier);
             search_ms += t_search.elapsed().as_secs_f64() * 1e3;
             tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
             for esc in &escapes {
@@ -821,7 +820,7 @@ impl RstpPlanner {
                     margin: tier.margin,
                     search_ms,
                     refuges_tried: tried - 1,
-                    first_batch: 0, // the caller's: the batches drawn before it
+                    first_batch,
                 };
                 return Ok(Ok((poses, report, then)));
             }
