@@ -312,6 +312,8 @@ pub struct StartRecord {
     pub plan_from_splice: bool,
     /// The plan begins with an escape from a moving box's way (RSTP, `crate::escape`).
     pub plan_from_escape: bool,
+    /// The plan begins with a wait at the start (RSTP, `crate::wait`).
+    pub plan_from_wait: bool,
     /// When a moving box first touches the car standing at its start (s after the plan's start,
     /// [`box_reaches_standing`]; NaN when none ever does): how long a start in a box's way has
     /// to get out of it, whatever the planner.
@@ -377,6 +379,9 @@ pub struct Summary {
     /// Planned starts whose plan begins with an escape from a moving box's way (RSTP).
     #[serde(default)]
     pub plans_from_escapes: usize,
+    /// Planned starts whose plan begins with a wait at the start (RSTP).
+    #[serde(default)]
+    pub plans_from_waits: usize,
     /// Failed starts that a moving box reaches while the car stands there, and the times (s)
     /// at which it does, soonest first ([`StartRecord::box_reaches_start_s`]).
     #[serde(default)]
@@ -469,6 +474,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         plan_from_retime: out.stats.get("chosen_retime").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_splice: out.stats.get("chosen_splice").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_escape: out.stats.get("escape").is_some_and(|v| !v.is_null()),
+        plan_from_wait: out.stats.get("wait").is_some_and(|v| !v.is_null()),
         box_reaches_start_s: box_reaches_standing(scene, world, &start.pose).unwrap_or(f64::NAN),
         batch_rejections: out
             .stats
@@ -650,6 +656,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
         plans_from_retimes: records.iter().filter(|r| r.planned && r.plan_from_retime).count(),
         plans_from_splices: records.iter().filter(|r| r.planned && r.plan_from_splice).count(),
         plans_from_escapes: records.iter().filter(|r| r.planned && r.plan_from_escape).count(),
+        plans_from_waits: records.iter().filter(|r| r.planned && r.plan_from_wait).count(),
         failures_box_reaches_start_s,
         seed: cfg.seed,
         limit,
@@ -681,12 +688,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
          reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,\
-         box_reaches_start_s,plan_from_escape\n",
+         box_reaches_start_s,plan_from_escape,plan_from_wait\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -714,6 +721,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             r.plan_from_splice,
             num(r.box_reaches_start_s),
             r.plan_from_escape,
+            r.plan_from_wait,
         );
     }
     out
@@ -797,6 +805,9 @@ pub fn summary_markdown(s: &Summary, blm: Option<&Summary>) -> String {
             s.plans_from_escapes,
             s.n - s.failures
         );
+    }
+    if s.plans_from_waits > 0 {
+        let _ = writeln!(out, "\nPlans that begin with a wait at the start: {} of {}.", s.plans_from_waits, s.n - s.failures);
     }
     if !s.failures_box_reaches_start_s.is_empty() {
         let times: Vec<String> = s.failures_box_reaches_start_s.iter().map(|t| format!("{t:.2}")).collect();
@@ -944,7 +955,7 @@ mod tests {
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
             assert!(
-                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape"),
+                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape,plan_from_wait"),
                 "{header}"
             );
             // SS has no moving box: no start is in one's way.

@@ -94,7 +94,7 @@ pub struct CandidateExplain {
     /// Time (s after the start) of the first pose touching the static map.
     pub map_contact_s: Option<f64>,
     /// Time (s after the candidate's start: for the batches drawn from an escape's refuge, after the
-    /// arrival there) of the first pose touching a moving box.
+    /// arrival there; after a wait, after its end) of the first pose touching a moving box.
     pub box_contact_s: Option<f64>,
     /// Largest yaw increment (rad) against the bound `r_max dt`.
     pub max_yaw_step: f64,
@@ -186,11 +186,9 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
     let tracking = if filter.enabled { filter.tracking_margin } else { None };
     let mut out = Vec::new();
     for (b, batch) in result.candidates.iter().enumerate() {
-        // The batches drawn from an escape's refuge start where the escape ends.
-        let t0 = match &result.escape {
-            Some(e) if b >= e.first_batch => t0 + e.duration_s,
-            _ => t0,
-        };
+        // The batches drawn from an escape's refuge start where the escape ends, those after a
+        // wait where it ends.
+        let t0 = t0 + result.batch_start_s(b);
         let verdict = safety_filter::evaluate_batch(batch, t0, &obstacles, vehicle, &costing);
         for (i, poses) in batch.iter().enumerate() {
             let c: Option<&CandidateCosts> = verdict.costs.get(i);
@@ -321,7 +319,7 @@ mod tests {
                 }
                 if let Some(t) = c.box_contact_s {
                     // (from the candidate's own start: an escape's refuge is reached later)
-                    let t_start = r.escape.filter(|e| c.batch >= e.first_batch).map_or(0.0, |e| e.duration_s);
+                    let t_start = r.batch_start_s(c.batch);
                     assert!(obstacles.box_clearance(&scene.vehicle, &poses[at(t)], t_start + t, 1e-6) <= 0.0, "{k}: {c:?}");
                 }
                 let touches = c.map_contact_s.is_some() || c.box_contact_s.is_some();

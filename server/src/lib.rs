@@ -23,6 +23,7 @@ pub mod kinematic_fit;
 pub mod retime;
 pub mod splice;
 pub mod escape;
+pub mod wait;
 pub mod repair;
 pub mod guidance;
 pub mod scene_check;

@@ -137,6 +137,11 @@ struct PlanArgs {
     /// refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     escape: String,
+    /// Waiting at the start, where every batch was rejected and no moving box reaches the standing
+    /// car: the plan from the start 1.5, 3 or 6 s later, standing there until then (off = the car
+    /// stops; see `wait`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    wait: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
     #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
@@ -284,6 +289,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
         splice: rstp_server::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::splice::SpliceSettings::switched(args.splice == "on") },
         escape: rstp_server::escape::EscapeSettings::switched(args.escape == "on"),
+        wait: rstp_server::wait::WaitSettings::switched(args.wait == "on"),
         ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()

@@ -305,6 +305,10 @@ pub struct PlanSettings {
     /// ([`crate::escape`]; ours): a drive to a refuge no box reaches, then the plan from there.
     /// `enabled = false`: the car stops.
     pub escape: crate::escape::EscapeSettings,
+    /// Waiting at the start where every batch was rejected and no box reaches the standing car
+    /// ([`crate::wait`]; ours): the plan from the start a little later, after standing there.
+    /// `enabled = false`: the car stops.
+    pub wait: crate::wait::WaitSettings,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
@@ -334,6 +338,7 @@ impl Default for PlanSettings {
             splice: crate::splice::SpliceSettings::default(),
             guidance: crate::guidance::GuidanceSettings::default(),
             escape: crate::escape::EscapeSettings::default(),
+            wait: crate::wait::WaitSettings::default(),
             batches: None,
             budget: None,
         }
@@ -432,6 +437,34 @@ pub struct PlanResult {
     pub escape: Option<EscapeReport>,
     /// On stop: why no escape helped, where one was tried (a box reaches the standing car).
     pub escape_failure: Option<String>,
+    /// The wait at the start the trajectory begins with ([`crate::wait`]); `None`: none.
+    pub wait: Option<WaitReport>,
+    /// On stop: the waits tried at the start, where they were (no box reaches the standing car).
+    pub wait_failure: Option<String>,
+}
+
+impl PlanResult {
+    /// When batch `batch`'s candidates start (s after the request's `t0`): where an escape's
+    /// refuge is reached, or a wait ends, for the batches drawn from there; 0 for the others.
+    pub fn batch_start_s(&self, batch: usize) -> f64 {
+        match (&self.escape, &self.wait) {
+            (Some(e), _) if batch >= e.first_batch => e.duration_s,
+            (_, Some(w)) if batch >= w.first_batch => w.wait_s,
+            _ => 0.0,
+        }
+    }
+}
+
+/// The wait a plan begins with: the car stands at the start for `wait_s`, then follows the plan
+/// made from there at scene time `t0 + wait_s` ([`crate::wait`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct WaitReport {
+    /// How long the car stands at the start (s, a whole number of the models' steps).
+    pub wait_s: f64,
+    /// Shorter waits tried before this one (their plans were empty or failed the tracking check).
+    pub waits_tried: usize,
+    /// The first batch drawn after the wait (the batches before it were drawn at `t0`).
+    pub first_batch: usize,
 }
 
 /// The escape a plan begins with: the car drives to `refuge`, stands there, and follows the plan
@@ -708,20 +741,33 @@ impl RstpPlanner {
         if settings.escape.enabled {
             settings.escape.validate().map_err(PlanError::BadInput)?;
         }
+        if settings.wait.enabled {
+            settings.wait.validate().map_err(PlanError::BadInput)?;
+        }
         let dt = self.sampler.dt();
         let filter = settings.filter_settings(&scene.vehicle, dt);
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         // A box that reaches the car standing at the start within the plan's horizon: the escape
         // is tried after the first `escape.after_batches` rejected batches, before the rest.
         // (A bad start is refused by `plan_once`, whichever way the request goes.)
-        if !(settings.escape.enabled && filter.enabled) || scene.obstacles.is_empty() {
+        if !((settings.escape.enabled || settings.wait.enabled) && filter.enabled) || scene.obstacles.is_empty() {
             return self.plan_once(scene, start, settings);
         }
         let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
         let obstacles = Obstacles::new(&world, &scene.obstacles);
         let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
         let threat = crate::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s);
-        let Some(threat) = threat else { return self.plan_once(scene, start, settings) };
+        // No box reaches the standing car: all N_retry batches from the start, then the waits.
+        let Some(threat) = threat else {
+            let first = self.plan_once(scene, start, settings)?;
+            if first.status == PlanStatus::Ok || !settings.wait.enabled || spent(Instant::now()) {
+                return Ok(first);
+            }
+            return self.wait(scene, start, settings, &filter, first, t_all);
+        };
+        if !settings.escape.enabled {
+            return self.plan_once(scene, start, settings);
+        }
         let n = filter.n_retry.max(1);
         let before = if threat <= settings.escape.imminent_s { settings.escape.after_batches.clamp(1, n) } else { n };
         let first = self.plan_once(scene, start, &PlanSettings { batches: Some(before), ..settings.clone() })?;
@@ -753,6 +799,75 @@ impl RstpPlanner {
         };
         if out.status == PlanStatus::Stop {
             out.escape_failure = Some(format!("a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {why}"));
+        }
+        Ok(out)
+    }
+
+    /// The waits at `start` ([`crate::wait`]) after `first`, the rejected batches drawn from there:
+    /// for each wait in turn, the plan from `start` at `t0 + wait`, the car standing there until
+    /// then; the first whose whole trajectory passes the tracking check is the plan, else `first`
+    /// stops with `wait_failure` saying so.
+    fn wait(
+        &mut self,
+        scene: &Scene,
+        start: &Pose,
+        settings: &PlanSettings,
+        filter: &SafetyFilterSettings,
+        first: PlanResult,
+        t_all: Instant,
+    ) -> Result<PlanResult, PlanError> {
+        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
+        let dt = self.sampler.dt();
+        let margin = filter.tracking_margin.unwrap_or(0.0);
+        let batches = settings.wait.batches.min(filter.n_retry.max(1));
+        // Fresh noise after every wait: the seeds after those drawn from the start.
+        let mut seed = settings.seed.wrapping_add(first.batches as u64);
+        let last_move = crate::wait::scene_rests_at(&scene.obstacles);
+        let mut tried = Vec::new();
+        for steps in crate::wait::steps(&settings.wait.waits_s, settings.t0, dt, last_move) {
+            if spent(Instant::now()) {
+                break;
+            }
+            let wait_s = steps as f64 * dt;
+            let then_settings = PlanSettings {
+                t0: settings.t0 + wait_s,
+                seed,
+                escape: crate::escape::EscapeSettings::switched(false),
+                wait: crate::wait::WaitSettings::switched(false),
+                batches: Some(batches),
+                budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
+                ..settings.clone()
+            };
+            seed = seed.wrapping_add(batches as u64);
+            tried.push(format!("{wait_s:.1}"));
+            let then = match self.plan_once(scene, start, &then_settings) {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::debug!(wait_s, error = %e, "no plan after the wait");
+                    continue;
+                }
+            };
+            let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { continue };
+            let plan: Vec<Pose> = route.points.iter().map(|p| Pose::new(p.x, p.y, p.yaw)).collect();
+            let poses = crate::wait::standing(*start, steps, &plan);
+            if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, margin) {
+                tracing::debug!(wait_s, why, "the wait and its plan fail the tracking check");
+                continue;
+            }
+            tracing::info!(wait_s, "planned after waiting at the start");
+            let report = WaitReport { wait_s, waits_tried: tried.len() - 1, first_batch: first.batches };
+            let mut all = append(first, then, t_all);
+            all.trajectory = Some(safety_filter::to_trajectory(&poses, dt)?);
+            all.wait = Some(report);
+            return Ok(all);
+        }
+        let mut out = first;
+        out.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
+        if !tried.is_empty() {
+            out.wait_failure = Some(format!(
+                "no box reaches the car standing at the start, and waiting there {} s gave no plan that passes the tracking check",
+                tried.join(" / ")
+            ));
         }
         Ok(out)
     }
@@ -1074,6 +1189,8 @@ impl RstpPlanner {
             dt,
             escape: None,
             escape_failure: None,
+            wait: None,
+            wait_failure: None,
         })
     }
 }
@@ -1100,6 +1217,7 @@ fn append(mut a: PlanResult, b: PlanResult, t_all: Instant) -> PlanResult {
         total: t_all.elapsed().as_secs_f64() * 1e3,
     };
     a.escape_failure = b.escape_failure;
+    a.wait_failure = b.wait_failure;
     a
 }
 
@@ -1151,6 +1269,12 @@ pub struct PlanReport {
     /// On stop: why no escape helped, where a box reaches the standing car (absent otherwise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub escape_failure: Option<String>,
+    /// The wait at the start the trajectory begins with (`null`: none; see `wait`).
+    pub wait: Option<WaitReport>,
+    /// On stop: the waits tried at the start, where no box reaches the standing car (absent
+    /// otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wait_failure: Option<String>,
     pub models: ReportModels,
     /// Every candidate's class (`plan --explain`, [`crate::explain`]); absent otherwise.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -1202,6 +1326,8 @@ impl PlanReport {
             obstacle_terms: r.obstacle_terms,
             escape: r.escape,
             escape_failure: r.escape_failure.clone(),
+            wait: r.wait,
+            wait_failure: r.wait_failure.clone(),
             models: ReportModels {
                 base: planner.paths().base.display().to_string(),
                 obstacle: if r.obstacle_terms > 0 {
@@ -1279,6 +1405,16 @@ impl PlanReport {
         }
         if let Some(why) = &self.escape_failure {
             let _ = writeln!(s, "  escape:      {why}");
+        }
+        if let Some(w) = &self.wait {
+            let _ = writeln!(
+                s,
+                "  wait:        the car stands at the start for {:.1} s ({} shorter wait(s) tried before); batches {}.. plan from there",
+                w.wait_s, w.waits_tried, w.first_batch
+            );
+        }
+        if let Some(why) = &self.wait_failure {
+            let _ = writeln!(s, "  wait:        {why}");
         }
         let _ = writeln!(
             s,

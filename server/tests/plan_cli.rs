@@ -554,3 +554,49 @@ fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can
     let why = cs1["escape_failure"].as_str().unwrap_or_default();
     assert!(why.contains("after 0.16 s") && why.contains("meets a wall or a box"), "{cs1}");
 }
+
+#[test]
+fn plan_cli_waits_at_a_start_where_a_box_crosses_the_way_and_stops_without_the_wait() {
+    // D_C3's start 49 with the shipped models: the car stands in the left gap, which no box
+    // reaches, but CS_3's top box drives east across the way into the top region, and every batch
+    // drawn from the start is rejected. The plan is the car standing there for 1.5 s, then the
+    // route planned from there at t0 = 1.5 s.
+    let models = root().join("models");
+    let (x, y) = (-0.2832444955877247, 2.004689648785649);
+    let start = format!("{x},{y},0.34120751905757896");
+    let run = |extra: &[&str]| {
+        let sc = scene("cs3");
+        let args = ["--scene", sc.to_str().unwrap(), "--models", models.to_str().unwrap(), "--start", &start, "--json", "--seed", "0"];
+        json(&plan(&[&args[..], extra].concat()))
+    };
+    let v = run(&[]);
+    check_schema(&v);
+    assert_eq!(v["status"], "ok", "{}", v["rejections"]);
+    assert!(v["escape"].is_null(), "{}", v["escape"]);
+    let wait = &v["wait"];
+    let n = rstp_server::safety_filter::DEFAULT_N_RETRY as u64;
+    assert_eq!((wait["wait_s"].as_f64(), wait["first_batch"].as_u64()), (Some(1.5), Some(n)), "{wait}");
+    assert!(v["chosen"]["batch"].as_u64().is_some_and(|b| b >= n), "{}", v["chosen"]);
+    let cs3 = rstp_proto::Scene::load(&scene("cs3")).unwrap();
+    let traj = rstp_proto::Trajectory::from_json(&serde_json::to_string(&v).unwrap()).unwrap();
+    // Standing at the start until 1.5 s (a point's speed is that of the edge after it), then
+    // moving; at the goal in the end.
+    for p in traj.points.iter().filter(|p| p.t <= 1.5 + 1e-9) {
+        assert!((p.x - x).abs() < 1e-9 && (p.y - y).abs() < 1e-9, "{p:?}");
+        assert!(p.t > 1.5 - 1e-9 || p.v == 0.0, "{p:?}");
+    }
+    let moved = traj.points.iter().find(|p| (p.x - x).hypot(p.y - y) > 1e-6).map(|p| p.t);
+    assert!(moved.is_some_and(|t| t > 1.5), "{moved:?}");
+    let last = traj.points[traj.len() - 1].pose();
+    assert!((last.x - cs3.goal.x).hypot(last.y - cs3.goal.y) < 0.05, "ends at {last:?}");
+    // Every pose keeps clear of the map and of each box where it is at that pose's time.
+    let world = cs3.static_world().unwrap();
+    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs3.obstacles);
+    for p in &traj.points {
+        assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
+    }
+    // Without the wait the car stops there.
+    let off = run(&["--wait", "off"]);
+    assert_eq!(off["status"], "stop");
+    assert!(off["wait"].is_null() && off.get("wait_failure").is_none(), "{off}");
+}

@@ -106,6 +106,10 @@ pub struct EvalArgs {
     /// drive to a refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     pub escape: String,
+    /// Waiting at an RSTP start where every batch was rejected and no moving box reaches the
+    /// standing car: the plan from the start 1.5, 3 or 6 s later (off = the car stops; see `wait`).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub wait: String,
     /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
     #[arg(long, default_value_t = crate::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     pub batches: usize,
@@ -138,6 +142,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.retime = crate::retime::RetimeSettings::switched(args.retime == "on");
     cfg.plan.splice = crate::splice::SpliceSettings { bend: args.bend == "on", ..crate::splice::SpliceSettings::switched(args.splice == "on") };
     cfg.plan.escape = crate::escape::EscapeSettings::switched(args.escape == "on");
+    cfg.plan.wait = crate::wait::WaitSettings::switched(args.wait == "on");
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())

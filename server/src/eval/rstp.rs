@@ -120,6 +120,7 @@ impl Planner for RstpAdapter {
                     "chosen_retime": r.chosen.map(|c| c.retime_of.is_some()),
                     "chosen_splice": r.chosen.map(|c| c.splice_of.is_some()),
                     "escape": r.escape,
+                    "wait": r.wait,
                 });
                 match (r.status, r.trajectory) {
                     (PlanStatus::Ok, Some(t)) if !t.is_empty() => {

@@ -88,10 +88,9 @@ impl Backend {
                         } else {
                             format!("safety filter rejected every batch: {}", r.rejections.join("; "))
                         };
-                        Ok(Answer::Stop(match r.escape_failure {
-                            Some(e) => format!("{why}; {e}"),
-                            None => why,
-                        }))
+                        // Why the fallbacks (escape, wait) found nothing either, where they were tried.
+                        let fallbacks: Vec<String> = r.escape_failure.into_iter().chain(r.wait_failure).collect();
+                        Ok(Answer::Stop(if fallbacks.is_empty() { why } else { format!("{why}; {}", fallbacks.join("; ")) }))
                     }
                 },
                 Err(crate::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
