@@ -34,7 +34,8 @@
 //! from there, at the scene time of arrival, with at most [`EscapeSettings::refuge_batches`]
 //! batches, and the plan is the escape followed by that plan. Nothing is taken on trust: the
 //! whole of it passes the safety filter's tracking check (the car's pure pursuit from the start,
-//! against the map and the moving boxes), or the car stops.
+//! against the map and the moving boxes), or the car stops. Where no box reaches the standing car,
+//! the planner waits at the start instead ([`crate::wait`]).
 //!
 //! **Measured** (session 28, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
 //! shipped models, all 79 starts, against `--escape off`): CS_1 on D_C 4 -> **2** failures (starts

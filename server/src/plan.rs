@@ -730,7 +730,9 @@ impl RstpPlanner {
     /// ([`crate::escape`]: a drive to a refuge and the plan from there, the whole of it through the
     /// tracking check): after the first [`crate::escape::EscapeSettings::after_batches`] of them
     /// where the box comes within [`crate::escape::EscapeSettings::imminent_s`] (then the rest of
-    /// the N_retry batches from the start, if no escape helps), after all of them otherwise.
+    /// the N_retry batches from the start, if no escape helps), after all of them otherwise. Where
+    /// no box reaches the standing car and all N_retry batches were rejected, the waits are tried
+    /// ([`crate::wait`]: the plan from the start a little later, the car standing until then).
     pub fn plan(
         &mut self,
         scene: &Scene,
@@ -748,8 +750,9 @@ impl RstpPlanner {
         let filter = settings.filter_settings(&scene.vehicle, dt);
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         // A box that reaches the car standing at the start within the plan's horizon: the escape
-        // is tried after the first `escape.after_batches` rejected batches, before the rest.
-        // (A bad start is refused by `plan_once`, whichever way the request goes.)
+        // is tried after the first `escape.after_batches` rejected batches, before the rest; no
+        // such box: the waits after all of them. (A bad start is refused by `plan_once`, whichever
+        // way the request goes.)
         if !((settings.escape.enabled || settings.wait.enabled) && filter.enabled) || scene.obstacles.is_empty() {
             return self.plan_once(scene, start, settings);
         }

@@ -20,7 +20,20 @@
 //! and the whole of it must pass the safety filter's tracking check (the car's pure pursuit from
 //! the start, against the map and the moving boxes at their times), or the next wait is tried; after
 //! the last one the car stops. In a deployment the server replans every cycle anyway; the wait
-//! makes the planner's answer a plan the car can follow (stand, then go) instead of a stop.
+//! makes the planner's answer a plan the car can follow (stand, then go) instead of a stop. A wait
+//! that would begin after the last box has come to rest is not tried ([`steps`]): nothing changes
+//! by then, and a parked box never moves.
+//!
+//! **Measured** (session 29, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
+//! shipped models, all 79 starts): CS_3 on D_C3 3 -> **1** failure (starts 49 and 56, in the left
+//! gap with the top box crossing the way, plan after 1.5 s; 31 is left, a box reaches it). The
+//! same requests with `--wait off --batches 11` (the same number of extra batches, drawn at t0)
+//! also give 1: on CS_3 the two starts plan from the 7th batch's noise either way. Where the box
+//! term is strong the wait is what helps: CS_1 at `--weights 1,2.5` 13 -> **5** failures with the
+//! wait, 9 with the 11 batches at t0 (C.T mean 1.16 s against 1.44 s). Table III
+//! (`scripts/results.sh --learned-only`, against session 28's run) at the paper's best weights is
+//! unchanged (the failures left there are starts a box reaches: the escape's), and lower in most
+//! other rows, e.g. CS_1 static base 5 36.7 -> 15.2 %, 8 36.7 -> 22.8 %, CS_2 static 5 24.1 -> 15.2 %.
 
 /// Settings of the waits at the start.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]

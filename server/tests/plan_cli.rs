@@ -96,6 +96,18 @@ fn check_schema(v: &Value) {
     assert!(v["timing_ms"]["total"].as_f64() >= v["timing_ms"]["inference"].as_f64());
 }
 
+/// `traj` ends at the goal of `sc` and keeps every pose clear of the map and of each box where
+/// that box is at the pose's time.
+fn assert_at_goal_and_clear(sc: &rstp_proto::Scene, traj: &rstp_proto::Trajectory) {
+    let last = traj.points[traj.len() - 1].pose();
+    assert!((last.x - sc.goal.x).hypot(last.y - sc.goal.y) < 0.05, "ends at {last:?}");
+    let world = sc.static_world().unwrap();
+    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &sc.obstacles);
+    for p in &traj.points {
+        assert!(!obstacles.collides(&sc.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
+    }
+}
+
 /// A copy of SS with a parked box on the goal: every candidate ends on the goal (inpainted), so
 /// every candidate collides and the filter rejects every batch, whatever the models.
 fn blocked_goal_scene(dir: &Path) -> PathBuf {
@@ -466,14 +478,7 @@ fn plan_cli_composes_one_term_per_box_and_keeps_clear_of_all_three_boxes_of_cs3(
     let start = cs3.start.unwrap();
     let first = traj.points[0].pose();
     assert!((first.x - start.x).abs() < 1e-4 && (first.y - start.y).abs() < 1e-4, "{first:?}");
-    let last = traj.points[traj.len() - 1].pose();
-    assert!((last.x - cs3.goal.x).hypot(last.y - cs3.goal.y) < 0.05, "ends at {last:?}");
-    // Every pose keeps clear of the map and of every box where that box is at the pose's time.
-    let world = cs3.static_world().unwrap();
-    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs3.obstacles);
-    for p in &traj.points {
-        assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
-    }
+    assert_at_goal_and_clear(&cs3, &traj);
 }
 
 #[test]
@@ -529,18 +534,11 @@ fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can
     let traj = rstp_proto::Trajectory::from_json(&serde_json::to_string(&v).unwrap()).unwrap();
     let first = traj.points[0].pose();
     assert!((first.x - 3.0061636208017957).abs() < 1e-6 && (first.y - 1.5064106373069774).abs() < 1e-6, "{first:?}");
-    let last = traj.points[traj.len() - 1].pose();
-    assert!((last.x - cs2.goal.x).hypot(last.y - cs2.goal.y) < 0.05, "ends at {last:?}");
-    // The refuge is on the trajectory, at the escape's end, and every pose keeps clear of the map
-    // and of the box where it is at that pose's time.
+    // The refuge is on the trajectory, at the escape's end.
     let k = (escape["duration_s"].as_f64().unwrap() / 0.1).round() as usize;
     let refuge = traj.points[k].pose();
     assert!((refuge.x - escape["refuge"]["x"].as_f64().unwrap()).abs() < 1e-9, "{refuge:?} vs {escape}");
-    let world = cs2.static_world().unwrap();
-    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs2.obstacles);
-    for p in &traj.points {
-        assert!(!obstacles.collides(&cs2.vehicle, &p.pose(), p.t), "touches the map or the box at t = {}", p.t);
-    }
+    assert_at_goal_and_clear(&cs2, &traj);
     // Without the escape the car stops there.
     let off = run("cs2", &["--escape", "off"]);
     assert_eq!(off["status"], "stop");
@@ -587,14 +585,7 @@ fn plan_cli_waits_at_a_start_where_a_box_crosses_the_way_and_stops_without_the_w
     }
     let moved = traj.points.iter().find(|p| (p.x - x).hypot(p.y - y) > 1e-6).map(|p| p.t);
     assert!(moved.is_some_and(|t| t > 1.5), "{moved:?}");
-    let last = traj.points[traj.len() - 1].pose();
-    assert!((last.x - cs3.goal.x).hypot(last.y - cs3.goal.y) < 0.05, "ends at {last:?}");
-    // Every pose keeps clear of the map and of each box where it is at that pose's time.
-    let world = cs3.static_world().unwrap();
-    let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs3.obstacles);
-    for p in &traj.points {
-        assert!(!obstacles.collides(&cs3.vehicle, &p.pose(), p.t), "touches the map or a box at t = {}", p.t);
-    }
+    assert_at_goal_and_clear(&cs3, &traj);
     // Without the wait the car stops there.
     let off = run(&["--wait", "off"]);
     assert_eq!(off["status"], "stop");
