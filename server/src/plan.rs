@@ -821,7 +821,6 @@ impl RstpPlanner {
     ) -> Result<PlanResult, PlanError> {
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         let dt = self.sampler.dt();
-        let margin = filter.tracking_margin.unwrap_or(0.0);
         let batches = settings.wait.batches.min(filter.n_retry.max(1));
         // Fresh noise after every wait: the seeds after those drawn from the start.
         let mut seed = settings.seed.wrapping_add(first.batches as u64);
@@ -832,31 +831,11 @@ impl RstpPlanner {
                 break;
             }
             let wait_s = steps as f64 * dt;
-            let then_settings = PlanSettings {
-                t0: settings.t0 + wait_s,
-                seed,
-                escape: crate::escape::EscapeSettings::switched(false),
-                wait: crate::wait::WaitSettings::switched(false),
-                batches: Some(batches),
-                budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
-                ..settings.clone()
-            };
-            seed = seed.wrapping_add(batches as u64);
             tried.push(format!("{wait_s:.1}"));
-            let then = match self.plan_once(scene, start, &then_settings) {
-                Ok(r) => r,
-                Err(e) => {
-                    tracing::debug!(wait_s, error = %e, "no plan after the wait");
-                    continue;
-                }
-            };
-            let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { continue };
-            let plan: Vec<Pose> = route.points.iter().map(|p| Pose::new(p.x, p.y, p.yaw)).collect();
-            let poses = crate::wait::standing(*start, steps, &plan);
-            if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, margin) {
-                tracing::debug!(wait_s, why, "the wait and its plan fail the tracking check");
-                continue;
-            }
+            // The car standing at the start, a pose every step until the wait ends.
+            let found = self.plan_after(scene, settings, filter, &vec![*start; steps + 1], seed, batches, t_all)?;
+            seed = seed.wrapping_add(batches as u64);
+            let Some((poses, then)) = found else { continue };
             tracing::info!(wait_s, "planned after waiting at the start");
             let report = WaitReport { wait_s, waits_tried: tried.len() - 1, first_batch: first.batches };
             let mut all = append(first, then, t_all);
@@ -873,6 +852,48 @@ impl RstpPlanner {
             ));
         }
         Ok(out)
+    }
+
+    /// The request planned again from the last pose of `prefix` (poses every `dt` from the start,
+    /// the car at rest at its end) at the scene time it ends, with at most `batches` batches from
+    /// noise `seed`, and joined onto it: `Some((poses, plan))` (the whole trajectory from the start,
+    /// and that plan) where the plan is ok and the whole of it passes the tracking check; `None`
+    /// otherwise (an error of that request included: it is logged, and the caller tries on).
+    #[allow(clippy::too_many_arguments)]
+    fn plan_after(
+        &mut self,
+        scene: &Scene,
+        settings: &PlanSettings,
+        filter: &SafetyFilterSettings,
+        prefix: &[Pose],
+        seed: u64,
+        batches: usize,
+        t_all: Instant,
+    ) -> Result<Option<(Vec<Pose>, PlanResult)>, PlanError> {
+        let dt = self.sampler.dt();
+        let Some(from) = prefix.last() else { return Ok(None) };
+        let then_settings = PlanSettings {
+            t0: settings.t0 + (prefix.len() - 1) as f64 * dt,
+            seed,
+            batches: Some(batches),
+            budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
+            ..settings.clone()
+        };
+        let then = match self.plan_once(scene, from, &then_settings) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::debug!(from = ?from, t0 = then_settings.t0, error = %e, "no plan from there");
+                return Ok(None);
+            }
+        };
+        let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { return Ok(None) };
+        let mut poses = prefix.to_vec();
+        poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
+        if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, filter.tracking_margin.unwrap_or(0.0)) {
+            tracing::debug!(from = ?from, t0 = then_settings.t0, why, "the way there and the plan from there fail the tracking check");
+            return Ok(None);
+        }
+        Ok(Some((poses, then)))
     }
 
     /// The escape of a car standing at `start` in a moving box's way ([`crate::escape`]): for each
@@ -894,7 +915,6 @@ impl RstpPlanner {
     ) -> Result<Result<(Vec<Pose>, EscapeReport, PlanResult), String>, PlanError> {
         let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
         let dt = self.sampler.dt();
-        let margin = filter.tracking_margin.unwrap_or(0.0);
         let mut search_ms = 0.0;
         let mut tried = 0usize;
         for tier in &settings.escape.tiers {
@@ -910,27 +930,8 @@ impl RstpPlanner {
                     break;
                 }
                 tried += 1;
-                let then_settings = PlanSettings {
-                    t0: settings.t0 + esc.duration_s,
-                    escape: crate::escape::EscapeSettings::switched(false),
-                    batches: Some(settings.escape.refuge_batches.min(filter.n_retry.max(1))),
-                    budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
-                    ..settings.clone()
-                };
-                let then = match self.plan_once(scene, &esc.refuge, &then_settings) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        tracing::debug!(refuge = ?esc.refuge, error = %e, "no plan from the refuge");
-                        continue;
-                    }
-                };
-                let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { continue };
-                let mut poses = esc.poses.clone();
-                poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
-                if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, margin) {
-                    tracing::debug!(refuge = ?esc.refuge, why, "the escape and its plan fail the tracking check");
-                    continue;
-                }
+                let batches = settings.escape.refuge_batches.min(filter.n_retry.max(1));
+                let Some((poses, then)) = self.plan_after(scene, settings, filter, &esc.poses, settings.seed, batches, t_all)? else { continue };
                 let report = EscapeReport {
                     refuge: esc.refuge,
                     duration_s: esc.duration_s,

@@ -16,7 +16,7 @@
 //! batches drawn from the start were rejected. For each wait `w` of [`WaitSettings::waits_s`] in
 //! turn it plans again from the start at scene time `t0 + w` with at most
 //! [`WaitSettings::batches`] batches, each with fresh noise (the seeds after those already drawn).
-//! The trajectory is the car standing at the start for `w` ([`standing`]) followed by that plan,
+//! The trajectory is the car standing at the start for `w` followed by that plan,
 //! and the whole of it must pass the safety filter's tracking check (the car's pure pursuit from
 //! the start, against the map and the moving boxes at their times), or the next wait is tried; after
 //! the last one the car stops. In a deployment the server replans every cycle anyway; the wait
@@ -72,15 +72,6 @@ impl WaitSettings {
     }
 }
 
-/// The whole trajectory of a wait: the car standing at `start` for `steps` of the models' time
-/// step, then `plan` (planned from `start` at the end of the wait: its first pose is the start,
-/// up to the sampler's rounding, and is replaced by it).
-pub fn standing<P: Copy>(start: P, steps: usize, plan: &[P]) -> Vec<P> {
-    let mut poses = vec![start; steps + 1];
-    poses.extend_from_slice(plan.get(1..).unwrap_or_default());
-    poses
-}
-
 /// When the last of `boxes` that moves comes to rest (scene time, s; `-inf` where none moves, a
 /// parked box included); `None` where one never does.
 pub fn scene_rests_at(boxes: &[rstp_proto::MovingBox]) -> Option<f64> {
@@ -115,15 +106,6 @@ pub fn steps(waits_s: &[f64], t0: f64, dt: f64, last_move: Option<f64>) -> Vec<u
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_wait_stands_at_the_start_then_follows_the_plan() {
-        let poses = standing(0, 3, &[-1, 1, 2]);
-        assert_eq!(poses, vec![0, 0, 0, 0, 1, 2]);
-        assert_eq!(standing(0, 2, &[]), vec![0, 0, 0]);
-        // 3 steps of standing before the plan's first pose: the plan starts 3 dt later.
-        assert_eq!(poses.iter().position(|&p| p == 1), Some(4));
-    }
 
     #[test]
     fn the_waits_end_once_the_boxes_have_come_to_rest() {
