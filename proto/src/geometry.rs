@@ -204,6 +204,75 @@ impl CarShape {
         let cy = pose.y + self.offset * pose.yaw.sin();
         (Iso::new(Vector::new(cx, cy), pose.yaw), cx, cy)
     }
+
+    fn place(&self, pose: &Pose) -> PlacedFootprint {
+        let (iso, cx, cy) = self.placement(pose);
+        PlacedFootprint { cuboid: self.cuboid, iso, cx, cy, radius: self.radius }
+    }
+}
+
+/// The footprint of one vehicle, to be placed at many poses ([`Footprint::place`]) for box tests
+/// at one time ([`BoxesAt`]).
+pub struct Footprint(CarShape);
+
+impl Footprint {
+    pub fn new(vehicle: &Vehicle) -> Self {
+        Self(CarShape::new(vehicle))
+    }
+
+    /// The footprint at `pose`.
+    pub fn place(&self, pose: &Pose) -> PlacedFootprint {
+        self.0.place(pose)
+    }
+}
+
+/// A footprint placed at one pose: its parry placement, centre and bounding radius.
+#[derive(Debug, Clone, Copy)]
+pub struct PlacedFootprint {
+    cuboid: Cuboid,
+    iso: Iso,
+    cx: f64,
+    cy: f64,
+    radius: f64,
+}
+
+/// One moving box where it is at one time, as a parry cuboid and its placement.
+#[derive(Debug, Clone, Copy)]
+struct BoxAt {
+    x: f64,
+    y: f64,
+    radius: f64,
+    cuboid: Cuboid,
+    iso: Iso,
+}
+
+impl BoxAt {
+    fn new(b: &MovingBox, t: f64) -> Self {
+        let c = b.pose_at(t);
+        let (cuboid, iso) = box_shape(&c, b.length, b.width);
+        Self { x: c.x, y: c.y, radius: b.radius(), cuboid, iso }
+    }
+
+    /// `best` lowered to the footprint's distance from this box where that is smaller (a box
+    /// whose bounding circle is `best` or more away is not measured).
+    fn clearance(&self, fp: &PlacedFootprint, best: f64) -> f64 {
+        if point_distance_fast(self.x, self.y, fp.cx, fp.cy) - fp.radius - self.radius >= best {
+            return best;
+        }
+        let d = query::distance(&fp.iso, &fp.cuboid, &self.iso, &self.cuboid).map(|d| d.distance.max(0.0)).unwrap_or(0.0);
+        best.min(d)
+    }
+}
+
+/// The moving boxes of an [`Obstacles`] where they are at one time ([`Obstacles::boxes_at`]).
+#[derive(Debug, Clone)]
+pub struct BoxesAt(Vec<BoxAt>);
+
+impl BoxesAt {
+    /// Clearance (m) of the placed footprint from the boxes, capped at `cap`; 0 when touching.
+    pub fn clearance(&self, fp: &PlacedFootprint, cap: f64) -> f64 {
+        self.0.iter().fold(cap, |best, b| b.clearance(fp, best))
+    }
 }
 
 /// Minimum distance between the footprint at `pose` and a box of `length` x `width` centred at
@@ -258,34 +327,35 @@ impl<'a> Obstacles<'a> {
     /// capped at `cap`, 0 when touching.
     pub fn clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
         let car = CarShape::new(vehicle);
-        self.clearance_with(&car, vehicle, pose, t, cap)
+        self.clearance_with(&car, pose, t, cap)
     }
 
     /// Clearance to the moving boxes only.
     pub fn box_clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        self.boxes_clearance(&CarShape::new(vehicle), vehicle, pose, t, cap)
+        self.boxes_clearance(&CarShape::new(vehicle), pose, t, cap)
     }
 
-    fn clearance_with(&self, car: &CarShape, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        let best = self.world.clearance_of(car, pose, cap);
+    fn clearance_with(&self, car: &CarShape, pose: &Pose, t: f64, cap: f64) -> f64 {
+        // Placed once for the map and the boxes.
+        let placed = car.place(pose);
+        let best = self.world.cuboid_clearance(&placed.cuboid, &placed.iso, placed.radius, cap);
         if best <= 0.0 {
             return 0.0;
         }
-        self.boxes_clearance(car, vehicle, pose, t, best)
+        self.boxes.iter().fold(best, |best, b| BoxAt::new(b, t).clearance(&placed, best))
     }
 
     /// Clearance to the moving boxes at time `t`, capped at `cap`.
-    fn boxes_clearance(&self, car: &CarShape, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        let (_, cx, cy) = car.placement(pose);
-        let mut best = cap;
-        for b in self.boxes {
-            let c = b.pose_at(t);
-            if point_distance_fast(c.x, c.y, cx, cy) - car.radius - b.radius() >= best {
-                continue;
-            }
-            best = best.min(footprint_box_clearance(vehicle, pose, &c, b.length, b.width));
-        }
-        best
+    fn boxes_clearance(&self, car: &CarShape, pose: &Pose, t: f64, cap: f64) -> f64 {
+        let placed = car.place(pose);
+        self.boxes.iter().fold(cap, |best, b| BoxAt::new(b, t).clearance(&placed, best))
+    }
+
+    /// The moving boxes where they are at time `t`, for many footprint tests at that one time
+    /// ([`BoxesAt::clearance`] gives what [`Self::box_clearance`] gives, without placing the
+    /// boxes again for every pose).
+    pub fn boxes_at(&self, t: f64) -> BoxesAt {
+        BoxesAt(self.boxes.iter().map(|b| BoxAt::new(b, t)).collect())
     }
 
     /// Every obstacle piece closer than `within` to the footprint at `pose` at time `t` (the static
@@ -333,7 +403,7 @@ impl<'a> Obstacles<'a> {
         poses
             .iter()
             .enumerate()
-            .map(|(k, p)| self.clearance_with(&car, vehicle, p, times[k % l], cap))
+            .map(|(k, p)| self.clearance_with(&car, p, times[k % l], cap))
             .collect()
     }
 

@@ -397,6 +397,9 @@ struct MapData {
     probe_points: Vec<[f64; 2]>,
     /// Distance from the rear axle to the footprint's boundary (m).
     inner_radius: f64,
+    /// The holonomic heuristic's open cells per grid resolution (they depend on the map alone, and
+    /// the splicer plans a manoeuvre to a new goal for every join: [`Holonomic::new`]).
+    open_cells: std::sync::Mutex<Vec<(u64, Arc<Vec<bool>>)>>,
 }
 
 /// The outcome of the quick test of one pose.
@@ -444,7 +447,35 @@ impl MapData {
             circle_radius,
             probe_points,
             inner_radius,
+            open_cells: std::sync::Mutex::new(Vec::new()),
         })
+    }
+
+    /// The cells of the `nx` x `ny` grid of resolution `res` from the bounds' lower corner whose
+    /// centre is at least `need` from the map (see [`Holonomic`]), computed once per resolution.
+    fn open_cells(&self, res: f64, nx: usize, ny: usize, need: f64) -> Arc<Vec<bool>> {
+        let key = res.to_bits();
+        let cached = |list: &Vec<(u64, Arc<Vec<bool>>)>| list.iter().find(|(k, _)| *k == key).map(|(_, v)| Arc::clone(v));
+        // A poisoned lock only means another thread panicked while holding it; the list is
+        // still whole (entries are pushed complete), so it is used as it is.
+        if let Some(v) = cached(&self.open_cells.lock().unwrap_or_else(std::sync::PoisonError::into_inner)) {
+            return v;
+        }
+        let b = self.bounds;
+        let mut open = vec![false; nx * ny];
+        for j in 0..ny {
+            for i in 0..nx {
+                let p = [b.x_min + (i as f64 + 0.5) * res, b.y_min + (j as f64 + 0.5) * res];
+                open[j * nx + i] = need <= 0.0 || self.polys.distance(p, need + 1e-9) >= need;
+            }
+        }
+        let open = Arc::new(open);
+        let mut list = self.open_cells.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(v) = cached(&list) {
+            return v;
+        }
+        list.push((key, Arc::clone(&open)));
+        open
     }
 
     #[inline]
@@ -539,13 +570,7 @@ impl Holonomic {
         let nx = ((b.x_max - b.x_min) / res).ceil().max(1.0) as usize;
         let ny = ((b.y_max - b.y_min) / res).ceil().max(1.0) as usize;
         let need = map.inner_radius + map.margin - res / SQRT_2;
-        let mut open = vec![false; nx * ny];
-        for j in 0..ny {
-            for i in 0..nx {
-                let p = [b.x_min + (i as f64 + 0.5) * res, b.y_min + (j as f64 + 0.5) * res];
-                open[j * nx + i] = need <= 0.0 || map.polys.distance(p, need + 1e-9) >= need;
-            }
-        }
+        let open = map.open_cells(res, nx, ny, need);
         let mut dist = vec![f64::INFINITY; nx * ny];
         let mut this = Self { x0: b.x_min, y0: b.y_min, res, nx, ny, dist: Vec::new() };
         if let Some(g) = this.cell(goal.x, goal.y) {

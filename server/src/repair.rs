@@ -98,6 +98,10 @@ pub fn repair(
     let mut cur = poses.to_vec();
     let mut request = vec![[0.0f64; 2]; n];
     let mut spread = vec![[0.0f64; 2]; n];
+    // Each state's own request (before the spreading) and whether it asks for a push; a state
+    // that did not move in the last round asks for what it asked then (same pose, same time).
+    let mut own = vec![([0.0f64; 2], false); n];
+    let mut moved = vec![true; n];
     for _ in 0..settings.iterations {
         let mut any = false;
         for (j, r) in request.iter_mut().enumerate() {
@@ -105,20 +109,27 @@ pub fn repair(
             if j == 0 || j == n - 1 {
                 continue;
             }
-            let t = t0 + j as f64 * dt;
-            for c in obstacles.contacts(vehicle, &cur[j], t, settings.margin) {
-                let need = settings.margin - c.distance;
-                if need > 0.0 {
-                    r[0] -= need * c.normal[0];
-                    r[1] -= need * c.normal[1];
-                    any = true;
+            if moved[j] {
+                let t = t0 + j as f64 * dt;
+                let mut pushed = false;
+                for c in obstacles.contacts(vehicle, &cur[j], t, settings.margin) {
+                    let need = settings.margin - c.distance;
+                    if need > 0.0 {
+                        r[0] -= need * c.normal[0];
+                        r[1] -= need * c.normal[1];
+                        pushed = true;
+                    }
                 }
+                let len = r[0].hypot(r[1]);
+                if len > settings.max_step {
+                    let s = settings.max_step / len;
+                    *r = [r[0] * s, r[1] * s];
+                }
+                own[j] = (*r, pushed);
+            } else {
+                *r = own[j].0;
             }
-            let len = r[0].hypot(r[1]);
-            if len > settings.max_step {
-                let s = settings.max_step / len;
-                *r = [r[0] * s, r[1] * s];
-            }
+            any |= own[j].1;
         }
         if !any {
             break;
@@ -134,8 +145,10 @@ pub fn repair(
             std::mem::swap(&mut request, &mut spread);
         }
         for j in 1..n - 1 {
+            let (x, y) = (cur[j].x, cur[j].y);
             cur[j].x += settings.step * request[j][0];
             cur[j].y += settings.step * request[j][1];
+            moved[j] = cur[j].x != x || cur[j].y != y;
         }
     }
     cur

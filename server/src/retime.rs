@@ -88,7 +88,7 @@
 //! facing a wall, a sample that slides sideways).
 
 use crate::repair::RepairSettings;
-use rstp_proto::geometry::Obstacles;
+use rstp_proto::geometry::{Footprint, Obstacles};
 use rstp_proto::pose::wrap_angle;
 use rstp_proto::{MovingBox, Pose, Vehicle};
 
@@ -304,7 +304,7 @@ pub fn time_along(
     }
     let margin = settings.box_margin;
     let cap = margin + 1e-3;
-    let (box_clear, early, late) = box_test(obstacles, vehicle, settings, dt);
+    let (_, early, late) = box_test(obstacles, vehicle, settings, dt);
 
     // Where each box stands at the horizon's end: a path through there is blocked for good once
     // the box has arrived, and waiting only makes the car arrive later. Such a path is first
@@ -429,12 +429,16 @@ pub fn time_along(
     };
     // free(j, i): cell i clear of every box over the window around time j. The boxes are checked
     // once per (time, cell) and the windows read off a running count of the blocked times.
+    // (The footprint is placed at each cell once, and the boxes once per time: the test is
+    // `box_clear`'s, with nothing computed twice.)
     let times = n + late;
+    let footprint = Footprint::new(vehicle);
+    let placed: Vec<_> = cell_pose.iter().map(|p| footprint.place(p)).collect();
     let mut blocked_before = vec![0u16; (times + 1) * cells];
     for k in 0..times {
-        let t = t0 + k as f64 * dt;
-        for i in 0..cells {
-            let b = u16::from(!box_clear(&cell_pose[i], t));
+        let boxes = obstacles.boxes_at(t0 + k as f64 * dt);
+        for (i, fp) in placed.iter().enumerate() {
+            let b = u16::from(!(boxes.clearance(fp, cap) >= margin));
             blocked_before[(k + 1) * cells + i] = blocked_before[k * cells + i] + b;
         }
     }
