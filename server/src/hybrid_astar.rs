@@ -854,6 +854,20 @@ impl HybridAStar {
         reeds_shepp::shortest_length(p, &self.goal, self.radius)
     }
 
+    /// [`Self::node_heuristic`], and the Reeds–Shepp words from `p` to the goal where it
+    /// enumerated them (the search's shot from the same node then need not enumerate them again).
+    fn node_heuristic_and_words(&self, p: &Pose, s: f64, relief: Option<&Relief>) -> (f64, Option<Vec<RsPath>>) {
+        let hol = self.heuristic.at(p.x, p.y);
+        if !hol.is_finite() && !relief.is_some_and(|r| s <= r.length) {
+            return (f64::INFINITY, None);
+        }
+        let (words, rs) = reeds_shepp::candidates_and_shortest_length(p, &self.goal, self.radius);
+        // As `heuristic`: the larger of the two where the holonomic grid knows the pose, else
+        // (inside the relaxed zone) the Reeds–Shepp length alone.
+        let h = if hol.is_finite() { hol.max(rs) } else { rs };
+        (h, Some(words))
+    }
+
     /// The pose `p`, reached after driving `s` metres from the start, is acceptable.
     #[inline]
     fn ok(&self, p: &Pose, s: f64, relief: Option<&Relief>) -> bool {
@@ -929,9 +943,11 @@ impl HybridAStar {
         s0: f64,
         prev_dir: i8,
         relief: Option<&Relief>,
+        words: Option<Vec<RsPath>>,
         attempts: &mut usize,
     ) -> Option<(RsPath, Vec<PathPoint>, f64)> {
-        let mut cands: Vec<(f64, RsPath)> = reeds_shepp::candidates(p, &self.goal, self.radius)
+        let mut cands: Vec<(f64, RsPath)> = words
+            .unwrap_or_else(|| reeds_shepp::candidates(p, &self.goal, self.radius))
             .into_iter()
             .map(|c| (self.rs_cost(&c, prev_dir), c))
             .collect();
@@ -1068,11 +1084,15 @@ impl HybridAStar {
             if closed[cell / 64] & (1 << (cell % 64)) != 0 || cell_node[cell] != idx {
                 continue;
             }
+            // The Reeds–Shepp words from this node to the goal, where the lazy heuristic below
+            // enumerated them and the node is expanded now (the shot takes them).
+            let mut words = None;
             if !node.full_h {
                 // Lazy heuristic: the node was queued with the holonomic part only (a lower bound
                 // of the full heuristic); add the Reeds–Shepp part now and requeue if it grew.
                 nodes[idx as usize].full_h = true;
-                let full = node.g + w * self.node_heuristic(&node.pose, node.s, relief);
+                let (h, w_rs) = self.node_heuristic_and_words(&node.pose, node.s, relief);
+                let full = node.g + w * h;
                 if !full.is_finite() {
                     continue;
                 }
@@ -1080,6 +1100,7 @@ impl HybridAStar {
                     open.push(Keyed(full, idx));
                     continue;
                 }
+                words = w_rs;
             }
             closed[cell / 64] |= 1 << (cell % 64);
             if stats.expanded >= next_time_check {
@@ -1106,7 +1127,7 @@ impl HybridAStar {
             until_shot = if periodic { c.analytic_every - 1 } else { until_shot.saturating_sub(1) };
             if near || periodic {
                 if let Some((rs, pts, rs_cost)) =
-                    self.shot(&node.pose, node.s, prev_dir, relief, &mut stats.analytic_attempts)
+                    self.shot(&node.pose, node.s, prev_dir, relief, words.take(), &mut stats.analytic_attempts)
                 {
                     stats.analytic_length = rs.length();
                     stats.cost = node.g + rs_cost;

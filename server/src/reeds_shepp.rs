@@ -474,6 +474,23 @@ pub fn candidates(start: &Pose, goal: &Pose, r: f64) -> Vec<RsPath> {
     out
 }
 
+/// [`candidates`] and [`shortest_length`] of the same two poses from one enumeration of the words
+/// (each exactly what its own function gives).
+pub fn candidates_and_shortest_length(start: &Pose, goal: &Pose, r: f64) -> (Vec<RsPath>, f64) {
+    let mut out = Vec::with_capacity(24);
+    if !valid_radius(r) || !start.is_finite() || !goal.is_finite() {
+        return (out, f64::INFINITY);
+    }
+    let (x, y, phi) = relative(start, goal, r);
+    let mut best = f64::INFINITY;
+    enumerate(x, y, phi, &mut |fam, st, p| {
+        let l: f64 = p.iter().map(|q| q.abs()).sum();
+        best = best.min(l);
+        out.push(RsPath::new(fam, st, p, r));
+    });
+    (out, best * r)
+}
+
 /// The shortest Reeds–Shepp path from `start` to `goal` at turning radius `r` (m). `None` only
 /// for a non-positive or non-finite radius or poses (some word always exists otherwise).
 pub fn shortest_path(start: &Pose, goal: &Pose, r: f64) -> Option<RsPath> {

@@ -447,13 +447,18 @@ pub fn time_along(
         blocked_before[(hi + 1) * cells + i] == blocked_before[lo * cells + i]
     };
     let dv = settings.ds / dt;
-    let cost = |j: usize, i: usize, k_prev: usize, k: usize| {
+    // The cost of arriving at cell i at time j with step k after step k_prev:
+    // (s_i - s_ref_j)^2 + w_accel ((k - k_prev) dv)^2, its two terms apart.
+    let position_cost = |j: usize, i: usize| {
         let e = cell_s[i] - s_ref[j];
+        e * e
+    };
+    let step_cost = |k_prev: usize, k: usize| {
         let acc = (k as f64 - k_prev as f64) * dv;
-        e * e + settings.w_accel * acc * acc
+        settings.w_accel * acc * acc
     };
     let grid = Grid { steps: n, cells, kmax, end_k: dk };
-    let Some(plan) = solve(&grid, &mut free, &step_ok, &next_steps, &cost) else {
+    let Some(plan) = solve(&grid, &mut free, &step_ok, &next_steps, &position_cost, &step_cost) else {
         tracing::debug!(cells, kmax, length, "not retimed: no time law avoids the boxes");
         return None;
     };
@@ -472,13 +477,23 @@ struct Grid {
 /// The dynamic programme: the least-cost cell sequence `c_0 = 0, c_1, ..., c_{steps-1} = cells-1`
 /// with steps `k_j = c_j - c_{j-1}` (`k_0 = 0`: from rest), each `k_j` in `next_steps(c_{j-1},
 /// k_{j-1})`, `step_ok(c_{j-1}, k_j)`, `free(j, c_j)`, the last step at most `end_k`, minimising
-/// `sum_j cost(j, c_j, k_{j-1}, k_j)` over `j >= 1`. `None` when no sequence exists.
-fn solve<F, S, N, C>(g: &Grid, free: &mut F, step_ok: &S, next_steps: &N, cost: &C) -> Option<Vec<usize>>
+/// `sum_j (position_cost(j, c_j) + step_cost(k_{j-1}, k_j))` over `j >= 1`. `None` when no sequence
+/// exists. (The step costs are tabled once, and each time's free cells and position costs once
+/// per time: the programme's inner loop only reads.)
+fn solve<F, S, N, P, Q>(
+    g: &Grid,
+    free: &mut F,
+    step_ok: &S,
+    next_steps: &N,
+    position_cost: &P,
+    step_cost: &Q,
+) -> Option<Vec<usize>>
 where
     F: FnMut(usize, usize) -> bool,
     S: Fn(usize, usize) -> bool,
     N: Fn(usize, usize) -> std::ops::RangeInclusive<usize>,
-    C: Fn(usize, usize, usize, usize) -> f64,
+    P: Fn(usize, usize) -> f64,
+    Q: Fn(usize, usize) -> f64,
 {
     let (n, cells, nk) = (g.steps, g.cells, g.kmax + 1);
     if n < 2 || cells == 0 || (cells - 1) > (n - 1) * g.kmax {
@@ -492,18 +507,29 @@ where
     if !free(0, 0) {
         return None;
     }
+    let step_table: Vec<f64> = (0..nk * nk).map(|x| step_cost(x / nk, x % nk)).collect();
+    // Time j + 1's cells: free or not, and (where free) their position cost.
+    let mut row_free = vec![false; cells];
+    let mut row_cost = vec![0.0f64; cells];
     cur[idx(0, 0)] = 0.0;
     for j in 0..n - 1 {
         next.fill(f64::INFINITY);
         let left = n - 1 - (j + 1); // steps left after this one
         // Only cells reachable from the start in j steps and from which the goal stays reachable.
         let (lo, hi) = ((cells - 1).saturating_sub((left + 1) * g.kmax), (j * g.kmax).min(cells - 1));
+        for i2 in lo..=(hi + g.kmax).min(cells - 1) {
+            row_free[i2] = free(j + 1, i2);
+            if row_free[i2] {
+                row_cost[i2] = position_cost(j + 1, i2);
+            }
+        }
         for i in lo..=hi {
             for k in 0..nk {
                 let c0 = cur[idx(i, k)];
                 if !c0.is_finite() {
                     continue;
                 }
+                let steps_from_k = &step_table[k * nk..(k + 1) * nk];
                 for k2 in next_steps(i, k) {
                     let i2 = i + k2;
                     if i2 >= cells {
@@ -513,10 +539,10 @@ where
                     if (cells - 1 - i2) > left * g.kmax {
                         continue;
                     }
-                    if !step_ok(i, k2) || !free(j + 1, i2) {
+                    if !step_ok(i, k2) || !row_free[i2] {
                         continue;
                     }
-                    let c = c0 + cost(j + 1, i2, k, k2);
+                    let c = c0 + (row_cost[i2] + steps_from_k[k2]);
                     let slot = idx(i2, k2);
                     if c < next[slot] {
                         next[slot] = c;
@@ -605,11 +631,13 @@ mod tests {
                     k.saturating_sub(1)..=(k + 1).min(g.kmax)
                 }
             };
-            let cost = |j: usize, i: usize, kp: usize, k: usize| weights[j * g.cells + i] + 0.3 * (k as f64 - kp as f64).powi(2);
+            let position_cost = |j: usize, i: usize| weights[j * g.cells + i];
+            let step_cost = |kp: usize, k: usize| 0.3 * (k as f64 - kp as f64).powi(2);
+            let cost = |j: usize, i: usize, kp: usize, k: usize| position_cost(j, i) + step_cost(kp, k);
             let mut best = f64::INFINITY;
             brute(&g, &free, &step_ok, &next_steps, &cost, 0, 0, 0, 0.0, &mut best);
             let mut f = free;
-            let got = solve(&g, &mut f, &step_ok, &next_steps, &cost);
+            let got = solve(&g, &mut f, &step_ok, &next_steps, &position_cost, &step_cost);
             match got {
                 None => assert!(best.is_infinite(), "case {case}: brute force found {best}"),
                 Some(seq) => {
