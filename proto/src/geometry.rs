@@ -97,9 +97,85 @@ pub fn triangulate(poly: &[[f64; 2]]) -> Option<Vec<[[f64; 2]; 3]>> {
     Some(tris)
 }
 
+/// A placed rectangle (a footprint or a box): its centre, the cosine and sine of its heading,
+/// and its half length (along the heading) and half width.
+#[derive(Debug, Clone, Copy)]
+struct Rect {
+    cx: f64,
+    cy: f64,
+    c: f64,
+    s: f64,
+    hl: f64,
+    hw: f64,
+}
+
+impl Rect {
+    fn corners(&self) -> [[f64; 2]; 4] {
+        let Rect { cx, cy, c, s, hl, hw } = *self;
+        [[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]].map(|[lx, ly]| [cx + c * lx - s * ly, cy + s * lx + c * ly])
+    }
+}
+
+/// A separating-axis gap counts only where it exceeds the distance of interest by this much (m):
+/// far above the rounding of the gap and of parry's distance, so a piece skipped on it is one
+/// that parry would have found farther away too.
+const GAP_SLACK: f64 = 1e-6;
+
+/// One convex piece of the map: its parry shape, bounding box, vertices, and the unit normals of
+/// its edges with the piece's extent along each.
+struct Piece {
+    shape: ConvexPolygon,
+    aabb: Aabb,
+    verts: Vec<[f64; 2]>,
+    axes: Vec<([f64; 2], f64, f64)>,
+}
+
+impl Piece {
+    fn new(shape: ConvexPolygon, verts: Vec<[f64; 2]>) -> Self {
+        let aabb = aabb_of(&verts);
+        let n = verts.len();
+        let axes = (0..n)
+            .filter_map(|i| {
+                let (a, b) = (verts[i], verts[(i + 1) % n]);
+                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                let len = (dx * dx + dy * dy).sqrt();
+                (len > 1e-12).then(|| {
+                    let axis = [dy / len, -dx / len];
+                    let (lo, hi) = project(&verts, axis);
+                    (axis, lo, hi)
+                })
+            })
+            .collect();
+        Self { shape, aabb, verts, axes }
+    }
+
+    /// A lower bound (m) on the distance between `r` and this piece: the widest gap between their
+    /// projections on the piece's edge normals and on the rectangle's two axes (0 or less where
+    /// they overlap on every one of them).
+    fn gap(&self, r: &Rect) -> f64 {
+        let corners = r.corners();
+        let mut best = f64::NEG_INFINITY;
+        for &(axis, lo, hi) in &self.axes {
+            let (rlo, rhi) = project(&corners, axis);
+            best = best.max(rlo - hi).max(lo - rhi);
+        }
+        for (axis, half) in [([r.c, r.s], r.hl), ([-r.s, r.c], r.hw)] {
+            let centre = axis[0] * r.cx + axis[1] * r.cy;
+            let (lo, hi) = project(&self.verts, axis);
+            best = best.max(lo - (centre + half)).max((centre - half) - hi);
+        }
+        best
+    }
+}
+
+/// The smallest and largest projection of `points` on `axis`.
+fn project(points: &[[f64; 2]], axis: [f64; 2]) -> (f64, f64) {
+    points.iter().map(|p| axis[0] * p[0] + axis[1] * p[1]).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| (lo.min(d), hi.max(d)))
+}
+
 /// The static obstacles as convex parry shapes with their bounding boxes.
 pub struct StaticWorld {
-    shapes: Vec<(ConvexPolygon, Aabb)>,
+    shapes: Vec<Piece>,
 }
 
 impl StaticWorld {
@@ -115,7 +191,7 @@ impl StaticWorld {
             for piece in pieces {
                 let pts: Vec<Vector> = piece.iter().map(|p| Vector::new(p[0], p[1])).collect();
                 let shape = ConvexPolygon::from_convex_hull(&pts).ok_or(GeometryError::Degenerate(i))?;
-                shapes.push((shape, aabb_of(&piece)));
+                shapes.push(Piece::new(shape, piece));
             }
         }
         Ok(Self { shapes })
@@ -146,7 +222,7 @@ impl StaticWorld {
     pub fn point_distance(&self, x: f64, y: f64, cap: f64) -> f64 {
         let pt = Vector::new(x, y);
         let mut best = cap;
-        for (shape, aabb) in &self.shapes {
+        for Piece { shape, aabb, .. } in &self.shapes {
             if point_aabb_distance(x, y, aabb) >= best {
                 continue;
             }
@@ -159,24 +235,28 @@ impl StaticWorld {
     /// obstacles, capped at `cap`; 0 when touching or overlapping.
     pub fn box_clearance(&self, center: &Pose, length: f64, width: f64, cap: f64) -> f64 {
         let (b, iso) = box_shape(center, length, width);
-        self.cuboid_clearance(&b, &iso, (length / 2.0).hypot(width / 2.0), cap)
+        let (s, c) = center.yaw.sin_cos();
+        let rect = Rect { cx: center.x, cy: center.y, c, s, hl: length / 2.0, hw: width / 2.0 };
+        self.cuboid_clearance(&b, &iso, &rect, (length / 2.0).hypot(width / 2.0), cap)
     }
 
     fn clearance_of(&self, car: &CarShape, pose: &Pose, cap: f64) -> f64 {
-        let (iso, _, _) = car.placement(pose);
-        self.cuboid_clearance(&car.cuboid, &iso, car.radius, cap)
+        let placed = car.place(pose);
+        self.cuboid_clearance(&placed.cuboid, &placed.iso, &placed.rect, placed.radius, cap)
     }
 
-    /// Clearance of a cuboid placed at `iso` that lies within `radius` of its centre, capped at `cap`.
-    fn cuboid_clearance(&self, cuboid: &Cuboid, iso: &Iso, radius: f64, cap: f64) -> f64 {
-        let (cx, cy) = (iso.translation.x, iso.translation.y);
+    /// Clearance of a cuboid placed at `iso` (the rectangle `rect`) that lies within `radius` of
+    /// its centre, capped at `cap`.
+    fn cuboid_clearance(&self, cuboid: &Cuboid, iso: &Iso, rect: &Rect, radius: f64, cap: f64) -> f64 {
+        let (cx, cy) = (rect.cx, rect.cy);
         let mut best = cap;
-        for (shape, aabb) in &self.shapes {
-            // Skip shapes that cannot come closer than `best`.
-            if point_aabb_distance(cx, cy, aabb) - radius >= best {
+        for piece in &self.shapes {
+            // Skip shapes that cannot come closer than `best`: by their bounding boxes, then by a
+            // separating axis.
+            if point_aabb_distance(cx, cy, &piece.aabb) - radius >= best || piece.gap(rect) > best + GAP_SLACK {
                 continue;
             }
-            let d = query::distance(iso, cuboid, &Iso::IDENTITY, shape).map(|d| d.distance).unwrap_or(0.0);
+            let d = query::distance(iso, cuboid, &Iso::IDENTITY, &piece.shape).map(|d| d.distance).unwrap_or(0.0);
             best = best.min(d.max(0.0));
             if best <= 0.0 {
                 return 0.0;
@@ -207,7 +287,10 @@ impl CarShape {
 
     fn place(&self, pose: &Pose) -> PlacedFootprint {
         let (iso, cx, cy) = self.placement(pose);
-        PlacedFootprint { cuboid: self.cuboid, iso, cx, cy, radius: self.radius }
+        let (s, c) = pose.yaw.sin_cos();
+        let half = self.cuboid.half_extents;
+        let rect = Rect { cx, cy, c, s, hl: half.x, hw: half.y };
+        PlacedFootprint { cuboid: self.cuboid, iso, cx, cy, radius: self.radius, rect }
     }
 }
 
@@ -234,6 +317,7 @@ pub struct PlacedFootprint {
     cx: f64,
     cy: f64,
     radius: f64,
+    rect: Rect,
 }
 
 /// One moving box where it is at one time, as a parry cuboid and its placement.
@@ -338,7 +422,7 @@ impl<'a> Obstacles<'a> {
     fn clearance_with(&self, car: &CarShape, pose: &Pose, t: f64, cap: f64) -> f64 {
         // Placed once for the map and the boxes.
         let placed = car.place(pose);
-        let best = self.world.cuboid_clearance(&placed.cuboid, &placed.iso, placed.radius, cap);
+        let best = self.world.cuboid_clearance(&placed.cuboid, &placed.iso, &placed.rect, placed.radius, cap);
         if best <= 0.0 {
             return 0.0;
         }
@@ -366,18 +450,21 @@ impl<'a> Obstacles<'a> {
     /// polygon may report the same nearest point from two adjacent triangles.
     pub fn contacts(&self, vehicle: &Vehicle, pose: &Pose, t: f64, within: f64) -> Vec<Contact> {
         let car = CarShape::new(vehicle);
-        let (iso, cx, cy) = car.placement(pose);
+        let placed = car.place(pose);
+        let (iso, cx, cy) = (placed.iso, placed.cx, placed.cy);
         let mut out = Vec::new();
         let mut push = |c: Option<query::Contact>| {
             if let Some(c) = c {
                 out.push(Contact { distance: c.dist, normal: [c.normal1.x, c.normal1.y] });
             }
         };
-        for (shape, aabb) in &self.world.shapes {
-            if point_aabb_distance(cx, cy, aabb) - car.radius >= within {
+        for piece in &self.world.shapes {
+            // Pieces farther than `within` give no contact: culled by their bounding boxes, then
+            // by a separating axis.
+            if point_aabb_distance(cx, cy, &piece.aabb) - car.radius >= within || piece.gap(&placed.rect) > within + GAP_SLACK {
                 continue;
             }
-            push(query::contact(&iso, &car.cuboid, &Iso::IDENTITY, shape, within).ok().flatten());
+            push(query::contact(&iso, &car.cuboid, &Iso::IDENTITY, &piece.shape, within).ok().flatten());
         }
         for b in self.boxes {
             let c = b.pose_at(t);
@@ -481,6 +568,59 @@ mod tests {
         // From the notch, the nearest faces are y = 1 (under the box's bottom at 1.55) and x = 1.
         let d = w.clearance(&tiny, &Pose::new(1.6, 1.6, 0.0), 10.0);
         assert!((d - 0.55).abs() < 1e-9, "{d}");
+    }
+
+    /// The real lab map's collision shapes (tpcap file of the scenes).
+    fn lab_world() -> StaticWorld {
+        let toml = r#"
+            name = "lab"
+            vehicle = "f1tenth"
+            [map]
+            format = "tpcap"
+            file = "../maps/map414diffuser.csv"
+            [goal]
+            x = 2.79
+            y = 3.37
+            yaw = 0.0
+        "#;
+        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenes/geometry_test.toml"));
+        crate::Scene::from_toml(toml, path).unwrap().static_world().unwrap()
+    }
+
+    #[test]
+    fn the_separating_axis_cull_changes_no_clearance_and_no_contact() {
+        // Every query against the lab map with its culls equals parry on every piece, bit for bit:
+        // the clearance (min over all pieces, capped) and the contacts within reach.
+        use rand::{Rng, SeedableRng};
+        let w = lab_world();
+        let car = Vehicle::f1tenth();
+        let obs = Obstacles::new(&w, &[]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut culled, mut near) = (0usize, 0usize);
+        for _ in 0..4000 {
+            let p = Pose::new(rng.random_range(-0.6..4.2), rng.random_range(-0.6..4.0), rng.random_range(-3.2..3.2));
+            let cap = [0.03, 0.06, 0.2, 1.0][rng.random_range(0..4)];
+            let shape = CarShape::new(&car);
+            let placed = shape.place(&p);
+            let brute = w
+                .shapes
+                .iter()
+                .map(|pc| query::distance(&placed.iso, &shape.cuboid, &Iso::IDENTITY, &pc.shape).map(|d| d.distance).unwrap_or(0.0).max(0.0))
+                .fold(cap, f64::min);
+            let got = w.clearance(&car, &p, cap);
+            assert_eq!(got.to_bits(), brute.to_bits(), "{p:?} cap {cap}: {got} vs {brute}");
+            let contacts = obs.contacts(&car, &p, 0.0, cap);
+            let all: Vec<Contact> = w
+                .shapes
+                .iter()
+                .filter_map(|pc| query::contact(&placed.iso, &shape.cuboid, &Iso::IDENTITY, &pc.shape, cap).ok().flatten())
+                .map(|c| Contact { distance: c.dist, normal: [c.normal1.x, c.normal1.y] })
+                .collect();
+            assert_eq!(contacts, all, "{p:?} within {cap}");
+            near += all.len();
+            culled += w.shapes.iter().filter(|pc| pc.gap(&placed.rect) > cap + GAP_SLACK).count();
+        }
+        assert!(near > 500 && culled > 10_000, "the test exercises too little: {near} contacts, {culled} pieces culled");
     }
 
     #[test]
