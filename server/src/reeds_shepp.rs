@@ -257,9 +257,24 @@ fn tau_omega(u: f64, v: f64, xi: f64, eta: f64, phi: f64) -> (f64, f64) {
     (tau, omega)
 }
 
+/// An angle with its sine and cosine, computed once for all the formulas.
+#[derive(Clone, Copy)]
+struct Angle {
+    a: f64,
+    s: f64,
+    c: f64,
+}
+
+impl Angle {
+    fn new(a: f64) -> Self {
+        Self { a, s: a.sin(), c: a.cos() }
+    }
+}
+
 /// 8.1: L+ S+ L+.
-fn lp_sp_lp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (u, t) = polar(x - phi.sin(), y - 1.0 + phi.cos());
+fn lp_sp_lp(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (u, t) = polar(x - sphi, y - 1.0 + cphi);
     if t >= -ZERO {
         let v = mod2pi(phi - t);
         if v >= -ZERO {
@@ -270,8 +285,9 @@ fn lp_sp_lp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.2: L+ S+ R+.
-fn lp_sp_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (u1, t1) = polar(x + phi.sin(), y - 1.0 - phi.cos());
+fn lp_sp_rp(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (u1, t1) = polar(x + sphi, y - 1.0 - cphi);
     let u1 = u1 * u1;
     if u1 >= 4.0 {
         let u = (u1 - 4.0).sqrt();
@@ -286,8 +302,9 @@ fn lp_sp_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.3 / 8.4: L+ R- L (the last arc either way).
-fn lp_rm_l(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x - phi.sin(), y - 1.0 + phi.cos());
+fn lp_rm_l(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x - sphi, y - 1.0 + cphi);
     let (u1, theta) = polar(xi, eta);
     if u1 <= 4.0 {
         let u = -2.0 * (0.25 * u1).asin();
@@ -301,8 +318,9 @@ fn lp_rm_l(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.7: L+ R+_u L-_u R-.
-fn lp_rup_lum_rm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x + phi.sin(), y - 1.0 - phi.cos());
+fn lp_rup_lum_rm(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x + sphi, y - 1.0 - cphi);
     let rho = 0.25 * (2.0 + xi.hypot(eta));
     if rho <= 1.0 {
         let u = rho.acos();
@@ -315,8 +333,9 @@ fn lp_rup_lum_rm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.8: L+ R-_u L-_u R+.
-fn lp_rum_lum_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x + phi.sin(), y - 1.0 - phi.cos());
+fn lp_rum_lum_rp(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x + sphi, y - 1.0 - cphi);
     let rho = (20.0 - xi * xi - eta * eta) / 16.0;
     if (0.0..=1.0).contains(&rho) {
         let u = -rho.acos();
@@ -331,8 +350,9 @@ fn lp_rum_lum_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.9: L+ R-_{pi/2} S- L-.
-fn lp_rm_sm_lm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x - phi.sin(), y - 1.0 + phi.cos());
+fn lp_rm_sm_lm(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x - sphi, y - 1.0 + cphi);
     let (rho, theta) = polar(xi, eta);
     if rho >= 2.0 {
         let r = (rho * rho - 4.0).sqrt();
@@ -347,8 +367,9 @@ fn lp_rm_sm_lm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.10: L+ R-_{pi/2} S- R-.
-fn lp_rm_sm_rm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x + phi.sin(), y - 1.0 - phi.cos());
+fn lp_rm_sm_rm(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x + sphi, y - 1.0 - cphi);
     let (rho, theta) = polar(-eta, xi);
     if rho >= 2.0 {
         let t = theta;
@@ -362,8 +383,9 @@ fn lp_rm_sm_rm(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 }
 
 /// 8.11: L+ R-_{pi/2} S- L-_{pi/2} R+.
-fn lp_rm_slm_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
-    let (xi, eta) = (x + phi.sin(), y - 1.0 - phi.cos());
+fn lp_rm_slm_rp(x: f64, y: f64, ph: &Angle) -> Option<(f64, f64, f64)> {
+    let (phi, sphi, cphi) = (ph.a, ph.s, ph.c);
+    let (xi, eta) = (x + sphi, y - 1.0 - cphi);
     let (rho, _) = polar(xi, eta);
     if rho >= 2.0 {
         let u = 4.0 - (rho * rho - 4.0).sqrt();
@@ -380,7 +402,7 @@ fn lp_rm_slm_rp(x: f64, y: f64, phi: f64) -> Option<(f64, f64, f64)> {
 
 use Steer::{Left as L, Right as R, Straight as S};
 
-type Formula = fn(f64, f64, f64) -> Option<(f64, f64, f64)>;
+type Formula = fn(f64, f64, &Angle) -> Option<(f64, f64, f64)>;
 
 /// Evaluate a base formula under the four symmetries (identity, timeflip, reflect, both) and report
 /// each feasible word with its unit-radius parameters. `build` turns `(t, u, v)` into the
@@ -388,7 +410,7 @@ type Formula = fn(f64, f64, f64) -> Option<(f64, f64, f64)>;
 fn four_ways(
     x: f64,
     y: f64,
-    phi: f64,
+    phi: &[Angle; 2],
     f: Formula,
     steers: &[Steer],
     build: impl Fn(f64, f64, f64) -> [f64; 5],
@@ -399,8 +421,8 @@ fn four_ways(
     for (m, s) in mirrored.iter_mut().zip(steers) {
         *m = s.mirrored();
     }
-    let cases: [(f64, f64, f64, bool, bool); 4] =
-        [(x, y, phi, false, false), (-x, y, -phi, true, false), (x, -y, -phi, false, true), (-x, -y, phi, true, true)];
+    let cases: [(f64, f64, &Angle, bool, bool); 4] =
+        [(x, y, &phi[0], false, false), (-x, y, &phi[1], true, false), (x, -y, &phi[1], false, true), (-x, -y, &phi[0], true, true)];
     for (cx, cy, cphi, flip, reflect) in cases {
         if let Some((t, u, v)) = f(cx, cy, cphi) {
             let mut p = build(t, u, v);
@@ -421,6 +443,8 @@ fn enumerate(x: f64, y: f64, phi: f64, emit: &mut impl FnMut(Family, &[Steer], &
     // Backwards: the goal seen from the goal's frame with time reversed.
     let (c, s) = (phi.cos(), phi.sin());
     let (xb, yb) = (x * c + y * s, x * s - y * c);
+    // The formulas see phi and -phi (the symmetries): their sines and cosines once.
+    let phi = &[Angle::new(phi), Angle::new(-phi)];
 
     {
         let mut em = |st: &[Steer], p: &[f64]| emit(Family::Csc, st, p);
