@@ -357,6 +357,19 @@ impl BoxesAt {
     pub fn clearance(&self, fp: &PlacedFootprint, cap: f64) -> f64 {
         self.0.iter().fold(cap, |best, b| b.clearance(fp, best))
     }
+
+    /// How far (m) the footprint's bounding circle stays beyond `cap` from every box's bounding
+    /// circle (infinite without boxes; positive: [`Self::clearance`] is `cap`, no box measured).
+    pub fn beyond(&self, fp: &PlacedFootprint, cap: f64) -> f64 {
+        self.0.iter().map(|b| point_distance_fast(b.x, b.y, fp.cx, fp.cy) - fp.radius - b.radius - cap).fold(f64::INFINITY, f64::min)
+    }
+}
+
+impl PlacedFootprint {
+    /// Distance (m) between the centres of two placed footprints.
+    pub fn centre_distance(&self, other: &PlacedFootprint) -> f64 {
+        point_distance_fast(self.cx, self.cy, other.cx, other.cy)
+    }
 }
 
 /// Minimum distance between the footprint at `pose` and a box of `length` x `width` centred at

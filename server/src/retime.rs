@@ -434,12 +434,28 @@ pub fn time_along(
     let times = n + late;
     let footprint = Footprint::new(vehicle);
     let placed: Vec<_> = cell_pose.iter().map(|p| footprint.place(p)).collect();
+    // A cell whose footprint is `far` beyond the boxes' reach is clear, and so are the cells after
+    // it up to `far / hop` of them (`hop`: the farthest the footprint's centre moves from one cell
+    // to the next), with a slack far above rounding: those are not measured.
+    const SLACK: f64 = 1e-9;
+    let hop = placed.windows(2).map(|w| w[0].centre_distance(&w[1])).fold(0.0, f64::max) + SLACK;
     let mut blocked_before = vec![0u16; (times + 1) * cells];
     for k in 0..times {
         let boxes = obstacles.boxes_at(t0 + k as f64 * dt);
-        for (i, fp) in placed.iter().enumerate() {
-            let b = u16::from(!(boxes.clearance(fp, cap) >= margin));
+        let mut i = 0;
+        while i < cells {
+            let far = boxes.beyond(&placed[i], cap);
+            if far > SLACK {
+                let last = (i + ((far - SLACK) / hop).floor().min(cells as f64) as usize).min(cells - 1);
+                for c in i..=last {
+                    blocked_before[(k + 1) * cells + c] = blocked_before[k * cells + c];
+                }
+                i = last + 1;
+                continue;
+            }
+            let b = u16::from(!(boxes.clearance(&placed[i], cap) >= margin));
             blocked_before[(k + 1) * cells + i] = blocked_before[k * cells + i] + b;
+            i += 1;
         }
     }
     let mut free = |j: usize, i: usize| {
