@@ -280,17 +280,16 @@ impl CarShape {
     }
 
     fn placement(&self, pose: &Pose) -> (Iso, f64, f64) {
-        let cx = pose.x + self.offset * pose.yaw.cos();
-        let cy = pose.y + self.offset * pose.yaw.sin();
-        (Iso::new(Vector::new(cx, cy), pose.yaw), cx, cy)
+        let p = self.place(pose);
+        (p.iso, p.cx, p.cy)
     }
 
     fn place(&self, pose: &Pose) -> PlacedFootprint {
-        let (iso, cx, cy) = self.placement(pose);
         let (s, c) = pose.yaw.sin_cos();
+        let (cx, cy) = (pose.x + self.offset * c, pose.y + self.offset * s);
         let half = self.cuboid.half_extents;
         let rect = Rect { cx, cy, c, s, hl: half.x, hw: half.y };
-        PlacedFootprint { cuboid: self.cuboid, iso, cx, cy, radius: self.radius, rect }
+        PlacedFootprint { cuboid: self.cuboid, iso: Iso::new(Vector::new(cx, cy), pose.yaw), cx, cy, radius: self.radius, rect }
     }
 }
 
@@ -583,21 +582,10 @@ mod tests {
         assert!((d - 0.55).abs() < 1e-9, "{d}");
     }
 
-    /// The real lab map's collision shapes (tpcap file of the scenes).
+    /// The real lab map's collision shapes (the shipped static scene's map).
     fn lab_world() -> StaticWorld {
-        let toml = r#"
-            name = "lab"
-            vehicle = "f1tenth"
-            [map]
-            format = "tpcap"
-            file = "../maps/map414diffuser.csv"
-            [goal]
-            x = 2.79
-            y = 3.37
-            yaw = 0.0
-        "#;
-        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenes/geometry_test.toml"));
-        crate::Scene::from_toml(toml, path).unwrap().static_world().unwrap()
+        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenes/ss.toml"));
+        crate::Scene::load(path).unwrap().static_world().unwrap()
     }
 
     #[test]
