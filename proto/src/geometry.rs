@@ -4,6 +4,15 @@
 //! * `clearance` is the minimum distance between the footprint and the obstacles, `0` when they touch
 //!   or overlap, capped at a caller-given `cap` (distances beyond the cap are not needed by anyone and
 //!   the cap lets a bounding-box cull skip far obstacles).
+//! * Before parry measures a map piece, two culls skip the pieces that cannot matter: the distance
+//!   to the piece's bounding box, then a separating axis (the widest gap between the projections of
+//!   the footprint and the piece on the piece's edge normals and the footprint's axes, an exact lower
+//!   bound of their distance; a piece is skipped only 1e-6 m beyond the distance of interest). The
+//!   results are parry's on every piece, bit for bit (tested on the lab map); in the repair's contact
+//!   queries about four in five pieces that pass the first cull lie beyond reach.
+//! * [`Obstacles::boxes_at`] freezes the moving boxes at one time and [`Footprint::place`] places the
+//!   footprint once, for the many tests of one time law ([`BoxesAt::clearance`] equals
+//!   [`Obstacles::box_clearance`]).
 //! * The batch form evaluates `B` trajectories x `L` poses x all obstacles, as the safety filter needs.
 //!
 //! Non-convex polygons are split into triangles (ear clipping) so every shape is convex for parry.
