@@ -1,8 +1,10 @@
 //! Benchmark of one full RSTP planning call (issue 5, item 7): 8 candidates, 8 DDIM steps, the
 //! safety filter, on the checked-in models — SS with StM alone, CS_1 with StM + one DyM term, CS_3
 //! with StM + three DyM terms (one per box) — for
-//! 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`), so
-//! the figure is the paper's "one planning cycle" whether the filter accepts or not.
+//! 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`, and
+//! the escape and the wait off: after a rejected batch both draw further batches), so the figure is
+//! the paper's "one planning cycle" (with our retimings and splices of a rejected batch) whether
+//! the filter accepts or not.
 //!
 //! `cargo bench -p rstp-server --bench plan`; `scripts/bench-planning.sh` runs it beside the Python
 //! reference sampler. Targets on the 2-core build machine: SS median <= 120 ms, CS_1 <= 210 ms.
@@ -11,8 +13,10 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::Scene;
 use rstp_server::ddim::DdimConfig;
 use rstp_server::energy::LoadOptions;
+use rstp_server::escape::EscapeSettings;
 use rstp_server::plan::{resolve_models, PlanSettings, RstpPlanner};
 use rstp_server::safety_filter::SafetyFilterSettings;
+use rstp_server::wait::WaitSettings;
 use std::hint::black_box;
 use std::path::Path;
 
@@ -27,10 +31,16 @@ fn bench(c: &mut Criterion) {
         for (name, file) in [("ss_stm", "scenes/ss.toml"), ("cs1_stm+dym", "scenes/cs1.toml"), ("cs3_stm+3dym", "scenes/cs3.toml")] {
             let scene = Scene::load(&root.join(file)).expect("scene");
             let start = scene.start.expect("scene start");
-            let mut filter = SafetyFilterSettings::paper(&scene.vehicle);
+            // The planner's own filter (its tracking check included), as a plan request gets it.
+            let mut filter = SafetyFilterSettings::rstp(&scene.vehicle);
             filter.n_retry = 1;
             filter.dt = planner.dt();
-            let settings = PlanSettings { filter: Some(filter), ..PlanSettings::default() };
+            let settings = PlanSettings {
+                filter: Some(filter),
+                escape: EscapeSettings::switched(false),
+                wait: WaitSettings::switched(false),
+                ..PlanSettings::default()
+            };
             let r = planner.plan(&scene, &start, &settings).expect("plan");
             eprintln!(
                 "sessions {sessions}, {name}: status {:?}, inference {:.1} ms, filter {:.2} ms, total {:.1} ms",
