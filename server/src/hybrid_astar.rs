@@ -836,22 +836,11 @@ impl HybridAStar {
         d.is_finite().then_some(d)
     }
 
-    fn heuristic(&self, p: &Pose) -> f64 {
-        let hol = self.heuristic.at(p.x, p.y);
-        if !hol.is_finite() {
-            return f64::INFINITY;
-        }
-        hol.max(reeds_shepp::shortest_length(p, &self.goal, self.radius))
-    }
-
-    /// The heuristic, except that inside the relaxed zone near the start a pose the holonomic grid
-    /// rules out (it assumes the full margin) is not pruned.
+    /// The heuristic: the larger of the holonomic distance and the Reeds–Shepp length to the goal,
+    /// infinite where the holonomic grid rules the pose out, except inside the relaxed zone near
+    /// the start, where such a pose (the grid assumes the full margin) gets the Reeds–Shepp length.
     fn node_heuristic(&self, p: &Pose, s: f64, relief: Option<&Relief>) -> f64 {
-        let h = self.heuristic(p);
-        if h.is_finite() || !relief.is_some_and(|r| s <= r.length) {
-            return h;
-        }
-        reeds_shepp::shortest_length(p, &self.goal, self.radius)
+        self.node_heuristic_and_words(p, s, relief).0
     }
 
     /// [`Self::node_heuristic`], and the Reeds–Shepp words from `p` to the goal where it
@@ -862,8 +851,6 @@ impl HybridAStar {
             return (f64::INFINITY, None);
         }
         let (words, rs) = reeds_shepp::candidates_and_shortest_length(p, &self.goal, self.radius);
-        // As `heuristic`: the larger of the two where the holonomic grid knows the pose, else
-        // (inside the relaxed zone) the Reeds–Shepp length alone.
         let h = if hol.is_finite() { hol.max(rs) } else { rs };
         (h, Some(words))
     }

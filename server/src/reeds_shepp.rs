@@ -592,6 +592,10 @@ mod tests {
                 let end = c.end_pose(&start);
                 assert!(close(&end, &goal, 1e-7), "{c} from {start:?} ends at {end:?}, not {goal:?}");
             }
+            // One enumeration gives both, bit for bit (the planner's lazy heuristic and its shot).
+            let (words, shortest) = candidates_and_shortest_length(&start, &goal, r);
+            assert_eq!(words, all);
+            assert_eq!(shortest.to_bits(), shortest_length(&start, &goal, r).to_bits());
             let best = shortest_path(&start, &goal, r).unwrap();
             let min = all.iter().map(RsPath::length).fold(f64::INFINITY, f64::min);
             assert!((best.length() - min).abs() < 1e-12, "shortest {} vs min {min}", best.length());
