@@ -290,7 +290,7 @@ impl CarShape {
 
     fn placement(&self, pose: &Pose) -> (Iso, f64, f64) {
         let p = self.place(pose);
-        (p.iso, p.cx, p.cy)
+        (p.iso, p.rect.cx, p.rect.cy)
     }
 
     fn place(&self, pose: &Pose) -> PlacedFootprint {
@@ -298,7 +298,7 @@ impl CarShape {
         let (cx, cy) = (pose.x + self.offset * c, pose.y + self.offset * s);
         let half = self.cuboid.half_extents;
         let rect = Rect { cx, cy, c, s, hl: half.x, hw: half.y };
-        PlacedFootprint { cuboid: self.cuboid, iso: Iso::new(Vector::new(cx, cy), pose.yaw), cx, cy, radius: self.radius, rect }
+        PlacedFootprint { cuboid: self.cuboid, iso: Iso::new(Vector::new(cx, cy), pose.yaw), radius: self.radius, rect }
     }
 }
 
@@ -322,9 +322,8 @@ impl Footprint {
 pub struct PlacedFootprint {
     cuboid: Cuboid,
     iso: Iso,
-    cx: f64,
-    cy: f64,
     radius: f64,
+    /// The footprint as a rectangle (its centre is the footprint's).
     rect: Rect,
 }
 
@@ -348,7 +347,7 @@ impl BoxAt {
     /// `best` lowered to the footprint's distance from this box where that is smaller (a box
     /// whose bounding circle is `best` or more away is not measured).
     fn clearance(&self, fp: &PlacedFootprint, best: f64) -> f64 {
-        if point_distance_fast(self.x, self.y, fp.cx, fp.cy) - fp.radius - self.radius >= best {
+        if point_distance_fast(self.x, self.y, fp.rect.cx, fp.rect.cy) - fp.radius - self.radius >= best {
             return best;
         }
         let d = query::distance(&fp.iso, &fp.cuboid, &self.iso, &self.cuboid).map(|d| d.distance.max(0.0)).unwrap_or(0.0);
@@ -369,14 +368,14 @@ impl BoxesAt {
     /// How far (m) the footprint's bounding circle stays beyond `cap` from every box's bounding
     /// circle (infinite without boxes; positive: [`Self::clearance`] is `cap`, no box measured).
     pub fn beyond(&self, fp: &PlacedFootprint, cap: f64) -> f64 {
-        self.0.iter().map(|b| point_distance_fast(b.x, b.y, fp.cx, fp.cy) - fp.radius - b.radius - cap).fold(f64::INFINITY, f64::min)
+        self.0.iter().map(|b| point_distance_fast(b.x, b.y, fp.rect.cx, fp.rect.cy) - fp.radius - b.radius - cap).fold(f64::INFINITY, f64::min)
     }
 }
 
 impl PlacedFootprint {
     /// Distance (m) between the centres of two placed footprints.
     pub fn centre_distance(&self, other: &PlacedFootprint) -> f64 {
-        point_distance_fast(self.cx, self.cy, other.cx, other.cy)
+        point_distance_fast(self.rect.cx, self.rect.cy, other.rect.cx, other.rect.cy)
     }
 }
 
@@ -437,7 +436,7 @@ impl<'a> Obstacles<'a> {
 
     /// Clearance to the moving boxes only.
     pub fn box_clearance(&self, vehicle: &Vehicle, pose: &Pose, t: f64, cap: f64) -> f64 {
-        self.boxes_clearance(&CarShape::new(vehicle), pose, t, cap)
+        self.boxes_clearance(&CarShape::new(vehicle).place(pose), t, cap)
     }
 
     fn clearance_with(&self, car: &CarShape, pose: &Pose, t: f64, cap: f64) -> f64 {
@@ -447,13 +446,12 @@ impl<'a> Obstacles<'a> {
         if best <= 0.0 {
             return 0.0;
         }
-        self.boxes.iter().fold(best, |best, b| BoxAt::new(b, t).clearance(&placed, best))
+        self.boxes_clearance(&placed, t, best)
     }
 
-    /// Clearance to the moving boxes at time `t`, capped at `cap`.
-    fn boxes_clearance(&self, car: &CarShape, pose: &Pose, t: f64, cap: f64) -> f64 {
-        let placed = car.place(pose);
-        self.boxes.iter().fold(cap, |best, b| BoxAt::new(b, t).clearance(&placed, best))
+    /// Clearance of the placed footprint to the moving boxes at time `t`, capped at `cap`.
+    fn boxes_clearance(&self, placed: &PlacedFootprint, t: f64, cap: f64) -> f64 {
+        self.boxes.iter().fold(cap, |best, b| BoxAt::new(b, t).clearance(placed, best))
     }
 
     /// The moving boxes where they are at time `t`, for many footprint tests at that one time
@@ -472,7 +470,7 @@ impl<'a> Obstacles<'a> {
     pub fn contacts(&self, vehicle: &Vehicle, pose: &Pose, t: f64, within: f64) -> Vec<Contact> {
         let car = CarShape::new(vehicle);
         let placed = car.place(pose);
-        let (iso, cx, cy) = (placed.iso, placed.cx, placed.cy);
+        let (iso, cx, cy) = (placed.iso, placed.rect.cx, placed.rect.cy);
         let mut out = Vec::new();
         let mut push = |c: Option<query::Contact>| {
             if let Some(c) = c {

@@ -441,10 +441,10 @@ fn four_ways(
 fn enumerate(x: f64, y: f64, phi: f64, emit: &mut impl FnMut(Family, &[Steer], &[f64])) {
     let h = FRAC_PI_2;
     // Backwards: the goal seen from the goal's frame with time reversed.
-    let (c, s) = (phi.cos(), phi.sin());
-    let (xb, yb) = (x * c + y * s, x * s - y * c);
     // The formulas see phi and -phi (the symmetries): their sines and cosines once.
     let phi = &[Angle::new(phi), Angle::new(-phi)];
+    let (c, s) = (phi[0].c, phi[0].s);
+    let (xb, yb) = (x * c + y * s, x * s - y * c);
 
     {
         let mut em = |st: &[Steer], p: &[f64]| emit(Family::Csc, st, p);

@@ -304,7 +304,7 @@ pub fn time_along(
     }
     let margin = settings.box_margin;
     let cap = margin + 1e-3;
-    let (_, early, late) = box_test(obstacles, vehicle, settings, dt);
+    let (early, late) = (steps_of(settings.early_s, dt), steps_of(settings.late_s, dt));
 
     // Where each box stands at the horizon's end: a path through there is blocked for good once
     // the box has arrived, and waiting only makes the car arrive later. Such a path is first
@@ -430,7 +430,7 @@ pub fn time_along(
     // free(j, i): cell i clear of every box over the window around time j. The boxes are checked
     // once per (time, cell) and the windows read off a running count of the blocked times.
     // (The footprint is placed at each cell once, and the boxes once per time: the test is
-    // `box_clear`'s, with nothing computed twice.)
+    // `box_test`'s, with nothing computed twice.)
     let times = n + late;
     let footprint = Footprint::new(vehicle);
     let placed: Vec<_> = cell_pose.iter().map(|p| footprint.place(p)).collect();
