@@ -135,6 +135,11 @@ pub struct DatagenConfig {
     pub boxes: BoxSampling,
     /// Attempts per parallel wave.
     pub wave: usize,
+    /// With a moving box: also reject demonstrations that touch the static map, so that a model
+    /// trained on them knows the map as well as the box (the paper's dynamic data leaves the map out
+    /// of the acceptance, and nearly all of it touches the map). See [`DatagenConfig::with_map_clear`].
+    #[serde(default)]
+    pub map_clear: bool,
 }
 
 impl DatagenConfig {
@@ -158,7 +163,28 @@ impl DatagenConfig {
             mpc,
             boxes: BoxSampling::default(),
             wave: 64,
+            map_clear: false,
         }
+    }
+}
+
+impl DatagenConfig {
+    /// Map-clear demonstrations with a moving box: kept only when clear of the map as well as of
+    /// the box. The MPC still has no map term, but it tracks the (map-clear) Hybrid A* reference
+    /// with the static scene's weights (Q1 = diag(10, 10, 10), terminal position weight 1) and a
+    /// gentler box penalty (alpha 2 instead of 10), and a run ends at its first contact with either.
+    /// Measured on SS, seed 2, 60 demonstrations each: the paper's dynamic settings keep 40 of 4,000
+    /// attempts (2.4 % of the runs clear of the box are clear of the map too); Q1 10 with alpha 10
+    /// keeps 6.9 % of the attempts, alpha 4 11.7 %, alpha 2 13.5 % (mean closest box clearance
+    /// 0.15 m, 85 % of the runs within 0.3 m of the box), alpha 0.5 12.4 % (the box is hit more).
+    pub fn with_map_clear(mut self) -> Self {
+        let s = MpcSettings::static_scene();
+        self.map_clear = true;
+        self.mpc.q1 = s.q1;
+        self.mpc.q2 = s.q2;
+        self.mpc.alpha = 2.0;
+        self.mpc.collision_check = CollisionCheck::Both;
+        self
     }
 }
 
@@ -243,7 +269,7 @@ impl<'a> Generator<'a> {
             self.config.max_time,
         )
         .map_err(|e| e.reason().to_string())?;
-        check_demonstration(self.scene, &demo, self.config.mode)?;
+        check_demonstration(self.scene, &demo, self.config.mode, self.config.map_clear)?;
         Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts() })
     }
 
@@ -338,8 +364,9 @@ pub fn is_like_composed_scene_box(b: &MovingBox, s: &BoxSampling) -> bool {
 }
 
 /// The acceptance test of a demonstration: goal reached (0.15 m, 20 degrees, at rest), no collision
-/// (the static map in static mode, the box in dynamic mode), speed, steering and yaw-rate limits.
-pub fn check_demonstration(scene: &Scene, demo: &Demonstration, mode: Mode) -> Result<(), String> {
+/// (the static map in static mode, the box in dynamic mode, and also the map there with
+/// `map_clear`), speed, steering and yaw-rate limits.
+pub fn check_demonstration(scene: &Scene, demo: &Demonstration, mode: Mode, map_clear: bool) -> Result<(), String> {
     let v = &scene.vehicle;
     let last = demo.states.last().ok_or("check_empty")?;
     if last.pose().distance(&scene.goal) > 0.15 || last.pose().yaw_error(&scene.goal) > 20f64.to_radians() {
@@ -351,6 +378,9 @@ pub fn check_demonstration(scene: &Scene, demo: &Demonstration, mode: Mode) -> R
     let collisions = if mode.has_box() { &demo.box_clearance } else { &demo.static_clearance };
     if collisions.iter().any(|&c| c <= 0.0) {
         return Err("check_collision".into());
+    }
+    if map_clear && mode.has_box() && demo.static_clearance.iter().any(|&c| c <= 0.0) {
+        return Err("check_collision_static".into());
     }
     const TOL: f64 = 1e-6;
     for s in &demo.states {
@@ -650,7 +680,7 @@ mod tests {
         assert_eq!(m1.attempts, m1.successes + m1.failures.values().sum::<usize>());
         let world = scene.static_world().unwrap();
         for s in &data.samples {
-            assert!(check_demonstration(&scene, &s.demo, Mode::Static).is_ok());
+            assert!(check_demonstration(&scene, &s.demo, Mode::Static, false).is_ok());
             for st in &s.demo.states {
                 assert!(!world.collides(&scene.vehicle, &st.pose()), "demo touches the map");
             }
@@ -692,6 +722,31 @@ mod tests {
         }
         let mut r = crate::npz::NpzReader::open(&dir.path().join("demos.npz")).unwrap();
         assert_eq!(r.read("obstacle").unwrap().0, vec![2, 2, 128]);
+    }
+
+    #[test]
+    fn map_clear_dynamic_demos_keep_off_the_map_and_the_box() {
+        let scene = ss();
+        let mut cfg = DatagenConfig::new(Mode::Dynamic, 3, 5).with_map_clear();
+        cfg.wave = 4;
+        let g = Generator::new(&scene, cfg, vec![]).unwrap();
+        let data = generate(&g, &|_| {}).unwrap();
+        assert_eq!(data.samples.len(), 3);
+        let world = scene.static_world().unwrap();
+        for s in &data.samples {
+            let b = s.obstacle.expect("dynamic demos have a box");
+            for (k, st) in s.demo.states.iter().enumerate() {
+                assert!(world.clearance(&scene.vehicle, &st.pose(), 1.0) > 0.0, "state {k} touches the map");
+                let c = b.pose_at(k as f64 * s.demo.ts);
+                assert!(rstp_proto::geometry::footprint_box_clearance(&scene.vehicle, &st.pose(), &c, b.length, b.width) > 0.0);
+            }
+        }
+        // The acceptance test itself: a run into a wall passes the plain dynamic test (the box is all
+        // it looks at) and fails the map-clear one.
+        let mut demo = data.samples[0].demo.clone();
+        demo.static_clearance[5] = 0.0;
+        assert!(check_demonstration(&scene, &demo, Mode::Dynamic, false).is_ok());
+        assert_eq!(check_demonstration(&scene, &demo, Mode::Dynamic, true), Err("check_collision_static".to_string()));
     }
 
     #[test]

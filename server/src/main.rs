@@ -187,6 +187,11 @@ struct DatagenArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Dynamic and scene-box modes: keep only demonstrations clear of the static map as well as
+    /// of the box, made by the MPC with the static scene's tracking weights and a gentler box
+    /// penalty (alpha 2), which keeps far more runs off the walls (`DatagenConfig::with_map_clear`).
+    #[arg(long)]
+    map_clear: bool,
 }
 
 #[derive(Subcommand)]
@@ -230,7 +235,13 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
     for f in &args.exclude {
         exclude.extend(rstp_server::test_sets::load_poses(f)?);
     }
-    let cfg = datagen::DatagenConfig::new(args.mode, args.count, args.seed);
+    let mut cfg = datagen::DatagenConfig::new(args.mode, args.count, args.seed);
+    if args.map_clear && !cfg.mode.has_box() {
+        anyhow::bail!("--map-clear applies to the dynamic and scene-box modes (static demonstrations are always clear of the map)");
+    }
+    if args.map_clear {
+        cfg = cfg.with_map_clear();
+    }
     let generator = datagen::Generator::new(&scene, cfg.clone(), exclude)?;
     let bar = indicatif::ProgressBar::new(args.count as u64);
     bar.set_style(
