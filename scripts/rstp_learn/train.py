@@ -253,6 +253,13 @@ class Trainer:
             missing, unexpected = target.load_state_dict(state, strict=False)
             if unexpected:
                 raise SystemExit(f"--init-from: the checkpoint has parameters this model lacks: {unexpected}")
+            if target.cond_encoder is not None and any(k.startswith("cond_encoder.") for k in missing):
+                # An unconditional checkpoint: the new obstacle encoder's output starts at zero, so
+                # the conditioned network starts as the checkpoint's (its inner layers keep their
+                # random initialisation, which the zero output layer's gradient still reaches).
+                with torch.no_grad():
+                    target.cond_encoder.proj.weight.zero_()
+                    target.cond_encoder.proj.bias.zero_()
             if name == "model" and missing:
                 print(f"[train] --init-from: new parameters (kept at their initialisation): {missing}",
                       file=sys.stderr)

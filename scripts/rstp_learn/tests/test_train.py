@@ -102,6 +102,29 @@ def test_init_from_warm_starts_a_model_with_the_endpoint_embedding(tmp_path, tin
                 init_from=str(latest_checkpoint(tmp_path / "new")))
 
 
+def test_init_from_an_unconditional_model_starts_the_obstacle_model_as_that_model(
+        tmp_path, tiny_dataset, tiny_dataset_dynamic):
+    """train --init-from StM into an obstacle-conditioned model (relative input): the obstacle
+    encoder's output layer and the new input channels start at zero, so eps equals the unconditional
+    model's for any box, masked or not; then the condition trains."""
+    Trainer(tiny_run(tiny_dataset, tmp_path / "stm", steps=2), torch.device("cpu"), progress=False).fit()
+    stm_ck = latest_checkpoint(tmp_path / "stm")
+    run = tiny_run(tiny_dataset_dynamic, tmp_path / "dym", kind="energy-conditional", steps=6, lr=3e-3)
+    run.model.cond_input = "relative"
+    tr = Trainer(run, torch.device("cpu"), progress=False, init_from=str(stm_ck))
+    assert tr.step == 2
+    for model, weights in ((tr.model, "model"), (tr.ema, "ema")):
+        stm, _ = model_from_checkpoint(load_checkpoint(stm_ck), weights=weights)
+        g = torch.Generator().manual_seed(4)
+        tau = torch.randn((2, 4, tr.tau.shape[-1]), generator=g)
+        box = torch.randn((2, 2, tr.tau.shape[-1]), generator=g)
+        time = torch.tensor([5, 60])
+        for mask in (torch.zeros(2), torch.ones(2)):
+            assert torch.allclose(model.eps(tau, time, box, mask), stm.eps(tau, time, box, mask), atol=1e-6)
+    tr.fit()
+    assert tr.model.cond_encoder.proj.weight.abs().sum() > 0
+
+
 def test_cooldown_decays_the_lr_linearly_over_the_last_steps_and_resumes_exactly(tmp_path, tiny_dataset):
     run = tiny_run(tiny_dataset, tmp_path / "c", steps=10, cooldown_steps=4, cooldown_lr=1e-5)
     tr = Trainer(run, torch.device("cpu"), progress=False)
