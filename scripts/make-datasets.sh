@@ -21,3 +21,11 @@ $bin datagen --scene scenes/cs1.toml --mode scene-box --count 4000 --seed 3 \
   --exclude data/test_sets/d_a.json --out data/demos/cs1_box --svg data/demos/cs1_box/sample.svg
 $bin datagen --scene scenes/cs2.toml --mode scene-box --count 4000 --seed 4 \
   --exclude data/test_sets/d_a.json --out data/demos/cs2_box --svg data/demos/cs2_box/sample.svg
+# Map-clear box demonstrations (datagen --map-clear: kept only when clear of the map as well as the box;
+# static tracking weights, box penalty alpha 2), for the map-aware DyM (configs/dym_map.json).
+$bin datagen --scene scenes/ss.toml --mode dynamic --map-clear --count 6000 --seed 5 \
+  --exclude data/test_sets/d_a.json --out data/demos/dynamic_map --svg data/demos/dynamic_map/sample.svg
+$bin datagen --scene scenes/cs1.toml --mode scene-box --map-clear --count 4000 --seed 6 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs1_box_map --svg data/demos/cs1_box_map/sample.svg
+$bin datagen --scene scenes/cs2.toml --mode scene-box --map-clear --count 4000 --seed 7 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs2_box_map --svg data/demos/cs2_box_map/sample.svg
