@@ -166,9 +166,7 @@ impl DatagenConfig {
             map_clear: false,
         }
     }
-}
 
-impl DatagenConfig {
     /// Map-clear demonstrations with a moving box: kept only when clear of the map as well as of
     /// the box. The MPC still has no map term, but it tracks the (map-clear) Hybrid A* reference
     /// with the static scene's weights (Q1 = diag(10, 10, 10), terminal position weight 1) and a
