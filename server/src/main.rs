@@ -236,10 +236,10 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
         exclude.extend(rstp_server::test_sets::load_poses(f)?);
     }
     let mut cfg = datagen::DatagenConfig::new(args.mode, args.count, args.seed);
-    if args.map_clear && !cfg.mode.has_box() {
-        anyhow::bail!("--map-clear applies to the dynamic and scene-box modes (static demonstrations are always clear of the map)");
-    }
     if args.map_clear {
+        if !cfg.mode.has_box() {
+            anyhow::bail!("--map-clear applies to the dynamic and scene-box modes (static demonstrations are always clear of the map)");
+        }
         cfg = cfg.with_map_clear();
     }
     let generator = datagen::Generator::new(&scene, cfg.clone(), exclude)?;
