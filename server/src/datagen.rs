@@ -23,11 +23,13 @@ use crate::mpc::{self, CollisionCheck, Demonstration, MpcSettings};
 use crate::navigable::Navigable;
 use crate::npz::{Array, NpzError, NpzWriter};
 use crate::reference_path::ReferencePath;
+use crate::retime::RetimeSettings;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use rstp_proto::pose::wrap_angle;
-use rstp_proto::{MovingBox, Pose, Scene, State};
+use rstp_proto::geometry::{Obstacles, StaticWorld};
+use rstp_proto::{Control, MovingBox, Pose, Scene, State};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -140,6 +142,45 @@ pub struct DatagenConfig {
     /// of the acceptance, and nearly all of it touches the map). See [`DatagenConfig::with_map_clear`].
     #[serde(default)]
     pub map_clear: bool,
+    /// With a moving box: demonstrations that *yield* to it instead of dodging it (see
+    /// [`DatagenConfig::with_yield`]); `None`: the MPC with the box penalty (the paper's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub yield_to_box: Option<YieldSettings>,
+}
+
+/// How a yielding demonstration is timed against its box ([`DatagenConfig::with_yield`]): the
+/// retiming's time law ([`crate::retime::time_along`]) with this margin and timing slack.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct YieldSettings {
+    /// Footprint clearance (m) every pose keeps from the box, also `early_s` before and `late_s`
+    /// after its time.
+    pub box_margin: f64,
+    pub early_s: f64,
+    pub late_s: f64,
+    /// The time law's arc-length cell (m) and acceleration limit (m/s^2). The grid moves a cell onto
+    /// each cusp and cuts the last cell short at the goal, so a speed change there can exceed the
+    /// limit by up to a cell per step: 1 m/s^2 on 0.01 m cells (one cell per step, 0.1 m/s) keeps
+    /// every change within the car's 2 m/s^2 (`check_demonstration`).
+    pub ds: f64,
+    pub max_accel: f64,
+    /// Top speed of the time law (m/s): a little above the MPC's first reference speed (1.1 m/s),
+    /// so a car that waited catches up no faster than the static demonstrations drive.
+    pub max_speed: f64,
+    /// When no time law works along the run (the box comes to rest on the route): try a detour
+    /// around the box's resting place.
+    pub detour: bool,
+}
+
+impl Default for YieldSettings {
+    fn default() -> Self {
+        Self { box_margin: 0.1, early_s: 0.2, late_s: 0.5, ds: 0.01, max_accel: 1.0, max_speed: 1.2, detour: true }
+    }
+}
+
+impl YieldSettings {
+    fn retime(&self) -> RetimeSettings {
+        RetimeSettings { box_margin: self.box_margin, early_s: self.early_s, late_s: self.late_s, ds: self.ds, max_speed: self.max_speed, ..RetimeSettings::default() }
+    }
 }
 
 impl DatagenConfig {
@@ -164,6 +205,7 @@ impl DatagenConfig {
             boxes: BoxSampling::default(),
             wave: 64,
             map_clear: false,
+            yield_to_box: None,
         }
     }
 
@@ -182,6 +224,25 @@ impl DatagenConfig {
         self.mpc.q2 = s.q2;
         self.mpc.alpha = 2.0;
         self.mpc.collision_check = CollisionCheck::Both;
+        self
+    }
+
+    /// Yielding demonstrations with a moving box: the car keeps to a map-clear path and lets the
+    /// box pass by slowing down or waiting, as the planner's retiming does at run time
+    /// ([`crate::retime`], the path-velocity decomposition). Each attempt drives the static scene's
+    /// MPC (no box term) along the Hybrid A* reference and checks it as a static demonstration; a run
+    /// that keeps `box_margin` from the box at every state is kept as it is, any other one gets the
+    /// time law along its own path that stays nearest its own timing while keeping the margin
+    /// (arriving within the horizon), or is rejected (`yield_no_time_law`). Every kept run is
+    /// checked against the map and the box (`map_clear`). In narrow corridors dodging mostly means
+    /// leaving the corridor, so map-clear dodging demonstrations are the runs the box did not
+    /// disturb (session 31); timing is what the obstacle condition can teach there.
+    pub fn with_yield(mut self, settings: YieldSettings) -> Self {
+        let mut mpc = MpcSettings::static_scene();
+        mpc.collision_check = CollisionCheck::StaticMap;
+        self.mpc = mpc;
+        self.map_clear = true;
+        self.yield_to_box = Some(settings);
         self
     }
 }
@@ -208,6 +269,29 @@ pub struct Sample {
     pub obstacle: Option<MovingBox>,
     pub path_length: f64,
     pub gear_shifts: usize,
+    /// How a yielding demonstration ([`DatagenConfig::with_yield`]) avoids its box.
+    pub yielded: Yielded,
+}
+
+/// How a demonstration avoids its box in yield mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Yielded {
+    /// Not a yielding demonstration, or the static MPC's run already keeps clear of the box.
+    No,
+    /// Retimed along the static MPC's run.
+    Retimed,
+    /// Along a detour around the place where the box comes to rest (and retimed if needed).
+    Detoured,
+}
+
+/// The Hybrid A* planner of a detour around where `bx` comes to rest: the scene's map with the
+/// box's resting footprint, grown by the yield margin on every side, as one more polygon.
+fn detour_planner(scene: &Scene, bx: &MovingBox, y: &YieldSettings, config: &HybridAStarConfig) -> Result<HybridAStar, crate::hybrid_astar::HybridAStarError> {
+    let rest = bx.pose_at(bx.t_end.max(bx.t_start));
+    let mut with_box = scene.clone();
+    let grown = rstp_proto::geometry::box_corners(&rest, bx.length + 2.0 * y.box_margin, bx.width + 2.0 * y.box_margin);
+    with_box.map.polygons.push(grown.to_vec());
+    HybridAStar::new(&with_box, config.clone())
 }
 
 /// The outcome of one attempt.
@@ -219,6 +303,9 @@ pub struct Generator<'a> {
     pub config: DatagenConfig,
     planner: HybridAStar,
     navigable: Navigable,
+    world: StaticWorld,
+    /// Scene-box mode with yielding: the detour planner around the scene box's resting place.
+    detour: Option<HybridAStar>,
     exclude: Vec<Pose>,
 }
 
@@ -234,7 +321,14 @@ impl<'a> Generator<'a> {
         }
         let planner = HybridAStar::new(scene, config.hybrid_astar.clone()).map_err(|e| DatagenError::Scene(e.to_string()))?;
         let navigable = Navigable::new(scene, 0.05, config.start_margin).map_err(|e| DatagenError::Scene(e.to_string()))?;
-        Ok(Self { scene, config, planner, navigable, exclude })
+        let world = StaticWorld::new(&scene.map).map_err(|e| DatagenError::Scene(e.to_string()))?;
+        let detour = match (config.mode, &config.yield_to_box, scene.obstacles.first()) {
+            (Mode::SceneBox, Some(y), Some(bx)) if y.detour => {
+                Some(detour_planner(scene, bx, y, &config.hybrid_astar).map_err(|e| DatagenError::Scene(format!("detour planner: {e}")))?)
+            }
+            _ => None,
+        };
+        Ok(Self { scene, config, planner, navigable, world, detour, exclude })
     }
 
     /// The random stream of attempt `i`.
@@ -257,18 +351,71 @@ impl<'a> Generator<'a> {
             Mode::Dynamic => Some(self.sample_box(&mut rng, &start, &path)?),
             Mode::SceneBox => Some(self.scene_box(&start)?),
         };
-        let obstacles: Vec<MovingBox> = obstacle.into_iter().collect();
-        let demo = mpc::run_closed_loop(
-            self.scene,
-            State::from_pose(start, 0.0),
-            &path,
-            &self.config.mpc,
-            &obstacles,
-            self.config.max_time,
-        )
-        .map_err(|e| e.reason().to_string())?;
+        let (demo, yielded) = match (&self.config.yield_to_box, &obstacle) {
+            (Some(y), Some(bx)) => self.yielding(start, &path, bx, y)?,
+            _ => {
+                let obstacles: Vec<MovingBox> = obstacle.into_iter().collect();
+                let demo = mpc::run_closed_loop(self.scene, State::from_pose(start, 0.0), &path, &self.config.mpc, &obstacles, self.config.max_time)
+                    .map_err(|e| e.reason().to_string())?;
+                (demo, Yielded::No)
+            }
+        };
         check_demonstration(self.scene, &demo, self.config.mode, self.config.map_clear)?;
-        Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts() })
+        Ok(Sample { attempt: i, start, demo, obstacle, path_length: path.length(), gear_shifts: path.gear_shifts(), yielded })
+    }
+
+    /// A yielding demonstration ([`DatagenConfig::with_yield`]): the static MPC's run along `path`,
+    /// retimed against `bx` when it comes within the margin of it; when no time law works (the box
+    /// comes to rest on the route), the same along a detour: the Hybrid A* path around the place
+    /// where the box rests (its footprint grown by the margin, added to the map).
+    fn yielding(&self, start: Pose, path: &ReferencePath, bx: &MovingBox, y: &YieldSettings) -> Result<(Demonstration, Yielded), String> {
+        match self.drive_and_time(start, path, bx, y) {
+            Ok(d) => Ok(d),
+            Err(_) if y.detour => {
+                let detour = match &self.detour {
+                    Some(planner) => planner.plan(&start),
+                    None => detour_planner(self.scene, bx, y, &self.config.hybrid_astar).map_err(|e| format!("detour_reference_{}", e.kind()))?.plan(&start),
+                };
+                let detour = detour.map_err(|e| format!("detour_reference_{}", e.kind()))?.path;
+                match self.drive_and_time(start, &detour, bx, y) {
+                    Ok((demo, _)) => Ok((demo, Yielded::Detoured)),
+                    Err(e) => Err(format!("detour_{e}")),
+                }
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// The static MPC's run along `path`, kept as it is when it keeps the margin from `bx`, else
+    /// retimed.
+    fn drive_and_time(&self, start: Pose, path: &ReferencePath, bx: &MovingBox, y: &YieldSettings) -> Result<(Demonstration, Yielded), String> {
+        let run = mpc::run_closed_loop(self.scene, State::from_pose(start, 0.0), path, &self.config.mpc, &[], self.config.max_time)
+            .map_err(|e| e.reason().to_string())?;
+        check_demonstration(self.scene, &run, Mode::Static, false)?;
+        let boxes = [*bx];
+        let obstacles = Obstacles::new(&self.world, &boxes);
+        let vehicle = &self.scene.vehicle;
+        let dt = run.ts;
+        let cap = self.config.mpc.clearance_cap;
+        let poses: Vec<Pose> = run.states.iter().map(State::pose).collect();
+        let clear = poses.iter().enumerate().all(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap) >= y.box_margin);
+        if clear {
+            let box_clearance = poses.iter().enumerate().map(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap)).collect();
+            return Ok((Demonstration { box_clearance, ..run }, Yielded::No));
+        }
+        let poses = {
+            let mut s_ref = crate::retime::arc_length(&poses);
+            let total = s_ref.last().copied().unwrap_or(0.0);
+            s_ref.resize(self.config.horizon.max(s_ref.len()), total);
+            let limits = crate::retime::Limits { max_yaw_step: vehicle.max_yaw_rate(self.config.mpc.v_ref_start) * dt, dt };
+            let timing = rstp_proto::Vehicle { max_accel: y.max_accel.min(vehicle.max_accel), ..vehicle.clone() };
+            let timed = crate::retime::time_along(&poses, &s_ref, 0.0, &obstacles, &timing, &limits, &y.retime()).ok_or("yield_no_time_law")?;
+            // Drop the poses held at the goal after the arrival.
+            let end = timed.iter().rposition(|p| p.distance(&timed[timed.len() - 1]) > 1e-9 || p.yaw_error(&timed[timed.len() - 1]) > 1e-9);
+            timed[..end.map_or(1, |k| k + 2).min(timed.len())].to_vec()
+        };
+        let demo = demonstration_along(&poses, &run, &self.world, &obstacles, vehicle, cap).ok_or("yield_off_path")?;
+        Ok((demo, Yielded::Retimed))
     }
 
     /// Footprint clearance of the car at `start` from the box where it is at t = 0.
@@ -333,6 +480,60 @@ impl<'a> Generator<'a> {
         }
         Err("box_sampling".into())
     }
+}
+
+/// The demonstration that drives `poses` (one every `run.ts`, the last at rest) along `run`'s own
+/// path: each pose is located on the run's path (the retiming interpolates between its states), so
+/// its speed is the arc length it advances per step in the gear of the run's step there, its
+/// steering the run's steering on that stretch (the kinematic bicycle's path curvature depends on the
+/// steering alone), its acceleration the speed change per step; the clearances are recomputed.
+/// `None` when a pose is off the run's path (the retiming's rest repair moved it).
+fn demonstration_along(poses: &[Pose], run: &Demonstration, world: &StaticWorld, obstacles: &Obstacles<'_>, vehicle: &rstp_proto::Vehicle, cap: f64) -> Option<Demonstration> {
+    const ON_PATH_M: f64 = 1e-6;
+    let dt = run.ts;
+    let path: Vec<Pose> = run.states.iter().map(State::pose).collect();
+    let s_path = crate::retime::arc_length(&path);
+    // (arc length, run step) of each pose, found in driving order.
+    let mut at = Vec::with_capacity(poses.len());
+    let mut j = 0;
+    for q in poses {
+        let found = (j..path.len().saturating_sub(1)).find_map(|k| {
+            let (a, b) = (path[k], path[k + 1]);
+            let d2 = (b.x - a.x).powi(2) + (b.y - a.y).powi(2);
+            let f = if d2 > 1e-16 { (((q.x - a.x) * (b.x - a.x) + (q.y - a.y) * (b.y - a.y)) / d2).clamp(0.0, 1.0) } else { 0.0 };
+            let (px, py) = (a.x + f * (b.x - a.x), a.y + f * (b.y - a.y));
+            ((px - q.x).hypot(py - q.y) < ON_PATH_M).then(|| (s_path[k] + f * d2.sqrt(), k))
+        });
+        let (s, k) = match (found, path.len()) {
+            (Some(x), _) => x,
+            // A one-state run: every pose is its start.
+            (None, 1) if q.distance(&path[0]) < ON_PATH_M => (0.0, 0),
+            _ => return None,
+        };
+        at.push((s, k));
+        j = k;
+    }
+    // The gear of a step: its motion along the mean heading.
+    let gear = |a: &Pose, b: &Pose| {
+        let mid = a.yaw + 0.5 * wrap_angle(b.yaw - a.yaw);
+        if (b.x - a.x) * mid.cos() + (b.y - a.y) * mid.sin() >= 0.0 { 1.0 } else { -1.0 }
+    };
+    let mut v: Vec<f64> = (0..at.len().saturating_sub(1)).map(|k| gear(&poses[k], &poses[k + 1]) * (at[k + 1].0 - at[k].0) / dt).collect();
+    v.push(0.0);
+    let states: Vec<State> = poses.iter().zip(&v).map(|(p, &v)| State::new(p.x, p.y, p.yaw, v)).collect();
+    let steer_on = |k: usize| run.controls.get(k).map_or(0.0, |u| u.steer);
+    let controls: Vec<Control> = (0..poses.len().saturating_sub(1)).map(|k| Control { steer: steer_on(at[k].1), accel: (v[k + 1] - v[k]) / dt }).collect();
+    let segment_ends = (1..v.len())
+        .filter(|&k| k + 1 == v.len() || (v[k] != 0.0 && v[k - 1] != 0.0 && v[k].signum() != v[k - 1].signum()))
+        .collect();
+    Some(Demonstration {
+        static_clearance: poses.iter().map(|p| world.clearance(vehicle, p, cap)).collect(),
+        box_clearance: poses.iter().enumerate().map(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap)).collect(),
+        states,
+        controls,
+        segment_ends,
+        ..run.clone()
+    })
 }
 
 fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {
@@ -599,6 +800,11 @@ pub fn write(dir: &Path, scene: &Scene, cfg: &DatagenConfig, data: &Dataset, com
         stats.insert("share_box_closer_than_0.3m", share(0.3));
         stats.insert("share_box_closer_than_0.5m", share(0.5));
         stats.insert("mean_closest_box_clearance_m", closest.iter().sum::<f64>() / closest.len().max(1) as f64);
+    }
+    if cfg.yield_to_box.is_some() {
+        let share = |k: Yielded| data.samples.iter().filter(|s| s.yielded == k).count() as f64 / n.max(1) as f64;
+        stats.insert("retimed_share", share(Yielded::Retimed));
+        stats.insert("detoured_share", share(Yielded::Detoured));
     }
     let manifest = Manifest {
         format: "rstp-demonstrations/1",

@@ -192,6 +192,11 @@ struct DatagenArgs {
     /// penalty (alpha 2), which keeps far more runs off the walls (`DatagenConfig::with_map_clear`).
     #[arg(long)]
     map_clear: bool,
+    /// Dynamic and scene-box modes: demonstrations that yield to the box (slow down or wait along
+    /// the static MPC's map-clear run, timed by the planner's retiming) instead of dodging it;
+    /// clear of the map and the box (`DatagenConfig::with_yield`).
+    #[arg(long = "yield", conflicts_with = "map_clear")]
+    yield_to_box: bool,
 }
 
 #[derive(Subcommand)]
@@ -241,6 +246,12 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
             anyhow::bail!("--map-clear applies to the dynamic and scene-box modes (static demonstrations are always clear of the map)");
         }
         cfg = cfg.with_map_clear();
+    }
+    if args.yield_to_box {
+        if !cfg.mode.has_box() {
+            anyhow::bail!("--yield applies to the dynamic and scene-box modes (static demonstrations have no box to yield to)");
+        }
+        cfg = cfg.with_yield(datagen::YieldSettings::default());
     }
     let generator = datagen::Generator::new(&scene, cfg.clone(), exclude)?;
     let bar = indicatif::ProgressBar::new(args.count as u64);
