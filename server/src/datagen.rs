@@ -953,6 +953,74 @@ mod tests {
         assert_eq!(check_demonstration(&scene, &demo, Mode::Dynamic, true), Err("check_collision_static".to_string()));
     }
 
+    /// Every state of a kept yielding demonstration is clear of the map and keeps the yield margin
+    /// from its box at the state's time.
+    fn assert_yields(scene: &Scene, data: &Dataset, margin: f64) {
+        let world = scene.static_world().unwrap();
+        for s in &data.samples {
+            check_demonstration(scene, &s.demo, Mode::Dynamic, true).unwrap();
+            let b = s.obstacle.expect("yielding demos have a box");
+            for (k, st) in s.demo.states.iter().enumerate() {
+                assert!(world.clearance(&scene.vehicle, &st.pose(), 1.0) > 0.0, "attempt {}: state {k} touches the map", s.attempt);
+                let c = b.pose_at(k as f64 * s.demo.ts);
+                let gap = rstp_proto::geometry::footprint_box_clearance(&scene.vehicle, &st.pose(), &c, b.length, b.width);
+                assert!(gap >= margin - 1e-9, "attempt {}: state {k} is {gap} m from the box", s.attempt);
+            }
+        }
+    }
+
+    #[test]
+    fn yielding_demos_wait_for_the_box_along_the_static_run() {
+        let scene = ss();
+        let y = YieldSettings::default();
+        let mut cfg = DatagenConfig::new(Mode::Dynamic, 6, 8).with_yield(y);
+        cfg.wave = 8;
+        let g = Generator::new(&scene, cfg.clone(), vec![]).unwrap();
+        let data = generate(&g, &|_| {}).unwrap();
+        assert_eq!(data.samples.len(), 6);
+        assert_yields(&scene, &data, y.box_margin);
+        let s = data.samples.iter().find(|s| s.yielded == Yielded::Retimed).expect("a retimed demonstration among 6");
+        // The static MPC's own run along the same reference meets the box: the box changed the timing,
+        // not the path (every pose of the demonstration lies on the run's path).
+        let path = g.planner.plan(&s.start).unwrap().path;
+        let run = mpc::run_closed_loop(&scene, State::from_pose(s.start, 0.0), &path, &cfg.mpc, &[], cfg.max_time).unwrap();
+        let b = s.obstacle.unwrap();
+        let closest = run
+            .states
+            .iter()
+            .enumerate()
+            .map(|(k, st)| rstp_proto::geometry::footprint_box_clearance(&scene.vehicle, &st.pose(), &b.pose_at(k as f64 * run.ts), b.length, b.width))
+            .fold(f64::INFINITY, f64::min);
+        assert!(closest < y.box_margin, "the unretimed run keeps {closest} m from the box");
+        let on_run = |p: &Pose| {
+            run.states.windows(2).any(|w| {
+                let (a, c) = (w[0].pose(), w[1].pose());
+                let d2 = (c.x - a.x).powi(2) + (c.y - a.y).powi(2);
+                let f = if d2 > 0.0 { (((p.x - a.x) * (c.x - a.x) + (p.y - a.y) * (c.y - a.y)) / d2).clamp(0.0, 1.0) } else { 0.0 };
+                (a.x + f * (c.x - a.x) - p.x).hypot(a.y + f * (c.y - a.y) - p.y) < 1e-6
+            })
+        };
+        assert!(s.demo.states.iter().all(|st| on_run(&st.pose())));
+        assert!(s.demo.states.last().unwrap().pose().distance(&run.states.last().unwrap().pose()) < 1e-9);
+    }
+
+    #[test]
+    fn yielding_demos_go_around_where_the_box_comes_to_rest() {
+        let cs1 = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let y = YieldSettings::default();
+        let mut cfg = DatagenConfig::new(Mode::SceneBox, 12, 9).with_yield(y);
+        cfg.wave = 12;
+        let g = Generator::new(&cs1, cfg, vec![]).unwrap();
+        let data = generate(&g, &|_| {}).unwrap();
+        assert_yields(&cs1, &data, y.box_margin);
+        let s = data.samples.iter().find(|s| s.yielded == Yielded::Detoured).expect("a detour among 12 CS_1 demonstrations");
+        // Along the first route no time law keeps clear of the box: CS_1's box parks on it.
+        let path = g.planner.plan(&s.start).unwrap().path;
+        let first = g.drive_and_time(s.start, &path, &cs1.obstacles[0], &y);
+        let why = first.as_ref().err().map(String::as_str);
+        assert!(matches!(why, Some("yield_no_time_law" | "yield_off_path")), "{why:?}");
+    }
+
     #[test]
     fn scene_box_demos_avoid_the_scenes_own_box_and_need_one() {
         let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
