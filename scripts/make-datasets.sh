@@ -29,3 +29,11 @@ $bin datagen --scene scenes/cs1.toml --mode scene-box --map-clear --count 4000 -
   --exclude data/test_sets/d_a.json --out data/demos/cs1_box_map --svg data/demos/cs1_box_map/sample.svg
 $bin datagen --scene scenes/cs2.toml --mode scene-box --map-clear --count 4000 --seed 7 \
   --exclude data/test_sets/d_a.json --out data/demos/cs2_box_map --svg data/demos/cs2_box_map/sample.svg
+# Yielding box demonstrations (datagen --yield: the static MPC's map-clear run, retimed against the box
+# or driven along a detour around where it comes to rest), for the yielding DyM (configs/dym_yield.json).
+$bin datagen --scene scenes/ss.toml --mode dynamic --yield --count 6000 --seed 10 \
+  --exclude data/test_sets/d_a.json --out data/demos/dynamic_yield --svg data/demos/dynamic_yield/sample.svg
+$bin datagen --scene scenes/cs1.toml --mode scene-box --yield --count 4000 --seed 11 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs1_box_yield --svg data/demos/cs1_box_yield/sample.svg
+$bin datagen --scene scenes/cs2.toml --mode scene-box --yield --count 4000 --seed 12 \
+  --exclude data/test_sets/d_a.json --out data/demos/cs2_box_yield --svg data/demos/cs2_box_yield/sample.svg
