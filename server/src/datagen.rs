@@ -13,6 +13,11 @@
 //!   scene moves it (the paper's data for DyM1 / DyM2, "the model trained on this trajectory",
 //!   §IV-A): start poses uniform over the navigable area, those that touch the box at t = 0 (or
 //!   lie within `boxes.min_start_clearance` of it) rejected.
+//! * **yield** (`--yield`, ours, with dynamic or scene-box boxes): the car yields to the box instead
+//!   of dodging it. The static MPC's map-clear run is kept as it is when it keeps a margin from the
+//!   box, else retimed against the box along its own path ([`crate::retime::time_along`]), or,
+//!   where the box parks on the route, driven along a detour around the resting place and timed
+//!   likewise ([`DatagenConfig::with_yield`]).
 //!
 //! Determinism: attempt `i` draws everything from a ChaCha8 stream `(seed, i)`, attempts run in
 //! parallel in fixed-size waves and are collected in index order, and the first `count` successes
@@ -233,8 +238,10 @@ impl DatagenConfig {
     /// MPC (no box term) along the Hybrid A* reference and checks it as a static demonstration; a run
     /// that keeps `box_margin` from the box at every state is kept as it is, any other one gets the
     /// time law along its own path that stays nearest its own timing while keeping the margin
-    /// (arriving within the horizon), or is rejected (`yield_no_time_law`). Every kept run is
-    /// checked against the map and the box (`map_clear`). In narrow corridors dodging mostly means
+    /// (arriving within the horizon). Where no time law works (the box comes to rest on the route)
+    /// the same is tried along a detour around the box's resting place (`YieldSettings::detour`),
+    /// else the attempt is rejected. Every kept run is checked against the map and the box
+    /// (`map_clear`). In narrow corridors dodging mostly means
     /// leaving the corridor, so map-clear dodging demonstrations are the runs the box did not
     /// disturb (session 31); timing is what the obstacle condition can teach there.
     pub fn with_yield(mut self, settings: YieldSettings) -> Self {
