@@ -405,9 +405,8 @@ impl<'a> Generator<'a> {
         let dt = run.ts;
         let cap = self.config.mpc.clearance_cap;
         let poses: Vec<Pose> = run.states.iter().map(State::pose).collect();
-        let clear = poses.iter().enumerate().all(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap) >= y.box_margin);
-        if clear {
-            let box_clearance = poses.iter().enumerate().map(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap)).collect();
+        let box_clearance: Vec<f64> = poses.iter().enumerate().map(|(j, p)| obstacles.box_clearance(vehicle, p, j as f64 * dt, cap)).collect();
+        if box_clearance.iter().all(|&c| c >= y.box_margin) {
             return Ok((Demonstration { box_clearance, ..run }, Yielded::No));
         }
         let poses = {
