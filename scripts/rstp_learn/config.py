@@ -108,6 +108,8 @@ class TrainConfig:
     obstacle_sigma_m: float = 0.8  # ... 1 + (w - 1) exp(-(d / sigma)^2), d = car-obstacle distance (m)
     cooldown_steps: int = 0        # the last N of `steps` decay the lr linearly to cooldown_lr (0 = constant lr)
     cooldown_lr: float = 2e-5
+    cond_lr_scale: float = 1.0     # conditional models: lr multiplier of the parameters that read the obstacle
+                                   # (RSTPModel.condition_parameter_names), e.g. when they are new in a warm start
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":

@@ -333,6 +333,20 @@ class RSTPModel(nn.Module):
             nn.init.zeros_(self.endpoint_mlp[2].bias)
         self.unet = TemporalUnet(cfg)
 
+    def condition_parameter_names(self) -> list[str]:
+        """The parameters that read the obstacle condition: the obstacle encoder's, and with
+        cond_input "relative" the U-Net input layers, whose input channels include the offset from
+        the obstacle (their weights cover tau's channels too: a parameter is one tensor). Empty for
+        an unconditional model. `train.cond_lr_scale` gives these their own learning rate."""
+        if not self.conditional:
+            return []
+        names = [n for n, _ in self.named_parameters() if n.startswith("cond_encoder.")]
+        if self.cfg.cond_input != "none":
+            first = self.unet.downs[0][0]
+            names += [f"unet.downs.0.0.{n}" for n, p in first.named_parameters()
+                      if p.dim() == 3 and p.shape[1] > self.cfg.state_dim]
+        return names
+
     @property
     def is_energy(self) -> bool:
         return self.cfg.param == "energy"

@@ -14,7 +14,9 @@ Run folder (config "out", default out/runs/<name>):
 Recipe: Adam lr 2e-4, batch 64, eps-prediction MSE with weight 0 at the inpainted first and last
 states, condition dropout 0.2 (conditional models), EMA 0.995 updated every step from `ema_start`
 on (a copy of the model before); optionally (`train.cooldown_steps`, `--cooldown`) the lr decays
-linearly to `train.cooldown_lr` over the run's last steps. Every random draw of the loop comes from one CPU torch.Generator
+linearly to `train.cooldown_lr` over the run's last steps; optionally (`train.cond_lr_scale`,
+`--cond-lr-scale`) the parameters that read the obstacle (the ViT, and the U-Net input layer of the
+relative input) step at a multiple of the lr, e.g. when a warm start adds them. Every random draw of the loop comes from one CPU torch.Generator
 seeded with the seed, saved in the checkpoint: a resumed run is bit-exact on CPU.
 """
 from __future__ import annotations
@@ -37,7 +39,7 @@ import warnings
 import numpy as np
 import torch
 
-from rstp_learn.config import RunConfig, load_run_config
+from rstp_learn.config import RunConfig, TrainConfig, load_run_config
 from rstp_learn.data import load_demos, normalised_tensors
 from rstp_learn.diffusion import Schedule, diffusion_loss, loss_weights, obstacle_loss_weights, sample_training_batch
 from rstp_learn.model import RSTPModel, count_parameters
@@ -150,6 +152,19 @@ def widen_input_channels(source: dict, target: dict) -> dict:
     return out
 
 
+def make_optimizer(model: RSTPModel, tc: TrainConfig) -> tuple[torch.optim.Adam, list[float]]:
+    """Adam over the model's parameters and each parameter group's lr multiplier. One group, or
+    with `cond_lr_scale` != 1 two: the rest (x 1) and the parameters that read the obstacle
+    (x cond_lr_scale). The groups follow from the config alone, so a resumed run's optimizer state
+    fits."""
+    cond = set(model.condition_parameter_names()) if tc.cond_lr_scale != 1.0 else set()
+    if not cond:
+        return torch.optim.Adam(model.parameters(), lr=tc.lr), [1.0]
+    rest = [p for n, p in model.named_parameters() if n not in cond]
+    own = [p for n, p in model.named_parameters() if n in cond]
+    return (torch.optim.Adam([{"params": rest}, {"params": own}], lr=tc.lr), [1.0, tc.cond_lr_scale])
+
+
 class Trainer:
     def __init__(self, run: RunConfig, device: torch.device | None = None, resume: bool = False,
                  progress: bool = True, init_from: str | None = None):
@@ -171,7 +186,7 @@ class Trainer:
         self.ema = copy.deepcopy(self.model).eval()
         for p in self.ema.parameters():
             p.requires_grad_(False)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr)
+        self.opt, self.lr_scales = make_optimizer(self.model, self.tc)
         self.gen = torch.Generator().manual_seed(self.tc.seed)
         self.step = 0
         self.losses: list = []
@@ -229,6 +244,10 @@ class Trainer:
             warnings.warn("resuming on a dataset whose manifest differs from the checkpoint's")
         self.model.load_state_dict(ck["model"])
         self.ema.load_state_dict(ck["ema"])
+        if len(ck["optimizer"]["param_groups"]) != len(self.opt.param_groups):
+            raise SystemExit(f"the checkpoint's optimizer has {len(ck['optimizer']['param_groups'])} parameter "
+                             f"groups, this config {len(self.opt.param_groups)}: resume with the checkpoint's "
+                             f"train.cond_lr_scale ({saved.train.cond_lr_scale})")
         self.opt.load_state_dict(ck["optimizer"])
         self.step = int(ck["step"])
         self.losses = list(ck["losses"])
@@ -333,8 +352,8 @@ class Trainer:
                               weights=w)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        for g in self.opt.param_groups:
-            g["lr"] = self.lr_at(self.step)
+        for g, scale in zip(self.opt.param_groups, self.lr_scales):
+            g["lr"] = self.lr_at(self.step) * scale
         self.opt.step()
         self.step += 1
         self._ema_update()
@@ -399,6 +418,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cooldown", type=int, help="override train.cooldown_steps: the last N steps of --steps "
                     "decay the lr linearly to train.cooldown_lr")
     ap.add_argument("--cooldown-lr", type=float, help="override train.cooldown_lr")
+    ap.add_argument("--cond-lr-scale", type=float, help="override train.cond_lr_scale: lr multiplier of the "
+                    "parameters that read the obstacle (resume with the value the run started with)")
     ap.add_argument("--init-from", help="warm start from this checkpoint's weights where they match (new "
                     "layers keep their initialisation, fresh optimizer); ignored when --resume finds a checkpoint")
     ap.add_argument("--threads", type=int,
@@ -421,6 +442,8 @@ def main(argv=None) -> int:
         run.train.cooldown_steps = a.cooldown
     if a.cooldown_lr is not None:
         run.train.cooldown_lr = a.cooldown_lr
+    if a.cond_lr_scale is not None:
+        run.train.cond_lr_scale = a.cond_lr_scale
     ck = train(run, resume=a.resume, device=a.device, progress=not a.no_progress, init_from=a.init_from)
     print(ck)
     return 0

@@ -141,3 +141,39 @@ def test_cooldown_decays_the_lr_linearly_over_the_last_steps_and_resumes_exactly
     straight.fit()
     for a, b in zip(straight.model.state_dict().values(), again.model.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_cond_lr_scale_gives_the_obstacle_parameters_their_own_lr_and_resumes_exactly(
+        tmp_path, tiny_dataset_dynamic):
+    """train.cond_lr_scale: the obstacle encoder and the U-Net input layer that reads the offset
+    from the box step at k x the lr (also through the cooldown), every other parameter at the lr;
+    each parameter is in exactly one group, and a resumed run takes the same updates."""
+    def run(out):
+        r = tiny_run(tiny_dataset_dynamic, out, kind="energy-conditional", steps=6, cooldown_steps=3,
+                     cooldown_lr=1e-5)
+        r.model.cond_input = "relative"
+        r.train.cond_lr_scale = 5.0
+        return r
+
+    tr = Trainer(run(tmp_path / "a"), torch.device("cpu"), progress=False)
+    names = tr.model.condition_parameter_names()
+    assert "cond_encoder.proj.weight" in names and "unet.downs.0.0.block0.conv.weight" in names
+    assert not any(n.startswith(("time_mlp.", "unet.mid", "unet.ups", "endpoint_mlp.")) for n in names)
+    groups = [{id(p) for p in g["params"]} for g in tr.opt.param_groups]
+    params = dict(tr.model.named_parameters())
+    assert groups[1] == {id(params[n]) for n in names}
+    assert groups[0] | groups[1] == {id(p) for p in params.values()} and not groups[0] & groups[1]
+    tr.fit(4)
+    assert tr.opt.param_groups[0]["lr"] == pytest.approx(tr.lr_at(3))
+    assert tr.opt.param_groups[1]["lr"] == pytest.approx(5.0 * tr.lr_at(3))
+    assert tr.lr_at(3) < run(tmp_path / "x").train.lr          # inside the cooldown
+    again = Trainer(run(tmp_path / "a"), torch.device("cpu"), resume=True, progress=False)
+    again.fit()
+    straight = Trainer(run(tmp_path / "b"), torch.device("cpu"), progress=False)
+    straight.fit()
+    for a, b in zip(straight.model.state_dict().values(), again.model.state_dict().values()):
+        assert torch.equal(a, b)
+    # an unconditional model has no such parameters: one group, as before
+    stm = tiny_run(tiny_dataset_dynamic, tmp_path / "u", steps=1)
+    stm.train.cond_lr_scale = 5.0
+    assert len(Trainer(stm, torch.device("cpu"), progress=False).opt.param_groups) == 1
