@@ -173,6 +173,11 @@ def test_cond_lr_scale_gives_the_obstacle_parameters_their_own_lr_and_resumes_ex
     straight.fit()
     for a, b in zip(straight.model.state_dict().values(), again.model.state_dict().values()):
         assert torch.equal(a, b)
+    # resuming with another grouping is refused with the checkpoint's value, not a torch error
+    other = run(tmp_path / "a")
+    other.train.cond_lr_scale = 1.0
+    with pytest.raises(SystemExit, match="cond_lr_scale \\(5.0\\)"):
+        Trainer(other, torch.device("cpu"), resume=True, progress=False)
     # an unconditional model has no such parameters: one group, as before
     stm = tiny_run(tiny_dataset_dynamic, tmp_path / "u", steps=1)
     stm.train.cond_lr_scale = 5.0
