@@ -166,7 +166,7 @@ def test_cond_lr_scale_gives_the_obstacle_parameters_their_own_lr_and_resumes_ex
     tr.fit(4)
     assert tr.opt.param_groups[0]["lr"] == pytest.approx(tr.lr_at(3))
     assert tr.opt.param_groups[1]["lr"] == pytest.approx(5.0 * tr.lr_at(3))
-    assert tr.lr_at(3) < run(tmp_path / "x").train.lr          # inside the cooldown
+    assert tr.lr_at(3) < tr.tc.lr                              # inside the cooldown
     again = Trainer(run(tmp_path / "a"), torch.device("cpu"), resume=True, progress=False)
     again.fit()
     straight = Trainer(run(tmp_path / "b"), torch.device("cpu"), progress=False)
