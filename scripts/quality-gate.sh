@@ -50,7 +50,7 @@ run cs2_stm scenes/cs2.toml data/test_sets/d_c.json --obstacle-weight 0 -- --bas
 {
   echo "# Quality gate: raw samples (no safety filter) of the reference sampler"
   echo
-  echo "Models: \`$stm\` + \`$dym\`; written by \`bash scripts/quality-gate.sh\` on $(date -u +%F)."
+  echo "Models: \`$stm\` + \`$dym\`; written by \`bash scripts/quality-gate.sh\` on $(date -u +%F) (commit $(git rev-parse --short HEAD))."
   echo "A sample passes when it is collision-free (footprint vs map and moving box at each time, poses"
   echo "interpolated every 5 cm) and connected (no step longer than v_max dt (1 + 0.2), so the inpainted"
   echo "start and goal are reached by driving). Sampler \"anchored\": the shipped one (x0 pulled onto start and"
@@ -58,7 +58,7 @@ run cs2_stm scenes/cs2.toml data/test_sets/d_c.json --obstacle-weight 0 -- --bas
   echo "StM + DyM, the paper's shared rule at the planner's default obstacle weight 0.3; \"StM alone\": the"
   echo "same starts and noise with obstacle weight 0, the reference for what the DyM term adds (it keeps the"
   echo "samples off the box barely more often than StM does, and costs map clearance: models/training/README.md,"
-  echo "session 31). Raw samples: no smoothing, no safety filter (the planner adds both, and its guidance,"
+  echo "the map-aware DyM of 2026-12-21, 38d5095). Raw samples: no smoothing, no safety filter (the planner adds both, and its guidance,"
   echo "repair and retiming handle the box; its rates are in docs/results.md)."
   echo
   echo "| scene | sampler | starts x samples | collision-free | clear of the map | clear of the box | connected | pass | starts with a passing sample |"
