@@ -27,8 +27,9 @@ import numpy as np
 import torch
 
 from rstp_learn.config import ModelConfig
-from rstp_learn.diffusion import Schedule, diffusion_loss
+from rstp_learn.losses import diffusion_loss
 from rstp_learn.model import RSTPModel
+from rstp_learn.schedule import Schedule
 
 
 def bench_training(param: str = "energy", conditional: bool = False, steps: int = 5, batch: int = 64,
@@ -84,7 +85,8 @@ def bench_ort(bundle: str, batches=(1, 8, 16, 24), repeats: int = 20, threads: i
 
 
 def bench_sampler(stm: str, dym: str | None, repeats: int = 10, threads: int = 1) -> dict:
-    from rstp_learn.diffusion import Term, ddim_sample
+    from rstp_learn.compose import Term
+    from rstp_learn.ddim import ddim_sample
     from rstp_learn.sample import load_model
     base = load_model(stm, threads=threads)
     cases = [("stm", [])]

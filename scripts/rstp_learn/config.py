@@ -103,7 +103,7 @@ class TrainConfig:
     keep_checkpoints: int = 3      # older step_*.pt files are deleted (0 = keep all)
     seed: int = 0
     start_weight: float = 1.0      # loss weight of the first state after the inpainted start (1 = plain)
-    start_weight_len: float = 8.0  # ... decaying to 1 over this many states (diffusion.loss_weights)
+    start_weight_len: float = 8.0  # ... decaying to 1 over this many states (losses.loss_weights)
     obstacle_weight: float = 1.0   # conditional models: loss weight of the states next to the obstacle
     obstacle_sigma_m: float = 0.8  # ... 1 + (w - 1) exp(-(d / sigma)^2), d = car-obstacle distance (m)
     cooldown_steps: int = 0        # the last N of `steps` decay the lr linearly to cooldown_lr (0 = constant lr)

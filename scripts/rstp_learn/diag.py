@@ -29,8 +29,11 @@ import json
 import numpy as np
 import torch
 
+from rstp_learn.compose import Term
 from rstp_learn.data import denormalise_positions, load_demos, normalise_positions, normalise_state, normalised_tensors
-from rstp_learn.diffusion import DEFAULT_ANCHOR, Schedule, Term, ddim_sample, noised
+from rstp_learn.ddim import DEFAULT_ANCHOR, ddim_sample
+from rstp_learn.losses import noised
+from rstp_learn.schedule import Schedule
 
 CENTRE_OFFSET_M = 0.16   # rear axle -> footprint centre of the F1TENTH car ((0.319 + 0.13 + 0.15) / 2 - 0.15)
 

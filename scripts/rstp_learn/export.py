@@ -37,9 +37,9 @@ import torch
 
 from rstp_learn.config import Normalisation, load_run_config
 from rstp_learn.data import sha256_file
-from rstp_learn.diffusion import Schedule
 from rstp_learn.model import RSTPModel, count_parameters
 from rstp_learn.ort_model import BUNDLE_FORMAT, OnnxEps
+from rstp_learn.schedule import Schedule
 from rstp_learn.vjp import EpsModule
 
 VERIFY_BATCHES = (1, 8, 24)

@@ -36,9 +36,11 @@ import json
 import numpy as np
 import torch
 
+from rstp_learn.compose import RULES, Term, TorchEps
 from rstp_learn.config import Normalisation
 from rstp_learn.data import denormalise_positions, normalise_positions, normalise_state
-from rstp_learn.diffusion import DEFAULT_ANCHOR, RULES, Schedule, Term, TorchEps, ddim_sample
+from rstp_learn.ddim import DEFAULT_ANCHOR, ddim_sample
+from rstp_learn.schedule import Schedule
 
 
 class LoadedModel:

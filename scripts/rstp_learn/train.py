@@ -41,8 +41,9 @@ import torch
 
 from rstp_learn.config import RunConfig, TrainConfig, load_run_config
 from rstp_learn.data import load_demos, normalised_tensors
-from rstp_learn.diffusion import Schedule, diffusion_loss, loss_weights, obstacle_loss_weights, sample_training_batch
+from rstp_learn.losses import diffusion_loss, loss_weights, obstacle_loss_weights, sample_training_batch
 from rstp_learn.model import RSTPModel, count_parameters
+from rstp_learn.schedule import Schedule
 
 CKPT_FORMAT = "rstp-learn-checkpoint/1"
 _CKPT_RE = re.compile(r"step_(\d+)\.pt$")

@@ -1,3 +1,4 @@
+import math
 import sys
 from pathlib import Path
 
@@ -9,8 +10,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # scripts/ -> impo
 
 torch.set_num_threads(1)
 
+from rstp_learn.compose import TorchEps  # noqa: E402
 from rstp_learn.config import ModelConfig, RunConfig  # noqa: E402
 from rstp_learn.data import write_demos  # noqa: E402
+from rstp_learn.model import RSTPModel  # noqa: E402
 
 TINY = dict(channels=[8, 16, 16], time_emb_dim=16, horizon=16, vit_patch=4, vit_width=16, vit_depth=1,
             vit_heads=2, vit_mlp_ratio=2)
@@ -57,3 +60,21 @@ def tiny_run(data, out, kind="energy-unconditional", steps=4, **train):
     model = dict(TINY)
     return RunConfig.from_dict({"name": "tiny", "kind": kind, "data": str(data), "out": str(out),
                                 "model": model, "train": t})
+
+
+def eps_models():
+    """An unconditional and a conditional tiny energy model (seed 0), as eager eps functions."""
+    torch.manual_seed(0)
+    base = TorchEps(RSTPModel(tiny_cfg(conditional=False)))
+    cond = TorchEps(RSTPModel(tiny_cfg(conditional=True)))
+    return base, cond
+
+
+def ddim_problem(b=3, length=16, seed=0):
+    """x_T [b, 4, L], start, goal (normalised) and two obstacle conditions [2, 2, L]."""
+    g = torch.Generator().manual_seed(seed)
+    x_T = torch.randn((b, 4, length), generator=g)
+    start = torch.tensor([-0.5, -0.4, 1.0, 0.0])
+    goal = torch.tensor([0.3, 0.6, math.cos(0.3), math.sin(0.3)])
+    obs = torch.rand((2, 2, length), generator=g) * 2 - 1
+    return x_T, start, goal, obs

@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from rstp_learn.compose import Term, TorchEps
 from rstp_learn.config import ModelConfig, Normalisation
 from rstp_learn.data import sha256_file
-from rstp_learn.diffusion import Schedule, Term, TorchEps, ddim_sample
+from rstp_learn.ddim import ddim_sample
 from rstp_learn.export import export_bundle, random_inputs
 from rstp_learn.model import RSTPModel
 from rstp_learn.ort_model import BundleError, OnnxEps
+from rstp_learn.schedule import Schedule
 
 KINDS = {"stm": dict(param="energy"), "dym": dict(param="energy", conditional=True),
          "diffuser": dict(param="plain"),

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from conftest import TINY, tiny_run
-from rstp_learn.diffusion import diffusion_loss
+from rstp_learn.losses import diffusion_loss
 from rstp_learn.train import Trainer, latest_checkpoint, load_checkpoint, main, model_from_checkpoint
 
 
