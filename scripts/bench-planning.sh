@@ -8,7 +8,8 @@
 #   bash scripts/bench-planning.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export PYTHONPATH=scripts
+source scripts/setup-common.sh
+ensure_rstp_learn  # rstp_learn in .venv (a venv made before pyproject.toml lacks it)
 py=.venv/bin/python
 ck() {  # the checkpoint a bundle was exported from
   "$py" -c "import json,sys; m=json.load(open('models/$1/$1.manifest.json')); print(f\"models/training/$1/step_{m['training']['steps']:07d}.pt\")"

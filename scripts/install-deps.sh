@@ -2,7 +2,8 @@
 # Installs everything the demo and the tests need on a fresh machine (idempotent):
 #   * the Python virtual environment in .venv (scripts/setup-common.sh: with apt-get's python3-venv where
 #     Debian's python3 cannot make one) with CasADi (the MPC cross-check against IPOPT) and
-#     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests);
+#     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests),
+#     then the package rstp_learn itself (pyproject.toml: an editable install of scripts/rstp_learn);
 #   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
 #     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root).
 # The ONNX Runtime library that the server loads is the onnxruntime wheel's (pinned in
@@ -18,6 +19,8 @@ for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt
     .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir -r "$req"
   fi
 done
+# rstp_learn itself (pyproject.toml), editable: `python -m rstp_learn.train` etc. without PYTHONPATH.
+ensure_rstp_learn
 if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
   echo "install-deps: installing mosquitto (apt-get)"
   apt_install mosquitto

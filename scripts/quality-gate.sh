@@ -14,7 +14,8 @@ stm="${1:-models/stm}"
 dym="${2:-models/dym}"
 out="${3:-models/quality}"
 subset="${SUBSET:-300}"
-export PYTHONPATH=scripts
+source scripts/setup-common.sh
+ensure_rstp_learn  # rstp_learn in .venv (a venv made before pyproject.toml lacks it)
 py=.venv/bin/python
 mkdir -p "$out" out/gate
 cargo build --release --quiet -p rstp-server

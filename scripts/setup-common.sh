@@ -25,3 +25,23 @@ ensure_venv() {
   apt_install python3-venv
   python3 -m venv .venv
 }
+
+# ensure_rstp_learn: installs the learning package rstp_learn (pyproject.toml) into .venv as an
+# editable install of this tree (a .pth file naming scripts/), unless .venv already imports it from
+# here. Built with .venv's own setuptools (no build isolation) and without dependencies: it
+# downloads nothing, so it needs the packages of scripts/requirements-learn.txt first (torch brings
+# setuptools >= 77). A second run only checks (python -I: PYTHONPATH does not count).
+ensure_rstp_learn() {
+  if .venv/bin/python -I -c '
+import importlib.util, os, sys
+spec = importlib.util.find_spec("rstp_learn")
+here = os.path.realpath("scripts/rstp_learn/__init__.py")
+sys.exit(0 if spec and spec.origin and os.path.realpath(spec.origin) == here else 1)' 2>/dev/null; then
+    return 0
+  fi
+  .venv/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e . || {
+    echo "ensure_rstp_learn: pip could not install rstp_learn (pyproject.toml) with .venv's setuptools," \
+      "which must be >= 70.1 (scripts/requirements-learn.txt's torch brings one)" >&2
+    return 1
+  }
+}

@@ -6,4 +6,4 @@ bash scripts/install-deps.sh
 export PATH="$PWD/.venv/bin:$PATH"
 cargo test --workspace --locked "$@"
 # The Python side: model, energy gradient, export, sampler, training smoke tests.
-PYTHONPATH=scripts .venv/bin/python -m pytest -q scripts/rstp_learn/tests
+.venv/bin/python -m pytest -q scripts/rstp_learn/tests

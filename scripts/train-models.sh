@@ -8,7 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps="${1:-30000}"
-export PYTHONPATH=scripts
+source scripts/setup-common.sh
+ensure_rstp_learn  # rstp_learn in .venv (a venv made before pyproject.toml lacks it)
 py=.venv/bin/python
 run() {
   local name=$1

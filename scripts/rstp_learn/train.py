@@ -2,7 +2,8 @@
 
     python -m rstp_learn.train --config scripts/rstp_learn/configs/stm.json [--resume] [--seed N]
         [--steps N] [--data DIR ...] [--out DIR] [--device cpu|cuda] [--no-progress]
-(run from the repository root with PYTHONPATH=scripts, or `python scripts/rstp_learn/train.py ...`).
+(from the repository root, with rstp_learn installed in .venv by scripts/install-deps.sh, or
+`python scripts/rstp_learn/train.py ...`).
 
 Run folder (config "out", default out/runs/<name>):
     config.json                  the resolved configuration

@@ -1,19 +1,17 @@
+"""Shared helpers of the tests. rstp_learn is imported as installed in .venv (scripts/install-deps.sh:
+an editable install of this tree, see pyproject.toml)."""
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # scripts/ -> import rstp_learn
+from rstp_learn.compose import TorchEps
+from rstp_learn.config import ModelConfig, RunConfig
+from rstp_learn.data import write_demos
+from rstp_learn.model import RSTPModel
 
 torch.set_num_threads(1)
-
-from rstp_learn.compose import TorchEps  # noqa: E402
-from rstp_learn.config import ModelConfig, RunConfig  # noqa: E402
-from rstp_learn.data import write_demos  # noqa: E402
-from rstp_learn.model import RSTPModel  # noqa: E402
 
 TINY = dict(channels=[8, 16, 16], time_emb_dim=16, horizon=16, vit_patch=4, vit_width=16, vit_depth=1,
             vit_heads=2, vit_mlp_ratio=2)
