@@ -8,11 +8,15 @@
 //!   trajectories, on schedule, stopping at gear shifts and at the goal;
 //! * [`track`] — `rstp-onboard track`: a trajectory driven in the simulator, and its report
 //!   ([`track::run_tracking`], reusable by the server's evaluation);
-//! * [`run`] — `rstp-onboard run`: the MQTT client of the deployment, with the failsafe stop;
+//! * [`decisions`] — the car's decisions (the failsafe stop, which plan is driven, latency
+//!   compensation, confirmation) as a pure state machine: events in, commands and messages out;
+//! * [`run`] — `rstp-onboard run`: the MQTT client of the deployment, the I/O around
+//!   [`decisions`];
 //! * [`plan_lead`] — latency compensation: requests ask for plans that start once they will
 //!   have arrived;
 //! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers.
 
+pub mod decisions;
 pub mod plan_lead;
 pub mod pure_pursuit;
 pub mod run;

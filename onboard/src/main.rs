@@ -29,7 +29,7 @@ enum Cmd {
     Track(TrackArgs),
     /// Drive the car through the MQTT planning service: publish the pose, request plans, track
     /// the newest valid plan, stop when plans go stale, say stop, or the broker is lost.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
 }
 
 fn main() -> ExitCode {

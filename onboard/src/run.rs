@@ -7,48 +7,19 @@
 //! pure pursuit. A client thread keeps the MQTT v5 connection (rumqttc, `tcp_nodelay`, last will
 //! `offline` on the retained `status` topic) and hands plans to the loop.
 //!
-//! ## Failsafe
-//! The car is stopped (speed 0, steering held) when
-//! * the newest valid plan is older than `plan_deadline` (default 0.5 s: time since it arrived),
-//!   i.e. the server went quiet;
-//! * (not a stop, a refusal) a plan arrives more than `plan_deadline` after its own start: it is
-//!   stale and ignored, and the car goes on with what it had;
-//! * (not a stop, a refusal) a new plan would start against the car's motion (it begins in
-//!   reverse while the car rolls forward faster than `against_motion_speed`, or the other way):
-//!   every plan starts from rest, and the car would first brake along its own heading, a path no
-//!   check saw. It is ignored like a stale plan;
-//! * the plan says `stop`;
-//! * the broker connection is lost;
-//! * a malformed plan arrives (it is also logged with the reason);
-//! * (UDP) no pose arrived for `pose_timeout`.
-//!
-//! After a stop the next valid plan is adopted afresh.
-//!
-//! ## Latency compensation ([`crate::plan_lead`])
-//! A request asks for a plan that starts a *lead* ahead of its pose's stamp (`start_stamp`,
-//! `--plan-lead-ms`, default `auto`: the recent round trips' 90 % quantile), from the measured
-//! pose; the server predicts the moving boxes for that time. A car at rest (waiting for its
-//! first plan, or after a stop) stands until the plan's start and then drives it on schedule
-//! against the boxes, whenever planning took less than the lead. A plan that arrives late, or
-//! one that replaces the trajectory of a moving car (which is already past the plan's first
-//! pose), is driven from its arrival at its own speeds (catching up would drive faster than the
-//! safety filter checked); more than the plan deadline late, it is stale.
-//!
-//! ## Which plan is driven
-//! A valid `ok` plan replaces the tracked trajectory when none is tracked, when the tracker has
-//! finished it, or when its path leaves the tracked one by more than `switch_threshold_m` within
-//! its first `compare_length_m`; otherwise it *confirms* the tracked trajectory (resets its age)
-//! and the tracker keeps its schedule. This keeps the car moving smoothly: the planners plan from
-//! rest, so adopting every replan would brake the car at every replan.
+//! The car's decisions (the failsafe stop, which plan is driven, latency compensation,
+//! confirmation) are the pure state machine [`crate::decisions`]; [`run_vehicle`] is the I/O
+//! around it: it reads the clock, the MQTT thread's events and the backend's pose, feeds them to
+//! [`Decisions`], and carries out its commands, messages and log notes.
 
-use crate::plan_lead::{LeadEstimator, PlanLead};
-use crate::pure_pursuit::{polyline_distance, split_segments, PurePursuit, PurePursuitConfig};
+use crate::decisions::{Decisions, Event as DecisionEvent, Output};
+pub use crate::decisions::StopEvent;
+use crate::plan_lead::PlanLead;
+use crate::pure_pursuit::PurePursuitConfig;
 use crate::sim::{Command, SimCar, SimConfig};
 use crate::udp::UdpLink;
-use rstp_proto::pose::wrap_angle;
 use rstp_proto::wire::{
-    self, BrokerUrl, Channel, ObstacleObs, ObstaclesMsg, PlanMsg, PlanRequest, PlanStatus, PoseMsg, StatusMsg,
-    VehicleState, WireError, WirePose,
+    self, BrokerUrl, Channel, ObstacleObs, ObstaclesMsg, PlanMsg, StatusMsg, VehicleState, WireError,
 };
 use rstp_proto::{Pose, Scene, State, TrajPoint, Trajectory};
 use rumqttc::v5::mqttbytes::v5::{LastWill, Packet};
@@ -82,7 +53,7 @@ pub struct RunOptions {
     pub plan_deadline_s: f64,
     /// How far ahead of its pose a request starts its plan. Default auto.
     pub plan_lead: PlanLead,
-    /// See the module docs. Defaults 0.25 m and 2 m.
+    /// Which plan is driven (see [`crate::decisions`]). Defaults 0.25 m and 2 m.
     pub switch_threshold_m: f64,
     pub compare_length_m: f64,
     pub pure_pursuit: PurePursuitConfig,
@@ -234,14 +205,6 @@ impl Backend {
     }
 }
 
-/// One failsafe stop.
-#[derive(Debug, Clone, Serialize)]
-pub struct StopEvent {
-    /// Seconds since the start of the run.
-    pub t: f64,
-    pub reason: String,
-}
-
 /// Timing of the control loop: how late each tick started against its schedule (ms).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Jitter {
@@ -361,9 +324,8 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                         let at = Instant::now();
                         let topic = String::from_utf8_lossy(&p.topic);
                         if topic == plan_topic {
-                            let msg = wire::decode::<PlanMsg>(&p.payload)
-                                .and_then(|m| wire::check_same_vehicle(&vehicle, &m.vehicle).map(|_| m));
-                            let _ = tx.send(Incoming::Plan(msg, at));
+                            // Decoded and validated here; the vehicle is checked by `Decisions`.
+                            let _ = tx.send(Incoming::Plan(wire::decode::<PlanMsg>(&p.payload), at));
                         } else if topic == obstacles_topic {
                             match wire::decode::<ObstaclesMsg>(&p.payload) {
                                 Ok(m) => {
@@ -410,133 +372,64 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
     Ok((client, rx, h))
 }
 
-/// The trajectory being driven.
-struct Active {
-    tracker: PurePursuit,
-    /// When the newest plan that adopted or confirmed it arrived.
-    fresh: Instant,
-    request_id: u64,
-    /// The plan the trajectory came from.
-    plan_id: String,
+/// Where the loop's messages go.
+struct Topics {
+    pose: String,
+    request: String,
+    obstacles: String,
+    status: String,
 }
 
-/// The rest of the tracked trajectory from run time `t` on, timed from 0 at `t`, when the car
-/// drives it on schedule: started by `t` (not waiting for its start), not done, and within
-/// `cross` of its path and `along` of its schedule at the last control call.
-fn remainder(a: &Active, t: f64, cross: f64, along: f64) -> Option<Vec<TrajPoint>> {
-    let t0 = a.tracker.start_time()?;
-    let st = a.tracker.status();
-    if t < t0
-        || a.tracker.is_done()
-        || st.cross_track_error > cross
-        || st.along_track_error.abs() > along
-    {
-        return None;
-    }
-    let traj = a.tracker.trajectory();
-    let from = traj.points.first()?.t + (t - t0);
-    let first = traj.sample(from)?;
-    let mut out = vec![TrajPoint { t: 0.0, ..first }];
-    out.extend(
-        traj.points
-            .iter()
-            .filter(|p| p.t > from + 1e-3)
-            .map(|p| TrajPoint {
-                t: p.t - from,
-                ..*p
-            }),
-    );
-    (out.len() >= 2).then_some(out)
-}
-
-/// Why `traj` cannot be adopted by a car rolling at `speed` (m/s, signed): its first segment
-/// (pure pursuit's gears, `split_segments`) drives the other way. `None` when it drives the same
-/// way, or the car stands (`speed == 0`).
-fn against_motion(traj: &Trajectory, speed: f64, cfg: &PurePursuitConfig) -> Option<String> {
-    let first = split_segments(traj, cfg).into_iter().next()?;
-    let sign = first.gear.sign();
-    (speed * sign < 0.0).then(|| {
-        format!(
-            "the plan starts {} while the car rolls {} at {:.2} m/s",
-            if sign > 0.0 { "forward" } else { "in reverse" },
-            if speed > 0.0 { "forward" } else { "backwards" },
-            speed.abs()
-        )
-    })
-}
-
-/// Decides whether `new` differs from the tracked trajectory enough to replace it.
-fn deviates(current: &Trajectory, new: &[TrajPoint], compare_length: f64, threshold: f64) -> bool {
-    let poly: Vec<[f64; 2]> = current.points.iter().map(|p| [p.x, p.y]).collect();
-    let mut s = 0.0;
-    for (i, p) in new.iter().enumerate() {
-        if i > 0 {
-            s += (p.x - new[i - 1].x).hypot(p.y - new[i - 1].y);
-        }
-        if s > compare_length {
-            break;
-        }
-        if polyline_distance(&poly, p.x, p.y) > threshold {
-            return true;
+/// Carries out the car's decisions: the command to the backend, the messages to the broker,
+/// the notes to the log.
+fn carry_out(outputs: Vec<Output>, backend: &mut Backend, client: &Client, topics: &Topics, vehicle: &str) {
+    for o in outputs {
+        match o {
+            Output::Command { cmd, stop } => backend.apply(cmd, stop.as_deref()),
+            Output::Pose(msg) => {
+                let _ = client.try_publish(topics.pose.clone(), QoS::AtMostOnce, false, wire::encode(&msg));
+            }
+            Output::Obstacles(msg) => {
+                let _ = client.try_publish(topics.obstacles.clone(), QoS::AtMostOnce, false, wire::encode(&msg));
+            }
+            Output::Request(req) => {
+                if let Err(e) = client.try_publish(topics.request.clone(), QoS::AtLeastOnce, false, wire::encode(&req)) {
+                    debug!(%vehicle, error = %e, "request not queued");
+                }
+            }
+            Output::Status { state, reason } => {
+                let _ = client.try_publish(topics.status.clone(), QoS::AtLeastOnce, true, status_bytes(vehicle, state, reason));
+            }
+            Output::Note(n) => n.log(vehicle),
         }
     }
-    false
 }
 
-/// Runs the car until the goal (if `exit_at_goal`), the timeout, a collision (sim) or `stop`.
+/// Runs the car until the goal (if `exit_at_goal`), the timeout, a collision (sim) or `stop`:
+/// the I/O around [`Decisions`] (the clock, the MQTT thread's events, the backend's pose and
+/// commands, the broker).
 pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool>) -> Result<RunReport, RunError> {
     opts.validate()?;
     let is_sim = matches!(backend, Backend::Sim { .. });
     let mqtt_stop = Arc::new(AtomicBool::new(false));
     let (client, rx, mqtt_thread) = spawn_mqtt(opts, !is_sim, mqtt_stop.clone())?;
     let vehicle = opts.vehicle.clone();
-    let pose_topic = wire::topic(&vehicle, Channel::Pose);
-    let request_topic = wire::topic(&vehicle, Channel::Request);
-    let obstacles_topic = wire::topic(&vehicle, Channel::Obstacles);
-    let status_topic = wire::topic(&vehicle, Channel::Status);
+    let topics = Topics {
+        pose: wire::topic(&vehicle, Channel::Pose),
+        request: wire::topic(&vehicle, Channel::Request),
+        obstacles: wire::topic(&vehicle, Channel::Obstacles),
+        status: wire::topic(&vehicle, Channel::Status),
+    };
     let period = Duration::from_secs_f64(1.0 / opts.control_hz);
-    let pose_every = (opts.control_hz / opts.pose_hz).round().max(1.0) as u64;
-    let request_every = (opts.control_hz / opts.replan_hz).round().max(1.0) as u64;
-    let deadline = Duration::from_secs_f64(opts.plan_deadline_s);
+    let vehicle_params = match &backend {
+        Backend::Sim { scene, .. } => scene.vehicle.clone(),
+        Backend::Udp(link) => link.vehicle().clone(),
+    };
+    let mut decisions = Decisions::new(opts, vehicle_params);
 
     let started = Instant::now();
     let mut next = started;
-    let mut tick: u64 = 0;
     let mut lateness = Vec::new();
-    let mut connected = false;
-    let mut active: Option<Active> = None;
-    let mut lead = LeadEstimator::default();
-    let mut stop_plan: Option<String> = None;
-    let mut newest_request_answered = 0u64;
-    let mut request_id = 0u64;
-    let mut pose_seq = 0u64;
-    let mut latest_obstacles: Option<ObstaclesMsg> = None;
-    let mut stopped_reason: Option<String> = Some("waiting for the first plan".into());
-    let mut state_published: Option<(VehicleState, Option<String>)> = None;
-    let mut report = RunReport {
-        vehicle: vehicle.clone(),
-        reached_goal: false,
-        collision: None,
-        min_clearance_m: f64::NAN,
-        plans: 0,
-        plans_stop: 0,
-        plans_adopted: 0,
-        plans_confirmed: 0,
-        plans_rejected: 0,
-        plans_against_motion: 0,
-        planning_ms: vec![],
-        requests: 0,
-        requests_tracked: 0,
-        plan_lead_ms: 0.0,
-        stops: vec![],
-        duration_s: 0.0,
-        final_pose: opts.goal,
-        jitter: Jitter::default(),
-        executed: Trajectory::default(),
-        first_plan: None,
-    };
-    let mut at_goal = false;
-    let mut last_state: Option<State> = None;
     info!(%vehicle, broker = %opts.broker, sim = is_sim, "onboard running");
 
     loop {
@@ -561,284 +454,88 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             warn!(%vehicle, t = t_run, "run timed out before the goal");
             break;
         }
+        carry_out(decisions.handle(DecisionEvent::Clock { t: t_run }), &mut backend, &client, &topics, &vehicle);
 
         // Events from the MQTT thread.
-        let mut failsafe: Option<String> = None;
         while let Ok(ev) = rx.try_recv() {
-            match ev {
-                Incoming::Connected => connected = true,
-                Incoming::Disconnected(why) => {
-                    if connected || active.is_some() {
-                        failsafe = Some(format!("broker connection lost: {why}"));
-                    }
-                    connected = false;
-                    active = None;
-                }
-                Incoming::Obstacles(m) => latest_obstacles = Some(m),
-                Incoming::Plan(Err(e), _) => {
-                    report.plans_rejected += 1;
-                    warn!(%vehicle, reason = %e, "malformed plan rejected; stopping");
-                    failsafe = Some(format!("malformed plan: {e}"));
-                    active = None;
-                }
-                Incoming::Plan(Ok(plan), at) => {
-                    report.plans += 1;
-                    if plan.confirms.is_none() {
-                        report.planning_ms.push(plan.planning_ms);
-                    }
-                    let now_stamp = wire::now_stamp();
-                    lead.record(now_stamp - plan.request_stamp);
-                    if plan.request_id < newest_request_answered {
-                        debug!(%vehicle, request_id = plan.request_id, "plan for an older request ignored");
-                        continue;
-                    }
-                    // How long ago the plan started (negative: it starts in the future).
-                    let late = now_stamp - plan.start();
-                    if late > opts.plan_deadline_s {
-                        report.plans_rejected += 1;
-                        warn!(
-                            %vehicle,
-                            plan_id = %plan.plan_id,
-                            reason = %format!(
-                                "stale plan: it started {:.0} ms ago (its request is {:.0} ms old)",
-                                late * 1e3,
-                                (now_stamp - plan.request_stamp) * 1e3
-                            ),
-                            "plan rejected"
-                        );
-                        continue;
-                    }
-                    // The plan's start on the run clock: a car that waits (no plan, or one that
-                    // has not started) waits for it; one driving a started plan (so already past
-                    // the new plan's first pose) and a late plan start at once, at the plan's own
-                    // speeds (the safety filter checked those, not a faster catch-up).
-                    let driving = active.as_ref().and_then(|a| a.tracker.start_time()).is_some_and(|t0| t0 <= t_run);
-                    let start = if driving { t_run } else { t_run - late.min(0.0) };
-                    newest_request_answered = plan.request_id;
-                    if let Some(id) = &plan.confirms {
-                        // The server found the tracked trajectory still safe: keep its schedule.
-                        // A confirmation of a trajectory no longer driven (the car stopped or
-                        // switched meanwhile) confirms nothing.
-                        match &mut active {
-                            Some(a) if &a.plan_id == id => {
-                                report.plans_confirmed += 1;
-                                a.fresh = at;
-                                a.request_id = plan.request_id;
-                                stop_plan = None;
-                            }
-                            _ => {
-                                debug!(%vehicle, plan_id = %plan.plan_id, confirms = %id, "confirmation of a trajectory no longer driven ignored")
-                            }
-                        }
-                        continue;
-                    }
-                    match plan.status {
-                        PlanStatus::Stop => {
-                            report.plans_stop += 1;
-                            let why = plan.reason.clone().unwrap_or_else(|| "no reason given".into());
-                            stop_plan = Some(why);
-                            active = None;
-                        }
-                        PlanStatus::Ok => {
-                            stop_plan = None;
-                            let adopt = match &active {
-                                None => true,
-                                // The server checked the tracked trajectory and found it unsafe.
-                                Some(a) if plan.replaces.as_ref() == Some(&a.plan_id) => {
-                                    info!(%vehicle, plan_id = %plan.plan_id, reason = plan.reason.as_deref().unwrap_or(""), "tracked trajectory replaced");
-                                    true
-                                }
-                                Some(a) => {
-                                    a.tracker.is_done()
-                                        || deviates(a.tracker.trajectory(), &plan.trajectory, opts.compare_length_m, opts.switch_threshold_m)
-                                }
-                            };
-                            let traj = adopt.then(|| plan.trajectory());
-                            let moving = last_state.filter(|st| st.v.abs() > opts.against_motion_speed);
-                            let against = traj.as_ref().zip(moving).and_then(|(t, st)| against_motion(t, st.v, &opts.pure_pursuit));
-                            if let Some(why) = against {
-                                // A plan starts from rest: a car rolling the other way cannot drive
-                                // it (it first brakes for v^2 / 2a along its own heading, which the
-                                // safety filter never checked). Ignore it like a stale plan: the car
-                                // goes on with what it had, or stops at the plan deadline, and the
-                                // next requests are made from where it then is.
-                                report.plans_rejected += 1;
-                                report.plans_against_motion += 1;
-                                warn!(%vehicle, plan_id = %plan.plan_id, reason = %why, "plan rejected");
-                            } else if let Some(traj) = traj {
-                                report.plans_adopted += 1;
-                                if report.first_plan.is_none() {
-                                    report.first_plan = Some(traj.clone());
-                                }
-                                debug!(%vehicle, plan_id = %plan.plan_id, points = traj.len(), starts_in = start - t_run, speed = last_state.map(|st| st.v), "plan adopted");
-                                let vehicle_params = match &backend {
-                                    Backend::Sim { scene, .. } => scene.vehicle.clone(),
-                                    Backend::Udp(link) => link.vehicle().clone(),
-                                };
-                                active = Some(Active {
-                                    tracker: PurePursuit::new(traj, vehicle_params, opts.pure_pursuit).starting_at(start),
-                                    fresh: at,
-                                    request_id: plan.request_id,
-                                    plan_id: plan.plan_id.clone(),
-                                });
-                            } else if let Some(a) = &mut active {
-                                a.fresh = at;
-                                a.request_id = plan.request_id;
-                            }
-                        }
-                    }
-                }
-            }
+            let ev = match ev {
+                Incoming::Connected => DecisionEvent::LinkUp,
+                Incoming::Disconnected(why) => DecisionEvent::LinkDown(why),
+                Incoming::Obstacles(m) => DecisionEvent::Obstacles(m),
+                Incoming::Plan(plan, at) => DecisionEvent::Plan {
+                    plan,
+                    received: at.saturating_duration_since(started).as_secs_f64(),
+                    stamp: wire::now_stamp(),
+                },
+            };
+            carry_out(decisions.handle(ev), &mut backend, &client, &topics, &vehicle);
         }
 
+        // The command.
         let measured = backend.measure();
-        if let Some(s) = measured {
-            last_state = Some(s);
-        }
-        // Decide the command.
-        let hold = Command { speed: 0.0, steer: backend.held_steer() };
-        let mut reason: Option<String> = failsafe;
-        if reason.is_none() {
-            reason = if at_goal {
-                None
-            } else if measured.is_none() {
-                Some("no fresh pose from the car".into())
-            } else if !connected {
-                Some("not connected to the broker".into())
-            } else if let Some(why) = &stop_plan {
-                Some(format!("plan says stop: {why}"))
-            } else {
-                match &active {
-                    None => Some("waiting for a plan".into()),
-                    Some(a) if woke.duration_since(a.fresh) > deadline => Some(format!(
-                        "plan older than {:.0} ms (request {})",
-                        opts.plan_deadline_s * 1e3,
-                        a.request_id
-                    )),
-                    Some(_) => None,
-                }
-            };
-        }
-        let cmd = match (&reason, &mut active, measured) {
-            (None, Some(a), Some(s)) if !at_goal => a.tracker.control(t_run, &s),
-            _ => hold,
-        };
-        if let Some(r) = &reason {
-            if stopped_reason.is_none() {
-                info!(%vehicle, t = t_run, reason = %r, "failsafe stop");
-                report.stops.push(StopEvent { t: t_run, reason: r.clone() });
-                // A stopped car needs a fresh plan to move again.
-                active = None;
-            }
-        } else if stopped_reason.is_some() && !at_goal {
-            info!(%vehicle, t = t_run, "driving");
-        }
-        stopped_reason = reason.clone();
-        backend.apply(cmd, reason.as_deref());
+        let steer = backend.held_steer();
+        carry_out(decisions.handle(DecisionEvent::Pose { state: measured, steer }), &mut backend, &client, &topics, &vehicle);
 
         // Goal and the end of a sim run.
         let truth = match &backend {
             Backend::Sim { car, .. } => Some(car.true_state()),
-            Backend::Udp(_) => last_state,
+            Backend::Udp(_) => decisions.last_state(),
         };
-        if let Some(s) = truth {
-            let g = opts.goal;
-            let near = s.pose().distance(&g) <= opts.goal_tolerance_m
-                && wrap_angle(s.yaw - g.yaw).abs().to_degrees() <= opts.goal_yaw_tolerance_deg
-                && s.v.abs() < opts.stopped_speed;
-            let done = active.as_ref().is_some_and(|a| a.tracker.is_done());
-            if near && done && !at_goal {
-                info!(%vehicle, t = t_run, "goal reached");
-                at_goal = true;
-            }
-        }
+        carry_out(decisions.handle(DecisionEvent::Moved { state: truth }), &mut backend, &client, &topics, &vehicle);
         if let Backend::Sim { car, .. } = &backend {
             if car.collision().is_some() {
                 warn!(%vehicle, t = t_run, "collision: ending the run");
                 break;
             }
         }
-        if at_goal && opts.exit_at_goal {
+        if decisions.at_goal() && opts.exit_at_goal {
             break;
         }
 
         // Publish.
         let stamp = wire::now_stamp();
-        if tick.is_multiple_of(pose_every) {
-            if let Some(s) = measured {
-                pose_seq += 1;
-                let msg = PoseMsg { v: wire::VERSION, vehicle: vehicle.clone(), seq: pose_seq, stamp, x: s.x, y: s.y, yaw: s.yaw, speed: s.v };
-                let _ = client.try_publish(pose_topic.clone(), QoS::AtMostOnce, false, wire::encode(&msg));
-            }
-            if let Some(obs) = backend.obstacles(stamp) {
-                let msg = ObstaclesMsg { v: wire::VERSION, vehicle: vehicle.clone(), seq: pose_seq, stamp, obstacles: obs };
-                let _ = client.try_publish(obstacles_topic.clone(), QoS::AtMostOnce, false, wire::encode(&msg));
-            }
-        }
-        if tick.is_multiple_of(request_every) && connected && !at_goal {
-            if let Some(s) = measured {
-                request_id += 1;
-                let lead_s = lead.lead(opts.plan_lead);
-                report.plan_lead_ms = lead_s * 1e3;
-                let obstacles = backend.obstacles(stamp).unwrap_or_else(|| {
-                    latest_obstacles.as_ref().filter(|m| stamp - m.stamp < 1.0).map(|m| m.obstacles.clone()).unwrap_or_default()
-                });
-                let tracked = active.as_ref().filter(|_| reason.is_none()).and_then(|a| {
-                    let r = remainder(a, t_run + lead_s, opts.offer_cross_track_m, opts.offer_along_track_m);
-                    if r.is_none() {
-                        let st = a.tracker.status();
-                        debug!(%vehicle, cross_track = st.cross_track_error, along_track = st.along_track_error, done = a.tracker.is_done(), "tracked trajectory not offered");
-                    }
-                    r.map(|trajectory| wire::TrackedPlan { plan_id: a.plan_id.clone(), trajectory })
-                });
-                let req = PlanRequest {
-                    v: wire::VERSION,
-                    vehicle: vehicle.clone(),
-                    request_id,
-                    stamp,
-                    scene: opts.scene_name.clone(),
-                    pose: WirePose { x: s.x, y: s.y, yaw: s.yaw, speed: s.v },
-                    start_stamp: (lead_s > 0.0).then_some(stamp + lead_s),
-                    goal: Some(WirePose { x: opts.goal.x, y: opts.goal.y, yaw: opts.goal.yaw, speed: 0.0 }),
-                    obstacles,
-                    composition: opts.composition,
-                    tracked,
-                };
-                report.requests += 1;
-                report.requests_tracked += usize::from(req.tracked.is_some());
-                if let Err(e) = client.try_publish(request_topic.clone(), QoS::AtLeastOnce, false, wire::encode(&req)) {
-                    debug!(%vehicle, error = %e, "request not queued");
-                }
-            }
-        }
-        let state = if at_goal {
-            (VehicleState::Goal, None)
-        } else if let Some(r) = &reason {
-            (VehicleState::Stopped, Some(r.clone()))
-        } else {
-            (VehicleState::Driving, None)
-        };
-        // Status on change (the reason text of a stop included) and once a second.
-        let changed = state_published.as_ref().map(|(s, _)| *s) != Some(state.0);
-        if connected && (changed || tick.is_multiple_of(opts.control_hz.round().max(1.0) as u64)) {
-            let _ = client.try_publish(status_topic.clone(), QoS::AtLeastOnce, true, status_bytes(&vehicle, state.0, state.1.clone()));
-            state_published = Some(state);
-        }
-        tick += 1;
+        let world = backend.obstacles(stamp);
+        carry_out(decisions.handle(DecisionEvent::Publish { stamp, world }), &mut backend, &client, &topics, &vehicle);
     }
 
-    // Stop the car, then leave.
-    let hold = Command { speed: 0.0, steer: backend.held_steer() };
-    if let Backend::Udp(link) = &mut backend {
-        link.send_command(hold, Some("run ended"));
+    // Stop the car (a simulated one is not stepped again), then leave.
+    for o in decisions.handle(DecisionEvent::End { steer: backend.held_steer() }) {
+        match o {
+            Output::Command { cmd, stop } => {
+                if let Backend::Udp(link) = &mut backend {
+                    link.send_command(cmd, stop.as_deref());
+                }
+            }
+            other => carry_out(vec![other], &mut backend, &client, &topics, &vehicle),
+        }
     }
-    let final_state = if at_goal { VehicleState::Goal } else { VehicleState::Stopped };
-    let _ = client.try_publish(status_topic, QoS::AtLeastOnce, true, status_bytes(&vehicle, final_state, None));
     mqtt_stop.store(true, Ordering::Relaxed);
     let _ = mqtt_thread.join();
 
-    report.duration_s = started.elapsed().as_secs_f64();
-    report.jitter = jitter(&lateness);
+    let tally = decisions.tally().clone();
+    let mut report = RunReport {
+        vehicle: vehicle.clone(),
+        reached_goal: false,
+        collision: None,
+        min_clearance_m: f64::NAN,
+        plans: tally.plans,
+        plans_stop: tally.plans_stop,
+        plans_adopted: tally.plans_adopted,
+        plans_confirmed: tally.plans_confirmed,
+        plans_rejected: tally.plans_rejected,
+        plans_against_motion: tally.plans_against_motion,
+        planning_ms: tally.planning_ms,
+        requests: tally.requests,
+        requests_tracked: tally.requests_tracked,
+        plan_lead_ms: tally.plan_lead_ms,
+        stops: tally.stops,
+        duration_s: started.elapsed().as_secs_f64(),
+        final_pose: opts.goal,
+        jitter: jitter(&lateness),
+        executed: Trajectory::default(),
+        first_plan: tally.first_plan,
+    };
+    let at_goal = decisions.at_goal();
     match backend {
         Backend::Sim { car, executed, .. } => {
             let s = car.true_state();
@@ -849,7 +546,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             report.reached_goal = at_goal && report.collision.is_none();
         }
         Backend::Udp(_) => {
-            report.final_pose = last_state.map(|s| s.pose()).unwrap_or(opts.goal);
+            report.final_pose = decisions.last_state().map(|s| s.pose()).unwrap_or(opts.goal);
             report.reached_goal = at_goal;
         }
     }
@@ -1001,104 +698,6 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
 mod tests {
     use super::*;
 
-    fn line(y: f64, n: usize) -> Vec<TrajPoint> {
-        (0..n).map(|i| TrajPoint { t: i as f64 * 0.1, x: i as f64 * 0.05, y, yaw: 0.0, v: 0.5 }).collect()
-    }
-
-    #[test]
-    fn a_plan_close_to_the_tracked_one_confirms_it_a_different_one_replaces_it() {
-        let current = Trajectory::new(line(0.0, 100));
-        assert!(!deviates(&current, &line(0.05, 50), 2.0, 0.25));
-        assert!(deviates(&current, &line(0.5, 50), 2.0, 0.25));
-        // Only the first compare_length metres count.
-        let mut far_end = line(0.0, 100);
-        for p in far_end.iter_mut().skip(60) {
-            p.y = 1.0;
-        }
-        assert!(!deviates(&current, &far_end, 2.0, 0.25));
-        assert!(deviates(&current, &far_end, 4.0, 0.25));
-    }
-
-    #[test]
-    fn a_plan_that_starts_against_the_cars_motion_is_refused() {
-        let cfg = PurePursuitConfig::default();
-        // From rest: a short crawl, then 0.6 m in reverse, then forward (a three-point turn).
-        let mut pts: Vec<TrajPoint> = Vec::new();
-        let mut x = 0.0;
-        for i in 0..40 {
-            let v = if i < 2 { 0.0 } else if i < 14 { -0.5 } else { 0.5 };
-            pts.push(TrajPoint { t: i as f64 * 0.1, x, y: 0.0, yaw: 0.0, v });
-            x += v * 0.1;
-        }
-        let reverse_first = Trajectory::new(pts);
-        let forward = Trajectory::new(line(0.0, 40));
-        // A car rolling forward cannot start in reverse; one rolling backwards can, and it cannot
-        // start forward; a standing car can start either way.
-        let why = against_motion(&reverse_first, 0.8, &cfg).expect("reverse plan for a car rolling forward");
-        assert!(why.contains("reverse") && why.contains("0.80 m/s"), "{why}");
-        assert_eq!(against_motion(&reverse_first, -0.3, &cfg), None);
-        assert_eq!(against_motion(&reverse_first, 0.0, &cfg), None);
-        assert_eq!(against_motion(&forward, 0.8, &cfg), None);
-        assert!(against_motion(&forward, -0.3, &cfg).is_some());
-        // The option is validated like the others.
-        let mut o = RunOptions::new(BrokerUrl::parse("mqtt://127.0.0.1:1883").unwrap(), "car", "SS", Pose::new(0.0, 0.0, 0.0));
-        o.against_motion_speed = f64::NAN;
-        assert!(o.validate().is_err());
-    }
-
-    #[test]
-    fn a_car_on_schedule_offers_the_rest_of_its_trajectory_from_the_next_plans_start() {
-        let vehicle = rstp_proto::Vehicle::f1tenth();
-        // 0.5 m/s along y = 0, started at run time `t0`.
-        let tracker = |t0: f64| PurePursuit::new(Trajectory::new(line(0.0, 100)), vehicle.clone(), PurePursuitConfig::default()).starting_at(t0);
-        let mut a = Active {
-            tracker: tracker(2.0),
-            fresh: Instant::now(),
-            request_id: 1,
-            plan_id: "srv-1".into(),
-        };
-        let on = |t: f64| State {
-            x: 0.5 * (t - 2.0),
-            y: 0.0,
-            yaw: 0.0,
-            v: 0.5,
-        };
-        a.tracker.control(3.0, &on(3.0));
-        // Asked at 3.0 s for a plan starting at 3.3 s: the trajectory from its t = 1.3 s on.
-        let r = remainder(&a, 3.3, 0.1, 0.2).unwrap();
-        assert_eq!(r[0].t, 0.0);
-        assert!((r[0].x - 0.65).abs() < 1e-9, "{:?}", r[0]);
-        assert!(r.windows(2).all(|w| w[1].t > w[0].t));
-        assert!(
-            (r.last().unwrap().x - 99.0 * 0.05).abs() < 1e-9
-                && (r.last().unwrap().t - (9.9 - 1.3)).abs() < 1e-9
-        );
-        // Before its start (the car waits for it) there is nothing to offer from a later start...
-        let waiting = Active {
-            tracker: tracker(5.0),
-            ..a
-        };
-        assert!(remainder(&waiting, 4.0, 0.1, 0.2).is_none());
-        let mut a = Active {
-            tracker: tracker(2.0),
-            ..waiting
-        };
-        // ... nor off the path (0.3 m aside) ...
-        a.tracker.control(3.0, &State { y: 0.3, ..on(3.0) });
-        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
-        // ... nor 0.4 m behind the schedule.
-        a.tracker.control(
-            3.02,
-            &State {
-                x: on(3.02).x - 0.4,
-                ..on(3.02)
-            },
-        );
-        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
-        a.tracker.control(3.04, &on(3.04));
-        assert!(remainder(&a, 3.3, 0.1, 0.2).is_some());
-    }
-
     #[test]
     fn jitter_percentiles() {
         let j = jitter(&[0.1, 0.2, 0.3, 5.0]);
@@ -1112,6 +711,9 @@ mod tests {
         let mut o = RunOptions::new(BrokerUrl::parse("127.0.0.1:1883").unwrap(), "car1", "SS", Pose::new(0.0, 0.0, 0.0));
         assert!(o.validate().is_ok());
         o.plan_deadline_s = 0.0;
+        assert!(o.validate().is_err());
+        o.plan_deadline_s = 0.5;
+        o.against_motion_speed = f64::NAN;
         assert!(o.validate().is_err());
         let o = RunOptions::new(BrokerUrl::parse("127.0.0.1:1883").unwrap(), "car/1", "SS", Pose::new(0.0, 0.0, 0.0));
         assert!(o.validate().is_err());

@@ -1,0 +1,730 @@
+//! The car's decisions (docs/protocol.md, "What each side does with bad input", "Confirmation",
+//! "Latency compensation") as a pure, deterministic state machine: [`Decisions`] takes
+//! [`Event`]s (a control tick's clock, the broker link going up or down, plans, obstacle
+//! observations, the measured pose) and answers with [`Output`]s (the drive command, the
+//! messages to publish, notes to log). It reads no clock, socket or thread: every time comes in
+//! as event data, so a test can replay any sequence of events exactly.
+//! [`run_vehicle`](crate::run::run_vehicle) is the I/O around it.
+//!
+//! ## A control tick
+//! [`Event::Clock`] (the tick's run time), then the link, plan and obstacle events that came in
+//! since the last tick, then [`Event::Pose`] (answered by the tick's [`Output::Command`]),
+//! [`Event::Moved`] (where the car is after the command: the goal check) and
+//! [`Event::Publish`] (the pose, obstacle, request and status messages that fall due).
+//!
+//! Two clocks: the *run clock* (s since the start of the run, monotonic: the tick's time, a
+//! plan's arrival, the tracker's schedule) and the car's *wall clock* (s since the epoch: message
+//! stamps, and a plan's lateness against its `start_stamp`).
+//!
+//! ## Failsafe
+//! The car is stopped (speed 0, steering held) when
+//! * the newest valid plan is older than `plan_deadline` (default 0.5 s: time since it arrived),
+//!   i.e. the server went quiet;
+//! * (not a stop, a refusal) a plan arrives more than `plan_deadline` after its own start: it is
+//!   stale and ignored, and the car goes on with what it had;
+//! * (not a stop, a refusal) a plan answers an older request than one already answered;
+//! * (not a stop, a refusal) a new plan would start against the car's motion (it begins in
+//!   reverse while the car rolls forward faster than `against_motion_speed`, or the other way):
+//!   every plan starts from rest, and the car would first brake along its own heading, a path no
+//!   check saw. It is ignored like a stale plan;
+//! * the plan says `stop`;
+//! * the broker connection is lost;
+//! * a malformed plan arrives (it is also logged with the reason);
+//! * no fresh pose came (UDP: none for `pose_timeout`).
+//!
+//! After a stop the next valid plan is adopted afresh.
+//!
+//! ## Latency compensation ([`crate::plan_lead`])
+//! A request asks for a plan that starts a *lead* ahead of its pose's stamp (`start_stamp`,
+//! `--plan-lead-ms`, default `auto`: the recent round trips' 90 % quantile), from the measured
+//! pose; the server predicts the moving boxes for that time. A car at rest (waiting for its
+//! first plan, or after a stop) stands until the plan's start and then drives it on schedule
+//! against the boxes, whenever planning took less than the lead. A plan that arrives late, or
+//! one that replaces the trajectory of a moving car (which is already past the plan's first
+//! pose), is driven from its arrival at its own speeds (catching up would drive faster than the
+//! safety filter checked); more than the plan deadline late, it is stale.
+//!
+//! ## Which plan is driven
+//! A valid `ok` plan replaces the tracked trajectory when none is tracked, when the tracker has
+//! finished it, when it `replaces` it (the server found it unsafe), or when its path leaves the
+//! tracked one by more than `switch_threshold_m` within its first `compare_length_m`; otherwise
+//! it *confirms* the tracked trajectory (resets its age) and the tracker keeps its schedule. This
+//! keeps the car moving smoothly: the planners plan from rest, so adopting every replan would
+//! brake the car at every replan. A plan that `confirms` the tracked trajectory resets its age;
+//! one that confirms another is ignored.
+//!
+//! ## Confirmation
+//! While the car drives on its trajectory's schedule (within `offer_cross_track_m` of the path
+//! and `offer_along_track_m` along it at the last control tick), each request offers the rest of
+//! that trajectory from the request's start (`tracked`) for the server to confirm.
+
+use crate::plan_lead::LeadEstimator;
+use crate::pure_pursuit::{polyline_distance, split_segments, PurePursuit, PurePursuitConfig};
+use crate::run::RunOptions;
+use crate::sim::Command;
+use rstp_proto::pose::wrap_angle;
+use rstp_proto::wire::{
+    self, ObstacleObs, ObstaclesMsg, PlanMsg, PlanRequest, PlanStatus, PoseMsg, VehicleState, WireError, WirePose,
+};
+use rstp_proto::{State, TrajPoint, Trajectory, Vehicle};
+use serde::Serialize;
+use tracing::{debug, info, warn};
+
+/// What happens to the car (see the module docs for the order within a control tick).
+#[derive(Debug, Clone)]
+pub enum Event {
+    /// A control tick begins at run time `t` (s since the start of the run).
+    Clock { t: f64 },
+    /// The broker connection is up.
+    LinkUp,
+    /// The broker connection failed or was lost (why).
+    LinkDown(String),
+    /// A plan message as decoded and validated (`Err`: malformed), that arrived at run time
+    /// `received` and is handled when the car's wall clock says `stamp`.
+    Plan { plan: Result<PlanMsg, WireError>, received: f64, stamp: f64 },
+    /// Obstacle observations from perception.
+    Obstacles(ObstaclesMsg),
+    /// The tick's measured state (`None`: no fresh one) and the steering angle the car holds
+    /// now. Answered by the tick's [`Output::Command`].
+    Pose { state: Option<State>, steer: f64 },
+    /// Where the car is after the tick's command (the simulator's true state; the real car's
+    /// measured one; `None`: not known yet): the goal check.
+    Moved { state: Option<State> },
+    /// The tick's messages fall due: the car's wall clock `stamp`, and a simulated world's moving
+    /// boxes as seen at `stamp` (`None`: the obstacles come from perception, [`Event::Obstacles`]).
+    Publish { stamp: f64, world: Option<Vec<ObstacleObs>> },
+    /// The run ends; the steering angle the car holds.
+    End { steer: f64 },
+}
+
+/// What the car does.
+#[derive(Debug, Clone)]
+pub enum Output {
+    /// Drive `cmd`; with `stop` the failsafe holds the car (speed 0, steering held) and says why.
+    Command { cmd: Command, stop: Option<String> },
+    /// Publish the pose (`pose`, QoS 0).
+    Pose(PoseMsg),
+    /// Publish the simulated world's boxes (`obstacles`, QoS 0).
+    Obstacles(ObstaclesMsg),
+    /// Publish a plan request (`request`, QoS 1).
+    Request(Box<PlanRequest>),
+    /// Publish the retained status (stamped when it is sent).
+    Status { state: VehicleState, reason: Option<String> },
+    /// Log this.
+    Note(Note),
+}
+
+/// Something the car decided that is worth a log line ([`Note::log`] writes it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Note {
+    /// A plan that does not parse, validate or name this vehicle: the car stops (warn).
+    MalformedPlan { reason: String },
+    /// A plan for an older request than one already answered, ignored (debug).
+    OlderRequest { request_id: u64 },
+    /// A plan more than the deadline after its start, ignored (warn).
+    Stale { plan_id: String, reason: String },
+    /// A confirmation of a trajectory the car no longer drives, ignored (debug).
+    ConfirmsAnother { plan_id: String, confirms: String },
+    /// The server found the tracked trajectory unsafe; its replacement is adopted (info).
+    Replaced { plan_id: String, reason: String },
+    /// A new plan that starts against the car's motion, ignored (warn).
+    AgainstMotion { plan_id: String, reason: String },
+    /// A plan adopted: it starts `starts_in` s after its arrival (debug).
+    Adopted { plan_id: String, points: usize, starts_in: f64, speed: Option<f64> },
+    /// The failsafe stops the car (info).
+    Stopped { t: f64, reason: String },
+    /// The car drives again (info).
+    Driving { t: f64 },
+    /// The goal is reached (info).
+    GoalReached { t: f64 },
+    /// A request without the tracked trajectory: the car is off its path or schedule (debug).
+    NotOffered { cross_track: f64, along_track: f64, done: bool },
+}
+
+impl Note {
+    /// Writes the note to the log, at its level.
+    pub fn log(&self, vehicle: &str) {
+        match self {
+            Note::MalformedPlan { reason } => warn!(%vehicle, reason = %reason, "malformed plan rejected; stopping"),
+            Note::OlderRequest { request_id } => debug!(%vehicle, request_id = *request_id, "plan for an older request ignored"),
+            Note::Stale { plan_id, reason } | Note::AgainstMotion { plan_id, reason } => {
+                warn!(%vehicle, plan_id = %plan_id, reason = %reason, "plan rejected")
+            }
+            Note::ConfirmsAnother { plan_id, confirms } => {
+                debug!(%vehicle, plan_id = %plan_id, confirms = %confirms, "confirmation of a trajectory no longer driven ignored")
+            }
+            Note::Replaced { plan_id, reason } => info!(%vehicle, plan_id = %plan_id, reason = reason.as_str(), "tracked trajectory replaced"),
+            Note::Adopted { plan_id, points, starts_in, speed } => {
+                debug!(%vehicle, plan_id = %plan_id, points = *points, starts_in = *starts_in, speed = *speed, "plan adopted")
+            }
+            Note::Stopped { t, reason } => info!(%vehicle, t = *t, reason = %reason, "failsafe stop"),
+            Note::Driving { t } => info!(%vehicle, t = *t, "driving"),
+            Note::GoalReached { t } => info!(%vehicle, t = *t, "goal reached"),
+            Note::NotOffered { cross_track, along_track, done } => {
+                debug!(%vehicle, cross_track = *cross_track, along_track = *along_track, done = *done, "tracked trajectory not offered")
+            }
+        }
+    }
+}
+
+/// One failsafe stop.
+#[derive(Debug, Clone, Serialize)]
+pub struct StopEvent {
+    /// Seconds since the start of the run.
+    pub t: f64,
+    pub reason: String,
+}
+
+/// What the car decided over a run (the decision part of [`crate::run::RunReport`]).
+#[derive(Debug, Clone, Default)]
+pub struct Tally {
+    /// Valid plans received (ok and stop, confirmations included).
+    pub plans: usize,
+    pub plans_stop: usize,
+    /// Plans that replaced the tracked trajectory.
+    pub plans_adopted: usize,
+    /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
+    pub plans_confirmed: usize,
+    /// Malformed, stale and against-motion plans.
+    pub plans_rejected: usize,
+    pub plans_against_motion: usize,
+    /// Planning time of every received new plan, confirmations left out (ms).
+    pub planning_ms: Vec<f64>,
+    pub requests: usize,
+    /// Requests that offered the tracked trajectory for confirmation.
+    pub requests_tracked: usize,
+    /// The lead of the last request (ms).
+    pub plan_lead_ms: f64,
+    pub stops: Vec<StopEvent>,
+    /// The first adopted trajectory.
+    pub first_plan: Option<Trajectory>,
+}
+
+/// The trajectory being driven.
+pub(crate) struct Active {
+    pub(crate) tracker: PurePursuit,
+    /// When (run clock) the newest plan that adopted or confirmed it arrived.
+    pub(crate) fresh: f64,
+    pub(crate) request_id: u64,
+    /// The plan the trajectory came from.
+    pub(crate) plan_id: String,
+}
+
+/// The car's decisions (see the module docs).
+pub struct Decisions {
+    opts: RunOptions,
+    /// The car's geometry and limits, for the tracker.
+    vehicle: Vehicle,
+    pose_every: u64,
+    request_every: u64,
+    status_every: u64,
+    /// The current tick's run time.
+    t: f64,
+    /// Ticks published so far.
+    tick: u64,
+    connected: bool,
+    active: Option<Active>,
+    lead: LeadEstimator,
+    /// The reason of the newest plan, when it says stop.
+    stop_plan: Option<String>,
+    newest_request_answered: u64,
+    request_id: u64,
+    pose_seq: u64,
+    latest_obstacles: Option<ObstaclesMsg>,
+    /// A stop that an event of this tick calls for (link lost, malformed plan).
+    failsafe: Option<String>,
+    /// This tick's measured state.
+    measured: Option<State>,
+    /// The newest measured state.
+    last_state: Option<State>,
+    /// Why the car stands (None: it drives, or is at the goal).
+    stopped_reason: Option<String>,
+    /// The state of the last status published.
+    state_published: Option<VehicleState>,
+    at_goal: bool,
+    tally: Tally,
+}
+
+impl Decisions {
+    /// A car that waits for its first plan, not yet connected. `vehicle`: its geometry and limits.
+    pub fn new(opts: &RunOptions, vehicle: Vehicle) -> Self {
+        let every = |hz: f64| (opts.control_hz / hz).round().max(1.0) as u64;
+        Self {
+            opts: opts.clone(),
+            vehicle,
+            pose_every: every(opts.pose_hz),
+            request_every: every(opts.replan_hz),
+            status_every: opts.control_hz.round().max(1.0) as u64,
+            t: 0.0,
+            tick: 0,
+            connected: false,
+            active: None,
+            lead: LeadEstimator::default(),
+            stop_plan: None,
+            newest_request_answered: 0,
+            request_id: 0,
+            pose_seq: 0,
+            latest_obstacles: None,
+            failsafe: None,
+            measured: None,
+            last_state: None,
+            stopped_reason: Some("waiting for the first plan".into()),
+            state_published: None,
+            at_goal: false,
+            tally: Tally::default(),
+        }
+    }
+
+    /// True once the goal is reached.
+    pub fn at_goal(&self) -> bool {
+        self.at_goal
+    }
+
+    /// The newest measured state.
+    pub fn last_state(&self) -> Option<State> {
+        self.last_state
+    }
+
+    /// What the car decided so far.
+    pub fn tally(&self) -> &Tally {
+        &self.tally
+    }
+
+    /// Takes one event; what the car does about it.
+    pub fn handle(&mut self, event: Event) -> Vec<Output> {
+        let mut out = Vec::new();
+        match event {
+            Event::Clock { t } => self.t = t,
+            Event::LinkUp => self.connected = true,
+            Event::LinkDown(why) => {
+                if self.connected || self.active.is_some() {
+                    self.failsafe = Some(format!("broker connection lost: {why}"));
+                }
+                self.connected = false;
+                self.active = None;
+            }
+            Event::Obstacles(m) => self.latest_obstacles = Some(m),
+            Event::Plan { plan, received, stamp } => {
+                let plan = plan.and_then(|m| wire::check_same_vehicle(&self.opts.vehicle, &m.vehicle).map(|_| m));
+                match plan {
+                    Ok(plan) => self.plan(plan, received, stamp, &mut out),
+                    Err(e) => {
+                        self.tally.plans_rejected += 1;
+                        out.push(Output::Note(Note::MalformedPlan { reason: e.to_string() }));
+                        self.failsafe = Some(format!("malformed plan: {e}"));
+                        self.active = None;
+                    }
+                }
+            }
+            Event::Pose { state, steer } => self.control(state, steer, &mut out),
+            Event::Moved { state } => self.moved(state, &mut out),
+            Event::Publish { stamp, world } => self.publish(stamp, world, &mut out),
+            Event::End { steer } => {
+                out.push(Output::Command { cmd: Command { speed: 0.0, steer }, stop: Some("run ended".into()) });
+                let state = if self.at_goal { VehicleState::Goal } else { VehicleState::Stopped };
+                out.push(Output::Status { state, reason: None });
+            }
+        }
+        out
+    }
+
+    /// A valid plan (the vehicle checked).
+    fn plan(&mut self, plan: PlanMsg, received: f64, stamp: f64, out: &mut Vec<Output>) {
+        let t = self.t;
+        self.tally.plans += 1;
+        if plan.confirms.is_none() {
+            self.tally.planning_ms.push(plan.planning_ms);
+        }
+        self.lead.record(stamp - plan.request_stamp);
+        if plan.request_id < self.newest_request_answered {
+            out.push(Output::Note(Note::OlderRequest { request_id: plan.request_id }));
+            return;
+        }
+        // How long ago the plan started (negative: it starts in the future).
+        let late = stamp - plan.start();
+        if late > self.opts.plan_deadline_s {
+            self.tally.plans_rejected += 1;
+            let reason = format!(
+                "stale plan: it started {:.0} ms ago (its request is {:.0} ms old)",
+                late * 1e3,
+                (stamp - plan.request_stamp) * 1e3
+            );
+            out.push(Output::Note(Note::Stale { plan_id: plan.plan_id, reason }));
+            return;
+        }
+        // The plan's start on the run clock: a car that waits (no plan, or one that has not
+        // started) waits for it; one driving a started plan (so already past the new plan's
+        // first pose) and a late plan start at once, at the plan's own speeds (the safety filter
+        // checked those, not a faster catch-up).
+        let driving = self.active.as_ref().and_then(|a| a.tracker.start_time()).is_some_and(|t0| t0 <= t);
+        let start = if driving { t } else { t - late.min(0.0) };
+        self.newest_request_answered = plan.request_id;
+        if let Some(id) = &plan.confirms {
+            // The server found the tracked trajectory still safe: keep its schedule. A
+            // confirmation of a trajectory no longer driven (the car stopped or switched
+            // meanwhile) confirms nothing.
+            match &mut self.active {
+                Some(a) if &a.plan_id == id => {
+                    self.tally.plans_confirmed += 1;
+                    a.fresh = received;
+                    a.request_id = plan.request_id;
+                    self.stop_plan = None;
+                }
+                _ => out.push(Output::Note(Note::ConfirmsAnother { plan_id: plan.plan_id.clone(), confirms: id.clone() })),
+            }
+            return;
+        }
+        match plan.status {
+            PlanStatus::Stop => {
+                self.tally.plans_stop += 1;
+                self.stop_plan = Some(plan.reason.clone().unwrap_or_else(|| "no reason given".into()));
+                self.active = None;
+            }
+            PlanStatus::Ok => {
+                self.stop_plan = None;
+                let o = &self.opts;
+                let adopt = match &self.active {
+                    None => true,
+                    // The server checked the tracked trajectory and found it unsafe.
+                    Some(a) if plan.replaces.as_ref() == Some(&a.plan_id) => {
+                        let reason = plan.reason.clone().unwrap_or_default();
+                        out.push(Output::Note(Note::Replaced { plan_id: plan.plan_id.clone(), reason }));
+                        true
+                    }
+                    Some(a) => {
+                        a.tracker.is_done() || deviates(a.tracker.trajectory(), &plan.trajectory, o.compare_length_m, o.switch_threshold_m)
+                    }
+                };
+                let traj = adopt.then(|| plan.trajectory());
+                let moving = self.last_state.filter(|st| st.v.abs() > o.against_motion_speed);
+                let against = traj.as_ref().zip(moving).and_then(|(tr, st)| against_motion(tr, st.v, &o.pure_pursuit));
+                if let Some(reason) = against {
+                    // A plan starts from rest: a car rolling the other way cannot drive it (it
+                    // first brakes for v^2 / 2a along its own heading, which the safety filter
+                    // never checked). Ignore it like a stale plan: the car goes on with what it
+                    // had, or stops at the plan deadline, and the next requests are made from
+                    // where it then is.
+                    self.tally.plans_rejected += 1;
+                    self.tally.plans_against_motion += 1;
+                    out.push(Output::Note(Note::AgainstMotion { plan_id: plan.plan_id, reason }));
+                } else if let Some(traj) = traj {
+                    self.tally.plans_adopted += 1;
+                    if self.tally.first_plan.is_none() {
+                        self.tally.first_plan = Some(traj.clone());
+                    }
+                    out.push(Output::Note(Note::Adopted {
+                        plan_id: plan.plan_id.clone(),
+                        points: traj.len(),
+                        starts_in: start - t,
+                        speed: self.last_state.map(|st| st.v),
+                    }));
+                    self.active = Some(Active {
+                        tracker: PurePursuit::new(traj, self.vehicle.clone(), o.pure_pursuit).starting_at(start),
+                        fresh: received,
+                        request_id: plan.request_id,
+                        plan_id: plan.plan_id,
+                    });
+                } else if let Some(a) = &mut self.active {
+                    a.fresh = received;
+                    a.request_id = plan.request_id;
+                }
+            }
+        }
+    }
+
+    /// The tick's command.
+    fn control(&mut self, measured: Option<State>, steer: f64, out: &mut Vec<Output>) {
+        let t = self.t;
+        self.measured = measured;
+        if let Some(s) = measured {
+            self.last_state = Some(s);
+        }
+        let hold = Command { speed: 0.0, steer };
+        let mut reason = self.failsafe.take();
+        if reason.is_none() {
+            reason = if self.at_goal {
+                None
+            } else if measured.is_none() {
+                Some("no fresh pose from the car".into())
+            } else if !self.connected {
+                Some("not connected to the broker".into())
+            } else if let Some(why) = &self.stop_plan {
+                Some(format!("plan says stop: {why}"))
+            } else {
+                match &self.active {
+                    None => Some("waiting for a plan".into()),
+                    Some(a) if t - a.fresh > self.opts.plan_deadline_s => {
+                        Some(format!("plan older than {:.0} ms (request {})", self.opts.plan_deadline_s * 1e3, a.request_id))
+                    }
+                    Some(_) => None,
+                }
+            };
+        }
+        let cmd = match (&reason, &mut self.active, measured) {
+            (None, Some(a), Some(s)) if !self.at_goal => a.tracker.control(t, &s),
+            _ => hold,
+        };
+        if let Some(r) = &reason {
+            if self.stopped_reason.is_none() {
+                out.push(Output::Note(Note::Stopped { t, reason: r.clone() }));
+                self.tally.stops.push(StopEvent { t, reason: r.clone() });
+                // A stopped car needs a fresh plan to move again.
+                self.active = None;
+            }
+        } else if self.stopped_reason.is_some() && !self.at_goal {
+            out.push(Output::Note(Note::Driving { t }));
+        }
+        self.stopped_reason = reason.clone();
+        out.push(Output::Command { cmd, stop: reason });
+    }
+
+    /// The goal check: reached at rest within the tolerances, with the trajectory done.
+    fn moved(&mut self, state: Option<State>, out: &mut Vec<Output>) {
+        let Some(s) = state else { return };
+        let o = &self.opts;
+        let g = o.goal;
+        let near = s.pose().distance(&g) <= o.goal_tolerance_m
+            && wrap_angle(s.yaw - g.yaw).abs().to_degrees() <= o.goal_yaw_tolerance_deg
+            && s.v.abs() < o.stopped_speed;
+        let done = self.active.as_ref().is_some_and(|a| a.tracker.is_done());
+        if near && done && !self.at_goal {
+            out.push(Output::Note(Note::GoalReached { t: self.t }));
+            self.at_goal = true;
+        }
+    }
+
+    /// The messages that fall due this tick.
+    fn publish(&mut self, stamp: f64, world: Option<Vec<ObstacleObs>>, out: &mut Vec<Output>) {
+        let tick = self.tick;
+        self.tick += 1;
+        let o = &self.opts;
+        let vehicle = &o.vehicle;
+        if tick.is_multiple_of(self.pose_every) {
+            if let Some(s) = self.measured {
+                self.pose_seq += 1;
+                out.push(Output::Pose(PoseMsg {
+                    v: wire::VERSION,
+                    vehicle: vehicle.clone(),
+                    seq: self.pose_seq,
+                    stamp,
+                    x: s.x,
+                    y: s.y,
+                    yaw: s.yaw,
+                    speed: s.v,
+                }));
+            }
+            if let Some(obs) = &world {
+                out.push(Output::Obstacles(ObstaclesMsg {
+                    v: wire::VERSION,
+                    vehicle: vehicle.clone(),
+                    seq: self.pose_seq,
+                    stamp,
+                    obstacles: obs.clone(),
+                }));
+            }
+        }
+        if tick.is_multiple_of(self.request_every) && self.connected && !self.at_goal {
+            if let Some(s) = self.measured {
+                self.request_id += 1;
+                let lead_s = self.lead.lead(o.plan_lead);
+                self.tally.plan_lead_ms = lead_s * 1e3;
+                // The simulated world's boxes, or the newest observations at most 1 s old.
+                let obstacles = world.unwrap_or_else(|| {
+                    self.latest_obstacles.as_ref().filter(|m| stamp - m.stamp < 1.0).map(|m| m.obstacles.clone()).unwrap_or_default()
+                });
+                let tracked = self.active.as_ref().filter(|_| self.stopped_reason.is_none()).and_then(|a| {
+                    let r = remainder(a, self.t + lead_s, o.offer_cross_track_m, o.offer_along_track_m);
+                    if r.is_none() {
+                        let st = a.tracker.status();
+                        out.push(Output::Note(Note::NotOffered {
+                            cross_track: st.cross_track_error,
+                            along_track: st.along_track_error,
+                            done: a.tracker.is_done(),
+                        }));
+                    }
+                    r.map(|trajectory| wire::TrackedPlan { plan_id: a.plan_id.clone(), trajectory })
+                });
+                let req = PlanRequest {
+                    v: wire::VERSION,
+                    vehicle: vehicle.clone(),
+                    request_id: self.request_id,
+                    stamp,
+                    scene: o.scene_name.clone(),
+                    pose: WirePose { x: s.x, y: s.y, yaw: s.yaw, speed: s.v },
+                    start_stamp: (lead_s > 0.0).then_some(stamp + lead_s),
+                    goal: Some(WirePose { x: o.goal.x, y: o.goal.y, yaw: o.goal.yaw, speed: 0.0 }),
+                    obstacles,
+                    composition: o.composition,
+                    tracked,
+                };
+                self.tally.requests += 1;
+                self.tally.requests_tracked += usize::from(req.tracked.is_some());
+                out.push(Output::Request(Box::new(req)));
+            }
+        }
+        // Status on every change of the state (not of the reason alone) and once a second.
+        let state = if self.at_goal {
+            (VehicleState::Goal, None)
+        } else if let Some(r) = &self.stopped_reason {
+            (VehicleState::Stopped, Some(r.clone()))
+        } else {
+            (VehicleState::Driving, None)
+        };
+        let changed = self.state_published != Some(state.0);
+        if self.connected && (changed || tick.is_multiple_of(self.status_every)) {
+            self.state_published = Some(state.0);
+            out.push(Output::Status { state: state.0, reason: state.1 });
+        }
+    }
+}
+
+/// The rest of the tracked trajectory from run time `t` on, timed from 0 at `t`, when the car
+/// drives it on schedule: started by `t` (not waiting for its start), not done, and within
+/// `cross` of its path and `along` of its schedule at the last control call.
+pub(crate) fn remainder(a: &Active, t: f64, cross: f64, along: f64) -> Option<Vec<TrajPoint>> {
+    let t0 = a.tracker.start_time()?;
+    let st = a.tracker.status();
+    if t < t0 || a.tracker.is_done() || st.cross_track_error > cross || st.along_track_error.abs() > along {
+        return None;
+    }
+    let traj = a.tracker.trajectory();
+    let from = traj.points.first()?.t + (t - t0);
+    let first = traj.sample(from)?;
+    let mut out = vec![TrajPoint { t: 0.0, ..first }];
+    out.extend(traj.points.iter().filter(|p| p.t > from + 1e-3).map(|p| TrajPoint { t: p.t - from, ..*p }));
+    (out.len() >= 2).then_some(out)
+}
+
+/// Why `traj` cannot be adopted by a car rolling at `speed` (m/s, signed): its first segment
+/// (pure pursuit's gears, `split_segments`) drives the other way. `None` when it drives the same
+/// way, or the car stands (`speed == 0`).
+pub(crate) fn against_motion(traj: &Trajectory, speed: f64, cfg: &PurePursuitConfig) -> Option<String> {
+    let first = split_segments(traj, cfg).into_iter().next()?;
+    let sign = first.gear.sign();
+    (speed * sign < 0.0).then(|| {
+        format!(
+            "the plan starts {} while the car rolls {} at {:.2} m/s",
+            if sign > 0.0 { "forward" } else { "in reverse" },
+            if speed > 0.0 { "forward" } else { "backwards" },
+            speed.abs()
+        )
+    })
+}
+
+/// Decides whether `new` differs from the tracked trajectory enough to replace it.
+pub(crate) fn deviates(current: &Trajectory, new: &[TrajPoint], compare_length: f64, threshold: f64) -> bool {
+    let poly: Vec<[f64; 2]> = current.points.iter().map(|p| [p.x, p.y]).collect();
+    let mut s = 0.0;
+    for (i, p) in new.iter().enumerate() {
+        if i > 0 {
+            s += (p.x - new[i - 1].x).hypot(p.y - new[i - 1].y);
+        }
+        if s > compare_length {
+            break;
+        }
+        if polyline_distance(&poly, p.x, p.y) > threshold {
+            return true;
+        }
+    }
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(y: f64, n: usize) -> Vec<TrajPoint> {
+        (0..n).map(|i| TrajPoint { t: i as f64 * 0.1, x: i as f64 * 0.05, y, yaw: 0.0, v: 0.5 }).collect()
+    }
+
+    #[test]
+    fn a_plan_close_to_the_tracked_one_confirms_it_a_different_one_replaces_it() {
+        let current = Trajectory::new(line(0.0, 100));
+        assert!(!deviates(&current, &line(0.05, 50), 2.0, 0.25));
+        assert!(deviates(&current, &line(0.5, 50), 2.0, 0.25));
+        // Only the first compare_length metres count.
+        let mut far_end = line(0.0, 100);
+        for p in far_end.iter_mut().skip(60) {
+            p.y = 1.0;
+        }
+        assert!(!deviates(&current, &far_end, 2.0, 0.25));
+        assert!(deviates(&current, &far_end, 4.0, 0.25));
+    }
+
+    #[test]
+    fn a_plan_that_starts_against_the_cars_motion_is_refused() {
+        let cfg = PurePursuitConfig::default();
+        // From rest: a short crawl, then 0.6 m in reverse, then forward (a three-point turn).
+        let mut pts: Vec<TrajPoint> = Vec::new();
+        let mut x = 0.0;
+        for i in 0..40 {
+            let v = if i < 2 { 0.0 } else if i < 14 { -0.5 } else { 0.5 };
+            pts.push(TrajPoint { t: i as f64 * 0.1, x, y: 0.0, yaw: 0.0, v });
+            x += v * 0.1;
+        }
+        let reverse_first = Trajectory::new(pts);
+        let forward = Trajectory::new(line(0.0, 40));
+        // A car rolling forward cannot start in reverse; one rolling backwards can, and it cannot
+        // start forward; a standing car can start either way.
+        let why = against_motion(&reverse_first, 0.8, &cfg).expect("reverse plan for a car rolling forward");
+        assert!(why.contains("reverse") && why.contains("0.80 m/s"), "{why}");
+        assert_eq!(against_motion(&reverse_first, -0.3, &cfg), None);
+        assert_eq!(against_motion(&reverse_first, 0.0, &cfg), None);
+        assert_eq!(against_motion(&forward, 0.8, &cfg), None);
+        assert!(against_motion(&forward, -0.3, &cfg).is_some());
+    }
+
+    #[test]
+    fn a_car_on_schedule_offers_the_rest_of_its_trajectory_from_the_next_plans_start() {
+        let vehicle = rstp_proto::Vehicle::f1tenth();
+        // 0.5 m/s along y = 0, started at run time `t0`.
+        let tracker = |t0: f64| PurePursuit::new(Trajectory::new(line(0.0, 100)), vehicle.clone(), PurePursuitConfig::default()).starting_at(t0);
+        let mut a = Active {
+            tracker: tracker(2.0),
+            fresh: 0.0,
+            request_id: 1,
+            plan_id: "srv-1".into(),
+        };
+        let on = |t: f64| State {
+            x: 0.5 * (t - 2.0),
+            y: 0.0,
+            yaw: 0.0,
+            v: 0.5,
+        };
+        a.tracker.control(3.0, &on(3.0));
+        // Asked at 3.0 s for a plan starting at 3.3 s: the trajectory from its t = 1.3 s on.
+        let r = remainder(&a, 3.3, 0.1, 0.2).unwrap();
+        assert_eq!(r[0].t, 0.0);
+        assert!((r[0].x - 0.65).abs() < 1e-9, "{:?}", r[0]);
+        assert!(r.windows(2).all(|w| w[1].t > w[0].t));
+        assert!(
+            (r.last().unwrap().x - 99.0 * 0.05).abs() < 1e-9
+                && (r.last().unwrap().t - (9.9 - 1.3)).abs() < 1e-9
+        );
+        // Before its start (the car waits for it) there is nothing to offer from a later start...
+        let waiting = Active {
+            tracker: tracker(5.0),
+            ..a
+        };
+        assert!(remainder(&waiting, 4.0, 0.1, 0.2).is_none());
+        let mut a = Active {
+            tracker: tracker(2.0),
+            ..waiting
+        };
+        // ... nor off the path (0.3 m aside) ...
+        a.tracker.control(3.0, &State { y: 0.3, ..on(3.0) });
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
+        // ... nor 0.4 m behind the schedule.
+        a.tracker.control(
+            3.02,
+            &State {
+                x: on(3.02).x - 0.4,
+                ..on(3.02)
+            },
+        );
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_none());
+        a.tracker.control(3.04, &on(3.04));
+        assert!(remainder(&a, 3.3, 0.1, 0.2).is_some());
+    }
+
+}
