@@ -727,4 +727,742 @@ mod tests {
         assert!(remainder(&a, 3.3, 0.1, 0.2).is_some());
     }
 
+
+    /// One test per rule of docs/protocol.md that the car implements ("What each side does with
+    /// bad input", "Confirmation", "Latency compensation"; also the `obstacles` and `status`
+    /// rules of the car), each replaying a scripted run of events through [`Decisions`]: a
+    /// connected car at 50 Hz whose measured state moves at the commanded speed along its heading.
+    mod rules {
+        use super::*;
+        use crate::plan_lead::PlanLead;
+        use rstp_proto::wire::BrokerUrl;
+        use rstp_proto::Pose;
+
+        /// The steering angle the car holds when stopped.
+        const HELD: f64 = 0.1;
+        /// The control period (s).
+        const DT: f64 = 0.02;
+        /// The car's wall clock at run time 0.
+        const EPOCH: f64 = 1_765_692_000.0;
+        /// Stamps near EPOCH are exact to about 2.4e-7 s.
+        const STAMP_EPS: f64 = 1e-6;
+
+        fn opts() -> RunOptions {
+            // The goal is far away: no test reaches it.
+            RunOptions::new(BrokerUrl::parse("mqtt://127.0.0.1:1883").unwrap(), "car1", "SS", Pose::new(20.0, 0.0, 0.0))
+        }
+
+        /// Straight east along `y` from `x0`, from rest: 1 s accelerating to 0.5 m/s, then
+        /// cruising (10 s in all).
+        fn east(x0: f64, y: f64) -> Vec<TrajPoint> {
+            (0..=100)
+                .map(|i| {
+                    let t = i as f64 * 0.1;
+                    let (s, v) = if t <= 1.0 { (0.25 * t * t, 0.5 * t) } else { (0.25 + 0.5 * (t - 1.0), 0.5) };
+                    TrajPoint { t, x: x0 + s, y, yaw: 0.0, v }
+                })
+                .collect()
+        }
+
+        /// From rest at (x0, y), a short crawl, then 0.6 m in reverse.
+        fn reverse_first(x0: f64, y: f64) -> Vec<TrajPoint> {
+            let mut x = x0;
+            (0..20)
+                .map(|i| {
+                    let v = if i < 2 { 0.0 } else { -0.5 };
+                    let p = TrajPoint { t: i as f64 * 0.1, x, y, yaw: 0.0, v };
+                    x += v * 0.1;
+                    p
+                })
+                .collect()
+        }
+
+        /// The `ok` plan `plan_id` answering `req` with `trajectory`.
+        fn answer(req: &PlanRequest, plan_id: &str, trajectory: Vec<TrajPoint>) -> PlanMsg {
+            PlanMsg {
+                v: wire::VERSION,
+                vehicle: "car1".into(),
+                plan_id: plan_id.into(),
+                request_id: req.request_id,
+                request_stamp: req.stamp,
+                start_stamp: req.start_stamp,
+                stamp: req.stamp,
+                status: PlanStatus::Ok,
+                reason: None,
+                trajectory,
+                planning_ms: 50.0,
+                planner: "test".into(),
+                server: "test".into(),
+                confirms: None,
+                replaces: None,
+            }
+        }
+
+        /// The plan that confirms `req`'s tracked trajectory.
+        fn confirmation(req: &PlanRequest) -> PlanMsg {
+            let tracked = req.tracked.clone().unwrap();
+            PlanMsg { confirms: Some(tracked.plan_id.clone()), ..answer(req, &format!("c{}", req.request_id), tracked.trajectory) }
+        }
+
+        fn command(out: &[Output]) -> (Command, Option<String>) {
+            out.iter()
+                .rev()
+                .find_map(|o| match o {
+                    Output::Command { cmd, stop } => Some((*cmd, stop.clone())),
+                    _ => None,
+                })
+                .unwrap()
+        }
+
+        fn requests(out: &[Output]) -> Vec<PlanRequest> {
+            out.iter()
+                .filter_map(|o| match o {
+                    Output::Request(r) => Some((**r).clone()),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        fn statuses(out: &[Output]) -> Vec<(VehicleState, Option<String>)> {
+            out.iter()
+                .filter_map(|o| match o {
+                    Output::Status { state, reason } => Some((*state, reason.clone())),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        fn notes(out: &[Output]) -> Vec<Note> {
+            out.iter()
+                .filter_map(|o| match o {
+                    Output::Note(n) => Some(n.clone()),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        /// The car stands: speed 0, the steering held, and the failsafe says why.
+        fn assert_stopped(out: &[Output], reason: &str) {
+            let (cmd, stop) = command(out);
+            assert_eq!(cmd, Command { speed: 0.0, steer: HELD });
+            assert!(stop.as_deref().is_some_and(|s| s.starts_with(reason)), "{stop:?}, not {reason:?}");
+        }
+
+        /// A scripted run.
+        struct Run {
+            car: Decisions,
+            /// Ticks done.
+            n: u64,
+            /// The measured state (None: no fresh pose).
+            state: Option<State>,
+            /// The newest request.
+            request: Option<PlanRequest>,
+            /// The state measured at the last tick (before it moved).
+            measured: Option<State>,
+        }
+
+        impl Run {
+            fn new(o: RunOptions) -> Self {
+                Self { car: Decisions::new(&o, Vehicle::f1tenth()), n: 0, state: Some(State::new(0.0, 0.0, 0.0, 0.0)), request: None, measured: None }
+            }
+
+            /// The run time of the next tick.
+            fn t(&self) -> f64 {
+                self.n as f64 * DT
+            }
+
+            fn stamp(&self) -> f64 {
+                EPOCH + self.t()
+            }
+
+            /// `plan` arriving in the next tick.
+            fn plan(&self, plan: PlanMsg) -> Event {
+                Event::Plan { plan: Ok(plan), received: self.t(), stamp: self.stamp() }
+            }
+
+            /// One control tick with `events` from the broker.
+            fn tick(&mut self, events: Vec<Event>) -> Vec<Output> {
+                let mut out = self.car.handle(Event::Clock { t: self.t() });
+                for e in events {
+                    out.extend(self.car.handle(e));
+                }
+                out.extend(self.car.handle(Event::Pose { state: self.state, steer: HELD }));
+                self.measured = self.state;
+                let (cmd, _) = command(&out);
+                if let Some(s) = &mut self.state {
+                    s.x += cmd.speed * s.yaw.cos() * DT;
+                    s.y += cmd.speed * s.yaw.sin() * DT;
+                    s.v = cmd.speed;
+                }
+                out.extend(self.car.handle(Event::Moved { state: self.state }));
+                out.extend(self.car.handle(Event::Publish { stamp: self.stamp(), world: None }));
+                self.n += 1;
+                if let Some(r) = requests(&out).pop() {
+                    self.request = Some(r);
+                }
+                out
+            }
+
+            /// Ticks until (not including) run time `t`, without plans.
+            fn until(&mut self, t: f64) -> Vec<Output> {
+                let mut out = vec![];
+                while self.t() < t - 1e-9 {
+                    out.extend(self.tick(vec![]));
+                }
+                out
+            }
+
+            /// Ticks to the next request (included).
+            fn next_request(&mut self) -> PlanRequest {
+                for _ in 0..50 {
+                    if let Some(r) = requests(&self.tick(vec![])).pop() {
+                        return r;
+                    }
+                }
+                panic!("no request");
+            }
+
+            /// Ticks until run time `t`, each request that offers the tracked trajectory
+            /// confirmed one tick later (a server's answer in 20 ms).
+            fn confirming_until(&mut self, t: f64) -> Vec<Output> {
+                let mut out = vec![];
+                let mut pending = vec![];
+                while self.t() < t - 1e-9 {
+                    let o = self.tick(std::mem::take(&mut pending));
+                    pending = requests(&o).iter().filter(|r| r.tracked.is_some()).map(|r| self.plan(confirmation(r))).collect();
+                    out.extend(o);
+                }
+                out
+            }
+
+            /// The tracked trajectory: its plan, start on the run clock and the arrival of the plan
+            /// that adopted or confirmed it last.
+            fn tracked(&self) -> Option<(String, f64, f64)> {
+                self.car.active.as_ref().map(|a| (a.plan_id.clone(), a.tracker.start_time().unwrap(), a.fresh))
+            }
+
+            fn x(&self) -> f64 {
+                self.state.unwrap().x
+            }
+        }
+
+        /// A connected car that got plan `p1` (east from its start, starting at 0.3 s) at 0.1 s
+        /// and drives it on schedule until run time `t`, the server confirming it.
+        fn driving(t: f64) -> Run {
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.1);
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            r.tick(vec![p1]);
+            r.confirming_until(t);
+            let (id, t0, _) = r.tracked().unwrap();
+            assert!(id == "p1" && (t0 - 0.3).abs() < STAMP_EPS, "{id} from {t0}");
+            assert!(r.x() > 0.1 && command(&r.tick(vec![])).1.is_none(), "the car does not drive");
+            r
+        }
+
+        /// Ticks until the failsafe stops the car: the tick's time and outputs.
+        fn until_stop(r: &mut Run) -> (f64, Vec<Output>) {
+            for _ in 0..200 {
+                let t = r.t();
+                let out = r.tick(vec![]);
+                if command(&out).1.is_some() {
+                    return (t, out);
+                }
+            }
+            panic!("the car never stopped");
+        }
+
+        // ---- What each side does with bad input (the car) ----
+
+        #[test]
+        fn a_newest_plan_older_than_the_plan_deadline_stops_the_car_and_the_status_says_why() {
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.1);
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            r.tick(vec![p1]);
+            // Nothing more comes: the car drives until 0.5 s after the plan arrived at 0.1 s.
+            let (t, out) = until_stop(&mut r);
+            assert!(t > 0.6 - 1e-9 && t < 0.62 + 1e-9, "stopped at {t}");
+            assert!(r.x() > 0.01, "the car did not drive before");
+            let why = "plan older than 500 ms (request 1)";
+            assert_stopped(&out, why);
+            assert_eq!(statuses(&out), vec![(VehicleState::Stopped, Some(why.into()))]);
+            assert!(notes(&out).contains(&Note::Stopped { t, reason: why.into() }));
+            assert_eq!(r.car.tally().stops.len(), 1);
+            // It stays stopped.
+            assert_stopped(&r.tick(vec![]), "waiting for a plan");
+        }
+
+        #[test]
+        fn a_plan_that_says_stop_stops_the_car_and_the_status_gives_its_reason() {
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let stop = PlanMsg {
+                status: PlanStatus::Stop,
+                reason: Some("safety filter rejected every batch".into()),
+                ..answer(&req, "s1", vec![])
+            };
+            let stop = r.plan(stop);
+            let out = r.tick(vec![stop]);
+            let why = "plan says stop: safety filter rejected every batch";
+            assert_stopped(&out, why);
+            assert_eq!(statuses(&out), vec![(VehicleState::Stopped, Some(why.into()))]);
+            assert_eq!(r.car.tally().plans_stop, 1);
+            assert!(r.tracked().is_none());
+            assert_stopped(&r.until(1.5), why);
+        }
+
+        #[test]
+        fn a_lost_broker_connection_stops_the_car() {
+            let mut r = driving(1.0);
+            let out = r.tick(vec![Event::LinkDown("connection reset by peer".into())]);
+            assert_stopped(&out, "broker connection lost: connection reset by peer");
+            // Nothing is published without the broker (its last will speaks for the car).
+            let out = r.until(2.0);
+            assert!(statuses(&out).is_empty() && requests(&out).is_empty());
+            assert_stopped(&out, "not connected to the broker");
+            // Back on the broker, the car needs a fresh plan.
+            let out = r.tick(vec![Event::LinkUp]);
+            assert_stopped(&out, "waiting for a plan");
+            assert_eq!(statuses(&out), vec![(VehicleState::Stopped, Some("waiting for a plan".into()))]);
+        }
+
+        #[test]
+        fn a_malformed_plan_stops_the_car_and_says_why() {
+            for (bytes, why) in [
+                (&br#"{"v":1,"vehicle":"car1","plan_id":"x","request_id":7,"status":"ok","trajectory":"#[..], "malformed JSON"),
+                (&br#"{"v":2}"#[..], "unknown protocol version 2"),
+            ] {
+                let mut r = driving(1.0);
+                let plan = Event::Plan { plan: wire::decode::<PlanMsg>(bytes), received: r.t(), stamp: r.stamp() };
+                let out = r.tick(vec![plan]);
+                assert!(matches!(&notes(&out)[..], [Note::MalformedPlan { reason }, ..] if reason.starts_with(why)), "{:?}", notes(&out));
+                let reason = format!("malformed plan: {why}");
+                assert_stopped(&out, &reason);
+                assert!(statuses(&out)[0].1.as_deref().is_some_and(|s| s.starts_with(&reason)));
+                assert_eq!(r.car.tally().plans_rejected, 1);
+                assert!(r.tracked().is_none());
+            }
+            // A plan for another vehicle is malformed too.
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let other = r.plan(PlanMsg { vehicle: "car2".into(), ..answer(&req, "p2", east(r.x(), 0.0)) });
+            assert_stopped(&r.tick(vec![other]), "malformed plan: the message names vehicle \"car2\"");
+        }
+
+        #[test]
+        fn no_fresh_pose_stops_the_car() {
+            let mut r = driving(1.0);
+            r.state = None;
+            let out = r.tick(vec![]);
+            assert_stopped(&out, "no fresh pose from the car");
+            assert_eq!(statuses(&out), vec![(VehicleState::Stopped, Some("no fresh pose from the car".into()))]);
+            // Without a pose there is nothing to publish or to ask from.
+            let out = r.until(2.0);
+            assert!(requests(&out).is_empty() && !out.iter().any(|o| matches!(o, Output::Pose(_))));
+            // The pose returns: the car waits for a fresh plan.
+            r.state = Some(State::new(0.5, 0.0, 0.0, 0.0));
+            assert_stopped(&r.tick(vec![]), "waiting for a plan");
+        }
+
+        #[test]
+        fn a_plan_that_arrives_more_than_the_plan_deadline_after_its_start_is_stale_and_ignored() {
+            // A waiting car: the answer to its first request (start at 0.3 s) comes at 0.86 s.
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.86);
+            let late = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            let out = r.tick(vec![late]);
+            let [Note::Stale { plan_id, reason }] = &notes(&out)[..] else { panic!("{:?}", notes(&out)) };
+            assert_eq!((plan_id.as_str(), reason.as_str()), ("p1", "stale plan: it started 560 ms ago (its request is 860 ms old)"));
+            assert_stopped(&out, "waiting for a plan");
+            assert_eq!(r.car.tally().plans_rejected, 1);
+            // 0.44 s late it is driven.
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.74);
+            let late = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            r.tick(vec![late]);
+            assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("p1"));
+            // A driving car goes on with what it had.
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let stale = PlanMsg { start_stamp: Some(r.stamp() - 0.6), ..answer(&req, "p2", east(r.x(), 0.5)) };
+            let stale = r.plan(stale);
+            let out = r.tick(vec![stale]);
+            assert!(matches!(&notes(&out)[..], [Note::Stale { plan_id, .. }] if plan_id == "p2"));
+            assert!(command(&out).1.is_none() && command(&out).0.speed > 0.3);
+            assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("p1"));
+        }
+
+        #[test]
+        fn a_plan_that_answers_an_older_request_than_one_already_answered_is_ignored() {
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req1 = r.request.clone().unwrap();
+            let req2 = r.next_request();
+            assert_eq!((req1.request_id, req2.request_id), (1, 2));
+            let p2 = r.plan(answer(&req2, "p2", east(0.0, 0.0)));
+            r.tick(vec![p2]);
+            // The answer to the first request comes late, and would replace the second's.
+            let p1 = r.plan(answer(&req1, "p1", east(0.0, 0.5)));
+            let out = r.tick(vec![p1]);
+            assert_eq!(notes(&out), vec![Note::OlderRequest { request_id: 1 }]);
+            assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("p2"));
+            assert_eq!((r.car.tally().plans, r.car.tally().plans_adopted), (2, 1));
+        }
+
+        #[test]
+        fn after_a_stop_the_next_valid_plan_is_adopted_afresh() {
+            let mut r = driving(1.0);
+            let confirmed = r.car.tally().plans_confirmed;
+            let (_, out) = until_stop(&mut r);
+            assert_stopped(&out, "plan older than 500 ms");
+            let req = r.next_request();
+            assert!(req.tracked.is_none());
+            // The same path as the one tracked before the stop (it would have confirmed it): a new
+            // plan now, started at its own start (the car stands, it waits for it).
+            let p2 = r.plan(answer(&req, "p2", east(0.0, 0.0)));
+            let arrival = r.t();
+            let out = r.tick(vec![p2]);
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::Adopted { plan_id, .. } if plan_id == "p2")));
+            let (id, t0, _) = r.tracked().unwrap();
+            assert_eq!(id, "p2");
+            assert!((t0 - (req.start_stamp.unwrap() - EPOCH)).abs() < STAMP_EPS && t0 > arrival);
+            assert_eq!((r.car.tally().plans_adopted, r.car.tally().plans_confirmed), (2, confirmed));
+        }
+
+        #[test]
+        fn a_plan_within_a_quarter_metre_of_the_tracked_one_over_its_first_two_metres_confirms_it_one_that_leaves_it_replaces_it() {
+            let mut r = driving(1.0);
+            let (_, t0, _) = r.tracked().unwrap();
+            let confirmed = r.car.tally().plans_confirmed;
+            // 0.2 m aside: the tracked trajectory goes on, on its schedule; its age restarts.
+            let req = r.next_request();
+            let aside = r.plan(answer(&req, "p2", east(r.x(), 0.2)));
+            let arrival = r.t();
+            let out = r.tick(vec![aside]);
+            assert!(!notes(&out).iter().any(|n| matches!(n, Note::Adopted { .. })));
+            assert_eq!(r.tracked(), Some(("p1".into(), t0, arrival)));
+            // On the path for its first 2 m, then 1 m aside: it confirms too.
+            let req = r.next_request();
+            let mut veers = east(r.x(), 0.0);
+            for p in veers.iter_mut().filter(|p| p.x > r.x() + 2.2) {
+                p.y = 1.0;
+            }
+            let veers = r.plan(answer(&req, "p3", veers));
+            r.tick(vec![veers]);
+            assert_eq!(r.tracked().map(|(id, t, _)| (id, t)), Some(("p1".into(), t0)));
+            // 0.3 m aside: it replaces the tracked trajectory.
+            let req = r.next_request();
+            let leaves = r.plan(answer(&req, "p4", east(r.x(), 0.3)));
+            let arrival = r.t();
+            r.tick(vec![leaves]);
+            assert_eq!(r.tracked(), Some(("p4".into(), arrival, arrival)));
+            assert_eq!((r.car.tally().plans_adopted, r.car.tally().plans_confirmed), (2, confirmed));
+        }
+
+        #[test]
+        fn a_plan_that_confirms_the_tracked_trajectory_resets_its_age_and_changes_nothing_else() {
+            let mut r = driving(1.0);
+            let (_, t0, _) = r.tracked().unwrap();
+            let confirmed = r.car.tally().plans_confirmed;
+            let req = r.next_request();
+            // Whatever trajectory comes with it, the car keeps its own and its schedule.
+            let c = PlanMsg { confirms: Some("p1".into()), ..answer(&req, "c", east(5.0, 3.0)) };
+            let arrival = r.t();
+            let c = r.plan(c);
+            let out = r.tick(vec![c]);
+            assert!(notes(&out).is_empty() && command(&out).1.is_none());
+            assert_eq!(r.tracked(), Some(("p1".into(), t0, arrival)));
+            assert!(r.car.active.as_ref().unwrap().tracker.trajectory().points[0].x == 0.0);
+            assert_eq!(r.car.tally().plans_confirmed, confirmed + 1);
+            // The deadline counts from it.
+            let (t, out) = until_stop(&mut r);
+            assert!(t - arrival > 0.5 && t - arrival < 0.5 + DT + 1e-9, "stopped {} s after", t - arrival);
+            assert_stopped(&out, &format!("plan older than 500 ms (request {})", req.request_id));
+        }
+
+        #[test]
+        fn a_plan_that_confirms_a_trajectory_the_car_no_longer_drives_is_ignored() {
+            let mut r = driving(1.0);
+            let (_, t0, fresh) = r.tracked().unwrap();
+            let req = r.next_request();
+            let c = r.plan(PlanMsg { confirms: Some("p0".into()), ..answer(&req, "c", east(0.0, 0.0)) });
+            let out = r.tick(vec![c]);
+            assert_eq!(notes(&out), vec![Note::ConfirmsAnother { plan_id: "c".into(), confirms: "p0".into() }]);
+            assert_eq!(r.tracked(), Some(("p1".into(), t0, fresh)));
+            let (t, _) = until_stop(&mut r);
+            assert!(t - fresh > 0.5 && t - fresh < 0.5 + DT + 1e-9);
+            // Nor does a confirmation move a stopped car.
+            let req = r.next_request();
+            let c = r.plan(PlanMsg { confirms: Some("p1".into()), ..answer(&req, "c2", east(0.0, 0.0)) });
+            assert_stopped(&r.tick(vec![c]), "waiting for a plan");
+        }
+
+        #[test]
+        fn a_plan_that_replaces_the_tracked_trajectory_is_adopted_whatever_its_shape() {
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            // On the tracked path (it would confirm it), but the server found the tracked one unsafe.
+            let p2 = PlanMsg { replaces: Some("p1".into()), reason: Some("a box comes".into()), ..answer(&req, "p2", east(r.x(), 0.0)) };
+            let arrival = r.t();
+            let p2 = r.plan(p2);
+            let out = r.tick(vec![p2]);
+            let n = notes(&out);
+            assert_eq!(n[0], Note::Replaced { plan_id: "p2".into(), reason: "a box comes".into() });
+            assert!(matches!(&n[1], Note::Adopted { plan_id, .. } if plan_id == "p2"));
+            assert_eq!(r.tracked(), Some(("p2".into(), arrival, arrival)));
+        }
+
+        // ---- Confirmation (the car's side) ----
+
+        #[test]
+        fn a_car_on_its_trajectorys_schedule_offers_the_rest_of_it_from_the_requests_start_and_one_off_it_does_not() {
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let tracked = req.tracked.clone().unwrap();
+            assert_eq!(tracked.plan_id, "p1");
+            // t = 0 at the request's start: where p1 (started at 0.3 s) is then.
+            let (_, t0, _) = r.tracked().unwrap();
+            let tau = req.start_stamp.unwrap() - EPOCH - t0;
+            let first = Trajectory::new(east(0.0, 0.0)).sample(tau).unwrap();
+            assert_eq!(tracked.trajectory[0].t, 0.0);
+            assert!((tracked.trajectory[0].x - first.x).abs() < 1e-5, "{:?} vs {first:?}", tracked.trajectory[0]);
+            assert!(tracked.trajectory.windows(2).all(|w| w[1].t > w[0].t));
+            assert!((tracked.trajectory.last().unwrap().t - (10.0 - tau)).abs() < 1e-5);
+            assert_eq!(r.car.tally().requests_tracked, r.car.tally().requests - 1, "all but the first request offer it");
+            let c = r.plan(confirmation(&req));
+            r.tick(vec![c]);
+            // 0.3 m off the path at the last control tick: nothing to offer.
+            r.state.as_mut().unwrap().y = 0.3;
+            let req = r.next_request();
+            assert!(req.tracked.is_none());
+            // Back on the path, on schedule: offered again.
+            r.state.as_mut().unwrap().y = 0.0;
+            assert!(r.next_request().tracked.is_some());
+        }
+
+        #[test]
+        fn after_a_stop_answer_the_car_offers_nothing_and_its_next_requests_plan_afresh() {
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            assert!(req.tracked.is_some());
+            let stop = r.plan(PlanMsg { status: PlanStatus::Stop, reason: Some("a box within 1 s".into()), ..answer(&req, "s", vec![]) });
+            r.tick(vec![stop]);
+            let req = r.next_request();
+            assert!(req.tracked.is_none());
+            let m = r.measured.unwrap();
+            assert_eq!((m.v, m.y), (0.0, 0.0));
+            assert_eq!(req.pose, WirePose { x: m.x, y: 0.0, yaw: 0.0, speed: 0.0 });
+        }
+
+        // ---- Latency compensation ----
+
+        #[test]
+        fn the_lead_is_300_ms_before_the_first_plan_then_the_90_percent_quantile_of_the_last_20_round_trips_plus_50_ms_at_most_2_s() {
+            let lead = |req: &PlanRequest| req.start_stamp.unwrap() - req.stamp;
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            assert!((lead(&req) - 0.3).abs() < STAMP_EPS);
+            // Round trips (the request's stamp to the plan's arrival on the car's clock) of
+            // 0.1 ... 1.0 s, whatever becomes of the plans (these are stale from 0.8 s on).
+            let plans: Vec<Event> = (1..=10)
+                .map(|i| Event::Plan { plan: Ok(answer(&req, &format!("p{i}"), east(0.0, 0.0))), received: r.t(), stamp: req.stamp + 0.1 * i as f64 })
+                .collect();
+            r.tick(plans);
+            assert!((lead(&r.next_request()) - (0.9 + 0.05)).abs() < STAMP_EPS);
+            assert!((r.car.tally().plan_lead_ms - 950.0).abs() < 1e-3);
+            // Twenty slow ones: at most 2 s.
+            let req = r.request.clone().unwrap();
+            let plans: Vec<Event> = (1..=20)
+                .map(|i| Event::Plan { plan: Ok(answer(&req, &format!("q{i}"), east(0.0, 0.0))), received: r.t(), stamp: req.stamp + 30.0 })
+                .collect();
+            r.tick(plans);
+            assert!((lead(&r.next_request()) - 2.0).abs() < STAMP_EPS);
+            // Twenty fast ones: the slow ones are forgotten.
+            let req = r.request.clone().unwrap();
+            let plans: Vec<Event> = (1..=20)
+                .map(|i| Event::Plan { plan: Ok(answer(&req, &format!("f{i}"), east(0.0, 0.0))), received: r.t(), stamp: req.stamp + 0.04 })
+                .collect();
+            r.tick(plans);
+            assert!((lead(&r.next_request()) - 0.09).abs() < STAMP_EPS);
+        }
+
+        #[test]
+        fn a_plan_lead_of_0_turns_the_compensation_off() {
+            let mut o = opts();
+            o.plan_lead = PlanLead::Fixed(0.0);
+            let mut r = Run::new(o);
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            assert_eq!(req.start_stamp, None);
+            // The plan starts at the pose's stamp: on arrival it is late, and driven from there.
+            r.until(0.1);
+            let p = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            let arrival = r.t();
+            let out = r.tick(vec![p]);
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::Adopted { starts_in, .. } if *starts_in == 0.0)));
+            assert_eq!(r.tracked().map(|(_, t0, _)| t0), Some(arrival));
+            // A fixed lead is the lead.
+            let mut o = opts();
+            o.plan_lead = PlanLead::Fixed(0.25);
+            let mut r = Run::new(o);
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            assert!((req.start_stamp.unwrap() - req.stamp - 0.25).abs() < STAMP_EPS);
+        }
+
+        #[test]
+        fn requests_start_from_the_measured_pose_and_ask_for_the_goal() {
+            let mut r = Run::new(opts());
+            r.state = Some(State::new(1.0, 2.0, 0.3, 0.0));
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            assert_eq!(req.pose, WirePose { x: 1.0, y: 2.0, yaw: 0.3, speed: 0.0 });
+            assert_eq!(req.goal, Some(WirePose { x: 20.0, y: 0.0, yaw: 0.0, speed: 0.0 }));
+            assert_eq!((req.vehicle.as_str(), req.scene.as_str(), req.request_id), ("car1", "SS", 1));
+            assert!((req.stamp - EPOCH).abs() < STAMP_EPS);
+            // Later requests ask from where the car then is.
+            let mut r = driving(1.0);
+            let x = r.x();
+            let req = r.next_request();
+            let m = r.measured.unwrap();
+            assert!(req.pose.x > x && req.pose == WirePose { x: m.x, y: m.y, yaw: m.yaw, speed: m.v } && m.v > 0.3);
+        }
+
+        #[test]
+        fn a_standing_car_waits_for_the_plans_start_and_then_drives_it_on_schedule() {
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.1);
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            let out = r.tick(vec![p1]);
+            let Some(Note::Adopted { starts_in, .. }) = notes(&out).into_iter().find(|n| matches!(n, Note::Adopted { .. })) else { panic!() };
+            assert!((starts_in - 0.2).abs() < STAMP_EPS);
+            // It stands, driving (not a failsafe stop), until the start at 0.3 s ...
+            let mut out = out;
+            out.extend(r.until(0.3));
+            for o in &out {
+                if let Output::Command { cmd, stop } = o {
+                    assert!(cmd.speed == 0.0 && stop.is_none() || stop.as_deref() == Some("waiting for a plan"), "{o:?}");
+                }
+            }
+            assert!(statuses(&out).contains(&(VehicleState::Driving, None)));
+            assert_eq!(r.x(), 0.0);
+            // ... then drives it on its schedule: 0.3 s after the start the plan is at 2.25 cm.
+            r.until(0.6);
+            assert!((r.x() - 0.25 * 0.3 * 0.3).abs() < 0.02, "at {} m", r.x());
+        }
+
+        #[test]
+        fn a_late_plan_and_a_new_plan_for_a_driving_car_are_driven_from_their_arrival() {
+            // The answer to the first request (start at 0.3 s) comes at 0.5 s: the car does not
+            // catch up on the 0.2 s, it drives the plan from its start at the plan's speeds.
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.5);
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            let arrival = r.t();
+            let out = r.tick(vec![p1]);
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::Adopted { starts_in, .. } if *starts_in == 0.0)));
+            assert_eq!(r.tracked().map(|(_, t0, _)| t0), Some(arrival));
+            // A car driving a started trajectory is past the new plan's first pose: a plan that
+            // replaces it, though it starts later, starts at its arrival.
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let arrival = r.t();
+            assert!(req.start_stamp.unwrap() - EPOCH > arrival + 0.01);
+            let p2 = r.plan(answer(&req, "p2", east(r.x(), 0.5)));
+            let out = r.tick(vec![p2]);
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::Adopted { plan_id, starts_in, .. } if plan_id == "p2" && *starts_in == 0.0)));
+            assert_eq!(r.tracked().map(|(_, t0, _)| t0), Some(arrival));
+        }
+
+        #[test]
+        fn a_new_plan_that_starts_against_the_cars_motion_is_ignored_and_the_car_goes_on_with_what_it_had() {
+            let mut r = driving(1.5);
+            assert!(r.state.unwrap().v > 0.3);
+            let (_, t0, fresh) = r.tracked().unwrap();
+            let req = r.next_request();
+            let back = r.plan(answer(&req, "p2", reverse_first(r.x(), 0.4)));
+            let out = r.tick(vec![back]);
+            let [Note::AgainstMotion { plan_id, reason }] = &notes(&out)[..] else { panic!("{:?}", notes(&out)) };
+            assert_eq!(plan_id, "p2");
+            assert!(reason.starts_with("the plan starts in reverse while the car rolls forward at 0."), "{reason}");
+            assert_eq!((r.car.tally().plans_rejected, r.car.tally().plans_against_motion), (1, 1));
+            // It drives on with p1, until p1's deadline.
+            assert!(command(&out).1.is_none() && command(&out).0.speed > 0.3);
+            assert_eq!(r.tracked(), Some(("p1".into(), t0, fresh)));
+            let (t, _) = until_stop(&mut r);
+            assert!(t - fresh > 0.5 && t - fresh < 0.5 + DT + 1e-9);
+            // A standing car takes the same plan.
+            let req = r.next_request();
+            let back = r.plan(answer(&req, "p3", reverse_first(r.x(), 0.4)));
+            r.tick(vec![back]);
+            assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("p3"));
+        }
+
+        // ---- The obstacles and status topics (the car's side) ----
+
+        #[test]
+        fn requests_carry_the_newest_obstacle_observations_at_most_a_second_old() {
+            let obs = |n: usize, stamp: f64| {
+                Event::Obstacles(ObstaclesMsg {
+                    v: wire::VERSION,
+                    vehicle: "car1".into(),
+                    seq: 1,
+                    stamp,
+                    obstacles: (0..n)
+                        .map(|i| ObstacleObs { id: i as u32, x: 3.0, y: i as f64, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp })
+                        .collect(),
+                })
+            };
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp, obs(1, EPOCH)]);
+            assert_eq!(r.request.as_ref().unwrap().obstacles.len(), 1);
+            r.until(0.1);
+            r.tick(vec![obs(2, EPOCH + 0.1)]);
+            assert_eq!(r.next_request().obstacles.len(), 2);
+            r.until(1.0);
+            let req = r.next_request();
+            assert!((req.stamp - EPOCH - 1.0).abs() < STAMP_EPS && req.obstacles.len() == 2);
+            let req = r.next_request();
+            assert!((req.stamp - EPOCH - 1.2).abs() < STAMP_EPS && req.obstacles.is_empty());
+            // A simulated world's boxes are its own: published, and in the requests.
+            let world = vec![ObstacleObs { id: 7, x: 3.0, y: 0.0, vx: 0.0, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: EPOCH }];
+            let mut car = Decisions::new(&opts(), Vehicle::f1tenth());
+            car.handle(Event::LinkUp);
+            car.handle(obs(2, EPOCH));
+            car.handle(Event::Clock { t: 0.0 });
+            car.handle(Event::Pose { state: Some(State::new(0.0, 0.0, 0.0, 0.0)), steer: HELD });
+            let out = car.handle(Event::Publish { stamp: EPOCH, world: Some(world.clone()) });
+            assert!(out.iter().any(|o| matches!(o, Output::Obstacles(m) if m.obstacles == world)));
+            assert_eq!(requests(&out)[0].obstacles, world);
+        }
+
+        #[test]
+        fn the_status_is_published_on_every_change_of_state_and_once_a_second() {
+            let mut r = Run::new(opts());
+            // Not connected: no status.
+            assert!(statuses(&r.tick(vec![])).is_empty());
+            let waiting = (VehicleState::Stopped, Some("waiting for a plan".into()));
+            assert_eq!(statuses(&r.tick(vec![Event::LinkUp])), vec![waiting]);
+            let req = r.next_request();
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            assert_eq!(statuses(&r.tick(vec![p1])), vec![(VehicleState::Driving, None)]);
+            let out = r.confirming_until(2.05);
+            // Once a second: at 1 s and 2 s.
+            assert_eq!(statuses(&out), vec![(VehicleState::Driving, None); 2]);
+        }
+    }
 }
