@@ -1,0 +1,152 @@
+//! Golden plans: fixed-seed planner results on the shipped models and the real lab map, checked
+//! against `tests/fixtures/golden/plans.jsonl`.
+//!
+//! The cases: 20 D_A starts on SS, 20 D_C starts in CS_1 and 10 D_C3 starts in CS_3 (evenly spaced
+//! through each set), each planned with every stage at its default (all on but the slip reduction)
+//! and with each stage switched in turn (off; the slip reduction on).
+//! A record holds what a plan *is*, not how long it took: the status, the batches and their
+//! rejection reasons, the chosen candidate and its origin, the cost terms, the escape and wait
+//! reports (without the escape search's wall time), and sha256 digests of the trajectory and of
+//! every candidate of every batch with its origin. A refactor of the pipeline must keep every
+//! record byte-identical.
+//!
+//! Rewrite the fixture (only when a change of behaviour is intended, and say so in the commit):
+//! `RSTP_GOLDEN_WRITE=1 cargo test --release -p rstp-server --test golden`.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use rstp_proto::{Pose, Scene};
+use rstp_server::energy::LoadOptions;
+use rstp_server::plan::{resolve_models, PlanResult, PlanSettings, RstpPlanner};
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden/plans.jsonl")
+}
+
+/// The stage variants: every stage on, then each one off.
+fn variants() -> Vec<(&'static str, PlanSettings)> {
+        use rstp_server::{escape, guidance, kinematic_fit, repair, retime, splice, wait};
+    let all = PlanSettings::default();
+    let with = |f: &dyn Fn(&mut PlanSettings)| {
+        let mut s = all.clone();
+        f(&mut s);
+        s
+    };
+    vec![
+        ("all", all.clone()),
+        ("filter-off", with(&|s| s.no_filter = true)),
+        ("guidance-off", with(&|s| s.guidance = guidance::GuidanceSettings { push: repair::RepairSettings { iterations: 0, ..s.guidance.push }, ..s.guidance })),
+        // The slip reduction is off by default: switched on at the rounds its module docs measured.
+        ("slip-on", with(&|s| s.guidance = s.guidance.with_slip(4))),
+        ("smoothing-off", with(&|s| s.smoothing = 0)),
+        ("repair-off", with(&|s| s.repair = repair::RepairSettings::with_iterations(0))),
+        ("settle-off", with(&|s| s.settle = 0.0)),
+        ("fit-off", with(&|s| s.fit = kinematic_fit::FitSettings::switched(false))),
+        ("retime-off", with(&|s| s.retime = retime::RetimeSettings::switched(false))),
+        ("splice-off", with(&|s| s.splice = splice::SpliceSettings::switched(false))),
+        ("bend-off", with(&|s| s.splice = splice::SpliceSettings { bend: false, ..s.splice.clone() })),
+        ("escape-off", with(&|s| s.escape = escape::EscapeSettings::switched(false))),
+        ("wait-off", with(&|s| s.wait = wait::WaitSettings::switched(false))),
+    ]
+}
+
+/// `n` starts evenly spaced through `set`.
+fn spaced(set: &[Pose], n: usize) -> Vec<(usize, Pose)> {
+    (0..n).map(|k| k * set.len() / n).map(|i| (i, set[i])).collect()
+}
+
+fn digest(bytes: impl AsRef<[u8]>) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// Every candidate's poses (f64 bits) and origin, batch by batch.
+fn candidates_digest(r: &PlanResult) -> String {
+    let mut s = String::new();
+    for (b, batch) in r.candidates.iter().enumerate() {
+        for (i, poses) in batch.iter().enumerate() {
+            let origin = |v: &Vec<Vec<Option<usize>>>| v.get(b).and_then(|o| o.get(i).copied().flatten());
+            let _ = write!(s, "{b}.{i} fit {:?} retime {:?} splice {:?}:", origin(&r.fit_of), origin(&r.retime_of), origin(&r.splice_of));
+            for p in poses {
+                let _ = write!(s, " {:x} {:x} {:x}", p.x.to_bits(), p.y.to_bits(), p.yaw.to_bits());
+            }
+            s.push('\n');
+        }
+    }
+    digest(s)
+}
+
+/// The record of one plan (see the module docs).
+fn record(scene: &str, index: usize, variant: &str, r: &PlanResult) -> Value {
+    let trajectory = r.trajectory.as_ref().map(|t| digest(serde_json::to_string(t).unwrap_or_default()));
+    let mut escape = serde_json::to_value(r.escape).unwrap_or(Value::Null);
+    if let Some(e) = escape.as_object_mut() {
+        e.remove("search_ms");
+    }
+    json!({
+        "scene": scene,
+        "start": index,
+        "variant": variant,
+        "status": r.status,
+        "batches": r.batches,
+        "retries": r.retries,
+        "rejections": r.rejections,
+        "chosen": r.chosen,
+        "costs": r.costs,
+        "escape": escape,
+        "escape_failure": r.escape_failure,
+        "wait": r.wait,
+        "wait_failure": r.wait_failure,
+        "obstacle_terms": r.obstacle_terms,
+        "trajectory": trajectory,
+        "points": r.trajectory.as_ref().map(|t| t.len()),
+        "candidates": candidates_digest(r),
+    })
+}
+
+fn plan_all() -> Vec<String> {
+    let paths = resolve_models(&root().join("models"), None, None).expect("the shipped models");
+    let settings = PlanSettings::default();
+    let mut planner = RstpPlanner::load(&paths, &LoadOptions::default(), settings.ddim).expect("load the shipped models");
+    let cases = [("ss", "d_a", 20), ("cs1", "d_c", 20), ("cs3", "d_c3", 10)];
+    let mut lines = Vec::new();
+    for (scene_name, set, n) in cases {
+        let scene = Scene::load(&root().join(format!("scenes/{scene_name}.toml"))).expect("scene");
+        let starts = rstp_server::test_sets::load_poses(&root().join(format!("data/test_sets/{set}.json"))).expect("start set");
+        for (variant, s) in variants() {
+            for (i, start) in spaced(&starts, n) {
+                let r = planner.plan(&scene, &start, &s).unwrap_or_else(|e| panic!("{scene_name} start {i} {variant}: {e}"));
+                lines.push(record(scene_name, i, variant, &r).to_string());
+            }
+        }
+    }
+    lines
+}
+
+#[test]
+fn the_planner_gives_the_golden_plans_with_every_stage_at_its_default_and_each_switched() {
+    let lines = plan_all();
+    if std::env::var_os("RSTP_GOLDEN_WRITE").is_some() {
+        let path = fixture();
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        eprintln!("wrote {} golden plans to {}", lines.len(), path.display());
+        return;
+    }
+    let text = std::fs::read_to_string(fixture()).expect("the golden fixture (see the module docs to write it)");
+    let expected: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), expected.len(), "number of golden cases");
+    let differ: Vec<String> = lines
+        .iter()
+        .zip(&expected)
+        .filter(|(a, b)| a.as_str() != **b)
+        .map(|(a, b)| format!("expected {b}\n     got {a}"))
+        .collect();
+    assert!(differ.is_empty(), "{} of {} plans differ from the golden ones:\n{}", differ.len(), lines.len(), differ.iter().take(5).cloned().collect::<Vec<_>>().join("\n"));
+}
