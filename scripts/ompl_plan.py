@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""OMPL Reeds-Shepp RRT* / BIT* for rstp-server (server/src/ompl.rs runs this as a subprocess).
+"""OMPL Reeds-Shepp RRT* / BIT* for rstp-server (server/src/classical/ompl.rs runs this as a subprocess).
 
 Reads one JSON request on stdin (or from the file given as the first argument), writes one JSON
 answer on stdout. The request:

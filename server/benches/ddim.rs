@@ -1,4 +1,4 @@
-//! Benchmark of the composed DDIM sampler (`rstp_server::ddim`): one 8-step sampling call of 8
+//! Benchmark of the composed DDIM sampler (`rstp_server::model::ddim`): one 8-step sampling call of 8
 //! candidates with the StM test fixture alone, with StM + one DyM term, and with StM + three DyM
 //! terms (one DyM call of 24 rows per step). ONNX Runtime on the CPU, 1 and 2 intra-op threads.
 //!
@@ -8,9 +8,9 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::Pose;
-use rstp_server::compose::{Composition, ModelSet};
-use rstp_server::ddim::{DdimConfig, Noise, ObstacleState, Sampler};
-use rstp_server::energy::{EnergyModel, LoadOptions};
+use rstp_server::model::compose::{Composition, ModelSet};
+use rstp_server::model::ddim::{DdimConfig, Noise, ObstacleState, Sampler};
+use rstp_server::model::energy::{EnergyModel, LoadOptions};
 use std::hint::black_box;
 use std::path::Path;
 

@@ -1,4 +1,4 @@
-//! Benchmark of the escape search (`rstp_server::escape::search`): the breadth-first search in time
+//! Benchmark of the escape search (`rstp_server::pipeline::escape::search`): the breadth-first search in time
 //! over the car's bicycle model for a drive to a refuge no moving box comes near.
 //!
 //! `cargo bench -p rstp-server --bench escape`. On the real lab map, from D_C's start 72 (facing
@@ -10,7 +10,7 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
-use rstp_server::escape::{search, EscapeSettings};
+use rstp_server::pipeline::escape::{search, EscapeSettings};
 use std::hint::black_box;
 use std::path::Path;
 

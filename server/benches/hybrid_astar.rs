@@ -1,4 +1,4 @@
-//! Benchmarks of Hybrid A* (`rstp_server::hybrid_astar`) on the lab map with the demonstrations'
+//! Benchmarks of Hybrid A* (`rstp_server::classical::hybrid_astar`) on the lab map with the demonstrations'
 //! goal: one query from each of a few fixed starts (the planner is built once, as for the
 //! demonstrations), and the one-off construction (distance field + Dijkstra heuristic).
 //!
@@ -6,7 +6,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::{Pose, Scene};
-use rstp_server::hybrid_astar::{HybridAStar, HybridAStarConfig};
+use rstp_server::classical::hybrid_astar::{HybridAStar, HybridAStarConfig};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::hint::black_box;
 use std::path::Path;

@@ -1,4 +1,4 @@
-//! Benchmark of the kinematic fit (`rstp_server::kinematic_fit`): one candidate of the planner's
+//! Benchmark of the kinematic fit (`rstp_server::pipeline::kinematic_fit`): one candidate of the planner's
 //! horizon (128 states, dt 0.1 s) fitted onto the bicycle model by box-constrained iLQR.
 //!
 //! `cargo bench -p rstp-server --bench kinematic_fit`. Two candidates: a sample that slides
@@ -9,7 +9,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::kinematics::rollout;
 use rstp_proto::pose::wrap_angle;
 use rstp_proto::{Control, Pose, State, Vehicle};
-use rstp_server::kinematic_fit::{fit, FitSettings};
+use rstp_server::pipeline::kinematic_fit::{fit, FitSettings};
 use std::hint::black_box;
 
 const N: usize = 128;

@@ -10,7 +10,7 @@ use rstp_proto::map::StaticMap;
 use rstp_proto::scene::Bounds;
 use rstp_proto::{Control, MovingBox, Pose, Scene, State, Vehicle};
 use rstp_server::mpc::{predict_obstacles, run_closed_loop, Mpc, MpcProblem, MpcSettings};
-use rstp_server::reference_path::{Gear, PathPoint, ReferencePath};
+use rstp_server::classical::reference_path::{Gear, PathPoint, ReferencePath};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::hint::black_box;
 

@@ -19,7 +19,7 @@ use rstp_onboard::run::{run_vehicle, Backend, RunOptions};
 use rstp_onboard::SimConfig;
 use rstp_proto::wire::{self, BrokerUrl, Channel, PlanMsg, PlanRequest, WirePose};
 use rstp_proto::Scene;
-use rstp_server::serve::{self, BrokerOptions, PlannerChoice, ServeOptions};
+use rstp_server::service::serve::{self, BrokerOptions, PlannerChoice, ServeOptions};
 use rumqttc::v5::mqttbytes::v5::Packet;
 use rumqttc::v5::mqttbytes::QoS;
 use rumqttc::v5::{Client, Event, MqttOptions};

@@ -11,12 +11,12 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::Scene;
-use rstp_server::ddim::DdimConfig;
-use rstp_server::energy::LoadOptions;
-use rstp_server::escape::EscapeSettings;
-use rstp_server::plan::{resolve_models, PlanSettings, RstpPlanner};
-use rstp_server::safety_filter::SafetyFilterSettings;
-use rstp_server::wait::WaitSettings;
+use rstp_server::model::ddim::DdimConfig;
+use rstp_server::model::energy::LoadOptions;
+use rstp_server::pipeline::escape::EscapeSettings;
+use rstp_server::pipeline::plan::{resolve_models, PlanSettings, RstpPlanner};
+use rstp_server::pipeline::safety_filter::SafetyFilterSettings;
+use rstp_server::pipeline::wait::WaitSettings;
 use std::hint::black_box;
 use std::path::Path;
 

@@ -1,4 +1,4 @@
-//! Benchmark of the retiming (`rstp_server::retime`): one candidate of the planner's horizon (128
+//! Benchmark of the retiming (`rstp_server::pipeline::retime`): one candidate of the planner's horizon (128
 //! states, dt 0.1 s) that meets a moving box, given a new speed profile along its path by the
 //! dynamic programme over time x arc length x speed.
 //!
@@ -11,7 +11,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::{Obstacles, StaticWorld};
 use rstp_proto::map::StaticMap;
 use rstp_proto::{MovingBox, Pose, Vehicle};
-use rstp_server::retime::{retime, Limits, RetimeSettings};
+use rstp_server::pipeline::retime::{retime, Limits, RetimeSettings};
 use std::f64::consts::FRAC_PI_2;
 use std::hint::black_box;
 

@@ -1,4 +1,4 @@
-//! Benchmark of the safety filter (`rstp_server::safety_filter`): one batch of the paper's size,
+//! Benchmark of the safety filter (`rstp_server::pipeline::safety_filter`): one batch of the paper's size,
 //! N_filter = 8 candidates x L = 128 poses, on the lab scene CS_1 (static map + its moving box).
 //!
 //! `cargo bench -p rstp-server --bench safety_filter`. Timings: the whole `evaluate_batch`, the
@@ -18,12 +18,12 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::{Obstacles, StaticWorld};
 use rstp_proto::map::StaticMap;
 use rstp_proto::{Pose, Scene};
-use rstp_server::energy::Normalisation;
-use rstp_server::guidance::{ClearanceGuide, GuidanceSettings};
-use rstp_server::hybrid_astar::{HybridAStar, HybridAStarConfig};
-use rstp_server::planner::{time_parametrize, SpeedProfile};
-use rstp_server::repair::RepairSettings;
-use rstp_server::safety_filter::{evaluate_batch, tracking_check, SafetyFilterSettings, RSTP_TRACKING_MARGIN};
+use rstp_server::model::energy::Normalisation;
+use rstp_server::model::guidance::{ClearanceGuide, GuidanceSettings};
+use rstp_server::classical::hybrid_astar::{HybridAStar, HybridAStarConfig};
+use rstp_server::classical::planner::{time_parametrize, SpeedProfile};
+use rstp_server::pipeline::repair::RepairSettings;
+use rstp_server::pipeline::safety_filter::{evaluate_batch, tracking_check, SafetyFilterSettings, RSTP_TRACKING_MARGIN};
 use std::hint::black_box;
 use std::path::Path;
 
@@ -128,9 +128,9 @@ fn filter(c: &mut Criterion) {
                 black_box(obstacles.batch_min_clearance(&scene.vehicle, black_box(&flat), &times, settings.clearance_cap))
             })
         });
-        // The planner's clearance repair of the batch (before the filter, `rstp_server::repair`).
+        // The planner's clearance repair of the batch (before the filter, `rstp_server::pipeline::repair`).
         let repair = RepairSettings::default();
-        let repaired: Vec<Vec<Pose>> = batch.iter().map(|p| rstp_server::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair)).collect();
+        let repaired: Vec<Vec<Pose>> = batch.iter().map(|p| rstp_server::pipeline::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair)).collect();
         let after = evaluate_batch(&repaired, t0, &obstacles, &scene.vehicle, &settings);
         println!(
             "CS_1 {name}: after the repair {} candidates touch an obstacle; (clearance m) {:?}",
@@ -140,11 +140,11 @@ fn filter(c: &mut Criterion) {
         g.bench_function(format!("repair_8x128_cs1_{name}"), |b| {
             b.iter(|| {
                 for p in black_box(&batch) {
-                    black_box(rstp_server::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair));
+                    black_box(rstp_server::pipeline::repair::repair(p, t0, settings.dt, &obstacles, &scene.vehicle, &repair));
                 }
             })
         });
-        // One DDIM step's clearance guidance of the batch as an x0 prediction (`rstp_server::guidance`,
+        // One DDIM step's clearance guidance of the batch as an x0 prediction (`rstp_server::model::guidance`,
         // default settings; the sampler applies it at 7 of its 8 steps), normalised by the scene's
         // bounds.
         let bounds = &scene.bounds;

@@ -1,4 +1,4 @@
-//! Benchmark of the start splice (`rstp_server::splice`): on the real lab map, the car parked
+//! Benchmark of the start splice (`rstp_server::pipeline::splice`): on the real lab map, the car parked
 //! across the bottom corridor facing its wall, and a candidate of the planner's horizon (128
 //! states, dt 0.1 s) that turns on the spot and drives 2.25 m east along the corridor. Each join
 //! distance (1, 2, 3 m) gets a Hybrid A* manoeuvre from the start and a time law along the spliced
@@ -16,8 +16,8 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
-use rstp_server::retime::{Limits, RetimeSettings};
-use rstp_server::splice::{SpliceSettings, Splicer};
+use rstp_server::pipeline::retime::{Limits, RetimeSettings};
+use rstp_server::pipeline::splice::{SpliceSettings, Splicer};
 use std::f64::consts::PI;
 use std::hint::black_box;
 use std::path::Path;

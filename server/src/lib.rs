@@ -1,41 +1,20 @@
 //! # rstp-server — the planning side of rstp
 //!
-//! Each concept of the paper lives in one module named after it (see ARCHITECTURE.md):
-//! * [`reference_path`] — geometric guides with gear-shift points;
-//! * `reeds_shepp`, `hybrid_astar` — the reference planner and the paper's BLM baseline;
-//! * `mpc` — the data-generating MPC of eq. (mpc);
-//! * [`scene_check`] — `rstp-server scene check`.
+//! The folders follow the paper and the deployment (ARCHITECTURE.md maps the paper's sections
+//! and equations to modules):
+//! * [`model`] — the learned model: energy bundles, composition, DDIM, the sampler's guidance;
+//! * [`pipeline`] — one planning request: the stages around the sampler, the safety filter,
+//!   the fallbacks, the report and `plan --explain`;
+//! * [`classical`] — reference paths, Reeds–Shepp, Hybrid A*, the baselines, the planner interface;
+//! * [`mpc`] — the data-generating MPC of eq. (mpc);
+//! * [`data`] — demonstrations, start sets, scene checks;
+//! * [`eval`] — the paper's tables and the quality gate;
+//! * [`service`] — the MQTT planning service and the one-process demo.
 
+pub mod model;
+pub mod pipeline;
+pub mod classical;
 pub mod mpc;
-pub mod datagen;
-pub mod demo;
-pub mod navigable;
-pub mod npz;
-pub mod reference_path;
-pub mod reeds_shepp;
-pub mod hybrid_astar;
-pub mod planner;
-pub mod safety_filter;
-pub mod explain;
-pub mod smoothing;
-pub mod settle;
-pub mod kinematic_fit;
-pub mod retime;
-pub mod splice;
-pub mod escape;
-pub mod wait;
-pub mod repair;
-pub mod guidance;
-pub mod scene_check;
-pub mod test_sets;
-pub mod energy;
-pub mod compose;
-pub mod ddim;
-pub mod plan;
-pub mod serve;
-pub mod confirm;
-pub mod quality_gate;
-pub mod astar;
-pub mod mppi;
-pub mod ompl;
+pub mod data;
 pub mod eval;
+pub mod service;

@@ -21,9 +21,9 @@ enum Command {
     },
     /// The main job: embedded MQTT broker, planning service and the simulated car on it; runs the
     /// scene to the end, prints a summary and writes an SVG of the run.
-    Demo(rstp_server::demo::DemoArgs),
+    Demo(rstp_server::service::demo::DemoArgs),
     /// The planning service on MQTT: answers plan requests of any number of vehicles.
-    Serve(rstp_server::serve::ServeArgs),
+    Serve(rstp_server::service::serve::ServeArgs),
     /// Evaluate one planner over a start set: F.Rate, C.Rate, computation time, tracking error.
     Eval(rstp_server::eval::cli::EvalArgs),
     /// The paper's tables from evaluation runs.
@@ -58,7 +58,7 @@ enum Command {
     /// The models' quality gate on raw samples of the reference sampler (scripts/quality-gate.sh).
     Gate {
         #[command(subcommand)]
-        command: rstp_server::quality_gate::GateCommand,
+        command: rstp_server::eval::quality_gate::GateCommand,
     },
 }
 
@@ -71,7 +71,7 @@ struct PlanArgs {
     #[arg(long, allow_hyphen_values = true)]
     start: Option<String>,
     /// Folder of the bundles stm.manifest.json (+ dym.manifest.json), or stm/ and dym/ subfolders.
-    #[arg(long, default_value = rstp_server::plan::DEFAULT_MODELS_DIR)]
+    #[arg(long, default_value = rstp_server::pipeline::plan::DEFAULT_MODELS_DIR)]
     models: PathBuf,
     /// The base (StM) bundle: its manifest, ONNX file or folder (overrides --models).
     #[arg(long)]
@@ -99,23 +99,23 @@ struct PlanArgs {
     #[arg(long)]
     no_filter: bool,
     /// x0 anchoring ramp of the sampler, in states (0 = the paper's sampler: inpainting only).
-    #[arg(long, default_value_t = rstp_server::ddim::DEFAULT_ANCHOR)]
+    #[arg(long, default_value_t = rstp_server::model::ddim::DEFAULT_ANCHOR)]
     anchor: f64,
     /// Smoothing passes over each candidate before the filter (0 = the paper's pipeline).
-    #[arg(long, default_value_t = rstp_server::smoothing::DEFAULT_PASSES)]
+    #[arg(long, default_value_t = rstp_server::pipeline::smoothing::DEFAULT_PASSES)]
     smoothing: usize,
     /// Clearance-repair rounds over each candidate before the filter (0 = the paper's pipeline).
-    #[arg(long, default_value_t = rstp_server::repair::DEFAULT_ITERATIONS)]
+    #[arg(long, default_value_t = rstp_server::pipeline::repair::DEFAULT_ITERATIONS)]
     repair: usize,
     /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
-    #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_ROUNDS)]
+    #[arg(long, default_value_t = rstp_server::model::guidance::DEFAULT_ROUNDS)]
     guidance: usize,
     /// Slip-reduction rounds per DDIM step (0 = the paper's sampler; see `guidance::reduce_slip`).
-    #[arg(long, default_value_t = rstp_server::guidance::DEFAULT_SLIP_ROUNDS)]
+    #[arg(long, default_value_t = rstp_server::model::guidance::DEFAULT_SLIP_ROUNDS)]
     slip: usize,
     /// Goal-settling radius (m): the tail that stays this close to the goal becomes one creep onto
     /// it (0 = the paper's pipeline; see `settle`).
-    #[arg(long, default_value_t = rstp_server::settle::DEFAULT_RADIUS)]
+    #[arg(long, default_value_t = rstp_server::pipeline::settle::DEFAULT_RADIUS)]
     settle: f64,
     /// Kinematic fit of each candidate onto the car's bicycle model before the filter (off = the
     /// paper's pipeline; see `kinematic_fit`).
@@ -143,10 +143,10 @@ struct PlanArgs {
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     wait: String,
     /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
-    #[arg(long, default_value = rstp_server::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
+    #[arg(long, default_value = rstp_server::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     weights: String,
     /// N_retry: batches of 8 candidates drawn at most before the plan is empty (the car stops).
-    #[arg(long, default_value_t = rstp_server::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
+    #[arg(long, default_value_t = rstp_server::pipeline::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     batches: usize,
     /// Composition rule: shared (the paper), per-model or sum.
     #[arg(long, default_value = "shared")]
@@ -168,7 +168,7 @@ struct DatagenArgs {
     /// static: the MPC with gamma = 0 among the static obstacles; dynamic: with one random moving box;
     /// scene-box: with the scene file's own moving box (the paper's DyM1 / DyM2 data).
     #[arg(long, value_enum)]
-    mode: rstp_server::datagen::Mode,
+    mode: rstp_server::data::datagen::Mode,
     /// Number of demonstrations to keep.
     #[arg(long)]
     count: usize,
@@ -231,14 +231,14 @@ fn main() -> ExitCode {
 
 fn datagen(args: DatagenArgs) -> Result<ExitCode> {
     use anyhow::Context;
-    use rstp_server::datagen;
+    use rstp_server::data::datagen;
     if let Some(n) = args.threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("thread pool")?;
     }
     let scene = rstp_proto::Scene::load(&args.scene)?;
     let mut exclude = Vec::new();
     for f in &args.exclude {
-        exclude.extend(rstp_server::test_sets::load_poses(f)?);
+        exclude.extend(rstp_server::data::test_sets::load_poses(f)?);
     }
     let mut cfg = datagen::DatagenConfig::new(args.mode, args.count, args.seed);
     if args.map_clear {
@@ -291,7 +291,7 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
 
 fn plan(args: PlanArgs) -> Result<ExitCode> {
     use anyhow::{anyhow, Context};
-    use rstp_server::plan::{self as p, PlanReport, PlanSettings, RstpPlanner};
+    use rstp_server::pipeline::plan::{self as p, PlanReport, PlanSettings, RstpPlanner};
     let scene = rstp_proto::Scene::load(&args.scene)?;
     let start = match &args.start {
         Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
@@ -304,28 +304,28 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
         no_filter: args.no_filter,
         smoothing: args.smoothing,
-        repair: rstp_server::repair::RepairSettings::with_iterations(args.repair),
-        guidance: rstp_server::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
+        repair: rstp_server::pipeline::repair::RepairSettings::with_iterations(args.repair),
+        guidance: rstp_server::model::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
         settle: args.settle,
-        fit: rstp_server::kinematic_fit::FitSettings::switched(args.fit == "on"),
-        retime: rstp_server::retime::RetimeSettings::switched(args.retime == "on"),
-        splice: rstp_server::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::splice::SpliceSettings::switched(args.splice == "on") },
-        escape: rstp_server::escape::EscapeSettings::switched(args.escape == "on"),
-        wait: rstp_server::wait::WaitSettings::switched(args.wait == "on"),
-        ddim: rstp_server::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
+        fit: rstp_server::pipeline::kinematic_fit::FitSettings::switched(args.fit == "on"),
+        retime: rstp_server::pipeline::retime::RetimeSettings::switched(args.retime == "on"),
+        splice: rstp_server::pipeline::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::pipeline::splice::SpliceSettings::switched(args.splice == "on") },
+        escape: rstp_server::pipeline::escape::EscapeSettings::switched(args.escape == "on"),
+        wait: rstp_server::pipeline::wait::WaitSettings::switched(args.wait == "on"),
+        ddim: rstp_server::model::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
         batches: Some(args.batches),
         ..PlanSettings::default()
     };
     // Bad input is refused before the models are loaded.
     p::check_start(&scene, &start, settings.t0)?;
     let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;
-    let sessions = args.sessions.unwrap_or_else(rstp_server::energy::default_sessions);
-    let opts = rstp_server::energy::LoadOptions { intra_threads: args.threads, sessions, ..Default::default() };
+    let sessions = args.sessions.unwrap_or_else(rstp_server::model::energy::default_sessions);
+    let opts = rstp_server::model::energy::LoadOptions { intra_threads: args.threads, sessions, ..Default::default() };
     let mut planner = RstpPlanner::load(&paths, &opts, settings.ddim)?;
     let result = planner.plan(&scene, &start, &settings)?;
     let mut report = PlanReport::new(&planner, &scene, &start, &settings, &result);
     if args.explain {
-        report.explain = Some(rstp_server::explain::explain(&scene, &settings, &result)?);
+        report.explain = Some(rstp_server::pipeline::explain::explain(&scene, &settings, &result)?);
     }
     if let Some(svg) = &args.svg {
         if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -359,20 +359,20 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Gate { command } => {
-            println!("{}", rstp_server::quality_gate::run_cli(&command)?);
+            println!("{}", rstp_server::eval::quality_gate::run_cli(&command)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Datagen(args) => datagen(args),
         Command::Demo(args) => {
-            println!("{}", rstp_server::demo::demo_command(&args)?.trim_end());
+            println!("{}", rstp_server::service::demo::demo_command(&args)?.trim_end());
             Ok(ExitCode::SUCCESS)
         }
         Command::Serve(args) => {
-            rstp_server::serve::serve_command(&args)?;
+            rstp_server::service::serve::serve_command(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Testsets { scene, composed, n_all, n_comp, seed, out } => {
-            use rstp_server::test_sets;
+            use rstp_server::data::test_sets;
             let ss = rstp_proto::Scene::load(&scene)?;
             let cs = composed.iter().map(|p| rstp_proto::Scene::load(p)).collect::<Result<Vec<_>, _>>()?;
             std::fs::create_dir_all(&out)?;
@@ -386,7 +386,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Scene { command: SceneCommand::Check { files, json } } => {
             let mut failed = false;
             for f in &files {
-                match rstp_server::scene_check::check_scene(f) {
+                match rstp_server::data::scene_check::check_scene(f) {
                     Ok(report) => {
                         if json {
                             println!("{}", serde_json::to_string(&report)?);

@@ -17,8 +17,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use rstp_proto::{Pose, Scene};
-use rstp_server::energy::LoadOptions;
-use rstp_server::plan::{resolve_models, PlanResult, PlanSettings, RstpPlanner};
+use rstp_server::model::energy::LoadOptions;
+use rstp_server::pipeline::plan::{resolve_models, PlanResult, PlanSettings, RstpPlanner};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
@@ -32,7 +32,8 @@ fn fixture() -> PathBuf {
 
 /// The stage variants: every stage on, then each one off.
 fn variants() -> Vec<(&'static str, PlanSettings)> {
-        use rstp_server::{escape, guidance, kinematic_fit, repair, retime, splice, wait};
+    use rstp_server::model::guidance;
+    use rstp_server::pipeline::{escape, kinematic_fit, repair, retime, splice, wait};
     let all = PlanSettings::default();
     let with = |f: &dyn Fn(&mut PlanSettings)| {
         let mut s = all.clone();
@@ -118,7 +119,7 @@ fn plan_all() -> Vec<String> {
     let mut lines = Vec::new();
     for (scene_name, set, n) in cases {
         let scene = Scene::load(&root().join(format!("scenes/{scene_name}.toml"))).expect("scene");
-        let starts = rstp_server::test_sets::load_poses(&root().join(format!("data/test_sets/{set}.json"))).expect("start set");
+        let starts = rstp_server::data::test_sets::load_poses(&root().join(format!("data/test_sets/{set}.json"))).expect("start set");
         for (variant, s) in variants() {
             for (i, start) in spaced(&starts, n) {
                 let r = planner.plan(&scene, &start, &s).unwrap_or_else(|e| panic!("{scene_name} start {i} {variant}: {e}"));

@@ -158,7 +158,7 @@ fn plan_cli_stops_with_an_empty_trajectory_when_the_filter_rejects_everything() 
     assert_eq!(v["status"], "stop");
     assert_eq!(v["trajectory"], serde_json::json!([]));
     assert!(v["costs"].is_null());
-    let n = rstp_server::safety_filter::DEFAULT_N_RETRY;
+    let n = rstp_server::pipeline::safety_filter::DEFAULT_N_RETRY;
     assert_eq!(v["retries"], n - 1, "{n} batches drawn (N_retry = {n}): {} retries", n - 1);
     assert_eq!(v["batches"], n);
     let rej = v["rejections"].as_array().unwrap();
@@ -547,7 +547,7 @@ fn plan_cli_escapes_a_box_that_reaches_the_standing_car_and_stops_where_none_can
     // the start all the same.
     let cs1 = run("cs1", &[]);
     assert_eq!(cs1["status"], "stop");
-    let n = rstp_server::safety_filter::DEFAULT_N_RETRY;
+    let n = rstp_server::pipeline::safety_filter::DEFAULT_N_RETRY;
     assert_eq!((cs1["batches"].as_u64(), cs1["rejections"].as_array().map(Vec::len)), (Some(n as u64), Some(n)), "{cs1}");
     let why = cs1["escape_failure"].as_str().unwrap_or_default();
     assert!(why.contains("after 0.16 s") && why.contains("meets a wall or a box"), "{cs1}");
@@ -572,7 +572,7 @@ fn plan_cli_waits_at_a_start_where_a_box_crosses_the_way_and_stops_without_the_w
     assert_eq!(v["status"], "ok", "{}", v["rejections"]);
     assert!(v["escape"].is_null(), "{}", v["escape"]);
     let wait = &v["wait"];
-    let n = rstp_server::safety_filter::DEFAULT_N_RETRY as u64;
+    let n = rstp_server::pipeline::safety_filter::DEFAULT_N_RETRY as u64;
     assert_eq!((wait["wait_s"].as_f64(), wait["first_batch"].as_u64()), (Some(1.5), Some(n)), "{wait}");
     assert!(v["chosen"]["batch"].as_u64().is_some_and(|b| b >= n), "{}", v["chosen"]);
     let cs3 = rstp_proto::Scene::load(&scene("cs3")).unwrap();

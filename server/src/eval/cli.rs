@@ -4,7 +4,7 @@ use super::{
     build_planner, run, select_starts, summarize, summary_markdown, table_markdown, to_csv, write_file, EvalConfig, EvalError,
     PlannerName, Summary, Tracker,
 };
-use crate::plan::{resolve_models, Weights};
+use crate::pipeline::plan::{resolve_models, Weights};
 use std::path::PathBuf;
 
 /// Arguments of `rstp-server eval`.
@@ -47,7 +47,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1.0)]
     pub ompl_budget: f64,
     /// Model bundles folder for rstp / rstp-nsf (stm + dym).
-    #[arg(long, default_value = crate::plan::DEFAULT_MODELS_DIR)]
+    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_MODELS_DIR)]
     pub models: PathBuf,
     /// The base (StM) bundle (overrides --models).
     #[arg(long)]
@@ -62,30 +62,30 @@ pub struct EvalArgs {
     #[arg(long, default_value = "shared")]
     pub rule: String,
     /// W_BASE,W_OBS composition weights for rstp.
-    #[arg(long, default_value = crate::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
+    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
     pub weights: String,
     /// x0 anchoring ramp of the learned planners' sampler, in states (0 = the paper's sampler:
     /// inpainting only; see `ddim`).
-    #[arg(long, default_value_t = crate::ddim::DEFAULT_ANCHOR)]
+    #[arg(long, default_value_t = crate::model::ddim::DEFAULT_ANCHOR)]
     pub anchor: f64,
     /// Smoothing passes over each RSTP candidate before the filter (0 = the paper's pipeline; see
     /// `smoothing`).
-    #[arg(long, default_value_t = crate::smoothing::DEFAULT_PASSES)]
+    #[arg(long, default_value_t = crate::pipeline::smoothing::DEFAULT_PASSES)]
     pub smoothing: usize,
     /// Clearance-repair rounds over each RSTP candidate before the filter (0 = the paper's
     /// pipeline; see `repair`).
-    #[arg(long, default_value_t = crate::repair::DEFAULT_ITERATIONS)]
+    #[arg(long, default_value_t = crate::pipeline::repair::DEFAULT_ITERATIONS)]
     pub repair: usize,
     /// Clearance-guidance rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
     /// `guidance`).
-    #[arg(long, default_value_t = crate::guidance::DEFAULT_ROUNDS)]
+    #[arg(long, default_value_t = crate::model::guidance::DEFAULT_ROUNDS)]
     pub guidance: usize,
     /// Slip-reduction rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
     /// `guidance::reduce_slip`).
-    #[arg(long, default_value_t = crate::guidance::DEFAULT_SLIP_ROUNDS)]
+    #[arg(long, default_value_t = crate::model::guidance::DEFAULT_SLIP_ROUNDS)]
     pub slip: usize,
     /// Goal-settling radius of each RSTP candidate (m; 0 = the paper's pipeline; see `settle`).
-    #[arg(long, default_value_t = crate::settle::DEFAULT_RADIUS)]
+    #[arg(long, default_value_t = crate::pipeline::settle::DEFAULT_RADIUS)]
     pub settle: f64,
     /// Kinematic fit of each RSTP candidate before the filter (off = the paper's pipeline; see
     /// `kinematic_fit`).
@@ -111,7 +111,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     pub wait: String,
     /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
-    #[arg(long, default_value_t = crate::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
+    #[arg(long, default_value_t = crate::pipeline::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
     pub batches: usize,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
@@ -123,7 +123,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     let planner: PlannerName = args.planner.parse()?;
     let tracker: Tracker = args.tracker.parse()?;
     let scene = rstp_proto::Scene::load(&args.scene).map_err(|e| EvalError::Scene(e.to_string()))?;
-    let set = crate::test_sets::TestSet::load(&args.starts)
+    let set = crate::data::test_sets::TestSet::load(&args.starts)
         .map_err(|e| EvalError::Io { path: args.starts.display().to_string(), why: e.to_string() })?;
     let starts = select_starts(&set.poses, args.limit, args.seed);
     let mut cfg = EvalConfig::new(planner, tracker);
@@ -135,14 +135,14 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.plan.weights = args.weights.parse::<Weights>().map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e })?;
     cfg.plan.ddim.anchor = args.anchor;
     cfg.plan.smoothing = args.smoothing;
-    cfg.plan.repair = crate::repair::RepairSettings::with_iterations(args.repair);
-    cfg.plan.guidance = crate::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
+    cfg.plan.repair = crate::pipeline::repair::RepairSettings::with_iterations(args.repair);
+    cfg.plan.guidance = crate::model::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
     cfg.plan.settle = args.settle;
-    cfg.plan.fit = crate::kinematic_fit::FitSettings::switched(args.fit == "on");
-    cfg.plan.retime = crate::retime::RetimeSettings::switched(args.retime == "on");
-    cfg.plan.splice = crate::splice::SpliceSettings { bend: args.bend == "on", ..crate::splice::SpliceSettings::switched(args.splice == "on") };
-    cfg.plan.escape = crate::escape::EscapeSettings::switched(args.escape == "on");
-    cfg.plan.wait = crate::wait::WaitSettings::switched(args.wait == "on");
+    cfg.plan.fit = crate::pipeline::kinematic_fit::FitSettings::switched(args.fit == "on");
+    cfg.plan.retime = crate::pipeline::retime::RetimeSettings::switched(args.retime == "on");
+    cfg.plan.splice = crate::pipeline::splice::SpliceSettings { bend: args.bend == "on", ..crate::pipeline::splice::SpliceSettings::switched(args.splice == "on") };
+    cfg.plan.escape = crate::pipeline::escape::EscapeSettings::switched(args.escape == "on");
+    cfg.plan.wait = crate::pipeline::wait::WaitSettings::switched(args.wait == "on");
     cfg.plan.batches = Some(args.batches);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
@@ -224,7 +224,7 @@ pub fn table2(args: &Table2Args) -> Result<String, EvalError> {
 #[derive(Debug, Clone, clap::Args)]
 pub struct ModelArgs {
     /// Model bundles folder (stm + dym).
-    #[arg(long, default_value = crate::plan::DEFAULT_MODELS_DIR)]
+    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_MODELS_DIR)]
     pub models: PathBuf,
     /// The base (StM) bundle (overrides --models).
     #[arg(long)]
@@ -235,7 +235,7 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    fn paths(&self) -> Result<crate::plan::ModelPaths, EvalError> {
+    fn paths(&self) -> Result<crate::pipeline::plan::ModelPaths, EvalError> {
         resolve_models(&self.models, self.base.as_deref(), self.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })
     }
@@ -346,14 +346,14 @@ fn json_out<T: serde::Serialize>(path: &Option<PathBuf>, v: &T) -> Result<(), Ev
 fn table3_cli(a: &Table3Args) -> Result<String, EvalError> {
     use super::tables::{table3_markdown, table3_rows, Base};
     let paths = a.models.paths()?;
-    let set = crate::test_sets::TestSet::load(&a.starts).map_err(|e| EvalError::Io { path: a.starts.display().to_string(), why: e.to_string() })?;
+    let set = crate::data::test_sets::TestSet::load(&a.starts).map_err(|e| EvalError::Io { path: a.starts.display().to_string(), why: e.to_string() })?;
     let starts: Vec<rstp_proto::Pose> = select_starts(&set.poses, a.limit, a.seed).iter().map(|s| s.pose).collect();
-    let settings = crate::plan::PlanSettings {
+    let settings = crate::pipeline::plan::PlanSettings {
         seed: a.seed,
         rule: a.rule.parse().map_err(|e: String| EvalError::Planner { planner: "rstp".into(), why: e })?,
         ..Default::default()
     };
-    let opts = crate::energy::LoadOptions { intra_threads: 1, sessions: crate::energy::default_sessions(), ..Default::default() };
+    let opts = crate::model::energy::LoadOptions { intra_threads: 1, sessions: crate::model::energy::default_sessions(), ..Default::default() };
     let mut rows = Vec::new();
     let total = (a.scenes.len() * 2 * 4 * starts.len()) as u64;
     let bar = indicatif::ProgressBar::new(total);
@@ -465,8 +465,8 @@ fn figures_cli(a: &FiguresArgs) -> Result<String, EvalError> {
         Some(m) => {
             let composed = load_scene(&a.composed)?;
             let cstart = composed.start.unwrap_or(start);
-            let opts = crate::energy::LoadOptions { intra_threads: 1, sessions: crate::energy::default_sessions(), ..Default::default() };
-            let svg = yaw_rate_figure(&composed, &cstart, m, &crate::plan::PlanSettings::default(), &opts)?;
+            let opts = crate::model::energy::LoadOptions { intra_threads: 1, sessions: crate::model::energy::default_sessions(), ..Default::default() };
+            let svg = yaw_rate_figure(&composed, &cstart, m, &crate::pipeline::plan::PlanSettings::default(), &opts)?;
             let p = a.out.join(format!("yaw_rate_{}.svg", composed.name));
             write_file(&p, &svg)?;
             notes.push(format!("{}: shared / per_model / sum", p.display()));

@@ -8,7 +8,7 @@
 //! motion that reaches it.
 
 use crate::mpc::{drive, CollisionWith, DemoFailure, MpcSettings};
-use crate::reference_path::{Gear, PathPoint, ReferencePath};
+use crate::classical::reference_path::{Gear, PathPoint, ReferencePath};
 use rstp_proto::geometry::StaticWorld;
 use rstp_proto::{Scene, State, Trajectory};
 use serde::Serialize;

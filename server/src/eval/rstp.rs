@@ -6,9 +6,9 @@
 //! by the query's `t0` (the obstacles are predicted from `t0`). The Diffuser is the plain
 //! (non-energy) model alone: no obstacle term (it does not see the moving boxes), no filter.
 
-use crate::energy::LoadOptions;
-use crate::plan::{ModelPaths, PlanSettings, PlanStatus, RstpPlanner};
-use crate::planner::{PlanOutcome, PlanQuery, Planner};
+use crate::model::energy::LoadOptions;
+use crate::pipeline::plan::{ModelPaths, PlanSettings, PlanStatus, RstpPlanner};
+use crate::classical::planner::{PlanOutcome, PlanQuery, Planner};
 use rstp_proto::{Scene, Trajectory};
 use serde_json::json;
 use std::sync::Mutex;
@@ -48,7 +48,7 @@ impl RstpAdapter {
         opts: &LoadOptions,
         mut settings: PlanSettings,
         variant: Variant,
-    ) -> Result<Self, crate::plan::PlanError> {
+    ) -> Result<Self, crate::pipeline::plan::PlanError> {
         let mut scene = scene.clone();
         match variant {
             Variant::Rstp => settings.no_filter = false,

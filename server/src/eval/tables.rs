@@ -15,9 +15,9 @@
 //! * [`yaw_rate_figure`], [`histogram_figure`], [`trajectories_figure`]: SVG figures.
 
 use super::{build_planner, plan_min_clearance, rstp, EvalConfig, EvalError, PlannerName, Stats, Tracker};
-use crate::energy::LoadOptions;
-use crate::plan::{ModelPaths, PlanSettings, Weights};
-use crate::planner::{PlanQuery, Planner};
+use crate::model::energy::LoadOptions;
+use crate::pipeline::plan::{ModelPaths, PlanSettings, Weights};
+use crate::classical::planner::{PlanQuery, Planner};
 use rstp_onboard::track::{run_tracking, TrackOptions};
 use rstp_onboard::NoiseConfig;
 use rstp_proto::geometry::Obstacles;
@@ -398,7 +398,7 @@ pub fn histogram(title: &str, xlabel: &str, samples: &[(String, Vec<f64>)], bins
 
 /// Yaw-rate profiles of RSTP under each composition rule from one start.
 pub fn yaw_rate_figure(scene: &Scene, start: &Pose, models: &ModelPaths, settings: &PlanSettings, opts: &LoadOptions) -> Result<String, EvalError> {
-    use crate::compose::Rule;
+    use crate::model::compose::Rule;
     let mut series = Vec::new();
     for (rule, label) in [(Rule::Shared, "shared (RSTP)"), (Rule::PerModel, "per_model (potential-based)"), (Rule::Sum, "sum (naive)")] {
         let s = PlanSettings { rule, no_filter: true, ..settings.clone() };

@@ -9,7 +9,7 @@
 
 use super::reference::ArcPath;
 use super::{Mpc, MpcError, MpcProblem, MpcSettings, ObstaclePrediction};
-use crate::reference_path::{Gear, ReferencePath};
+use crate::classical::reference_path::{Gear, ReferencePath};
 use rstp_proto::geometry::{Obstacles, StaticWorld};
 use rstp_proto::kinematics::step;
 use rstp_proto::pose::wrap_angle;

@@ -10,7 +10,7 @@
 
 use super::tests::{forward_then_reverse, straight_arc};
 use super::*;
-use crate::reference_path::PathPoint;
+use crate::classical::reference_path::PathPoint;
 use rstp_proto::MovingBox;
 use std::path::PathBuf;
 

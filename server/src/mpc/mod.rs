@@ -40,7 +40,7 @@
 //!
 //! ## Closed loop
 //!
-//! [`run_closed_loop`] drives a [`ReferencePath`](crate::reference_path::ReferencePath) gear
+//! [`run_closed_loop`] drives a [`ReferencePath`](crate::classical::reference_path::ReferencePath) gear
 //! segment by gear segment with the authors' speed schedule and reports a [`Demonstration`] or a
 //! [`DemoFailure`].
 
@@ -61,7 +61,7 @@ pub use closed_loop::{
 pub use reference::{ArcPath, ArcPathError};
 pub use settings::{CollisionCheck, MpcSettings, SolverSettings};
 
-use crate::reference_path::PathPoint;
+use crate::classical::reference_path::PathPoint;
 use ocp::{Ocp, Weights};
 use optimization_engine::alm::{AlmCache, AlmOptimizer, AlmProblem, NO_MAPPING};
 use optimization_engine::constraints::{BallInf, Rectangle};

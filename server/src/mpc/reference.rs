@@ -7,7 +7,7 @@
 //! with `b = stop_decel`, and `s_k` saturates at `L`, so the reference comes to rest exactly at the
 //! end point. `scripts/mpc_reference/mpc_ipopt.py` implements the same rules.
 
-use crate::reference_path::PathPoint;
+use crate::classical::reference_path::PathPoint;
 use rstp_proto::pose::wrap_angle;
 use rstp_proto::Pose;
 
@@ -156,7 +156,7 @@ impl ArcPath {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reference_path::Gear;
+    use crate::classical::reference_path::Gear;
 
     fn line(n: usize, step: f64) -> Vec<PathPoint> {
         (0..n)

@@ -1,7 +1,7 @@
 //! Closed-loop and solver tests of the MPC.
 
 use super::*;
-use crate::reference_path::{Gear, ReferencePath};
+use crate::classical::reference_path::{Gear, ReferencePath};
 use rstp_proto::geometry::StaticWorld;
 use rstp_proto::map::StaticMap;
 use rstp_proto::scene::Bounds;

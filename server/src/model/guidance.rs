@@ -1,0 +1,403 @@
+//! Guidance of the sampler's x0 prediction at the DDIM steps (ours, not in the paper): a slip
+//! reduction ([`reduce_slip`]) that pulls the sample towards motion a car can make, then the
+//! clearance repair, so that the remaining steps denoise a route that already keeps off the map
+//! and the moving boxes.
+//!
+//! **Slip reduction (session 17).** At the starts where RSTP failed, the samples often slide: the
+//! positions drift across a corridor while the headings point along it, which the bicycle model
+//! cannot do and the tracking check rightly vetoes (`models/training/README.md`, session 17). At
+//! every step but the last, before the clearance push, [`reduce_slip`] moves each inner state of
+//! x0 a share of the way towards zero sideways displacement (positions along the edges' normals,
+//! headings towards the edges' lines of motion, forward or reverse; start and goal fixed). The
+//! model then denoises a sample that moves along its headings.
+//!
+//! Measured with the shipped models, N_retry 5, seed 0 (`rstp-server eval --planner rstp --tracker
+//! pure-pursuit --slip 4` against `--slip 0`, session 17):
+//!
+//! | | `--slip 0` (default) | `--slip 4` |
+//! |---|---|---|
+//! | SS, all 1045 D_A starts: failures | 34 | **26** |
+//! | SS, the 34 starts that fail without it, seed 0 / seed 1 | 34 / 31 | 20 / 21 (without the short-edge weight) |
+//! | SS, tracked plans that reach the goal, on the 1007 starts both plan | 821 | 791 |
+//! | CS_1 / CS_2, 79 D_C starts: failures | 27 / 19 | 29 / 20 |
+//!
+//! No tracked collision in any of them. So it saves a quarter of SS's hardest starts (most of
+//! them the car parked across the bottom corridor) but does not help the composed scenes, where
+//! the box, not the slip, is the obstacle, and its plans end on the goal less exactly in open
+//! loop (70 starts reach it no more, 40 newly do; the closed loop replans). It stays off by
+//! default until a closed-loop check says the trade is worth it. Variants that did worse: full
+//! heading turns on every edge, however short (SS 26 failures, but 643 of 1019 tracked plans
+//! reach the goal instead of 825 of 1011: the jitter of a standing sample became heading jitter),
+//! hence the weight on short edges; the slip reduction on the first four steps only (37 failures).
+//!
+//! [`crate::pipeline::repair`] pushes the finished candidates' states out of the obstacles' reach. It cannot
+//! change a candidate's route: a sample that drives through the moving box, or squeezes between
+//! the box and a wall, is pushed a few centimetres and still collides (session 9: 16 of 18 batch
+//! rejections on CS_2's first 20 D_C starts). Early in the sampling, though, the x0 prediction is
+//! a blurred route, and the model re-draws the details at every later step. Guidance applies the
+//! same elastic-band push ([`crate::pipeline::repair::repair`], contact normals of the map's convex pieces
+//! and of each box where it is at the state's time) to that x0, between the model's prediction and
+//! the DDIM update, at every step but the last:
+//!
+//! `x0 = c1 x - c2 eps` (clamped, anchored) -> **push x0's positions** -> `eps' = (x - c3 x0) c4`,
+//! `x = c5 x0 + c6 eps'`.
+//!
+//! so the update stays the DDIM update of the pushed x0 (the eps it implies is recomputed from it,
+//! as for the clamp), the model then sees a noisy version of a route that keeps clear and refines
+//! it. The push does not touch the headings (the slip reduction does) nor the inpainted start and
+//! goal (as in the repair), and the result is clamped to the normalised bounds again. The last step's x0 is the sample itself; the
+//! planner repairs and filters that as before, so nothing is taken on trust.
+//!
+//! It is a form of guidance by an energy outside the models (the clearance penalty), like the cost
+//! guidance of the diffusion planners the paper compares with, applied as a projection of x0 rather
+//! than as a gradient on x_t; the composition of the learned terms is unchanged.
+//!
+//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --guidance N`, the default
+//! models and pipeline otherwise, D_C with the start margin; F.Rate, every failure a "stop", no
+//! tracked collision; `--guidance 0` -> 4 rounds per step, paired: the same seed draws the same
+//! noise): CS_1 48.1 -> **45.6 %** (seed 0), 57.0 -> 54.4 % (seed 1); CS_2 45.6 -> **41.8 %**
+//! (seed 0), 48.1 -> 40.5 % (seed 1); SS, 200 D_A starts: 10.5 -> 10.5 %. Computation time per
+//! plan: CS_2 0.86 -> 0.87 s mean (fewer retries pay for the pushes); one step's push of a batch of
+//! 8 x 128 costs 2.5-3.0 ms on one core (`cargo bench -p rstp-server --bench safety_filter --
+//! guidance`), about 20 ms per batch over its 7 steps. Wider settings (margin
+//! 0.2 m, pushes up to 0.2 m, 10 rounds) give the same on CS_2 (40.5-41.8 %) and 12.0 % on SS.
+//! Tried with it and dropped: retiming a rejected batch's paths (waiting at the start, or driving
+//! up to twice as fast where the yaw bound allows) so that the box passes first: CS_2 -1 to -2.5
+//! points, at nearly twice the computation time (every retimed candidate the tracking check vetoes
+//! costs a simulated run).
+
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::{Pose, Vehicle};
+
+use crate::model::ddim::row_poses;
+use crate::model::energy::Normalisation;
+use crate::pipeline::repair::{repair, RepairSettings};
+
+/// Default rounds of the push per DDIM step.
+pub const DEFAULT_ROUNDS: usize = 4;
+
+/// Default rounds of the slip reduction per DDIM step ([`reduce_slip`]): off (see the module docs
+/// for why); `--slip 4` is the setting measured there.
+pub const DEFAULT_SLIP_ROUNDS: usize = 0;
+
+/// Settings of the guidance. [`GuidanceSettings::default`] is the planner's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GuidanceSettings {
+    /// The push of each step: [`RepairSettings`] (its `iterations` are the rounds per step; 0 = off).
+    pub push: RepairSettings,
+    /// The slip reduction of each step, before the push ([`reduce_slip`]; `rounds = 0`: off).
+    pub slip: SlipSettings,
+}
+
+impl Default for GuidanceSettings {
+    fn default() -> Self {
+        Self::with_rounds(DEFAULT_ROUNDS)
+    }
+}
+
+impl GuidanceSettings {
+    /// `rounds` rounds of the push per step (0: off), with a wider margin and a larger step than
+    /// the final repair: the blurred early x0 needs to be moved further, and later steps drift
+    /// back a little. The slip reduction at its default.
+    pub fn with_rounds(rounds: usize) -> Self {
+        Self {
+            push: RepairSettings { iterations: rounds, margin: 0.10, step: 0.5, max_step: 0.10, spread: 16 },
+            slip: SlipSettings::with_rounds(DEFAULT_SLIP_ROUNDS),
+        }
+    }
+    /// [`Self::with_rounds`] with `slip_rounds` rounds of the slip reduction (0: off).
+    pub fn with_slip(self, slip_rounds: usize) -> Self {
+        Self { slip: SlipSettings::with_rounds(slip_rounds), ..self }
+    }
+    pub fn enabled(&self) -> bool {
+        self.push.iterations > 0 || self.slip.rounds > 0
+    }
+}
+
+/// Edge length (m) at which [`reduce_slip`] turns a heading with half weight (`d^2 / (d^2 + this^2)`):
+/// 1 cm per 0.1 s state is 0.1 m/s.
+pub const SLIP_HEADING_LENGTH: f64 = 0.01;
+
+/// Settings of [`reduce_slip`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlipSettings {
+    /// Rounds per DDIM step (0: off).
+    pub rounds: usize,
+    /// Share of an edge's sideways displacement removed per round, half from each end (the start
+    /// and the goal stay). Default 0.5.
+    pub position_rate: f64,
+    /// Share of the angle between an edge's mean heading and its line of motion turned per round,
+    /// half at each end. Default 0.3.
+    pub heading_rate: f64,
+}
+
+impl SlipSettings {
+    /// `rounds` rounds (0: off) at the default rates.
+    pub fn with_rounds(rounds: usize) -> Self {
+        Self { rounds, position_rate: 0.5, heading_rate: 0.3 }
+    }
+}
+
+/// The sideways displacement (m) of the edge from `a` to `b`: its component along the left normal
+/// of the edge's mean heading. A car cannot slide, so a drivable edge has none (to first order).
+pub fn edge_slip(a: &Pose, b: &Pose) -> f64 {
+    edge_motion(a, b).slip
+}
+
+/// An edge's displacement in the frame of its mean heading.
+struct EdgeMotion {
+    /// cos and sin of the mean heading.
+    c: f64,
+    s: f64,
+    /// Component along the left normal (the slip) and along the heading (m).
+    slip: f64,
+    along: f64,
+    /// Squared length of the edge (m^2).
+    d2: f64,
+}
+
+fn edge_motion(a: &Pose, b: &Pose) -> EdgeMotion {
+    let ph = (a.yaw.sin() + b.yaw.sin()).atan2(a.yaw.cos() + b.yaw.cos());
+    let (c, s) = (ph.cos(), ph.sin());
+    let (ex, ey) = (b.x - a.x, b.y - a.y);
+    EdgeMotion { c, s, slip: -s * ex + c * ey, along: c * ex + s * ey, d2: ex * ex + ey * ey }
+}
+
+/// Reduces the sideways slip of a pose sequence (ours): `settings.rounds` rounds, each computing
+/// every edge's slip and line of motion from the same poses, then moving each inner pose by
+///
+/// * `position_rate` times half the slip of each of its two edges along those edges' normals,
+///   towards a displacement along the heading, and
+/// * `heading_rate` times half of each edge's angle between its mean heading and its line of
+///   motion (forward, or backward for a reversing edge), towards that line, weighted by
+///   `d^2 / (d^2 + SLIP_HEADING_LENGTH^2)` for an edge of length `d`.
+///
+/// The first and the last pose (the inpainted start and goal) stay. A sample whose positions drift
+/// sideways while its headings point elsewhere (the car "slides" across a corridor) is pulled
+/// towards a motion the bicycle model can make; an edge that already moves along its heading is
+/// left alone.
+pub fn reduce_slip(p: &mut [Pose], settings: &SlipSettings) {
+    let n = p.len();
+    if n < 3 {
+        return;
+    }
+    let (eta_p, eta_h) = (settings.position_rate, settings.heading_rate);
+    let mut dx = vec![0.0; n];
+    let mut dy = vec![0.0; n];
+    let mut dh = vec![0.0; n];
+    for _ in 0..settings.rounds {
+        dx.iter_mut().chain(dy.iter_mut()).chain(dh.iter_mut()).for_each(|v| *v = 0.0);
+        for j in 0..n - 1 {
+            let EdgeMotion { c, s, slip, along, d2 } = edge_motion(&p[j], &p[j + 1]);
+            // Half the slip off each end: b moves back along the normal, a forward.
+            dx[j + 1] += 0.5 * slip * s;
+            dy[j + 1] -= 0.5 * slip * c;
+            dx[j] -= 0.5 * slip * s;
+            dy[j] += 0.5 * slip * c;
+            // The angle from the heading to the line of motion (for a reversing edge, to the
+            // line behind the car), weighted down on short edges: standing or crawling, the line
+            // of motion is the samples' jitter, not a direction.
+            let weight = d2 / (d2 + SLIP_HEADING_LENGTH * SLIP_HEADING_LENGTH);
+            let sign = if along >= 0.0 { 1.0 } else { -1.0 };
+            let turn = weight * (slip * sign).atan2(along.abs());
+            dh[j] += 0.5 * turn;
+            dh[j + 1] += 0.5 * turn;
+        }
+        for j in 1..n - 1 {
+            p[j].x += eta_p * dx[j];
+            p[j].y += eta_p * dy[j];
+            p[j].yaw = rstp_proto::pose::wrap_angle(p[j].yaw + eta_h * dh[j]);
+        }
+    }
+}
+
+/// The guidance of one request: where the obstacles are and how the states are timed.
+#[derive(Clone, Copy)]
+pub struct ClearanceGuide<'a> {
+    pub obstacles: &'a Obstacles<'a>,
+    pub vehicle: &'a Vehicle,
+    pub norm: &'a Normalisation,
+    /// Scene time of state 0 (s) and the states' spacing (s).
+    pub t0: f64,
+    pub dt: f64,
+    pub settings: GuidanceSettings,
+}
+
+impl ClearanceGuide<'_> {
+    /// Pushes the positions of `x0` ([B, 4, L] normalised, rows x, y, cos, sin) at DDIM step
+    /// `step` of `steps`; the last step and disabled settings leave `x0` as it is.
+    pub fn apply(&self, step: usize, steps: usize, x0: &mut [f32], l: usize) {
+        if !self.settings.enabled() || step + 1 >= steps || l < 3 {
+            return;
+        }
+        let row = 4 * l;
+        for cand in x0.chunks_exact_mut(row) {
+            let orig = row_poses(cand, l, self.norm);
+            let mut poses = orig.clone();
+            reduce_slip(&mut poses, &self.settings.slip);
+            let pushed = if self.settings.push.iterations > 0 {
+                repair(&poses, self.t0, self.dt, self.obstacles, self.vehicle, &self.settings.push)
+            } else {
+                poses
+            };
+            for (j, (p, q)) in orig.iter().zip(&pushed).enumerate() {
+                if p.x != q.x || p.y != q.y {
+                    let (xn, yn) = self.norm.normalise(q.x, q.y);
+                    cand[j] = (xn as f32).clamp(-1.0, 1.0);
+                    cand[l + j] = (yn as f32).clamp(-1.0, 1.0);
+                }
+                if p.yaw != q.yaw {
+                    cand[2 * l + j] = q.yaw.cos() as f32;
+                    cand[3 * l + j] = q.yaw.sin() as f32;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::geometry::StaticWorld;
+    use std::f64::consts::FRAC_PI_2;
+    use rstp_proto::map::StaticMap;
+    use rstp_proto::MovingBox;
+
+    const L: usize = 41;
+
+    fn norm() -> Normalisation {
+        Normalisation { x: [-2.0, 2.0], y: [-2.0, 2.0] }
+    }
+
+    /// x0 of one candidate: the car along y = 0 heading +x from x = -1 to 1 (normalised).
+    fn straight_x0() -> Vec<f32> {
+        let n = norm();
+        let mut x0 = vec![0.0f32; 4 * L];
+        for j in 0..L {
+            let (xn, yn) = n.normalise(-1.0 + 0.05 * j as f64, 0.0);
+            x0[j] = xn as f32;
+            x0[L + j] = yn as f32;
+            x0[2 * L + j] = 1.0;
+        }
+        x0
+    }
+
+    fn slip_energy(p: &[Pose]) -> f64 {
+        p.windows(2).map(|w| edge_slip(&w[0], &w[1]).powi(2)).sum()
+    }
+
+    #[test]
+    fn slip_reduction_leaves_drivable_motion_alone() {
+        // A forward arc of radius 1 m with tangent headings, and a straight reverse: no slip.
+        let arc: Vec<Pose> = (0..30)
+            .map(|j| {
+                let a = 0.05 * j as f64;
+                Pose::new(a.sin(), 1.0 - a.cos(), a)
+            })
+            .collect();
+        let reverse: Vec<Pose> = (0..30).map(|j| Pose::new(-0.04 * j as f64, 0.0, 0.0)).collect();
+        for path in [arc, reverse] {
+            assert!(slip_energy(&path) < 1e-20);
+            let mut p = path.clone();
+            reduce_slip(&mut p, &SlipSettings::with_rounds(8));
+            for (a, b) in p.iter().zip(&path) {
+                assert!((a.x - b.x).abs() < 1e-12 && (a.y - b.y).abs() < 1e-12 && (a.yaw - b.yaw).abs() < 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn a_sliding_sample_is_pulled_towards_a_motion_the_car_can_make() {
+        // Facing south (-pi/2) while the positions drift 2 cm east per state: pure slip to the
+        // car's left; then 20 states of driving south.
+        let mut path: Vec<Pose> = (0..20).map(|j| Pose::new(0.02 * j as f64, 0.0, -FRAC_PI_2)).collect();
+        path.extend((1..=20).map(|j| Pose::new(0.38, -0.03 * j as f64, -FRAC_PI_2)));
+        let (first, last) = (path[0], *path.last().unwrap());
+        let e0 = slip_energy(&path);
+        let mut energies = vec![e0];
+        for rounds in [1, 2, 4, 8] {
+            let mut p = path.clone();
+            reduce_slip(&mut p, &SlipSettings::with_rounds(rounds));
+            assert_eq!((p[0], *p.last().unwrap()), (first, last), "start and goal stay");
+            energies.push(slip_energy(&p));
+            // The sliding part's headings turn left (towards east, where it moves), never right.
+            assert!(p[1..19].iter().all(|q| q.yaw > -FRAC_PI_2 && q.yaw < FRAC_PI_2), "{rounds}: {:?}", &p[1..19]);
+        }
+        assert!(energies.windows(2).all(|w| w[1] < w[0]), "{energies:?}");
+        assert!(energies[4] < 0.25 * e0, "{energies:?}");
+        // A reversing edge that drifts to the car's left: the heading turns right, so that the
+        // motion lies behind the car.
+        let mut back: Vec<Pose> = (0..10).map(|j| Pose::new(-0.05 * j as f64, 0.01 * j as f64, 0.0)).collect();
+        reduce_slip(&mut back, &SlipSettings::with_rounds(4));
+        assert!(back[1..9].iter().all(|q| q.yaw < 0.0 && q.yaw > -0.2), "{back:?}");
+        // Off: nothing moves.
+        let mut same = path.clone();
+        reduce_slip(&mut same, &SlipSettings::with_rounds(0));
+        assert_eq!(same, path);
+    }
+
+    #[test]
+    fn slip_guidance_turns_x0_headings_except_at_the_last_step() {
+        // x0 slides along +x while facing +y; no obstacles, the clearance push off.
+        let v = Vehicle::f1tenth();
+        let world = StaticWorld::new(&StaticMap::default()).unwrap();
+        let obs = Obstacles::new(&world, &[]);
+        let n = norm();
+        let mut before = straight_x0();
+        for j in 0..L {
+            before[2 * L + j] = 0.0;
+            before[3 * L + j] = 1.0;
+        }
+        let settings = GuidanceSettings::with_rounds(0).with_slip(4);
+        assert!(settings.enabled() && !GuidanceSettings::with_rounds(0).enabled());
+        let guide = ClearanceGuide { obstacles: &obs, vehicle: &v, norm: &n, t0: 0.0, dt: 0.1, settings };
+        let slip = |x: &[f32]| slip_energy(&row_poses(x, L, &n));
+        let mut x0 = before.clone();
+        guide.apply(0, 8, &mut x0, L);
+        assert!(slip(&x0) < 0.5 * slip(&before), "{} -> {}", slip(&before), slip(&x0));
+        // Headings turned towards +x (cos up), unit length kept; start and goal as they were.
+        assert!((1..L - 1).all(|j| x0[2 * L + j] > 0.0 && (x0[2 * L + j].hypot(x0[3 * L + j]) - 1.0).abs() < 1e-5));
+        for c in 0..4 {
+            assert_eq!((x0[c * L], x0[c * L + L - 1]), (before[c * L], before[c * L + L - 1]));
+        }
+        let mut last = before.clone();
+        guide.apply(7, 8, &mut last, L);
+        assert_eq!(last, before);
+    }
+
+    #[test]
+    fn x0_is_pushed_off_a_box_crossing_its_path_except_at_the_last_step() {
+        let v = Vehicle::f1tenth();
+        let world = StaticWorld::new(&StaticMap::default()).unwrap();
+        // A box parked just above the route's middle, overlapping the car's side by 2 cm.
+        let b = MovingBox { length: 0.4, width: 0.3, x: 0.0, y: v.width / 2.0 + 0.15 - 0.02, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 10.0 };
+        let boxes = [b];
+        let obs = Obstacles::new(&world, &boxes);
+        let n = norm();
+        let guide = ClearanceGuide { obstacles: &obs, vehicle: &v, norm: &n, t0: 0.0, dt: 0.1, settings: GuidanceSettings::default() };
+        let before = straight_x0();
+        let mut x0 = before.clone();
+        guide.apply(0, 8, &mut x0, L);
+        let pose = |x: &[f32], j: usize| {
+            let (px, py) = n.denormalise(f64::from(x[j]), f64::from(x[L + j]));
+            Pose::new(px, py, 0.0)
+        };
+        let clear = |x: &[f32]| (0..L).map(|j| obs.clearance(&v, &pose(x, j), 0.0, 1.0)).fold(f64::INFINITY, f64::min);
+        assert_eq!(clear(&before), 0.0);
+        assert!(clear(&x0) > 0.0, "{}", clear(&x0));
+        // Away from the box (down), ends and headings untouched.
+        assert!((0..L).all(|j| x0[L + j] <= before[L + j]));
+        assert!(x0[L + 20] < before[L + 20]);
+        assert_eq!((x0[0], x0[L - 1], x0[L], x0[2 * L - 1]), (before[0], before[L - 1], before[L], before[2 * L - 1]));
+        assert_eq!(x0[2 * L..], before[2 * L..]);
+        // The last step's x0 is the sample: left to the planner's repair and filter.
+        let mut last = before.clone();
+        guide.apply(7, 8, &mut last, L);
+        assert_eq!(last, before);
+        // Off: unchanged.
+        let off = ClearanceGuide { settings: GuidanceSettings::with_rounds(0), ..guide };
+        let mut same = before.clone();
+        off.apply(0, 8, &mut same, L);
+        assert_eq!(same, before);
+    }
+}

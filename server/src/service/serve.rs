@@ -1,0 +1,598 @@
+//! `rstp-server serve`: the planning service on MQTT (protocol: `rstp_proto::wire`, docs/protocol.md).
+//!
+//! One MQTT v5 client (rumqttc, `tcp_nodelay`) subscribes to `rstp/v1/+/request` (through
+//! `$share/{group}/…` when a share group is given, so several instances split the requests) and
+//! publishes plans on `rstp/v1/{vehicle}/plan` (QoS 1). The event-loop task only parses and
+//! checks messages; planning runs on dedicated worker threads ([`queue::Queue`]), each with its
+//! own planner. Per vehicle only the newest request waits (older ones are superseded), a vehicle
+//! is planned at most `replan_hz` times a second, and a request older than the deadline when a
+//! worker takes it is dropped. A request that offers the car's tracked trajectory goes to the
+//! confirmer thread instead (`crate::service::confirm`, docs/protocol.md "Confirmation"): it is confirmed
+//! or stopped within about a millisecond, not behind a plan in progress, and queued for planning
+//! only when the trajectory fails its check.
+//!
+//! Bad requests never stop the service: malformed JSON, an unknown version, non-finite or
+//! out-of-range numbers, a vehicle not in the allow-list, another scene, a stale stamp, a start
+//! outside the map or in collision are logged (`request rejected`, with the vehicle and the
+//! reason) and get **no plan**; the car's plan deadline stops it. A request that is fine but has
+//! no acceptable trajectory gets a `stop` plan with the reason.
+
+pub mod broker;
+pub mod queue;
+pub mod worker;
+
+use crate::pipeline::plan::{ModelPaths, HOW_TO_MAKE_MODELS};
+use queue::Queue;
+use rstp_proto::wire::{self, BrokerUrl, Channel, PlanRequest, WireError};
+use rstp_proto::Scene;
+use rumqttc::v5::mqttbytes::v5::Packet;
+use rumqttc::v5::mqttbytes::QoS;
+use rumqttc::v5::{AsyncClient, Event, MqttOptions};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tracing::{debug, info, warn};
+
+/// Which planner answers the requests.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlannerChoice {
+    /// The paper's planner (StM + DyM, DDIM, safety filter) from these bundles.
+    Rstp(ModelPaths),
+    /// Hybrid A* on the static map (ignores moving obstacles): for comparisons and fast tests.
+    HybridAStar,
+}
+
+impl PlannerChoice {
+    pub fn name(&self) -> &'static str {
+        match self {
+            PlannerChoice::Rstp(_) => "rstp",
+            PlannerChoice::HybridAStar => "hybrid_astar",
+        }
+    }
+}
+
+/// The connection to the broker.
+#[derive(Debug, Clone)]
+pub struct BrokerOptions {
+    pub url: BrokerUrl,
+    pub client_id: String,
+    pub username: Option<String>,
+    pub password: Option<String>,
+    /// CA certificate (PEM) for `mqtts://` (needs the `tls` feature).
+    pub tls_ca: Option<PathBuf>,
+    pub keep_alive_s: u64,
+}
+
+impl BrokerOptions {
+    pub fn new(url: BrokerUrl, client_id: String) -> Self {
+        Self { url, client_id, username: None, password: None, tls_ca: None, keep_alive_s: 5 }
+    }
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("{0}")]
+    Config(String),
+    #[error(transparent)]
+    Wire(#[from] WireError),
+    #[error("planner: {0}")]
+    Planner(String),
+    #[error("TLS (mqtts:// or --tls-ca) needs rstp-server built with `--features tls`")]
+    NoTls,
+    #[error("TLS: {0}")]
+    Tls(String),
+    #[error("MQTT client: {0}")]
+    Client(String),
+}
+
+/// Default planning budget of a request, from its stamp (ms): the car's automatic lead is at
+/// most 2 s (`rstp_onboard::plan_lead`) and it refuses a plan that arrives more than its 0.5 s
+/// plan deadline after the plan's start, so a later answer is never driven; meanwhile the car's
+/// newer requests wait behind it.
+pub const DEFAULT_BUDGET_MS: f64 = 2500.0;
+
+/// Settings of the service.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub broker: BrokerOptions,
+    pub scene: Scene,
+    pub planner: PlannerChoice,
+    /// At most this many plans per vehicle and second (requests in between are coalesced).
+    pub replan_hz: f64,
+    /// Requests older than this (request stamp to the start of planning) are dropped (ms).
+    pub deadline_ms: f64,
+    /// Planning of a request ends this long after its stamp (ms): no further batch or extension
+    /// starts, and the answer is a stop that says so. Default [`DEFAULT_BUDGET_MS`].
+    pub budget_ms: f64,
+    /// MQTT v5 shared-subscription group (`$share/{group}/rstp/v1/+/request`).
+    pub share_group: Option<String>,
+    /// Only these vehicles are served (None: any).
+    pub vehicles: Option<Vec<String>>,
+    /// Planning threads (each with its own planner).
+    pub workers: usize,
+    /// ONNX Runtime threads per model call (rstp).
+    pub intra_threads: usize,
+    /// Name of this instance in plan ids and logs.
+    pub instance: String,
+    /// The composition of a request that does not set its own (`PlanRequest::composition`).
+    pub rule: crate::model::compose::Rule,
+    pub weights: crate::pipeline::plan::Weights,
+    /// Confirm a request's tracked trajectory when it is still safe instead of planning anew
+    /// (`crate::service::confirm`); false: every request is planned from scratch (the paper).
+    pub confirm: bool,
+}
+
+impl ServeOptions {
+    pub fn new(broker: BrokerOptions, scene: Scene, planner: PlannerChoice) -> Self {
+        let instance = broker.client_id.clone();
+        Self {
+            broker,
+            scene,
+            planner,
+            replan_hz: 5.0,
+            deadline_ms: 300.0,
+            budget_ms: DEFAULT_BUDGET_MS,
+            share_group: None,
+            vehicles: None,
+            workers: 1,
+            intra_threads: 1,
+            instance,
+            rule: crate::model::compose::Rule::default(),
+            weights: crate::pipeline::plan::Weights::default(),
+            confirm: true,
+        }
+    }
+
+    fn validate(&self) -> Result<(), ServeError> {
+        if !(self.replan_hz.is_finite() && self.replan_hz > 0.0) {
+            return Err(ServeError::Config(format!("--replan-hz must be a positive number, got {}", self.replan_hz)));
+        }
+        if !(self.deadline_ms.is_finite() && self.deadline_ms > 0.0) {
+            return Err(ServeError::Config(format!("--deadline-ms must be a positive number, got {}", self.deadline_ms)));
+        }
+        if !(self.budget_ms.is_finite() && self.budget_ms > 0.0) {
+            return Err(ServeError::Config(format!("--budget-ms must be a positive number, got {}", self.budget_ms)));
+        }
+        if self.workers == 0 || self.workers > 64 {
+            return Err(ServeError::Config(format!("--workers must be 1 ..= 64, got {}", self.workers)));
+        }
+        if let Some(g) = &self.share_group {
+            if g.is_empty() || g.contains(['/', '+', '#']) {
+                return Err(ServeError::Config(format!("--share-group {g:?}: a non-empty name without '/', '+' or '#'")));
+            }
+        }
+        for v in self.vehicles.iter().flatten() {
+            wire::check_vehicle_id(v)?;
+        }
+        self.weights.check(self.rule).map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
+        Ok(())
+    }
+}
+
+/// Counters of a service run (also logged at shutdown).
+#[derive(Debug, Default)]
+pub struct ServeStats {
+    pub requests: AtomicU64,
+    pub rejected: AtomicU64,
+    pub superseded: AtomicU64,
+    pub stale: AtomicU64,
+    pub plans_ok: AtomicU64,
+    pub plans_stop: AtomicU64,
+    /// Ok plans that confirmed the request's tracked trajectory (also counted in `plans_ok`).
+    pub confirmed: AtomicU64,
+}
+
+impl ServeStats {
+    fn log(&self) {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        info!(
+            requests = g(&self.requests),
+            rejected = g(&self.rejected),
+            superseded = g(&self.superseded),
+            stale = g(&self.stale),
+            plans_ok = g(&self.plans_ok),
+            plans_stop = g(&self.plans_stop),
+            confirmed = g(&self.confirmed),
+            "service statistics"
+        );
+    }
+}
+
+/// MQTT options of a client of ours: v5, `tcp_nodelay`, keep-alive, credentials, TLS.
+pub fn mqtt_options(b: &BrokerOptions) -> Result<MqttOptions, ServeError> {
+    let mut o = MqttOptions::new(b.client_id.clone(), b.url.host.clone(), b.url.port);
+    o.set_keep_alive(Duration::from_secs(b.keep_alive_s.max(5)));
+    o.set_clean_start(true);
+    o.set_max_packet_size(Some(1 << 20));
+    o.set_connection_timeout(3);
+    let mut net = rumqttc::NetworkOptions::new();
+    net.set_tcp_nodelay(true);
+    net.set_connection_timeout(3);
+    o.set_network_options(net);
+    match (&b.username, &b.password) {
+        (Some(u), p) => {
+            o.set_credentials(u.clone(), p.clone().unwrap_or_default());
+        }
+        (None, Some(_)) => return Err(ServeError::Config("--password needs --username".into())),
+        (None, None) => {}
+    }
+    if b.url.tls || b.tls_ca.is_some() {
+        tls::configure(&mut o, b)?;
+    }
+    Ok(o)
+}
+
+#[cfg(feature = "tls")]
+mod tls {
+    use super::{BrokerOptions, ServeError};
+    pub fn configure(o: &mut rumqttc::v5::MqttOptions, b: &BrokerOptions) -> Result<(), ServeError> {
+        let ca = match &b.tls_ca {
+            Some(p) => std::fs::read(p).map_err(|e| ServeError::Tls(format!("{}: {e}", p.display())))?,
+            None => return Err(ServeError::Tls("mqtts:// needs --tls-ca FILE (the broker's CA certificate, PEM)".into())),
+        };
+        o.set_transport(rumqttc::Transport::tls(ca, None, None));
+        Ok(())
+    }
+}
+
+#[cfg(not(feature = "tls"))]
+mod tls {
+    use super::{BrokerOptions, ServeError};
+    pub fn configure(_: &mut rumqttc::v5::MqttOptions, _: &BrokerOptions) -> Result<(), ServeError> {
+        Err(ServeError::NoTls)
+    }
+}
+
+/// Checks the planner choice before connecting (a missing model is an error that says how to
+/// make one, not a silent change of planner).
+pub fn check_planner(choice: &PlannerChoice) -> Result<(), ServeError> {
+    if let PlannerChoice::Rstp(paths) = choice {
+        if !paths.base.exists() {
+            return Err(ServeError::Planner(format!("model {} not found; {HOW_TO_MAKE_MODELS}", paths.base.display())));
+        }
+    }
+    Ok(())
+}
+
+/// What the event loop does with one received request.
+fn intake(opts: &ServeOptions, topic: &str, payload: &[u8]) -> Result<PlanRequest, (String, WireError)> {
+    let (vehicle, channel) = wire::parse_topic(topic).map_err(|e| ("?".to_string(), e))?;
+    if channel != Channel::Request {
+        return Err((vehicle, WireError::Topic(topic.into())));
+    }
+    let req: PlanRequest = wire::decode(payload).map_err(|e| (vehicle.clone(), e))?;
+    wire::check_same_vehicle(&vehicle, &req.vehicle).map_err(|e| (vehicle.clone(), e))?;
+    if let Some(allowed) = &opts.vehicles {
+        if !allowed.iter().any(|v| v == &vehicle) {
+            return Err((
+                vehicle.clone(),
+                WireError::Invalid { what: "vehicle".into(), why: format!("unknown vehicle {vehicle:?} (not in --vehicles)") },
+            ));
+        }
+    }
+    if req.scene != opts.scene.name {
+        return Err((
+            vehicle,
+            WireError::Invalid {
+                what: "scene".into(),
+                why: format!("this server plans in scene {:?}, the request is for {:?}", opts.scene.name, req.scene),
+            },
+        ));
+    }
+    Ok(req)
+}
+
+/// Runs the service until `shutdown` resolves. Returns the statistics.
+pub async fn serve<F>(opts: ServeOptions, shutdown: F) -> Result<Arc<ServeStats>, ServeError>
+where
+    F: std::future::Future<Output = ()>,
+{
+    opts.validate()?;
+    check_planner(&opts.planner)?;
+    let stats = Arc::new(ServeStats::default());
+    let mqtt = mqtt_options(&opts.broker)?;
+    let (client, mut eventloop) = AsyncClient::new(mqtt, 256);
+    let queue = Arc::new(Queue::new(Duration::from_secs_f64(1.0 / opts.replan_hz)));
+    let filter = wire::all_vehicles(Channel::Request);
+    let filter = match &opts.share_group {
+        Some(g) => wire::shared(g, &filter),
+        None => filter,
+    };
+    // Planners are built (models loaded) before the first request is taken.
+    let worker::Workers { handles: workers, confirmer } = worker::start(&opts, queue.clone(), client.clone(), stats.clone())?;
+    info!(
+        broker = %opts.broker.url,
+        subscription = %filter,
+        planner = opts.planner.name(),
+        scene = %opts.scene.name,
+        workers = opts.workers,
+        instance = %opts.instance,
+        "serving plan requests"
+    );
+    tokio::pin!(shutdown);
+    let mut connected = false;
+    let mut failures: u64 = 0;
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            ev = eventloop.poll() => match ev {
+                Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                    info!(broker = %opts.broker.url, "connected to the broker; subscribing");
+                    connected = true;
+                    failures = 0;
+                    if let Err(e) = client.try_subscribe(filter.clone(), QoS::AtLeastOnce) {
+                        warn!(error = %e, "subscribe failed");
+                    }
+                }
+                Ok(Event::Incoming(Packet::Publish(p))) => {
+                    stats.requests.fetch_add(1, Ordering::Relaxed);
+                    let topic = String::from_utf8_lossy(&p.topic).into_owned();
+                    match intake(&opts, &topic, &p.payload) {
+                        Ok(req) => {
+                            debug!(vehicle = %req.vehicle, request_id = req.request_id, "request");
+                            // A tracked trajectory is checked at once, not behind a plan in progress.
+                            let req = match (&confirmer, req.tracked.is_some()) {
+                                (Some(c), true) => c.send(req).err().map(|e| e.0),
+                                _ => Some(req),
+                            };
+                            if let Some(req) = req {
+                                if queue.push(req) {
+                                    stats.superseded.fetch_add(1, Ordering::Relaxed);
+                                }
+                            }
+                        }
+                        Err((vehicle, reason)) => {
+                            stats.rejected.fetch_add(1, Ordering::Relaxed);
+                            warn!(%vehicle, %topic, %reason, "request rejected, no plan");
+                        }
+                    }
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    if connected {
+                        warn!(error = %e, "broker connection lost; reconnecting");
+                    } else if failures.is_multiple_of(50) {
+                        // The first failure of a streak, then every 10 s (a wrong password, a
+                        // broker that is down).
+                        warn!(broker = %opts.broker.url, error = %e, "cannot connect to the broker; retrying every 0.2 s");
+                    } else {
+                        debug!(error = %e, "cannot reach the broker; retrying");
+                    }
+                    failures = if connected { 1 } else { failures + 1 };
+                    connected = false;
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+            }
+        }
+    }
+    info!("shutting down");
+    drop(confirmer);
+    queue.shutdown();
+    let joined = tokio::task::spawn_blocking(move || {
+        for w in workers {
+            let _ = w.join();
+        }
+    });
+    let _ = joined.await;
+    if client.try_disconnect().is_ok() {
+        // Let the event loop send the DISCONNECT (and pending plans).
+        let _ = tokio::time::timeout(Duration::from_millis(300), async {
+            loop {
+                match eventloop.poll().await {
+                    Ok(Event::Outgoing(rumqttc::Outgoing::Disconnect)) | Err(_) => break,
+                    Ok(_) => {}
+                }
+            }
+        })
+        .await;
+    }
+    stats.log();
+    Ok(stats)
+}
+
+/// Runs the service until SIGINT or SIGTERM, on its own tokio runtime.
+pub fn serve_until_signal(opts: ServeOptions) -> Result<Arc<ServeStats>, ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| ServeError::Client(format!("tokio runtime: {e}")))?;
+    rt.block_on(async {
+        let shutdown = async {
+            #[cfg(unix)]
+            {
+                use tokio::signal::unix::{signal, SignalKind};
+                match signal(SignalKind::terminate()) {
+                    Ok(mut term) => {
+                        tokio::select! {
+                            _ = tokio::signal::ctrl_c() => info!("SIGINT"),
+                            _ = term.recv() => info!("SIGTERM"),
+                        }
+                    }
+                    Err(e) => {
+                        warn!(error = %e, "cannot listen for SIGTERM; only SIGINT stops the service");
+                        let _ = tokio::signal::ctrl_c().await;
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        };
+        serve(opts, shutdown).await
+    })
+}
+
+/// A client id unique per process and call: `{prefix}-{pid}-{nanos}`.
+pub fn unique_client_id(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    format!("{prefix}-{}-{nanos:x}", std::process::id())
+}
+
+/// Arguments of `rstp-server serve`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Broker URL: mqtt://HOST:PORT (mqtts:// with the `tls` feature).
+    #[arg(long)]
+    pub broker: String,
+    /// Folder of the RSTP bundles (stm, dym), for --planner rstp.
+    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_MODELS_DIR)]
+    pub models: PathBuf,
+    /// The scene (map) the vehicles drive in; requests name it.
+    #[arg(long)]
+    pub scene: PathBuf,
+    /// rstp (the paper's planner) or hybrid-astar (static map only: ignores moving obstacles).
+    #[arg(long, default_value = "rstp")]
+    pub planner: String,
+    /// At most this many plans per vehicle and second.
+    #[arg(long, default_value_t = 5.0)]
+    pub replan_hz: f64,
+    /// Drop requests older than this when planning would start (ms).
+    #[arg(long, default_value_t = 300.0)]
+    pub deadline_ms: f64,
+    /// Stop planning a request this long after its stamp (ms) and answer stop: a later plan is
+    /// stale at the car (its lead is at most 2 s, its plan deadline 0.5 s).
+    #[arg(long, default_value_t = DEFAULT_BUDGET_MS)]
+    pub budget_ms: f64,
+    /// Share the requests with other instances of this group (MQTT v5 `$share/NAME/...`).
+    #[arg(long)]
+    pub share_group: Option<String>,
+    /// Serve only these vehicles (comma-separated); default any.
+    #[arg(long, value_delimiter = ',')]
+    pub vehicles: Option<Vec<String>>,
+    /// Planning threads.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// ONNX Runtime threads per model call (rstp).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Composition rule of requests that do not set one: shared (the paper), per-model or sum.
+    #[arg(long, default_value = "shared")]
+    pub rule: String,
+    /// W_BASE,W_OBS composition weights of requests that do not set them (W_BASE: rule sum only).
+    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
+    pub weights: String,
+    #[arg(long)]
+    pub username: Option<String>,
+    /// Password (default: the environment variable RSTP_MQTT_PASSWORD, which keeps it out of
+    /// the process list).
+    #[arg(long)]
+    pub password: Option<String>,
+    /// CA certificate (PEM) of the broker, for mqtts:// (needs the `tls` feature).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// MQTT client id and instance name (default rstp-server-PID-...).
+    #[arg(long)]
+    pub client_id: Option<String>,
+    /// Plan every request from scratch (the paper), never confirming the trajectory a car says
+    /// it drives when it is still safe (docs/protocol.md "Confirmation").
+    #[arg(long)]
+    pub no_confirm: bool,
+}
+
+/// The planner named on the command line (`rstp` needs the bundles: a missing one is an error
+/// that says how to make it).
+pub fn planner_choice(name: &str, models: &std::path::Path) -> Result<PlannerChoice, ServeError> {
+    match name {
+        "rstp" => crate::pipeline::plan::resolve_models(models, None, None).map(PlannerChoice::Rstp).map_err(|e| ServeError::Planner(e.to_string())),
+        "hybrid-astar" | "hybrid_astar" => Ok(PlannerChoice::HybridAStar),
+        other => Err(ServeError::Config(format!("--planner {other:?}: rstp or hybrid-astar"))),
+    }
+}
+
+impl ServeArgs {
+    pub fn options(&self) -> Result<ServeOptions, ServeError> {
+        let url = BrokerUrl::parse(&self.broker)?;
+        let scene = Scene::load(&self.scene).map_err(|e| ServeError::Config(e.to_string()))?;
+        let planner = planner_choice(&self.planner, &self.models)?;
+        let id = self.client_id.clone().unwrap_or_else(|| unique_client_id("rstp-server"));
+        let mut b = BrokerOptions::new(url, id);
+        b.username = self.username.clone();
+        b.password = self.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
+        b.tls_ca = self.tls_ca.clone();
+        let mut o = ServeOptions::new(b, scene, planner);
+        o.replan_hz = self.replan_hz;
+        o.deadline_ms = self.deadline_ms;
+        o.budget_ms = self.budget_ms;
+        o.share_group = self.share_group.clone();
+        o.vehicles = self.vehicles.clone();
+        o.workers = self.workers;
+        o.intra_threads = self.threads;
+        o.rule = self.rule.parse().map_err(|e| ServeError::Config(format!("--rule: {e}")))?;
+        o.weights = self.weights.parse().map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
+        o.confirm = !self.no_confirm;
+        o.validate()?;
+        Ok(o)
+    }
+}
+
+/// `rstp-server serve`: runs until SIGINT/SIGTERM.
+pub fn serve_command(args: &ServeArgs) -> Result<(), ServeError> {
+    let opts = args.options()?;
+    serve_until_signal(opts).map(|_| ())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts() -> ServeOptions {
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        ServeOptions::new(BrokerOptions::new(BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()), scene, PlannerChoice::HybridAStar)
+    }
+
+    fn request(vehicle: &str, scene: &str) -> Vec<u8> {
+        wire::encode(&PlanRequest {
+            v: 1,
+            vehicle: vehicle.into(),
+            request_id: 1,
+            stamp: wire::now_stamp(),
+            scene: scene.into(),
+            pose: wire::WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
+            goal: None,
+            obstacles: vec![],
+            composition: None,
+            tracked: None,
+        })
+    }
+
+    #[test]
+    fn intake_accepts_good_requests_and_says_why_it_refuses_others() {
+        let mut o = opts();
+        assert!(intake(&o, "rstp/v1/car1/request", &request("car1", "SS")).is_ok());
+        let e = intake(&o, "rstp/v1/car1/request", &request("car2", "SS")).unwrap_err();
+        assert!(matches!(e.1, WireError::VehicleMismatch { .. }));
+        let e = intake(&o, "rstp/v1/car1/request", &request("car1", "CS_1")).unwrap_err();
+        assert!(e.1.to_string().contains("plans in scene \"SS\""), "{}", e.1);
+        let e = intake(&o, "rstp/v1/car1/request", b"{\"v\":1,").unwrap_err();
+        assert!(matches!(e.1, WireError::Json(_)));
+        o.vehicles = Some(vec!["car2".into()]);
+        let e = intake(&o, "rstp/v1/car1/request", &request("car1", "SS")).unwrap_err();
+        assert!(e.1.to_string().contains("unknown vehicle"), "{}", e.1);
+    }
+
+    #[test]
+    fn bad_options_are_refused() {
+        let mut o = opts();
+        o.replan_hz = 0.0;
+        assert!(o.validate().is_err());
+        let mut o = opts();
+        o.share_group = Some("a/b".into());
+        assert!(o.validate().is_err());
+        let mut o = opts();
+        o.broker.password = Some("x".into());
+        assert!(mqtt_options(&o.broker).is_err());
+        // A base weight without the sum rule, or a negative weight: refused at start, not per request.
+        let mut o = opts();
+        o.weights = crate::pipeline::plan::Weights { base: 5.0, obstacle: 0.8 };
+        assert!(o.validate().unwrap_err().to_string().contains("--weights"));
+        o.rule = crate::model::compose::Rule::Sum;
+        assert!(o.validate().is_ok());
+        o.weights.obstacle = -1.0;
+        assert!(o.validate().is_err());
+    }
+}

@@ -1,0 +1,573 @@
+//! Planning threads: take a request from the queue, check it is fresh and plannable, plan, publish.
+
+use super::queue::{Job, Queue};
+use super::{PlannerChoice, ServeError, ServeOptions, ServeStats};
+use crate::service::confirm::{confirm, ConfirmSettings, NotConfirmed};
+use crate::classical::hybrid_astar::HybridAStarConfig;
+use crate::pipeline::plan::{check_start, PlanSettings, RstpPlanner};
+use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+use rstp_proto::geometry::StaticWorld;
+use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, PlanStatus};
+use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
+use rumqttc::v5::mqttbytes::QoS;
+use rumqttc::v5::AsyncClient;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+use std::time::Instant;
+use tracing::{debug, error, info, warn};
+
+/// How far ahead an observed obstacle is predicted at constant velocity (s).
+pub const OBSTACLE_HORIZON_S: f64 = 60.0;
+
+/// What a planner made of a plannable request.
+pub enum Answer {
+    Ok(Vec<TrajPoint>),
+    Stop(String),
+}
+
+/// The planners behind the service.
+pub enum Backend {
+    Rstp(Box<RstpPlanner>),
+    HybridAStar(Arc<HybridAStarPlanner>),
+}
+
+impl Backend {
+    pub fn build(opts: &ServeOptions) -> Result<Self, ServeError> {
+        match &opts.planner {
+            PlannerChoice::Rstp(paths) => {
+                // The cores shared out between the planning workers: one worker (one vehicle) splits
+                // each model call's candidates over all of them.
+                let sessions = (crate::model::energy::default_sessions() / opts.workers.max(1)).max(1);
+                let load = crate::model::energy::LoadOptions { intra_threads: opts.intra_threads, sessions, ..Default::default() };
+                let p = RstpPlanner::load(paths, &load, PlanSettings::default().ddim).map_err(|e| ServeError::Planner(e.to_string()))?;
+                Ok(Backend::Rstp(Box::new(p)))
+            }
+            PlannerChoice::HybridAStar => {
+                let p = HybridAStarPlanner::new(&opts.scene, HybridAStarConfig::default(), SpeedProfile::default())
+                    .map_err(|e| ServeError::Planner(e.to_string()))?;
+                Ok(Backend::HybridAStar(Arc::new(p)))
+            }
+        }
+    }
+
+    fn share(&self, opts: &ServeOptions) -> Result<Self, ServeError> {
+        match self {
+            Backend::HybridAStar(p) => Ok(Backend::HybridAStar(p.clone())),
+            Backend::Rstp(_) => Self::build(opts),
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Rstp(_) => "rstp",
+            Backend::HybridAStar(_) => "hybrid_astar",
+        }
+    }
+
+    /// Plans from `start` in `scene` (its goal and moving obstacles are the request's) with
+    /// `settings` (RSTP's composition and noise seed; see [`request_settings`]). `Err`: the request
+    /// cannot be planned (bad start, bad weights) and gets no plan.
+    pub fn plan(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Result<Answer, String> {
+        check_start(scene, start, 0.0).map_err(|e| e.to_string())?;
+        match self {
+            Backend::HybridAStar(p) => {
+                let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+                match (out.trajectory, out.failure) {
+                    (Some(t), None) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
+                    (_, Some(f)) => Ok(Answer::Stop(format!("hybrid A*: {f}"))),
+                    _ => Ok(Answer::Stop("hybrid A*: no trajectory".into())),
+                }
+            }
+            Backend::Rstp(p) => match p.plan(scene, start, settings) {
+                Ok(r) => match (r.status, r.trajectory) {
+                    (crate::pipeline::plan::PlanStatus::Ok, Some(t)) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
+                    _ => {
+                        let why = if r.rejections.is_empty() {
+                            "no acceptable candidate".to_string()
+                        } else {
+                            format!("safety filter rejected every batch: {}", r.rejections.join("; "))
+                        };
+                        // Why the fallbacks (escape, wait) found nothing either, where they were tried.
+                        let fallbacks: Vec<String> = r.escape_failure.into_iter().chain(r.wait_failure).collect();
+                        Ok(Answer::Stop(if fallbacks.is_empty() { why } else { format!("{why}; {}", fallbacks.join("; ")) }))
+                    }
+                },
+                Err(crate::pipeline::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
+                Err(crate::pipeline::plan::PlanError::BadInput(why)) => Err(why),
+                Err(e) => {
+                    error!(error = %e, "planner error");
+                    Ok(Answer::Stop(format!("planner error: {e}")))
+                }
+            },
+        }
+    }
+}
+
+/// Times from 0 at the first point.
+fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
+    if let Some(t0) = pts.first().map(|p| p.t) {
+        for p in &mut pts {
+            p.t -= t0;
+        }
+    }
+    pts
+}
+
+/// The scene of one request: the server's map, the request's goal, its obstacles predicted at
+/// constant velocity for the plan's start (scene time 0 = the request's `start_stamp`; without
+/// one, the pose's stamp).
+pub fn request_scene(base: &Scene, req: &PlanRequest) -> Scene {
+    let mut s = base.clone();
+    if let Some(g) = &req.goal {
+        s.goal = g.pose();
+    }
+    s.obstacles = req.obstacles.iter().map(|o| o.predict(req.start(), 0.0, OBSTACLE_HORIZON_S)).collect();
+    s
+}
+
+/// Whether the trajectory a request says its car drives can be kept (see [`crate::service::confirm`]):
+/// it starts where the car can be by the plan's start (within the top speed times the lead, plus
+/// 0.3 m) and passes [`confirm`] in the request's scene.
+pub fn confirm_tracked(
+    world: &StaticWorld,
+    scene: &Scene,
+    req: &PlanRequest,
+    tracked: &wire::TrackedPlan,
+) -> Result<(), NotConfirmed> {
+    let traj = Trajectory::new(tracked.trajectory.clone());
+    let settings = ConfirmSettings::new(scene);
+    let first = traj
+        .points
+        .first()
+        .ok_or_else(|| NotConfirmed::from("empty trajectory".to_string()))?;
+    let reach = settings.speed_limit * (req.start() - req.stamp) + 0.3;
+    let off = first.pose().distance(&req.pose.pose());
+    if off > reach {
+        return Err(format!("it starts {off:.2} m from the car's pose, more than it can drive by the plan's start ({reach:.2} m)").into());
+    }
+    confirm(world, scene, &traj, &settings).map(|_| ())
+}
+
+/// A tracked trajectory that fails its check this soon after the plan's start (s) gets a stop at
+/// once rather than a replan: the car could not wait for a new plan before reaching the conflict.
+pub const IMMINENT_CONFLICT_S: f64 = 1.0;
+
+/// RSTP's settings for one request: the server's composition (`--rule`, `--weights`) overridden
+/// by the request's own `composition` fields, and the noise seed = the request id, so that
+/// successive requests of a car draw fresh candidates (a start the first draw fails is not failed
+/// again and again with the same noise) and every plan can be reproduced from its request.
+pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings {
+    let c = req.composition.unwrap_or_default();
+    let rule = c.rule.map(crate::model::compose::Rule::from).unwrap_or(opts.rule);
+    let mut weights = opts.weights;
+    if let Some(w) = c.obstacle_weight {
+        weights.obstacle = w as f32;
+    }
+    // The base weight belongs to the sum rule: a request that picks another rule drops the
+    // server's (the wire refuses a base weight without rule sum).
+    weights.base = match (rule, c.base_weight) {
+        (_, Some(b)) => b as f32,
+        (crate::model::compose::Rule::Sum, None) => weights.base,
+        _ => 1.0,
+    };
+    // The budget runs from the request's stamp (a request that waited has less of it left).
+    let left_s = (opts.budget_ms / 1e3 - (wire::now_stamp() - req.stamp)).max(0.0);
+    let budget = Some(std::time::Duration::from_secs_f64(left_s));
+    PlanSettings { seed: req.request_id, rule, weights, budget, ..PlanSettings::default() }
+}
+
+/// The running planning threads and the confirmer (see [`start`]).
+pub struct Workers {
+    pub handles: Vec<JoinHandle<()>>,
+    /// Requests that offer a tracked trajectory go here (with `--no-confirm`: None); the
+    /// confirmer answers them in about a millisecond, or queues them for planning when the
+    /// trajectory fails its check. Dropping it ends the confirmer.
+    pub confirmer: Option<mpsc::Sender<PlanRequest>>,
+}
+
+/// Starts the planning threads (planners are built here, so a missing model fails the start)
+/// and, unless the service plans every request from scratch, the confirmer thread: it answers
+/// the requests that offer a tracked trajectory without waiting behind a plan in progress.
+pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Workers, ServeError> {
+    let first = Backend::build(opts)?;
+    let mut backends = vec![];
+    for _ in 1..opts.workers {
+        backends.push(first.share(opts)?);
+    }
+    backends.insert(0, first);
+    let counter = Arc::new(AtomicU64::new(0));
+    let shared = Arc::new(opts.clone());
+    let world = Arc::new(
+        StaticWorld::new(&opts.scene.map)
+            .map_err(|e| ServeError::Config(format!("the scene's map: {e}")))?,
+    );
+    let ctx = Ctx { queue, client, stats, opts: shared, counter, world };
+    let mut handles = vec![];
+    for (i, backend) in backends.into_iter().enumerate() {
+        let ctx = ctx.clone();
+        let h = std::thread::Builder::new()
+            .name(format!("planner-{i}"))
+            .spawn(move || ctx.run(backend))
+            .map_err(|e| ServeError::Config(format!("cannot start a planning thread: {e}")))?;
+        handles.push(h);
+    }
+    let mut confirmer = None;
+    if opts.confirm {
+        let (tx, rx) = mpsc::channel::<PlanRequest>();
+        let h = std::thread::Builder::new()
+            .name("confirmer".into())
+            .spawn(move || ctx.confirm_loop(rx))
+            .map_err(|e| ServeError::Config(format!("cannot start the confirmer thread: {e}")))?;
+        handles.push(h);
+        confirmer = Some(tx);
+    }
+    Ok(Workers { handles, confirmer })
+}
+
+/// What [`Ctx::try_confirm`] did.
+enum Confirmation {
+    /// Confirmed, or stopped: the answer is published.
+    Answered,
+    /// The tracked trajectory of plan `.0` failed (`.1` says why): plan anew.
+    Failed(String, String),
+    /// No trajectory offered, or the service does not confirm.
+    NotOffered,
+}
+
+#[derive(Clone)]
+struct Ctx {
+    queue: Arc<Queue>,
+    client: AsyncClient,
+    stats: Arc<ServeStats>,
+    /// The service's settings: scene, deadline, instance name, composition defaults.
+    opts: Arc<ServeOptions>,
+    counter: Arc<AtomicU64>,
+    /// The scene's map as collision geometry (for confirming tracked trajectories).
+    world: Arc<StaticWorld>,
+}
+
+impl Ctx {
+    fn run(self, mut backend: Backend) {
+        while let Some(job) = self.queue.pop() {
+            let vehicle = job.req.vehicle.clone();
+            if self.handle(&mut backend, job) {
+                self.queue.done(&vehicle);
+            } else {
+                self.queue.done_unplanned(&vehicle);
+            }
+        }
+        debug!("planning thread done");
+    }
+
+    /// Answers the requests that offer a tracked trajectory as they come (until the sender is
+    /// dropped): a confirmation or a stop at once, or, when the trajectory fails its check, the
+    /// request goes to the planning queue (where the planner checks it again and plans).
+    fn confirm_loop(self, rx: mpsc::Receiver<PlanRequest>) {
+        let planner = self.opts.planner.name();
+        while let Ok(req) = rx.recv() {
+            if self.stale(&req) {
+                continue;
+            }
+            let scene = request_scene(&self.opts.scene, &req);
+            if let Confirmation::Failed(..) = self.try_confirm(&req, &scene, planner, Instant::now(), std::time::Duration::ZERO) {
+                if self.queue.push(req) {
+                    self.stats.superseded.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        debug!("confirmer done");
+    }
+
+    /// True (logged and counted) when `req` is older than the deadline.
+    fn stale(&self, req: &PlanRequest) -> bool {
+        let age = wire::now_stamp() - req.stamp;
+        let deadline_s = self.opts.deadline_ms / 1e3;
+        if age > deadline_s {
+            self.stats.stale.fetch_add(1, Ordering::Relaxed);
+            warn!(
+                vehicle = %req.vehicle,
+                request_id = req.request_id,
+                reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3),
+                "request rejected, no plan"
+            );
+            return true;
+        }
+        false
+    }
+
+    /// Plans one request and publishes the answer; false when it was dropped unplanned (stale).
+    fn handle(&self, backend: &mut Backend, job: Job) -> bool {
+        let req = job.req;
+        if self.stale(&req) {
+            return false;
+        }
+        let scene = request_scene(&self.opts.scene, &req);
+        let started = Instant::now();
+        // The tracked trajectory that failed the check, and why.
+        let replaced = match self.try_confirm(&req, &scene, backend.name(), started, job.waited) {
+            Confirmation::Answered => return true,
+            Confirmation::Failed(id, why) => Some((id, why)),
+            Confirmation::NotOffered => None,
+        };
+        let settings = request_settings(&self.opts, &req);
+        // A car on its tracked trajectory is at the trajectory's first pose at the plan's start
+        // (it said so by offering it); any other car where it was measured.
+        let start = match (&replaced, &req.tracked) {
+            (Some(_), Some(t)) => t.trajectory.first().map_or(req.pose.pose(), |p| p.pose()),
+            _ => req.pose.pose(),
+        };
+        let answer = match backend.plan(&scene, &start, &settings) {
+            Ok(a) => a,
+            Err(reason) => {
+                self.stats.rejected.fetch_add(1, Ordering::Relaxed);
+                warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
+                return true;
+            }
+        };
+        let msg = match answer {
+            Answer::Ok(trajectory) => {
+                let (replaces, reason) =
+                    replaced.map_or((None, None), |(id, why)| (Some(id), Some(why)));
+                PlanMsg {
+                    trajectory,
+                    replaces,
+                    reason,
+                    ..self.plan_msg(&req, backend.name(), PlanStatus::Ok, started)
+                }
+            }
+            Answer::Stop(r) => PlanMsg {
+                reason: Some(r),
+                ..self.plan_msg(&req, backend.name(), PlanStatus::Stop, started)
+            },
+        };
+        if let Err(e) = wire::Validate::validate(&msg) {
+            // The planner made something the car would refuse: say so and send a stop instead.
+            error!(vehicle = %req.vehicle, error = %e, "planner output is not a valid plan; sending stop");
+            let stop = PlanMsg { status: PlanStatus::Stop, trajectory: vec![], reason: Some(format!("invalid planner output: {e}")), ..msg };
+            self.publish(stop, job.waited);
+            return true;
+        }
+        self.publish(msg, job.waited);
+        true
+    }
+
+    /// Confirms the request's tracked trajectory when it is still safe (publishing the
+    /// confirmation), or stops the car when it fails within [`IMMINENT_CONFLICT_S`] (publishing the
+    /// stop); otherwise says why it failed, or that there is nothing to confirm.
+    /// `scene` is the request's ([`request_scene`]).
+    fn try_confirm(&self, req: &PlanRequest, scene: &Scene, planner: &str, started: Instant, waited: std::time::Duration) -> Confirmation {
+        let Some(tracked) = req.tracked.as_ref().filter(|_| self.opts.confirm) else {
+            return Confirmation::NotOffered;
+        };
+        match confirm_tracked(&self.world, scene, req, tracked) {
+            Ok(()) => {
+                self.stats.confirmed.fetch_add(1, Ordering::Relaxed);
+                let msg = PlanMsg {
+                    trajectory: tracked.trajectory.clone(),
+                    confirms: Some(tracked.plan_id.clone()),
+                    ..self.plan_msg(req, planner, PlanStatus::Ok, started)
+                };
+                self.publish(msg, waited);
+                Confirmation::Answered
+            }
+            Err(e) if e.conflict_at.is_some_and(|t| t < IMMINENT_CONFLICT_S) => {
+                // No time to plan: stop the car now; its next request plans from rest.
+                let reason = format!("the tracked trajectory of plan {} is no longer safe: {e}", tracked.plan_id);
+                let msg = PlanMsg { reason: Some(reason), ..self.plan_msg(req, planner, PlanStatus::Stop, started) };
+                self.publish(msg, waited);
+                Confirmation::Answered
+            }
+            Err(e) => {
+                debug!(vehicle = %req.vehicle, request_id = req.request_id, why = %e, "tracked trajectory not confirmed; planning anew");
+                Confirmation::Failed(tracked.plan_id.clone(), format!("the tracked trajectory of plan {}: {e}", tracked.plan_id))
+            }
+        }
+    }
+
+    /// The answer to `req` with a fresh plan id, stamped now, planning time since `started`, no
+    /// trajectory yet.
+    fn plan_msg(
+        &self,
+        req: &PlanRequest,
+        planner: &str,
+        status: PlanStatus,
+        started: Instant,
+    ) -> PlanMsg {
+        let n = self.counter.fetch_add(1, Ordering::Relaxed) + 1;
+        PlanMsg {
+            v: wire::VERSION,
+            vehicle: req.vehicle.clone(),
+            plan_id: format!("{}-{n}", self.opts.instance),
+            request_id: req.request_id,
+            request_stamp: req.stamp,
+            start_stamp: Some(req.start()),
+            stamp: wire::now_stamp(),
+            status,
+            reason: None,
+            trajectory: vec![],
+            planning_ms: started.elapsed().as_secs_f64() * 1e3,
+            planner: planner.into(),
+            server: self.opts.instance.clone(),
+            confirms: None,
+            replaces: None,
+        }
+    }
+
+    fn publish(&self, msg: PlanMsg, waited: std::time::Duration) {
+        match msg.status {
+            PlanStatus::Ok => self.stats.plans_ok.fetch_add(1, Ordering::Relaxed),
+            PlanStatus::Stop => self.stats.plans_stop.fetch_add(1, Ordering::Relaxed),
+        };
+        let topic = wire::topic(&msg.vehicle, Channel::Plan);
+        if msg.status == PlanStatus::Stop {
+            info!(vehicle = %msg.vehicle, request_id = msg.request_id, reason = msg.reason.as_deref().unwrap_or(""), "stop plan");
+        } else {
+            debug!(
+                vehicle = %msg.vehicle,
+                request_id = msg.request_id,
+                points = msg.trajectory.len(),
+                planning_ms = msg.planning_ms,
+                queued_ms = waited.as_secs_f64() * 1e3,
+                "plan"
+            );
+        }
+        if let Err(e) = self.client.try_publish(topic, QoS::AtLeastOnce, false, wire::encode(&msg)) {
+            warn!(vehicle = %msg.vehicle, error = %e, "cannot publish the plan (client queue full or closed)");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::wire::{ObstacleObs, WirePose};
+
+    #[test]
+    fn request_scene_takes_goal_and_obstacles_from_the_request() {
+        let base = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let req = PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: 1,
+            stamp: 100.0,
+            scene: base.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
+            goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
+            obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
+            composition: None,
+            tracked: None,
+        };
+        let s = request_scene(&base, &req);
+        assert_eq!(s.goal, Pose::new(1.0, 2.0, 0.5));
+        assert_eq!(s.obstacles.len(), 1);
+        // Seen 1 s before the request: 0.4 m further west at the request's time (scene t = 0).
+        assert!((s.obstacles[0].pose_at(0.0).x - 2.6).abs() < 1e-9);
+        assert!((s.obstacles[0].pose_at(2.0).x - 1.8).abs() < 1e-9);
+        // A plan that starts 0.5 s after the pose: the box 0.2 m further on at scene t = 0.
+        let s = request_scene(&base, &PlanRequest { start_stamp: Some(100.5), ..req });
+        assert!((s.obstacles[0].pose_at(0.0).x - 2.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn hybrid_astar_backend_plans_and_refuses_bad_starts() {
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let mut o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        o.workers = 1;
+        let mut b = Backend::build(&o).unwrap();
+        let start = scene.start.unwrap();
+        let settings = PlanSettings::default();
+        match b.plan(&scene, &start, &settings).unwrap() {
+            Answer::Ok(t) => {
+                assert_eq!(t[0].t, 0.0);
+                assert!(t.len() > 10);
+            }
+            Answer::Stop(r) => panic!("stop: {r}"),
+        }
+        let outside = Pose::new(scene.bounds.x_max + 5.0, 0.0, 0.0);
+        let e = b.plan(&scene, &outside, &settings).err().unwrap();
+        assert!(e.contains("outside the bounds"), "{e}");
+    }
+
+    #[test]
+    fn a_request_sets_its_own_composition_and_draws_its_own_noise() {
+        use crate::model::compose::Rule;
+        use crate::pipeline::plan::Weights;
+        use rstp_proto::wire::{CompositionMsg, CompositionRule};
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cs1.toml")).unwrap();
+        let o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        let req = |id, composition| PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: id,
+            stamp: 100.0,
+            scene: scene.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
+            goal: None,
+            obstacles: vec![],
+            composition,
+            tracked: None,
+        };
+        // No composition: the server's defaults (the paper's rule, nu_i 0.3); the seed is the id.
+        let s = request_settings(&o, &req(41, None));
+        assert_eq!((s.rule, s.weights, s.seed), (Rule::Shared, Weights::default(), 41));
+        assert_ne!(request_settings(&o, &req(42, None)).seed, s.seed);
+        // The request's fields override one by one.
+        let c = CompositionMsg { obstacle_weight: Some(0.8), ..Default::default() };
+        let s = request_settings(&o, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
+        let c = CompositionMsg { rule: Some(CompositionRule::Sum), base_weight: Some(5.0), obstacle_weight: None };
+        let s = request_settings(&o, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Sum, Weights { base: 5.0, obstacle: 0.3 }));
+        // A server defaulting to `sum` with base 5: a request asking for `shared` gets base 1,
+        // which the planner accepts (base weights other than 1 are refused outside `sum`).
+        let mut o5 = o.clone();
+        o5.rule = Rule::Sum;
+        o5.weights = Weights { base: 5.0, obstacle: 0.8 };
+        let c = CompositionMsg { rule: Some(CompositionRule::Shared), ..Default::default() };
+        let s = request_settings(&o5, &req(1, Some(c)));
+        assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
+        assert!(s.weights.check(s.rule).is_ok());
+        assert_eq!(request_settings(&o5, &req(1, None)).weights.base, 5.0);
+    }
+
+    #[test]
+    fn the_planning_budget_runs_from_the_requests_stamp() {
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            PlannerChoice::HybridAStar,
+        );
+        let req = |age_s: f64| PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: 1,
+            stamp: wire::now_stamp() - age_s,
+            scene: scene.name.clone(),
+            pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
+            start_stamp: None,
+            goal: None,
+            obstacles: vec![],
+            composition: None,
+            tracked: None,
+        };
+        let full = request_settings(&o, &req(0.0)).budget.unwrap().as_secs_f64();
+        assert!(full <= o.budget_ms / 1e3 && full > o.budget_ms / 1e3 - 0.05, "{full}");
+        let waited = request_settings(&o, &req(1.0)).budget.unwrap().as_secs_f64();
+        assert!((full - waited - 1.0).abs() < 0.05, "{full} {waited}");
+        assert_eq!(request_settings(&o, &req(10.0)).budget, Some(std::time::Duration::ZERO));
+        // The planner's own default (plan, eval): no budget.
+        assert_eq!(PlanSettings::default().budget, None);
+    }
+}
