@@ -11,9 +11,10 @@
 //! | `status` | onboard → any | [`StatusMsg`] (last will: `"state": "offline"`) | 1 | yes |
 //! | `obstacles` | perception → onboard | [`ObstaclesMsg`] | 0 | no |
 //!
-//! The schema, with examples, is documented in `docs/protocol.md`. Every `decode_*` function
-//! parses and then validates ([`Validate`]): non-finite numbers, an unknown version, values out of
-//! range and inconsistent fields are rejected with a typed [`WireError`] that says what is wrong.
+//! The schema, with examples, is documented in `docs/protocol.md`. One function, [`decode`],
+//! generic over the message type, reads every message: it checks the version first, then parses
+//! and validates ([`Validate`]): non-finite numbers, an unknown version, values out of range and
+//! inconsistent fields are rejected with a typed [`WireError`] that says what is wrong.
 //! Stamps are seconds since the Unix epoch (f64) on the sender's clock; the machines are expected
 //! to be synchronised (NTP/chrony), since the server compares request stamps with its own clock.
 
