@@ -2,7 +2,7 @@
 //!
 //! A [`Composition`] is a base (unconditional) term and any number of conditional terms, each a
 //! model, a normalised condition (an obstacle's centre trajectory, [2, L]) and a weight nu_i. The
-//! rules are those of `scripts/rstp_learn/diffusion.py` `composed_eps` (f32, in this order):
+//! rules are those of `scripts/rstp_learn/compose.py` `composed_eps` (f32, in this order):
 //! * [`Rule::Shared`] (the paper, default): `eps = eps_u + Σ ν_i (eps_i(O_i) − eps_u)`, with one
 //!   shared unconditional prediction `eps_u` of the base model with mask 0 (StM, or a conditional
 //!   model masked);

@@ -1,6 +1,6 @@
 //! The DDIM sampler of the composed diffusion planner (paper §III-A, §IV-A).
 //!
-//! Reproduces `scripts/rstp_learn/diffusion.py` `ddim_sample` (eta = 0):
+//! Reproduces `scripts/rstp_learn/ddim.py` `ddim_sample` (eta = 0):
 //! * step indices `(np.arange(steps) * (T // steps))[::-1]` ([`ddim_timesteps`]; 8 of 100:
 //!   [84, 72, 60, 48, 36, 24, 12, 0], the rule of the potential-based diffusion code), alpha_bar_prev
 //!   = 1 after the last;
@@ -120,7 +120,7 @@ pub struct DdimConfig {
     pub anchor: f64,
 }
 
-/// Default x0 anchoring ramp (states), as `rstp_learn.diffusion.DEFAULT_ANCHOR`.
+/// Default x0 anchoring ramp (states), as `rstp_learn.ddim.DEFAULT_ANCHOR`.
 pub const DEFAULT_ANCHOR: f64 = 32.0;
 
 impl Default for DdimConfig {
@@ -882,11 +882,12 @@ mod tests {
         live_equivalence((&stm, &dym), (&stm, &dym), TOL_LIVE);
     }
 
-    /// The yardstick of issue 5: the Rust sampler on the checked-in ONNX bundles against the Python
-    /// reference sampler in eager PyTorch (autograd energy gradient) on the training checkpoints they
-    /// were exported from (models/training/NAME/step_N.pt, N = the manifest's training steps). Float
-    /// differences of ONNX Runtime vs PyTorch kernels (about 2e-6 per eps call at export) pass
-    /// through 8 DDIM steps: tolerance 1e-3 in the normalised space (about 3 mm).
+    /// The sampler's yardstick (since 2026-12-14, commit 228a709): the Rust sampler on the
+    /// checked-in ONNX bundles against the Python reference sampler in eager PyTorch (autograd
+    /// energy gradient) on the training checkpoints they were exported from
+    /// (models/training/NAME/step_N.pt, N = the manifest's training steps). Float differences of
+    /// ONNX Runtime vs PyTorch kernels (about 2e-6 per eps call at export) pass through 8 DDIM
+    /// steps: tolerance 1e-3 in the normalised space (about 3 mm).
     #[test]
     fn ddim_matches_eager_pytorch_on_the_checked_in_models() {
         let (stm, dym) = checked_in();
@@ -972,7 +973,6 @@ mod tests {
             let manifest = |n: &str| if n == "stm" { python.0 } else { python.1 };
             let mut cmd = std::process::Command::new(&py);
             cmd.current_dir(&root)
-                .env("PYTHONPATH", root.join("scripts"))
                 .args(["-m", "rstp_learn.sample", "--input"])
                 .arg(&input)
                 .arg("--out")
