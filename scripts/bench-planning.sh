@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One planning call (8 candidates, 8 DDIM steps), Rust server vs the Python reference sampler, in one
-# go on the same machine and the same checked-in weights (issue 5, item 7):
+# go on the same machine and the same checked-in weights:
 #   Rust:   criterion `server/benches/plan.rs` (safety filter included; 1 and 2 sessions per model)
 #   Python: rstp_learn.bench --sampler (eager PyTorch on the checkpoints the bundles came from, and
 #           onnxruntime on the bundles; sampling only, no filter), one thread.

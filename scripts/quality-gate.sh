@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The models' quality gate (issue 4): raw samples of the Python reference sampler (no safety filter),
+# The models' quality gate: raw samples of the Python reference sampler (no safety filter),
 # scored against the real map and the moving boxes by `rstp-server gate check`.
 #   SS:          StM alone, a seeded subset of D_A (300 starts x 8 samples), with the shipped
 #                sampler (x0 anchoring) and the paper's (inpainting only: ss_paper)

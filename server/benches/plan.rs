@@ -1,7 +1,6 @@
-//! Benchmark of one full RSTP planning call (issue 5, item 7): 8 candidates, 8 DDIM steps, the
-//! safety filter, on the checked-in models — SS with StM alone, CS_1 with StM + one DyM term, CS_3
-//! with StM + three DyM terms (one per box) — for
-//! 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`, and
+//! Benchmark of one full RSTP planning call: 8 candidates, 8 DDIM steps, the safety filter, on the
+//! checked-in models — SS with StM alone, CS_1 with StM + one DyM term, CS_3 with StM + three DyM
+//! terms (one per box) — for 1 and 2 ONNX Runtime sessions per model (one thread each). One batch per call (`n_retry = 1`, and
 //! the escape and the wait off: after a rejected batch both draw further batches), so the figure is
 //! the paper's "one planning cycle" (with our retimings and splices of a rejected batch) whether
 //! the filter accepts or not.

@@ -243,7 +243,8 @@ impl DatagenConfig {
     /// else the attempt is rejected. Every kept run is checked against the map and the box
     /// (`map_clear`). In narrow corridors dodging mostly means
     /// leaving the corridor, so map-clear dodging demonstrations are the runs the box did not
-    /// disturb (session 31); timing is what the obstacle condition can teach there.
+    /// disturb (the map-aware DyM of 2026-12-21, commit 38d5095, in `models/training/README.md`);
+    /// timing is what the obstacle condition can teach there.
     pub fn with_yield(mut self, settings: YieldSettings) -> Self {
         let mut mpc = MpcSettings::static_scene();
         mpc.collision_check = CollisionCheck::StaticMap;

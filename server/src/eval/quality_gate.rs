@@ -1,5 +1,5 @@
-//! The models' quality gate (issue 4): how many **raw** samples (no safety filter) of the reference
-//! sampler are usable plans.
+//! The models' quality gate: how many **raw** samples (no safety filter) of the reference sampler
+//! are usable plans.
 //!
 //! Three stages, so that the sampler measured is the Python reference sampler
 //! (`scripts/rstp_learn/sample.py`) while scene semantics (moving boxes, map geometry) stay in one

@@ -3,38 +3,32 @@
 //! clearance repair, so that the remaining steps denoise a route that already keeps off the map
 //! and the moving boxes.
 //!
-//! **Slip reduction (session 17).** At the starts where RSTP failed, the samples often slide: the
-//! positions drift across a corridor while the headings point along it, which the bicycle model
-//! cannot do and the tracking check rightly vetoes (`models/training/README.md`, session 17). At
+//! **Slip reduction** (2026-12-18, commit 16d472a; off by default, [`DEFAULT_SLIP_ROUNDS`]). At
+//! the starts where RSTP failed, the samples often slide: the positions drift across a corridor
+//! while the headings point along it, which the bicycle model cannot do and the tracking check
+//! rightly vetoes (`models/training/README.md`, "What limits SS and the composed scenes"). At
 //! every step but the last, before the clearance push, [`reduce_slip`] moves each inner state of
 //! x0 a share of the way towards zero sideways displacement (positions along the edges' normals,
-//! headings towards the edges' lines of motion, forward or reverse; start and goal fixed). The
-//! model then denoises a sample that moves along its headings.
+//! headings towards the edges' lines of motion, forward or reverse, weighted down on short edges,
+//! where the line of motion of a standing sample is its jitter; start and goal fixed). The model
+//! then denoises a sample that moves along its headings.
 //!
-//! Measured with the shipped models, N_retry 5, seed 0 (`rstp-server eval --planner rstp --tracker
-//! pure-pursuit --slip 4` against `--slip 0`, session 17):
-//!
-//! | | `--slip 0` (default) | `--slip 4` |
-//! |---|---|---|
-//! | SS, all 1045 D_A starts: failures | 34 | **26** |
-//! | SS, the 34 starts that fail without it, seed 0 / seed 1 | 34 / 31 | 20 / 21 (without the short-edge weight) |
-//! | SS, tracked plans that reach the goal, on the 1007 starts both plan | 821 | 791 |
-//! | CS_1 / CS_2, 79 D_C starts: failures | 27 / 19 | 29 / 20 |
-//!
-//! No tracked collision in any of them. So it saves a quarter of SS's hardest starts (most of
-//! them the car parked across the bottom corridor) but does not help the composed scenes, where
-//! the box, not the slip, is the obstacle, and its plans end on the goal less exactly in open
-//! loop (70 starts reach it no more, 40 newly do; the closed loop replans). It stays off by
-//! default until a closed-loop check says the trade is worth it. Variants that did worse: full
-//! heading turns on every edge, however short (SS 26 failures, but 643 of 1019 tracked plans
-//! reach the goal instead of 825 of 1011: the jitter of a standing sample became heading jitter),
-//! hence the weight on short edges; the slip reduction on the first four steps only (37 failures).
+//! Why it is off by default: with 4 rounds per step (`rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0`, against none; the models of 2026-12-18, N_retry 5, before the kinematic
+//! fit existed) it saved a quarter of SS's hardest starts (D_A failures 34 -> **26** of 1045, most
+//! of them the car parked across the bottom corridor) but not the composed scenes', where the box,
+//! not the slip, is the obstacle (CS_1 / CS_2 27 / 19 -> 29 / 20 of 79 D_C), and its plans ended on
+//! the goal less exactly in open loop (821 -> 791 tracked plans at the goal on the 1007 starts both
+//! plan; the closed loop replans). It stays off until a closed-loop check says the trade is worth
+//! it. The full table and the variants that did worse are in `docs/results-history.md` ("From the
+//! module docs", `model::guidance`).
 //!
 //! [`crate::pipeline::repair`] pushes the finished candidates' states out of the obstacles' reach. It cannot
 //! change a candidate's route: a sample that drives through the moving box, or squeezes between
-//! the box and a wall, is pushed a few centimetres and still collides (session 9: 16 of 18 batch
-//! rejections on CS_2's first 20 D_C starts). Early in the sampling, though, the x0 prediction is
-//! a blurred route, and the model re-draws the details at every later step. Guidance applies the
+//! the box and a wall, is pushed a few centimetres and still collides (on 2026-12-17, commit
+//! e36cd2a, 16 of 18 batch rejections on CS_2's first 20 D_C starts). Early in the sampling,
+//! though, the x0 prediction is a blurred route, and the model re-draws the details at every later
+//! step. Guidance applies the
 //! same elastic-band push ([`crate::pipeline::repair::repair`], contact normals of the map's convex pieces
 //! and of each box where it is at the state's time) to that x0, between the model's prediction and
 //! the DDIM update, at every step but the last:
@@ -52,19 +46,13 @@
 //! guidance of the diffusion planners the paper compares with, applied as a projection of x0 rather
 //! than as a gradient on x_t; the composition of the learned terms is unchanged.
 //!
-//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --guidance N`, the default
-//! models and pipeline otherwise, D_C with the start margin; F.Rate, every failure a "stop", no
-//! tracked collision; `--guidance 0` -> 4 rounds per step, paired: the same seed draws the same
-//! noise): CS_1 48.1 -> **45.6 %** (seed 0), 57.0 -> 54.4 % (seed 1); CS_2 45.6 -> **41.8 %**
-//! (seed 0), 48.1 -> 40.5 % (seed 1); SS, 200 D_A starts: 10.5 -> 10.5 %. Computation time per
-//! plan: CS_2 0.86 -> 0.87 s mean (fewer retries pay for the pushes); one step's push of a batch of
-//! 8 x 128 costs 2.5-3.0 ms on one core (`cargo bench -p rstp-server --bench safety_filter --
-//! guidance`), about 20 ms per batch over its 7 steps. Wider settings (margin
-//! 0.2 m, pushes up to 0.2 m, 10 rounds) give the same on CS_2 (40.5-41.8 %) and 12.0 % on SS.
-//! Tried with it and dropped: retiming a rejected batch's paths (waiting at the start, or driving
-//! up to twice as fast where the yaw bound allows) so that the box passes first: CS_2 -1 to -2.5
-//! points, at nearly twice the computation time (every retimed candidate the tracking check vetoes
-//! costs a simulated run).
+//! **Measured** (2026-12-17, commit e36cd2a; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0`, 4 rounds per step against none, the models and pipeline of that day, D_C
+//! with the start margin; every failure a "stop", no tracked collision): F.Rate CS_1 48.1 ->
+//! **45.6 %**, CS_2 45.6 -> **41.8 %**; SS (200 D_A starts) unchanged at 10.5 %. One step's push of
+//! a batch of 8 x 128 costs 2.5-3.0 ms on one core (`cargo bench -p rstp-server --bench
+//! safety_filter -- guidance`), about 20 ms per batch over its 7 steps. The second seed, wider
+//! settings and the variants dropped: `docs/results-history.md` ("From the module docs").
 
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Vehicle};
@@ -77,7 +65,7 @@ use crate::pipeline::repair::{repair, RepairSettings};
 pub const DEFAULT_ROUNDS: usize = 4;
 
 /// Default rounds of the slip reduction per DDIM step ([`reduce_slip`]): off (see the module docs
-/// for why); `--slip 4` is the setting measured there.
+/// for why); 4 rounds is the setting measured there (`--slip on`).
 pub const DEFAULT_SLIP_ROUNDS: usize = 0;
 
 /// Settings of the guidance. [`GuidanceSettings::default`] is the planner's.

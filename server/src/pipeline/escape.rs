@@ -37,22 +37,21 @@
 //! against the map and the moving boxes), or the car stops. Where no box reaches the standing car,
 //! the planner waits at the start instead ([`crate::pipeline::wait`]).
 //!
-//! **Measured** (session 28, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
-//! shipped models, all 79 starts, against `--escape off`): CS_1 on D_C 4 -> **2** failures (starts
-//! 10 and 33 now plan; F.Rate 5.06 -> 2.53 %), CS_2 2 -> **1** (start 72; 2.53 -> 1.27 %), CS_3 on
-//! D_C3 5 -> **3** (starts 3 and 72; 6.33 -> 3.80 %), no tracked collision, every tracked plan at
-//! the goal; no start newly fails. A search takes 0.01-65 ms. A first version tried the escape
-//! only after all N_retry batches (the same failures), but a request in a box's way then spent
-//! 1.5-2.5 s on rejected batches first, most of the server's 2.5 s budget; drawing only two first
-//! where the box is imminent brought CS_2's start 72 from 2.50 to 1.82 s and CS_1's 33 from 1.80 to
-//! 1.49 s (on a slower machine state). Trying it after two batches for every start a box reaches
-//! within the horizon (CS_3: 28 of 79 starts) cost seconds on starts whose later batches plan, hence
-//! [`EscapeSettings::imminent_s`]. What is left: CS_1's starts 72 and 65, whose nose stands in the
-//! box's lane 0.16 and 0.22 s before it arrives (backing out of the lane takes 0.58 s at full
-//! acceleration: no search from rest finds a way out, at any margin), and CS_2's start 40, whose
-//! escapes (reversing 0.8 m at up to 1.3 m/s, the box following) the car's pure pursuit drives about
-//! 0.05 s behind schedule, into the box. The search assumes the car at rest at the start, as the
-//! planner does.
+//! **Why after two batches where the box is imminent.** Tried only after all N_retry batches, the
+//! escape saved the same starts, but a request in a box's way then spent 1.5-2.5 s on rejected
+//! batches first, most of the server's 2.5 s budget; tried after two batches for every start a box
+//! reaches within the horizon, it cost seconds on starts whose later batches plan. Hence
+//! [`EscapeSettings::after_batches`] only within [`EscapeSettings::imminent_s`].
+//!
+//! **Measured** (2026-12-21, commits 672eecc and 27a5f90; `rstp-server eval --planner rstp
+//! --tracker pure-pursuit --seed 0`, shipped models, all 79 starts, against `--escape off`): CS_1 on
+//! D_C 4 -> **2** failures, CS_2 2 -> **1**, CS_3 on D_C3 5 -> **3**, no tracked collision, every
+//! tracked plan at the goal; no start newly fails. A search takes 0.01-65 ms. What it cannot save:
+//! a car whose nose stands in the box's lane a fraction of a second before the box arrives
+//! (backing out of the lane takes 0.58 s at full acceleration: no search from rest finds a way out,
+//! at any margin). The starts, the timings and the one failure left to the tracking:
+//! `docs/results-history.md` ("From the module docs"). The search assumes the car at rest at the
+//! start, as the planner does.
 
 use std::collections::HashSet;
 

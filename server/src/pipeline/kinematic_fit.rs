@@ -4,9 +4,10 @@
 //! The diffusion model draws positions and headings as four free channels. Nothing ties them
 //! together, and where the model is unsure (the bottom corridor of the lab map with the car across
 //! it, the composed scenes' dodges) a sample slides sideways or turns tighter than the steering
-//! allows: session 16 measured a median peak path curvature of 3.3 /m on the candidates that the
-//! tracking check vetoes, against the car's 1.32 /m, and session 17 found all 34 of SS's stops to
-//! be tracking-check vetoes of samples like that. Pure pursuit cannot follow such a path and runs
+//! allows: on 2026-12-18 the candidates that the tracking check vetoed had a median peak path
+//! curvature of 3.3 /m, against the car's 1.32 /m (commit 62b1a83), and all 34 of SS's stops were
+//! tracking-check vetoes of samples like that (commit 2c5ab55; both in
+//! `models/training/README.md`). Pure pursuit cannot follow such a path and runs
 //! into the wall beside it.
 //!
 //! The fit: the kinematic bicycle of the paper's MPC ([`rstp_proto::kinematics::step`], improved
@@ -39,17 +40,15 @@
 //! trust: the filter checks a fit like any candidate (clearance against the map and the boxes at
 //! their times, speed, yaw increments, the tracking check), and the car receives what was checked.
 //!
-//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --seed 0 --fit on|off`,
-//! shipped models, N_retry 5, idle 2-core machine): SS, all 1045 D_A starts: failures 34 -> **9**
-//! (F.Rate 3.25 % -> 0.86 %; the paper 0.57 %), no tracked collision either way, tracked plans that
-//! reach the goal 825 of 1011 -> 881 of 1036, mean tracking error 0.049 -> 0.039 m, C.T mean
-//! 0.185 -> 0.214 s. CS_1 / CS_2, 79 D_C starts: 27 -> 27 and 19 -> 16 failures (there the fits
-//! mostly meet the box: the composed samples dodge it by timing, and a fit that cannot turn as
-//! sharply lags it). Replacing each candidate by its fit instead (tried first) was worse in the
-//! composed scenes: CS_1 27 -> 34 failures, the fits touching the box or breaking the yaw-rate
-//! bound where their candidates had passed. Adding the MPC's moving-box term (`alpha / sqrt(d^2 +
-//! eps^2)`, rear axle to box centre at the state's time, eps 0.1 m) to the fit's cost was tried
-//! and not kept: with alpha 1 / 4, CS_1 27 -> 26 / 26 and CS_2 16 -> 17 / 18 failures (noise).
+//! **Measured** (2026-12-18, commit 685ec32; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0 --fit on|off`, the shipped models of that day, N_retry 5, idle 2-core
+//! machine): SS, all 1045 D_A starts: failures 34 -> **9** (F.Rate 3.25 % -> 0.86 %; the paper
+//! 0.57 %), no tracked collision either way; CS_1 / CS_2, 79 D_C starts: 27 -> 27 and 19 -> 16
+//! failures (there the fits mostly meet the box: the composed samples dodge it by timing, and a fit
+//! that cannot turn as sharply lags it). The fit joins the batch beside its candidate because
+//! replacing each candidate by its fit (tried first) was worse in the composed scenes (CS_1 27 ->
+//! 34). The rest of that run and a variant with the MPC's moving-box term in the cost (not kept):
+//! `docs/results-history.md` ("From the module docs").
 //! [`FitSettings::enabled`] false (`--fit off`) is the paper's pipeline.
 
 use crate::mpc::ocp::{Ocp, Weights};

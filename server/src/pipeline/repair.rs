@@ -5,7 +5,7 @@
 //! states, and [`crate::pipeline::smoothing`] pulls routes a little into the inside of curves, towards the
 //! walls. The filter rejects such a candidate outright (clearance 0). On CS_2's first 30 D_C starts
 //! with the per-model rule at nu 0.8, 48 of 51 batch rejections were "the least-cost candidate
-//! collides" (session 8's diagnosis in `models/training/README.md`).
+//! collides" (the diagnosis that led to the repair, 2026-12-17, commit 26613e3).
 //!
 //! The repair is an elastic-band step on the positions, in `iterations` rounds:
 //! 1. for every interior state `j` (the inpainted start and goal never move), every obstacle piece
@@ -23,16 +23,13 @@
 //! over several states, so the heading the sample gave each state still points along the route
 //! within a few degrees, and the filter's yaw-increment check sees the sample's own headings.
 //!
-//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --repair N`, the default
-//! models and settings otherwise; F.Rate, all failures are "stop" or start-pose refusals, C.Rate =
-//! F.Rate, no tracked collision): SS, 200 D_A starts (`--limit 200`): 27.5 % (`--repair 0`) ->
-//! **10.5 %** (20 rounds); all 1045 D_A starts: 25.6 % -> **8.6 %**; CS_1, 79 D_C starts:
-//! 86.1 % -> **55.7 %**; CS_2: 68.4 % -> **46.8 %** (40 rounds: 44.3 %). Margins 0.04-0.10 m and
-//! spreads 8-32 give the same within 2 starts on CS_2. Cost: 10-13 ms per batch of 8 x 128 on one
-//! core (`cargo bench -p rstp-server --bench safety_filter -- repair`).
-//! Tried and dropped: turning each heading with its state's direction of motion (inside the rounds
-//! or once at the end) made CS_2 worse (64.6 %): a turned car's corners reach further out, ask for
-//! more push, and the route overshoots into a dip.
+//! **Measured** (2026-12-17, commit 26613e3; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit`, no repair against 20 rounds, the models and settings of that day otherwise;
+//! F.Rate, all failures are "stop" or start-pose refusals, C.Rate = F.Rate, no tracked collision):
+//! all 1045 D_A starts 25.6 % -> **8.6 %**; CS_1, 79 D_C starts: 86.1 % -> **55.7 %**; CS_2:
+//! 68.4 % -> **46.8 %**. Cost: 10-13 ms per batch of 8 x 128 on one core (`cargo bench -p
+//! rstp-server --bench safety_filter -- repair`). Other rounds, margins and spreads, and a variant
+//! that turned the headings too (worse): `docs/results-history.md` ("From the module docs").
 //!
 //! Nothing is taken on trust: the filter evaluates, and the car receives, the repaired candidate,
 //! so every check (clearance against the map and the boxes, speed, yaw increments, the tracking

@@ -5,9 +5,9 @@
 //! This is the path-velocity decomposition of motion planning among moving obstacles (Kant and
 //! Zucker, 1986): the path fixes where the car goes, a time law `s(t)` (arc length along the path
 //! at each of the trajectory's times) fixes when. In the composed scenes most candidates that the
-//! filter rejects cut the moving box's sweep at the wrong time: session 19's `plan --explain` over
-//! the 27 CS_1 starts that stopped found 282 of 2,170 candidates (117 samples and 165 kinematic
-//! fits) clear of the map and touching only the box.
+//! filter rejects cut the moving box's sweep at the wrong time: on 2026-12-18 (commit cbaef14)
+//! `plan --explain` over the 27 CS_1 starts that stopped found 282 of 2,170 candidates (117 samples
+//! and 165 kinematic fits) clear of the map and touching only the box.
 //!
 //! **The time law.** Arc length is cut into cells `ds` apart (a cusp of the path, where the gear
 //! changes, gets a cell of its own); the trajectory's pose `j` (time `t0 + j dt`) sits on cell
@@ -33,20 +33,22 @@
 //! map anywhere is not retimed. With `ds = 0.02 m` and `dt = 0.1 s` speeds come in steps of
 //! 0.2 m/s and one step of 0.2 m/s per 0.1 s is the F1TENTH car's 2 m/s^2; a 10 m path has about
 //! 500 cells and the programme visits at most `n x cells x speeds` states (tested against brute
-//! force on small grids). One retiming of a 6 m path takes 6.5 ms, 9.1 ms with the rest repair
-//! below (`cargo bench -p rstp-server --bench retime`).
+//! force on small grids). One retiming of a 6 m path takes 1.8 ms, 4.3 ms with the rest repair
+//! below (2026-12-21, commit 6a03a33; `cargo bench -p rstp-server --bench retime`:
+//! `retime/crossing_box`, `retime/box_parks_beside_the_path`).
 //!
 //! **Where a box comes to rest.** A box that stops (after `t_end`, or where it is at the horizon's
-//! end) blocks its resting place for good, and waiting only makes the car arrive later. Session
-//! 19 found that 515 of 533 attempts on CS_1's failed starts ran into exactly that: the samples
-//! turn north at the corridor's west end, where CS_1's box parks at 7.1 s. So a path that passes
+//! end) blocks its resting place for good, and waiting only makes the car arrive later. A first
+//! version (2026-12-18, commit cbaef14) found that 515 of 533 attempts on CS_1's failed starts ran
+//! into exactly that: the samples turn north at the corridor's west end, where CS_1's box parks at
+//! 7.1 s. So a path that passes
 //! closer than `box_margin` to a box's resting place is first pushed clear of it by the clearance
 //! repair ([`crate::pipeline::repair`], against the map and the boxes parked there, `rest_repair`), then
-//! retimed. A path that cannot be pushed clear is timed as it is (session 25): the programme
-//! knows when each box gets to its resting place, so a car that passes there before the box
-//! arrives keeps its time law (session 19 gave such a path up; in CS_3, whose three boxes all
-//! park on the car's routes, 101 of the 143 logged retimings and splices of one failed start ended
-//! there).
+//! retimed. A path that cannot be pushed clear is timed as it is (since 2026-12-20, commit
+//! 04be6b2): the programme knows when each box gets to its resting place, so a car that passes
+//! there before the box arrives keeps its time law (before, such a path was given up; in CS_3,
+//! whose three boxes all park on the car's routes, 101 of the 143 logged retimings and splices of
+//! one failed start ended there).
 //!
 //! **Timing slack.** The car never runs exactly on time (tracking lag, the plan's latency), and a
 //! time law that slips past the box by the margin at the planned instant is one a late car meets.
@@ -62,30 +64,17 @@
 //! without moving boxes never retime. [`RetimeSettings::enabled`] false (`--retime off`) is the
 //! pipeline without it.
 //!
-//! **Measured** (`rstp-server eval --scene scenes/cs1.toml|cs2.toml --starts data/test_sets/d_c.json
-//! --planner rstp --tracker pure-pursuit --seed 0 [--retime off]`, shipped models, shared rule at
-//! nu 0.3, N_retry 5, idle 2-core machine, back to back): failures over the 79 D_C starts CS_1
-//! 27 -> **23**, CS_2 16 -> **11**, no tracked collision either way; 8 / 10 of the plans are
-//! retimings; C.T mean 0.61 -> 0.65 s / 0.55 -> 0.48 s (fewer requests draw all five batches).
-//! Closed loop (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach
-//! the goal without a collision.
-//!
-//! Session 25, timing a path that no push clears (`rstp-server eval --scene scenes/cs3.toml --starts
-//! data/test_sets/d_c3.json --planner rstp --tracker pure-pursuit --seed 0`, idle 2-core machine):
-//! CS_3's failures 25 -> **5** of 79, C.T mean 2.61 -> 2.01 s, no tracked collision; CS_1 and CS_2
-//! keep their 4 and 2 failures (D_C), none newly failing.
-//!
-//! Tried on the way (same command): retiming every sample and fit of every batch (eager) instead of
-//! only the rejected batches gave the same failure counts, but on CS_2's own start the filter then
-//! chose a retimed plan that crosses just behind the box (its planned clearance 0.079 m beat the
-//! sample's 0.058 m), and in the closed-loop demo the late car met the box in all three seeds;
-//! hence the lazy extension and the timing slack. `box_margin` 0.1 m (CS_1 24, CS_2 12; the parked
-//! box and the corridor's walls leave 0.5 m for a 0.25 m wide car, so the rest repair could not
-//! clear 0.1 m); top speed 0.9 / 1.2 / 2.2 m/s (25 / 22 / 24 on CS_1: 0.9 is too slow to get out
-//! of the box's way); 30 rounds of rest repair (CS_2 12); fitting each retimed sample onto the
-//! bicycle model (no change, slower). What still fails is mostly the start: in the failed starts
-//! the tracking check vetoes every retimed candidate, three in four of them at the map (a start
-//! facing a wall, a sample that slides sideways).
+//! **Measured** (2026-12-18, commit edb7546; `rstp-server eval --scene scenes/cs1.toml|cs2.toml
+//! --starts data/test_sets/d_c.json --planner rstp --tracker pure-pursuit --seed 0 [--retime off]`,
+//! the shipped models of that day, shared rule at nu 0.3, N_retry 5, idle 2-core machine, back to
+//! back): failures over the 79 D_C starts CS_1 27 -> **23**, CS_2 16 -> **11**, no tracked
+//! collision either way. Timing a path that no push clears (2026-12-20, commit 04be6b2; the same
+//! command on `scenes/cs3.toml` and `data/test_sets/d_c3.json`): CS_3's failures 25 -> **5** of 79,
+//! CS_1 and CS_2 unchanged. Retiming every batch (eager) instead of only the rejected ones gave the
+//! same failure counts, but the filter then chose a retimed plan that crosses just behind the box,
+//! which the late car met in the closed-loop demo: hence the lazy extension and the timing slack.
+//! The rest of those runs and the settings tried: `docs/results-history.md` ("From the module
+//! docs").
 
 use crate::pipeline::repair::RepairSettings;
 use rstp_proto::geometry::{Footprint, Obstacles};
@@ -795,8 +784,8 @@ mod tests {
         // A corridor 0.7 m wide with a side door at x = 4 m: a box comes in through the door from
         // the south and parks across the corridor at t = 6 s, where no push can take the path
         // round it. The car's candidate, 6 m east at 0.5 m/s, gets to the door at 8 s; a car that
-        // drives faster is past it before the box comes in (before session 25 such a path was
-        // given up: no push clears it).
+        // drives faster is past it before the box comes in (before 2026-12-20, commit 04be6b2,
+        // such a path was given up: no push clears it).
         let v = Vehicle::f1tenth();
         let poses = straight(0.5, 120, 128);
         let corridor = StaticMap {

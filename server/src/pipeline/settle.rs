@@ -7,8 +7,8 @@
 //! centimetres around the goal, sideways as often as along the heading, with the velocity's sign
 //! flipping. A car cannot move sideways; pure pursuit drives that jitter as a string of tiny forward
 //! and reverse segments, steering hard towards look-ahead points beside it, and the car turns on
-//! the spot while it creeps. Session 14 measured the effect in the open-loop tracking
-//! (`rstp-server eval --tracker pure-pursuit`, 100 D_A starts): 33 of the 43 tracked plans that
+//! the spot while it creeps. The open-loop tracking showed the effect (2026-12-18, commit 917c1f3;
+//! `rstp-server eval --tracker pure-pursuit`, 100 D_A starts): 33 of the 43 tracked plans that
 //! missed the goal stopped 1.4 cm (median) from it but 22-40 deg off its heading; the plans' own
 //! headings on that tail are the goal's within a degree.
 //!
@@ -21,16 +21,14 @@
 //! gets there. States before `k`, the start and the goal never move; a candidate that is not within
 //! `radius` of the goal before its last state is returned unchanged.
 //!
-//! **Measured** (`rstp-server eval --planner rstp --tracker pure-pursuit --seed 0 --settle R`,
-//! shipped models, every other setting the default; "arrived" = the tracked run ends within 0.15 m
-//! and 20 deg of the goal): SS, 100 D_A starts (`--limit 100`), 94 tracked plans: 51 arrive with
-//! `--settle 0`, 66 with 0.05 m, **80 with 0.1 m**, 82 with 0.15 m, 81 with 0.2 m; the plans' gear
-//! changes fall from a median of 5 (mean 6.1) to 1 (mean 1.0). CS_1 / CS_2, all 79 D_C starts: 38 -> 40 of 47 and
-//! 43 -> 45 of 54 tracked plans arrive (0 -> 0.1 m). The F.Rate (6 % SS, 40.5 % CS_1, 31.6 % CS_2)
-//! and the C.Rate are the same with and without, and no tracked run collides. Of the 14 SS misses
-//! left at 0.1 m, 4 end 6-10 cm from the goal 24-36 deg off its heading; the other 10 end 0.16-0.55 m
-//! from it (pure pursuit finishes 7 of them within its 0.3 m near-end tolerance once the plan's time
-//! is over, 3 time out), a lag of the tracking rather than a heading error at the goal.
+//! **Measured** (2026-12-18, commit 0eaa2fc; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0`, no settling against the 0.1 m radius, the shipped models of that day,
+//! every other setting the default; "arrived" = the tracked run ends within 0.15 m and 20 deg of
+//! the goal): SS, 100 D_A starts (`--limit 100`), 94 tracked plans: 51 -> **80** arrive, and the
+//! plans' gear changes fall from a median of 5 (mean 6.1) to 1 (mean 1.0); CS_1 / CS_2, all 79 D_C
+//! starts: 38 -> 40 of 47 and 43 -> 45 of 54 tracked plans arrive. The F.Rate and the C.Rate are
+//! the same with and without, and no tracked run collides. The other radii and the misses left:
+//! `docs/results-history.md` ("From the module docs").
 //!
 //! Nothing is taken on trust: the filter evaluates, and the car receives, the settled candidate, so
 //! every check (clearance, speed, yaw increments, the tracking check) is made on what is driven.

@@ -8,13 +8,13 @@
 //! `[1/4, 1/2, 1/4]` over the interior states (x, y and the heading as (cos, sin), renormalised)
 //! remove that jitter: an alternating zig-zag vanishes in one pass, a straight line at constant
 //! spacing and any linear motion are left exactly as they are, and the inpainted start and goal
-//! (the first and last state) never move. Measured on those samples: yaw-check pass 20 % -> 29 %
-//! (1 pass), 42 % (2), 55 % (4), 66 % (8), with the collision-free share 36 % -> 36 / 36 / 35 /
-//! 33 %. Planner F.Rate on 100 D_A starts (SS, filter with the tracking check, `rstp-server eval
-//! --planner rstp --tracker pure-pursuit --smoothing N`): seed 0: 78 % (0 passes), 54 % (2), 39 %
-//! (4), **37 % (8)**, 37 % (16), 44 % (32); seed 1: 79 % (0), 39 % (8), 47 % (16). No tracked
-//! collision in any of them (C.Rate = F.Rate). More passes pull the route into the inside of
-//! the curves and the filter starts to reject it at the walls, hence 8.
+//! (the first and last state) never move. Measured (2026-12-15, commit cf64ace, the early models
+//! of that day): 8 passes raise the raw samples' yaw-check pass from 20 % to 66 %, and the
+//! planner's F.Rate on 100 D_A starts (SS, filter with the tracking check, `rstp-server eval
+//! --planner rstp --tracker pure-pursuit --seed 0`, with and without smoothing) falls from 78 % to
+//! **37 %**, with no tracked collision. More passes pull the route into the inside of the curves
+//! and the filter starts to reject it at the walls, hence 8 (the sweep over the passes:
+//! `docs/results-history.md`, "From the module docs").
 //!
 //! Nothing is taken on trust: the filter evaluates, and the car receives, the smoothed candidate,
 //! so every check (clearance against the map and the boxes, speed, yaw increments, the tracking

@@ -4,8 +4,8 @@
 //!
 //! Where RSTP stops, the start is usually the reason: the car stands close to a wall, across the
 //! bottom corridor or facing it, and the samples turn on the spot or slide sideways out of it
-//! (session 19: in the composed scenes' failed requests three in four retimed candidates that the
-//! tracking check vetoed hit the map near the start). The kinematic fit ([`crate::pipeline::kinematic_fit`])
+//! (on 2026-12-18, commit 917f1b3: in the composed scenes' failed requests three in four retimed
+//! candidates that the tracking check vetoed hit the map near the start). The kinematic fit ([`crate::pipeline::kinematic_fit`])
 //! follows such a sample as closely as the steering allows and so cuts into the wall it turned
 //! away from. The rest of the sample, the route through the map, is usually fine.
 //!
@@ -32,39 +32,36 @@
 //! nothing is taken on trust: the filter checks it like any other (clearance, speed, yaw
 //! increments, the tracking check).
 //!
-//! **Bend splices** (session 22, [`SpliceSettings::bend`], `--bend off` drops them). The
-//! tracking check vetoed most of CS_1's remaining candidates at the west end of the middle
-//! corridor, where the route turns north round the box's resting place: there the samples' yaw
-//! changes by 2.0-2.2 rad per metre of path against the car's 1.32 (measured over 0.2 m of path),
-//! mostly after the retiming's push off the parked box, and every fit and start splice inherits
-//! that bend. Pure pursuit comes out of it wide, cannot turn back in time and meets the outer
-//! wall at the north-west bend (0.3, 2.7). Hybrid A*'s own manoeuvres, at full lock all the
+//! **Bend splices** (since 2026-12-20, commit 67e071e; [`SpliceSettings::bend`], `--bend off` drops
+//! them). They are part of the splice stage: [`Splicer::splices`] returns them after the start
+//! splices, and the planner asks [`Splicer::bend_splice`] for the retimings' own (none with
+//! `--splice off`). The tracking check vetoed most of CS_1's remaining candidates at the west end
+//! of the middle corridor, where the route turns north round the box's resting place: there the
+//! samples' yaw changes by 2.0-2.2 rad per metre of path against the car's 1.32 (measured over
+//! 0.2 m of path), mostly after the retiming's push off the parked box, and every fit and start splice
+//! inherits that bend. Pure pursuit comes out of it wide, cannot turn back in time and meets the
+//! outer wall at the north-west bend (0.3, 2.7). Hybrid A*'s own manoeuvres, at full lock all the
 //! way, left the car no steering to correct with. So for each sample, fit, start splice and
 //! retiming of a rejected batch, its first stretch at least the first join distance along that
 //! turns more than [`BEND_CURVATURE_FACTOR`] times the car's tightest curvature is replaced by a
 //! manoeuvre from the pose [`BEND_REACH_M`] before it (or the start) to the first joinable pose
 //! [`BEND_REACH_M`] after it (or the goal), planned by the splicer's Hybrid A* for the car at
-//! [`MANOEUVRE_CURVATURE`] of its tightest turn (in session 22 a second planner beside the start
-//! splices' full-lock one; since session 23 the start splices use it too); the next tight stretch of the result is
-//! spliced the same way, up to [`MAX_BENDS`] in all, and the last result that gets a time law is
-//! the bend splice. It is timed like a start splice: the candidate's own timing up to the
-//! manoeuvre, after it shifted by what the manoeuvre costs.
+//! [`MANOEUVRE_CURVATURE`] of its tightest turn (the one planner of every manoeuvre, see "Corner
+//! starts"); the next tight stretch of the result is spliced the same way, up to [`MAX_BENDS`] in
+//! all, and the last result that gets a time law is the bend splice. It is timed like a start
+//! splice: the candidate's own timing up to the manoeuvre, after it shifted by what the manoeuvre
+//! costs.
 //!
-//! Measured (session 22, `rstp-server eval --scene scenes/cs1.toml|cs2.toml --starts
-//! data/test_sets/d_c.json --planner rstp --tracker pure-pursuit --seed 0 --bend on|off`, back to
-//! back on one machine): CS_1 failures 14 -> **6**, CS_2 4 -> **3** of 79, no start newly failing,
-//! no tracked collision, every tracked plan at the goal (`--seed 1`: CS_1 14 -> 6 as well); all
-//! 1045 D_A starts: the same 7 stops, C.T mean 0.315 -> 0.324 s on that machine. A
-//! bend splice takes 6.0 ms (`splice/bend`); the splicer's build, now two distance fields, 72 ms
-//! (`splice/build`, same slow machine). On the way: a first version (one bend, of the samples,
-//! fits and start splices but not of the retimings, planned at the car's full curvature) failed
-//! 13 of CS_1's starts; with the retimings' bends and up to three bends, but still at full lock,
-//! CS_1's start 1 still stopped (its splices drove the next bend at full lock and pure pursuit came
-//! out wide again), and planned once the manoeuvres kept to 0.8 of the curvature. Also tried, and
-//! not kept: the repair's margin 0.10 m instead of 0.06 (CS_1 13, CS_2 6), the kinematic fit at
-//! 0.85 of the steering (CS_1 14), and 12 batches instead of 5 (CS_1 11).
+//! Measured (2026-12-20, commit 67e071e; `rstp-server eval --scene scenes/cs1.toml|cs2.toml
+//! --starts data/test_sets/d_c.json --planner rstp --tracker pure-pursuit --seed 0 --bend on|off`,
+//! back to back on one machine): CS_1 failures 14 -> **6**, CS_2 4 -> **3** of 79, no start newly
+//! failing, no tracked collision, every tracked plan at the goal; all 1045 D_A starts: the same 7
+//! stops. A first version (one bend, not of the retimings, at the car's full curvature) failed 13
+//! of CS_1's starts; the retimings' bends, up to three bends and the manoeuvres' 0.8 of the
+//! curvature brought it to 6. The steps on the way and the settings tried:
+//! `docs/results-history.md` ("From the module docs").
 //!
-//! **Corner starts** (session 23). SS's bottom-left corner (x < 0.45 m, y < 0.21 m, the car
+//! **Corner starts** (since 2026-12-20, commit 66dcdbc). SS's bottom-left corner (x < 0.45 m, y < 0.21 m, the car
 //! facing a wall) held five of the seven D_A starts that still stopped: there every start splice
 //! failed at once, in about 2 ms, because the manoeuvre's search ran out of lattice (every 0.15 m
 //! primitive from the start touches a wall) and, unlike the BLM baseline, the splicer did not
@@ -73,62 +70,31 @@
 //! out of the corner. Now every manoeuvre, start and bend alike, is planned by one Hybrid A* for
 //! the car at 0.8 of its curvature (as the bends were), keeping the baseline's 0.03 m from the map
 //! (the join pose keeps 0.05 m), with the baseline's half-lattice retry below 300 expansions.
-//! Tried on those seven starts alone (`eval --starts` of a file of the seven, seed 0; before:
-//! 0 of 7 planned): the retry alone planned 5, with 0.03 m as well 6, with the gentler curvature
-//! as well 6, all three together 7 (without the retry: a margin of 0.08 m planned 1, the gentler
-//! curvature 0, both 0). Measured with all three (`rstp-server eval --planner rstp --tracker pure-pursuit --seed
-//! 0`): **all 1045 D_A starts plan** (7 stops before), every tracked plan reaches the goal, none
-//! comes closer than 0.020 m to the map, C.T mean 0.322 s (median 0.300, max 1.29); D_C failures
-//! CS_1 6 -> **5**, CS_2 3 -> **2** of 79 (in both start 42 now plans), no start newly failing, no
-//! tracked collision, every tracked plan at the goal. Back to back with the session-22 binary on
-//! one machine: the first 300 D_A starts 2 -> 0 stops, C.T mean 0.320 -> 0.312 s (median 0.293 ->
-//! 0.300); CS_1 C.T mean 1.359 -> 1.264 s (median 0.717 -> 0.596). `splice/corner` (the corner
-//! start's splices, two of them) 25.4 ms; `splice/build` 40.0 ms (one distance field again, 71.6 ms
-//! with two); `splice/turn_on_the_spot` 28.5 ms, `splice/bend` 8.9 ms (same machine, other jobs
-//! idle).
+//! On those seven starts (`eval --starts` of a file of the seven, seed 0) only the three together
+//! planned all seven. Measured with all three (`rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0`): **all 1045 D_A starts plan** (7 stops before), every tracked plan
+//! reaches the goal, none comes closer than 0.020 m to the map; D_C failures CS_1 6 -> **5**, CS_2
+//! 3 -> **2** of 79, no start newly failing, no tracked collision, every tracked plan at the goal.
+//! Each change alone, the timings and the benches of that day: `docs/results-history.md` ("From
+//! the module docs").
 //!
 //! **In the planner** ([`crate::pipeline::plan`]) splices are made only when a batch has no acceptable
 //! candidate, together with the retimings (`safety_filter::run_filter_extended`), for the batch's
 //! samples and fits. [`SpliceSettings::enabled`] false (`--splice off`) is the pipeline without it.
-//! The splicer is built once per map (Hybrid A*'s distance field, 21.3 ms; 40 ms in session 23)
-//! and kept by the
-//! planner; one candidate's splices on the lab map take 6.1 ms for two joins (`cargo bench -p
-//! rstp-server --bench splice`; 10.2 ms before the manoeuvre was thinned to 10 cm poses, the rest
-//! repair limited to the stretch near the parked box and the map culling freed of `hypot`).
+//! The splicer is built once per map (Hybrid A*'s distance field, `splice/build` 40 ms on
+//! 2026-12-20, commit 94e8155) and kept by the planner; one candidate's splices on the lab map take
+//! 5.8-6.0 ms (`splice/turn_on_the_spot`, `splice/corner`), a bend splice 1.6 ms (`splice/bend`;
+//! 2026-12-21, commit 6a03a33, `cargo bench -p rstp-server --bench splice`).
 //!
-//! **Measured** (session 20; `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0
-//! [--splice off]`, shipped models, shared rule at nu 0.3, N_retry 5, idle 2-core machine):
-//!
-//! | | `--splice off` | splice (default) |
-//! |---|---|---|
-//! | CS_1, 79 D_C starts: failures | 22 | **14** |
-//! | CS_2, 79 D_C starts: failures | 11 | **4** |
-//! | CS_1 / CS_2: tracked plans that reach the goal | 55 / 64 | 63 / 71 |
-//! | CS_1 / CS_2: C.T mean (median, max) | 0.60 (0.25, 1.49) / 0.45 (0.23, 1.38) s | 0.76 (0.28, 3.54) / 0.49 (0.25, 2.54) s |
-//! | SS, all 1045 D_A starts: failures | 9 (sessions 18-19) | **6** (0.57 %) |
-//! | SS: C.T mean (max) | 0.167 s (session 18) | 0.135 (0.83) s |
-//!
-//! Session 21 (the tracking check's goal criterion, the goal join; a machine about 2.3x slower):
-//! the same 14 / 4 D_C failures, every tracked plan at the goal (CS_1 65 of 65, CS_2 75 of 75), and
-//! 7 D_A stops (start 154's splices end 30-39 degrees off the goal heading under pure pursuit).
-//!
-//! No tracked collision in any of them, and no start that planned without splices stops with
-//! them. The median computation time hardly moves; the mean and the maximum rise because the
-//! requests that used to stop after five batches now plan late in them, and the requests that
-//! still stop make splices in all five (a stop takes up to 3.5 s; the car has stopped long before,
-//! its plan being older than the deadline). 15 / 18 of the CS plans and 22 of SS's 1039 are
-//! splices. Closed loop
-//! (`rstp-server demo --scene scenes/cs1.toml|cs2.toml --seed 0|1|2`): all six runs reach the goal
-//! without a collision.
-//!
-//! Tried on the way (same command, CS_1 / CS_2 failures): join distances 0.6 and 1.2 m, the first
-//! that works only (17 / 6); 0.4 and 1.0 m (17 / 8); 0.6, 1.2 and 2.0 m (16 / 4); 1, 2 and 3 m, the
-//! first only (15 / 4); a top speed of 1.0 or 1.2 m/s for the spliced time law instead of the
-//! retiming's 1.6 (20 / 8, 19 / 7: the manoeuvre makes the car late, and a slower car cannot make
-//! up for it before the box arrives); a kinematic fit of every splice beside it (no change). What
-//! still fails: the tracking check vetoes the splices further on, mostly at the north-west bend
-//! (0.3, 2.7) where the samples turn tighter than pure pursuit follows at speed, and SS's six stops
-//! are starts in the bottom-left corner or facing the bottom wall where no sample's route is clear.
+//! **Measured** (2026-12-18, commit 69a3851; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0 [--splice off]`, the shipped models of that day, shared rule at nu 0.3,
+//! N_retry 5, idle 2-core machine): D_C failures CS_1 22 -> **14**, CS_2 11 -> **4** of 79; D_A 9
+//! -> **6** of 1045. No tracked collision in any of them, and no start that planned without
+//! splices stops with them. The median computation time hardly moves; the mean and the maximum
+//! rise, because the requests that used to stop after five batches now plan late in them and
+//! those that still stop make splices in all five. Of the sets of join distances tried, all three
+//! of 1, 2 and 3 m did best. The full table, the rerun with the tracking check's goal criterion and
+//! the variants tried: `docs/results-history.md` ("From the module docs").
 
 use crate::classical::hybrid_astar::{HybridAStar, HybridAStarConfig, HybridAStarError};
 use crate::classical::reference_path::PathPoint;

@@ -24,16 +24,14 @@
 //! that would begin after the last box has come to rest is not tried ([`steps`]): nothing changes
 //! by then, and a parked box never moves.
 //!
-//! **Measured** (session 29, `rstp-server eval --planner rstp --tracker pure-pursuit --seed 0`,
-//! shipped models, all 79 starts): CS_3 on D_C3 3 -> **1** failure (starts 49 and 56, in the left
-//! gap with the top box crossing the way, plan after 1.5 s; 31 is left, a box reaches it). The
-//! same requests with `--wait off --batches 11` (the same number of extra batches, drawn at t0)
-//! also give 1: on CS_3 the two starts plan from the 7th batch's noise either way. Where the box
-//! term is strong the wait is what helps: CS_1 at `--weights 1,2.5` 13 -> **5** failures with the
-//! wait, 9 with the 11 batches at t0 (C.T mean 1.16 s against 1.44 s). Table III
-//! (`scripts/results.sh --learned-only`, against session 28's run) at the paper's best weights is
-//! unchanged (the failures left there are starts a box reaches: the escape's), and lower in most
-//! other rows, e.g. CS_1 static base 5 36.7 -> 15.2 %, 8 36.7 -> 22.8 %, CS_2 static 5 24.1 -> 15.2 %.
+//! **Measured** (2026-12-21, commit f7e31e7; `rstp-server eval --planner rstp --tracker
+//! pure-pursuit --seed 0`, shipped models, all 79 starts, against `--wait off`): CS_3 on D_C3 3 ->
+//! **1** failure. Where the box term is strong the wait is what helps, more than the same number
+//! of extra batches drawn at t0: CS_1 at `--weights 1,2.5` 13 -> **5** failures with the wait, 9
+//! with `--wait off --batches 11`. Table III (`scripts/results.sh --learned-only`, commit 0ba9c17,
+//! against the run of commit 8b65b8d) is unchanged at the paper's best weights (the failures left
+//! there are starts a box reaches: the escape's) and lower in most other rows. The starts and rows:
+//! `docs/results-history.md` ("From the module docs").
 
 /// Settings of the waits at the start.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
