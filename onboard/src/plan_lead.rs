@@ -80,11 +80,8 @@ impl LeadEstimator {
             PlanLead::Fixed(s) => s,
             PlanLead::Auto if self.round_trips.is_empty() => INITIAL_LEAD_S,
             PlanLead::Auto => {
-                let mut v: Vec<f64> = self.round_trips.iter().copied().collect();
-                v.sort_by(f64::total_cmp);
-                // Nearest rank.
-                let k = ((QUANTILE * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-                (v[k] + MARGIN_S).clamp(0.0, MAX_AUTO_LEAD_S)
+                let v: Vec<f64> = self.round_trips.iter().copied().collect();
+                (rstp_proto::stats::quantile(&v, QUANTILE) + MARGIN_S).clamp(0.0, MAX_AUTO_LEAD_S)
             }
         }
     }

@@ -15,11 +15,13 @@
 //! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1).
 
 pub mod geometry;
+pub mod logging;
 pub mod kinematics;
 pub mod map;
 pub mod picture;
 pub mod pose;
 pub mod scene;
+pub mod stats;
 pub mod trajectory;
 pub mod vehicle;
 pub mod wire;

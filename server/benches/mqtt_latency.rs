@@ -38,8 +38,7 @@ impl Drop for KillOnDrop {
 }
 
 fn pct(v: &mut [f64], p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[(((p / 100.0) * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+    rstp_proto::stats::percentile(v, p)
 }
 
 fn start_broker(dir: &std::path::Path) -> anyhow::Result<(u16, Option<KillOnDrop>, &'static str)> {
@@ -89,7 +88,7 @@ fn main() -> anyhow::Result<()> {
     let start = scene.start.ok_or_else(|| anyhow::anyhow!("SS has no start"))?;
 
     // The service, with no per-vehicle rate limit.
-    let mut sopts = ServeOptions::new(BrokerOptions::new(url.clone(), "bench-server".into()), scene.clone(), PlannerChoice::HybridAStar);
+    let mut sopts = ServeOptions::new(BrokerOptions::new(url.clone(), "bench-server".into()), scene.clone(), PlannerChoice::hybrid_astar());
     sopts.replan_hz = 1.0e6;
     sopts.deadline_ms = 10_000.0;
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();

@@ -9,7 +9,8 @@
 //! * [`mpc`] — the data-generating MPC of eq. (mpc);
 //! * [`data`] — demonstrations, start sets, scene checks;
 //! * [`eval`] — the paper's tables and the quality gate;
-//! * [`service`] — the MQTT planning service and the one-process demo.
+//! * [`service`] — the MQTT planning service and the one-process demo;
+//! * [`cli`] — the command-line flags the subcommands share.
 
 pub mod model;
 pub mod pipeline;
@@ -18,3 +19,4 @@ pub mod mpc;
 pub mod data;
 pub mod eval;
 pub mod service;
+pub mod cli;

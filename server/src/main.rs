@@ -95,62 +95,8 @@ struct PlanArgs {
     /// Scene time of the start (s): obstacles are predicted from their state then.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     t0: f64,
-    /// RSTP-NSF: no safety filter, take the first candidate.
-    #[arg(long)]
-    no_filter: bool,
-    /// x0 anchoring ramp of the sampler, in states (0 = the paper's sampler: inpainting only).
-    #[arg(long, default_value_t = rstp_server::model::ddim::DEFAULT_ANCHOR)]
-    anchor: f64,
-    /// Smoothing passes over each candidate before the filter (0 = the paper's pipeline).
-    #[arg(long, default_value_t = rstp_server::pipeline::smoothing::DEFAULT_PASSES)]
-    smoothing: usize,
-    /// Clearance-repair rounds over each candidate before the filter (0 = the paper's pipeline).
-    #[arg(long, default_value_t = rstp_server::pipeline::repair::DEFAULT_ITERATIONS)]
-    repair: usize,
-    /// Clearance-guidance rounds per DDIM step (0 = the paper's sampler; see `guidance`).
-    #[arg(long, default_value_t = rstp_server::model::guidance::DEFAULT_ROUNDS)]
-    guidance: usize,
-    /// Slip-reduction rounds per DDIM step (0 = the paper's sampler; see `guidance::reduce_slip`).
-    #[arg(long, default_value_t = rstp_server::model::guidance::DEFAULT_SLIP_ROUNDS)]
-    slip: usize,
-    /// Goal-settling radius (m): the tail that stays this close to the goal becomes one creep onto
-    /// it (0 = the paper's pipeline; see `settle`).
-    #[arg(long, default_value_t = rstp_server::pipeline::settle::DEFAULT_RADIUS)]
-    settle: f64,
-    /// Kinematic fit of each candidate onto the car's bicycle model before the filter (off = the
-    /// paper's pipeline; see `kinematic_fit`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    fit: String,
-    /// Retiming of each candidate that meets a moving box: the same path, a speed profile that lets
-    /// the box pass (off = without it; see `retime`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    retime: String,
-    /// Start splice of each candidate of a rejected batch: a drivable start manoeuvre from Hybrid
-    /// A* joined onto its path (off = without it; see `splice`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    splice: String,
-    /// Bend splices too (with `--splice on`): a stretch that turns tighter than the car can gets a
-    /// gentler Hybrid A* manoeuvre (off = start splices only; see `splice`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    bend: String,
-    /// Escape of a car standing in a moving box's way, where every batch was rejected: a drive to a
-    /// refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    escape: String,
-    /// Waiting at the start, where every batch was rejected and no moving box reaches the standing
-    /// car: the plan from the start 1.5, 3 or 6 s later, standing there until then (off = the car
-    /// stops; see `wait`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    wait: String,
-    /// W_BASE,W_OBS: nu_base (rule sum only) and the weight of every obstacle term.
-    #[arg(long, default_value = rstp_server::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
-    weights: String,
-    /// N_retry: batches of 8 candidates drawn at most before the plan is empty (the car stops).
-    #[arg(long, default_value_t = rstp_server::pipeline::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
-    batches: usize,
-    /// Composition rule: shared (the paper), per-model or sum.
-    #[arg(long, default_value = "shared")]
-    rule: String,
+    #[command(flatten)]
+    pipeline: rstp_server::cli::pipeline::PipelineArgs,
     /// ONNX Runtime intra-op threads per model call (0 = all cores).
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -213,8 +159,7 @@ enum SceneCommand {
 }
 
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,rumqttd=off".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    rstp_proto::logging::init("info,rumqttd=off");
 }
 
 fn main() -> ExitCode {
@@ -297,25 +242,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
         None => scene.start.ok_or_else(|| anyhow!("scene {} has no [start]; pass --start X,Y,YAW", scene.name))?,
     };
-    let settings = PlanSettings {
-        t0: args.t0,
-        seed: args.seed,
-        rule: args.rule.parse().map_err(|e| anyhow!("--rule: {e}"))?,
-        weights: args.weights.parse().map_err(|e| anyhow!("--weights: {e}"))?,
-        no_filter: args.no_filter,
-        smoothing: args.smoothing,
-        repair: rstp_server::pipeline::repair::RepairSettings::with_iterations(args.repair),
-        guidance: rstp_server::model::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip),
-        settle: args.settle,
-        fit: rstp_server::pipeline::kinematic_fit::FitSettings::switched(args.fit == "on"),
-        retime: rstp_server::pipeline::retime::RetimeSettings::switched(args.retime == "on"),
-        splice: rstp_server::pipeline::splice::SpliceSettings { bend: args.bend == "on", ..rstp_server::pipeline::splice::SpliceSettings::switched(args.splice == "on") },
-        escape: rstp_server::pipeline::escape::EscapeSettings::switched(args.escape == "on"),
-        wait: rstp_server::pipeline::wait::WaitSettings::switched(args.wait == "on"),
-        ddim: rstp_server::model::ddim::DdimConfig { anchor: args.anchor, ..Default::default() },
-        batches: Some(args.batches),
-        ..PlanSettings::default()
-    };
+    let settings = PlanSettings { t0: args.t0, seed: args.seed, ..args.pipeline.settings() };
     // Bad input is refused before the models are loaded.
     p::check_start(&scene, &start, settings.t0)?;
     let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;

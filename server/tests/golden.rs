@@ -10,14 +10,19 @@
 //! every candidate of every batch with its origin. A refactor of the pipeline must keep every
 //! record byte-identical.
 //!
-//! Rewrite the fixture (only when a change of behaviour is intended, and say so in the commit):
-//! `RSTP_GOLDEN_WRITE=1 cargo test --release -p rstp-server --test golden`.
+//! The suite checks the cases of [`QUICK`] (33 of the 650, picked so that each switch changes
+//! their plan, the escape included) to keep the test run short; a change to
+//! the pipeline is checked on every case with
+//! `RSTP_GOLDEN=full cargo test --release -p rstp-server --test golden` (about 13 minutes on two
+//! cores). Rewrite the fixture (only when a change of behaviour is intended, and say so in the
+//! commit): `RSTP_GOLDEN=write cargo test --release -p rstp-server --test golden`.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use rstp_proto::{Pose, Scene};
 use rstp_server::model::energy::LoadOptions;
+use rstp_server::pipeline::candidate::lineage;
 use rstp_server::pipeline::plan::{resolve_models, PlanResult, PlanSettings, RstpPlanner};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
@@ -67,14 +72,14 @@ fn digest(bytes: impl AsRef<[u8]>) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
-/// Every candidate's poses (f64 bits) and origin, batch by batch.
+/// Every candidate's poses (f64 bits) and origin (in the report's terms), batch by batch.
 fn candidates_digest(r: &PlanResult) -> String {
     let mut s = String::new();
-    for (b, batch) in r.candidates.iter().enumerate() {
-        for (i, poses) in batch.iter().enumerate() {
-            let origin = |v: &Vec<Vec<Option<usize>>>| v.get(b).and_then(|o| o.get(i).copied().flatten());
-            let _ = write!(s, "{b}.{i} fit {:?} retime {:?} splice {:?}:", origin(&r.fit_of), origin(&r.retime_of), origin(&r.splice_of));
-            for p in poses {
+    for (b, batch) in r.trace.iter().enumerate() {
+        for (i, c) in batch.candidates.iter().enumerate() {
+            let o = lineage(&batch.candidates, i);
+            let _ = write!(s, "{b}.{i} fit {:?} retime {:?} splice {:?}:", o.fit_of, o.retime_of, o.splice_of);
+            for p in &c.poses {
                 let _ = write!(s, " {:x} {:x} {:x}", p.x.to_bits(), p.y.to_bits(), p.yaw.to_bits());
             }
             s.push('\n');
@@ -111,7 +116,21 @@ fn record(scene: &str, index: usize, variant: &str, r: &PlanResult) -> Value {
     })
 }
 
-fn plan_all() -> Vec<String> {
+/// The quick set: `(scene, start index, variants)` (`[]`: every variant).
+const QUICK: [(&str, usize, &[&str]); 5] = [
+    ("ss", 0, &[]),
+    ("ss", 522, &["all", "splice-off", "bend-off"]),
+    ("cs1", 0, &[]),
+    ("cs3", 31, &["all", "escape-off"]),
+    ("cs3", 55, &["all", "retime-off"]),
+];
+
+fn in_quick(scene: &str, start: u64, variant: &str) -> bool {
+    QUICK.iter().any(|(s, i, v)| *s == scene && *i as u64 == start && (v.is_empty() || v.contains(&variant)))
+}
+
+/// The records of every case (`quick`: of the [`QUICK`] starts only), in the fixture's order.
+fn plan_all(quick: bool) -> Vec<String> {
     let paths = resolve_models(&root().join("models"), None, None).expect("the shipped models");
     let settings = PlanSettings::default();
     let mut planner = RstpPlanner::load(&paths, &LoadOptions::default(), settings.ddim).expect("load the shipped models");
@@ -122,7 +141,11 @@ fn plan_all() -> Vec<String> {
         let starts = rstp_server::data::test_sets::load_poses(&root().join(format!("data/test_sets/{set}.json"))).expect("start set");
         for (variant, s) in variants() {
             for (i, start) in spaced(&starts, n) {
+                if quick && !in_quick(scene_name, i as u64, variant) {
+                    continue;
+                }
                 let r = planner.plan(&scene, &start, &s).unwrap_or_else(|e| panic!("{scene_name} start {i} {variant}: {e}"));
+                eprintln!("{scene_name} start {i} {variant}: {:?} in {:.0} ms", r.status, r.timing_ms.total);
                 lines.push(record(scene_name, i, variant, &r).to_string());
             }
         }
@@ -132,8 +155,9 @@ fn plan_all() -> Vec<String> {
 
 #[test]
 fn the_planner_gives_the_golden_plans_with_every_stage_at_its_default_and_each_switched() {
-    let lines = plan_all();
-    if std::env::var_os("RSTP_GOLDEN_WRITE").is_some() {
+    let mode = std::env::var("RSTP_GOLDEN").unwrap_or_default();
+    let lines = plan_all(mode.is_empty());
+    if mode == "write" {
         let path = fixture();
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         std::fs::write(&path, lines.join("\n") + "\n").unwrap();
@@ -141,7 +165,15 @@ fn the_planner_gives_the_golden_plans_with_every_stage_at_its_default_and_each_s
         return;
     }
     let text = std::fs::read_to_string(fixture()).expect("the golden fixture (see the module docs to write it)");
-    let expected: Vec<&str> = text.lines().collect();
+    // The fixture's records of the cases planned.
+    let expected: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
+            let (scene, start, variant) = (v["scene"].as_str().unwrap_or_default(), v["start"].as_u64().unwrap_or(u64::MAX), v["variant"].as_str().unwrap_or_default());
+            mode == "full" || in_quick(scene, start, variant)
+        })
+        .collect();
     assert_eq!(lines.len(), expected.len(), "number of golden cases");
     let differ: Vec<String> = lines
         .iter()

@@ -197,7 +197,7 @@ fn plan_cli_without_filter_takes_the_first_candidate_from_start_to_goal() {
         &scene("cs1"),
         &[
             "--json",
-            "--no-filter",
+            "--filter", "off",
             "--seed",
             "11",
             "--svg",
@@ -255,16 +255,16 @@ fn plan_cli_same_seed_same_output() {
     };
     let a = strip(json(&plan_fixtures(
         &scene("cs1"),
-        &["--json", "--no-filter", "--seed", "5"],
+        &["--json", "--filter", "off", "--seed", "5"],
     )));
     let b = strip(json(&plan_fixtures(
         &scene("cs1"),
-        &["--json", "--no-filter", "--seed", "5"],
+        &["--json", "--filter", "off", "--seed", "5"],
     )));
     assert_eq!(a, b);
     let c = strip(json(&plan_fixtures(
         &scene("cs1"),
-        &["--json", "--no-filter", "--seed", "6"],
+        &["--json", "--filter", "off", "--seed", "6"],
     )));
     assert_ne!(a["trajectory"], c["trajectory"]);
 }
@@ -393,7 +393,7 @@ fn plan_cli_names_missing_models_and_how_to_make_them() {
         scene("cs1").to_str().unwrap(),
         "--models",
         models.to_str().unwrap(),
-        "--no-filter",
+        "--filter", "off",
     ]);
     assert_eq!(o.code, Some(2));
     assert!(
@@ -406,7 +406,7 @@ fn plan_cli_names_missing_models_and_how_to_make_them() {
         ss.to_str().unwrap(),
         "--models",
         models.to_str().unwrap(),
-        "--no-filter",
+        "--filter", "off",
         "--json",
     ]);
     let v = json(&o);

@@ -41,10 +41,50 @@ impl PlanOutcome {
     }
 }
 
-/// A planner: built once per scene, queried many times, shareable between threads.
+/// What a planner made of one request of the planning service.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Served {
+    /// The trajectory, times from 0 at its first point.
+    Ok(Vec<TrajPoint>),
+    /// No plan: the car stops, for this reason.
+    Stop(String),
+    /// The request cannot be planned (bad start, bad weights): it gets no plan.
+    Refused(String),
+}
+
+/// A planner: built once per scene, queried many times, shareable between threads. The
+/// evaluation asks it [`Planner::plan`]; the planning service asks it [`Planner::serve`].
 pub trait Planner: Send + Sync {
     fn name(&self) -> &str;
+    /// How its stop reasons name it (default: its name).
+    fn label(&self) -> &str {
+        self.name()
+    }
     fn plan(&self, query: &PlanQuery) -> PlanOutcome;
+    /// One request of the planning service: from `start` to the goal of `scene` (the server's
+    /// map, the request's goal and its moving boxes) with `settings` (the request's noise seed,
+    /// composition and budget over the server's pipeline). The default plans the query from
+    /// `start` to the request's goal at time 0 in the planner's own scene: a planner built for one
+    /// scene does not see the request's moving boxes, nor the settings of the learned pipeline.
+    fn serve(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> Served {
+        let _ = settings;
+        let out = self.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+        match (out.trajectory, out.failure) {
+            (Some(t), None) if t.len() >= 2 => Served::Ok(rebase(t.points)),
+            (_, Some(f)) => Served::Stop(format!("{}: {f}", self.label())),
+            _ => Served::Stop(format!("{}: no trajectory", self.label())),
+        }
+    }
+}
+
+/// Times from 0 at the first point.
+pub fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
+    if let Some(t0) = pts.first().map(|p| p.t) {
+        for p in &mut pts {
+            p.t -= t0;
+        }
+    }
+    pts
 }
 
 /// The speed profile that turns a path into a trajectory: per gear segment, accelerate at
@@ -209,6 +249,10 @@ fn same_pose(a: &Pose, b: &Pose) -> bool {
 impl Planner for HybridAStarPlanner {
     fn name(&self) -> &str {
         "hybrid_astar"
+    }
+
+    fn label(&self) -> &str {
+        "hybrid A*"
     }
 
     fn plan(&self, query: &PlanQuery) -> PlanOutcome {

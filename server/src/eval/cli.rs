@@ -4,7 +4,7 @@ use super::{
     build_planner, run, select_starts, summarize, summary_markdown, table_markdown, to_csv, write_file, EvalConfig, EvalError,
     PlannerName, Summary, Tracker,
 };
-use crate::pipeline::plan::{resolve_models, Weights};
+use crate::pipeline::plan::resolve_models;
 use std::path::PathBuf;
 
 /// Arguments of `rstp-server eval`.
@@ -16,9 +16,9 @@ pub struct EvalArgs {
     /// Start set (data/test_sets/d_a.json or d_c.json).
     #[arg(long)]
     pub starts: PathBuf,
-    /// hybrid-astar (BLM), astar, mppi, rrtstar, bitstar, rstp, rstp-nsf, diffuser.
-    #[arg(long)]
-    pub planner: String,
+    /// The planner (hybrid-astar is the paper's BLM baseline).
+    #[arg(long, value_enum)]
+    pub planner: PlannerName,
     /// Evaluate a seeded subset of N starts (default: all).
     #[arg(long)]
     pub limit: Option<usize>,
@@ -26,8 +26,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Closed-loop tracker: mpc (the paper's MPC, reference tracking) or pure-pursuit (the car's).
-    #[arg(long, default_value = "mpc")]
-    pub tracker: String,
+    #[arg(long, value_enum, default_value_t = Tracker::Mpc)]
+    pub tracker: Tracker,
     /// Localization noise of the simulated car under pure pursuit (m and rad).
     #[arg(long, default_value_t = 0.0)]
     pub noise: f64,
@@ -58,61 +58,9 @@ pub struct EvalArgs {
     /// The plain Diffuser's bundle (for --planner diffuser).
     #[arg(long)]
     pub diffuser: Option<PathBuf>,
-    /// Composition rule for rstp: shared (the paper), per-model or sum.
-    #[arg(long, default_value = "shared")]
-    pub rule: String,
-    /// W_BASE,W_OBS composition weights for rstp.
-    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
-    pub weights: String,
-    /// x0 anchoring ramp of the learned planners' sampler, in states (0 = the paper's sampler:
-    /// inpainting only; see `ddim`).
-    #[arg(long, default_value_t = crate::model::ddim::DEFAULT_ANCHOR)]
-    pub anchor: f64,
-    /// Smoothing passes over each RSTP candidate before the filter (0 = the paper's pipeline; see
-    /// `smoothing`).
-    #[arg(long, default_value_t = crate::pipeline::smoothing::DEFAULT_PASSES)]
-    pub smoothing: usize,
-    /// Clearance-repair rounds over each RSTP candidate before the filter (0 = the paper's
-    /// pipeline; see `repair`).
-    #[arg(long, default_value_t = crate::pipeline::repair::DEFAULT_ITERATIONS)]
-    pub repair: usize,
-    /// Clearance-guidance rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
-    /// `guidance`).
-    #[arg(long, default_value_t = crate::model::guidance::DEFAULT_ROUNDS)]
-    pub guidance: usize,
-    /// Slip-reduction rounds per DDIM step of RSTP's sampler (0 = the paper's sampler; see
-    /// `guidance::reduce_slip`).
-    #[arg(long, default_value_t = crate::model::guidance::DEFAULT_SLIP_ROUNDS)]
-    pub slip: usize,
-    /// Goal-settling radius of each RSTP candidate (m; 0 = the paper's pipeline; see `settle`).
-    #[arg(long, default_value_t = crate::pipeline::settle::DEFAULT_RADIUS)]
-    pub settle: f64,
-    /// Kinematic fit of each RSTP candidate before the filter (off = the paper's pipeline; see
-    /// `kinematic_fit`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub fit: String,
-    /// Retiming of each RSTP candidate that meets a moving box (off = without it; see `retime`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub retime: String,
-    /// Start splice of each RSTP candidate of a rejected batch: a drivable start manoeuvre from
-    /// Hybrid A* joined onto its path (off = without it; see `splice`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub splice: String,
-    /// Bend splices too (with `--splice on`): a stretch that turns tighter than the car can gets a
-    /// gentler Hybrid A* manoeuvre (off = start splices only; see `splice`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub bend: String,
-    /// Escape of an RSTP start standing in a moving box's way, where every batch was rejected: a
-    /// drive to a refuge no box reaches, then the plan from there (off = the car stops; see `escape`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub escape: String,
-    /// Waiting at an RSTP start where every batch was rejected and no moving box reaches the
-    /// standing car: the plan from the start 1.5, 3 or 6 s later (off = the car stops; see `wait`).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
-    pub wait: String,
-    /// N_retry of RSTP's safety filter: batches drawn at most before the plan is empty.
-    #[arg(long, default_value_t = crate::pipeline::safety_filter::DEFAULT_N_RETRY, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..=64), |n| n as usize))]
-    pub batches: usize,
+    /// RSTP's pipeline (rstp-nsf: with the filter off).
+    #[command(flatten)]
+    pub pipeline: crate::cli::pipeline::PipelineArgs,
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -120,8 +68,7 @@ pub struct EvalArgs {
 
 /// Runs the command: prints the Markdown summary on stdout, writes the requested files.
 pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
-    let planner: PlannerName = args.planner.parse()?;
-    let tracker: Tracker = args.tracker.parse()?;
+    let (planner, tracker) = (args.planner, args.tracker);
     let scene = rstp_proto::Scene::load(&args.scene).map_err(|e| EvalError::Scene(e.to_string()))?;
     let set = crate::data::test_sets::TestSet::load(&args.starts)
         .map_err(|e| EvalError::Io { path: args.starts.display().to_string(), why: e.to_string() })?;
@@ -131,19 +78,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
     cfg.noise = args.noise;
     cfg.threads = args.threads;
     cfg.ompl.time_budget_s = args.ompl_budget;
-    cfg.plan.rule = args.rule.parse().map_err(|e: String| EvalError::Planner { planner: planner.name().into(), why: e })?;
-    cfg.plan.weights = args.weights.parse::<Weights>().map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e })?;
-    cfg.plan.ddim.anchor = args.anchor;
-    cfg.plan.smoothing = args.smoothing;
-    cfg.plan.repair = crate::pipeline::repair::RepairSettings::with_iterations(args.repair);
-    cfg.plan.guidance = crate::model::guidance::GuidanceSettings::with_rounds(args.guidance).with_slip(args.slip);
-    cfg.plan.settle = args.settle;
-    cfg.plan.fit = crate::pipeline::kinematic_fit::FitSettings::switched(args.fit == "on");
-    cfg.plan.retime = crate::pipeline::retime::RetimeSettings::switched(args.retime == "on");
-    cfg.plan.splice = crate::pipeline::splice::SpliceSettings { bend: args.bend == "on", ..crate::pipeline::splice::SpliceSettings::switched(args.splice == "on") };
-    cfg.plan.escape = crate::pipeline::escape::EscapeSettings::switched(args.escape == "on");
-    cfg.plan.wait = crate::pipeline::wait::WaitSettings::switched(args.wait == "on");
-    cfg.plan.batches = Some(args.batches);
+    cfg.plan = args.pipeline.settings();
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;

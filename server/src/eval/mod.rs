@@ -26,7 +26,6 @@
 
 pub mod mpc_track;
 pub mod cli;
-pub mod rstp;
 pub mod tables;
 pub mod quality_gate;
 
@@ -68,13 +67,17 @@ pub enum EvalError {
 }
 
 /// The planners of the evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum PlannerName {
+    #[value(name = "hybrid-astar", alias = "blm", alias = "hybrid_astar")]
     HybridAStar,
+    #[value(name = "astar")]
     AStar,
     Mppi,
+    #[value(name = "rrtstar")]
     RrtStar,
+    #[value(name = "bitstar")]
     BitStar,
     Rstp,
     RstpNsf,
@@ -134,10 +137,11 @@ impl FromStr for PlannerName {
 }
 
 /// The closed-loop tracker.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Tracker {
     Mpc,
+    #[value(alias = "pure_pursuit", alias = "pp")]
     PurePursuit,
 }
 
@@ -162,7 +166,7 @@ impl FromStr for Tracker {
 }
 
 /// Where the learned models are (for rstp, rstp-nsf, diffuser).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct ModelSources {
     /// StM (+ DyM) bundles for RSTP / RSTP-NSF.
     pub rstp: Option<ModelPaths>,
@@ -170,6 +174,8 @@ pub struct ModelSources {
     pub diffuser: Option<PathBuf>,
     /// ONNX Runtime threads per call.
     pub intra_threads: usize,
+    /// ONNX Runtime sessions per model (`None`: the machine's cores, at most 8).
+    pub sessions: Option<usize>,
 }
 
 /// Settings of a run.
@@ -236,21 +242,21 @@ pub fn build_planner(scene: &Scene, cfg: &EvalConfig) -> Result<Box<dyn Planner>
             )
         }
         PlannerName::Rstp | PlannerName::RstpNsf | PlannerName::Diffuser => {
-            let opts = crate::model::energy::LoadOptions { intra_threads: cfg.models.intra_threads, sessions: crate::model::energy::default_sessions(), ..Default::default() };
+            let opts = crate::model::energy::LoadOptions { intra_threads: cfg.models.intra_threads, sessions: cfg.models.sessions.unwrap_or_else(crate::model::energy::default_sessions), ..Default::default() };
             let (paths, variant) = match name {
                 PlannerName::Diffuser => {
                     let base = cfg.models.diffuser.clone().ok_or_else(|| {
                         err("no Diffuser bundle: pass --diffuser FILE (the plain model's manifest; models/diffuser/ when exported)".into())
                     })?;
-                    (ModelPaths { base, obstacle: None, obstacle_looked: Vec::new() }, rstp::Variant::Diffuser)
+                    (ModelPaths { base, obstacle: None, obstacle_looked: Vec::new() }, crate::pipeline::planner::Variant::Diffuser)
                 }
                 _ => {
                     let paths = cfg.models.rstp.clone().ok_or_else(|| err("no model bundles (pass --models DIR or --base/--obstacle-model)".into()))?;
-                    (paths, if name == PlannerName::Rstp { rstp::Variant::Rstp } else { rstp::Variant::Nsf })
+                    (paths, if name == PlannerName::Rstp { crate::pipeline::planner::Variant::Rstp } else { crate::pipeline::planner::Variant::Nsf })
                 }
             };
             let settings = PlanSettings { seed: cfg.seed, ..cfg.plan.clone() };
-            Box::new(rstp::RstpAdapter::load(scene, &paths, &opts, settings, variant).map_err(|e| err(e.to_string()))?)
+            Box::new(crate::pipeline::planner::RstpAdapter::load(scene, &paths, &opts, settings, variant).map_err(|e| err(e.to_string()))?)
         }
     })
 }

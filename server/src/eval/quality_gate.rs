@@ -258,7 +258,7 @@ pub fn check(
         reaches_goal: share(&|v| v.score.reaches_goal),
         pass: share(&|v| v.passes()),
         starts_with_a_pass: any_pass.iter().filter(|&&b| b).count() as f64 / n_starts.max(1) as f64,
-        median_max_step_m: crate::service::demo::percentile(&steps, 50.0),
+        median_max_step_m: rstp_proto::stats::percentile(&steps, 50.0),
         settings: *settings,
     };
     Ok((summary, verdicts, all))

@@ -14,7 +14,7 @@
 //!   replanning while driving).
 //! * [`yaw_rate_figure`], [`histogram_figure`], [`trajectories_figure`]: SVG figures.
 
-use super::{build_planner, plan_min_clearance, rstp, EvalConfig, EvalError, PlannerName, Stats, Tracker};
+use super::{build_planner, plan_min_clearance, EvalConfig, EvalError, PlannerName, Stats, Tracker};
 use crate::model::energy::LoadOptions;
 use crate::pipeline::plan::{ModelPaths, PlanSettings, Weights};
 use crate::classical::planner::{PlanQuery, Planner};
@@ -92,7 +92,7 @@ pub fn table3_rows(
     let mut done = 0;
     for w in table3_weights(&scene.name, base) {
         let s = PlanSettings { weights: Weights { base: base_weight, obstacle: w }, ..settings.clone() };
-        let planner = rstp::RstpAdapter::load(scene, &paths, opts, s, rstp::Variant::Rstp)
+        let planner = crate::pipeline::planner::RstpAdapter::load(scene, &paths, opts, s, crate::pipeline::planner::Variant::Rstp)
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })?;
         let (mut failures, mut ct) = (0, Vec::new());
         for start in starts {
@@ -402,7 +402,7 @@ pub fn yaw_rate_figure(scene: &Scene, start: &Pose, models: &ModelPaths, setting
     let mut series = Vec::new();
     for (rule, label) in [(Rule::Shared, "shared (RSTP)"), (Rule::PerModel, "per_model (potential-based)"), (Rule::Sum, "sum (naive)")] {
         let s = PlanSettings { rule, no_filter: true, ..settings.clone() };
-        let p = rstp::RstpAdapter::load(scene, models, opts, s, rstp::Variant::Nsf)
+        let p = crate::pipeline::planner::RstpAdapter::load(scene, models, opts, s, crate::pipeline::planner::Variant::Nsf)
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })?;
         let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
         match out.trajectory {

@@ -29,13 +29,14 @@ pub enum ComposeError {
 }
 
 /// How the terms are combined.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Rule {
     /// eps = eps_u + Σ ν_i (eps_i(O_i) − eps_u)  (the paper's eq. (compose)).
     #[default]
     Shared,
     /// eps = eps_u + Σ ν_i (eps_i(O_i) − eps_i(mask 0))  (the potential-based diffusion code).
+    #[value(alias = "per_model")]
     PerModel,
     /// eps = ν_base eps_u + Σ ν_i eps_i(O_i).
     Sum,

@@ -17,19 +17,23 @@
 //!    ([`crate::pipeline::safety_filter::tracking_check`]; only when the filter has a tracking margin);
 //! 6. [`Class::Passes`]: the filter could accept it.
 //!
-//! The filter itself runs the tracking check lazily, in cost order, until one candidate passes;
-//! here every clear candidate is driven, so a batch shows all the candidates that would have
-//! passed. With the planner's filter ([`crate::pipeline::safety_filter::SafetyFilterSettings::rstp`]: the
-//! argmin among the candidates within the yaw bound) a request stops exactly when no candidate
-//! `Passes`, and the chosen one is the least-cost candidate that `Passes` in its batch (tested
-//! below against the planner on the real models and map).
+//! It reads the request's trace ([`crate::pipeline::candidate::BatchTrace`]): each batch's
+//! candidates with their origins, the filter's cost terms of them and the tracking check's
+//! verdicts, as the pipeline recorded them. The filter runs the tracking check lazily, in cost
+//! order, until one candidate passes; here every other clear candidate is driven too, so a batch
+//! shows all the candidates that would have passed. With the planner's filter
+//! ([`crate::pipeline::safety_filter::SafetyFilterSettings::rstp`]: the argmin among the
+//! candidates within the yaw bound) a request stops exactly when no candidate `Passes`, and the
+//! chosen one is the least-cost candidate that `Passes` in its batch (tested below against the
+//! planner on the real models and map).
 
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
 use serde::Serialize;
 
-use crate::pipeline::plan::{PlanError, PlanResult, PlanSettings};
-use crate::pipeline::safety_filter::{self, CandidateCosts};
+use super::candidate::{lineage, Stage};
+use super::plan::{PlanError, PlanResult, PlanSettings};
+use super::safety_filter::{self, CandidateCosts, Check};
 
 /// What became of one candidate (see the module docs for the order of the tests).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -86,6 +90,8 @@ pub struct CandidateExplain {
     pub retime_of: Option<usize>,
     /// The candidate whose start splice it is (`crate::pipeline::splice`); `None`: not spliced.
     pub splice_of: Option<usize>,
+    /// The stage that made it ([`Stage::Sample`] for a sample).
+    pub stage: Stage,
     pub class: Class,
     /// The filter's total cost `J_i` (`null` in JSON when infinite).
     pub cost: f64,
@@ -119,6 +125,8 @@ pub struct Explanation {
     pub v_inf: f64,
     /// The tracking check's margin (m); `None`: no tracking check (the paper's filter).
     pub tracking_margin: Option<f64>,
+    /// The stages the request ran, in order.
+    pub stages: Vec<&'static str>,
 }
 
 impl Explanation {
@@ -171,7 +179,11 @@ fn first_contact(poses: &[Pose], dt: f64, touches: impl Fn(usize, &Pose) -> bool
     poses.iter().enumerate().find(|(j, p)| touches(*j, p)).map(|(j, _)| j as f64 * dt)
 }
 
-/// Classifies every candidate of `result`, planned on `scene` with `settings` (see the module docs).
+/// Classifies every candidate of `result`, planned on `scene` with `settings` (see the module
+/// docs), from the request's trace: the filter's cost terms of each batch and the tracking check's
+/// verdicts as the runner recorded them. Only what the filter did not look at is computed here:
+/// the first contact times, the cost terms with the filter off (RSTP-NSF), and the tracking check
+/// of the clear candidates the filter never asked about (it stops at the first that passes).
 pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> Result<Explanation, PlanError> {
     let dt = result.dt;
     let filter = settings.filter_settings(&scene.vehicle, dt);
@@ -179,18 +191,24 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
         .static_world()
         .map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
     let obstacles = Obstacles::new(&world, &scene.obstacles);
-    let t0 = settings.t0;
     let vehicle = &scene.vehicle;
     // The costs as the filter computes them (enabled for the report, as for RSTP-NSF's chosen one).
     let costing = safety_filter::SafetyFilterSettings { enabled: true, ..filter.clone() };
     let tracking = if filter.enabled { filter.tracking_margin } else { None };
     let mut out = Vec::new();
-    for (b, batch) in result.candidates.iter().enumerate() {
+    for (b, batch) in result.trace.iter().enumerate() {
         // The batches drawn from an escape's refuge start where the escape ends, those after a
         // wait where it ends.
-        let t0 = t0 + result.batch_start_s(b);
-        let verdict = safety_filter::evaluate_batch(batch, t0, &obstacles, vehicle, &costing);
-        for (i, poses) in batch.iter().enumerate() {
+        let t0 = settings.t0 + batch.start_s;
+        let poses: Vec<Vec<Pose>> = batch.candidates.iter().map(|c| c.poses.clone()).collect();
+        let evaluated;
+        let verdict = if batch.verdict.costs.len() == poses.len() {
+            &batch.verdict
+        } else {
+            evaluated = safety_filter::evaluate_batch(&poses, t0, &obstacles, vehicle, &costing);
+            &evaluated
+        };
+        for (i, poses) in poses.iter().enumerate() {
             let c: Option<&CandidateCosts> = verdict.costs.get(i);
             let map_contact_s = first_contact(poses, dt, |_, p| world.collides(vehicle, p));
             let box_contact_s =
@@ -217,20 +235,32 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                     }
                 }
                 Some(c) if c.yaw_penalty >= filter.v_inf => Class::Yaw,
-                Some(_) => match tracking.map(|m| safety_filter::tracking_check(scene, t0, poses, dt, m)) {
-                    Some(Err(e)) => {
-                        why = Some(e);
-                        Class::Tracking
+                Some(_) => {
+                    let check = match (tracking, batch.verdict.checks.get(i)) {
+                        (None, _) => Check::Passed,
+                        (Some(_), Some(c)) if *c != Check::NotAsked => c.clone(),
+                        (Some(m), _) => match safety_filter::tracking_check(scene, t0, poses, dt, m) {
+                            Ok(()) => Check::Passed,
+                            Err(e) => Check::Vetoed(e),
+                        },
+                    };
+                    match check {
+                        Check::Vetoed(e) => {
+                            why = Some(e);
+                            Class::Tracking
+                        }
+                        _ => Class::Passes,
                     }
-                    _ => Class::Passes,
-                },
+                }
             };
+            let lineage = lineage(&batch.candidates, i);
             out.push(CandidateExplain {
                 batch: b,
                 index: i,
-                fit_of: result.fit_of.get(b).and_then(|o| o.get(i).copied().flatten()),
-                retime_of: result.retime_of.get(b).and_then(|o| o.get(i).copied().flatten()),
-                splice_of: result.splice_of.get(b).and_then(|o| o.get(i).copied().flatten()),
+                fit_of: lineage.fit_of,
+                retime_of: lineage.retime_of,
+                splice_of: lineage.splice_of,
+                stage: batch.candidates[i].stage(),
                 class,
                 cost: c.map_or(f64::INFINITY, |c| c.total),
                 clearance: c.map_or(0.0, |c| c.clearance),
@@ -249,6 +279,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
         yaw_bound: filter.r_max * filter.dt,
         v_inf: filter.v_inf,
         tracking_margin: tracking,
+        stages: result.stages.clone(),
     };
     e.counts = Class::ALL.iter().map(|&k| (k, e.count(k))).collect();
     Ok(e)
@@ -284,12 +315,12 @@ mod tests {
             let r = planner.plan(&scene, &start, &settings).unwrap();
             escapes += usize::from(r.escape.is_some());
             let e = explain(&scene, &settings, &r).unwrap();
-            assert_eq!(e.candidates.len(), r.candidates.iter().map(Vec::len).sum::<usize>());
+            assert_eq!(e.candidates.len(), r.trace.iter().map(|b| b.candidates.len()).sum::<usize>());
             assert_eq!(e.counts.iter().map(|(_, n)| n).sum::<usize>(), e.candidates.len());
             assert_eq!(e.tracking_margin, Some(safety_filter::RSTP_TRACKING_MARGIN));
             let sampled = settings.ddim.candidates;
             for c in &e.candidates {
-                let poses = &r.candidates[c.batch][c.index];
+                let poses = &r.trace[c.batch].candidates[c.index].poses;
                 let at = |t: f64| (t / r.dt).round() as usize;
                 // The batch's samples come first, then the kinematic fits, each naming its sample,
                 // which it starts with and ends near (the fit's goal tolerance), then the
@@ -299,7 +330,7 @@ mod tests {
                     (None, None) => assert!(c.index < sampled, "{k}: {c:?}"),
                     (Some(i), None) => {
                         assert!(c.index >= sampled && i < sampled, "{k}: {c:?}");
-                        let sample = &r.candidates[c.batch][i];
+                        let sample = &r.trace[c.batch].candidates[i].poses;
                         assert_eq!(poses[0], sample[0]);
                         let (a, b) = (poses[poses.len() - 1], sample[sample.len() - 1]);
                         assert!(a.distance(&b) <= 0.03 + 1e-9, "{k}: {c:?}");
@@ -309,7 +340,7 @@ mod tests {
                         let of = e.candidates.iter().find(|x| x.batch == c.batch && x.index == o).unwrap();
                         assert!(c.retime_of.is_none() || c.splice_of.is_none(), "{k}: {c:?}");
                         assert_eq!((of.fit_of, of.retime_of, of.splice_of), (fit, None, None), "{k}: {c:?}");
-                        let orig = &r.candidates[c.batch][o];
+                        let orig = &r.trace[c.batch].candidates[o].poses;
                         assert_eq!((poses[0], poses[poses.len() - 1]), (orig[0], orig[orig.len() - 1]), "{k}");
                     }
                 }
@@ -365,7 +396,7 @@ mod tests {
             assert_eq!(v["candidates"].as_array().unwrap().len(), e.candidates.len());
             // Each candidate's poses are in the JSON as [x, y, yaw], as the filter saw them.
             for (c, j) in e.candidates.iter().zip(v["candidates"].as_array().unwrap()) {
-                let poses = &r.candidates[c.batch][c.index];
+                let poses = &r.trace[c.batch].candidates[c.index].poses;
                 assert_eq!(j["poses"].as_array().unwrap().len(), poses.len());
                 assert_eq!(j["poses"][3][1].as_f64(), Some(poses[3].y));
             }

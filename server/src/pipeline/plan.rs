@@ -1,33 +1,22 @@
-//! `rstp-server plan`: one planning cycle of RSTP (paper §III), from a start pose to the scene's goal.
+//! `rstp-server plan`: one planning request of RSTP (paper §III), from a start pose to the scene's
+//! goal: the planner, the request's settings, its result and its report.
 //!
-//! [`RstpPlanner`] loads the model bundles (`energy::EnergyModel::load`) and, per request:
-//! 1. builds the composition of eq. (compose) ([`compose::Composition`]): the base model (StM,
-//!    bundle `stm`) gives the one shared unconditional prediction, and every moving obstacle of the
-//!    scene adds one conditional term of the obstacle model (DyM, bundle `dym`), conditioned on the
-//!    obstacle's constant-velocity prediction from its state at `t0` (`MovingBox::pose_at(t0)`,
-//!    `velocity_at(t0)`, then `Sampler::condition`, i.e. `ddim::predict_constant_velocity`);
-//! 2. samples batches of candidates with the 8-step DDIM sampler ([`ddim::Sampler`], 8 candidates,
-//!    start and goal inpainted, x0 anchored onto them: `DdimConfig::anchor`), batch `k` from the
-//!    noise seed `seed + k` (so retries draw new noise), with the x0 prediction of every step but
-//!    the last pushed off the map and the boxes ([`crate::model::guidance`], ours: `PlanSettings::guidance`,
-//!    0 rounds = the paper's sampler), and smooths each candidate ([`crate::pipeline::smoothing`], ours:
-//!    `PlanSettings::smoothing` passes, 0 = the paper's pipeline), repairs its clearance
-//!    ([`crate::pipeline::repair`], ours: `PlanSettings::repair`) and settles its hovering tail onto the goal
-//!    ([`crate::pipeline::settle`], ours: `PlanSettings::settle`, radius 0 = the paper's pipeline), then adds
-//!    each candidate's kinematic fit, the nearest trajectory the car can drive, to the batch beside
-//!    it ([`crate::pipeline::kinematic_fit`], ours: `PlanSettings::fit`, off = the paper's pipeline);
-//! 3. runs the safety filter (Algorithm 1, `safety_filter::run_filter_extended` with
-//!    `SafetyFilterSettings::rstp(vehicle)`: the paper's checks, the least-cost candidate among those
-//!    that pass the yaw check, and the tracking check) against the scene's static world and its moving boxes
-//!    at `t0 + j dt`; a batch without an acceptable candidate is extended once, before the next
-//!    batch is drawn, by the retimings of its samples and fits that meet a moving box (the same path,
-//!    a speed profile that lets the box pass: [`crate::pipeline::retime`], ours: `PlanSettings::retime`, off =
-//!    not retimed). With the filter disabled (RSTP-NSF) the first candidate of the first batch is
-//!    taken as it is.
+//! [`RstpPlanner`] loads the model bundles once (`energy::EnergyModel::load`). Per request it
+//! builds the composition of eq. (compose) ([`RstpPlanner::composition`]): the base model (StM,
+//! bundle `stm`) gives the one shared unconditional prediction, and every moving obstacle of the
+//! scene adds one conditional term of the obstacle model (DyM, bundle `dym`), conditioned on the
+//! obstacle's constant-velocity prediction from its state at `t0` (`MovingBox::pose_at(t0)`,
+//! `velocity_at(t0)`, then `Sampler::condition`). The rest of the request is the pipeline
+//! ([`super::runner`]): batches of 8 candidates from the 8-step DDIM sampler (start and goal
+//! inpainted, batch `k` from the noise seed `seed + k`), the stages of [`super::stages`] around
+//! the paper's safety filter (Algorithm 1, [`super::safety_filter`]), and the fallbacks of
+//! [`super::fallback`]. Which stages run is [`PlanSettings`]'s (docs/pipeline.md); with every
+//! stage off and the filter on it is the paper's pipeline, with the filter off (RSTP-NSF) the
+//! first candidate of the first batch is taken as it is.
 //!
 //! **Weights.** [`Weights::base`] is `nu_base` and [`Weights::obstacle`] the `nu_i` of every
 //! obstacle term. Default 1 and 0.3 (the paper's best weight with StM as the base, Table III;
-//! [`Weights::default`]). As in `scripts/rstp_learn/diffusion.py` `composed_eps`, the base
+//! [`Weights::default`]). As in `scripts/rstp_learn/compose.py` `composed_eps`, the base
 //! weight enters only the `sum` rule (`eps = nu_base eps_u + sum_i nu_i eps_i`); the `shared` rule of
 //! the paper (`eps = eps_u + sum_i nu_i (eps_i - eps_u)`) and `per_model` have no base weight, so a
 //! base weight other than 1 with them is refused rather than ignored. The paper's Table III settings
@@ -42,11 +31,7 @@
 //! and clear of the moving boxes at `t0`; `t0` and the weights must be finite. Violations are
 //! [`PlanError::BadStart`] / [`PlanError::BadInput`] and nothing is sampled.
 
-use std::cell::RefCell;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
-
-use rayon::prelude::*;
 
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::picture::{Picture, PictureError, TrajStyle};
@@ -55,11 +40,10 @@ use rstp_proto::{Pose, Scene, Trajectory};
 use serde::Serialize;
 
 use crate::model::compose::{Composition, ModelId, ModelSet, Rule};
-use crate::model::ddim::{DdimConfig, DdimError, Noise, ObstacleState, Sampler};
+use crate::model::ddim::{DdimConfig, DdimError, ObstacleState, Sampler};
 use crate::model::energy::{EnergyError, EnergyModel, LoadOptions};
-use crate::pipeline::safety_filter::{
-    self, BatchVerdict, CandidateCosts, FilterOutcome, SafetyFilterSettings,
-};
+use super::candidate::{BatchTrace, Stage};
+use crate::pipeline::safety_filter::{CandidateCosts, SafetyFilterSettings};
 
 /// Bundle name of the static unconditional model (StM).
 pub const BASE_BUNDLE: &str = "stm";
@@ -70,7 +54,7 @@ pub const DEFAULT_MODELS_DIR: &str = "models";
 
 /// How trained bundles are produced (appended to "model not found" errors).
 pub const HOW_TO_MAKE_MODELS: &str = "train the models with `bash scripts/train-models.sh`, then export them with \
-`PYTHONPATH=scripts .venv/bin/python -m rstp_learn.export --checkpoint out/runs/stm --out models/stm` \
+`.venv/bin/python -m rstp_learn.export --checkpoint out/runs/stm --out models/stm` \
 (and likewise `out/runs/dym` -> `models/dym`), or pass --models DIR / --base PATH / --obstacle-model PATH";
 
 /// Errors of planning. Model files are refused with the loader's message.
@@ -193,7 +177,7 @@ pub fn resolve_models(
 pub struct Weights {
     /// nu_base: used by the `sum` rule only. Default 1.
     pub base: f32,
-    /// nu_i of every obstacle term. Default 1.
+    /// nu_i of every obstacle term. Default 0.3 ([`Weights::default`]).
     pub obstacle: f32,
 }
 
@@ -364,13 +348,9 @@ impl PlanSettings {
     }
 }
 
-/// "ok": a trajectory was chosen; "stop": every batch was rejected, the plan is empty.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PlanStatus {
-    Ok,
-    Stop,
-}
+/// "ok": a trajectory was chosen; "stop": every batch was rejected, the plan is empty (the wire's
+/// status of a plan message).
+pub use rstp_proto::wire::PlanStatus;
 
 /// Timing breakdown (ms).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
@@ -378,10 +358,75 @@ pub struct TimingMs {
     /// DDIM sampling of every batch drawn (ONNX Runtime calls, the step arithmetic and the
     /// clearance guidance).
     pub inference: f64,
-    /// The safety filter's evaluation of every batch (cost terms, clearances, decision).
+    /// Everything of the batches but the sampling: the refine and expand stages, the safety
+    /// filter's evaluation (cost terms, clearances, decision) and the tracking check.
     pub filter: f64,
-    /// The whole request (conditions, sampling, filter, trajectory).
+    /// The whole request (conditions, sampling, filter, fallbacks, trajectory).
     pub total: f64,
+    /// Per stage (wall time; a stage's parallel work counted once).
+    pub stages: StageMs,
+}
+
+/// Wall time per stage (ms), [`Stage`] by [`Stage`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageMs {
+    pub sample: f64,
+    pub smoothing: f64,
+    pub repair: f64,
+    pub settle: f64,
+    pub fit: f64,
+    pub filter: f64,
+    pub tracking: f64,
+    pub retime: f64,
+    pub splice: f64,
+    pub escape: f64,
+    pub wait: f64,
+}
+
+impl StageMs {
+    fn slot(&mut self, stage: Stage) -> &mut f64 {
+        match stage {
+            Stage::Sample => &mut self.sample,
+            Stage::Smoothing => &mut self.smoothing,
+            Stage::Repair => &mut self.repair,
+            Stage::Settle => &mut self.settle,
+            Stage::Fit => &mut self.fit,
+            Stage::Filter => &mut self.filter,
+            Stage::Tracking => &mut self.tracking,
+            Stage::Retime => &mut self.retime,
+            // Bend splices are made by the splice stage.
+            Stage::Splice | Stage::Bend => &mut self.splice,
+            Stage::Escape => &mut self.escape,
+            Stage::Wait => &mut self.wait,
+        }
+    }
+
+    pub fn add(&mut self, stage: Stage, ms: f64) {
+        *self.slot(stage) += ms;
+    }
+
+    /// The stages of a batch (all but the fallbacks, which contain whole requests).
+    pub fn sum(&self) -> f64 {
+        self.sample + self.smoothing + self.repair + self.settle + self.fit + self.filter + self.tracking + self.retime + self.splice
+    }
+
+    pub fn merge(&mut self, other: &StageMs) {
+        for (a, b) in [
+            (&mut self.sample, other.sample),
+            (&mut self.smoothing, other.smoothing),
+            (&mut self.repair, other.repair),
+            (&mut self.settle, other.settle),
+            (&mut self.fit, other.fit),
+            (&mut self.filter, other.filter),
+            (&mut self.tracking, other.tracking),
+            (&mut self.retime, other.retime),
+            (&mut self.splice, other.splice),
+            (&mut self.escape, other.escape),
+            (&mut self.wait, other.wait),
+        ] {
+            *a += b;
+        }
+    }
 }
 
 /// Which candidate was chosen.
@@ -417,17 +462,11 @@ pub struct PlanResult {
     pub retries: usize,
     /// The filter's reason for each rejected batch.
     pub rejections: Vec<String>,
-    /// Every candidate of every batch drawn (poses every `dt`), for pictures.
-    pub candidates: Vec<Vec<Vec<Pose>>>,
-    /// Per batch and candidate (as `candidates`): the sampled candidate whose kinematic fit it is,
-    /// `None` for the samples themselves.
-    pub fit_of: Vec<Vec<Option<usize>>>,
-    /// Per batch and candidate (as `candidates`): the candidate whose retiming it is ([`crate::pipeline::retime`]),
-    /// `None` for the others.
-    pub retime_of: Vec<Vec<Option<usize>>>,
-    /// Per batch and candidate (as `candidates`): the candidate whose start splice it is
-    /// ([`crate::pipeline::splice`]), `None` for the others.
-    pub splice_of: Vec<Vec<Option<usize>>>,
+    /// Every batch drawn: its candidates (poses every `dt`) with their origins, the filter's
+    /// verdict and the tracking check's ([`BatchTrace`]).
+    pub trace: Vec<BatchTrace>,
+    /// The stages the request ran, in order ([`super::stages::Stages::names`]).
+    pub stages: Vec<&'static str>,
     pub timing_ms: TimingMs,
     /// Moving obstacles composed (one term each).
     pub obstacle_terms: usize,
@@ -447,11 +486,12 @@ impl PlanResult {
     /// When batch `batch`'s candidates start (s after the request's `t0`): where an escape's
     /// refuge is reached, or a wait ends, for the batches drawn from there; 0 for the others.
     pub fn batch_start_s(&self, batch: usize) -> f64 {
-        match (&self.escape, &self.wait) {
-            (Some(e), _) if batch >= e.first_batch => e.duration_s,
-            (_, Some(w)) if batch >= w.first_batch => w.wait_s,
-            _ => 0.0,
-        }
+        self.trace.get(batch).map_or(0.0, |b| b.start_s)
+    }
+
+    /// Every batch's candidates' poses.
+    pub fn candidates(&self) -> impl Iterator<Item = impl Iterator<Item = &Vec<Pose>>> {
+        self.trace.iter().map(|b| b.candidates.iter().map(|c| &c.poses))
     }
 }
 
@@ -484,41 +524,6 @@ pub struct EscapeReport {
     pub refuges_tried: usize,
     /// The first batch drawn from the refuge (the batches before it were drawn from the start).
     pub first_batch: usize,
-}
-
-/// Every batch drawn in one request, with each candidate's origin (see [`PlanResult`]).
-#[derive(Default)]
-struct Drawn {
-    candidates: Vec<Vec<Vec<Pose>>>,
-    fit_of: Vec<Vec<Option<usize>>>,
-    retime_of: Vec<Vec<Option<usize>>>,
-    splice_of: Vec<Vec<Option<usize>>>,
-}
-
-impl Drawn {
-    /// A new batch: the samples and their fits (`fit_of`), nothing retimed or spliced yet.
-    fn push(&mut self, poses: Vec<Vec<Pose>>, fit_of: Vec<Option<usize>>) {
-        self.retime_of.push(vec![None; poses.len()]);
-        self.splice_of.push(vec![None; poses.len()]);
-        self.candidates.push(poses);
-        self.fit_of.push(fit_of);
-    }
-
-    /// The last batch's extension: `(i, poses)`, the retiming of its candidate `i`, then
-    /// `(i, poses)`, the start splice of its candidate `i`.
-    fn extend(&mut self, retimed: &[(usize, Vec<Pose>)], spliced: &[(usize, Vec<Pose>)]) {
-        let (Some(c), Some(f), Some(r), Some(sp)) =
-            (self.candidates.last_mut(), self.fit_of.last_mut(), self.retime_of.last_mut(), self.splice_of.last_mut())
-        else {
-            return;
-        };
-        for (is_splice, (i, poses)) in retimed.iter().map(|x| (false, x)).chain(spliced.iter().map(|x| (true, x))) {
-            f.push(f.get(*i).copied().flatten());
-            r.push((!is_splice).then_some(*i));
-            sp.push(is_splice.then_some(*i));
-            c.push(poses.clone());
-        }
-    }
 }
 
 /// Checks a start pose against the scene (finite, inside the bounds, clear of the map and of the
@@ -560,17 +565,17 @@ pub fn check_start(scene: &Scene, start: &Pose, t0: f64) -> Result<(), PlanError
 /// The RSTP planner: StM as the base, DyM for the moving obstacles, DDIM, the safety filter.
 #[derive(Debug)]
 pub struct RstpPlanner {
-    sampler: Sampler,
+    pub(super) sampler: Sampler,
     base: ModelId,
     obstacle: Option<ModelId>,
     paths: ModelPaths,
     /// The start splicer of the last scene planned in (its distance field is built once per map).
-    splicer: Option<CachedSplicer>,
+    pub(super) splicer: Option<CachedSplicer>,
 }
 
 /// A splicer with what it was built for.
 #[derive(Debug)]
-struct CachedSplicer {
+pub(super) struct CachedSplicer {
     map: rstp_proto::map::StaticMap,
     vehicle: rstp_proto::Vehicle,
     bounds: rstp_proto::scene::Bounds,
@@ -580,7 +585,7 @@ struct CachedSplicer {
 /// The start splicer for `scene` with `settings` from `cache` (built on first use and kept while
 /// the map, the vehicle, the bounds and the settings stay the same); `None` when splicing is off
 /// or Hybrid A* cannot be set up on the map (logged: the plan goes on without splices).
-fn cached_splicer<'a>(
+pub(super) fn cached_splicer<'a>(
     cache: &'a mut Option<CachedSplicer>,
     scene: &Scene,
     settings: &crate::pipeline::splice::SpliceSettings,
@@ -722,507 +727,6 @@ impl RstpPlanner {
         }
         Ok(comp)
     }
-
-    /// One planning cycle from `start` to the scene's goal. Never panics; bad input is an error,
-    /// a plan without an acceptable candidate is `status = Stop`. Where a moving box reaches the
-    /// car standing at the start within the plan's horizon ([`crate::pipeline::escape::standing_threat`]),
-    /// the escape is tried once the batches drawn from the start were all rejected
-    /// ([`crate::pipeline::escape`]: a drive to a refuge and the plan from there, the whole of it through the
-    /// tracking check): after the first [`crate::pipeline::escape::EscapeSettings::after_batches`] of them
-    /// where the box comes within [`crate::pipeline::escape::EscapeSettings::imminent_s`] (then the rest of
-    /// the N_retry batches from the start, if no escape helps), after all of them otherwise. Where
-    /// no box reaches the standing car and all N_retry batches were rejected, the waits are tried
-    /// ([`crate::pipeline::wait`]: the plan from the start a little later, the car standing until then).
-    pub fn plan(
-        &mut self,
-        scene: &Scene,
-        start: &Pose,
-        settings: &PlanSettings,
-    ) -> Result<PlanResult, PlanError> {
-        let t_all = Instant::now();
-        if settings.escape.enabled {
-            settings.escape.validate().map_err(PlanError::BadInput)?;
-        }
-        if settings.wait.enabled {
-            settings.wait.validate().map_err(PlanError::BadInput)?;
-        }
-        let dt = self.sampler.dt();
-        let filter = settings.filter_settings(&scene.vehicle, dt);
-        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
-        // A box that reaches the car standing at the start within the plan's horizon: the escape
-        // is tried after the first `escape.after_batches` rejected batches, before the rest; no
-        // such box: the waits after all of them. (A bad start is refused by `plan_once`, whichever
-        // way the request goes.)
-        if !((settings.escape.enabled || settings.wait.enabled) && filter.enabled) || scene.obstacles.is_empty() {
-            return self.plan_once(scene, start, settings);
-        }
-        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
-        let obstacles = Obstacles::new(&world, &scene.obstacles);
-        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
-        let threat = crate::pipeline::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s);
-        // No box reaches the standing car: all N_retry batches from the start, then the waits.
-        let Some(threat) = threat else {
-            let first = self.plan_once(scene, start, settings)?;
-            if first.status == PlanStatus::Ok || !settings.wait.enabled || spent(Instant::now()) {
-                return Ok(first);
-            }
-            return self.wait(scene, start, settings, &filter, first, t_all);
-        };
-        if !settings.escape.enabled {
-            return self.plan_once(scene, start, settings);
-        }
-        let n = filter.n_retry.max(1);
-        let before = if threat <= settings.escape.imminent_s { settings.escape.after_batches.clamp(1, n) } else { n };
-        let first = self.plan_once(scene, start, &PlanSettings { batches: Some(before), ..settings.clone() })?;
-        if first.status == PlanStatus::Ok || spent(Instant::now()) {
-            return Ok(first);
-        }
-        let escaped = self.escape(scene, &obstacles, start, settings, &filter, threat, first.batches, t_all)?;
-        let (first, why) = match escaped {
-            Ok((esc, report, then)) => {
-                let mut all = append(first, then, t_all);
-                all.trajectory = Some(safety_filter::to_trajectory(&esc, dt)?);
-                all.escape = Some(report);
-                return Ok(all);
-            }
-            Err(why) => (first, why),
-        };
-        // No escape: the rest of the batches from the start, as without one.
-        let mut out = if before < n && !spent(Instant::now()) {
-            let rest = PlanSettings {
-                seed: settings.seed.wrapping_add(before as u64),
-                batches: Some(n - before),
-                budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
-                ..settings.clone()
-            };
-            let then = self.plan_once(scene, start, &rest)?;
-            append(first, then, t_all)
-        } else {
-            first
-        };
-        if out.status == PlanStatus::Stop {
-            out.escape_failure = Some(format!("a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {why}"));
-        }
-        Ok(out)
-    }
-
-    /// The waits at `start` ([`crate::pipeline::wait`]) after `first`, the rejected batches drawn from there:
-    /// for each wait in turn, the plan from `start` at `t0 + wait`, the car standing there until
-    /// then; the first whose whole trajectory passes the tracking check is the plan, else `first`
-    /// stops with `wait_failure` saying so.
-    fn wait(
-        &mut self,
-        scene: &Scene,
-        start: &Pose,
-        settings: &PlanSettings,
-        filter: &SafetyFilterSettings,
-        first: PlanResult,
-        t_all: Instant,
-    ) -> Result<PlanResult, PlanError> {
-        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
-        let dt = self.sampler.dt();
-        let batches = settings.wait.batches.min(filter.n_retry.max(1));
-        // Fresh noise after every wait: the seeds after those drawn from the start.
-        let mut seed = settings.seed.wrapping_add(first.batches as u64);
-        let last_move = crate::pipeline::wait::scene_rests_at(&scene.obstacles);
-        let mut tried = Vec::new();
-        for steps in crate::pipeline::wait::steps(&settings.wait.waits_s, settings.t0, dt, last_move) {
-            if spent(Instant::now()) {
-                break;
-            }
-            let wait_s = steps as f64 * dt;
-            tried.push(format!("{wait_s:.1}"));
-            // The car standing at the start, a pose every step until the wait ends.
-            let found = self.plan_after(scene, settings, filter, &vec![*start; steps + 1], seed, batches, t_all)?;
-            seed = seed.wrapping_add(batches as u64);
-            let Some((poses, then)) = found else { continue };
-            tracing::info!(wait_s, "planned after waiting at the start");
-            let report = WaitReport { wait_s, waits_tried: tried.len() - 1, first_batch: first.batches };
-            let mut all = append(first, then, t_all);
-            all.trajectory = Some(safety_filter::to_trajectory(&poses, dt)?);
-            all.wait = Some(report);
-            return Ok(all);
-        }
-        let mut out = first;
-        out.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
-        if !tried.is_empty() {
-            out.wait_failure = Some(format!(
-                "no box reaches the car standing at the start, and waiting there {} s gave no plan that passes the tracking check",
-                tried.join(" / ")
-            ));
-        }
-        Ok(out)
-    }
-
-    /// The request planned again from the last pose of `prefix` (poses every `dt` from the start,
-    /// the car at rest at its end) at the scene time it ends, with at most `batches` batches from
-    /// noise `seed`, and joined onto it: `Some((poses, plan))` (the whole trajectory from the start,
-    /// and that plan) where the plan is ok and the whole of it passes the tracking check; `None`
-    /// otherwise (an error of that request included: it is logged, and the caller tries on).
-    #[allow(clippy::too_many_arguments)]
-    fn plan_after(
-        &mut self,
-        scene: &Scene,
-        settings: &PlanSettings,
-        filter: &SafetyFilterSettings,
-        prefix: &[Pose],
-        seed: u64,
-        batches: usize,
-        t_all: Instant,
-    ) -> Result<Option<(Vec<Pose>, PlanResult)>, PlanError> {
-        let dt = self.sampler.dt();
-        let Some(from) = prefix.last() else { return Ok(None) };
-        let then_settings = PlanSettings {
-            t0: settings.t0 + (prefix.len() - 1) as f64 * dt,
-            seed,
-            batches: Some(batches),
-            budget: settings.budget.map(|b| b.saturating_sub(t_all.elapsed())),
-            ..settings.clone()
-        };
-        let then = match self.plan_once(scene, from, &then_settings) {
-            Ok(r) => r,
-            Err(e) => {
-                tracing::debug!(from = ?from, t0 = then_settings.t0, error = %e, "no plan from there");
-                return Ok(None);
-            }
-        };
-        let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { return Ok(None) };
-        let mut poses = prefix.to_vec();
-        poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
-        if let Err(why) = safety_filter::tracking_check(scene, settings.t0, &poses, dt, filter.tracking_margin.unwrap_or(0.0)) {
-            tracing::debug!(from = ?from, t0 = then_settings.t0, why, "the way there and the plan from there fail the tracking check");
-            return Ok(None);
-        }
-        Ok(Some((poses, then)))
-    }
-
-    /// The escape of a car standing at `start` in a moving box's way ([`crate::pipeline::escape`]): for each
-    /// margin tier and each refuge, the plan from the refuge at the time of arrival; the first
-    /// whose escape and plan together pass the tracking check gives `Ok((poses, report, plan))`
-    /// (the poses of the whole trajectory, from the start), else `Err(why)`. `first_batch`: the
-    /// batches already drawn from the start.
-    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
-    fn escape(
-        &mut self,
-        scene: &Scene,
-        obstacles: &Obstacles<'_>,
-        start: &Pose,
-        settings: &PlanSettings,
-        filter: &SafetyFilterSettings,
-        threat: f64,
-        first_batch: usize,
-        t_all: Instant,
-    ) -> Result<Result<(Vec<Pose>, EscapeReport, PlanResult), String>, PlanError> {
-        let spent = |now: Instant| settings.budget.is_some_and(|b| now.duration_since(t_all) >= b);
-        let dt = self.sampler.dt();
-        let mut search_ms = 0.0;
-        let mut tried = 0usize;
-        for tier in &settings.escape.tiers {
-            if spent(Instant::now()) || tried >= settings.escape.max_plans {
-                break;
-            }
-            let t_search = Instant::now();
-            let escapes = crate::pipeline::escape::search(obstacles, &scene.vehicle, start, settings.t0, dt, &settings.escape, tier);
-            search_ms += t_search.elapsed().as_secs_f64() * 1e3;
-            tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
-            for esc in &escapes {
-                if spent(Instant::now()) || tried >= settings.escape.max_plans {
-                    break;
-                }
-                tried += 1;
-                let batches = settings.escape.refuge_batches.min(filter.n_retry.max(1));
-                let Some((poses, then)) = self.plan_after(scene, settings, filter, &esc.poses, settings.seed, batches, t_all)? else { continue };
-                let report = EscapeReport {
-                    refuge: esc.refuge,
-                    duration_s: esc.duration_s,
-                    threat_s: threat,
-                    margin: tier.margin,
-                    search_ms,
-                    refuges_tried: tried - 1,
-                    first_batch,
-                };
-                return Ok(Ok((poses, report, then)));
-            }
-        }
-        Ok(Err(if tried == 0 {
-            "every drive the escape search holds meets a wall or a box".to_string()
-        } else {
-            format!("the plans from its {tried} refuge(s) were empty or failed the tracking check")
-        }))
-    }
-
-    /// One planning cycle from `start` at `settings.t0` (the module docs' steps 1-3), without the
-    /// escape.
-    fn plan_once(
-        &mut self,
-        scene: &Scene,
-        start: &Pose,
-        settings: &PlanSettings,
-    ) -> Result<PlanResult, PlanError> {
-        let t_all = Instant::now();
-        check_start(scene, start, settings.t0)?;
-        if !(settings.settle.is_finite() && settings.settle >= 0.0) {
-            return Err(PlanError::BadInput(format!(
-                "the goal-settling radius must be a finite number >= 0 m, got {}",
-                settings.settle
-            )));
-        }
-        if settings.ddim != *self.sampler.config() {
-            return Err(PlanError::BadInput(format!(
-                "the planner was loaded with {:?}, the request asks for {:?}",
-                self.sampler.config(),
-                settings.ddim
-            )));
-        }
-        let comp = self.composition(scene, settings)?;
-        let dt = self.sampler.dt();
-        if settings.filter.is_none() {
-            let default_dt = SafetyFilterSettings::rstp(&scene.vehicle).dt;
-            if (default_dt - dt).abs() > 1e-12 {
-                tracing::warn!(
-                    filter_dt = default_dt,
-                    model_dt = dt,
-                    "the models' dt differs from the filter's default; using the models'"
-                );
-            }
-        }
-        let filter = settings.filter_settings(&scene.vehicle, dt);
-        let world = scene.static_world().map_err(|e| PlanError::Scene {
-            scene: scene.name.clone(),
-            what: e.to_string(),
-        })?;
-        let obstacles = Obstacles::new(&world, &scene.obstacles);
-        let t0 = settings.t0;
-        let goal = scene.goal;
-        let seed = settings.seed;
-        let smoothing = settings.smoothing;
-        let repair = settings.repair;
-        let settle = settings.settle;
-        // Without the filter (RSTP-NSF) the first candidate is taken as sampled: no fits to add.
-        let fit = crate::pipeline::kinematic_fit::FitSettings { enabled: settings.fit.enabled && filter.enabled, ..settings.fit };
-        let retime = crate::pipeline::retime::RetimeSettings { enabled: settings.retime.enabled && filter.enabled, ..settings.retime };
-        let retime_limits = crate::pipeline::retime::Limits { max_yaw_step: filter.r_max * filter.dt, dt };
-        // Splices are timed with the retiming's grid and limits, whether retiming is on or not.
-        let splice_timing = crate::pipeline::retime::RetimeSettings { enabled: true, ..settings.retime };
-        let splice = crate::pipeline::splice::SpliceSettings { enabled: settings.splice.enabled && filter.enabled, ..settings.splice.clone() };
-        let splicer = cached_splicer(&mut self.splicer, scene, &splice);
-        let norm = *self.sampler.normalisation();
-        let horizon = self.sampler.horizon();
-        let guide = crate::model::guidance::ClearanceGuide {
-            obstacles: &obstacles,
-            vehicle: &scene.vehicle,
-            norm: &norm,
-            t0,
-            dt,
-            settings: settings.guidance,
-        };
-
-        // Every batch's candidates with their origins, shared by the sampling and the extension.
-        let drawn: RefCell<Drawn> = RefCell::new(Drawn::default());
-        let mut inference_ms = 0.0;
-        let sampler = &mut self.sampler;
-        let t_cycle = Instant::now();
-        let margin = filter.tracking_margin.unwrap_or(0.0);
-        let outcome = safety_filter::run_filter_extended(
-            |k| -> Result<Vec<Vec<Pose>>, DdimError> {
-                let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
-                let c = sampler.sample_guided(
-                    &comp,
-                    start,
-                    &goal,
-                    Noise::Seed(seed.wrapping_add(k as u64)),
-                    false,
-                    guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>),
-                )?;
-                inference_ms += c.timings.total_ms;
-                // Each candidate on its own (in parallel, the results in the batch's order):
-                // smoothed, repaired, settled, and its kinematic fit.
-                let processed: Vec<(Vec<Pose>, crate::pipeline::kinematic_fit::Fit)> = c
-                    .poses
-                    .par_iter()
-                    .map(|p| {
-                        let smoothed = crate::pipeline::smoothing::smooth(p, smoothing);
-                        let repaired =
-                            crate::pipeline::repair::repair(&smoothed, t0, dt, &obstacles, &scene.vehicle, &repair);
-                        let settled = crate::pipeline::settle::settle(&repaired, settle);
-                        let fitted = crate::pipeline::kinematic_fit::fit(&settled, &scene.vehicle, dt, &fit);
-                        (settled, fitted)
-                    })
-                    .collect();
-                // The fits join the batch after the candidates they were fitted to (a fit that
-                // was dropped is not added: its candidate is already there).
-                let (mut poses, fits): (Vec<Vec<Pose>>, Vec<crate::pipeline::kinematic_fit::Fit>) = processed.into_iter().unzip();
-                let mut origin: Vec<Option<usize>> = vec![None; poses.len()];
-                for (i, f) in fits.into_iter().enumerate().filter(|(_, f)| f.used) {
-                    poses.push(f.poses);
-                    origin.push(Some(i));
-                }
-                drawn.borrow_mut().push(poses.clone(), origin);
-                Ok(poses)
-            },
-            // A batch without an acceptable candidate gets a second chance before the next one is
-            // drawn: the retimings of its samples and fits that meet a box (in parallel, in the
-            // batch's order; each names its candidate, and a retimed fit keeps its sample).
-            // Then their start splices: a drivable start manoeuvre joined onto each one's path.
-            |_, batch: &[Vec<Pose>]| {
-                let retimed: Vec<(usize, Vec<Pose>)> = batch
-                    .par_iter()
-                    .enumerate()
-                    .filter_map(|(i, p)| {
-                        crate::pipeline::retime::retime(p, t0, &obstacles, &scene.vehicle, &retime_limits, &retime).map(|r| (i, r))
-                    })
-                    .collect();
-                let spliced: Vec<(usize, Vec<Pose>)> = match splicer {
-                    Some(sp) => {
-                        let mut all: Vec<(usize, Vec<Pose>)> = batch
-                            .par_iter()
-                            .enumerate()
-                            .flat_map_iter(|(i, p)| {
-                                sp.splices(p, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing)
-                                    .into_iter()
-                                    .map(move |r| (i, r))
-                            })
-                            .collect();
-                        // And the retimings' bends the car cannot make (their push off where a
-                        // box comes to rest can tighten a bend).
-                        let bends: Vec<(usize, Vec<Pose>)> = retimed
-                            .par_iter()
-                            .filter_map(|(i, r)| {
-                                sp.bend_splice(r, t0, &obstacles, &scene.vehicle, &retime_limits, &splice_timing).map(|b| (*i, b))
-                            })
-                            .collect();
-                        all.extend(bends);
-                        all
-                    }
-                    None => Vec::new(),
-                };
-                drawn.borrow_mut().extend(&retimed, &spliced);
-                retimed.into_iter().chain(spliced).map(|(_, r)| r).collect()
-            },
-            |poses: &[Pose]| safety_filter::tracking_check(scene, t0, poses, dt, margin),
-            t0,
-            &obstacles,
-            &scene.vehicle,
-            &filter,
-            settings.budget.map(|b| t_all + b),
-        )?;
-        let Drawn { candidates, fit_of, retime_of, splice_of } = drawn.into_inner();
-        let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;
-        let mut filter_ms = (cycle_ms - inference_ms).max(0.0);
-
-        let (status, trajectory, costs, chosen, rejections) = match outcome {
-            FilterOutcome::Accepted {
-                batch,
-                index,
-                verdict,
-                poses,
-            } => {
-                let mut costs = verdict.costs.get(index).cloned();
-                if costs.is_none() {
-                    // RSTP-NSF: the filter did not evaluate; compute the chosen candidate's terms for
-                    // the report only (within its batch).
-                    let t = Instant::now();
-                    let report = SafetyFilterSettings {
-                        enabled: true,
-                        ..filter.clone()
-                    };
-                    if let Some(b) = candidates.get(batch) {
-                        let v = safety_filter::evaluate_batch(
-                            b,
-                            t0,
-                            &obstacles,
-                            &scene.vehicle,
-                            &report,
-                        );
-                        costs = v.costs.get(index).cloned();
-                    }
-                    filter_ms += t.elapsed().as_secs_f64() * 1e3;
-                }
-                let traj = safety_filter::to_trajectory(&poses, dt)?;
-                (
-                    PlanStatus::Ok,
-                    Some(traj),
-                    costs,
-                    Some(Chosen {
-                        batch,
-                        index,
-                        fit_of: fit_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
-                        retime_of: retime_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
-                        splice_of: splice_of.get(batch).and_then(|o| o.get(index).copied().flatten()),
-                    }),
-                    Vec::new(),
-                )
-            }
-            FilterOutcome::Stop { batches } => {
-                let reasons = batches
-                    .iter()
-                    .map(|b: &BatchVerdict| b.reason.clone().unwrap_or_default())
-                    .collect();
-                (PlanStatus::Stop, None, None, None, reasons)
-            }
-        };
-        let batches = candidates.len();
-        let timing_ms = TimingMs {
-            inference: inference_ms,
-            filter: filter_ms,
-            total: t_all.elapsed().as_secs_f64() * 1e3,
-        };
-        tracing::info!(
-            status = ?status,
-            batches,
-            obstacles = comp.terms.len(),
-            inference_ms = timing_ms.inference,
-            filter_ms = timing_ms.filter,
-            total_ms = timing_ms.total,
-            "plan"
-        );
-        Ok(PlanResult {
-            status,
-            trajectory,
-            costs,
-            chosen,
-            batches,
-            retries: batches.saturating_sub(1),
-            rejections,
-            candidates,
-            fit_of,
-            retime_of,
-            splice_of,
-            timing_ms,
-            obstacle_terms: comp.terms.len(),
-            dt,
-            escape: None,
-            escape_failure: None,
-            wait: None,
-            wait_failure: None,
-        })
-    }
-}
-
-/// `a` followed by `b`, a later request of the same planning call: `b`'s batches after `a`'s (its
-/// chosen batch renumbered), `b`'s outcome, both timings (the total from `t_all`). An escape
-/// report of `b`'s is not kept.
-fn append(mut a: PlanResult, b: PlanResult, t_all: Instant) -> PlanResult {
-    let offset = a.batches;
-    a.candidates.extend(b.candidates);
-    a.fit_of.extend(b.fit_of);
-    a.retime_of.extend(b.retime_of);
-    a.splice_of.extend(b.splice_of);
-    a.rejections.extend(b.rejections);
-    a.batches += b.batches;
-    a.retries = a.batches.saturating_sub(1);
-    a.status = b.status;
-    a.trajectory = b.trajectory;
-    a.costs = b.costs;
-    a.chosen = b.chosen.map(|c| Chosen { batch: c.batch + offset, ..c });
-    a.timing_ms = TimingMs {
-        inference: a.timing_ms.inference + b.timing_ms.inference,
-        filter: a.timing_ms.filter + b.timing_ms.filter,
-        total: t_all.elapsed().as_secs_f64() * 1e3,
-    };
-    a.escape_failure = b.escape_failure;
-    a.wait_failure = b.wait_failure;
-    a
 }
 
 /// The `--json` object (keys `status`, `trajectory`, `costs`, `retries`, `timing_ms` are the
@@ -1456,10 +960,10 @@ pub fn picture(scene: &Scene, start: &Pose, t0: f64, r: &PlanResult) -> Picture 
         scene.name, r.batches
     ));
     let horizon_s = r
-        .candidates
+        .trace
         .first()
-        .and_then(|b| b.first())
-        .map_or(0, Vec::len) as f64
+        .and_then(|b| b.candidates.first())
+        .map_or(0, |c| c.poses.len()) as f64
         * r.dt;
     let ghosts: Vec<f64> = (0..)
         .map(|k| t0 + 2.0 * k as f64)
@@ -1468,7 +972,7 @@ pub fn picture(scene: &Scene, start: &Pose, t0: f64, r: &PlanResult) -> Picture 
         .collect();
     pic.obstacle_ghosts(&ghosts);
     let mut first = true;
-    for batch in &r.candidates {
+    for batch in r.candidates() {
         for c in batch {
             pic.poses(c, TrajStyle::Candidate, first.then_some("candidates"));
             first = false;
@@ -1722,8 +1226,8 @@ mod tests {
             (
                 a.batches,
                 a.retries,
-                a.candidates.len(),
-                a.candidates[0].len()
+                a.trace.len(),
+                a.trace[0].candidates.len()
             ),
             (1, 0, 1, 8)
         );
@@ -1738,7 +1242,7 @@ mod tests {
         assert!(t
             .points
             .iter()
-            .zip(&a.candidates[0][0])
+            .zip(&a.trace[0].candidates[0].poses)
             .all(|(q, c)| q.x == c.x && q.y == c.y));
         // report-only costs exist
         assert!(a.costs.as_ref().is_some_and(|c| c.valid));
@@ -1785,8 +1289,8 @@ mod tests {
             "{:?}",
             r.rejections
         );
-        assert_ne!(r.candidates[0], r.candidates[1]);
-        assert_ne!(r.candidates[1], r.candidates[2]);
+        assert_ne!(r.trace[0].candidates, r.trace[1].candidates);
+        assert_ne!(r.trace[1].candidates, r.trace[2].candidates);
         let report = PlanReport::new(&p, &cs, &start, &settings, &r);
         let v = serde_json::to_value(&report).unwrap();
         assert_eq!(v["status"], "stop");

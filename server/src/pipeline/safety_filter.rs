@@ -100,9 +100,10 @@ pub const DEFAULT_EPS_S: f64 = 0.01;
 
 /// Default `N_retry`. The paper gives no number (Algorithm 1 leaves it an input); 5 batches are
 /// our choice. A batch that fails costs one more sampling call (about 0.2 s in the paper, 0.14 s
-/// for CS_1 on 2 CPU cores), and only requests that would otherwise stop pay it. Measured with the
-/// shipped models (StM 64,000, DyM 40,200), the default pipeline, seed 0, all 79 D_C starts
-/// (session 17, `rstp-server eval --planner rstp --tracker pure-pursuit --batches 3|5`): CS_1 33 ->
+/// for CS_1 on 2 CPU cores), and only requests that would otherwise stop pay it. Measured on
+/// 2026-12-18 with the models shipped then (StM at step 64,000, DyM 40,200; models/README.md has
+/// today's), that day's pipeline, seed 0, all 79 D_C starts (`rstp-server eval --planner rstp
+/// --tracker pure-pursuit --batches 3|5`): CS_1 33 ->
 /// 27 failures (computation time mean 0.46 -> 0.62 s), CS_2 27 -> 19, no tracked collision; on the
 /// first 300 D_A starts 12 -> 11. Batches 4 and 5 each plan 3-5 of the D_C starts that 3 batches
 /// fail; 8 batches plan 2 more on CS_1 at about twice the time.
@@ -313,11 +314,33 @@ pub struct BatchVerdict {
     pub chosen: Option<usize>,
     /// Why the batch was rejected (`None` when a candidate was chosen).
     pub reason: Option<String>,
+    /// The tracking check's verdict on each candidate, where the filter has one (else empty).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub checks: Vec<Check>,
+}
+
+/// The tracking check's verdict on one candidate of a batch.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Check {
+    /// Not asked: the filter chose another candidate first, or never this one.
+    NotAsked,
+    Passed,
+    Vetoed(String),
 }
 
 impl BatchVerdict {
     fn rejected(costs: Vec<CandidateCosts>, reason: String) -> Self {
-        Self { costs, chosen: None, reason: Some(reason) }
+        Self { costs, chosen: None, reason: Some(reason), checks: Vec::new() }
+    }
+
+    fn chose(costs: Vec<CandidateCosts>, index: usize) -> Self {
+        Self { costs, chosen: Some(index), reason: None, checks: Vec::new() }
+    }
+
+    /// No verdict: a batch the filter never evaluated.
+    pub fn empty() -> Self {
+        Self { costs: Vec::new(), chosen: None, reason: None, checks: Vec::new() }
     }
 }
 
@@ -331,6 +354,8 @@ pub enum FilterOutcome {
         verdict: BatchVerdict,
         /// The accepted candidate's poses (moved out of its batch).
         poses: Vec<Pose>,
+        /// The verdicts of the batches drawn before it, all rejected.
+        rejected: Vec<BatchVerdict>,
     },
     /// Every batch failed: the plan is empty and the car stops. One verdict per batch drawn.
     Stop { batches: Vec<BatchVerdict> },
@@ -422,7 +447,7 @@ fn first_candidate(candidates: &[Vec<Pose>]) -> BatchVerdict {
     match candidates.first().map(|c| unusable(c)) {
         None => BatchVerdict::rejected(Vec::new(), "empty batch".into()),
         Some(Some(why)) => BatchVerdict::rejected(Vec::new(), format!("filter disabled: candidate 0 is unusable: {why}")),
-        Some(None) => BatchVerdict { costs: Vec::new(), chosen: Some(0), reason: None },
+        Some(None) => BatchVerdict::chose(Vec::new(), 0),
     }
 }
 
@@ -589,7 +614,7 @@ fn decide(costs: Vec<CandidateCosts>, t0: f64, s: &SafetyFilterSettings, vetoes:
     });
     match reason {
         Some(r) => BatchVerdict::rejected(costs, r),
-        None => BatchVerdict { costs, chosen: Some(i), reason: None },
+        None => BatchVerdict::chose(costs, i),
     }
 }
 
@@ -642,9 +667,9 @@ where
 /// batch, "no further batch drawn" when batches were left).
 #[allow(clippy::too_many_arguments)]
 pub fn run_filter_extended<F, X, V, E>(
-    mut sample_batch: F,
-    mut extend: X,
-    mut verify: V,
+    sample_batch: F,
+    extend: X,
+    verify: V,
     t0: f64,
     obstacles: &Obstacles<'_>,
     vehicle: &Vehicle,
@@ -656,11 +681,81 @@ where
     X: FnMut(usize, &[Vec<Pose>]) -> Vec<Vec<Pose>>,
     V: FnMut(&[Pose]) -> Result<(), String>,
 {
+    let mut source = Closures { sample_batch, extend, verify, _e: std::marker::PhantomData };
+    run_filter_with(&mut source, t0, obstacles, vehicle, settings, deadline)
+}
+
+/// Where the filter's batches come from: drawn, extended once when rejected, and a second
+/// opinion on each choice (the planner's pipeline, [`crate::pipeline::runner`]).
+pub trait BatchSource {
+    type Error;
+    /// The `k`-th batch (`k = 0 .. n_retry`).
+    fn draw(&mut self, k: usize) -> Result<Vec<Vec<Pose>>, Self::Error>;
+    /// The candidates to add to batch `k` (as it stands) when none of it is acceptable; empty:
+    /// nothing to add.
+    fn extend(&mut self, k: usize, batch: &[Vec<Pose>]) -> Vec<Vec<Pose>>;
+    /// `Err(why)` vetoes the filter's choice (asked only where [`Self::verifies`] and the settings
+    /// have a tracking margin).
+    fn verify(&mut self, poses: &[Pose]) -> Result<(), String>;
+    /// Whether it has a second opinion to give.
+    fn verifies(&self) -> bool {
+        true
+    }
+}
+
+/// [`BatchSource`] of three closures ([`run_filter_extended`]).
+struct Closures<F, X, V, E> {
+    sample_batch: F,
+    extend: X,
+    verify: V,
+    _e: std::marker::PhantomData<E>,
+}
+
+impl<F, X, V, E> BatchSource for Closures<F, X, V, E>
+where
+    F: FnMut(usize) -> Result<Vec<Vec<Pose>>, E>,
+    X: FnMut(usize, &[Vec<Pose>]) -> Vec<Vec<Pose>>,
+    V: FnMut(&[Pose]) -> Result<(), String>,
+{
+    type Error = E;
+    fn draw(&mut self, k: usize) -> Result<Vec<Vec<Pose>>, E> {
+        (self.sample_batch)(k)
+    }
+    fn extend(&mut self, k: usize, batch: &[Vec<Pose>]) -> Vec<Vec<Pose>> {
+        (self.extend)(k, batch)
+    }
+    fn verify(&mut self, poses: &[Pose]) -> Result<(), String> {
+        (self.verify)(poses)
+    }
+}
+
+/// The tracking check's verdicts of one batch: `passed` the accepted candidate, `vetoes` the
+/// others asked.
+fn checks(n: usize, vetoes: &[Option<String>], passed: Option<usize>) -> Vec<Check> {
+    (0..n)
+        .map(|i| match vetoes.get(i).cloned().flatten() {
+            Some(why) => Check::Vetoed(why),
+            None if passed == Some(i) => Check::Passed,
+            None => Check::NotAsked,
+        })
+        .collect()
+}
+
+/// Algorithm 1 over the batches of `source`, with a second chance per rejected batch and the
+/// second opinion (see [`run_filter_extended`]); `deadline`: the planning budget's.
+pub fn run_filter_with<S: BatchSource>(
+    source: &mut S,
+    t0: f64,
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    settings: &SafetyFilterSettings,
+    deadline: Option<std::time::Instant>,
+) -> Result<FilterOutcome, S::Error> {
     if let Err(e) = settings.validate() {
         let v = BatchVerdict::rejected(Vec::new(), format!("invalid safety-filter settings: {e}"));
         return Ok(FilterOutcome::Stop { batches: vec![v] });
     }
-    let checked = settings.enabled && settings.tracking_margin.is_some();
+    let checked = settings.enabled && settings.tracking_margin.is_some() && source.verifies();
     let spent = || deadline.is_some_and(|d| std::time::Instant::now() >= d);
     // The last verdict's reason, when the budget cut the cycle short (a batch not extended, or
     // no further batch drawn).
@@ -677,7 +772,7 @@ where
             break;
         }
         let mut budget_cut = false;
-        let mut batch = sample_batch(k)?;
+        let mut batch = source.draw(k)?;
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
         let mut extended = false;
         loop {
@@ -686,11 +781,14 @@ where
                 verdict = decide(verdict.costs, t0, settings, &vetoes);
             }
             while let Some(index) = verdict.chosen {
-                let veto = if checked { verify(&batch[index]).err() } else { None };
+                let veto = if checked { source.verify(&batch[index]).err() } else { None };
                 match veto {
                     None => {
+                        if checked {
+                            verdict.checks = checks(batch.len(), &vetoes, Some(index));
+                        }
                         let poses = batch.swap_remove(index);
-                        return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses });
+                        return Ok(FilterOutcome::Accepted { batch: k, index, verdict, poses, rejected: batches });
                     }
                     Some(why) => {
                         vetoes[index] = Some(why);
@@ -704,10 +802,13 @@ where
                 budget_cut = true;
                 Vec::new()
             } else {
-                extend(k, &batch)
+                source.extend(k, &batch)
             };
             extended = true;
             if more.is_empty() {
+                if checked {
+                    verdict.checks = checks(batch.len(), &vetoes, None);
+                }
                 batches.push(verdict);
                 break;
             }
@@ -1135,7 +1236,7 @@ mod tests {
         .unwrap();
         assert_eq!(calls, 2);
         match out {
-            FilterOutcome::Accepted { batch, index, verdict, poses } => {
+            FilterOutcome::Accepted { batch, index, verdict, poses, .. } => {
                 assert_eq!((batch, index), (1, 1));
                 assert_eq!(verdict.chosen, Some(1));
                 assert_eq!(poses, good);

@@ -255,6 +255,17 @@ fn manoeuvre_search(scene: &Scene, settings: &SpliceSettings) -> (Scene, HybridA
     (gentle, config)
 }
 
+/// One candidate of [`Splicer::splices_traced`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spliced {
+    /// A bend splice (else a start splice).
+    pub bend: bool,
+    /// For a bend splice: of the start splice with this index among the start splices (`None`:
+    /// of the candidate itself).
+    pub of_start: Option<usize>,
+    pub poses: Vec<Pose>,
+}
+
 impl Splicer {
     /// A splicer for `scene`'s static map and vehicle.
     pub fn new(scene: &Scene, settings: SpliceSettings) -> Result<Self, HybridAStarError> {
@@ -280,10 +291,24 @@ impl Splicer {
         limits: &Limits,
         timing: &RetimeSettings,
     ) -> Vec<Vec<Pose>> {
+        self.splices_traced(poses, t0, obstacles, vehicle, limits, timing).into_iter().map(|s| s.poses).collect()
+    }
+
+    /// [`Self::splices`], each saying what it is: a start splice, or the bend splice of `poses`
+    /// or of one of the start splices before it.
+    pub fn splices_traced(
+        &self,
+        poses: &[Pose],
+        t0: f64,
+        obstacles: &Obstacles<'_>,
+        vehicle: &Vehicle,
+        limits: &Limits,
+        timing: &RetimeSettings,
+    ) -> Vec<Spliced> {
         let n = poses.len();
         let mut out = Vec::new();
         if !self.settings.enabled || n < 3 || !poses.iter().all(Pose::is_finite) {
-            return out;
+            return Vec::new();
         }
         let s = arc_length(poses);
         let joinable = self.joinable(poses, obstacles.world(), vehicle);
@@ -310,15 +335,19 @@ impl Splicer {
                 None => tracing::debug!(k, "not spliced: no time law for the spliced path"),
             }
         }
+        let mut all: Vec<Spliced> = Vec::new();
         if self.settings.bend {
             // The candidate's and its start splices' first bend the car cannot make.
-            let bends: Vec<Vec<Pose>> = std::iter::once(poses)
-                .chain(out.iter().map(Vec::as_slice))
-                .filter_map(|p| self.bend_splice(p, t0, obstacles, vehicle, limits, timing))
-                .collect();
-            out.extend(bends);
+            all.extend(
+                std::iter::once((None, poses))
+                    .chain(out.iter().enumerate().map(|(k, p)| (Some(k), p.as_slice())))
+                    .filter_map(|(of_start, p)| {
+                        self.bend_splice(p, t0, obstacles, vehicle, limits, timing).map(|poses| Spliced { bend: true, of_start, poses })
+                    }),
+            );
         }
-        out
+        let starts = out.into_iter().map(|poses| Spliced { bend: false, of_start: None, poses });
+        starts.chain(all).collect()
     }
 
     /// Whether the manoeuvre may join `poses` at pose `k`: its footprint keeps the margin from

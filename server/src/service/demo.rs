@@ -44,6 +44,8 @@ pub struct DemoOptions {
     pub plan_lead: rstp_onboard::plan_lead::PlanLead,
     /// The service confirms the car's tracked trajectory while it stays safe (`crate::service::confirm`).
     pub confirm: bool,
+    /// The service's planning pipeline (`plan`'s pipeline flags).
+    pub pipeline: crate::pipeline::plan::PlanSettings,
 }
 
 impl DemoOptions {
@@ -59,6 +61,7 @@ impl DemoOptions {
             deadline_ms: 300.0,
             plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
             confirm: true,
+            pipeline: crate::pipeline::plan::PlanSettings::default(),
         }
     }
 }
@@ -120,16 +123,7 @@ pub enum DemoError {
     Picture(String),
 }
 
-/// Percentile of a non-empty sample (nearest rank).
-pub fn percentile(values: &[f64], p: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let rank = ((p / 100.0) * v.len() as f64).ceil() as usize;
-    v[rank.clamp(1, v.len()) - 1]
-}
+pub use rstp_proto::stats::percentile;
 
 /// Run the demo on a scene.
 pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoError> {
@@ -145,6 +139,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     sopts.replan_hz = opts.replan_hz;
     sopts.deadline_ms = opts.deadline_ms;
     sopts.confirm = opts.confirm;
+    sopts.pipeline = opts.pipeline.clone();
     let stop_car = Arc::new(AtomicBool::new(false));
     let serve_error: Arc<Mutex<Option<serve::ServeError>>> = Arc::default();
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -291,9 +286,10 @@ pub struct DemoArgs {
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// rstp (the paper's planner, models from --models) or hybrid-astar (static map only).
-    #[arg(long, default_value = "rstp")]
-    pub planner: String,
+    /// The planner: rstp (the paper's, bundles from --models) or any other of `eval --planner`
+    /// (the classical ones plan on the static map and do not see the moving boxes).
+    #[arg(long, value_enum, default_value_t = crate::eval::PlannerName::Rstp)]
+    pub planner: crate::eval::PlannerName,
     #[arg(long, default_value = crate::pipeline::plan::DEFAULT_MODELS_DIR)]
     pub models: PathBuf,
     /// End the run after this many seconds.
@@ -315,12 +311,15 @@ pub struct DemoArgs {
     /// Plan every request from scratch (the paper), never confirming the car's trajectory.
     #[arg(long)]
     pub no_confirm: bool,
+    /// The planning pipeline of the service (RSTP's stages and composition).
+    #[command(flatten)]
+    pub pipeline: crate::cli::pipeline::PipelineArgs,
 }
 
 /// `rstp-server demo`: runs and returns the text to print.
 pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     let scene = Scene::load(&args.scene)?;
-    let planner = serve::planner_choice(&args.planner, &args.models)?;
+    let planner = serve::planner_choice(args.planner, &args.models)?;
     let mut o = DemoOptions::new(planner);
     o.noise = args.noise;
     o.seed = args.seed;
@@ -330,6 +329,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.deadline_ms = args.deadline_ms;
     o.plan_lead = args.plan_lead_ms;
     o.confirm = !args.no_confirm;
+    o.pipeline = args.pipeline.settings();
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {
@@ -359,18 +359,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn percentiles() {
-        let v = [5.0, 1.0, 3.0, 2.0, 4.0];
-        assert_eq!(percentile(&v, 50.0), 3.0);
-        assert_eq!(percentile(&v, 99.0), 5.0);
-        assert_eq!(percentile(&v, 0.0), 1.0);
-        assert!(percentile(&[], 50.0).is_nan());
-    }
-
-    #[test]
     fn static_scene_demo_through_the_embedded_broker_reaches_the_goal() {
         let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
-        let mut o = DemoOptions::new(PlannerChoice::HybridAStar);
+        let mut o = DemoOptions::new(PlannerChoice::hybrid_astar());
         o.seed = 1;
         let s = run_demo(&scene, &o).unwrap();
         assert!(s.reached_goal, "{s:?}");
@@ -382,7 +373,7 @@ mod tests {
     #[test]
     fn missing_models_are_an_error_that_says_how_to_make_them() {
         let dir = tempfile::tempdir().unwrap();
-        let e = serve::planner_choice("rstp", dir.path()).unwrap_err().to_string();
+        let e = serve::planner_choice(crate::eval::PlannerName::Rstp, dir.path()).unwrap_err().to_string();
         assert!(e.contains(crate::pipeline::plan::HOW_TO_MAKE_MODELS), "{e}");
     }
 }

@@ -21,6 +21,7 @@ pub mod broker;
 pub mod queue;
 pub mod worker;
 
+use crate::eval::{ModelSources, PlannerName};
 use crate::pipeline::plan::{ModelPaths, HOW_TO_MAKE_MODELS};
 use queue::Queue;
 use rstp_proto::wire::{self, BrokerUrl, Channel, PlanRequest, WireError};
@@ -34,21 +35,30 @@ use std::sync::Arc;
 use std::time::Duration;
 use tracing::{debug, info, warn};
 
-/// Which planner answers the requests.
+/// Which planner answers the requests: any planner of the evaluation (`eval --planner`), through
+/// the planner interface (`crate::classical::planner::Planner::serve`), with the bundles of the
+/// learned ones. The classical planners plan in the server's scene: they do not see the
+/// requests' moving boxes (the Hybrid A* baseline is for comparisons and fast tests).
 #[derive(Debug, Clone, PartialEq)]
-pub enum PlannerChoice {
-    /// The paper's planner (StM + DyM, DDIM, safety filter) from these bundles.
-    Rstp(ModelPaths),
-    /// Hybrid A* on the static map (ignores moving obstacles): for comparisons and fast tests.
-    HybridAStar,
+pub struct PlannerChoice {
+    pub planner: PlannerName,
+    pub models: ModelSources,
 }
 
 impl PlannerChoice {
-    pub fn name(&self) -> &'static str {
-        match self {
-            PlannerChoice::Rstp(_) => "rstp",
-            PlannerChoice::HybridAStar => "hybrid_astar",
-        }
+    /// The paper's planner (StM + DyM, DDIM, safety filter) from these bundles.
+    pub fn rstp(paths: ModelPaths) -> Self {
+        Self { planner: PlannerName::Rstp, models: ModelSources { rstp: Some(paths), ..ModelSources::default() } }
+    }
+
+    /// Hybrid A* on the static map.
+    pub fn hybrid_astar() -> Self {
+        Self { planner: PlannerName::HybridAStar, models: ModelSources::default() }
+    }
+
+    /// The planner's name in plan messages and logs (`hybrid_astar`, `rstp`, `rstp_nsf`, ...).
+    pub fn name(&self) -> String {
+        self.planner.name().replace('-', "_")
     }
 }
 
@@ -117,8 +127,9 @@ pub struct ServeOptions {
     /// Name of this instance in plan ids and logs.
     pub instance: String,
     /// The composition of a request that does not set its own (`PlanRequest::composition`).
-    pub rule: crate::model::compose::Rule,
-    pub weights: crate::pipeline::plan::Weights,
+    /// Its stages and their settings (`plan`'s pipeline flags; `t0`, `seed` and the budget are
+    /// set per request).
+    pub pipeline: crate::pipeline::plan::PlanSettings,
     /// Confirm a request's tracked trajectory when it is still safe instead of planning anew
     /// (`crate::service::confirm`); false: every request is planned from scratch (the paper).
     pub confirm: bool,
@@ -139,8 +150,7 @@ impl ServeOptions {
             workers: 1,
             intra_threads: 1,
             instance,
-            rule: crate::model::compose::Rule::default(),
-            weights: crate::pipeline::plan::Weights::default(),
+            pipeline: crate::pipeline::plan::PlanSettings::default(),
             confirm: true,
         }
     }
@@ -166,7 +176,7 @@ impl ServeOptions {
         for v in self.vehicles.iter().flatten() {
             wire::check_vehicle_id(v)?;
         }
-        self.weights.check(self.rule).map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
+        self.pipeline.weights.check(self.pipeline.rule).map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
         Ok(())
     }
 }
@@ -248,9 +258,10 @@ mod tls {
 /// Checks the planner choice before connecting (a missing model is an error that says how to
 /// make one, not a silent change of planner).
 pub fn check_planner(choice: &PlannerChoice) -> Result<(), ServeError> {
-    if let PlannerChoice::Rstp(paths) = choice {
-        if !paths.base.exists() {
-            return Err(ServeError::Planner(format!("model {} not found; {HOW_TO_MAKE_MODELS}", paths.base.display())));
+    let bundles = choice.models.rstp.iter().map(|p| &p.base).chain(choice.models.diffuser.as_ref());
+    for base in bundles {
+        if !base.exists() {
+            return Err(ServeError::Planner(format!("model {} not found; {HOW_TO_MAKE_MODELS}", base.display())));
         }
     }
     Ok(())
@@ -444,9 +455,10 @@ pub struct ServeArgs {
     /// The scene (map) the vehicles drive in; requests name it.
     #[arg(long)]
     pub scene: PathBuf,
-    /// rstp (the paper's planner) or hybrid-astar (static map only: ignores moving obstacles).
-    #[arg(long, default_value = "rstp")]
-    pub planner: String,
+    /// The planner: rstp (the paper's, bundles from --models) or any other of `eval --planner`
+    /// (the classical ones plan on the static map and do not see the moving boxes).
+    #[arg(long, value_enum, default_value_t = crate::eval::PlannerName::Rstp)]
+    pub planner: crate::eval::PlannerName,
     /// At most this many plans per vehicle and second.
     #[arg(long, default_value_t = 5.0)]
     pub replan_hz: f64,
@@ -469,12 +481,10 @@ pub struct ServeArgs {
     /// ONNX Runtime threads per model call (rstp).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Composition rule of requests that do not set one: shared (the paper), per-model or sum.
-    #[arg(long, default_value = "shared")]
-    pub rule: String,
-    /// W_BASE,W_OBS composition weights of requests that do not set them (W_BASE: rule sum only).
-    #[arg(long, default_value = crate::pipeline::plan::DEFAULT_WEIGHTS, allow_hyphen_values = true)]
-    pub weights: String,
+    /// The planning pipeline (RSTP's stages and composition; a request may set its own composition).
+    #[command(flatten)]
+    pub pipeline: crate::cli::pipeline::PipelineArgs,
+    /// Username at the broker.
     #[arg(long)]
     pub username: Option<String>,
     /// Password (default: the environment variable RSTP_MQTT_PASSWORD, which keeps it out of
@@ -495,19 +505,24 @@ pub struct ServeArgs {
 
 /// The planner named on the command line (`rstp` needs the bundles: a missing one is an error
 /// that says how to make it).
-pub fn planner_choice(name: &str, models: &std::path::Path) -> Result<PlannerChoice, ServeError> {
-    match name {
-        "rstp" => crate::pipeline::plan::resolve_models(models, None, None).map(PlannerChoice::Rstp).map_err(|e| ServeError::Planner(e.to_string())),
-        "hybrid-astar" | "hybrid_astar" => Ok(PlannerChoice::HybridAStar),
-        other => Err(ServeError::Config(format!("--planner {other:?}: rstp or hybrid-astar"))),
+pub fn planner_choice(planner: PlannerName, models: &std::path::Path) -> Result<PlannerChoice, ServeError> {
+    let mut sources = ModelSources::default();
+    match planner {
+        PlannerName::Rstp | PlannerName::RstpNsf => {
+            let paths = crate::pipeline::plan::resolve_models(models, None, None).map_err(|e| ServeError::Planner(e.to_string()))?;
+            sources.rstp = Some(paths);
+        }
+        PlannerName::Diffuser => sources.diffuser = Some(models.join("diffuser").join("diffuser.manifest.json")),
+        _ => {}
     }
+    Ok(PlannerChoice { planner, models: sources })
 }
 
 impl ServeArgs {
     pub fn options(&self) -> Result<ServeOptions, ServeError> {
         let url = BrokerUrl::parse(&self.broker)?;
         let scene = Scene::load(&self.scene).map_err(|e| ServeError::Config(e.to_string()))?;
-        let planner = planner_choice(&self.planner, &self.models)?;
+        let planner = planner_choice(self.planner, &self.models)?;
         let id = self.client_id.clone().unwrap_or_else(|| unique_client_id("rstp-server"));
         let mut b = BrokerOptions::new(url, id);
         b.username = self.username.clone();
@@ -521,8 +536,7 @@ impl ServeArgs {
         o.vehicles = self.vehicles.clone();
         o.workers = self.workers;
         o.intra_threads = self.threads;
-        o.rule = self.rule.parse().map_err(|e| ServeError::Config(format!("--rule: {e}")))?;
-        o.weights = self.weights.parse().map_err(|e| ServeError::Config(format!("--weights: {e}")))?;
+        o.pipeline = self.pipeline.settings();
         o.confirm = !self.no_confirm;
         o.validate()?;
         Ok(o)
@@ -541,7 +555,7 @@ mod tests {
 
     fn opts() -> ServeOptions {
         let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
-        ServeOptions::new(BrokerOptions::new(BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()), scene, PlannerChoice::HybridAStar)
+        ServeOptions::new(BrokerOptions::new(BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()), scene, PlannerChoice::hybrid_astar())
     }
 
     fn request(vehicle: &str, scene: &str) -> Vec<u8> {
@@ -588,11 +602,11 @@ mod tests {
         assert!(mqtt_options(&o.broker).is_err());
         // A base weight without the sum rule, or a negative weight: refused at start, not per request.
         let mut o = opts();
-        o.weights = crate::pipeline::plan::Weights { base: 5.0, obstacle: 0.8 };
+        o.pipeline.weights = crate::pipeline::plan::Weights { base: 5.0, obstacle: 0.8 };
         assert!(o.validate().unwrap_err().to_string().contains("--weights"));
-        o.rule = crate::model::compose::Rule::Sum;
+        o.pipeline.rule = crate::model::compose::Rule::Sum;
         assert!(o.validate().is_ok());
-        o.weights.obstacle = -1.0;
+        o.pipeline.weights.obstacle = -1.0;
         assert!(o.validate().is_err());
     }
 }

@@ -1,11 +1,11 @@
 //! Planning threads: take a request from the queue, check it is fresh and plannable, plan, publish.
 
 use super::queue::{Job, Queue};
-use super::{PlannerChoice, ServeError, ServeOptions, ServeStats};
+use super::{ServeError, ServeOptions, ServeStats};
 use crate::service::confirm::{confirm, ConfirmSettings, NotConfirmed};
-use crate::classical::hybrid_astar::HybridAStarConfig;
-use crate::pipeline::plan::{check_start, PlanSettings, RstpPlanner};
-use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+use crate::classical::planner::{Planner, Served};
+use crate::eval::{build_planner, EvalConfig, Tracker};
+use crate::pipeline::plan::{check_start, PlanSettings};
 use rstp_proto::geometry::StaticWorld;
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, PlanStatus};
 use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
@@ -26,43 +26,27 @@ pub enum Answer {
     Stop(String),
 }
 
-/// The planners behind the service.
-pub enum Backend {
-    Rstp(Box<RstpPlanner>),
-    HybridAStar(Arc<HybridAStarPlanner>),
+/// The planner behind one planning thread, through the planner interface.
+pub struct Backend {
+    planner: Box<dyn Planner>,
+    name: String,
 }
 
 impl Backend {
+    /// The planner of `opts` for the server's scene. RSTP: the cores shared out between the
+    /// planning workers (one worker, one vehicle, splits each model call's candidates over all).
     pub fn build(opts: &ServeOptions) -> Result<Self, ServeError> {
-        match &opts.planner {
-            PlannerChoice::Rstp(paths) => {
-                // The cores shared out between the planning workers: one worker (one vehicle) splits
-                // each model call's candidates over all of them.
-                let sessions = (crate::model::energy::default_sessions() / opts.workers.max(1)).max(1);
-                let load = crate::model::energy::LoadOptions { intra_threads: opts.intra_threads, sessions, ..Default::default() };
-                let p = RstpPlanner::load(paths, &load, PlanSettings::default().ddim).map_err(|e| ServeError::Planner(e.to_string()))?;
-                Ok(Backend::Rstp(Box::new(p)))
-            }
-            PlannerChoice::HybridAStar => {
-                let p = HybridAStarPlanner::new(&opts.scene, HybridAStarConfig::default(), SpeedProfile::default())
-                    .map_err(|e| ServeError::Planner(e.to_string()))?;
-                Ok(Backend::HybridAStar(Arc::new(p)))
-            }
-        }
+        let mut cfg = EvalConfig::new(opts.planner.planner, Tracker::Mpc);
+        cfg.plan = opts.pipeline.clone();
+        cfg.models = opts.planner.models.clone();
+        cfg.models.intra_threads = opts.intra_threads;
+        cfg.models.sessions = Some((crate::model::energy::default_sessions() / opts.workers.max(1)).max(1));
+        let planner = build_planner(&opts.scene, &cfg).map_err(|e| ServeError::Planner(e.to_string()))?;
+        Ok(Self { planner, name: opts.planner.name() })
     }
 
-    fn share(&self, opts: &ServeOptions) -> Result<Self, ServeError> {
-        match self {
-            Backend::HybridAStar(p) => Ok(Backend::HybridAStar(p.clone())),
-            Backend::Rstp(_) => Self::build(opts),
-        }
-    }
-
-    pub fn name(&self) -> &'static str {
-        match self {
-            Backend::Rstp(_) => "rstp",
-            Backend::HybridAStar(_) => "hybrid_astar",
-        }
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     /// Plans from `start` in `scene` (its goal and moving obstacles are the request's) with
@@ -70,48 +54,12 @@ impl Backend {
     /// cannot be planned (bad start, bad weights) and gets no plan.
     pub fn plan(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Result<Answer, String> {
         check_start(scene, start, 0.0).map_err(|e| e.to_string())?;
-        match self {
-            Backend::HybridAStar(p) => {
-                let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
-                match (out.trajectory, out.failure) {
-                    (Some(t), None) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
-                    (_, Some(f)) => Ok(Answer::Stop(format!("hybrid A*: {f}"))),
-                    _ => Ok(Answer::Stop("hybrid A*: no trajectory".into())),
-                }
-            }
-            Backend::Rstp(p) => match p.plan(scene, start, settings) {
-                Ok(r) => match (r.status, r.trajectory) {
-                    (crate::pipeline::plan::PlanStatus::Ok, Some(t)) if t.len() >= 2 => Ok(Answer::Ok(rebase(t.points))),
-                    _ => {
-                        let why = if r.rejections.is_empty() {
-                            "no acceptable candidate".to_string()
-                        } else {
-                            format!("safety filter rejected every batch: {}", r.rejections.join("; "))
-                        };
-                        // Why the fallbacks (escape, wait) found nothing either, where they were tried.
-                        let fallbacks: Vec<String> = r.escape_failure.into_iter().chain(r.wait_failure).collect();
-                        Ok(Answer::Stop(if fallbacks.is_empty() { why } else { format!("{why}; {}", fallbacks.join("; ")) }))
-                    }
-                },
-                Err(crate::pipeline::plan::PlanError::BadStart { start, why }) => Err(format!("start pose {start}: {why}")),
-                Err(crate::pipeline::plan::PlanError::BadInput(why)) => Err(why),
-                Err(e) => {
-                    error!(error = %e, "planner error");
-                    Ok(Answer::Stop(format!("planner error: {e}")))
-                }
-            },
+        match self.planner.serve(scene, start, settings) {
+            Served::Ok(points) => Ok(Answer::Ok(points)),
+            Served::Stop(why) => Ok(Answer::Stop(why)),
+            Served::Refused(why) => Err(why),
         }
     }
-}
-
-/// Times from 0 at the first point.
-fn rebase(mut pts: Vec<TrajPoint>) -> Vec<TrajPoint> {
-    if let Some(t0) = pts.first().map(|p| p.t) {
-        for p in &mut pts {
-            p.t -= t0;
-        }
-    }
-    pts
 }
 
 /// The scene of one request: the server's map, the request's goal, its obstacles predicted at
@@ -159,8 +107,8 @@ pub const IMMINENT_CONFLICT_S: f64 = 1.0;
 /// again and again with the same noise) and every plan can be reproduced from its request.
 pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings {
     let c = req.composition.unwrap_or_default();
-    let rule = c.rule.map(crate::model::compose::Rule::from).unwrap_or(opts.rule);
-    let mut weights = opts.weights;
+    let rule = c.rule.map(crate::model::compose::Rule::from).unwrap_or(opts.pipeline.rule);
+    let mut weights = opts.pipeline.weights;
     if let Some(w) = c.obstacle_weight {
         weights.obstacle = w as f32;
     }
@@ -174,7 +122,7 @@ pub fn request_settings(opts: &ServeOptions, req: &PlanRequest) -> PlanSettings 
     // The budget runs from the request's stamp (a request that waited has less of it left).
     let left_s = (opts.budget_ms / 1e3 - (wire::now_stamp() - req.stamp)).max(0.0);
     let budget = Some(std::time::Duration::from_secs_f64(left_s));
-    PlanSettings { seed: req.request_id, rule, weights, budget, ..PlanSettings::default() }
+    PlanSettings { seed: req.request_id, rule, weights, budget, ..opts.pipeline.clone() }
 }
 
 /// The running planning threads and the confirmer (see [`start`]).
@@ -190,12 +138,8 @@ pub struct Workers {
 /// and, unless the service plans every request from scratch, the confirmer thread: it answers
 /// the requests that offer a tracked trajectory without waiting behind a plan in progress.
 pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Workers, ServeError> {
-    let first = Backend::build(opts)?;
-    let mut backends = vec![];
-    for _ in 1..opts.workers {
-        backends.push(first.share(opts)?);
-    }
-    backends.insert(0, first);
+    // Each worker its own planner (RSTP's sampler keeps buffers; a classical one is cheap to build).
+    let backends = (0..opts.workers.max(1)).map(|_| Backend::build(opts)).collect::<Result<Vec<_>, _>>()?;
     let counter = Arc::new(AtomicU64::new(0));
     let shared = Arc::new(opts.clone());
     let world = Arc::new(
@@ -270,7 +214,7 @@ impl Ctx {
                 continue;
             }
             let scene = request_scene(&self.opts.scene, &req);
-            if let Confirmation::Failed(..) = self.try_confirm(&req, &scene, planner, Instant::now(), std::time::Duration::ZERO) {
+            if let Confirmation::Failed(..) = self.try_confirm(&req, &scene, &planner, Instant::now(), std::time::Duration::ZERO) {
                 if self.queue.push(req) {
                     self.stats.superseded.fetch_add(1, Ordering::Relaxed);
                 }
@@ -476,7 +420,7 @@ mod tests {
         let mut o = ServeOptions::new(
             super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
             scene.clone(),
-            PlannerChoice::HybridAStar,
+            crate::service::serve::PlannerChoice::hybrid_astar(),
         );
         o.workers = 1;
         let mut b = Backend::build(&o).unwrap();
@@ -503,7 +447,7 @@ mod tests {
         let o = ServeOptions::new(
             super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
             scene.clone(),
-            PlannerChoice::HybridAStar,
+            crate::service::serve::PlannerChoice::hybrid_astar(),
         );
         let req = |id, composition| PlanRequest {
             v: 1,
@@ -532,8 +476,8 @@ mod tests {
         // A server defaulting to `sum` with base 5: a request asking for `shared` gets base 1,
         // which the planner accepts (base weights other than 1 are refused outside `sum`).
         let mut o5 = o.clone();
-        o5.rule = Rule::Sum;
-        o5.weights = Weights { base: 5.0, obstacle: 0.8 };
+        o5.pipeline.rule = Rule::Sum;
+        o5.pipeline.weights = Weights { base: 5.0, obstacle: 0.8 };
         let c = CompositionMsg { rule: Some(CompositionRule::Shared), ..Default::default() };
         let s = request_settings(&o5, &req(1, Some(c)));
         assert_eq!((s.rule, s.weights), (Rule::Shared, Weights { base: 1.0, obstacle: 0.8 }));
@@ -547,7 +491,7 @@ mod tests {
         let o = ServeOptions::new(
             super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
             scene.clone(),
-            PlannerChoice::HybridAStar,
+            crate::service::serve::PlannerChoice::hybrid_astar(),
         );
         let req = |age_s: f64| PlanRequest {
             v: 1,

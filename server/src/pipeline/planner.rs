@@ -1,4 +1,5 @@
-//! RSTP, RSTP-NSF and the plain Diffuser behind the [`Planner`] interface, for the evaluation.
+//! RSTP, RSTP-NSF and the plain Diffuser behind the [`Planner`] interface, for the evaluation
+//! (`plan`) and the planning service (`serve`: the request's scene and settings).
 //!
 //! [`RstpPlanner::plan`] takes `&mut self` (the sampler keeps buffers), the trait `&self`: the
 //! adapter holds it in a [`Mutex`]. The planner plans to the scene's goal from times 0; queries to
@@ -8,8 +9,9 @@
 
 use crate::model::energy::LoadOptions;
 use crate::pipeline::plan::{ModelPaths, PlanSettings, PlanStatus, RstpPlanner};
-use crate::classical::planner::{PlanOutcome, PlanQuery, Planner};
-use rstp_proto::{Scene, Trajectory};
+use crate::classical::planner::{rebase, PlanOutcome, PlanQuery, Planner, Served};
+use crate::pipeline::plan::PlanError;
+use rstp_proto::{Pose, Scene, Trajectory};
 use serde_json::json;
 use std::sync::Mutex;
 use std::time::Instant;
@@ -76,6 +78,46 @@ impl RstpAdapter {
 impl Planner for RstpAdapter {
     fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The request's scene and settings, planned as the variant plans (RSTP-NSF without the
+    /// filter, the Diffuser without the boxes).
+    fn serve(&self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Served {
+        let mut settings = settings.clone();
+        settings.no_filter = self.variant != Variant::Rstp;
+        let mut own;
+        let scene = if self.variant == Variant::Diffuser {
+            own = scene.clone();
+            own.obstacles.clear();
+            &own
+        } else {
+            scene
+        };
+        let result = match self.inner.lock() {
+            Ok(mut p) => p.plan(scene, start, &settings),
+            Err(_) => return Served::Stop("planner error: the planner's lock was poisoned by an earlier panic".into()),
+        };
+        match result {
+            Ok(r) => match (r.status, r.trajectory) {
+                (PlanStatus::Ok, Some(t)) if t.len() >= 2 => Served::Ok(rebase(t.points)),
+                _ => {
+                    let why = if r.rejections.is_empty() {
+                        "no acceptable candidate".to_string()
+                    } else {
+                        format!("safety filter rejected every batch: {}", r.rejections.join("; "))
+                    };
+                    // Why the fallbacks (escape, wait) found nothing either, where they were tried.
+                    let fallbacks: Vec<String> = r.escape_failure.into_iter().chain(r.wait_failure).collect();
+                    Served::Stop(if fallbacks.is_empty() { why } else { format!("{why}; {}", fallbacks.join("; ")) })
+                }
+            },
+            Err(PlanError::BadStart { start, why }) => Served::Refused(format!("start pose {start}: {why}")),
+            Err(PlanError::BadInput(why)) => Served::Refused(why),
+            Err(e) => {
+                tracing::error!(error = %e, "planner error");
+                Served::Stop(format!("planner error: {e}"))
+            }
+        }
     }
 
     fn plan(&self, query: &PlanQuery) -> PlanOutcome {

@@ -1,0 +1,138 @@
+//! A candidate trajectory with its origin, and the trace of one request: every batch the pipeline
+//! drew, what the safety filter made of each candidate, and which the tracking check was asked
+//! about. `rstp-server plan --explain` ([`super::explain`]) renders the trace; the golden test and
+//! the evaluation read the chosen candidate's origin from it.
+
+use rstp_proto::Pose;
+use serde::Serialize;
+
+use super::safety_filter::BatchVerdict;
+
+/// The stages of the pipeline, in the order a request meets them (docs/pipeline.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The DDIM sampler over the composed models (the clearance guidance and slip reduction of
+    /// its x0 predictions included).
+    Sample,
+    Smoothing,
+    Repair,
+    Settle,
+    /// The kinematic fit, added beside each sample.
+    Fit,
+    /// The safety filter's cost terms and decision (Algorithm 1).
+    Filter,
+    /// The tracking check of the filter's choice.
+    Tracking,
+    Retime,
+    /// The start splice (a Hybrid A* start manoeuvre joined onto a candidate).
+    Splice,
+    /// The bend splice (a gentler manoeuvre in place of a bend the car cannot make).
+    Bend,
+    Escape,
+    Wait,
+}
+
+impl Stage {
+    /// The name used in switches, timings and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Sample => "sample",
+            Stage::Smoothing => "smoothing",
+            Stage::Repair => "repair",
+            Stage::Settle => "settle",
+            Stage::Fit => "fit",
+            Stage::Filter => "filter",
+            Stage::Tracking => "tracking",
+            Stage::Retime => "retime",
+            Stage::Splice => "splice",
+            Stage::Bend => "bend",
+            Stage::Escape => "escape",
+            Stage::Wait => "wait",
+        }
+    }
+}
+
+/// Where a candidate came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Origin {
+    /// Drawn by the sampler (and refined).
+    Sample,
+    /// Made by `stage` from candidate `of` of the same batch (an earlier index).
+    Derived { stage: Stage, of: usize },
+}
+
+/// One candidate: poses every `dt` from the request's start, and its origin.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    pub poses: Vec<Pose>,
+    pub origin: Origin,
+}
+
+impl Candidate {
+    pub fn sample(poses: Vec<Pose>) -> Self {
+        Self { poses, origin: Origin::Sample }
+    }
+
+    /// The stage that made it (`Sample` for a sample).
+    pub fn stage(&self) -> Stage {
+        match self.origin {
+            Origin::Sample => Stage::Sample,
+            Origin::Derived { stage, .. } => stage,
+        }
+    }
+}
+
+/// The lineage of candidate `index` of `batch` in the report's terms: the sample whose kinematic
+/// fit it is or descends from, the candidate whose retiming it is, and the candidate whose splice
+/// (start or bend) it is. A bend splice of a start splice or of a retiming names the candidate
+/// those were made from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Lineage {
+    pub fit_of: Option<usize>,
+    pub retime_of: Option<usize>,
+    pub splice_of: Option<usize>,
+}
+
+pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
+    let origin = |i: usize| batch.get(i).map_or(Origin::Sample, |c| c.origin);
+    let fit_of = |i: usize| -> Option<usize> {
+        // A fit names its sample; a retiming or splice keeps its candidate's.
+        let mut i = i;
+        loop {
+            match origin(i) {
+                Origin::Sample => return None,
+                Origin::Derived { stage: Stage::Fit, of } => return Some(of),
+                Origin::Derived { of, .. } => i = of,
+            }
+        }
+    };
+    match origin(index) {
+        Origin::Sample => Lineage::default(),
+        Origin::Derived { stage: Stage::Fit, of } => Lineage { fit_of: Some(of), ..Lineage::default() },
+        Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), splice_of: None },
+        Origin::Derived { stage: Stage::Bend, of } => {
+            let base = match origin(of) {
+                Origin::Derived { stage: Stage::Splice | Stage::Retime, of: base } => base,
+                _ => of,
+            };
+            Lineage { fit_of: fit_of(base), retime_of: None, splice_of: Some(base) }
+        }
+        Origin::Derived { of, .. } => Lineage { fit_of: fit_of(of), retime_of: None, splice_of: Some(of) },
+    }
+}
+
+/// One batch of a request as the pipeline left it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchTrace {
+    /// Every candidate: the samples, their fits, then (for a batch without an acceptable candidate)
+    /// the retimings and splices.
+    pub candidates: Vec<Candidate>,
+    /// The safety filter's last verdict on the batch: its cost terms for every candidate (empty
+    /// with the filter off) and the tracking check's verdicts (`checks`, where it has one).
+    pub verdict: BatchVerdict,
+    /// When the batch's candidates start (s after the request's `t0`): where an escape reaches
+    /// its refuge or a wait ends, for the batches drawn from there; 0 for the others.
+    pub start_s: f64,
+}

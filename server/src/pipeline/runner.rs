@@ -1,0 +1,365 @@
+//! The runner of the pipeline: one request from a start pose to the scene's goal, through the
+//! stage lists of [`super::stages`], under one time budget.
+//!
+//! Per batch `k` (noise seed `seed + k`): the sampler draws the candidates, the refine stages
+//! change each sample, the every-batch expansions add theirs (the fits), and the safety filter
+//! (Algorithm 1, [`super::safety_filter::run_filter_with`]) chooses, asking the verifier (the
+//! tracking check) about its choice; a rejected batch gets its rejected-batch expansions once
+//! (retimings, splices) and the filter chooses again among them all. Where every batch from the
+//! start was rejected, the first fallback that applies ([`super::fallback`]: the escape where a
+//! box reaches the standing car, the wait where none does) plans again from later poses through
+//! the same runner.
+//!
+//! The runner owns the [`Budget`]: once spent, no rejected batch is extended, no further batch
+//! drawn (batch 0 always is) and no fallback tried. It records each stage's time
+//! ([`super::plan::StageMs`]) and the [`super::candidate::BatchTrace`] of every batch, which
+//! `plan --explain` renders.
+
+use std::time::{Duration, Instant};
+
+use rayon::prelude::*;
+use rstp_proto::geometry::Obstacles;
+use rstp_proto::{Pose, Scene};
+
+use super::candidate::{BatchTrace, Candidate, Origin};
+use super::fallback::{self, FallbackOutcome, FallbackReport, Replan};
+use super::plan::{Chosen, PlanError, PlanResult, PlanSettings, PlanStatus, RstpPlanner, StageMs, TimingMs};
+use super::safety_filter::{self, BatchSource, FilterOutcome, SafetyFilterSettings};
+use super::stages::{Context, Derivation, Parent, Stages, When};
+use crate::model::ddim::{DdimError, Noise};
+
+/// The wall-clock budget of one planning call (`PlanSettings::budget`), shared by every part of
+/// it: the request from the start, the fallback's requests from later poses.
+#[derive(Debug, Clone, Copy)]
+pub struct Budget {
+    deadline: Option<Instant>,
+}
+
+impl Budget {
+    pub fn new(limit: Option<Duration>) -> Self {
+        Self { deadline: limit.map(|l| Instant::now() + l) }
+    }
+
+    /// No budget: the results do not depend on the machine's speed.
+    pub fn unlimited() -> Self {
+        Self { deadline: None }
+    }
+
+    pub fn spent(&self) -> bool {
+        self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
+    pub fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+}
+
+impl RstpPlanner {
+    /// One planning cycle from `start` to the scene's goal (see the module docs). Never panics;
+    /// bad input is an error, a plan without an acceptable candidate is `status = Stop`.
+    pub fn plan(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Result<PlanResult, PlanError> {
+        let t_all = Instant::now();
+        let budget = Budget::new(settings.budget);
+        let fallbacks = fallback::build(settings).map_err(PlanError::BadInput)?;
+        let dt = self.sampler.dt();
+        let filter = settings.filter_settings(&scene.vehicle, dt);
+        // (A bad start is refused by `plan_from`, whichever way the request goes.)
+        if fallbacks.is_empty() || !filter.enabled || scene.obstacles.is_empty() {
+            return self.plan_from(scene, start, settings, &budget);
+        }
+        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * dt;
+        let threat = crate::pipeline::escape::standing_threat(&obstacles, &scene.vehicle, start, settings.t0, 0.0).filter(|&t| t <= horizon_s);
+        let n = filter.n_retry.max(1);
+        let Some((fb, before)) = fallbacks.iter().find_map(|f| f.batches_before(threat, n).map(|b| (f, b))) else {
+            return self.plan_from(scene, start, settings, &budget);
+        };
+        let first_settings = if before >= n { settings.clone() } else { PlanSettings { batches: Some(before), ..settings.clone() } };
+        let first = self.plan_from(scene, start, &first_settings, &budget)?;
+        if first.status == PlanStatus::Ok || budget.spent() {
+            return Ok(first);
+        }
+        let t_fallback = Instant::now();
+        let outcome = {
+            let mut replan = Replan { planner: self, scene, obstacles: &obstacles, start, settings, filter: &filter, budget: &budget };
+            fb.run(&mut replan, &first, threat)?
+        };
+        let fallback_ms = t_fallback.elapsed().as_secs_f64() * 1e3;
+        let why = match outcome {
+            FallbackOutcome::Found { poses, then, report } => {
+                let start_s = report.start_s();
+                let mut all = append(first, then, start_s, t_all);
+                all.trajectory = Some(safety_filter::to_trajectory(&poses, dt)?);
+                all.timing_ms.stages.add(fb.stage(), fallback_ms);
+                match report {
+                    FallbackReport::Escape(e) => all.escape = Some(e),
+                    FallbackReport::Wait(w) => all.wait = Some(w),
+                }
+                return Ok(all);
+            }
+            FallbackOutcome::NotFound(why) => why,
+        };
+        // Nothing found: the rest of the batches from the start, as without a fallback.
+        let mut out = if before < n && !budget.spent() {
+            let rest = PlanSettings { seed: settings.seed.wrapping_add(before as u64), batches: Some(n - before), ..settings.clone() };
+            let then = self.plan_from(scene, start, &rest, &budget)?;
+            append(first, then, 0.0, t_all)
+        } else {
+            first
+        };
+        out.timing_ms.stages.add(fb.stage(), fallback_ms);
+        out.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
+        if out.status == PlanStatus::Stop {
+            if let Some(why) = why {
+                fb.report_failure(&mut out, threat, &why);
+            }
+        }
+        Ok(out)
+    }
+
+    /// One request from `start` at `settings.t0`, without a fallback: the batches, their stages and
+    /// the safety filter.
+    pub(super) fn plan_from(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings, budget: &Budget) -> Result<PlanResult, PlanError> {
+        let t_all = Instant::now();
+        super::plan::check_start(scene, start, settings.t0)?;
+        if !(settings.settle.is_finite() && settings.settle >= 0.0) {
+            return Err(PlanError::BadInput(format!("the goal-settling radius must be a finite number >= 0 m, got {}", settings.settle)));
+        }
+        if settings.ddim != *self.sampler.config() {
+            return Err(PlanError::BadInput(format!(
+                "the planner was loaded with {:?}, the request asks for {:?}",
+                self.sampler.config(),
+                settings.ddim
+            )));
+        }
+        let comp = self.composition(scene, settings)?;
+        let dt = self.sampler.dt();
+        if settings.filter.is_none() {
+            let default_dt = SafetyFilterSettings::rstp(&scene.vehicle).dt;
+            if (default_dt - dt).abs() > 1e-12 {
+                tracing::warn!(filter_dt = default_dt, model_dt = dt, "the models' dt differs from the filter's default; using the models'");
+            }
+        }
+        let filter = settings.filter_settings(&scene.vehicle, dt);
+        let world = scene.static_world().map_err(|e| PlanError::Scene { scene: scene.name.clone(), what: e.to_string() })?;
+        let obstacles = Obstacles::new(&world, &scene.obstacles);
+        let splice = crate::pipeline::splice::SpliceSettings { enabled: settings.splice.enabled && filter.enabled, ..settings.splice.clone() };
+        let splicer = super::plan::cached_splicer(&mut self.splicer, scene, &splice);
+        let stages = Stages::build(settings, &filter, splicer);
+        let cx = Context { scene, obstacles: &obstacles, vehicle: &scene.vehicle, t0: settings.t0, dt, filter: &filter };
+        let norm = *self.sampler.normalisation();
+        let guide = crate::model::guidance::ClearanceGuide {
+            obstacles: &obstacles,
+            vehicle: &scene.vehicle,
+            norm: &norm,
+            t0: settings.t0,
+            dt,
+            settings: settings.guidance,
+        };
+        let mut run = Run {
+            sampler: &mut self.sampler,
+            comp: &comp,
+            start,
+            goal: scene.goal,
+            seed: settings.seed,
+            guide: &guide,
+            stages: &stages,
+            cx: &cx,
+            batches: Vec::new(),
+            ms: StageMs::default(),
+        };
+        let t_cycle = Instant::now();
+        let outcome = safety_filter::run_filter_with(&mut run, settings.t0, &obstacles, &scene.vehicle, &filter, budget.deadline())?;
+        let Run { batches: drawn, mut ms, .. } = run;
+        let cycle_ms = t_cycle.elapsed().as_secs_f64() * 1e3;
+        let inference_ms = ms.sample;
+        let mut filter_ms = (cycle_ms - inference_ms).max(0.0);
+        ms.filter = (cycle_ms - ms.sum()).max(0.0);
+
+        let (verdicts, accepted) = match outcome {
+            FilterOutcome::Accepted { batch, index, verdict, poses, rejected } => {
+                let mut v = rejected;
+                v.push(verdict);
+                (v, Some((batch, index, poses)))
+            }
+            FilterOutcome::Stop { batches } => (batches, None),
+        };
+        let trace: Vec<BatchTrace> = drawn
+            .into_iter()
+            .zip(verdicts.iter().cloned().map(Some).chain(std::iter::repeat(None)))
+            .map(|(candidates, verdict)| {
+                let verdict = verdict.unwrap_or_else(safety_filter::BatchVerdict::empty);
+                BatchTrace { candidates, verdict, start_s: 0.0 }
+            })
+            .collect();
+        let (status, trajectory, costs, chosen, rejections) = match accepted {
+            Some((batch, index, poses)) => {
+                let mut costs = trace.get(batch).and_then(|b| b.verdict.costs.get(index).cloned());
+                if costs.is_none() {
+                    // RSTP-NSF: the filter did not evaluate; compute the chosen candidate's terms for
+                    // the report only (within its batch).
+                    let t = Instant::now();
+                    let report = SafetyFilterSettings { enabled: true, ..filter.clone() };
+                    if let Some(b) = trace.get(batch) {
+                        let poses: Vec<Vec<Pose>> = b.candidates.iter().map(|c| c.poses.clone()).collect();
+                        let v = safety_filter::evaluate_batch(&poses, settings.t0, &obstacles, &scene.vehicle, &report);
+                        costs = v.costs.get(index).cloned();
+                    }
+                    filter_ms += t.elapsed().as_secs_f64() * 1e3;
+                }
+                let traj = safety_filter::to_trajectory(&poses, dt)?;
+                let lineage = trace.get(batch).map(|b| super::candidate::lineage(&b.candidates, index)).unwrap_or_default();
+                let chosen = Chosen { batch, index, fit_of: lineage.fit_of, retime_of: lineage.retime_of, splice_of: lineage.splice_of };
+                (PlanStatus::Ok, Some(traj), costs, Some(chosen), Vec::new())
+            }
+            None => {
+                let reasons = verdicts.iter().map(|b| b.reason.clone().unwrap_or_default()).collect();
+                (PlanStatus::Stop, None, None, None, reasons)
+            }
+        };
+        let batches = trace.len();
+        let timing_ms = TimingMs { inference: inference_ms, filter: filter_ms, total: t_all.elapsed().as_secs_f64() * 1e3, stages: ms };
+        tracing::info!(
+            status = ?status,
+            batches,
+            obstacles = comp.terms.len(),
+            inference_ms = timing_ms.inference,
+            filter_ms = timing_ms.filter,
+            total_ms = timing_ms.total,
+            "plan"
+        );
+        Ok(PlanResult {
+            status,
+            trajectory,
+            costs,
+            chosen,
+            batches,
+            retries: batches.saturating_sub(1),
+            rejections,
+            trace,
+            timing_ms,
+            obstacle_terms: comp.terms.len(),
+            dt,
+            stages: stages.names(),
+            escape: None,
+            escape_failure: None,
+            wait: None,
+            wait_failure: None,
+        })
+    }
+}
+
+/// The batches of one request as the filter asks for them (see the module docs).
+struct Run<'r, 'a> {
+    sampler: &'r mut crate::model::ddim::Sampler,
+    comp: &'r crate::model::compose::Composition,
+    start: &'r Pose,
+    goal: Pose,
+    seed: u64,
+    guide: &'r crate::model::guidance::ClearanceGuide<'a>,
+    stages: &'r Stages<'r>,
+    cx: &'r Context<'a>,
+    /// Every batch drawn, with its candidates' origins.
+    batches: Vec<Vec<Candidate>>,
+    ms: StageMs,
+}
+
+/// `derived` appended to `batch`, each naming its parent's index there.
+fn append_derived(batch: &mut Vec<Candidate>, derived: Vec<Derivation>) -> Vec<Vec<Pose>> {
+    let first = batch.len();
+    let mut added = Vec::with_capacity(derived.len());
+    for d in derived {
+        let of = match d.of {
+            Parent::Batch(i) => i,
+            Parent::New(j) => first + j,
+        };
+        added.push(d.poses.clone());
+        batch.push(Candidate { poses: d.poses, origin: Origin::Derived { stage: d.stage, of } });
+    }
+    added
+}
+
+impl BatchSource for Run<'_, '_> {
+    type Error = DdimError;
+
+    fn draw(&mut self, k: usize) -> Result<Vec<Vec<Pose>>, DdimError> {
+        let horizon = self.sampler.horizon();
+        let guide = self.guide;
+        let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
+        let c = self.sampler.sample_guided(
+            self.comp,
+            self.start,
+            &self.goal,
+            Noise::Seed(self.seed.wrapping_add(k as u64)),
+            false,
+            guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>),
+        )?;
+        self.ms.sample += c.timings.total_ms;
+        let mut samples = c.poses;
+        for stage in &self.stages.refine {
+            let t = Instant::now();
+            samples = samples.par_iter().map(|p| stage.refine(self.cx, p)).collect();
+            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        let mut batch: Vec<Candidate> = samples.into_iter().map(Candidate::sample).collect();
+        for stage in self.stages.expand.iter().filter(|s| s.when() == When::EveryBatch) {
+            let t = Instant::now();
+            let derived = stage.expand(self.cx, &batch);
+            append_derived(&mut batch, derived);
+            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        let poses = batch.iter().map(|c| c.poses.clone()).collect();
+        self.batches.push(batch);
+        Ok(poses)
+    }
+
+    fn extend(&mut self, _k: usize, _batch: &[Vec<Pose>]) -> Vec<Vec<Pose>> {
+        let Some(batch) = self.batches.last_mut() else { return Vec::new() };
+        let mut added = Vec::new();
+        for stage in self.stages.expand.iter().filter(|s| s.when() == When::Rejected) {
+            let t = Instant::now();
+            let derived = stage.expand(self.cx, batch);
+            added.extend(append_derived(batch, derived));
+            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        added
+    }
+
+    fn verify(&mut self, poses: &[Pose]) -> Result<(), String> {
+        let Some(v) = &self.stages.verify else { return Ok(()) };
+        let t = Instant::now();
+        let r = v.verify(self.cx, poses);
+        self.ms.add(v.stage(), t.elapsed().as_secs_f64() * 1e3);
+        r
+    }
+
+    fn verifies(&self) -> bool {
+        self.stages.verify.is_some()
+    }
+}
+
+/// `a` followed by `b`, a later request of the same planning call whose candidates start `start_s`
+/// after `a`'s: `b`'s batches after `a`'s (its chosen batch renumbered), `b`'s outcome, both
+/// timings (the total from `t_all`). A fallback report of `b`'s is not kept.
+pub(super) fn append(mut a: PlanResult, b: PlanResult, start_s: f64, t_all: Instant) -> PlanResult {
+    let offset = a.batches;
+    a.trace.extend(b.trace.into_iter().map(|mut t| {
+        t.start_s += start_s;
+        t
+    }));
+    a.rejections.extend(b.rejections);
+    a.batches += b.batches;
+    a.retries = a.batches.saturating_sub(1);
+    a.status = b.status;
+    a.trajectory = b.trajectory;
+    a.costs = b.costs;
+    a.chosen = b.chosen.map(|c| Chosen { batch: c.batch + offset, ..c });
+    a.timing_ms.inference += b.timing_ms.inference;
+    a.timing_ms.filter += b.timing_ms.filter;
+    a.timing_ms.stages.merge(&b.timing_ms.stages);
+    a.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
+    a.escape_failure = b.escape_failure;
+    a.wait_failure = b.wait_failure;
+    a
+}
