@@ -143,7 +143,7 @@ fn broken_scenes_are_rejected_with_a_clear_message() {
     );
     // Unknown vehicle.
     check_fails_with(
-        &format!("{GOAL}").replace("[goal]", &format!("{}[goal]", header(&lab_map()).replace("f1tenth", "monster_truck"))),
+        &GOAL.to_string().replace("[goal]", &format!("{}[goal]", header(&lab_map()).replace("f1tenth", "monster_truck"))),
         "unknown vehicle",
     );
     // Malformed TOML and a moving box with a negative size.

@@ -525,7 +525,7 @@ mod tests {
         }
         let bad = DdimConfig { anchor: f64::NAN, ..DdimConfig::default() };
         let mut set = ModelSet::new();
-        set.add(EnergyModel::load(&stm_path(), &LoadOptions::default()).unwrap());
+        set.add(EnergyModel::load(stm_path(), &LoadOptions::default()).unwrap());
         assert!(Sampler::new(set, bad).is_err());
     }
 

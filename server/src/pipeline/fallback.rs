@@ -24,7 +24,7 @@ use super::safety_filter::{self, SafetyFilterSettings};
 pub enum FallbackOutcome {
     /// The whole trajectory from the start (`poses`, every `dt`), the plan from where the way
     /// there ends, and the report.
-    Found { poses: Vec<Pose>, then: PlanResult, report: FallbackReport },
+    Found { poses: Vec<Pose>, then: Box<PlanResult>, report: FallbackReport },
     /// Nothing: why (`None`: nothing was tried).
     NotFound(Option<String>),
 }
@@ -63,7 +63,7 @@ pub fn build(settings: &PlanSettings) -> Result<Vec<Box<dyn Fallback>>, String> 
     let mut v: Vec<Box<dyn Fallback>> = Vec::new();
     if settings.escape.enabled {
         settings.escape.validate()?;
-        v.push(Box::new(Escape(settings.escape.clone())));
+        v.push(Box::new(Escape(settings.escape)));
     }
     if settings.wait.enabled {
         settings.wait.validate()?;
@@ -161,7 +161,7 @@ impl Fallback for Escape {
                     refuges_tried: tried - 1,
                     first_batch: first.batches,
                 };
-                return Ok(FallbackOutcome::Found { poses, then, report: FallbackReport::Escape(report) });
+                return Ok(FallbackOutcome::Found { poses, then: Box::new(then), report: FallbackReport::Escape(report) });
             }
         }
         Ok(FallbackOutcome::NotFound(Some(if tried == 0 {
@@ -210,7 +210,7 @@ impl Fallback for Wait {
             let Some((poses, then)) = found else { continue };
             tracing::info!(wait_s, "planned after waiting at the start");
             let report = WaitReport { wait_s, waits_tried: tried.len() - 1, first_batch: first.batches };
-            return Ok(FallbackOutcome::Found { poses, then, report: FallbackReport::Wait(report) });
+            return Ok(FallbackOutcome::Found { poses, then: Box::new(then), report: FallbackReport::Wait(report) });
         }
         Ok(FallbackOutcome::NotFound((!tried.is_empty()).then(|| tried.join(" / "))))
     }

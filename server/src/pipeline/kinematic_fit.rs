@@ -385,7 +385,7 @@ fn box_step(quu: &M2, qu: &V2, qux: &M26, u: V2, bounds: [f64; 2]) -> Option<(V2
 /// non-finite pose or a disabled fit return the candidate unchanged.
 pub fn fit(poses: &[Pose], vehicle: &Vehicle, dt: f64, s: &FitSettings) -> Fit {
     let unchanged = |iterations| Fit { poses: poses.to_vec(), used: false, max_deviation_m: 0.0, iterations };
-    if !s.enabled || poses.len() < 3 || !(dt > 0.0) {
+    if !s.enabled || poses.len() < 3 || dt.is_nan() || dt <= 0.0 {
         return unchanged(0);
     }
     if !poses.iter().all(Pose::is_finite) {
@@ -483,7 +483,7 @@ mod tests {
         // fit smooths the acceleration's 2 m/s^2 jumps (r_accel), which costs a few millimetres.
         let mut controls = Vec::new();
         for k in 0..60 {
-            let accel = if k < 8 { 1.0 } else if k < 16 { -1.0 } else if k < 24 { -1.0 } else if k < 32 { 1.0 } else { 0.0 };
+            let accel = if k < 8 { 1.0 } else if k < 24 { -1.0 } else if k < 32 { 1.0 } else { 0.0 };
             controls.push(Control { steer: 0.25 * ((k as f64) * 0.1).sin(), accel });
         }
         let poses = driven(&controls);

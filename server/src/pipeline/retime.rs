@@ -442,7 +442,8 @@ pub fn time_along(
                 i = last + 1;
                 continue;
             }
-            let b = u16::from(!(boxes.clearance(&placed[i], cap) >= margin));
+            let clear = boxes.clearance(&placed[i], cap);
+            let b = u16::from(clear.is_nan() || clear < margin);
             blocked_before[(k + 1) * cells + i] = blocked_before[k * cells + i] + b;
             i += 1;
         }

@@ -89,7 +89,7 @@ impl RstpPlanner {
         let why = match outcome {
             FallbackOutcome::Found { poses, then, report } => {
                 let start_s = report.start_s();
-                let mut all = append(first, then, start_s, t_all);
+                let mut all = append(first, *then, start_s, t_all);
                 all.trajectory = Some(safety_filter::to_trajectory(&poses, dt)?);
                 all.timing_ms.stages.add(fb.stage(), fallback_ms);
                 match report {

@@ -916,14 +916,13 @@ mod tests {
         let (paper, rstp) = (SafetyFilterSettings::paper(&v), SafetyFilterSettings::rstp(&v));
         // The static demonstrations (SS, StM's data). The dynamic ones dodge their box at up to the
         // car's top speed, 2.5 m/s (0.33 rad per step), and are not bounded by either.
-        for set in ["static"] {
-            let steps = demo_max_yaw_steps(set);
-            assert!(steps.len() > 1000, "{set}: {} demonstrations", steps.len());
-            let worst = steps.iter().copied().fold(0.0, f64::max);
-            assert!(worst <= rstp.r_max * rstp.dt, "{set}: a demonstration turns {worst} rad > {}", rstp.r_max * rstp.dt);
-            let over_paper = steps.iter().filter(|&&d| d > paper.r_max * paper.dt).count();
-            assert!(over_paper * 10 > steps.len(), "{set}: {over_paper} of {} above the paper's bound", steps.len());
-        }
+        let set = "static";
+        let steps = demo_max_yaw_steps(set);
+        assert!(steps.len() > 1000, "{set}: {} demonstrations", steps.len());
+        let worst = steps.iter().copied().fold(0.0, f64::max);
+        assert!(worst <= rstp.r_max * rstp.dt, "{set}: a demonstration turns {worst} rad > {}", rstp.r_max * rstp.dt);
+        let over_paper = steps.iter().filter(|&&d| d > paper.r_max * paper.dt).count();
+        assert!(over_paper * 10 > steps.len(), "{set}: {over_paper} of {} above the paper's bound", steps.len());
         // Still the car's full lock, at a speed inside its range.
         assert!(rstp.r_max > paper.r_max && rstp.r_max < v.max_yaw_rate(1.2));
     }
@@ -1130,7 +1129,7 @@ mod tests {
         assert!(!v.costs[1].too_fast && v.costs[1].clearance > 0.0);
         assert_eq!(v.chosen, Some(1));
         // Alone, J is rejected with a reason that names the speed.
-        let v = evaluate_batch(&[j.clone()], 0.0, &obs, &car(), &on);
+        let v = evaluate_batch(std::slice::from_ref(&j), 0.0, &obs, &car(), &on);
         assert_eq!(v.chosen, None);
         assert!(v.reason.unwrap().contains("speed limit"));
         // The paper's filter has no such check.

@@ -46,7 +46,7 @@ pub const DEFAULT_RADIUS: f64 = 0.1;
 /// than 3 states).
 pub fn settle_index(poses: &[Pose], radius: f64) -> Option<usize> {
     let n = poses.len();
-    if n < 3 || !(radius > 0.0) {
+    if n < 3 || radius.is_nan() || radius <= 0.0 {
         return None;
     }
     let g = poses[n - 1];
