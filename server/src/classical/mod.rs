@@ -6,7 +6,9 @@
 //! * [`astar`], [`mppi`], [`ompl`]: the other baselines of Table II;
 //! * [`planner`]: the interface (`Planner`), one status, one query type.
 //!
-//! May use `rstp_proto`, `crate::mpc` and `rstp_onboard` (the tracked run); nothing of the service.
+//! May use `rstp_proto` and `rstp_onboard`; the planner interface names the request settings of the
+//! learned pipeline (`crate::pipeline::plan::PlanSettings`) for the service's requests. Nothing of
+//! the service.
 
 pub mod reference_path;
 pub mod reeds_shepp;

@@ -6,7 +6,8 @@
 //! * [`test_sets`]: D_A, D_C and D_C3;
 //! * [`scene_check`]: `rstp-server scene check`.
 //!
-//! May use `rstp_proto`, `crate::mpc` and `crate::classical`.
+//! May use `rstp_proto`, `crate::mpc`, `crate::classical` and `crate::pipeline::retime` (the
+//! time law of the yielding demonstrations).
 
 pub mod datagen;
 pub mod npz;

@@ -23,6 +23,10 @@
 //! model — the paper's kinematic-feasibility check; `pure-pursuit`, the onboard tracker in the
 //! simulated car (50 Hz, actuator limits, optional localization noise) — what the real car runs.
 //! Variances are population variances; an empty sample gives null.
+//!
+//! Also here: [`quality_gate`] (how often the models' raw samples pass, `rstp-server gate`),
+//! [`tables`] (the paper's Tables II-IV) and [`cli`]. [`build_planner`] builds every planner by
+//! name (the service builds its planner with it too). May use everything but `crate::service`.
 
 pub mod mpc_track;
 pub mod cli;

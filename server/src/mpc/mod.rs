@@ -43,6 +43,9 @@
 //! [`run_closed_loop`] drives a [`ReferencePath`](crate::classical::reference_path::ReferencePath) gear
 //! segment by gear segment with the authors' speed schedule and reports a [`Demonstration`] or a
 //! [`DemoFailure`].
+//!
+//! May use `rstp_proto` and `crate::classical` (the reference paths it tracks); the data generator
+//! (`crate::data::datagen`) and the evaluation's MPC tracker use it.
 
 mod closed_loop;
 pub(crate) mod ocp;

@@ -27,12 +27,12 @@ pub enum Answer {
 }
 
 /// The planner behind one planning thread, through the planner interface.
-pub struct Backend {
+pub struct WorkerPlanner {
     planner: Box<dyn Planner>,
     name: String,
 }
 
-impl Backend {
+impl WorkerPlanner {
     /// The planner of `opts` for the server's scene. RSTP: the cores shared out between the
     /// planning workers (one worker, one vehicle, splits each model call's candidates over all).
     pub fn build(opts: &ServeOptions) -> Result<Self, ServeError> {
@@ -139,7 +139,7 @@ pub struct Workers {
 /// the requests that offer a tracked trajectory without waiting behind a plan in progress.
 pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats: Arc<ServeStats>) -> Result<Workers, ServeError> {
     // Each worker its own planner (RSTP's sampler keeps buffers; a classical one is cheap to build).
-    let backends = (0..opts.workers.max(1)).map(|_| Backend::build(opts)).collect::<Result<Vec<_>, _>>()?;
+    let backends = (0..opts.workers.max(1)).map(|_| WorkerPlanner::build(opts)).collect::<Result<Vec<_>, _>>()?;
     let counter = Arc::new(AtomicU64::new(0));
     let shared = Arc::new(opts.clone());
     let world = Arc::new(
@@ -192,7 +192,7 @@ struct Ctx {
 }
 
 impl Ctx {
-    fn run(self, mut backend: Backend) {
+    fn run(self, mut backend: WorkerPlanner) {
         while let Some(job) = self.queue.pop() {
             let vehicle = job.req.vehicle.clone();
             if self.handle(&mut backend, job) {
@@ -241,7 +241,7 @@ impl Ctx {
     }
 
     /// Plans one request and publishes the answer; false when it was dropped unplanned (stale).
-    fn handle(&self, backend: &mut Backend, job: Job) -> bool {
+    fn handle(&self, backend: &mut WorkerPlanner, job: Job) -> bool {
         let req = job.req;
         if self.stale(&req) {
             return false;
@@ -423,7 +423,7 @@ mod tests {
             crate::service::serve::PlannerChoice::hybrid_astar(),
         );
         o.workers = 1;
-        let mut b = Backend::build(&o).unwrap();
+        let mut b = WorkerPlanner::build(&o).unwrap();
         let start = scene.start.unwrap();
         let settings = PlanSettings::default();
         match b.plan(&scene, &start, &settings).unwrap() {
