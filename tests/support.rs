@@ -261,16 +261,11 @@ impl MqttProbe {
     pub fn connect_as(port: u16, filters: &[&str], login: Option<(&str, &str)>) -> MqttProbe {
         use rumqttc::v5::mqttbytes::v5::Packet;
         use rumqttc::v5::mqttbytes::QoS;
-        use rumqttc::v5::{Client, Event, MqttOptions};
-        let mut o = MqttOptions::new(format!("probe-{}-{port}-{:?}", std::process::id(), Instant::now()), "127.0.0.1", port);
-        o.set_keep_alive(Duration::from_secs(5));
-        o.set_max_packet_size(Some(1 << 20));
-        if let Some((u, p)) = login {
-            o.set_credentials(u, p);
-        }
-        let mut net = rumqttc::NetworkOptions::new();
-        net.set_tcp_nodelay(true);
-        o.set_network_options(net);
+        use rumqttc::v5::{Client, Event};
+        // The shared client options: 5 s keep-alive, rumqttc's default 5 s connection timeout.
+        let broker = rstp_proto::wire::BrokerUrl { host: "127.0.0.1".into(), port, tls: false };
+        let id = format!("probe-{}-{port}-{:?}", std::process::id(), Instant::now());
+        let o = rstp_onboard::mqtt::client_options(id, &broker, 5, 5, login);
         let (client, mut conn) = Client::new(o, 256);
         let seen: Seen = Default::default();
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));

@@ -200,6 +200,49 @@ pub struct Tally {
     pub first_plan: Option<Trajectory>,
 }
 
+/// How the run goes so far, for a live status line ([`Decisions::progress`],
+/// `RunOptions::progress`); its `Display` is the line, e.g.
+/// `  12.4 s  0.82 m/s  plans 23  stops 0  driving`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Progress {
+    /// Run time of the latest control tick (s).
+    pub t: f64,
+    /// The newest measured speed (m/s, negative in reverse; 0 before the first pose).
+    pub speed: f64,
+    /// Valid plans received (ok and stop, confirmations included).
+    pub plans: usize,
+    /// Failsafe stops so far.
+    pub stops: usize,
+    /// What the car is doing (the state its `status` messages carry).
+    pub state: VehicleState,
+    /// Why it stands, when `state` is `Stopped`.
+    pub reason: Option<String>,
+}
+
+impl Default for Progress {
+    /// Before the run: not connected, nothing received.
+    fn default() -> Self {
+        Self { t: 0.0, speed: 0.0, plans: 0, stops: 0, state: VehicleState::Offline, reason: None }
+    }
+}
+
+impl std::fmt::Display for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let state = match self.state {
+            VehicleState::Online => "online",
+            VehicleState::Driving => "driving",
+            VehicleState::Stopped => "stopped",
+            VehicleState::Goal => "at the goal",
+            VehicleState::Offline => "offline",
+        };
+        write!(f, "{:6.1} s {:5.2} m/s  plans {}  stops {}  {state}", self.t, self.speed, self.plans, self.stops)?;
+        match &self.reason {
+            Some(r) => write!(f, " ({r})"),
+            None => Ok(()),
+        }
+    }
+}
+
 /// The trajectory being driven.
 pub(crate) struct Active {
     pub(crate) tracker: PurePursuit,
@@ -288,6 +331,31 @@ impl Decisions {
     /// What the car decided so far.
     pub fn tally(&self) -> &Tally {
         &self.tally
+    }
+
+    /// How the run goes so far (the latest tick's time, the newest measured speed, the tally's
+    /// plans and stops, the state of the status messages).
+    pub fn progress(&self) -> Progress {
+        let (state, reason) = self.state();
+        Progress {
+            t: self.t,
+            speed: self.last_state.map_or(0.0, |s| s.v),
+            plans: self.tally.plans,
+            stops: self.tally.stops.len(),
+            state,
+            reason,
+        }
+    }
+
+    /// What the car is doing, and why it stands.
+    fn state(&self) -> (VehicleState, Option<String>) {
+        if self.at_goal {
+            (VehicleState::Goal, None)
+        } else if let Some(r) = &self.stopped_reason {
+            (VehicleState::Stopped, Some(r.clone()))
+        } else {
+            (VehicleState::Driving, None)
+        }
     }
 
     /// Takes one event; what the car does about it.
@@ -563,13 +631,7 @@ impl Decisions {
             }
         }
         // Status on every change of the state (not of the reason alone) and once a second.
-        let state = if self.at_goal {
-            (VehicleState::Goal, None)
-        } else if let Some(r) = &self.stopped_reason {
-            (VehicleState::Stopped, Some(r.clone()))
-        } else {
-            (VehicleState::Driving, None)
-        };
+        let state = self.state();
         let changed = self.state_published != Some(state.0);
         if self.connected && (changed || tick.is_multiple_of(self.status_every)) {
             self.state_published = Some(state.0);
@@ -972,6 +1034,42 @@ mod tests {
                 }
             }
             panic!("the car never stopped");
+        }
+
+        // ---- The progress of a run (the live status line) ----
+
+        #[test]
+        fn progress_follows_the_clock_the_speed_the_tally_and_the_status() {
+            let r = Run::new(opts());
+            let p = r.car.progress();
+            assert_eq!((p.t, p.speed, p.plans, p.stops), (0.0, 0.0, 0, 0));
+            assert_eq!((p.state, p.reason.as_deref()), (VehicleState::Stopped, Some("waiting for the first plan")));
+
+            // Driving: the latest tick's time, the measured speed, the plans received so far.
+            let mut r = driving(1.0);
+            let t = r.t() - DT;
+            let p = r.car.progress();
+            assert!((p.t - t).abs() < 1e-9, "{} at tick {t}", p.t);
+            assert_eq!(p.speed, r.measured.unwrap().v);
+            assert!(p.speed > 0.1, "{p:?}");
+            assert_eq!(p.plans, r.car.tally().plans);
+            assert!(p.plans >= 2, "{p:?}");
+            assert_eq!((p.stops, p.state, p.reason.as_deref()), (0, VehicleState::Driving, None));
+
+            // The failsafe stop: counted, and the state says why, as the status message does.
+            let (_, out) = until_stop(&mut r);
+            let p = r.car.progress();
+            assert_eq!(p.stops, 1);
+            assert_eq!(statuses(&out), vec![(p.state, p.reason.clone())]);
+            assert_eq!(p.state, VehicleState::Stopped);
+        }
+
+        #[test]
+        fn progress_reads_as_one_status_line() {
+            let p = Progress { t: 12.43, speed: 0.8249, plans: 23, stops: 0, state: VehicleState::Driving, reason: None };
+            assert_eq!(p.to_string(), "  12.4 s  0.82 m/s  plans 23  stops 0  driving");
+            let p = Progress { t: 3.0, speed: -0.5, plans: 4, stops: 1, state: VehicleState::Stopped, reason: Some("waiting for a plan".into()) };
+            assert_eq!(p.to_string(), "   3.0 s -0.50 m/s  plans 4  stops 1  stopped (waiting for a plan)");
         }
 
         // ---- What each side does with bad input (the car) ----

@@ -12,11 +12,14 @@
 //!   compensation, confirmation) as a pure state machine: events in, commands and messages out;
 //! * [`run`] — `rstp-onboard run`: the MQTT client of the deployment, the I/O around
 //!   [`decisions`];
+//! * [`mqtt`] — the MQTT client options every client of ours starts from (the car's, the
+//!   planning service's);
 //! * [`plan_lead`] — latency compensation: requests ask for plans that start once they will
 //!   have arrived;
 //! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers.
 
 pub mod decisions;
+pub mod mqtt;
 pub mod plan_lead;
 pub mod pure_pursuit;
 pub mod run;

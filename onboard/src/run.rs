@@ -11,9 +11,13 @@
 //! confirmation) are the pure state machine [`crate::decisions`]; [`run_vehicle`] is the I/O
 //! around it: it reads the clock, the MQTT thread's events and the backend's pose, feeds them to
 //! [`Decisions`], and carries out its commands, messages and log notes.
+//!
+//! A caller that shows the run live (`rstp-server demo`'s status line) passes
+//! `RunOptions::progress`: the car's [`Progress`] (run time, speed, plans, stops, state) is kept
+//! there, a few times a second. The MQTT options' shared part is [`crate::mqtt::client_options`].
 
 use crate::decisions::{Decisions, Event as DecisionEvent, Output};
-pub use crate::decisions::StopEvent;
+pub use crate::decisions::{Progress, StopEvent};
 use crate::plan_lead::PlanLead;
 use crate::pure_pursuit::PurePursuitConfig;
 use crate::sim::{Command, SimCar, SimConfig};
@@ -21,6 +25,7 @@ use crate::udp::UdpLink;
 use rstp_proto::wire::{
     self, BrokerUrl, Channel, ObstacleObs, ObstaclesMsg, PlanMsg, StatusMsg, VehicleState, WireError,
 };
+use rstp_proto::stats::percentile_sorted;
 use rstp_proto::{Pose, Scene, State, TrajPoint, Trajectory};
 use rumqttc::v5::mqttbytes::v5::{LastWill, Packet};
 use rumqttc::v5::mqttbytes::QoS;
@@ -28,7 +33,7 @@ use rumqttc::v5::{Client, Event, MqttOptions};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tracing::{debug, info, warn};
 
@@ -75,6 +80,9 @@ pub struct RunOptions {
     /// A new plan whose first segment drives against the car's motion is ignored while the car
     /// rolls faster than this (m/s). Default 0.1 (braking from it takes 5 mm at 1 m/s^2).
     pub against_motion_speed: f64,
+    /// Where the run keeps its [`Progress`] (for a live status line): updated every
+    /// [`PROGRESS_EVERY_S`] of run time and once more at the end. Default None.
+    pub progress: Option<Arc<Mutex<Progress>>>,
 }
 
 impl RunOptions {
@@ -104,6 +112,7 @@ impl RunOptions {
             offer_cross_track_m: 0.1,
             offer_along_track_m: 0.2,
             against_motion_speed: 0.1,
+            progress: None,
         }
     }
 
@@ -264,19 +273,11 @@ fn status_bytes(vehicle: &str, state: VehicleState, reason: Option<String>) -> V
     wire::encode(&StatusMsg { v: wire::VERSION, vehicle: vehicle.into(), state, reason, stamp: wire::now_stamp() })
 }
 
+/// The car's MQTT options: the shared part ([`crate::mqtt::client_options`]: 5 s keep-alive,
+/// 2 s connection timeout) and the last will `offline` on the retained `status` topic.
 fn mqtt_options(o: &RunOptions) -> MqttOptions {
-    let mut m = MqttOptions::new(o.client_id.clone(), o.broker.host.clone(), o.broker.port);
-    m.set_keep_alive(Duration::from_secs(5));
-    m.set_clean_start(true);
-    m.set_max_packet_size(Some(1 << 20));
-    m.set_connection_timeout(2);
-    let mut net = rumqttc::NetworkOptions::new();
-    net.set_tcp_nodelay(true);
-    net.set_connection_timeout(2);
-    m.set_network_options(net);
-    if let Some(u) = &o.username {
-        m.set_credentials(u.clone(), o.password.clone().unwrap_or_default());
-    }
+    let credentials = o.username.as_deref().map(|u| (u, o.password.as_deref().unwrap_or_default()));
+    let mut m = crate::mqtt::client_options(o.client_id.clone(), &o.broker, 5, 2, credentials);
     m.set_last_will(LastWill::new(
         wire::topic(&o.vehicle, Channel::Status),
         status_bytes(&o.vehicle, VehicleState::Offline, Some("connection lost (last will)".into())),
@@ -372,6 +373,17 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
     Ok((client, rx, h))
 }
 
+/// How often (run time, s) [`run_vehicle`] updates `RunOptions::progress`.
+pub const PROGRESS_EVERY_S: f64 = 0.1;
+
+/// Stores the car's progress where `RunOptions::progress` says (a poisoned lock is taken over:
+/// the progress is only ever overwritten whole).
+fn report_progress(to: Option<&Arc<Mutex<Progress>>>, decisions: &Decisions) {
+    if let Some(p) = to {
+        *p.lock().unwrap_or_else(|e| e.into_inner()) = decisions.progress();
+    }
+}
+
 /// Where the loop's messages go.
 struct Topics {
     pose: String,
@@ -430,6 +442,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     let started = Instant::now();
     let mut next = started;
     let mut lateness = Vec::new();
+    let mut progress_at = f64::NEG_INFINITY;
     info!(%vehicle, broker = %opts.broker, sim = is_sim, "onboard running");
 
     loop {
@@ -482,6 +495,10 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             Backend::Udp(_) => decisions.last_state(),
         };
         carry_out(decisions.handle(DecisionEvent::Moved { state: truth }), &mut backend, &client, &topics, &vehicle);
+        if t_run - progress_at >= PROGRESS_EVERY_S {
+            progress_at = t_run;
+            report_progress(opts.progress.as_ref(), &decisions);
+        }
         if let Backend::Sim { car, .. } = &backend {
             if car.collision().is_some() {
                 warn!(%vehicle, t = t_run, "collision: ending the run");
@@ -509,6 +526,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             other => carry_out(vec![other], &mut backend, &client, &topics, &vehicle),
         }
     }
+    report_progress(opts.progress.as_ref(), &decisions);
     mqtt_stop.store(true, Ordering::Relaxed);
     let _ = mqtt_thread.join();
 
@@ -562,14 +580,14 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     Ok(report)
 }
 
-/// Nearest-rank percentiles of the tick lateness.
+/// Nearest-rank percentiles of the tick lateness ([`rstp_proto::stats::percentile_sorted`]).
 pub fn jitter(lateness_ms: &[f64]) -> Jitter {
     if lateness_ms.is_empty() {
         return Jitter::default();
     }
     let mut v = lateness_ms.to_vec();
     v.sort_by(f64::total_cmp);
-    let pick = |p: f64| v[(((p / 100.0) * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    let pick = |p: f64| percentile_sorted(&v, p);
     Jitter { ticks: v.len(), p50_ms: pick(50.0), p99_ms: pick(99.0), max_ms: v[v.len() - 1] }
 }
 
@@ -703,6 +721,7 @@ mod tests {
         let j = jitter(&[0.1, 0.2, 0.3, 5.0]);
         assert_eq!(j.ticks, 4);
         assert_eq!(j.p50_ms, 0.2);
+        assert_eq!(j.p99_ms, 5.0);
         assert_eq!(j.max_ms, 5.0);
     }
 

@@ -22,7 +22,7 @@ use rstp_proto::Scene;
 use rstp_server::service::serve::{self, BrokerOptions, PlannerChoice, ServeOptions};
 use rumqttc::v5::mqttbytes::v5::Packet;
 use rumqttc::v5::mqttbytes::QoS;
-use rumqttc::v5::{Client, Event, MqttOptions};
+use rumqttc::v5::{Client, Event};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -102,11 +102,8 @@ fn main() -> anyhow::Result<()> {
     });
 
     // The client.
-    let mut o = MqttOptions::new("bench-client", "127.0.0.1", port);
-    o.set_max_packet_size(Some(1 << 20));
-    let mut net = rumqttc::NetworkOptions::new();
-    net.set_tcp_nodelay(true);
-    o.set_network_options(net);
+    // The shared client options, with rumqttc's default keep-alive (60 s) and timeout (5 s).
+    let o = rstp_onboard::mqtt::client_options("bench-client", &url, 60, 5, None);
     let (client, mut conn) = Client::new(o, 64);
     let plan_topic = wire::topic("bench", Channel::Plan);
     let mut subscribed = false;

@@ -9,11 +9,16 @@
 //! the timeout; the summary comes from the car's report and an SVG of the executed run is
 //! written.
 //!
+//! On a terminal the run shows a live status line on stderr (`DemoOptions::status_line`, set by
+//! `rstp-server demo`): the run time, the car's speed, the plans received, the stops so far and
+//! the car's state, from the car's [`rstp_onboard::run::Progress`], a few times a second; it is
+//! cleared before the summary. Without a terminal (a redirected log) there is no status line.
+//!
 //! The planner is `rstp` by default (models from `models/`); missing models are an error that
 //! says how to make them — the demo never silently switches planner.
 
 use crate::service::serve::{self, broker, BrokerOptions, PlannerChoice, ServeOptions};
-use rstp_onboard::run::{run_vehicle, Backend, RunOptions, RunReport};
+use rstp_onboard::run::{run_vehicle, Backend, Progress, RunOptions, RunReport};
 use rstp_onboard::track::{write_svg, ErrorStats, Outcome, TrackReport};
 use rstp_onboard::{NoiseConfig, SimConfig};
 use rstp_proto::wire::BrokerUrl;
@@ -22,6 +27,7 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 /// Settings of a demo run.
 #[derive(Debug, Clone)]
@@ -46,6 +52,9 @@ pub struct DemoOptions {
     pub confirm: bool,
     /// The service's planning pipeline (`plan`'s pipeline flags).
     pub pipeline: crate::pipeline::plan::PlanSettings,
+    /// Show the live status line on stderr while the car runs (only when stderr is a
+    /// terminal). Default false; `rstp-server demo` turns it on.
+    pub status_line: bool,
 }
 
 impl DemoOptions {
@@ -62,6 +71,7 @@ impl DemoOptions {
             plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
             confirm: true,
             pipeline: crate::pipeline::plan::PlanSettings::default(),
+            status_line: false,
         }
     }
 }
@@ -176,7 +186,13 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     ropts.timeout_s = Some(opts.timeout_s);
     let sim = SimConfig { noise: NoiseConfig { sigma_xy: opts.noise, sigma_yaw: opts.noise }, seed: opts.seed, ..SimConfig::default() };
     let backend = Backend::sim(scene, start, sim)?;
+    let status = opts.status_line.then(|| {
+        let progress = Arc::new(Mutex::new(Progress::default()));
+        ropts.progress = Some(progress.clone());
+        StatusLine::start(progress)
+    });
     let report = run_vehicle(&ropts, backend, stop_car);
+    drop(status); // cleared before anything else is printed
     let _ = shutdown_tx.send(());
     let _ = server.join();
     if let Some(e) = serve_error.lock().unwrap_or_else(|p| p.into_inner()).take() {
@@ -193,6 +209,53 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     Ok(summary(scene, opts, &report, url.to_string(), svg))
 }
 
+/// How often the status line is redrawn.
+const STATUS_EVERY: Duration = Duration::from_millis(200);
+
+/// The live status line: an indicatif spinner on stderr whose message is the car's
+/// [`Progress`], redrawn by a thread of its own every [`STATUS_EVERY`] until it is dropped,
+/// which clears it. Nothing at all (no thread, no escape codes) when stderr is not a terminal.
+struct StatusLine {
+    done: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl StatusLine {
+    fn start(progress: Arc<Mutex<Progress>>) -> Self {
+        let done = Arc::new(AtomicBool::new(false));
+        let bar = indicatif::ProgressBar::new_spinner();
+        let thread = if bar.is_hidden() {
+            None
+        } else {
+            bar.set_style(indicatif::ProgressStyle::with_template("{spinner} {wide_msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()));
+            let done = done.clone();
+            std::thread::Builder::new()
+                .name("status-line".into())
+                .spawn(move || {
+                    while !done.load(Ordering::Relaxed) {
+                        let line = progress.lock().unwrap_or_else(|p| p.into_inner()).to_string();
+                        bar.set_message(line);
+                        bar.tick();
+                        std::thread::park_timeout(STATUS_EVERY);
+                    }
+                    bar.finish_and_clear();
+                })
+                .ok() // no thread: no status line, the demo runs all the same
+        };
+        Self { done, thread }
+    }
+}
+
+impl Drop for StatusLine {
+    fn drop(&mut self) {
+        self.done.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            t.thread().unpark();
+            let _ = t.join();
+        }
+    }
+}
+
 fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg: Option<String>) -> DemoSummary {
     let failure = if let Some(c) = r.collision {
         Some(format!("collision at t = {:.2} s at ({:.2}, {:.2})", c[0], c[1], c[2]))
@@ -206,7 +269,7 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
     };
     DemoSummary {
         scene: scene.name.clone(),
-        planner: opts.planner.name().into(),
+        planner: opts.planner.name(),
         reached_goal: r.reached_goal,
         collisions: usize::from(r.collision.is_some()),
         min_clearance_m: r.min_clearance_m,
@@ -330,6 +393,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.plan_lead = args.plan_lead_ms;
     o.confirm = !args.no_confirm;
     o.pipeline = args.pipeline.settings();
+    o.status_line = true;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {

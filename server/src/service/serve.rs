@@ -210,24 +210,15 @@ impl ServeStats {
     }
 }
 
-/// MQTT options of a client of ours: v5, `tcp_nodelay`, keep-alive, credentials, TLS.
+/// MQTT options of the service: the shared part ([`rstp_onboard::mqtt::client_options`]: v5,
+/// `tcp_nodelay`, keep-alive at least 5 s, 3 s connection timeout, credentials) and TLS.
 pub fn mqtt_options(b: &BrokerOptions) -> Result<MqttOptions, ServeError> {
-    let mut o = MqttOptions::new(b.client_id.clone(), b.url.host.clone(), b.url.port);
-    o.set_keep_alive(Duration::from_secs(b.keep_alive_s.max(5)));
-    o.set_clean_start(true);
-    o.set_max_packet_size(Some(1 << 20));
-    o.set_connection_timeout(3);
-    let mut net = rumqttc::NetworkOptions::new();
-    net.set_tcp_nodelay(true);
-    net.set_connection_timeout(3);
-    o.set_network_options(net);
-    match (&b.username, &b.password) {
-        (Some(u), p) => {
-            o.set_credentials(u.clone(), p.clone().unwrap_or_default());
-        }
+    let credentials = match (&b.username, &b.password) {
+        (Some(u), p) => Some((u.as_str(), p.as_deref().unwrap_or_default())),
         (None, Some(_)) => return Err(ServeError::Config("--password needs --username".into())),
-        (None, None) => {}
-    }
+        (None, None) => None,
+    };
+    let mut o = rstp_onboard::mqtt::client_options(b.client_id.clone(), &b.url, b.keep_alive_s.max(5), 3, credentials);
     if b.url.tls || b.tls_ca.is_some() {
         tls::configure(&mut o, b)?;
     }
