@@ -10,9 +10,9 @@
 //! every candidate of every batch with its origin. A refactor of the pipeline must keep every
 //! record byte-identical.
 //!
-//! The suite checks the cases of [`QUICK`] (33 of the 650, picked so that each switch changes
-//! their plan, the escape included) to keep the test run short; a change to
-//! the pipeline is checked on every case with
+//! The suite checks the cases of [`QUICK`] (19 of the 650, picked so that each switch changes
+//! their plan, the escape included; the wait changes none of the 50 starts' plans) to keep the
+//! test run short; a change to the pipeline is checked on every case with
 //! `RSTP_GOLDEN=full cargo test --release -p rstp-server --test golden` (about 13 minutes on two
 //! cores). Rewrite the fixture (only when a change of behaviour is intended, and say so in the
 //! commit): `RSTP_GOLDEN=write cargo test --release -p rstp-server --test golden`.
@@ -118,9 +118,9 @@ fn record(scene: &str, index: usize, variant: &str, r: &PlanResult) -> Value {
 
 /// The quick set: `(scene, start index, variants)` (`[]`: every variant).
 const QUICK: [(&str, usize, &[&str]); 5] = [
-    ("ss", 0, &[]),
+    ("ss", 0, &["all", "filter-off", "guidance-off", "slip-on", "smoothing-off", "repair-off", "settle-off", "fit-off"]),
     ("ss", 522, &["all", "splice-off", "bend-off"]),
-    ("cs1", 0, &[]),
+    ("cs1", 0, &["all", "retime-off", "splice-off", "bend-off"]),
     ("cs3", 31, &["all", "escape-off"]),
     ("cs3", 55, &["all", "retime-off"]),
 ];

@@ -229,6 +229,9 @@ impl StatusLine {
         } else {
             bar.set_style(indicatif::ProgressStyle::with_template("{spinner} {wide_msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()));
             let done = done.clone();
+            // Log lines clear the status line and redraw it after them.
+            let shown = bar.clone();
+            rstp_proto::logging::set_suspend(Some(Arc::new(move |write: &mut dyn FnMut()| shown.suspend(&mut *write))));
             std::thread::Builder::new()
                 .name("status-line".into())
                 .spawn(move || {
@@ -248,6 +251,7 @@ impl StatusLine {
 
 impl Drop for StatusLine {
     fn drop(&mut self) {
+        rstp_proto::logging::set_suspend(None);
         self.done.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             t.thread().unpark();
