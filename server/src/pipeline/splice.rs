@@ -255,7 +255,7 @@ fn manoeuvre_search(scene: &Scene, settings: &SpliceSettings) -> (Scene, HybridA
     (gentle, config)
 }
 
-/// One candidate of [`Splicer::splices_traced`].
+/// One candidate of [`Splicer::splices`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Spliced {
     /// A bend splice (else a start splice).
@@ -277,26 +277,12 @@ impl Splicer {
         &self.settings
     }
 
-    /// The spliced candidates of `poses` (pose `j` at scene time `t0 + j dt`): one start splice
-    /// per join distance that gives one, shortest join first, then (with
+    /// The spliced candidates of `poses` (pose `j` at scene time `t0 + j dt`), each saying what it
+    /// is: one start splice per join distance that gives one, shortest join first, then (with
     /// [`SpliceSettings::bend`]) the bend splices of `poses` and of each start splice
     /// ([`Self::bend_splice`]). Empty when splicing is off, no join pose works, Hybrid A* finds no
     /// manoeuvre, or no time law fits the horizon (see the module docs).
     pub fn splices(
-        &self,
-        poses: &[Pose],
-        t0: f64,
-        obstacles: &Obstacles<'_>,
-        vehicle: &Vehicle,
-        limits: &Limits,
-        timing: &RetimeSettings,
-    ) -> Vec<Vec<Pose>> {
-        self.splices_traced(poses, t0, obstacles, vehicle, limits, timing).into_iter().map(|s| s.poses).collect()
-    }
-
-    /// [`Self::splices`], each saying what it is: a start splice, or the bend splice of `poses`
-    /// or of one of the start splices before it.
-    pub fn splices_traced(
         &self,
         poses: &[Pose],
         t0: f64,
@@ -515,7 +501,7 @@ mod tests {
 
         let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
         let timing = RetimeSettings::default();
-        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        let all: Vec<Vec<Pose>> = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).into_iter().map(|s| s.poses).collect();
         assert!(!all.is_empty(), "a splice");
         for out in &all {
             assert_eq!(out.len(), cand.len());
@@ -578,7 +564,7 @@ mod tests {
 
         let splicer = Splicer::new(&scene, settings).unwrap();
         let timing = RetimeSettings::default();
-        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        let all: Vec<Vec<Pose>> = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).into_iter().map(|s| s.poses).collect();
         assert!(!all.is_empty(), "a splice");
         for out in &all {
             assert!(out[0].distance(&cand[0]) < 1e-9 && wrap_angle(out[0].yaw - cand[0].yaw).abs() < 1e-9);
@@ -614,7 +600,7 @@ mod tests {
 
         let splicer = Splicer::new(&scene, SpliceSettings::default()).unwrap();
         let timing = RetimeSettings::default();
-        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        let all: Vec<Vec<Pose>> = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).into_iter().map(|s| s.poses).collect();
         assert_eq!(all.len(), 1, "one join, the goal, whatever the join distance");
         let out = &all[0];
         assert_eq!(out.len(), cand.len());
@@ -656,7 +642,7 @@ mod tests {
         let timing = RetimeSettings::default();
         let cand = turn_on_the_spot();
         let off = Splicer::new(&scene, SpliceSettings::switched(false)).unwrap();
-        assert_eq!(off.splices(&cand, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
+        assert!(off.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).is_empty());
         // A route that runs south through the bottom wall after the start: no join pose has a
         // clear path beyond it.
         let mut blocked = cand.clone();
@@ -664,11 +650,11 @@ mod tests {
             *p = Pose::new(0.85, 0.14 - 0.04 * (j - 9) as f64, -1.62);
         }
         let on = Splicer::new(&scene, SpliceSettings::default()).unwrap();
-        assert_eq!(on.splices(&blocked, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
+        assert!(on.splices(&blocked, 0.0, &obstacles, v, &limits(), &timing).is_empty());
         // NaN poses are refused.
         let mut nan = cand;
         nan[5].x = f64::NAN;
-        assert_eq!(on.splices(&nan, 0.0, &obstacles, v, &limits(), &timing), Vec::<Vec<Pose>>::new());
+        assert!(on.splices(&nan, 0.0, &obstacles, v, &limits(), &timing).is_empty());
     }
 
     #[test]
@@ -743,11 +729,11 @@ mod tests {
         assert_eq!(tracking_check(&scene, 0.0, &out, 0.1, RSTP_TRACKING_MARGIN), Ok(()), "the car's pure pursuit drives it");
         // The candidate's splices carry the bend splice (after the start splices, which may get
         // bend splices of their own); without bends there is none.
-        let all = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        let all: Vec<Vec<Pose>> = splicer.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).into_iter().map(|s| s.poses).collect();
         assert!(all.contains(&out), "the bend splice is among the splices");
         let no_bend = Splicer::new(&scene, SpliceSettings { bend: false, ..SpliceSettings::default() }).unwrap();
         assert_eq!(no_bend.bend_splice(&cand, 0.0, &obstacles, v, &limits(), &timing), None);
-        let starts = no_bend.splices(&cand, 0.0, &obstacles, v, &limits(), &timing);
+        let starts: Vec<Vec<Pose>> = no_bend.splices(&cand, 0.0, &obstacles, v, &limits(), &timing).into_iter().map(|s| s.poses).collect();
         assert!(!starts.contains(&out) && all.starts_with(&starts), "{} of {}", starts.len(), all.len());
         // A candidate without a tight bend gets none.
         assert_eq!(splicer.bend_splice(&out, 0.0, &obstacles, v, &limits(), &timing), None);

@@ -197,7 +197,7 @@ impl Expand for Splice<'_> {
             .enumerate()
             .map(|(i, c)| {
                 if drawn(c) {
-                    self.splicer.splices_traced(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.timing).into_iter().map(|s| (i, s)).collect()
+                    self.splicer.splices(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.timing).into_iter().map(|s| (i, s)).collect()
                 } else if c.stage() == Stage::Retime {
                     self.splicer
                         .bend_splice(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.timing)
