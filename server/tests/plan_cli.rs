@@ -94,6 +94,10 @@ fn check_schema(v: &Value) {
         assert!(t >= 0.0 && t.is_finite());
     }
     assert!(v["timing_ms"]["total"].as_f64() >= v["timing_ms"]["inference"].as_f64());
+    // Per stage: the sampler's time is the inference; the stages the request ran, in order.
+    assert_eq!(v["timing_ms"]["stages"]["sample"], v["timing_ms"]["inference"], "{}", v["timing_ms"]);
+    let stages: Vec<&str> = v["stages"].as_array().map(|a| a.iter().filter_map(|s| s.as_str()).collect()).unwrap_or_default();
+    assert_eq!(stages.first(), Some(&"sample"), "stages: {}", v["stages"]);
 }
 
 /// `traj` ends at the goal of `sc` and keeps every pose clear of the map and of each box where

@@ -405,28 +405,42 @@ impl StageMs {
         *self.slot(stage) += ms;
     }
 
+    /// The time of `stage`.
+    pub fn get(&self, stage: Stage) -> f64 {
+        let mut copy = *self;
+        *copy.slot(stage)
+    }
+
     /// The stages of a batch (all but the fallbacks, which contain whole requests).
     pub fn sum(&self) -> f64 {
-        self.sample + self.smoothing + self.repair + self.settle + self.fit + self.filter + self.tracking + self.retime + self.splice
+        Self::ORDER.iter().filter(|s| !matches!(s, Stage::Escape | Stage::Wait)).map(|&s| self.get(s)).sum()
+    }
+
+    /// Every stage's time with its name, in the pipeline's order.
+    pub fn named(&self) -> [(&'static str, f64); 11] {
+        Self::ORDER.map(|s| (s.name(), self.get(s)))
     }
 
     pub fn merge(&mut self, other: &StageMs) {
-        for (a, b) in [
-            (&mut self.sample, other.sample),
-            (&mut self.smoothing, other.smoothing),
-            (&mut self.repair, other.repair),
-            (&mut self.settle, other.settle),
-            (&mut self.fit, other.fit),
-            (&mut self.filter, other.filter),
-            (&mut self.tracking, other.tracking),
-            (&mut self.retime, other.retime),
-            (&mut self.splice, other.splice),
-            (&mut self.escape, other.escape),
-            (&mut self.wait, other.wait),
-        ] {
-            *a += b;
+        for s in Self::ORDER {
+            self.add(s, other.get(s));
         }
     }
+
+    /// One stage per field, in the pipeline's order (bend splices count as the splice stage's).
+    const ORDER: [Stage; 11] = [
+        Stage::Sample,
+        Stage::Smoothing,
+        Stage::Repair,
+        Stage::Settle,
+        Stage::Fit,
+        Stage::Filter,
+        Stage::Tracking,
+        Stage::Retime,
+        Stage::Splice,
+        Stage::Escape,
+        Stage::Wait,
+    ];
 }
 
 /// Which candidate was chosen.
@@ -784,6 +798,8 @@ pub struct PlanReport {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub wait_failure: Option<String>,
     pub models: ReportModels,
+    /// The stages the request ran, in order (docs/pipeline.md).
+    pub stages: Vec<&'static str>,
     /// Every candidate's class (`plan --explain`, [`crate::pipeline::explain`]); absent otherwise.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub explain: Option<crate::pipeline::explain::Explanation>,
@@ -848,6 +864,7 @@ impl PlanReport {
                     None
                 },
             },
+            stages: r.stages.clone(),
             explain: None,
         }
     }
@@ -929,6 +946,11 @@ impl PlanReport {
             "  timing:      inference {:.1} ms, filter {:.1} ms, total {:.1} ms",
             self.timing_ms.inference, self.timing_ms.filter, self.timing_ms.total
         );
+        let stages: Vec<String> =
+            self.timing_ms.stages.named().into_iter().filter(|(_, ms)| *ms > 0.0).map(|(name, ms)| format!("{name} {ms:.1}")).collect();
+        if !stages.is_empty() {
+            let _ = writeln!(s, "  stages:      {} ms ({})", stages.join(", "), self.stages.join(" > "));
+        }
         if let Some(e) = &self.explain {
             s.push_str(&e.to_text());
         }
