@@ -175,8 +175,9 @@ pub struct StopEvent {
     pub reason: String,
 }
 
-/// What the car decided over a run (the decision part of [`crate::run::RunReport`]).
-#[derive(Debug, Clone, Default)]
+/// What the car decided over a run (the decision part of [`crate::run::RunReport`], whose JSON
+/// holds these keys).
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct Tally {
     /// Valid plans received (ok and stop, confirmations included).
     pub plans: usize,
@@ -187,16 +188,19 @@ pub struct Tally {
     pub plans_confirmed: usize,
     /// Malformed, stale and against-motion plans.
     pub plans_rejected: usize,
+    /// Of those, plans that would have started against the car's motion (see
+    /// `RunOptions::against_motion_speed`).
     pub plans_against_motion: usize,
     /// Planning time of every received new plan, confirmations left out (ms).
     pub planning_ms: Vec<f64>,
     pub requests: usize,
     /// Requests that offered the tracked trajectory for confirmation.
     pub requests_tracked: usize,
-    /// The lead of the last request (ms).
+    /// The lead of the last request (ms; see [`crate::plan_lead`]).
     pub plan_lead_ms: f64,
     pub stops: Vec<StopEvent>,
-    /// The first adopted trajectory.
+    /// The first adopted trajectory (for pictures).
+    #[serde(skip)]
     pub first_plan: Option<Trajectory>,
 }
 

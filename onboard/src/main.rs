@@ -66,16 +66,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     report.reached_goal,
                     report.collision.is_some(),
                     report.min_clearance_m,
-                    report.plans,
-                    report.plans_stop,
-                    report.plans_adopted,
-                    report.plans_rejected,
-                    report.stops.len(),
+                    report.decisions.plans,
+                    report.decisions.plans_stop,
+                    report.decisions.plans_adopted,
+                    report.decisions.plans_rejected,
+                    report.decisions.stops.len(),
                     report.duration_s,
                     report.jitter.p50_ms,
                     report.jitter.p99_ms
                 );
-                for s in &report.stops {
+                for s in &report.decisions.stops {
                     println!("  stop at {:.2} s: {}", s.t, s.reason);
                 }
             }

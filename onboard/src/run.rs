@@ -17,7 +17,7 @@
 //! there, a few times a second. The MQTT options' shared part is [`crate::mqtt::client_options`].
 
 use crate::decisions::{Decisions, Event as DecisionEvent, Output};
-pub use crate::decisions::{Progress, StopEvent};
+pub use crate::decisions::{Progress, StopEvent, Tally};
 use crate::plan_lead::PlanLead;
 use crate::pure_pursuit::PurePursuitConfig;
 use crate::sim::{Command, SimCar, SimConfig};
@@ -232,34 +232,15 @@ pub struct RunReport {
     pub collision: Option<[f64; 3]>,
     /// Sim only (m, capped at 2).
     pub min_clearance_m: f64,
-    /// Plans received (ok and stop, confirmations included).
-    pub plans: usize,
-    pub plans_stop: usize,
-    /// Plans that replaced the tracked trajectory.
-    pub plans_adopted: usize,
-    /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
-    pub plans_confirmed: usize,
-    pub plans_rejected: usize,
-    /// Of those, plans that would have started against the car's motion (see
-    /// `RunOptions::against_motion_speed`).
-    pub plans_against_motion: usize,
-    /// Planning time of every received new plan, confirmations left out (ms).
-    pub planning_ms: Vec<f64>,
-    pub requests: usize,
-    /// Requests that offered the tracked trajectory for confirmation.
-    pub requests_tracked: usize,
-    /// The lead of the last request (ms; see [`crate::plan_lead`]).
-    pub plan_lead_ms: f64,
-    pub stops: Vec<StopEvent>,
+    /// What the car decided: plans, requests, stops (their keys are the report's own in JSON).
+    #[serde(flatten)]
+    pub decisions: Tally,
     pub duration_s: f64,
     pub final_pose: Pose,
     pub jitter: Jitter,
     /// Sim only: the true states, one per tick.
     #[serde(skip)]
     pub executed: Trajectory,
-    /// The first adopted trajectory (for pictures).
-    #[serde(skip)]
-    pub first_plan: Option<Trajectory>,
 }
 
 enum Incoming {
@@ -530,28 +511,16 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     mqtt_stop.store(true, Ordering::Relaxed);
     let _ = mqtt_thread.join();
 
-    let tally = decisions.tally().clone();
     let mut report = RunReport {
         vehicle: vehicle.clone(),
         reached_goal: false,
         collision: None,
         min_clearance_m: f64::NAN,
-        plans: tally.plans,
-        plans_stop: tally.plans_stop,
-        plans_adopted: tally.plans_adopted,
-        plans_confirmed: tally.plans_confirmed,
-        plans_rejected: tally.plans_rejected,
-        plans_against_motion: tally.plans_against_motion,
-        planning_ms: tally.planning_ms,
-        requests: tally.requests,
-        requests_tracked: tally.requests_tracked,
-        plan_lead_ms: tally.plan_lead_ms,
-        stops: tally.stops,
         duration_s: started.elapsed().as_secs_f64(),
         final_pose: opts.goal,
         jitter: jitter(&lateness),
         executed: Trajectory::default(),
-        first_plan: tally.first_plan,
+        decisions: decisions.tally().clone(),
     };
     let at_goal = decisions.at_goal();
     match backend {
@@ -571,8 +540,8 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     info!(
         %vehicle,
         reached_goal = report.reached_goal,
-        plans = report.plans,
-        stops = report.stops.len(),
+        plans = report.decisions.plans,
+        stops = report.decisions.stops.len(),
         duration_s = report.duration_s,
         jitter_p99_ms = report.jitter.p99_ms,
         "run ended"

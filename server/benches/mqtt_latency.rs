@@ -190,7 +190,7 @@ fn main() -> anyhow::Result<()> {
     let j = &report.jitter;
     println!(
         "control loop (50 Hz, {} ticks): lateness p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms; {} plans received",
-        j.ticks, j.p50_ms, j.p99_ms, j.max_ms, report.plans
+        j.ticks, j.p50_ms, j.p99_ms, j.max_ms, report.decisions.plans
     );
     let _ = tx.send(());
     match server.join() {

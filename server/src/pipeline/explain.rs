@@ -125,8 +125,6 @@ pub struct Explanation {
     pub v_inf: f64,
     /// The tracking check's margin (m); `None`: no tracking check (the paper's filter).
     pub tracking_margin: Option<f64>,
-    /// The stages the request ran, in order.
-    pub stages: Vec<&'static str>,
 }
 
 impl Explanation {
@@ -279,7 +277,6 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
         yaw_bound: filter.r_max * filter.dt,
         v_inf: filter.v_inf,
         tracking_margin: tracking,
-        stages: result.stages.clone(),
     };
     e.counts = Class::ALL.iter().map(|&k| (k, e.count(k))).collect();
     Ok(e)

@@ -264,7 +264,7 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
     let failure = if let Some(c) = r.collision {
         Some(format!("collision at t = {:.2} s at ({:.2}, {:.2})", c[0], c[1], c[2]))
     } else if !r.reached_goal {
-        Some(match r.stops.last() {
+        Some(match r.decisions.stops.last() {
             Some(s) => format!("goal not reached within {:.0} s; last stop: {}", opts.timeout_s, s.reason),
             None => format!("goal not reached within {:.0} s", opts.timeout_s),
         })
@@ -277,16 +277,16 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
         reached_goal: r.reached_goal,
         collisions: usize::from(r.collision.is_some()),
         min_clearance_m: r.min_clearance_m,
-        plans: r.plans,
-        planning_ms: PlanningMs { median: percentile(&r.planning_ms, 50.0), p99: percentile(&r.planning_ms, 99.0) },
-        stops: r.stops.len(),
-        stop_reasons: r.stops.iter().map(|s| format!("{:.2} s: {}", s.t, s.reason)).collect(),
-        plans_stop: r.plans_stop,
-        plans_adopted: r.plans_adopted,
-        plans_confirmed: r.plans_confirmed,
-        plans_rejected: r.plans_rejected,
-        plans_against_motion: r.plans_against_motion,
-        requests: r.requests,
+        plans: r.decisions.plans,
+        planning_ms: PlanningMs { median: percentile(&r.decisions.planning_ms, 50.0), p99: percentile(&r.decisions.planning_ms, 99.0) },
+        stops: r.decisions.stops.len(),
+        stop_reasons: r.decisions.stops.iter().map(|s| format!("{:.2} s: {}", s.t, s.reason)).collect(),
+        plans_stop: r.decisions.plans_stop,
+        plans_adopted: r.decisions.plans_adopted,
+        plans_confirmed: r.decisions.plans_confirmed,
+        plans_rejected: r.decisions.plans_rejected,
+        plans_against_motion: r.decisions.plans_against_motion,
+        requests: r.decisions.requests,
         duration_s: r.duration_s,
         control_jitter_p99_ms: r.jitter.p99_ms,
         broker,
@@ -301,7 +301,7 @@ fn picture(scene: &Scene, r: &RunReport, path: &std::path::Path) -> Result<(), D
         std::fs::create_dir_all(dir).map_err(|e| DemoError::Picture(format!("{}: {e}", dir.display())))?;
     }
     let executed = r.executed.clone();
-    let plan = r.first_plan.clone().unwrap_or_else(|| executed.clone());
+    let plan = r.decisions.first_plan.clone().unwrap_or_else(|| executed.clone());
     let duration = executed.points.last().map_or(0.0, |p| p.t);
     let goal = scene.goal;
     // Where the car stood before it moved (the run's first executed pose).
