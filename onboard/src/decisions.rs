@@ -870,41 +870,39 @@ mod tests {
             PlanMsg { confirms: Some(tracked.plan_id.clone()), ..answer(req, &format!("c{}", req.request_id), tracked.trajectory) }
         }
 
+        /// What `pick` takes out of each output that has it, in order.
+        fn picked<T>(out: &[Output], pick: impl Fn(&Output) -> Option<T>) -> Vec<T> {
+            out.iter().filter_map(pick).collect()
+        }
+
         fn command(out: &[Output]) -> (Command, Option<String>) {
-            out.iter()
-                .rev()
-                .find_map(|o| match o {
-                    Output::Command { cmd, stop } => Some((*cmd, stop.clone())),
-                    _ => None,
-                })
-                .unwrap()
+            picked(out, |o| match o {
+                Output::Command { cmd, stop } => Some((*cmd, stop.clone())),
+                _ => None,
+            })
+            .pop()
+            .unwrap()
         }
 
         fn requests(out: &[Output]) -> Vec<PlanRequest> {
-            out.iter()
-                .filter_map(|o| match o {
-                    Output::Request(r) => Some((**r).clone()),
-                    _ => None,
-                })
-                .collect()
+            picked(out, |o| match o {
+                Output::Request(r) => Some((**r).clone()),
+                _ => None,
+            })
         }
 
         fn statuses(out: &[Output]) -> Vec<(VehicleState, Option<String>)> {
-            out.iter()
-                .filter_map(|o| match o {
-                    Output::Status { state, reason } => Some((*state, reason.clone())),
-                    _ => None,
-                })
-                .collect()
+            picked(out, |o| match o {
+                Output::Status { state, reason } => Some((*state, reason.clone())),
+                _ => None,
+            })
         }
 
         fn notes(out: &[Output]) -> Vec<Note> {
-            out.iter()
-                .filter_map(|o| match o {
-                    Output::Note(n) => Some(n.clone()),
-                    _ => None,
-                })
-                .collect()
+            picked(out, |o| match o {
+                Output::Note(n) => Some(n.clone()),
+                _ => None,
+            })
         }
 
         /// The car stands: speed 0, the steering held, and the failsafe says why.
