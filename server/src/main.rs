@@ -14,7 +14,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Scene files.
+    /// Scene files: check them, or draw a family of random box layouts.
+    #[command(alias = "scenes")]
     Scene {
         #[command(subcommand)]
         command: SceneCommand,
@@ -156,6 +157,41 @@ enum SceneCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Draw a family of random box layouts on a base scene's map (standing and moving boxes,
+    /// crossing, head-on, same-way and parked relative to the routes to the goal), each with a
+    /// start set whose routes meet a box; hopeless starts are flagged (docs/evaluation.md).
+    Random(RandomArgs),
+}
+
+#[derive(clap::Args)]
+struct RandomArgs {
+    /// The base scene: its map, bounds, vehicle and goal (its boxes are not used).
+    #[arg(long, default_value = "scenes/ss.toml")]
+    base: PathBuf,
+    /// Scenes to draw.
+    #[arg(long)]
+    count: usize,
+    /// Seed of every draw (the pool of starts, the boxes, the start sets).
+    #[arg(long)]
+    seed: u64,
+    /// Output folder: NAME.toml, NAME.starts.json per scene and manifest.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Boxes per scene, MIN..MAX.
+    #[arg(long, default_value = "1..3", value_parser = rstp_server::data::scene_family::parse_range)]
+    boxes: [usize; 2],
+    /// Probability that a box stands.
+    #[arg(long, default_value_t = 0.3)]
+    standing: f64,
+    /// Fair (not hopeless) starts per scene.
+    #[arg(long, default_value_t = 15)]
+    starts: usize,
+    /// Pool of starts (uniform over the navigable area) whose routes place boxes and make the start sets.
+    #[arg(long, default_value_t = 300)]
+    pool: usize,
+    /// Scene name prefix (default: the output folder's name).
+    #[arg(long)]
+    prefix: Option<String>,
 }
 
 fn init_logging() {
@@ -172,6 +208,33 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+fn random_family(args: RandomArgs) -> Result<ExitCode> {
+    use rstp_server::data::scene_family as family;
+    let base = rstp_proto::Scene::load(&args.base)?;
+    let mut settings = family::FamilySettings::new(args.count, args.seed);
+    settings.boxes = args.boxes;
+    settings.standing = args.standing;
+    settings.starts = args.starts;
+    settings.pool = args.pool;
+    let prefix = match args.prefix {
+        Some(p) => p,
+        None => args.out.file_name().and_then(|n| n.to_str()).unwrap_or("random").to_string(),
+    };
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let (routes, drawn) = family::draw_family(&base, &settings)?;
+    let manifest = family::write_family(&base, &settings, routes.len(), &drawn, &args.out, &prefix, &command)?;
+    let fair: usize = manifest.scenes.iter().map(|s| s.fair).sum();
+    let hopeless: usize = manifest.scenes.iter().map(|s| s.hopeless).sum();
+    let boxes: usize = manifest.scenes.iter().map(|s| s.boxes.len()).sum();
+    println!(
+        "wrote {} scenes ({boxes} boxes) to {}: {fair} fair starts, {hopeless} hopeless (flagged); {} routes in the pool",
+        manifest.scenes.len(),
+        args.out.display(),
+        manifest.routes
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn datagen(args: DatagenArgs) -> Result<ExitCode> {
@@ -310,6 +373,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("wrote {} ({} poses) and {} ({} poses)", out.join("d_a.json").display(), d_a.poses.len(), out.join("d_c.json").display(), d_c.poses.len());
             Ok(ExitCode::SUCCESS)
         }
+        Command::Scene { command: SceneCommand::Random(args) } => random_family(args),
         Command::Scene { command: SceneCommand::Check { files, json } } => {
             let mut failed = false;
             for f in &files {

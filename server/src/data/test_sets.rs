@@ -8,6 +8,7 @@
 //! faster or slower).
 
 use crate::classical::hybrid_astar::{HybridAStar, HybridAStarConfig};
+use crate::classical::reference_path::PathPoint;
 use crate::data::navigable::Navigable;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -31,6 +32,12 @@ pub struct TestSet {
     /// For D_C: the composed scenes each pose conflicts in (same order as `poses`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub conflicts: Vec<Vec<String>>,
+    /// For a scene family's start sets (`rstp-server scene random`): why a start is physically
+    /// hopeless (a box reaches the car standing there within a second, or the boxes that come to
+    /// rest cut every route to the goal), `None` for a fair start (same order as `poses`). The
+    /// evaluation reports hopeless starts apart.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hopeless: Vec<Option<String>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -95,42 +102,47 @@ pub fn generate_d_a(scene: &Scene, n: usize, seed: u64, margin: f64) -> Result<T
         seed,
         poses,
         conflicts: vec![],
+        hopeless: vec![],
     })
+}
+
+/// Arc length (m) at every point of a path.
+pub fn arc_lengths(pts: &[PathPoint]) -> Vec<f64> {
+    std::iter::once(0.0)
+        .chain(pts.windows(2).scan(0.0, |acc, w| {
+            *acc += (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
+            Some(*acc)
+        }))
+        .collect()
+}
+
+/// The boxes of `scene` (indices) that the route `pts` (arc lengths `arcs`), driven at the
+/// nominal speed, meets: it passes within `conflict_distance` of the box while the box is there.
+pub fn route_conflicts(pts: &[PathPoint], arcs: &[f64], scene: &Scene, s: &ConflictSettings) -> Vec<usize> {
+    let mut hits = Vec::new();
+    for (i, b) in scene.obstacles.iter().enumerate() {
+        'path: for (k, p) in pts.iter().enumerate().step_by(5) {
+            let t_pass = arcs[k] / s.nominal_speed;
+            let mut t = (t_pass - s.time_window).max(0.0);
+            while t <= t_pass + s.time_window {
+                let c = b.pose_at(t);
+                if footprint_box_clearance(&scene.vehicle, &p.pose(), &c, b.length, b.width) < s.conflict_distance {
+                    hits.push(i);
+                    break 'path;
+                }
+                t += 0.25;
+            }
+        }
+    }
+    hits
 }
 
 /// Which of `scenes` (composed scenes with moving boxes) the route from `start` conflicts in.
 pub fn conflicts(planner: &HybridAStar, scenes: &[Scene], start: &Pose, s: &ConflictSettings) -> Vec<String> {
     let Ok(result) = planner.plan(start) else { return vec![] };
     let pts = &result.path.points;
-    // Arc length at every path point.
-    let arcs: Vec<f64> = std::iter::once(0.0)
-        .chain(pts.windows(2).scan(0.0, |acc, w| {
-            *acc += (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
-            Some(*acc)
-        }))
-        .collect();
-    let mut hits = Vec::new();
-    for scene in scenes {
-        let mut hit = false;
-        'path: for (k, p) in pts.iter().enumerate().step_by(5) {
-            let t_pass = arcs[k] / s.nominal_speed;
-            let mut t = (t_pass - s.time_window).max(0.0);
-            while t <= t_pass + s.time_window {
-                for b in &scene.obstacles {
-                    let c = b.pose_at(t);
-                    if footprint_box_clearance(&scene.vehicle, &p.pose(), &c, b.length, b.width) < s.conflict_distance {
-                        hit = true;
-                        break 'path;
-                    }
-                }
-                t += 0.25;
-            }
-        }
-        if hit {
-            hits.push(scene.name.clone());
-        }
-    }
-    hits
+    let arcs = arc_lengths(pts);
+    scenes.iter().filter(|scene| !route_conflicts(pts, &arcs, scene, s).is_empty()).map(|scene| scene.name.clone()).collect()
 }
 
 /// Pick `n` poses of `d_a` whose routes conflict with the boxes of `scenes` and that start clear of
@@ -179,10 +191,16 @@ pub fn select_d_c(
         seed,
         poses: chosen.iter().map(|&i| d_a.poses[i]).collect(),
         conflicts: chosen.iter().map(|&i| hits[i].clone()).collect(),
+        hopeless: vec![],
     })
 }
 
 impl TestSet {
+    /// Why start `i` is physically hopeless (`None`: a fair start, or a set without the flags).
+    pub fn hopeless_reason(&self, i: usize) -> Option<&str> {
+        self.hopeless.get(i).and_then(|h| h.as_deref())
+    }
+
     pub fn save(&self, path: &Path) -> Result<(), TestSetError> {
         let io = |msg: String| TestSetError::Io { path: path.display().to_string(), msg };
         let json = serde_json::to_string_pretty(self).map_err(|e| io(e.to_string()))?;
@@ -195,6 +213,9 @@ impl TestSet {
         let set: TestSet = serde_json::from_str(&text).map_err(|e| io(format!("not a start-set JSON file: {e}")))?;
         if let Some(i) = set.poses.iter().position(|p| !p.is_finite()) {
             return Err(io(format!("pose {i} is not finite")));
+        }
+        if !set.hopeless.is_empty() && set.hopeless.len() != set.poses.len() {
+            return Err(io(format!("{} hopeless flags for {} poses (one per pose, null for a fair start)", set.hopeless.len(), set.poses.len())));
         }
         Ok(set)
     }
