@@ -11,11 +11,15 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     /// Scene file (map, goal, moving boxes).
-    #[arg(long)]
-    pub scene: PathBuf,
+    #[arg(long, required_unless_present = "scenes", conflicts_with = "scenes")]
+    pub scene: Option<PathBuf>,
     /// Start set (data/test_sets/d_a.json or d_c.json).
+    #[arg(long, required_unless_present = "scenes", conflicts_with = "scenes")]
+    pub starts: Option<PathBuf>,
+    /// A scene family instead: a folder of scene files NAME.toml, each with its start set
+    /// NAME.starts.json; summarised per scene and overall over the fair starts (`--limit` per scene).
     #[arg(long)]
-    pub starts: PathBuf,
+    pub scenes: Option<PathBuf>,
     /// The planner (hybrid-astar is the paper's BLM baseline).
     #[arg(long, value_enum)]
     pub planner: PlannerName,
@@ -41,7 +45,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub csv: Option<PathBuf>,
     /// The Hybrid A* summary (an earlier `eval --json`) for M.RP.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "scenes")]
     pub baseline: Option<PathBuf>,
     /// OMPL planners' time budget per query (s).
     #[arg(long, default_value_t = 1.0)]
@@ -66,14 +70,10 @@ pub struct EvalArgs {
     pub threads: usize,
 }
 
-/// Runs the command: prints the Markdown summary on stdout, writes the requested files.
-pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
-    let (planner, tracker) = (args.planner, args.tracker);
-    let scene = rstp_proto::Scene::load(&args.scene).map_err(|e| EvalError::Scene(e.to_string()))?;
-    let set = crate::data::test_sets::TestSet::load(&args.starts)
-        .map_err(|e| EvalError::Io { path: args.starts.display().to_string(), why: e.to_string() })?;
-    let starts = select_starts(&set.poses, args.limit, args.seed);
-    let mut cfg = EvalConfig::new(planner, tracker);
+/// The run's settings from the flags (shared by one scene and a scene family).
+fn eval_config(args: &EvalArgs) -> Result<EvalConfig, EvalError> {
+    let planner = args.planner;
+    let mut cfg = EvalConfig::new(planner, args.tracker);
     cfg.seed = args.seed;
     cfg.noise = args.noise;
     cfg.threads = args.threads;
@@ -85,6 +85,25 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
         cfg.models.rstp = Some(paths);
     }
     cfg.models.diffuser = args.diffuser.clone();
+    Ok(cfg)
+}
+
+/// Runs the command: prints the Markdown summary on stdout, writes the requested files. With
+/// `--scenes DIR`, the scene family's report ([`super::family`]); it returns the summary of the
+/// family's fair starts.
+pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
+    let cfg = eval_config(args)?;
+    if let Some(dir) = &args.scenes {
+        return super::family::run_cli(args, dir, &cfg);
+    }
+    let (Some(scene_path), Some(starts_path)) = (&args.scene, &args.starts) else {
+        return Err(EvalError::Scene("pass --scene FILE and --starts FILE, or --scenes DIR".into()));
+    };
+    let (planner, tracker) = (args.planner, args.tracker);
+    let scene = rstp_proto::Scene::load(scene_path).map_err(|e| EvalError::Scene(e.to_string()))?;
+    let set = crate::data::test_sets::TestSet::load(starts_path)
+        .map_err(|e| EvalError::Io { path: starts_path.display().to_string(), why: e.to_string() })?;
+    let starts = select_starts(&set.poses, args.limit, args.seed);
     let baseline: Option<Summary> = match &args.baseline {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| EvalError::Io { path: p.display().to_string(), why: e.to_string() })?;

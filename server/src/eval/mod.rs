@@ -25,13 +25,15 @@
 //! Variances are population variances; an empty sample gives null.
 //!
 //! Also here: [`quality_gate`] (how often the models' raw samples pass, `rstp-server gate`),
-//! [`tables`] (the paper's Tables II-IV) and [`cli`]. [`build_planner`] builds every planner by
+//! [`tables`] (the paper's Tables II-IV), [`family`] (`eval --scenes DIR`: a scene family per scene
+//! and overall) and [`cli`]. [`build_planner`] builds every planner by
 //! name (the service builds its planner with it too). May use everything but `crate::service`.
 
 pub mod mpc_track;
 pub mod cli;
 pub mod tables;
 pub mod quality_gate;
+pub mod family;
 
 use crate::classical::astar::{AStarConfig, AStarPlanner};
 use crate::classical::hybrid_astar::HybridAStarConfig;
@@ -613,7 +615,7 @@ pub fn run(
 }
 
 /// A failure message without its numbers and parenthesised details, for counting reasons.
-fn reason_key(msg: &str) -> String {
+pub(crate) fn reason_key(msg: &str) -> String {
     let head = msg.split('(').next().unwrap_or(msg);
     let words: Vec<&str> = head
         .split_whitespace()
@@ -677,7 +679,7 @@ pub fn summarize(records: &[StartRecord], planner: PlannerName, scene: &str, sta
     }
 }
 
-fn csv_field(s: &str) -> String {
+pub(crate) fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n']) {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
