@@ -412,7 +412,8 @@ fn draw_box(
 /// The box with its numbers rounded for the scene file (mm, mrad, cm/s, 10 ms); the checks run on
 /// the rounded box.
 fn rounded(b: MovingBox) -> MovingBox {
-    let r = |v: f64, q: f64| (v / q).round() * q;
+    // Through the decimal text, so that the file holds 0.35, not 0.35000000000000003.
+    let r = |v: f64, q: f64| format!("{:.*}", (-q.log10()).round() as usize, (v / q).round() * q).parse().unwrap_or(v);
     MovingBox {
         length: r(b.length, 0.01),
         width: r(b.width, 0.01),
@@ -596,9 +597,10 @@ pub fn picture(scene: &Scene, name: &str, d: &Drawn) -> rstp_proto::picture::Pic
     if rest > 0.0 {
         pic.obstacle_ghosts(&[rest]);
     }
-    let (fair, bad): (Vec<(Pose, bool)>, Vec<(Pose, bool)>) = d.starts.iter().zip(&d.hopeless).map(|(p, h)| (*p, h.is_none())).partition(|(_, ok)| *ok);
-    pic.footprints(&fair.iter().map(|(p, _)| *p).collect::<Vec<_>>(), 1, "#1a9850");
-    pic.footprints(&bad.iter().map(|(p, _)| *p).collect::<Vec<_>>(), 1, "#d73027");
+    let pick = |fair: bool| -> Vec<Pose> { d.starts.iter().zip(&d.hopeless).filter(|(_, h)| h.is_none() == fair).map(|(p, _)| *p).collect() };
+    let (fair, bad) = (pick(true), pick(false));
+    pic.footprints(&fair, 1, "#1a9850");
+    pic.footprints(&bad, 1, "#d73027");
     let kinds: Vec<&str> = d.kinds.iter().map(|k| k.name()).collect();
     pic.title(&format!("{name}: {} ({} fair starts green, {} hopeless red)", kinds.join(", "), fair.len(), bad.len()));
     pic
@@ -709,7 +711,7 @@ mod tests {
         let (routes, drawn) = draw_family(&base, &s).unwrap();
         let world = base.static_world().unwrap();
         for d in &drawn {
-            assert!(d.boxes.len() >= 1 && d.boxes.len() <= 3);
+            assert!(!d.boxes.is_empty() && d.boxes.len() <= 3);
             assert_eq!(d.fair(), 4);
             for b in &d.boxes {
                 assert!((0.3..=0.8).contains(&b.length) && (0.3..=0.8).contains(&b.width));
