@@ -46,6 +46,13 @@ pub struct PipelineArgs {
     /// W_BASE,W_OBS composition weights (the base weight enters the sum rule only).
     #[arg(long, default_value = DEFAULT_WEIGHTS, allow_hyphen_values = true, help_heading = "Pipeline")]
     pub weights: Weights,
+    /// The obstacle-conditioned (DyM) terms of the composition, one per box (off: the base model
+    /// alone samples; the boxes enter through the guidance, the later stages and the filter).
+    #[arg(long, value_enum, default_value_t = Switch::On, help_heading = "Pipeline")]
+    pub dym: Switch,
+    /// Candidates per batch.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u16).range(1..=64), help_heading = "Pipeline")]
+    pub candidates: u16,
     /// N_retry: batches drawn at most before the plan is empty.
     #[arg(long, default_value_t = safety_filter::DEFAULT_N_RETRY, value_parser = batches_in_range, help_heading = "Pipeline")]
     pub batches: usize,
@@ -58,6 +65,18 @@ pub struct PipelineArgs {
     /// Its rounds per DDIM step.
     #[arg(long, default_value_t = guidance::DEFAULT_ROUNDS, help_heading = "Pipeline")]
     pub guidance_rounds: usize,
+    /// Barrier energy of the boxes and the map composed at every DDIM step (`guidance::barrier_push`).
+    #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
+    pub barrier: Switch,
+    /// Its largest push per obstacle and state at the first step (m).
+    #[arg(long, default_value_t = guidance::BarrierSettings::default().weight, help_heading = "Pipeline")]
+    pub barrier_weight: f64,
+    /// Its margin (m): closer than this, the push is at least half the weight.
+    #[arg(long, default_value_t = guidance::BarrierSettings::default().margin, help_heading = "Pipeline")]
+    pub barrier_margin: f64,
+    /// Its share on the map's pieces (the boxes' is 1).
+    #[arg(long, default_value_t = guidance::BarrierSettings::default().map_share, help_heading = "Pipeline")]
+    pub barrier_map: f64,
     /// Slip reduction of the sampler's x0 predictions (off by default, see `guidance`).
     #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
     pub slip: Switch,
@@ -112,14 +131,21 @@ impl PipelineArgs {
             no_filter: !self.filter.on(),
             smoothing: rounds(self.smoothing, self.smoothing_passes),
             repair: repair::RepairSettings::with_iterations(rounds(self.repair, self.repair_rounds)),
-            guidance: GuidanceSettings::with_rounds(rounds(self.guidance, self.guidance_rounds)).with_slip(rounds(self.slip, self.slip_rounds)),
+            guidance: GuidanceSettings::with_rounds(rounds(self.guidance, self.guidance_rounds))
+                .with_slip(rounds(self.slip, self.slip_rounds))
+                .with_barrier(if self.barrier.on() {
+                    guidance::BarrierSettings { weight: self.barrier_weight, margin: self.barrier_margin, map_share: self.barrier_map, ..Default::default() }
+                } else {
+                    guidance::BarrierSettings::off()
+                }),
             settle: if self.settle.on() { self.settle_radius } else { 0.0 },
             fit: kinematic_fit::FitSettings::switched(self.fit.on()),
             retime: retime::RetimeSettings::switched(self.retime.on()),
             splice: splice::SpliceSettings { bend: self.bend.on(), ..splice::SpliceSettings::switched(self.splice.on()) },
             escape: escape::EscapeSettings::switched(self.escape.on()),
             wait: wait::WaitSettings::switched(self.wait.on()),
-            ddim: DdimConfig { anchor: self.anchor, ..DdimConfig::default() },
+            ddim: DdimConfig { anchor: self.anchor, candidates: usize::from(self.candidates), ..DdimConfig::default() },
+            obstacle_terms: self.dym.on(),
             batches: Some(self.batches),
             ..PlanSettings::default()
         }

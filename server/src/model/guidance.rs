@@ -75,6 +75,9 @@ pub struct GuidanceSettings {
     pub push: RepairSettings,
     /// The slip reduction of each step, before the push ([`reduce_slip`]; `rounds = 0`: off).
     pub slip: SlipSettings,
+    /// The barrier energy of the boxes and the map, composed at every step but the last
+    /// ([`barrier_push`]; `weight = 0`: off).
+    pub barrier: BarrierSettings,
 }
 
 impl Default for GuidanceSettings {
@@ -91,14 +94,98 @@ impl GuidanceSettings {
         Self {
             push: RepairSettings { iterations: rounds, margin: 0.10, step: 0.5, max_step: 0.10, spread: 16 },
             slip: SlipSettings::with_rounds(DEFAULT_SLIP_ROUNDS),
+            barrier: BarrierSettings::off(),
         }
+    }
+    /// These settings with the barrier energy `barrier`.
+    pub fn with_barrier(self, barrier: BarrierSettings) -> Self {
+        Self { barrier, ..self }
     }
     /// [`Self::with_rounds`] with `slip_rounds` rounds of the slip reduction (0: off).
     pub fn with_slip(self, slip_rounds: usize) -> Self {
         Self { slip: SlipSettings::with_rounds(slip_rounds), ..self }
     }
     pub fn enabled(&self) -> bool {
-        self.push.iterations > 0 || self.slip.rounds > 0
+        self.push.iterations > 0 || self.slip.rounds > 0 || self.barrier.enabled()
+    }
+}
+
+/// Settings of the barrier energy ([`barrier_push`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BarrierSettings {
+    /// Largest displacement (m) one obstacle asks of one state at the first step; later steps ask
+    /// less, linearly down to `1 / steps` of it at the last guided step. 0: off.
+    pub weight: f64,
+    /// Clearance (m) below which the barrier pushes with at least half its weight.
+    pub margin: f64,
+    /// Width (m) of the barrier's smooth edge: the push is `weight * sigmoid((margin - d) / softness)`.
+    pub softness: f64,
+    /// Share of the map's pushes (the boxes' are 1): the base model already keeps to the map.
+    pub map_share: f64,
+    /// Binomial passes that spread the pushes along the trajectory.
+    pub spread: usize,
+    /// Largest displacement (m) of one state in one step.
+    pub max_step: f64,
+}
+
+impl BarrierSettings {
+    pub fn off() -> Self {
+        Self { weight: 0.0, ..Self::default() }
+    }
+    pub fn enabled(&self) -> bool {
+        self.weight > 0.0 && self.weight.is_finite()
+    }
+}
+
+impl Default for BarrierSettings {
+    fn default() -> Self {
+        Self { weight: 0.15, margin: 0.25, softness: 0.05, map_share: 1.0, spread: 16, max_step: 0.3 }
+    }
+}
+
+/// One step of the barrier energy's gradient on `poses` (state `j` at scene time `t0 + j dt`),
+/// scaled by `scale` (the step's share of the weight). The energy of a state is
+/// `sum_c softness * weight_c * softplus((margin - d_c) / softness)` over the obstacle pieces `c`
+/// within `margin + 6 softness` of its footprint (the map's convex pieces, weighted by
+/// `map_share`, and each box where it is at the state's time), `d_c` the signed distance; its
+/// negative gradient moves the state along `-n_c` by `weight_c * sigmoid((margin - d_c) /
+/// softness)`. The moves are spread along the trajectory ([`crate::pipeline::repair`]'s kernel)
+/// and capped at `max_step`; the first and last pose stay, the headings are left to the model.
+pub fn barrier_push(poses: &mut [Pose], t0: f64, dt: f64, obstacles: &Obstacles, vehicle: &Vehicle, settings: &BarrierSettings, scale: f64) {
+    let n = poses.len();
+    if n < 3 || !settings.enabled() || !(scale > 0.0) || !(settings.softness > 0.0) {
+        return;
+    }
+    let reach = settings.margin + 6.0 * settings.softness;
+    let Ok(empty) = rstp_proto::geometry::StaticWorld::new(&rstp_proto::map::StaticMap { polygons: vec![] }) else { return };
+    let (map, boxes) = (Obstacles::new(obstacles.world, &[]), Obstacles::new(&empty, obstacles.boxes));
+    let mut request = vec![[0.0f64; 2]; n];
+    let mut any = false;
+    for (j, r) in request.iter_mut().enumerate().take(n - 1).skip(1) {
+        let t = t0 + j as f64 * dt;
+        let pose = poses[j];
+        if !pose.is_finite() {
+            continue;
+        }
+        let on_map = if settings.map_share > 0.0 { map.contacts(vehicle, &pose, t, reach) } else { Vec::new() };
+        let on_boxes = boxes.contacts(vehicle, &pose, t, reach);
+        for (share, c) in on_map.iter().map(|c| (settings.map_share, c)).chain(on_boxes.iter().map(|c| (1.0, c))) {
+            let w = share * settings.weight * scale / (1.0 + (-(settings.margin - c.distance) / settings.softness).exp());
+            r[0] -= w * c.normal[0];
+            r[1] -= w * c.normal[1];
+            any = true;
+        }
+    }
+    if !any {
+        return;
+    }
+    let mut scratch = Vec::new();
+    crate::pipeline::repair::spread_requests(&mut request, &mut scratch, settings.spread);
+    for (p, r) in poses.iter_mut().zip(&request).take(n - 1).skip(1) {
+        let len = r[0].hypot(r[1]);
+        let k = if len > settings.max_step { settings.max_step / len } else { 1.0 };
+        p.x += k * r[0];
+        p.y += k * r[1];
     }
 }
 
@@ -223,6 +310,10 @@ impl ClearanceGuide<'_> {
             let orig = row_poses(cand, l, self.norm);
             let mut poses = orig.clone();
             reduce_slip(&mut poses, &self.settings.slip);
+            if self.settings.barrier.enabled() {
+                let scale = 1.0 - step as f64 / steps as f64;
+                barrier_push(&mut poses, self.t0, self.dt, self.obstacles, self.vehicle, &self.settings.barrier, scale);
+            }
             let pushed = if self.settings.push.iterations > 0 {
                 repair(&poses, self.t0, self.dt, self.obstacles, self.vehicle, &self.settings.push)
             } else {

@@ -293,6 +293,11 @@ pub struct PlanSettings {
     /// ([`crate::pipeline::wait`]; ours): the plan from the start a little later, after standing there.
     /// `enabled = false`: the car stops.
     pub wait: crate::pipeline::wait::WaitSettings,
+    /// The obstacle-conditioned terms of the composition, one DyM term per box (the paper's
+    /// composition). `false`: the base model alone samples, and the boxes enter through the
+    /// guidance, the stages after the sampler and the filter; each DDIM step then costs one
+    /// model call of 8 rows however many boxes there are, instead of 8 x (1 + boxes). Default true.
+    pub obstacle_terms: bool,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::pipeline::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
@@ -323,6 +328,7 @@ impl Default for PlanSettings {
             guidance: crate::model::guidance::GuidanceSettings::default(),
             escape: crate::pipeline::escape::EscapeSettings::default(),
             wait: crate::pipeline::wait::WaitSettings::default(),
+            obstacle_terms: true,
             batches: None,
             budget: None,
         }
@@ -716,7 +722,7 @@ impl RstpPlanner {
         w.check(settings.rule).map_err(PlanError::BadInput)?;
         let mut comp = Composition::base(self.base).with_rule(settings.rule);
         comp.base_weight = w.base;
-        if scene.obstacles.is_empty() {
+        if scene.obstacles.is_empty() || !settings.obstacle_terms {
             return Ok(comp);
         }
         let Some(dym) = self.obstacle else {

@@ -131,16 +131,7 @@ pub fn repair(
         if !any {
             break;
         }
-        for _ in 0..settings.spread {
-            spread[0] = [0.0, 0.0];
-            spread[n - 1] = [0.0, 0.0];
-            for j in 1..n - 1 {
-                for c in 0..2 {
-                    spread[j][c] = 0.25 * request[j - 1][c] + 0.5 * request[j][c] + 0.25 * request[j + 1][c];
-                }
-            }
-            std::mem::swap(&mut request, &mut spread);
-        }
+        spread_requests(&mut request, &mut spread, settings.spread);
         for j in 1..n - 1 {
             let (x, y) = (cur[j].x, cur[j].y);
             cur[j].x += settings.step * request[j][0];
@@ -149,6 +140,27 @@ pub fn repair(
         }
     }
     cur
+}
+
+/// `passes` passes of the binomial kernel `[1/4, 1/2, 1/4]` over `request` (zero at both ends, which
+/// stay put), with `scratch` (same length) as the buffer: a state's request moves its neighbours
+/// too, so the route bends over several states instead of getting a kink.
+pub(crate) fn spread_requests(request: &mut Vec<[f64; 2]>, scratch: &mut Vec<[f64; 2]>, passes: usize) {
+    let n = request.len();
+    if n < 3 {
+        return;
+    }
+    scratch.resize(n, [0.0, 0.0]);
+    for _ in 0..passes {
+        scratch[0] = [0.0, 0.0];
+        scratch[n - 1] = [0.0, 0.0];
+        for j in 1..n - 1 {
+            for c in 0..2 {
+                scratch[j][c] = 0.25 * request[j - 1][c] + 0.5 * request[j][c] + 0.25 * request[j + 1][c];
+            }
+        }
+        std::mem::swap(request, scratch);
+    }
 }
 
 #[cfg(test)]
