@@ -77,6 +77,13 @@ pub struct PipelineArgs {
     /// Its share on the map's pieces (the boxes' is 1).
     #[arg(long, default_value_t = guidance::BarrierSettings::default().map_share, help_heading = "Pipeline")]
     pub barrier_map: f64,
+    /// Side energy: each candidate of a batch passes each standing box on its own side
+    /// (`guidance::side_push`).
+    #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
+    pub sides: Switch,
+    /// Its largest push per state at the first step (m).
+    #[arg(long, default_value_t = guidance::SideSettings::default().weight, help_heading = "Pipeline")]
+    pub sides_weight: f64,
     /// Slip reduction of the sampler's x0 predictions (off by default, see `guidance`).
     #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
     pub slip: Switch,
@@ -137,6 +144,11 @@ impl PipelineArgs {
                     guidance::BarrierSettings { weight: self.barrier_weight, margin: self.barrier_margin, map_share: self.barrier_map, ..Default::default() }
                 } else {
                     guidance::BarrierSettings::off()
+                })
+                .with_sides(if self.sides.on() {
+                    guidance::SideSettings { weight: self.sides_weight, max_step: (2.0 * self.sides_weight).max(0.3), ..Default::default() }
+                } else {
+                    guidance::SideSettings::off()
                 }),
             settle: if self.settle.on() { self.settle_radius } else { 0.0 },
             fit: kinematic_fit::FitSettings::switched(self.fit.on()),

@@ -78,6 +78,9 @@ pub struct GuidanceSettings {
     /// The barrier energy of the boxes and the map, composed at every step but the last
     /// ([`barrier_push`]; `weight = 0`: off).
     pub barrier: BarrierSettings,
+    /// The side energy: each candidate of a batch passes each standing box on its own side
+    /// ([`side_push`]; `weight = 0`: off).
+    pub sides: SideSettings,
 }
 
 impl Default for GuidanceSettings {
@@ -95,7 +98,12 @@ impl GuidanceSettings {
             push: RepairSettings { iterations: rounds, margin: 0.10, step: 0.5, max_step: 0.10, spread: 16 },
             slip: SlipSettings::with_rounds(DEFAULT_SLIP_ROUNDS),
             barrier: BarrierSettings::off(),
+            sides: SideSettings::off(),
         }
+    }
+    /// These settings with the side energy `sides`.
+    pub fn with_sides(self, sides: SideSettings) -> Self {
+        Self { sides, ..self }
     }
     /// These settings with the barrier energy `barrier`.
     pub fn with_barrier(self, barrier: BarrierSettings) -> Self {
@@ -106,7 +114,7 @@ impl GuidanceSettings {
         Self { slip: SlipSettings::with_rounds(slip_rounds), ..self }
     }
     pub fn enabled(&self) -> bool {
-        self.push.iterations > 0 || self.slip.rounds > 0 || self.barrier.enabled()
+        self.push.iterations > 0 || self.slip.rounds > 0 || self.barrier.enabled() || self.sides.enabled()
     }
 }
 
@@ -286,6 +294,119 @@ pub fn reduce_slip(p: &mut [Pose], settings: &SlipSettings) {
     }
 }
 
+/// Settings of the side energy ([`side_push`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SideSettings {
+    /// Largest displacement (m) the energy asks of one state at the first step; later steps ask
+    /// less, linearly down to `1 / steps` of it at the last guided step. 0: off.
+    pub weight: f64,
+    /// Clearance (m) the car's side keeps from the box's on the chosen side.
+    pub margin: f64,
+    /// Width (m) of the energy's smooth edge.
+    pub softness: f64,
+    /// States farther than this (m) beyond the wanted offset, on the wrong side, are left alone:
+    /// a route in another corridor is not dragged through the walls.
+    pub reach: f64,
+    /// Binomial passes that spread the pushes along the trajectory.
+    pub spread: usize,
+    /// Largest displacement (m) of one state in one step.
+    pub max_step: f64,
+}
+
+impl SideSettings {
+    pub fn off() -> Self {
+        Self { weight: 0.0, ..Self::default() }
+    }
+    pub fn enabled(&self) -> bool {
+        self.weight > 0.0 && self.weight.is_finite()
+    }
+}
+
+impl Default for SideSettings {
+    fn default() -> Self {
+        Self { weight: 0.15, margin: 0.12, softness: 0.05, reach: 0.8, spread: 16, max_step: 0.3 }
+    }
+}
+
+/// The side candidate `candidate` of a batch passes box `b` on: +1 with the box on its right
+/// (the car passes to the box's left, seen along the car's motion), -1 the other way. Bit `b % 3`
+/// of the candidate's index, so that a batch of 8 holds every choice for up to 3 boxes.
+pub fn side_of(candidate: usize, b: usize) -> f64 {
+    if (candidate >> (b % 3)) & 1 == 0 {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// One step of the side energy's gradient on `poses` of candidate `candidate`, scaled by `scale`.
+/// For every box standing at a state's time (speed 0, or before it starts, or after it stops),
+/// with `u` the car's direction of travel there and `n` its left normal, the state alongside the
+/// box (its offset along `u` from the box's centre within the box's and half the car's extent)
+/// has the lateral offset `lambda = (p - c) . n`; the candidate's side `s` ([`side_of`]) wants
+/// `s lambda >= D`, `D` the box's and the car's half extents across `u` plus `margin`. The energy
+/// `softness * softplus((D - s lambda) / softness)` pushes the state along `s n` by
+/// `weight * scale * sigmoid((D - s lambda) / softness)`; states beyond `reach` on the wrong side
+/// are left alone. The pushes are spread along the trajectory and capped at `max_step`; the
+/// first and last pose stay. This is how a batch of samples from a model that never saw the box
+/// comes to hold routes past either side of it, so that the filter can choose the side with room.
+#[allow(clippy::too_many_arguments)]
+pub fn side_push(poses: &mut [Pose], t0: f64, dt: f64, boxes: &[rstp_proto::MovingBox], vehicle: &Vehicle, settings: &SideSettings, scale: f64, candidate: usize) {
+    let n = poses.len();
+    if n < 3 || !settings.enabled() || !(scale > 0.0) || !(settings.softness > 0.0) || boxes.is_empty() {
+        return;
+    }
+    let half_length = (vehicle.wheelbase + vehicle.front_overhang + vehicle.rear_overhang) / 2.0;
+    let half_width = vehicle.width / 2.0;
+    let mut request = vec![[0.0f64; 2]; n];
+    let mut any = false;
+    for j in 1..n - 1 {
+        let (a, b) = (poses[j - 1], poses[j + 1]);
+        let (dx, dy) = (b.x - a.x, b.y - a.y);
+        let len = dx.hypot(dy);
+        // A standing state has no direction of travel: its heading gives it (reverse alike).
+        let u = if len > 1e-3 { [dx / len, dy / len] } else { [poses[j].yaw.cos(), poses[j].yaw.sin()] };
+        let nrm = [-u[1], u[0]];
+        let t = t0 + j as f64 * dt;
+        for (k, bx) in boxes.iter().enumerate() {
+            if bx.velocity_at(t) != (0.0, 0.0) {
+                continue;
+            }
+            let c = bx.pose_at(t);
+            let (rx, ry) = (poses[j].x - c.x, poses[j].y - c.y);
+            let (cb, sb) = (c.yaw.cos(), c.yaw.sin());
+            // Half extents of the box along the car's direction and across it.
+            let along_ext = (bx.length / 2.0 * (cb * u[0] + sb * u[1])).abs() + (bx.width / 2.0 * (-sb * u[0] + cb * u[1])).abs();
+            let across_ext = (bx.length / 2.0 * (cb * nrm[0] + sb * nrm[1])).abs() + (bx.width / 2.0 * (-sb * nrm[0] + cb * nrm[1])).abs();
+            let along = rx * u[0] + ry * u[1];
+            if along.abs() > along_ext + half_length + settings.margin {
+                continue;
+            }
+            let side = side_of(candidate, k);
+            let want = across_ext + half_width + settings.margin;
+            let lambda = side * (rx * nrm[0] + ry * nrm[1]);
+            if lambda < -(want + settings.reach) || lambda >= want + 6.0 * settings.softness {
+                continue;
+            }
+            let w = settings.weight * scale / (1.0 + (-(want - lambda) / settings.softness).exp());
+            request[j][0] += w * side * nrm[0];
+            request[j][1] += w * side * nrm[1];
+            any = true;
+        }
+    }
+    if !any {
+        return;
+    }
+    let mut scratch = Vec::new();
+    crate::pipeline::repair::spread_requests(&mut request, &mut scratch, settings.spread);
+    for (p, r) in poses.iter_mut().zip(&request).take(n - 1).skip(1) {
+        let len = r[0].hypot(r[1]);
+        let k = if len > settings.max_step { settings.max_step / len } else { 1.0 };
+        p.x += k * r[0];
+        p.y += k * r[1];
+    }
+}
+
 /// The guidance of one request: where the obstacles are and how the states are timed.
 #[derive(Clone, Copy)]
 pub struct ClearanceGuide<'a> {
@@ -306,10 +427,14 @@ impl ClearanceGuide<'_> {
             return;
         }
         let row = 4 * l;
-        for cand in x0.chunks_exact_mut(row) {
+        for (k, cand) in x0.chunks_exact_mut(row).enumerate() {
             let orig = row_poses(cand, l, self.norm);
             let mut poses = orig.clone();
             reduce_slip(&mut poses, &self.settings.slip);
+            if self.settings.sides.enabled() {
+                let scale = 1.0 - step as f64 / steps as f64;
+                side_push(&mut poses, self.t0, self.dt, self.obstacles.boxes, self.vehicle, &self.settings.sides, scale, k);
+            }
             if self.settings.barrier.enabled() {
                 let scale = 1.0 - step as f64 / steps as f64;
                 barrier_push(&mut poses, self.t0, self.dt, self.obstacles, self.vehicle, &self.settings.barrier, scale);
@@ -478,5 +603,57 @@ mod tests {
         let mut same = before.clone();
         off.apply(0, 8, &mut same, L);
         assert_eq!(same, before);
+    }
+
+    /// 41 states along y = 0 heading +x, 0.05 m apart, and a standing box centred on the path.
+    fn past_a_standing_box() -> (Vec<Pose>, [MovingBox; 1]) {
+        let path: Vec<Pose> = (0..41).map(|j| Pose::new(-1.0 + 0.05 * j as f64, 0.0, 0.0)).collect();
+        (path, [MovingBox { length: 0.4, width: 0.4, x: 0.0, y: 0.0, yaw: 0.3, speed: 0.0, t_start: 0.0, t_end: 0.0 }])
+    }
+
+    #[test]
+    fn the_side_energy_sends_candidates_past_either_side_of_a_standing_box() {
+        let v = Vehicle::f1tenth();
+        let (path, boxes) = past_a_standing_box();
+        let s = SideSettings { weight: 0.3, ..SideSettings::default() };
+        let (mut left, mut right) = (path.clone(), path.clone());
+        side_push(&mut left, 0.0, 0.1, &boxes, &v, &s, 1.0, 0);
+        side_push(&mut right, 0.0, 0.1, &boxes, &v, &s, 1.0, 1);
+        assert_eq!((side_of(0, 0), side_of(1, 0)), (1.0, -1.0));
+        // Candidate 0 moves to the left of its motion (+y), candidate 1 to the right, most where
+        // the box is; the start and the goal stay, and so do states far from the box.
+        assert!(left[20].y > 0.1 && right[20].y < -0.1, "{} {}", left[20].y, right[20].y);
+        assert!(left.iter().all(|p| p.y >= 0.0) && right.iter().all(|p| p.y <= 0.0));
+        assert_eq!((left[0], left[40], right[0], right[40]), (path[0], path[40], path[0], path[40]));
+        assert!(left[2].y < 0.2 * left[20].y && left[38].y < 0.2 * left[20].y);
+        // A moving box is the retiming's and the push's: no side push while it moves.
+        let moving = [MovingBox { speed: 0.5, t_end: 10.0, ..boxes[0] }];
+        let mut same = path.clone();
+        side_push(&mut same, 0.0, 0.1, &moving, &v, &s, 1.0, 0);
+        assert_eq!(same, path);
+        // A path already passing on its side, far enough, is left alone.
+        let beside: Vec<Pose> = path.iter().map(|p| Pose::new(p.x, 0.8, 0.0)).collect();
+        let mut kept = beside.clone();
+        side_push(&mut kept, 0.0, 0.1, &boxes, &v, &s, 1.0, 0);
+        assert!(kept.iter().zip(&beside).all(|(a, b)| (a.y - b.y).abs() < 1e-6));
+    }
+
+    #[test]
+    fn the_barrier_pushes_states_away_from_a_box_and_leaves_far_ones() {
+        let v = Vehicle::f1tenth();
+        let (path, boxes) = past_a_standing_box();
+        // The box 0.3 m above the path: the barrier pushes the path down, near the box only.
+        let above = [MovingBox { y: 0.45, ..boxes[0] }];
+        let world = StaticWorld::new(&StaticMap { polygons: vec![] }).unwrap();
+        let obs = Obstacles::new(&world, &above);
+        let mut p = path.clone();
+        barrier_push(&mut p, 0.0, 0.1, &obs, &v, &BarrierSettings::default(), 1.0);
+        assert!(p[20].y < -0.02, "{}", p[20].y);
+        assert!(p.iter().all(|q| q.y <= 1e-12));
+        assert_eq!((p[0], p[40]), (path[0], path[40]));
+        assert!(p[1].y.abs() < 0.2 * p[20].y.abs());
+        let mut off = path.clone();
+        barrier_push(&mut off, 0.0, 0.1, &obs, &v, &BarrierSettings::off(), 1.0);
+        assert_eq!(off, path);
     }
 }
