@@ -161,7 +161,7 @@ impl Default for BarrierSettings {
 /// and capped at `max_step`; the first and last pose stay, the headings are left to the model.
 pub fn barrier_push(poses: &mut [Pose], t0: f64, dt: f64, obstacles: &Obstacles, vehicle: &Vehicle, settings: &BarrierSettings, scale: f64) {
     let n = poses.len();
-    if n < 3 || !settings.enabled() || !(scale > 0.0) || !(settings.softness > 0.0) {
+    if n < 3 || !settings.enabled() || scale.is_nan() || scale <= 0.0 || settings.softness.is_nan() || settings.softness <= 0.0 {
         return;
     }
     let reach = settings.margin + 6.0 * settings.softness;
@@ -353,7 +353,7 @@ pub fn side_of(candidate: usize, b: usize) -> f64 {
 #[allow(clippy::too_many_arguments)]
 pub fn side_push(poses: &mut [Pose], t0: f64, dt: f64, boxes: &[rstp_proto::MovingBox], vehicle: &Vehicle, settings: &SideSettings, scale: f64, candidate: usize) {
     let n = poses.len();
-    if n < 3 || !settings.enabled() || !(scale > 0.0) || !(settings.softness > 0.0) || boxes.is_empty() {
+    if n < 3 || !settings.enabled() || scale.is_nan() || scale <= 0.0 || settings.softness.is_nan() || settings.softness <= 0.0 || boxes.is_empty() {
         return;
     }
     let half_length = (vehicle.wheelbase + vehicle.front_overhang + vehicle.rear_overhang) / 2.0;
