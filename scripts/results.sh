@@ -328,6 +328,11 @@ else
   echo "Not run."
 fi
 echo
+# The scene families' tables (scripts/family-results.sh writes them; they are runs of their own).
+if [ -f docs/results-families.md ]; then
+  cat docs/results-families.md
+  echo
+fi
 echo "## Figures"
 echo
 for f in "$FIG"/*.svg; do echo "- [$(basename "$f")](figures/$(basename "$f"))"; done

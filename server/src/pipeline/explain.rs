@@ -237,7 +237,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                     let check = match (tracking, batch.verdict.checks.get(i)) {
                         (None, _) => Check::Passed,
                         (Some(_), Some(c)) if *c != Check::NotAsked => c.clone(),
-                        (Some(m), _) => match safety_filter::tracking_check(scene, t0, poses, dt, m) {
+                        (Some(m), _) => match safety_filter::tracking_check_under_noise(scene, t0, poses, dt, m, filter.tracking_noise, filter.tracking_noisy_runs) {
                             Ok(()) => Check::Passed,
                             Err(e) => Check::Vetoed(e),
                         },

@@ -118,6 +118,17 @@ pub const RSTP_DEMO_SPEED_OVERSHOOT: f64 = 0.05;
 /// keeps at least this far from every obstacle.
 pub const RSTP_TRACKING_MARGIN: f64 = 0.02;
 
+/// [`SafetyFilterSettings::rstp`]'s localization noise of the tracking check (m and rad per
+/// control tick): the noise the evaluation drives the car under (`eval --noise 0.02`). Without
+/// it, 4 of 43 tracked plans on 54 starts of the development scene family collided under that
+/// noise (2026-12-23), mostly Hybrid A* start splices that the car tracked 0.1-0.3 m off their
+/// line; with noisy runs that had to keep the margin too, 1 of 36 (docs/results-families.md has
+/// the collision-free rule's figures).
+pub const RSTP_TRACKING_NOISE: f64 = 0.02;
+
+/// [`SafetyFilterSettings::rstp`]'s noisy runs of the tracking check, after the clean one.
+pub const RSTP_TRACKING_NOISY_RUNS: usize = 2;
+
 /// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
 /// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
 /// `rstp_proto::geometry` skip far obstacles.
@@ -171,6 +182,15 @@ pub struct SafetyFilterSettings {
     /// car. `None` (the paper's filter): not checked. [`Self::rstp`]: [`RSTP_TRACKING_MARGIN`].
     #[serde(default)]
     pub tracking_margin: Option<f64>,
+    /// Localization noise (m for x and y, rad for the heading; standard deviation per control
+    /// tick) under which the tracking check drives the candidate again, `tracking_noisy_runs`
+    /// times with fixed seeds, after the clean run: no noisy run may collide (the margin and the
+    /// goal test are the clean run's). 0 or no runs: the clean run alone.
+    /// [`Self::rstp`]: [`RSTP_TRACKING_NOISE`], [`RSTP_TRACKING_NOISY_RUNS`].
+    #[serde(default)]
+    pub tracking_noise: f64,
+    #[serde(default)]
+    pub tracking_noisy_runs: usize,
 }
 
 impl SafetyFilterSettings {
@@ -191,6 +211,8 @@ impl SafetyFilterSettings {
             rest_speed: demo.rest_speed,
             rest_yaw_rate: vehicle.max_yaw_rate(demo.rest_speed),
             tracking_margin: None,
+            tracking_noise: 0.0,
+            tracking_noisy_runs: 0,
         }
     }
 
@@ -212,6 +234,8 @@ impl SafetyFilterSettings {
             yaw_check_all: true,
             r_max: vehicle.max_yaw_rate(demo.v_ref_start * (1.0 + RSTP_DEMO_SPEED_OVERSHOOT)),
             tracking_margin: Some(RSTP_TRACKING_MARGIN),
+            tracking_noise: RSTP_TRACKING_NOISE,
+            tracking_noisy_runs: RSTP_TRACKING_NOISY_RUNS,
             ..Self::paper(vehicle)
         }
     }
@@ -244,6 +268,12 @@ impl SafetyFilterSettings {
             if !(m.is_finite() && m >= 0.0) {
                 return Err(format!("tracking_margin must be a finite number >= 0 (m) or absent, got {m}"));
             }
+        }
+        if !(self.tracking_noise.is_finite() && self.tracking_noise >= 0.0) {
+            return Err(format!("tracking_noise must be a finite number >= 0, got {}", self.tracking_noise));
+        }
+        if self.tracking_noisy_runs > 16 {
+            return Err(format!("tracking_noisy_runs must be at most 16, got {}", self.tracking_noisy_runs));
         }
         if let Some(v) = self.speed_limit {
             if !(v.is_finite() && v > 0.0) {
@@ -831,6 +861,14 @@ pub fn run_filter_with<S: BatchSource>(
 /// (below the start's own clearance, for a car that stands closer than `margin` to an obstacle),
 /// a run that ends off the goal, or a trajectory the car cannot start.
 pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64) -> Result<(), String> {
+    tracking_check_under_noise(scene, t0, poses, dt, margin, 0.0, 0)
+}
+
+/// [`tracking_check`], then `runs` more runs with localization noise `noise` (seeds 1 ..= runs):
+/// each must be free of collisions (`SafetyFilterSettings::tracking_noise`). The clean run keeps the
+/// margin; asking the noisy runs for it too refused 7 more of 54 starts of the development family
+/// for 3 fewer collisions (2026-12-23).
+pub fn tracking_check_under_noise(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64, noise: f64, runs: usize) -> Result<(), String> {
     use rstp_onboard::track::{run_tracking, TrackOptions};
     let traj = to_trajectory(poses, dt).map_err(|e| format!("not a trajectory: {e}"))?;
     let mut shifted = scene.clone();
@@ -872,6 +910,16 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
             "tracked by the car's pure pursuit it ends {:.2} m and {:.0} deg from the goal (tolerances {} m, {} deg)",
             r.goal_distance_m, r.goal_yaw_error_deg, opts.goal_tolerance_m, opts.goal_yaw_tolerance_deg
         ));
+    }
+    if noise > 0.0 {
+        for seed in 1..=runs as u64 {
+            let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
+            let noisy = TrackOptions { sim, ..opts.clone() };
+            let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
+            if let Some(c) = r.collision {
+                return Err(format!("the car's pure pursuit under {noise} localization noise (run {seed}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+            }
+        }
     }
     Ok(())
 }
@@ -1599,6 +1647,32 @@ mod tests {
         assert!(e.contains("collides") || e.contains("comes"), "{e}");
         // Not a trajectory: refused with the reason.
         assert!(tracking_check(&scene, 0.0, &poses[..1], 0.1, 0.0).unwrap_err().contains("not a trajectory"));
+    }
+
+    #[test]
+    fn under_localization_noise_the_check_drives_the_plan_again_and_names_the_noisy_run() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut scene = rstp_proto::Scene::load(&root.join("scenes/cs1.toml")).unwrap();
+        // Along the bottom corridor at 0.5 m/s into the path of a box that comes down from the
+        // north and stands on it from t = 1.6 s: the clean run is refused, and so is every run.
+        let start = scene.start.unwrap();
+        let poses: Vec<Pose> = (0..31).map(|j| Pose::new(start.x + 0.05 * j as f64, start.y, 0.0)).collect();
+        scene.goal = poses[poses.len() - 1];
+        let b = MovingBox { length: 0.3, width: 0.3, x: start.x + 1.2, y: start.y + 1.0, yaw: -FRAC_PI_2, speed: 1.0, t_start: 0.6, t_end: 1.6 };
+        scene.obstacles = vec![];
+        let clear = tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2);
+        assert_eq!(clear, Ok(()), "the straight run keeps clear of the map under the planner's noise");
+        assert_eq!(clear, tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2), "seeded: the same verdict");
+        scene.obstacles = vec![b];
+        let e = tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2).unwrap_err();
+        assert!(e.contains("collides") || e.contains("comes"), "{e}");
+        // Noise 0 or no runs: the clean check alone.
+        assert_eq!(tracking_check_under_noise(&scene, 0.0, &poses, 0.1, 0.0, 0.0, 2), tracking_check(&scene, 0.0, &poses, 0.1, 0.0));
+        let s = SafetyFilterSettings::rstp(&scene.vehicle);
+        assert_eq!((s.tracking_noise, s.tracking_noisy_runs), (RSTP_TRACKING_NOISE, RSTP_TRACKING_NOISY_RUNS));
+        assert!(SafetyFilterSettings { tracking_noise: f64::NAN, ..s.clone() }.validate().is_err());
+        assert!(SafetyFilterSettings { tracking_noise: -0.1, ..s.clone() }.validate().is_err());
+        assert!(SafetyFilterSettings { tracking_noisy_runs: 17, ..s }.validate().is_err());
     }
 
     #[test]

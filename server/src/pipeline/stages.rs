@@ -236,6 +236,9 @@ impl Expand for Splice<'_> {
 /// ([`super::safety_filter::tracking_check`]).
 pub struct Tracking {
     pub margin: f64,
+    /// Localization noise of the extra runs and their number (`SafetyFilterSettings::tracking_noise`).
+    pub noise: f64,
+    pub noisy_runs: usize,
 }
 
 impl Verify for Tracking {
@@ -243,7 +246,7 @@ impl Verify for Tracking {
         Stage::Tracking
     }
     fn verify(&self, cx: &Context<'_>, poses: &[Pose]) -> Result<(), String> {
-        super::safety_filter::tracking_check(cx.scene, cx.t0, poses, cx.dt, self.margin)
+        super::safety_filter::tracking_check_under_noise(cx.scene, cx.t0, poses, cx.dt, self.margin, self.noise, self.noisy_runs)
     }
 }
 
@@ -282,7 +285,9 @@ impl<'a> Stages<'a> {
                 let timing = super::retime::RetimeSettings { enabled: true, ..settings.retime };
                 expand.push(Box::new(Splice { splicer, timing }));
             }
-            verify = filter.tracking_margin.map(|margin| Box::new(Tracking { margin }) as Box<dyn Verify + 'a>);
+            verify = filter
+                .tracking_margin
+                .map(|margin| Box::new(Tracking { margin, noise: filter.tracking_noise, noisy_runs: filter.tracking_noisy_runs }) as Box<dyn Verify + 'a>);
         }
         Self { refine, expand, verify }
     }
