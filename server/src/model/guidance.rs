@@ -141,13 +141,32 @@ impl BarrierSettings {
         Self { weight: 0.0, ..Self::default() }
     }
     pub fn enabled(&self) -> bool {
-        self.weight > 0.0 && self.weight.is_finite()
+        weighted(self.weight)
     }
+}
+
+/// An energy's weight switches it on when it is a positive number.
+fn weighted(weight: f64) -> bool {
+    weight > 0.0 && weight.is_finite()
 }
 
 impl Default for BarrierSettings {
     fn default() -> Self {
         Self { weight: 0.15, margin: 0.25, softness: 0.05, map_share: 1.0, spread: 16, max_step: 0.3 }
+    }
+}
+
+/// Moves the inner `poses` by `request`, spread along the trajectory by `spread` passes of the
+/// repair's kernel and capped at `max_step` per state (the energies' common last step).
+fn apply_requests(poses: &mut [Pose], mut request: Vec<[f64; 2]>, spread: usize, max_step: f64) {
+    let n = poses.len();
+    let mut scratch = Vec::new();
+    crate::pipeline::repair::spread_requests(&mut request, &mut scratch, spread);
+    for (p, r) in poses.iter_mut().zip(&request).take(n.saturating_sub(1)).skip(1) {
+        let len = r[0].hypot(r[1]);
+        let k = if len > max_step { max_step / len } else { 1.0 };
+        p.x += k * r[0];
+        p.y += k * r[1];
     }
 }
 
@@ -184,16 +203,8 @@ pub fn barrier_push(poses: &mut [Pose], t0: f64, dt: f64, obstacles: &Obstacles,
             any = true;
         }
     }
-    if !any {
-        return;
-    }
-    let mut scratch = Vec::new();
-    crate::pipeline::repair::spread_requests(&mut request, &mut scratch, settings.spread);
-    for (p, r) in poses.iter_mut().zip(&request).take(n - 1).skip(1) {
-        let len = r[0].hypot(r[1]);
-        let k = if len > settings.max_step { settings.max_step / len } else { 1.0 };
-        p.x += k * r[0];
-        p.y += k * r[1];
+    if any {
+        apply_requests(poses, request, settings.spread, settings.max_step);
     }
 }
 
@@ -318,7 +329,7 @@ impl SideSettings {
         Self { weight: 0.0, ..Self::default() }
     }
     pub fn enabled(&self) -> bool {
-        self.weight > 0.0 && self.weight.is_finite()
+        weighted(self.weight)
     }
 }
 
@@ -394,16 +405,8 @@ pub fn side_push(poses: &mut [Pose], t0: f64, dt: f64, boxes: &[rstp_proto::Movi
             any = true;
         }
     }
-    if !any {
-        return;
-    }
-    let mut scratch = Vec::new();
-    crate::pipeline::repair::spread_requests(&mut request, &mut scratch, settings.spread);
-    for (p, r) in poses.iter_mut().zip(&request).take(n - 1).skip(1) {
-        let len = r[0].hypot(r[1]);
-        let k = if len > settings.max_step { settings.max_step / len } else { 1.0 };
-        p.x += k * r[0];
-        p.y += k * r[1];
+    if any {
+        apply_requests(poses, request, settings.spread, settings.max_step);
     }
 }
 
