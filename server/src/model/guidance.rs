@@ -54,6 +54,18 @@
 //! safety_filter -- guidance`), about 20 ms per batch over its 7 steps. The second seed, wider
 //! settings and the variants dropped: `docs/results-history.md` ("From the module docs").
 
+//!
+//! **Barrier and side energies** (2026-12-23; off by default: `--barrier on`, `--sides on`). Two
+//! energies outside the models composed into the steps like the push, strongest at the first step
+//! and down to `1 / steps` at the last guided one. [`barrier_push`] is the gradient of a smooth barrier
+//! (softplus of the margin minus the distance) of every box where it is at the state's time and of the
+//! map. [`side_push`] sends candidate `k` of a batch past standing box `b` on the side given by bit `b`
+//! of `k` ([`side_of`]), so that a batch from a model that never saw the box holds routes past both
+//! sides of it. Measured on the development scene family (54 fair starts, fallbacks off; the lever
+//! table is in `docs/results-history.md`, "Scene families"), each changes at most 3 of the 54 starts,
+//! and so does the push. The model's next step pulls a pushed sample back to its static route, and
+//! no push moves a sample into another corridor.
+
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Vehicle};
 

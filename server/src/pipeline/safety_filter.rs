@@ -914,7 +914,7 @@ pub fn tracking_check_under_noise(scene: &Scene, t0: f64, poses: &[Pose], dt: f6
     if noise > 0.0 {
         for seed in 1..=runs as u64 {
             let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
-            let noisy = TrackOptions { sim, ..opts.clone() };
+            let noisy = TrackOptions { sim, ..opts };
             let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
             if let Some(c) = r.collision {
                 return Err(format!("the car's pure pursuit under {noise} localization noise (run {seed}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
