@@ -464,17 +464,15 @@ fn resting_walls(base: &Scene, boxes: &[MovingBox]) -> Scene {
     scene
 }
 
-/// Why a start of a scene with `boxes` is hopeless (module docs), or None.
-pub fn hopeless(obstacles: &Obstacles<'_>, scene: &Scene, rest: Option<&HybridAStar>, start: &Pose) -> Option<String> {
+/// Why a start of a scene with `boxes` is hopeless (module docs), or None; `rest` searches the base map
+/// with the boxes at rest as walls.
+pub fn hopeless(obstacles: &Obstacles<'_>, scene: &Scene, rest: &HybridAStar, start: &Pose) -> Option<String> {
     if let Some(t) = crate::pipeline::escape::standing_threat(obstacles, &scene.vehicle, start, 0.0, 0.0) {
         if t <= HOPELESS_REACH_S {
             return Some(format!("a box reaches the car standing at the start after {t:.1} s"));
         }
     }
-    match rest {
-        Some(planner) if planner.plan(start).is_err() => Some("the boxes at rest cut every route to the goal".into()),
-        _ => None,
-    }
+    rest.plan(start).is_err().then(|| "the boxes at rest cut every route to the goal".into())
 }
 
 /// The start set of a layout: pool starts clear of the boxes whose routes meet one, in a seeded
@@ -499,7 +497,7 @@ fn choose_starts(rng: &mut ChaCha8Rng, base: &Scene, world: &StaticWorld, routes
     let rest = HybridAStar::new(&resting_walls(base, boxes), static_search()).ok()?;
     let mut out = Drawn { boxes: boxes.to_vec(), kinds: vec![], starts: vec![], conflicts: vec![], hopeless: vec![], draws: 0 };
     for (r, hits) in order {
-        let why = hopeless(&obstacles, &scene, Some(&rest), &r.start);
+        let why = hopeless(&obstacles, &scene, &rest, &r.start);
         out.starts.push(r.start);
         out.conflicts.push(hits.iter().map(|i| format!("box {i}")).collect());
         out.hopeless.push(why);

@@ -192,7 +192,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
     let vehicle = &scene.vehicle;
     // The costs as the filter computes them (enabled for the report, as for RSTP-NSF's chosen one).
     let costing = safety_filter::SafetyFilterSettings { enabled: true, ..filter.clone() };
-    let tracking = if filter.enabled { filter.tracking_margin } else { None };
+    let tracking = if filter.enabled { filter.tracking() } else { None };
     let mut out = Vec::new();
     for (b, batch) in result.trace.iter().enumerate() {
         // The batches drawn from an escape's refuge start where the escape ends, those after a
@@ -237,7 +237,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                     let check = match (tracking, batch.verdict.checks.get(i)) {
                         (None, _) => Check::Passed,
                         (Some(_), Some(c)) if *c != Check::NotAsked => c.clone(),
-                        (Some(m), _) => match safety_filter::tracking_check_under_noise(scene, t0, poses, dt, m, filter.tracking_noise, filter.tracking_noisy_runs) {
+                        (Some(c), _) => match c.run(scene, t0, poses, dt) {
                             Ok(()) => Check::Passed,
                             Err(e) => Check::Vetoed(e),
                         },
@@ -276,7 +276,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
         counts: Vec::new(),
         yaw_bound: filter.r_max * filter.dt,
         v_inf: filter.v_inf,
-        tracking_margin: tracking,
+        tracking_margin: tracking.map(|c| c.margin),
     };
     e.counts = Class::ALL.iter().map(|&k| (k, e.count(k))).collect();
     Ok(e)

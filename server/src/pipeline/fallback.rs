@@ -107,15 +107,13 @@ impl Replan<'_> {
         let Some(route) = then.trajectory.as_ref().filter(|_| then.status == PlanStatus::Ok) else { return Ok(None) };
         let mut poses = prefix.to_vec();
         poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
-        if let Err(why) = safety_filter::tracking_check_under_noise(
-            self.scene,
-            self.settings.t0,
-            &poses,
-            dt,
-            self.filter.tracking_margin.unwrap_or(0.0),
-            self.filter.tracking_noise,
-            self.filter.tracking_noisy_runs,
-        ) {
+        // Without a tracking margin the way there is still driven, at margin 0.
+        let check = self.filter.tracking().unwrap_or(safety_filter::TrackingCheck {
+            margin: 0.0,
+            noise: self.filter.tracking_noise,
+            noisy_runs: self.filter.tracking_noisy_runs,
+        });
+        if let Err(why) = check.run(self.scene, self.settings.t0, &poses, dt) {
             tracing::debug!(from = ?from, t0 = then_settings.t0, why, "the way there and the plan from there fail the tracking check");
             return Ok(None);
         }

@@ -861,67 +861,91 @@ pub fn run_filter_with<S: BatchSource>(
 /// (below the start's own clearance, for a car that stands closer than `margin` to an obstacle),
 /// a run that ends off the goal, or a trajectory the car cannot start.
 pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64) -> Result<(), String> {
-    tracking_check_under_noise(scene, t0, poses, dt, margin, 0.0, 0)
+    TrackingCheck::clean(margin).run(scene, t0, poses, dt)
 }
 
-/// [`tracking_check`], then `runs` more runs with localization noise `noise` (seeds 1 ..= runs):
-/// each must be free of collisions (`SafetyFilterSettings::tracking_noise`). The clean run keeps the
-/// margin; asking the noisy runs for it too refused 7 more of 54 starts of the development family
-/// for 3 fewer collisions (2026-12-23).
-pub fn tracking_check_under_noise(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f64, noise: f64, runs: usize) -> Result<(), String> {
-    use rstp_onboard::track::{run_tracking, TrackOptions};
-    let traj = to_trajectory(poses, dt).map_err(|e| format!("not a trajectory: {e}"))?;
-    let mut shifted = scene.clone();
-    for b in &mut shifted.obstacles {
-        b.t_start -= t0;
-        b.t_end -= t0;
+/// What the tracking check asks of a candidate ([`SafetyFilterSettings::tracking`]): the clean run
+/// keeps `margin` and ends on the goal ([`tracking_check`]), then `noisy_runs` more runs with
+/// localization noise `noise` (seeds 1 ..= runs) must each be free of collisions. Asking the noisy
+/// runs for the margin too refused 7 more of 54 starts of the development family for 3 fewer
+/// collisions (2026-12-23).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingCheck {
+    pub margin: f64,
+    pub noise: f64,
+    pub noisy_runs: usize,
+}
+
+impl SafetyFilterSettings {
+    /// The tracking check these settings ask for; `None` without a tracking margin.
+    pub fn tracking(&self) -> Option<TrackingCheck> {
+        self.tracking_margin.map(|margin| TrackingCheck { margin, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs })
     }
-    // Only the run matters here, not the goal test; 3 s past the plan's end let the car settle.
-    // Clearances above the margin do not change the verdict, so the simulated car measures them
-    // only up to just above it (a small cap culls almost every map polygon per tick), and the
-    // cross-track error is not measured.
-    let defaults = TrackOptions::default();
-    let opts = TrackOptions {
-        timeout_margin_s: 3.0,
-        measure_tracking_error: false,
-        sim: rstp_onboard::sim::SimConfig { clearance_cap: margin + 0.05, ..defaults.sim },
-        ..defaults
-    };
-    let r = run_tracking(&shifted, &traj, &opts).map_err(|e| format!("the car cannot track it: {e}"))?;
-    if let Some(c) = r.collision {
-        return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+}
+
+impl TrackingCheck {
+    /// The clean run alone, at `margin`.
+    pub fn clean(margin: f64) -> Self {
+        Self { margin, noise: 0.0, noisy_runs: 0 }
     }
-    // A car that stands closer than the margin already cannot keep it: it may not come closer
-    // than it stands (the start is part of the run, so the run's minimum never exceeds it).
-    let required = margin.min(r.start_clearance_m);
-    if r.min_clearance_m < required {
-        let why = if required < margin {
-            format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
-        } else {
-            format!("margin {margin} m")
+
+    /// Drives the candidate `poses` (pose `j` at scene time `t0 + j dt`); `Err` says why it is vetoed.
+    pub fn run(&self, scene: &Scene, t0: f64, poses: &[Pose], dt: f64) -> Result<(), String> {
+        use rstp_onboard::track::{run_tracking, TrackOptions};
+        let (margin, noise, runs) = (self.margin, self.noise, self.noisy_runs);
+        let traj = to_trajectory(poses, dt).map_err(|e| format!("not a trajectory: {e}"))?;
+        let mut shifted = scene.clone();
+        for b in &mut shifted.obstacles {
+            b.t_start -= t0;
+            b.t_end -= t0;
+        }
+        // Only the run matters here, not the goal test; 3 s past the plan's end let the car settle.
+        // Clearances above the margin do not change the verdict, so the simulated car measures them
+        // only up to just above it (a small cap culls almost every map polygon per tick), and the
+        // cross-track error is not measured.
+        let defaults = TrackOptions::default();
+        let opts = TrackOptions {
+            timeout_margin_s: 3.0,
+            measure_tracking_error: false,
+            sim: rstp_onboard::sim::SimConfig { clearance_cap: margin + 0.05, ..defaults.sim },
+            ..defaults
         };
-        return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle ({why})", r.min_clearance_m));
-    }
-    // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
-    // goal's heading, would leave the car short of it and the next request from about the same
-    // pose (a sample that turns on the spot next to the goal is driven as standing still).
-    if !r.reached_goal {
-        return Err(format!(
-            "tracked by the car's pure pursuit it ends {:.2} m and {:.0} deg from the goal (tolerances {} m, {} deg)",
-            r.goal_distance_m, r.goal_yaw_error_deg, opts.goal_tolerance_m, opts.goal_yaw_tolerance_deg
-        ));
-    }
-    if noise > 0.0 {
-        for seed in 1..=runs as u64 {
-            let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
-            let noisy = TrackOptions { sim, ..opts };
-            let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
-            if let Some(c) = r.collision {
-                return Err(format!("the car's pure pursuit under {noise} localization noise (run {seed}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+        let r = run_tracking(&shifted, &traj, &opts).map_err(|e| format!("the car cannot track it: {e}"))?;
+        if let Some(c) = r.collision {
+            return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+        }
+        // A car that stands closer than the margin already cannot keep it: it may not come closer
+        // than it stands (the start is part of the run, so the run's minimum never exceeds it).
+        let required = margin.min(r.start_clearance_m);
+        if r.min_clearance_m < required {
+            let why = if required < margin {
+                format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
+            } else {
+                format!("margin {margin} m")
+            };
+            return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle ({why})", r.min_clearance_m));
+        }
+        // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
+        // goal's heading, would leave the car short of it and the next request from about the same
+        // pose (a sample that turns on the spot next to the goal is driven as standing still).
+        if !r.reached_goal {
+            return Err(format!(
+                "tracked by the car's pure pursuit it ends {:.2} m and {:.0} deg from the goal (tolerances {} m, {} deg)",
+                r.goal_distance_m, r.goal_yaw_error_deg, opts.goal_tolerance_m, opts.goal_yaw_tolerance_deg
+            ));
+        }
+        if noise > 0.0 {
+            for seed in 1..=runs as u64 {
+                let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
+                let noisy = TrackOptions { sim, ..opts };
+                let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
+                if let Some(c) = r.collision {
+                    return Err(format!("the car's pure pursuit under {noise} localization noise (run {seed}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+                }
             }
         }
+        Ok(())
     }
-    Ok(())
 }
 
 /// The chosen pose sequence as a timed trajectory (times `j dt` from the plan's start): headings
@@ -1660,16 +1684,17 @@ mod tests {
         scene.goal = poses[poses.len() - 1];
         let b = MovingBox { length: 0.3, width: 0.3, x: start.x + 1.2, y: start.y + 1.0, yaw: -FRAC_PI_2, speed: 1.0, t_start: 0.6, t_end: 1.6 };
         scene.obstacles = vec![];
-        let clear = tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2);
+        let noisy = TrackingCheck { margin: RSTP_TRACKING_MARGIN, noise: RSTP_TRACKING_NOISE, noisy_runs: 2 };
+        let clear = noisy.run(&scene, 0.0, &poses, 0.1);
         assert_eq!(clear, Ok(()), "the straight run keeps clear of the map under the planner's noise");
-        assert_eq!(clear, tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2), "seeded: the same verdict");
+        assert_eq!(clear, noisy.run(&scene, 0.0, &poses, 0.1), "seeded: the same verdict");
         scene.obstacles = vec![b];
-        let e = tracking_check_under_noise(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN, RSTP_TRACKING_NOISE, 2).unwrap_err();
+        let e = noisy.run(&scene, 0.0, &poses, 0.1).unwrap_err();
         assert!(e.contains("collides") || e.contains("comes"), "{e}");
         // Noise 0 or no runs: the clean check alone.
-        assert_eq!(tracking_check_under_noise(&scene, 0.0, &poses, 0.1, 0.0, 0.0, 2), tracking_check(&scene, 0.0, &poses, 0.1, 0.0));
+        assert_eq!(TrackingCheck { noise: 0.0, ..noisy }.run(&scene, 0.0, &poses, 0.1), tracking_check(&scene, 0.0, &poses, 0.1, RSTP_TRACKING_MARGIN));
         let s = SafetyFilterSettings::rstp(&scene.vehicle);
-        assert_eq!((s.tracking_noise, s.tracking_noisy_runs), (RSTP_TRACKING_NOISE, RSTP_TRACKING_NOISY_RUNS));
+        assert_eq!(s.tracking(), Some(TrackingCheck { noisy_runs: RSTP_TRACKING_NOISY_RUNS, ..noisy }));
         assert!(SafetyFilterSettings { tracking_noise: f64::NAN, ..s.clone() }.validate().is_err());
         assert!(SafetyFilterSettings { tracking_noise: -0.1, ..s.clone() }.validate().is_err());
         assert!(SafetyFilterSettings { tracking_noisy_runs: 17, ..s }.validate().is_err());

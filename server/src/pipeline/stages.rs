@@ -232,21 +232,16 @@ impl Expand for Splice<'_> {
     }
 }
 
-/// The tracking check: the car's pure pursuit drives the candidate in the simulated car
-/// ([`super::safety_filter::tracking_check`]).
-pub struct Tracking {
-    pub margin: f64,
-    /// Localization noise of the extra runs and their number (`SafetyFilterSettings::tracking_noise`).
-    pub noise: f64,
-    pub noisy_runs: usize,
-}
+/// The tracking check: the car's pure pursuit drives the candidate in the simulated car, clean and
+/// under localization noise ([`super::safety_filter::TrackingCheck`]).
+pub struct Tracking(pub super::safety_filter::TrackingCheck);
 
 impl Verify for Tracking {
     fn stage(&self) -> Stage {
         Stage::Tracking
     }
     fn verify(&self, cx: &Context<'_>, poses: &[Pose]) -> Result<(), String> {
-        super::safety_filter::tracking_check_under_noise(cx.scene, cx.t0, poses, cx.dt, self.margin, self.noise, self.noisy_runs)
+        self.0.run(cx.scene, cx.t0, poses, cx.dt)
     }
 }
 
@@ -285,9 +280,7 @@ impl<'a> Stages<'a> {
                 let timing = super::retime::RetimeSettings { enabled: true, ..settings.retime };
                 expand.push(Box::new(Splice { splicer, timing }));
             }
-            verify = filter
-                .tracking_margin
-                .map(|margin| Box::new(Tracking { margin, noise: filter.tracking_noise, noisy_runs: filter.tracking_noisy_runs }) as Box<dyn Verify + 'a>);
+            verify = filter.tracking().map(|check| Box::new(Tracking(check)) as Box<dyn Verify + 'a>);
         }
         Self { refine, expand, verify }
     }
