@@ -9,14 +9,18 @@
 //!   `rstp-server plan` writes) and the conversion from the model's `[x, y, cos, sin]` form;
 //! * [`scene`] — scene files (map, goal, bounds, vehicle, moving boxes) and the map loaders
 //!   ([`map`]: TPCAP CSV polygons and ROS map_server occupancy grids);
+//! * [`limits`] — the ranges every number from a file or a command line is checked against;
 //! * [`geometry`] — collision tests and clearance of the footprint against static polygons and
 //!   moving boxes (on `parry2d`);
 //! * [`picture`] — SVG pictures of scenes, trajectories and executed runs;
-//! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1).
+//! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1);
+//! * [`auth`] — the plans' MAC with a key shared by the service and the car.
 
+pub mod auth;
 pub mod geometry;
 pub mod logging;
 pub mod kinematics;
+pub mod limits;
 pub mod map;
 pub mod picture;
 pub mod pose;
