@@ -45,6 +45,7 @@ impl Pose {
         if !pose.is_finite() {
             return Err(format!("pose {s:?} is not finite"));
         }
+        crate::limits::check_pose("pose", &pose).map_err(|e| format!("{s:?}: {e}"))?;
         Ok(pose)
     }
 }
@@ -77,5 +78,8 @@ mod tests {
         assert!(Pose::parse_csv("1,2").is_err());
         assert!(Pose::parse_csv("1,2,nan").is_err());
         assert!(Pose::parse_csv("1,x,0").is_err());
+        // In range (a start yaw of 1e308 was accepted).
+        assert_eq!(Pose::parse_csv("0.86,0.03,1e308").unwrap_err(), "\"0.86,0.03,1e308\": pose.yaw = 1e308 is out of range: allowed -100 ..= 100 rad");
+        assert!(Pose::parse_csv("2e4,0,0").unwrap_err().contains("pose.x = 20000"));
     }
 }

@@ -32,6 +32,7 @@
 //! ```
 
 use crate::geometry::{Obstacles, StaticWorld};
+use crate::limits::{self, MAX_OBSTACLE_SIZE, MAX_SPEED, MIN_OBSTACLE_SIZE};
 use crate::map::{ros, tpcap, MapError, StaticMap};
 use crate::pose::Pose;
 use crate::vehicle::Vehicle;
@@ -88,10 +89,16 @@ impl MovingBox {
         (self.length / 2.0).hypot(self.width / 2.0)
     }
 
-    fn validate(&self, i: usize) -> Result<(), String> {
-        let all = [self.length, self.width, self.x, self.y, self.yaw, self.speed, self.t_start, self.t_end];
-        if !all.iter().all(|v| v.is_finite()) {
-            return Err(format!("obstacle {i}: every field must be a finite number"));
+    /// Every field finite and within [`crate::limits`]: size [`MIN_OBSTACLE_SIZE`] ..=
+    /// [`MAX_OBSTACLE_SIZE`], centre and heading as a pose's, speed 0 ..= [`MAX_SPEED`], times
+    /// within [`MAX_SCENE_TIME_S`] and `t_end >= t_start`.
+    pub fn validate(&self, i: usize) -> Result<(), String> {
+        let f = |n: &str| format!("obstacle {i}: {n}");
+        let e = |e: limits::RangeError| e.to_string();
+        for (n, v) in [("length", self.length), ("width", self.width), ("speed", self.speed)] {
+            if !v.is_finite() {
+                return Err(format!("obstacle {i}: every field must be a finite number ({n} = {v})"));
+            }
         }
         if self.length <= 0.0 || self.width <= 0.0 {
             return Err(format!("obstacle {i}: length and width must be positive"));
@@ -99,6 +106,12 @@ impl MovingBox {
         if self.speed < 0.0 {
             return Err(format!("obstacle {i}: speed must be >= 0 (point the heading the other way instead)"));
         }
+        limits::check(&f("length"), self.length, MIN_OBSTACLE_SIZE, MAX_OBSTACLE_SIZE, "m").map_err(e)?;
+        limits::check(&f("width"), self.width, MIN_OBSTACLE_SIZE, MAX_OBSTACLE_SIZE, "m").map_err(e)?;
+        limits::check_pose(&format!("obstacle {i}"), &Pose::new(self.x, self.y, self.yaw)).map_err(e)?;
+        limits::check(&f("speed"), self.speed, 0.0, MAX_SPEED, "m/s").map_err(e)?;
+        limits::check_scene_time(&f("t_start"), self.t_start).map_err(e)?;
+        limits::check_scene_time(&f("t_end"), self.t_end).map_err(e)?;
         if self.t_end < self.t_start {
             return Err(format!("obstacle {i}: t_end {} is before t_start {}", self.t_end, self.t_start));
         }
@@ -173,6 +186,8 @@ pub enum SceneError {
     Parse { path: String, msg: String },
     #[error("scene {path}: map file {map} does not exist (paths are relative to the scene file)")]
     MissingMap { path: String, map: String },
+    #[error("scene {path}: map file {map} is a directory, not a file (name the map's .csv or map_server .yaml)")]
+    MapIsDirectory { path: String, map: String },
     #[error("scene {path}: {source}")]
     Map { path: String, source: MapError },
     #[error("scene {path}: unknown vehicle {name:?} (known: {known})")]
@@ -224,6 +239,9 @@ impl Scene {
         vehicle.validate().map_err(|msg| SceneError::Invalid { path: p.clone(), msg })?;
         let base = path.parent().unwrap_or(Path::new("."));
         let map_path = base.join(&file.map.file);
+        if map_path.is_dir() {
+            return Err(SceneError::MapIsDirectory { path: p, map: map_path.display().to_string() });
+        }
         if !map_path.is_file() {
             return Err(SceneError::MissingMap { path: p, map: map_path.display().to_string() });
         }
@@ -270,11 +288,26 @@ impl Scene {
         if ![b.x_min, b.x_max, b.y_min, b.y_max].iter().all(|v| v.is_finite()) {
             return Err("bounds must be finite".into());
         }
+        for (n, v) in [("x_min", b.x_min), ("x_max", b.x_max), ("y_min", b.y_min), ("y_max", b.y_max)] {
+            limits::check_coord(&format!("bounds.{n}"), v).map_err(|e| e.to_string())?;
+        }
         if b.x_min >= b.x_max || b.y_min >= b.y_max {
             return Err(format!(
                 "bounds are empty: x [{}, {}], y [{}, {}] (need x_min < x_max and y_min < y_max)",
                 b.x_min, b.x_max, b.y_min, b.y_max
             ));
+        }
+        self.vehicle.validate()?;
+        for (what, pose) in [("goal", Some(self.goal)), ("start", self.start)] {
+            if let Some(pose) = pose.filter(|p| p.is_finite()) {
+                limits::check_pose(what, &pose).map_err(|e| e.to_string())?;
+            }
+        }
+        if self.obstacles.len() > crate::wire::MAX_OBSTACLES {
+            return Err(format!("{} moving obstacles, at most {} are accepted", self.obstacles.len(), crate::wire::MAX_OBSTACLES));
+        }
+        for (i, o) in self.obstacles.iter().enumerate() {
+            o.validate(i)?;
         }
         self.map.validate().map_err(|e| e.to_string())?;
         let world = StaticWorld::new(&self.map).map_err(|e| e.to_string())?;
@@ -293,14 +326,37 @@ impl Scene {
                 ));
             }
         }
-        for (i, o) in self.obstacles.iter().enumerate() {
-            o.validate(i)?;
-        }
         if let Some(start) = self.start {
             let obs = Obstacles::new(&world, &self.obstacles);
             if obs.box_clearance(&self.vehicle, &start, 0.0, 1e-6) <= 0.0 {
                 return Err("start pose overlaps a moving obstacle at t = 0".into());
             }
+        }
+        Ok(())
+    }
+
+    /// Whether the car can be at `pose` at scene time `t`: the pose in range
+    /// ([`limits::check_pose`]), inside the bounds, its footprint clear of the map and of the
+    /// moving boxes where they are at `t`. `what` names the pose in the error (`--start`).
+    pub fn check_pose_free(&self, what: &str, pose: &Pose, t: f64) -> Result<(), String> {
+        limits::check_pose(what, pose).map_err(|e| e.to_string())?;
+        limits::check_scene_time("t", t).map_err(|e| e.to_string())?;
+        let b = &self.bounds;
+        if !b.contains(pose.x, pose.y) {
+            return Err(format!(
+                "{what} ({:.3}, {:.3}) lies outside the bounds of scene {} (x [{:.3}, {:.3}], y [{:.3}, {:.3}])",
+                pose.x, pose.y, self.name, b.x_min, b.x_max, b.y_min, b.y_max
+            ));
+        }
+        let world = self.static_world().map_err(|e| e.to_string())?;
+        if world.collides(&self.vehicle, pose) {
+            return Err(format!(
+                "{what} ({:.3}, {:.3}, {:.3}) is inside an obstacle: the vehicle footprint there overlaps the map",
+                pose.x, pose.y, pose.yaw
+            ));
+        }
+        if Obstacles::new(&world, &self.obstacles).box_clearance(&self.vehicle, pose, t, 1e-6) <= 0.0 {
+            return Err(format!("{what} ({:.3}, {:.3}, {:.3}) overlaps a moving obstacle at t = {t} s", pose.x, pose.y, pose.yaw));
         }
         Ok(())
     }
@@ -328,5 +384,83 @@ mod tests {
         assert!((b.pose_at(10.0).x - 2.0).abs() < 1e-12);
         assert_eq!(b.velocity_at(0.5), (0.0, 0.0));
         assert_eq!(b.velocity_at(2.0), (0.5, 0.0));
+    }
+
+    const CS1: &str = include_str!("../../scenes/cs1.toml");
+
+    /// CS_1 with `edit` applied to its text, loaded as if it were `scenes/x.toml`.
+    fn cs1_with(edit: impl Fn(&str) -> String) -> Result<Scene, String> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/x.toml");
+        Scene::from_toml(&edit(CS1), &path).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_box_with_an_absurd_time_is_refused_at_once() {
+        // A standing box until t_end = 1e308: `scene check` and `plan` ran for ever.
+        let t = std::time::Instant::now();
+        let e = cs1_with(|s| s.replace("speed = 0.4", "speed = 0.0").replace("t_end = 7.1", "t_end = 1e308")).unwrap_err();
+        assert!(e.contains("obstacle 0: t_end = 1e308 is out of range: allowed -3600 ..= 3600 s"), "{e}");
+        let e = cs1_with(|s| s.replace("t_start = 0.0", "t_start = -1e9")).unwrap_err();
+        assert!(e.contains("obstacle 0: t_start = -1e9 is out of range"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 1.0);
+        assert!(cs1_with(|s| s.replace("t_end = 7.1", "t_end = 3600")).is_ok());
+    }
+
+    #[test]
+    fn absurd_numbers_in_a_scene_are_refused_with_the_field_the_value_and_the_range() {
+        let cases: [(&dyn Fn(&str) -> String, &str); 6] = [
+            (&|s| s.replace("length = 0.6", "length = 1e308"), "obstacle 0: length = 1e308 is out of range: allowed 0.001 ..= 20 m"),
+            (&|s| s.replace("speed = 0.4", "speed = 1e9"), "obstacle 0: speed = 1e9 is out of range: allowed 0 ..= 20 m/s"),
+            (&|s| s.replace("x = 3.5", "x = -1e300"), "obstacle 0.x = -1e300 is out of range"),
+            (&|s| s.replacen("yaw = 0.0", "yaw = 1e308", 1), "start.yaw = 1e308 is out of range: allowed -100 ..= 100 rad"),
+            (&|s| s.replace("x = 2.791950225830078", "x = 1e308"), "goal.x = 1e308 is out of range"),
+            (
+                &|s| {
+                    s.replace(
+                        "vehicle = \"f1tenth\"",
+                        "[vehicle]\nname = \"big\"\nwheelbase = 1e200\nfront_overhang = 0.13\nrear_overhang = 0.15\nwidth = 0.25\nmax_steer = 0.4\nmax_steer_rate = 3.2\nmax_accel = 2.0\nmin_speed = -2.5\nmax_speed = 2.5\n",
+                    )
+                    .replacen("[map]", "[map]", 1)
+                },
+                "vehicle big: wheelbase = 1e200 is out of range: allowed 0.001 ..= 20 m",
+            ),
+        ];
+        for (edit, expected) in cases {
+            let e = cs1_with(edit).unwrap_err();
+            assert!(e.contains(expected), "expected {expected:?} in {e:?}");
+        }
+    }
+
+    #[test]
+    fn a_map_that_is_a_directory_or_has_a_nan_header_is_named_as_such() {
+        let e = cs1_with(|s| s.replace("../maps/map414diffuser.csv", "../maps")).unwrap_err();
+        assert!(e.contains("is a directory, not a file"), "{e}");
+        let dir = std::env::temp_dir().join(format!("rstp-scene-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let lab = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../maps/map414diffuser.csv")).unwrap();
+        let (_, rest) = lab.split_once(',').unwrap();
+        for (head, expected) in [("NaN", "header field x0 is not a finite number"), ("1e308", "header field x0 = 1e308 is out of range")] {
+            std::fs::write(dir.join("m.csv"), format!("{head},{rest}")).unwrap();
+            let text = CS1.replace("../maps/map414diffuser.csv", "m.csv");
+            let e = Scene::from_toml(&text, &dir.join("s.toml")).unwrap_err().to_string();
+            assert!(e.contains(expected) && !e.contains("start"), "{e}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_pose_is_free_when_in_range_in_the_bounds_and_clear_of_the_map_and_the_boxes() {
+        let s = cs1_with(|s| s.to_string()).unwrap();
+        let start = s.start.unwrap();
+        assert_eq!(s.check_pose_free("--start", &start, 0.0), Ok(()));
+        let e = s.check_pose_free("--start", &Pose::new(1.0, 3.2, 0.0), 0.0).unwrap_err();
+        assert!(e.contains("--start (1.000, 3.200, 0.000) is inside an obstacle"), "{e}");
+        let e = s.check_pose_free("--start", &Pose::new(50.0, 0.0, 0.0), 0.0).unwrap_err();
+        assert!(e.contains("outside the bounds"), "{e}");
+        let e = s.check_pose_free("--start", &Pose::new(1e308, 0.0, 0.0), 0.0).unwrap_err();
+        assert!(e.contains("--start.x = 1e308 is out of range"), "{e}");
+        let b = s.obstacles[0].pose_at(0.0);
+        let e = s.check_pose_free("--start", &Pose::new(b.x - 0.1, b.y, 0.0), 0.0).unwrap_err();
+        assert!(e.contains("overlaps a moving obstacle"), "{e}");
     }
 }

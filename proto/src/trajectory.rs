@@ -65,6 +65,8 @@ pub enum TrajectoryError {
     NotFinite(usize),
     #[error("trajectory times must increase strictly (point {0})")]
     TimeNotIncreasing(usize),
+    #[error("trajectory point {index}: {source}")]
+    OutOfRange { index: usize, source: crate::limits::RangeError },
 }
 
 #[derive(Deserialize)]
@@ -72,6 +74,16 @@ pub enum TrajectoryError {
 enum TrajectoryFile {
     Bare(Vec<TrajPoint>),
     Wrapped { trajectory: Vec<TrajPoint> },
+}
+
+/// A point's numbers within [`crate::limits`] (those of the plan messages): t, x, y, yaw, v.
+fn check_point(p: &TrajPoint) -> Result<(), crate::limits::RangeError> {
+    use crate::limits::{check, check_coord, check_yaw, MAX_SPEED, MAX_TRAJECTORY_TIME_S};
+    check("t", p.t, -MAX_TRAJECTORY_TIME_S, MAX_TRAJECTORY_TIME_S, "s")?;
+    check_coord("x", p.x)?;
+    check_coord("y", p.y)?;
+    check_yaw("yaw", p.yaw)?;
+    check("v", p.v, -MAX_SPEED, MAX_SPEED, "m/s")
 }
 
 impl Trajectory {
@@ -104,6 +116,7 @@ impl Trajectory {
             if ![p.t, p.x, p.y, p.yaw, p.v].iter().all(|v| v.is_finite()) {
                 return Err(TrajectoryError::NotFinite(i));
             }
+            check_point(p).map_err(|source| TrajectoryError::OutOfRange { index: i, source })?;
             if i > 0 && p.t <= self.points[i - 1].t {
                 return Err(TrajectoryError::TimeNotIncreasing(i));
             }
@@ -223,6 +236,12 @@ mod tests {
             Trajectory::from_json(r#"[{"t":0,"x":0,"y":0,"yaw":0,"v":0},{"t":1,"x":null,"y":0,"yaw":0,"v":0}]"#),
             Err(TrajectoryError::Json(_))
         ));
+        // Absurd numbers are refused with the point, the field and the range (`rstp-onboard
+        // track` drove a trajectory with x = 1e308).
+        let e = Trajectory::from_json(r#"[{"t":0,"x":0,"y":0,"yaw":0,"v":0},{"t":1,"x":1e308,"y":0,"yaw":0,"v":0}]"#).unwrap_err();
+        assert_eq!(e.to_string(), "trajectory point 1: x = 1e308 is out of range: allowed -10000 ..= 10000 m");
+        let e = Trajectory::from_json(r#"[{"t":0,"x":0,"y":0,"yaw":0,"v":0},{"t":1,"x":0,"y":0,"yaw":0,"v":300}]"#).unwrap_err();
+        assert!(e.to_string().contains("v = 300 is out of range"), "{e}");
     }
 
     #[test]

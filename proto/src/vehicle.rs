@@ -97,31 +97,39 @@ impl Vehicle {
         self.wheelbase / self.max_steer.tan()
     }
 
-    /// Check that the parameters are physically meaningful.
+    /// Check that the parameters are physically meaningful and within the ranges of
+    /// [`crate::limits`] (a 1e200 m wheelbase would overflow the collision tests); the error names
+    /// the field, its value and the allowed range.
     pub fn validate(&self) -> Result<(), String> {
-        let pos = [
-            ("wheelbase", self.wheelbase),
-            ("width", self.width),
+        use crate::limits::{check, MAX_ACCEL, MAX_SPEED, MAX_STEER_RATE, MAX_VEHICLE_SIZE, MIN_VEHICLE_SIZE};
+        let name = &self.name;
+        let field = |f: &str| format!("vehicle {name}: {f}");
+        let fields = [
+            ("wheelbase", self.wheelbase, MIN_VEHICLE_SIZE, MAX_VEHICLE_SIZE, "m"),
+            ("width", self.width, MIN_VEHICLE_SIZE, MAX_VEHICLE_SIZE, "m"),
+            ("front_overhang", self.front_overhang, 0.0, MAX_VEHICLE_SIZE, "m"),
+            ("rear_overhang", self.rear_overhang, 0.0, MAX_VEHICLE_SIZE, "m"),
+            ("max_steer_rate", self.max_steer_rate, 0.0, MAX_STEER_RATE, "rad/s"),
+            ("max_accel", self.max_accel, 0.0, MAX_ACCEL, "m/s^2"),
+            ("max_speed", self.max_speed, 0.0, MAX_SPEED, "m/s"),
+            ("min_speed", self.min_speed, -MAX_SPEED, 0.0, "m/s"),
+            ("max_steer", self.max_steer, 0.0, std::f64::consts::FRAC_PI_2, "rad"),
+        ];
+        for (f, v, lo, hi, unit) in fields {
+            check(&field(f), v, lo, hi, unit).map_err(|e| e.to_string())?;
+        }
+        for (f, v) in [
             ("max_steer", self.max_steer),
             ("max_steer_rate", self.max_steer_rate),
             ("max_accel", self.max_accel),
             ("max_speed", self.max_speed),
-        ];
-        for (name, v) in pos {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("vehicle {}: {name} must be a positive number, got {v}", self.name));
+        ] {
+            if v <= 0.0 {
+                return Err(format!("vehicle {name}: {f} must be a positive number, got {v}"));
             }
-        }
-        for (name, v) in [("front_overhang", self.front_overhang), ("rear_overhang", self.rear_overhang)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("vehicle {}: {name} must be >= 0, got {v}", self.name));
-            }
-        }
-        if !(self.min_speed.is_finite() && self.min_speed <= 0.0) {
-            return Err(format!("vehicle {}: min_speed must be <= 0, got {}", self.name, self.min_speed));
         }
         if self.max_steer >= std::f64::consts::FRAC_PI_2 {
-            return Err(format!("vehicle {}: max_steer must be below pi/2", self.name));
+            return Err(format!("vehicle {name}: max_steer must be below pi/2, got {}", self.max_steer));
         }
         Ok(())
     }
@@ -160,5 +168,15 @@ mod tests {
         assert!(v.validate().is_ok());
         v.wheelbase = -1.0;
         assert!(v.validate().unwrap_err().contains("wheelbase"));
+        // Absurd sizes are refused with the field, the value and the range (a 1e200 m wheelbase
+        // overflowed the collision tests and passed).
+        for wb in [1e200, 1e308, 21.0] {
+            let e = Vehicle { wheelbase: wb, ..Vehicle::f1tenth() }.validate().unwrap_err();
+            assert!(e.contains(&format!("wheelbase = {} is out of range", crate::limits::number(wb))) && e.contains("0.001 ..= 20 m"), "{e}");
+        }
+        let e = Vehicle { max_speed: 1e300, ..Vehicle::f1tenth() }.validate().unwrap_err();
+        assert!(e.contains("max_speed = 1e300"), "{e}");
+        let e = Vehicle { max_accel: 0.0, ..Vehicle::f1tenth() }.validate().unwrap_err();
+        assert!(e.contains("max_accel must be a positive number"), "{e}");
     }
 }

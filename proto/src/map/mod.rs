@@ -6,6 +6,7 @@
 pub mod ros;
 pub mod tpcap;
 
+use crate::limits::{self, MAX_NONCONVEX_VERTICES, MAX_POLYGON_VERTICES};
 use serde::{Deserialize, Serialize};
 
 /// A simple polygon, vertices in order (either orientation), implicitly closed.
@@ -91,14 +92,41 @@ fn segments_cross(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> boo
     d1 * d2 < 0.0 && d3 * d4 < 0.0
 }
 
-/// Validate one polygon; the error says what is wrong.
+/// True when the polygon is convex ([`is_convex`]) and winds once around its inside (its turns
+/// add up to one full turn): such a polygon is simple, without the quadratic test of every pair
+/// of edges (a pentagram turns the same way at every vertex but winds twice).
+fn is_simple_convex(poly: &[[f64; 2]]) -> bool {
+    if !is_convex(poly) {
+        return false;
+    }
+    let n = poly.len();
+    let turning: f64 = (0..n)
+        .map(|i| {
+            let (a, b, c) = (poly[i], poly[(i + 1) % n], poly[(i + 2) % n]);
+            let (u, v) = ([b[0] - a[0], b[1] - a[1]], [c[0] - b[0], c[1] - b[1]]);
+            (u[0] * v[1] - u[1] * v[0]).atan2(u[0] * v[0] + u[1] * v[1])
+        })
+        .sum();
+    (turning.abs() - std::f64::consts::TAU).abs() < 1e-6
+}
+
+/// Validate one polygon; the error says what is wrong. At most [`MAX_POLYGON_VERTICES`]
+/// vertices, each within [`crate::limits::MAX_COORD`]; a convex polygon is checked in linear time,
+/// a non-convex one (at most [`MAX_NONCONVEX_VERTICES`] vertices) edge pair by edge pair.
 pub fn validate_polygon(poly: &[[f64; 2]]) -> Result<(), String> {
     let n = poly.len();
     if n < 3 {
         return Err(format!("{n} vertices (a closed polygon needs at least 3)"));
     }
+    if n > MAX_POLYGON_VERTICES {
+        return Err(format!("{n} vertices, at most {MAX_POLYGON_VERTICES} are accepted"));
+    }
     if poly.iter().flatten().any(|v| !v.is_finite()) {
         return Err("non-finite vertex".into());
+    }
+    for (j, v) in poly.iter().enumerate() {
+        limits::check_coord(&format!("vertex {j} x"), v[0]).map_err(|e| e.to_string())?;
+        limits::check_coord(&format!("vertex {j} y"), v[1]).map_err(|e| e.to_string())?;
     }
     for i in 0..n {
         let (a, b) = (poly[i], poly[(i + 1) % n]);
@@ -106,13 +134,20 @@ pub fn validate_polygon(poly: &[[f64; 2]]) -> Result<(), String> {
             return Err(format!("vertices {i} and {} coincide", (i + 1) % n));
         }
     }
-    for i in 0..n {
-        for j in (i + 2)..n {
-            if i == 0 && j == n - 1 {
-                continue;
-            }
-            if segments_cross(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n]) {
-                return Err(format!("edges {i} and {j} cross (self-intersecting)"));
+    if !is_simple_convex(poly) {
+        if n > MAX_NONCONVEX_VERTICES {
+            return Err(format!(
+                "{n} vertices and not convex: a non-convex polygon may have at most {MAX_NONCONVEX_VERTICES} (split it into smaller ones)"
+            ));
+        }
+        for i in 0..n {
+            for j in (i + 2)..n {
+                if i == 0 && j == n - 1 {
+                    continue;
+                }
+                if segments_cross(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n]) {
+                    return Err(format!("edges {i} and {j} cross (self-intersecting)"));
+                }
             }
         }
     }
@@ -138,5 +173,40 @@ mod tests {
         let l = vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.0], [1.0, 2.0], [0.0, 2.0]];
         assert!(validate_polygon(&l).is_ok());
         assert!(!is_convex(&l));
+        // A pentagram turns the same way at every vertex but winds twice: not simple.
+        let star: Vec<[f64; 2]> = (0..5).map(|k| {
+            let a = std::f64::consts::TAU * (2 * k) as f64 / 5.0;
+            [a.cos(), a.sin()]
+        }).collect();
+        assert!(is_convex(&star) && !is_simple_convex(&star));
+        assert!(validate_polygon(&star).unwrap_err().contains("self-intersecting"));
+        let far = vec![[0.0, 0.0], [1e308, 0.0], [0.0, 1.0]];
+        assert_eq!(validate_polygon(&far).unwrap_err(), "vertex 1 x = 1e308 is out of range: allowed -10000 ..= 10000 m");
+    }
+
+    /// A regular polygon of `n` vertices, radius `r`, centred at (`cx`, `cy`).
+    fn circle(n: usize, r: f64, cx: f64, cy: f64) -> Vec<[f64; 2]> {
+        (0..n).map(|k| {
+            let a = std::f64::consts::TAU * k as f64 / n as f64;
+            [cx + r * a.cos(), cy + r * a.sin()]
+        }).collect()
+    }
+
+    #[test]
+    fn a_large_convex_polygon_is_checked_in_linear_time_and_a_large_non_convex_one_is_refused_at_once() {
+        // 99,999 vertices (the most a TPCAP file may give): accepted at once (it took 41 s of
+        // edge-pair tests before, and was refused).
+        let big = circle(99_999, 0.5, 2.0, 2.0);
+        let t = std::time::Instant::now();
+        assert_eq!(validate_polygon(&big), Ok(()));
+        assert!(t.elapsed().as_secs_f64() < 2.0, "{:?}", t.elapsed());
+        // Non-convex: one vertex pulled in; refused with the reason, without the quadratic test.
+        let mut dent = big.clone();
+        dent[10] = [2.0, 2.0];
+        let t = std::time::Instant::now();
+        let e = validate_polygon(&dent).unwrap_err();
+        assert!(e.contains("not convex") && e.contains("at most 5000"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 2.0, "{:?}", t.elapsed());
+        assert!(validate_polygon(&circle(MAX_POLYGON_VERTICES + 1, 0.5, 0.0, 0.0)).unwrap_err().contains("at most 100000"));
     }
 }

@@ -150,6 +150,9 @@ impl MapMeta {
         if !origin.iter().all(|v| v.is_finite()) {
             return Err("origin must be finite".into());
         }
+        // A 1e308 origin or cell size would put the map's rectangles beyond any float arithmetic.
+        crate::limits::check("resolution", y.resolution, 0.0, crate::limits::MAX_COORD, "m per cell").map_err(|e| e.to_string())?;
+        crate::limits::check_pose("origin", &crate::Pose::new(origin[0], origin[1], origin[2])).map_err(|e| e.to_string())?;
         for (name, v) in [("occupied_thresh", y.occupied_thresh), ("free_thresh", y.free_thresh)] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("{name} must lie in [0, 1], got {v}"));

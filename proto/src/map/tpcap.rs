@@ -3,6 +3,7 @@
 //! vertices `x, y, x, y, …`.
 
 use super::{MapError, StaticMap};
+use crate::limits;
 use crate::pose::Pose;
 use std::path::Path;
 
@@ -34,6 +35,13 @@ pub fn parse(text: &str, path: &str) -> Result<TpcapMap, MapError> {
         .collect::<Result<_, _>>()?;
     if nums.len() < 7 {
         return Err(err(format!("{} fields; the header needs 7 (x0, y0, theta0, xf, yf, thetaf, N)", nums.len())));
+    }
+    // The stored start and goal set the authors' bounds: a NaN or 1e308 there would make the
+    // bounds unusable (and be blamed on the scene's start).
+    for (i, name) in ["x0", "y0", "theta0", "xf", "yf", "thetaf"].into_iter().enumerate() {
+        let field = format!("header field {name}");
+        let checked = if name.starts_with("theta") { limits::check_yaw(&field, nums[i]) } else { limits::check_coord(&field, nums[i]) };
+        checked.map_err(|e| err(e.to_string()))?;
     }
     let start = Pose::new(nums[0], nums[1], nums[2]);
     let goal = Pose::new(nums[3], nums[4], nums[5]);
@@ -113,5 +121,16 @@ mod tests {
         assert!(e.contains("not a number"), "{e}");
         let e = parse("0,0,0", "x.csv").unwrap_err().to_string();
         assert!(e.contains("header"), "{e}");
+        // The header's start and goal: a NaN or an absurd number is named (it used to surface as
+        // "start lies outside the bounds").
+        let e = parse("NaN,0,0,1,1,0,0", "x.csv").unwrap_err().to_string();
+        assert!(e.contains("header field x0 is not a finite number"), "{e}");
+        let e = parse("0,0,0,1,1e308,0,0", "x.csv").unwrap_err().to_string();
+        assert!(e.contains("header field yf = 1e308 is out of range: allowed -10000 ..= 10000 m"), "{e}");
+        let e = parse("0,0,0,1,1,1e308,0", "x.csv").unwrap_err().to_string();
+        assert!(e.contains("header field thetaf = 1e308"), "{e}");
+        // A vertex out of range.
+        let e = parse("0,0,0,1,1,0,1,3,0,0,1e308,0,0,1", "x.csv").unwrap_err().to_string();
+        assert!(e.contains("vertex 1") && e.contains("1e308"), "{e}");
     }
 }
