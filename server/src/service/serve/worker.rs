@@ -264,8 +264,13 @@ impl Ctx {
         let answer = match backend.plan(&scene, &start, &settings) {
             Ok(a) => a,
             Err(reason) => {
-                self.stats.rejected.fetch_add(1, Ordering::Relaxed);
-                warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
+                match self.refusal_stop(&req, backend.name(), replaced.as_ref(), &reason, started) {
+                    Some(stop) => self.publish(stop, job.waited),
+                    None => {
+                        self.stats.rejected.fetch_add(1, Ordering::Relaxed);
+                        warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
+                    }
+                }
                 return true;
             }
         };
@@ -329,6 +334,16 @@ impl Ctx {
         }
     }
 
+    /// The answer to a request the planner refused (`reason`: a bad start, bad weights): a stop
+    /// when the car drives a tracked trajectory that failed its check (`replaced`: its plan id
+    /// and why), since without an answer it would drive on until its plan deadline; `None` (no
+    /// plan, as for any bad request) when the car drives nothing the server was asked to keep.
+    fn refusal_stop(&self, req: &PlanRequest, planner: &str, replaced: Option<&(String, String)>, reason: &str, started: Instant) -> Option<PlanMsg> {
+        let (_, why) = replaced?;
+        warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "tracked trajectory not kept and no new plan: sending stop");
+        Some(PlanMsg { reason: Some(format!("{why}; no new plan: {reason}")), ..self.plan_msg(req, planner, PlanStatus::Stop, started) })
+    }
+
     /// The answer to `req` with a fresh plan id, stamped now, planning time since `started`, no
     /// trajectory yet.
     fn plan_msg(
@@ -376,7 +391,13 @@ impl Ctx {
                 "plan"
             );
         }
-        if let Err(e) = self.client.try_publish(topic, QoS::AtLeastOnce, false, wire::encode(&msg)) {
+        let payload = wire::encode(&msg);
+        // With a plan key, the MAC over the exact payload rides beside it (rstp_proto::auth).
+        let properties = rumqttc::v5::mqttbytes::v5::PublishProperties {
+            user_properties: self.opts.plan_key.iter().map(|k| (rstp_proto::auth::MAC_PROPERTY.to_string(), k.sign(&topic, &payload))).collect(),
+            ..Default::default()
+        };
+        if let Err(e) = self.client.try_publish_with_properties(topic, QoS::AtLeastOnce, false, payload, properties) {
             warn!(vehicle = %msg.vehicle, error = %e, "cannot publish the plan (client queue full or closed)");
         }
     }
@@ -412,6 +433,67 @@ mod tests {
         // A plan that starts 0.5 s after the pose: the box 0.2 m further on at scene t = 0.
         let s = request_scene(&base, &PlanRequest { start_stamp: Some(100.5), ..req });
         assert!((s.obstacles[0].pose_at(0.0).x - 2.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_tracked_trajectory_that_fails_and_cannot_be_replaced_gets_a_stop_with_the_reason() {
+        // The car drives a trajectory along the south corridor that does not end at its request's
+        // goal (so it is not kept), and a box now stands where the car is (so no new plan can
+        // start there). The server used to send nothing, and the car drove on until its
+        // plan deadline.
+        use rumqttc::v5::MqttOptions;
+        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let mut o = ServeOptions::new(
+            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
+            scene.clone(),
+            crate::service::serve::PlannerChoice::hybrid_astar(),
+        );
+        o.workers = 1;
+        let mut backend = WorkerPlanner::build(&o).unwrap();
+        // Publishing needs no broker: the client queues the message (the event loop is kept).
+        let (client, _eventloop) = AsyncClient::new(MqttOptions::new("t", "127.0.0.1", 1), 16);
+        let ctx = Ctx {
+            queue: Arc::new(Queue::new(std::time::Duration::ZERO)),
+            client,
+            stats: Arc::new(ServeStats::default()),
+            world: Arc::new(StaticWorld::new(&scene.map).unwrap()),
+            opts: Arc::new(o),
+            counter: Arc::new(AtomicU64::new(0)),
+        };
+        let s = scene.start.unwrap();
+        let corridor: Vec<TrajPoint> = (0..=20).map(|k| TrajPoint { t: k as f64 * 0.1, x: s.x + 0.05 * k as f64, y: s.y, yaw: 0.0, v: 0.5 }).collect();
+        let now = wire::now_stamp();
+        let req = PlanRequest {
+            v: 1,
+            vehicle: "c".into(),
+            request_id: 7,
+            stamp: now,
+            scene: scene.name.clone(),
+            pose: WirePose { x: s.x, y: s.y, yaw: 0.0, speed: 0.5 },
+            start_stamp: None,
+            goal: Some(WirePose { x: scene.goal.x, y: scene.goal.y, yaw: scene.goal.yaw, speed: 0.0 }),
+            obstacles: vec![ObstacleObs { id: 0, x: s.x + 0.15, y: s.y, vx: 0.0, vy: 0.0, yaw: None, length: 0.3, width: 0.3, stamp: now }],
+            composition: None,
+            tracked: Some(wire::TrackedPlan { plan_id: "s-1".into(), trajectory: corridor }),
+        };
+        let why = confirm_tracked(&ctx.world, &request_scene(&scene, &req), &req, req.tracked.as_ref().unwrap()).unwrap_err();
+        assert!(why.why.contains("from the goal") && why.conflict_at.is_none(), "{why}");
+        assert!(ctx.handle(&mut backend, Job { req: req.clone(), waited: std::time::Duration::ZERO }));
+        assert_eq!(ctx.stats.plans_stop.load(Ordering::Relaxed), 1, "no stop was sent");
+        assert_eq!(ctx.stats.rejected.load(Ordering::Relaxed), 0);
+        // The stop says why: the trajectory's failure and the planner's refusal.
+        let replaced = ("s-1".to_string(), format!("the tracked trajectory of plan s-1: {why}"));
+        let stop = ctx.refusal_stop(&req, "hybrid_astar", Some(&replaced), "start overlaps a moving obstacle", Instant::now()).unwrap();
+        assert_eq!((stop.status, stop.request_id, stop.trajectory.len()), (PlanStatus::Stop, 7, 0));
+        let reason = stop.reason.unwrap();
+        assert!(reason.contains("tracked trajectory of plan s-1") && reason.contains("no new plan: start overlaps"), "{reason}");
+        assert!(wire::Validate::validate(&ctx.plan_msg(&req, "x", PlanStatus::Stop, Instant::now())).is_ok());
+        // A request that offered no trajectory and cannot be planned still gets no plan.
+        assert!(ctx.refusal_stop(&req, "hybrid_astar", None, "bad start", Instant::now()).is_none());
+        let untracked = PlanRequest { tracked: None, stamp: wire::now_stamp(), ..req };
+        assert!(ctx.handle(&mut backend, Job { req: untracked, waited: std::time::Duration::ZERO }));
+        assert_eq!(ctx.stats.plans_stop.load(Ordering::Relaxed), 1);
+        assert_eq!(ctx.stats.rejected.load(Ordering::Relaxed), 1);
     }
 
     #[test]
