@@ -301,6 +301,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
     use anyhow::{anyhow, Context};
     use rstp_server::pipeline::plan::{self as p, PlanReport, PlanSettings, RstpPlanner};
     let scene = rstp_proto::Scene::load(&args.scene)?;
+    rstp_proto::limits::check_scene_time("--t0", args.t0)?;
     let start = match &args.start {
         Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
         None => scene.start.ok_or_else(|| anyhow!("scene {} has no [start]; pass --start X,Y,YAW", scene.name))?,
