@@ -52,6 +52,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", text.trim_end());
         }
         Cmd::Run(args) => {
+            check_sim_start(&args)?;
             let stop = Arc::new(AtomicBool::new(false));
             let flag = stop.clone();
             // SIGINT / SIGTERM: stop the car and leave cleanly (status offline).
@@ -82,6 +83,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `run --start` of the simulated car: in range, inside the scene's bounds, clear of its map and of
+/// its boxes at t = 0 (the car was started inside a wall or off the map).
+fn check_sim_start(args: &RunArgs) -> anyhow::Result<()> {
+    let (Some(start), Some(scene), rstp_onboard::run::BackendKind::Sim) = (&args.start, &args.scene, &args.backend) else {
+        return Ok(());
+    };
+    let pose = rstp_proto::Pose::parse_csv(start).map_err(|e| anyhow::anyhow!("--start: {e}"))?;
+    let scene = rstp_proto::Scene::load(scene)?;
+    scene.check_pose_free("--start", &pose, 0.0).map_err(anyhow::Error::msg)
 }
 
 /// Sets `flag` on SIGINT or SIGTERM (a small tokio runtime on its own thread).
