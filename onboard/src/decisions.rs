@@ -22,6 +22,12 @@
 //!   i.e. the server went quiet;
 //! * (not a stop, a refusal) a plan arrives more than `plan_deadline` after its own start: it is
 //!   stale and ignored, and the car goes on with what it had;
+//! * (not a stop, a refusal) a plan answers no request this car has outstanding: its
+//!   `request_id` is not one of the last [`REQUEST_WINDOW`] requests the car issued, or its
+//!   `request_stamp` is not that request's stamp (a plan from another run, a replay, a rogue
+//!   client's). It is refused unread: it neither moves the car nor locks out later plans;
+//! * (not a stop, a refusal) with a plan key, a plan without a valid MAC (`rstp_proto::auth`;
+//!   checked by the I/O before the plan is parsed, [`Event::PlanRefused`]);
 //! * (not a stop, a refusal) a plan answers an older request than one already answered;
 //! * (not a stop, a refusal) a new plan would start against the car's motion (it begins in
 //!   reverse while the car rolls forward faster than `against_motion_speed`, or the other way):
@@ -70,6 +76,10 @@ use rstp_proto::{State, TrajPoint, Trajectory, Vehicle};
 use serde::Serialize;
 use tracing::{debug, info, warn};
 
+/// How many of its latest requests a car accepts plans for (at 5 requests a second, the last
+/// 12.8 s: far longer than any plan that is not stale takes).
+pub const REQUEST_WINDOW: usize = 64;
+
 /// What happens to the car (see the module docs for the order within a control tick).
 #[derive(Debug, Clone)]
 pub enum Event {
@@ -82,6 +92,9 @@ pub enum Event {
     /// A plan message as decoded and validated (`Err`: malformed), that arrived at run time
     /// `received` and is handled when the car's wall clock says `stamp`.
     Plan { plan: Result<PlanMsg, WireError>, received: f64, stamp: f64 },
+    /// A plan message refused before it was parsed (with a plan key: unsigned or wrongly
+    /// signed), and why.
+    PlanRefused { reason: String },
     /// Obstacle observations from perception.
     Obstacles(ObstaclesMsg),
     /// The tick's measured state (`None`: no fresh one) and the steering angle the car holds
@@ -119,8 +132,11 @@ pub enum Output {
 pub enum Note {
     /// A plan that does not parse, validate or name this vehicle: the car stops (warn).
     MalformedPlan { reason: String },
-    /// A plan for an older request than one already answered, ignored (debug).
+    /// A plan for an older request than one already answered, ignored (warn).
     OlderRequest { request_id: u64 },
+    /// A plan refused unread (warn): it answers no outstanding request of this car, or (with a
+    /// plan key) its MAC is missing or wrong. `plan_id` when it was parsed.
+    Refused { plan_id: Option<String>, reason: String },
     /// A plan more than the deadline after its start, ignored (warn).
     Stale { plan_id: String, reason: String },
     /// A confirmation of a trajectory the car no longer drives, ignored (debug).
@@ -146,7 +162,12 @@ impl Note {
     pub fn log(&self, vehicle: &str) {
         match self {
             Note::MalformedPlan { reason } => warn!(%vehicle, reason = %reason, "malformed plan rejected; stopping"),
-            Note::OlderRequest { request_id } => debug!(%vehicle, request_id = *request_id, "plan for an older request ignored"),
+            Note::OlderRequest { request_id } => {
+                warn!(%vehicle, request_id = *request_id, "plan refused: it answers an older request than one already answered")
+            }
+            Note::Refused { plan_id, reason } => {
+                warn!(%vehicle, plan_id = plan_id.as_deref().unwrap_or("?"), reason = %reason, "plan refused")
+            }
             Note::Stale { plan_id, reason } | Note::AgainstMotion { plan_id, reason } => {
                 warn!(%vehicle, plan_id = %plan_id, reason = %reason, "plan rejected")
             }
@@ -186,8 +207,11 @@ pub struct Tally {
     pub plans_adopted: usize,
     /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
     pub plans_confirmed: usize,
-    /// Malformed, stale and against-motion plans.
+    /// Malformed, stale, against-motion and refused plans.
     pub plans_rejected: usize,
+    /// Of those, plans refused unread: answering no outstanding request of this car, or (with a
+    /// plan key) unsigned or wrongly signed. Not counted in `plans`.
+    pub plans_refused: usize,
     /// Of those, plans that would have started against the car's motion (see
     /// `RunOptions::against_motion_speed`).
     pub plans_against_motion: usize,
@@ -276,6 +300,8 @@ pub struct Decisions {
     stop_plan: Option<String>,
     newest_request_answered: u64,
     request_id: u64,
+    /// The last [`REQUEST_WINDOW`] requests issued: (request id, stamp), oldest first.
+    issued: std::collections::VecDeque<(u64, f64)>,
     pose_seq: u64,
     latest_obstacles: Option<ObstaclesMsg>,
     /// A stop that an event of this tick calls for (link lost, malformed plan).
@@ -310,6 +336,7 @@ impl Decisions {
             stop_plan: None,
             newest_request_answered: 0,
             request_id: 0,
+            issued: std::collections::VecDeque::with_capacity(REQUEST_WINDOW),
             pose_seq: 0,
             latest_obstacles: None,
             failsafe: None,
@@ -388,6 +415,7 @@ impl Decisions {
                     }
                 }
             }
+            Event::PlanRefused { reason } => self.refuse(None, reason, &mut out),
             Event::Pose { state, steer } => self.control(state, steer, &mut out),
             Event::Moved { state } => self.moved(state, &mut out),
             Event::Publish { stamp, world } => self.publish(stamp, world, &mut out),
@@ -400,9 +428,39 @@ impl Decisions {
         out
     }
 
+    /// A plan refused unread: it changes nothing but the tally and the log.
+    fn refuse(&mut self, plan_id: Option<String>, reason: String, out: &mut Vec<Output>) {
+        self.tally.plans_rejected += 1;
+        self.tally.plans_refused += 1;
+        out.push(Output::Note(Note::Refused { plan_id, reason }));
+    }
+
+    /// Why `plan` answers no request this car has outstanding (None: it answers one).
+    fn unanswered(&self, plan: &PlanMsg) -> Option<String> {
+        let id = plan.request_id;
+        if let Some((_, stamp)) = self.issued.iter().find(|(i, _)| *i == id) {
+            // The server copies the request's stamp; JSON carries it exactly (1 us of slack for
+            // another encoder). Another stamp: a plan for a request of an earlier run, replayed.
+            return ((plan.request_stamp - stamp).abs() > 1e-6).then(|| {
+                format!("request_stamp {} is not the stamp {stamp} of this car's request {id}", plan.request_stamp)
+            });
+        }
+        Some(match self.issued.front() {
+            _ if id > self.request_id || id == 0 => {
+                format!("request {id} was never issued by this car (its newest is {})", self.request_id)
+            }
+            Some((oldest, _)) => format!("request {id} is older than the last {REQUEST_WINDOW} requests of this car (from {oldest} on)"),
+            None => format!("this car has issued no request yet (the plan names request {id})"),
+        })
+    }
+
     /// A valid plan (the vehicle checked).
     fn plan(&mut self, plan: PlanMsg, received: f64, stamp: f64, out: &mut Vec<Output>) {
         let t = self.t;
+        if let Some(reason) = self.unanswered(&plan) {
+            self.refuse(Some(plan.plan_id), reason, out);
+            return;
+        }
         self.tally.plans += 1;
         if plan.confirms.is_none() {
             self.tally.planning_ms.push(plan.planning_ms);
@@ -631,6 +689,10 @@ impl Decisions {
                 };
                 self.tally.requests += 1;
                 self.tally.requests_tracked += usize::from(req.tracked.is_some());
+                if self.issued.len() == REQUEST_WINDOW {
+                    self.issued.pop_front();
+                }
+                self.issued.push_back((req.request_id, req.stamp));
                 out.push(Output::Request(Box::new(req)));
             }
         }
@@ -1216,6 +1278,57 @@ mod tests {
             assert_eq!(notes(&out), vec![Note::OlderRequest { request_id: 1 }]);
             assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("p2"));
             assert_eq!((r.car.tally().plans, r.car.tally().plans_adopted), (2, 1));
+        }
+
+        #[test]
+        fn a_plan_for_a_request_the_car_never_issued_is_refused_and_locks_nothing_out() {
+            let refused = |out: &[Output]| {
+                notes(out).into_iter().filter_map(|n| match n {
+                    Note::Refused { plan_id, reason } => Some((plan_id.unwrap_or_default(), reason)),
+                    _ => None,
+                }).collect::<Vec<_>>()
+            };
+            let mut r = driving(1.0);
+            let (_, t0, fresh) = r.tracked().unwrap();
+            let req = r.next_request();
+            // A rogue, well-formed stop for request 2^53: refused, the car drives on.
+            let rogue = PlanMsg { request_id: 1 << 53, status: PlanStatus::Stop, reason: Some("rogue".into()), ..answer(&req, "x1", vec![]) };
+            let out = r.tick(vec![r.plan(rogue)]);
+            let [(id, why)] = &refused(&out)[..] else { panic!("{:?}", notes(&out)) };
+            assert_eq!(id, "x1");
+            assert!(why.contains("never issued by this car"), "{why}");
+            assert!(command(&out).1.is_none() && command(&out).0.speed > 0.3);
+            // A rogue ok plan for a request of another run (the right id, another stamp).
+            let replay = PlanMsg { request_stamp: req.stamp - 30.0, start_stamp: None, ..answer(&req, "x2", east(r.x(), 1.0)) };
+            let out = r.tick(vec![r.plan(replay)]);
+            assert!(refused(&out).iter().any(|(id, why)| id == "x2" && why.contains("is not the stamp")), "{:?}", notes(&out));
+            assert_eq!(r.tracked(), Some(("p1".into(), t0, fresh)));
+            assert_eq!((r.car.tally().plans_refused, r.car.tally().plans_rejected), (2, 2));
+            // The genuine answer to the same request still counts: it confirms the tracked plan.
+            let c = r.plan(confirmation(&req));
+            r.tick(vec![c]);
+            assert!(r.tracked().unwrap().2 > fresh);
+            // A plan refused by the I/O (with a plan key: unsigned) changes nothing either.
+            let out = r.tick(vec![Event::PlanRefused { reason: "unsigned plan".into() }]);
+            assert_eq!(refused(&out), vec![(String::new(), "unsigned plan".to_string())]);
+            assert_eq!(r.car.tally().plans_refused, 3);
+        }
+
+        #[test]
+        fn plans_are_accepted_for_the_cars_last_requests_only() {
+            let mut r = Run::new(opts());
+            r.tick(vec![Event::LinkUp]);
+            let first = r.request.clone().unwrap();
+            let mut last = first.clone();
+            for _ in 0..REQUEST_WINDOW {
+                last = r.next_request();
+            }
+            assert_eq!(last.request_id, REQUEST_WINDOW as u64 + 1);
+            let out = r.tick(vec![r.plan(answer(&first, "old", east(0.0, 0.0)))]);
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::Refused { reason, .. } if reason.contains("older than the last 64"))), "{:?}", notes(&out));
+            assert!(r.tracked().is_none());
+            r.tick(vec![r.plan(answer(&last, "new", east(0.0, 0.0)))]);
+            assert_eq!(r.tracked().map(|(id, ..)| id).as_deref(), Some("new"));
         }
 
         #[test]

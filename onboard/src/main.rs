@@ -29,6 +29,7 @@ enum Cmd {
     Track(TrackArgs),
     /// Drive the car through the MQTT planning service: publish the pose, request plans, track
     /// the newest valid plan, stop when plans go stale, say stop, or the broker is lost.
+    #[command(after_help = rstp_onboard::run::EXIT_CODES_HELP)]
     Run(Box<RunArgs>),
 }
 
@@ -36,7 +37,7 @@ fn main() -> ExitCode {
     rstp_proto::logging::init("info");
     let cli = Cli::parse();
     match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("error: {}", message(&e));
             ExitCode::FAILURE
@@ -44,7 +45,8 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+/// The exit code: 0, or how the run went (`rstp_onboard::run::Outcome`).
+fn run(cli: Cli) -> anyhow::Result<u8> {
     match cli.command {
         Cmd::Track(args) => {
             let (_, text) = track_command(&args)
@@ -80,9 +82,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("  stop at {:.2} s: {}", s.t, s.reason);
                 }
             }
+            return Ok(report.exit_code);
         }
     }
-    Ok(())
+    Ok(0)
 }
 
 /// `run --start` of the simulated car: in range, inside the scene's bounds, clear of its map and of

@@ -22,6 +22,7 @@ use crate::plan_lead::PlanLead;
 use crate::pure_pursuit::PurePursuitConfig;
 use crate::sim::{Command, SimCar, SimConfig};
 use crate::udp::UdpLink;
+use rstp_proto::auth::{PlanKey, MAC_PROPERTY};
 use rstp_proto::wire::{
     self, BrokerUrl, Channel, ObstacleObs, ObstaclesMsg, PlanMsg, StatusMsg, VehicleState, WireError,
 };
@@ -83,6 +84,9 @@ pub struct RunOptions {
     /// Where the run keeps its [`Progress`] (for a live status line): updated every
     /// [`PROGRESS_EVERY_S`] of run time and once more at the end. Default None.
     pub progress: Option<Arc<Mutex<Progress>>>,
+    /// The key shared with the planning service (`--plan-key`): plans without its valid MAC
+    /// are refused unread (`rstp_proto::auth`). None (default): plans are not checked.
+    pub plan_key: Option<PlanKey>,
 }
 
 impl RunOptions {
@@ -113,6 +117,7 @@ impl RunOptions {
             offer_along_track_m: 0.2,
             against_motion_speed: 0.1,
             progress: None,
+            plan_key: None,
         }
     }
 
@@ -241,13 +246,100 @@ pub struct RunReport {
     /// Sim only: the true states, one per tick.
     #[serde(skip)]
     pub executed: Trajectory,
+    /// Why the run ended.
+    pub ended: RunEnd,
+    /// Why the failsafe held the car when the run ended (None: it did not).
+    pub final_stop: Option<String>,
+    /// The exit code of `rstp-onboard run` for this run ([`RunReport::outcome`]).
+    pub exit_code: u8,
+}
+
+/// Why a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunEnd {
+    /// At rest at the goal (sim).
+    Goal,
+    /// The simulated car collided.
+    Collision,
+    /// `timeout_s` ran out.
+    Timeout,
+    /// Stopped on request (SIGINT, SIGTERM, or the caller's stop flag).
+    Stopped,
+}
+
+/// How a run went, as the exit code of `rstp-onboard run` and `rstp-server demo` says it
+/// (docs/deployment.md, "Exit codes"). Errors (bad arguments, a missing file, no MQTT thread)
+/// are not outcomes: `rstp-onboard` exits 1 for them (and clap 2 for a usage error),
+/// `rstp-server` 2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// 0: the goal was reached (no collision), or the run was stopped on request.
+    Success,
+    /// 3: the simulated car collided.
+    Collision,
+    /// 4: the run timed out before the goal while the car was driving.
+    GoalNotReached,
+    /// 5: the run timed out before the goal with the failsafe holding the car (no plan, stale
+    /// plans, a stop plan, the broker lost, no pose).
+    Failsafe,
+}
+
+impl Outcome {
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Outcome::Success => 0,
+            Outcome::Collision => 3,
+            Outcome::GoalNotReached => 4,
+            Outcome::Failsafe => 5,
+        }
+    }
+}
+
+/// The exit codes, for `--help` texts.
+pub const EXIT_CODES_HELP: &str = "Exit codes: 0 goal reached (or stopped by SIGINT/SIGTERM), 3 collision, 4 timed out before the goal while driving, 5 timed out with the failsafe holding the car (no plan, stale or stop plans, broker lost), 1 error, 2 usage error.";
+
+impl RunReport {
+    /// How the run went.
+    pub fn outcome(&self) -> Outcome {
+        outcome_of(self.ended, self.collision.is_some(), self.reached_goal, self.final_stop.is_some())
+    }
+}
+
+fn outcome_of(ended: RunEnd, collision: bool, reached_goal: bool, failsafe: bool) -> Outcome {
+    if collision {
+        Outcome::Collision
+    } else if reached_goal || ended == RunEnd::Stopped {
+        Outcome::Success
+    } else if failsafe {
+        Outcome::Failsafe
+    } else {
+        Outcome::GoalNotReached
+    }
 }
 
 enum Incoming {
     Connected,
     Disconnected(String),
     Plan(Result<PlanMsg, WireError>, Instant),
+    /// A plan refused before it was parsed (unsigned or wrongly signed), and why.
+    Refused(String),
     Obstacles(ObstaclesMsg),
+}
+
+/// With a plan key, checks the plan's MAC (the [`MAC_PROPERTY`] user properties) before it is
+/// parsed; Err: why it is refused.
+fn check_plan_mac(key: Option<&PlanKey>, topic: &str, p: &rumqttc::v5::mqttbytes::v5::Publish) -> Result<(), String> {
+    let Some(key) = key else { return Ok(()) };
+    let macs: Vec<&str> = p
+        .properties
+        .iter()
+        .flat_map(|props| props.user_properties.iter())
+        .filter(|(k, _)| k == MAC_PROPERTY)
+        .map(|(_, v)| v.as_str())
+        .collect();
+    key.verify(topic, &p.payload, &macs).map_err(|e| e.to_string())
 }
 
 fn status_bytes(vehicle: &str, state: VehicleState, reason: Option<String>) -> Vec<u8> {
@@ -277,6 +369,7 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
     let vehicle = o.vehicle.clone();
     let plan_topic = wire::topic(&vehicle, Channel::Plan);
     let obstacles_topic = wire::topic(&vehicle, Channel::Obstacles);
+    let plan_key = o.plan_key.clone();
     let h = std::thread::Builder::new()
         .name("mqtt".into())
         .spawn(move || {
@@ -306,8 +399,12 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                         let at = Instant::now();
                         let topic = String::from_utf8_lossy(&p.topic);
                         if topic == plan_topic {
-                            // Decoded and validated here; the vehicle is checked by `Decisions`.
-                            let _ = tx.send(Incoming::Plan(wire::decode::<PlanMsg>(&p.payload), at));
+                            // Authenticated (with a key) before anything is parsed; decoded and
+                            // validated here; the vehicle and the request are checked by `Decisions`.
+                            let _ = match check_plan_mac(plan_key.as_ref(), &topic, &p) {
+                                Ok(()) => tx.send(Incoming::Plan(wire::decode::<PlanMsg>(&p.payload), at)),
+                                Err(why) => tx.send(Incoming::Refused(why)),
+                            };
                         } else if topic == obstacles_topic {
                             match wire::decode::<ObstaclesMsg>(&p.payload) {
                                 Ok(m) => {
@@ -334,25 +431,63 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
                     }
                 }
             }
-            // Clean shutdown: mark offline (retained), disconnect, let the packets out.
-            let _ = c.try_publish(
-                wire::topic(&vehicle, Channel::Status),
-                QoS::AtLeastOnce,
-                true,
-                status_bytes(&vehicle, VehicleState::Offline, Some("run ended".into())),
-            );
-            let _ = c.try_disconnect();
-            let until = Instant::now() + Duration::from_millis(300);
-            while Instant::now() < until {
-                match conn.recv_timeout(Duration::from_millis(50)) {
-                    Ok(Ok(Event::Outgoing(rumqttc::Outgoing::Disconnect))) | Ok(Err(_)) | Err(rumqttc::v5::RecvTimeoutError::Disconnected) => break,
-                    _ => {}
-                }
+            if connected {
+                leave(&mut conn, &c, &vehicle);
             }
         })
         .map_err(|e| RunError::Thread(e.to_string()))?;
     Ok((client, rx, h))
 }
+
+/// The clean end of a connection: the retained `offline` status ("run ended"), acknowledged
+/// by the broker, then DISCONNECT, then reading until the broker closes the connection (at most
+/// [`LEAVE_WITHIN`] in all). Closing the socket earlier, with bytes still unread in it (the
+/// status's PUBACK, a plan), makes the kernel reset the connection, and a broker that has not yet
+/// read the DISCONNECT then publishes the last will ("connection lost") over the status.
+fn leave(conn: &mut rumqttc::v5::Connection, c: &Client, vehicle: &str) {
+    use rumqttc::v5::RecvTimeoutError;
+    use rumqttc::Outgoing;
+    let until = Instant::now() + LEAVE_WITHIN;
+    let left = || until.saturating_duration_since(Instant::now());
+    // Let out what the control loop queued last, until the event loop idles: then the status
+    // is the only request queued, and the next outgoing publish is it.
+    loop {
+        match conn.recv_timeout(Duration::from_millis(30).min(left())) {
+            Err(RecvTimeoutError::Timeout) => break,
+            Ok(Ok(_)) if !left().is_zero() => {}
+            _ => return,
+        }
+    }
+    let status = status_bytes(vehicle, VehicleState::Offline, Some("run ended".into()));
+    if c.try_publish(wire::topic(vehicle, Channel::Status), QoS::AtLeastOnce, true, status).is_err() {
+        return;
+    }
+    let mut pkid = None;
+    let mut acked = false;
+    let mut disconnecting = false;
+    while !left().is_zero() {
+        match conn.recv_timeout(left()) {
+            Ok(Ok(Event::Outgoing(Outgoing::Publish(id)))) if pkid.is_none() => pkid = Some(id),
+            Ok(Ok(Event::Incoming(Packet::PubAck(ack)))) if pkid == Some(ack.pkid) && !disconnecting => {
+                acked = true;
+                disconnecting = true;
+                if c.try_disconnect().is_err() {
+                    break;
+                }
+            }
+            Ok(Ok(_)) => {}
+            // The broker closed the connection after our DISCONNECT (or it failed): done.
+            Ok(Err(_)) | Err(_) => break,
+        }
+    }
+    if !acked {
+        warn!(%vehicle, "the broker did not acknowledge the final status within {LEAVE_WITHIN:?}");
+    }
+    debug!(%vehicle, acked, "left the broker");
+}
+
+/// How long the clean end of the connection may take.
+const LEAVE_WITHIN: Duration = Duration::from_secs(2);
 
 /// How often (run time, s) [`run_vehicle`] updates `RunOptions::progress`.
 pub const PROGRESS_EVERY_S: f64 = 0.1;
@@ -424,7 +559,8 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     let mut next = started;
     let mut lateness = Vec::new();
     let mut progress_at = f64::NEG_INFINITY;
-    info!(%vehicle, broker = %opts.broker, sim = is_sim, "onboard running");
+    let ended: RunEnd;
+    info!(%vehicle, broker = %opts.broker, sim = is_sim, authenticated_plans = opts.plan_key.is_some(), "onboard running");
 
     loop {
         // Schedule: absolute deadlines, so the rate does not drift; lateness is the jitter.
@@ -442,10 +578,12 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         let t_run = woke.duration_since(started).as_secs_f64();
         if stop.load(Ordering::Relaxed) {
             info!(%vehicle, "stop requested");
+            ended = RunEnd::Stopped;
             break;
         }
         if opts.timeout_s.is_some_and(|t| t_run >= t) {
             warn!(%vehicle, t = t_run, "run timed out before the goal");
+            ended = RunEnd::Timeout;
             break;
         }
         carry_out(decisions.handle(DecisionEvent::Clock { t: t_run }), &mut backend, &client, &topics, &vehicle);
@@ -461,6 +599,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                     received: at.saturating_duration_since(started).as_secs_f64(),
                     stamp: wire::now_stamp(),
                 },
+                Incoming::Refused(reason) => DecisionEvent::PlanRefused { reason },
             };
             carry_out(decisions.handle(ev), &mut backend, &client, &topics, &vehicle);
         }
@@ -483,10 +622,12 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         if let Backend::Sim { car, .. } = &backend {
             if car.collision().is_some() {
                 warn!(%vehicle, t = t_run, "collision: ending the run");
+                ended = RunEnd::Collision;
                 break;
             }
         }
         if decisions.at_goal() && opts.exit_at_goal {
+            ended = RunEnd::Goal;
             break;
         }
 
@@ -496,6 +637,11 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         carry_out(decisions.handle(DecisionEvent::Publish { stamp, world }), &mut backend, &client, &topics, &vehicle);
     }
 
+    // Why the failsafe holds the car, if it does.
+    let final_stop = match decisions.progress() {
+        Progress { state: VehicleState::Stopped, reason, .. } => reason,
+        _ => None,
+    };
     // Stop the car (a simulated one is not stepped again), then leave.
     for o in decisions.handle(DecisionEvent::End { steer: backend.held_steer() }) {
         match o {
@@ -521,6 +667,9 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         jitter: jitter(&lateness),
         executed: Trajectory::default(),
         decisions: decisions.tally().clone(),
+        ended,
+        final_stop,
+        exit_code: 0,
     };
     let at_goal = decisions.at_goal();
     match backend {
@@ -537,8 +686,11 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             report.reached_goal = at_goal;
         }
     }
+    report.exit_code = report.outcome().exit_code();
     info!(
         %vehicle,
+        ended = ?report.ended,
+        exit_code = report.exit_code,
         reached_goal = report.reached_goal,
         plans = report.decisions.plans,
         stops = report.decisions.stops.len(),
@@ -624,6 +776,11 @@ pub struct RunArgs {
     /// Ask the server for this weight nu_i of every obstacle term (default: the server's).
     #[arg(long)]
     pub obstacle_weight: Option<f64>,
+    /// File holding the key shared with the planning service (`rstp-server serve --plan-key`):
+    /// plans without its valid MAC are refused (docs/protocol.md, "Plan authentication").
+    /// Default: the key in the environment variable RSTP_PLAN_KEY; neither: plans unchecked.
+    #[arg(long, value_name = "FILE")]
+    pub plan_key: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -654,6 +811,8 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     o.plan_lead = args.plan_lead_ms;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
+    o.plan_key = PlanKey::resolve(args.plan_key.as_deref(), std::env::var(rstp_proto::auth::PLAN_KEY_ENV).ok())
+        .map_err(|e| RunError::Config(e.to_string()))?;
     if let Some(w) = args.obstacle_weight {
         o.composition = Some(wire::CompositionMsg { obstacle_weight: Some(w), ..Default::default() });
     }

@@ -5,6 +5,9 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// The demo's exit codes (those of `rstp-onboard run`, but 2 for any error, as every subcommand).
+const DEMO_EXIT_CODES: &str = "Exit codes: 0 goal reached, 3 collision, 4 timed out before the goal while driving, 5 timed out with the car's failsafe holding it (no plan, stale or stop plans), 2 error.";
+
 #[derive(Parser)]
 #[command(name = "rstp-server", version, about = "RSTP planning server: scenes, demonstrations, planning")]
 struct Cli {
@@ -22,6 +25,7 @@ enum Command {
     },
     /// The main job: embedded MQTT broker, planning service and the simulated car on it; runs the
     /// scene to the end, prints a summary and writes an SVG of the run.
+    #[command(after_help = DEMO_EXIT_CODES)]
     Demo(rstp_server::service::demo::DemoArgs),
     /// The planning service on MQTT: answers plan requests of any number of vehicles.
     Serve(rstp_server::service::serve::ServeArgs),
@@ -355,8 +359,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Datagen(args) => datagen(args),
         Command::Demo(args) => {
-            println!("{}", rstp_server::service::demo::demo_command(&args)?.trim_end());
-            Ok(ExitCode::SUCCESS)
+            let (text, code) = rstp_server::service::demo::demo_command(&args)?;
+            println!("{}", text.trim_end());
+            Ok(ExitCode::from(code))
         }
         Command::Serve(args) => {
             rstp_server::service::serve::serve_command(&args)?;

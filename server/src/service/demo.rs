@@ -55,6 +55,9 @@ pub struct DemoOptions {
     /// Show the live status line on stderr while the car runs (only when stderr is a
     /// terminal). Default false; `rstp-server demo` turns it on.
     pub status_line: bool,
+    /// The key both sides share (`--plan-key`): the service signs its plans, the car drives
+    /// only plans that carry its valid MAC. None: unsigned.
+    pub plan_key: Option<rstp_proto::auth::PlanKey>,
 }
 
 impl DemoOptions {
@@ -72,6 +75,7 @@ impl DemoOptions {
             confirm: true,
             pipeline: crate::pipeline::plan::PlanSettings::default(),
             status_line: false,
+            plan_key: None,
         }
     }
 }
@@ -107,6 +111,9 @@ pub struct DemoSummary {
     pub plans_rejected: usize,
     /// Of those, plans that would have started against the car's motion.
     pub plans_against_motion: usize,
+    /// Of those, plans refused unread (answering no request of the car, or, with a plan key,
+    /// unsigned or wrongly signed).
+    pub plans_refused: usize,
     pub requests: usize,
     pub duration_s: f64,
     /// Control-loop lateness p99 (ms).
@@ -115,6 +122,11 @@ pub struct DemoSummary {
     pub svg: Option<String>,
     /// Why the run did not reach the goal, if it did not.
     pub failure: Option<String>,
+    /// Why the run ended (`goal`, `collision`, `timeout`, `stopped`).
+    pub ended: rstp_onboard::run::RunEnd,
+    /// The exit code of `rstp-server demo` for this run (as `rstp-onboard run`'s:
+    /// `rstp_onboard::run::Outcome`).
+    pub exit_code: u8,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -150,6 +162,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     sopts.deadline_ms = opts.deadline_ms;
     sopts.confirm = opts.confirm;
     sopts.pipeline = opts.pipeline.clone();
+    sopts.plan_key = opts.plan_key.clone();
     let stop_car = Arc::new(AtomicBool::new(false));
     let serve_error: Arc<Mutex<Option<serve::ServeError>>> = Arc::default();
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -184,6 +197,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     ropts.plan_lead = opts.plan_lead;
     ropts.replan_hz = opts.replan_hz;
     ropts.timeout_s = Some(opts.timeout_s);
+    ropts.plan_key = opts.plan_key.clone();
     let sim = SimConfig { noise: NoiseConfig { sigma_xy: opts.noise, sigma_yaw: opts.noise }, seed: opts.seed, ..SimConfig::default() };
     let backend = Backend::sim(scene, start, sim)?;
     let status = opts.status_line.then(|| {
@@ -286,12 +300,15 @@ fn summary(scene: &Scene, opts: &DemoOptions, r: &RunReport, broker: String, svg
         plans_confirmed: r.decisions.plans_confirmed,
         plans_rejected: r.decisions.plans_rejected,
         plans_against_motion: r.decisions.plans_against_motion,
+        plans_refused: r.decisions.plans_refused,
         requests: r.decisions.requests,
         duration_s: r.duration_s,
         control_jitter_p99_ms: r.jitter.p99_ms,
         broker,
         svg,
         failure,
+        ended: r.ended,
+        exit_code: r.exit_code,
     }
 }
 
@@ -381,10 +398,15 @@ pub struct DemoArgs {
     /// The planning pipeline of the service (RSTP's stages and composition).
     #[command(flatten)]
     pub pipeline: crate::cli::pipeline::PipelineArgs,
+    /// Sign the plans with the key in this file and have the car check them (both sides of
+    /// `--plan-key`; default the environment variable RSTP_PLAN_KEY; neither: unsigned).
+    #[arg(long, value_name = "FILE")]
+    pub plan_key: Option<PathBuf>,
 }
 
-/// `rstp-server demo`: runs and returns the text to print.
-pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
+/// `rstp-server demo`: runs and returns the text to print and the exit code (how the run went,
+/// `rstp_onboard::run::Outcome`).
+pub fn demo_command(args: &DemoArgs) -> anyhow::Result<(String, u8)> {
     let scene = Scene::load(&args.scene)?;
     let planner = serve::planner_choice(args.planner, &args.models)?;
     let mut o = DemoOptions::new(planner);
@@ -398,10 +420,11 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     o.confirm = !args.no_confirm;
     o.pipeline = args.pipeline.settings();
     o.status_line = true;
+    o.plan_key = serve::plan_key(args.plan_key.as_deref())?;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
     let s = run_demo(&scene, &o)?;
     if args.json {
-        return Ok(serde_json::to_string(&s)?);
+        return Ok((serde_json::to_string(&s)?, s.exit_code));
     }
     let mut out = format!("scene {} with planner {} (embedded broker {})\n", s.scene, s.planner, s.broker);
     out += &format!("  reached goal:    {}\n", s.reached_goal);
@@ -419,7 +442,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<String> {
     if let Some(p) = &s.svg {
         out += &format!("  picture:         {p}\n");
     }
-    Ok(out)
+    Ok((out, s.exit_code))
 }
 
 #[cfg(test)]

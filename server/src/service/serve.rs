@@ -133,6 +133,9 @@ pub struct ServeOptions {
     /// Confirm a request's tracked trajectory when it is still safe instead of planning anew
     /// (`crate::service::confirm`); false: every request is planned from scratch (the paper).
     pub confirm: bool,
+    /// The key shared with the cars (`--plan-key`): every plan is published with its MAC
+    /// (`rstp_proto::auth`). None: plans are not signed.
+    pub plan_key: Option<rstp_proto::auth::PlanKey>,
 }
 
 impl ServeOptions {
@@ -152,6 +155,7 @@ impl ServeOptions {
             instance,
             pipeline: crate::pipeline::plan::PlanSettings::default(),
             confirm: true,
+            plan_key: None,
         }
     }
 
@@ -311,6 +315,7 @@ where
         scene = %opts.scene.name,
         workers = opts.workers,
         instance = %opts.instance,
+        signed_plans = opts.plan_key.is_some(),
         "serving plan requests"
     );
     tokio::pin!(shutdown);
@@ -492,6 +497,17 @@ pub struct ServeArgs {
     /// it drives when it is still safe (docs/protocol.md "Confirmation").
     #[arg(long)]
     pub no_confirm: bool,
+    /// File holding the key shared with the cars (`rstp-onboard run --plan-key`): every plan is
+    /// published with its MAC (docs/protocol.md, "Plan authentication"). Default: the key in
+    /// the environment variable RSTP_PLAN_KEY; neither: plans are not signed.
+    #[arg(long, value_name = "FILE")]
+    pub plan_key: Option<PathBuf>,
+}
+
+/// The plan key of a command line: `--plan-key FILE`, else the environment variable
+/// `RSTP_PLAN_KEY`, else none.
+pub fn plan_key(file: Option<&std::path::Path>) -> Result<Option<rstp_proto::auth::PlanKey>, ServeError> {
+    rstp_proto::auth::PlanKey::resolve(file, std::env::var(rstp_proto::auth::PLAN_KEY_ENV).ok()).map_err(|e| ServeError::Config(e.to_string()))
 }
 
 /// The planner named on the command line (`rstp` needs the bundles: a missing one is an error
@@ -529,6 +545,7 @@ impl ServeArgs {
         o.intra_threads = self.threads;
         o.pipeline = self.pipeline.settings();
         o.confirm = !self.no_confirm;
+        o.plan_key = plan_key(self.plan_key.as_deref())?;
         o.validate()?;
         Ok(o)
     }
