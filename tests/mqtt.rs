@@ -49,11 +49,25 @@ fn car(m: &Mosquitto, vehicle: &str, scene_file: &str, extra: &[&str]) -> Proc {
     Proc::spawn("rstp-onboard", &bin("rstp-onboard", "rstp-onboard"), &args)
 }
 
-/// Waits for the car's exit and parses its JSON report.
+/// Waits for the car's exit (0: it reached the goal) and parses its JSON report.
 fn report(car: &mut Proc, timeout: Duration) -> Value {
-    let (ok, out) = car.wait(timeout);
-    assert!(ok, "{} failed or timed out:\nstdout: {out}\nstderr: {}", car.name, tail(&car.stderr()));
-    serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("report is not JSON ({e}): {out}"))
+    report_exit(car, timeout, &[0])
+}
+
+/// Waits for the car's exit with one of the exit `codes` (0 goal, 3 collision, 4 timed out
+/// driving, 5 timed out held by the failsafe) and parses its JSON report, whose `exit_code` says
+/// the same.
+fn report_exit(car: &mut Proc, timeout: Duration, codes: &[i32]) -> Value {
+    let (code, out) = car.wait_code(timeout);
+    assert!(
+        code.is_some_and(|c| codes.contains(&c)),
+        "{} exited with {code:?}, not one of {codes:?}:\nstdout: {out}\nstderr: {}",
+        car.name,
+        tail(&car.stderr())
+    );
+    let r: Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("report is not JSON ({e}): {out}"));
+    assert_eq!(r["exit_code"].as_i64(), code.map(i64::from), "{r}");
+    r
 }
 
 fn tail(s: &str) -> String {
@@ -183,8 +197,9 @@ fn server_killed_mid_run_stops_the_car_within_half_a_second() {
     let delay = stopped.saturating_duration_since(killed);
     // 0.5 s deadline + one 20 ms tick + delivery.
     assert!(delay <= Duration::from_millis(560), "stopped {delay:?} after the server died");
-    let r = report(&mut c, Duration::from_secs(30));
+    let r = report_exit(&mut c, Duration::from_secs(30), &[5]);
     assert_eq!(r["reached_goal"], Value::Bool(false));
+    assert_eq!(r["final_stop"].as_str().map(|s| s.starts_with("plan older than 500 ms")), Some(true), "{r}");
     assert!(stop_reasons(&r).iter().any(|s| s.contains("plan older than 500 ms")), "{r}");
 }
 
@@ -315,16 +330,34 @@ fn east_of_the_start(n: usize, s_of: impl Fn(f64) -> (f64, f64)) -> Vec<rstp_pro
         .collect()
 }
 
-/// The `ok` plan `probe-{id}` a probe playing the server sends to `vehicle` (request id
-/// 1,000,000 + `id`, so each is newer than the last), starting at `start_stamp`.
-fn probe_plan(vehicle: &str, id: u64, start_stamp: f64, trajectory: &[rstp_proto::TrajPoint]) -> PlanMsg {
+/// The requests of `vehicle` a probe subscribed to its request topic has seen, oldest first.
+fn requests_seen(probe: &MqttProbe, vehicle: &str) -> Vec<PlanRequest> {
+    probe.on(&wire::topic(vehicle, Channel::Request)).into_iter().filter_map(|(p, _)| wire::decode::<PlanRequest>(&p).ok()).collect()
+}
+
+/// The newest request of `vehicle` (waiting up to 10 s for one).
+fn newest_request(probe: &MqttProbe, vehicle: &str) -> PlanRequest {
+    let until = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(r) = requests_seen(probe, vehicle).pop() {
+            return r;
+        }
+        assert!(Instant::now() < until, "no request from {vehicle}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The `ok` plan `probe-{id}` a probe playing the server sends to the vehicle of `req` (the car
+/// drives only answers to its own requests), starting at `start_stamp` (at the earliest at the
+/// request's stamp).
+fn probe_plan(req: &PlanRequest, id: u64, start_stamp: f64, trajectory: &[rstp_proto::TrajPoint]) -> PlanMsg {
     PlanMsg {
         v: 1,
-        vehicle: vehicle.into(),
+        vehicle: req.vehicle.clone(),
         plan_id: format!("probe-{id}"),
-        request_id: 1_000_000 + id,
-        request_stamp: wire::now_stamp().min(start_stamp),
-        start_stamp: Some(start_stamp),
+        request_id: req.request_id,
+        request_stamp: req.stamp,
+        start_stamp: Some(start_stamp.max(req.stamp)),
         stamp: wire::now_stamp(),
         status: rstp_proto::wire::PlanStatus::Ok,
         reason: None,
@@ -344,8 +377,8 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
     // (`start_stamp`). The car must stand until then and drive after it.
     use rstp_proto::wire::PoseMsg;
     let m = Mosquitto::start();
-    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/status"]);
-    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "6"]);
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/status", "rstp/v1/car1/request"]);
+    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "8"]);
     assert!(probe.wait_for("rstp/v1/car1/pose", Duration::from_secs(20), |_| true).is_some(), "the car published no pose");
     std::thread::sleep(Duration::from_millis(300));
     // 1 m east from the start (0.86, 0.03) in 3 s: accelerate, cruise at 0.5 m/s, stop.
@@ -356,15 +389,22 @@ fn a_standing_car_waits_for_its_plans_start_and_a_plan_past_its_start_by_the_dea
     };
     let trajectory = east_of_the_start(30, s_of);
     let start = wire::now_stamp() + 1.2;
-    let plan = |id: u64, start_stamp: f64| probe_plan("car1", id, start_stamp, &trajectory);
+    let plan = |req: &PlanRequest, id: u64, start_stamp: f64| probe_plan(req, id, start_stamp, &trajectory);
+    let mut answered = 0;
     for id in 0..32 {
         // After the start, a replan starts where it was asked (the same path: it confirms).
-        probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, start.max(wire::now_stamp()))));
+        let req = newest_request(&probe, "car1");
+        answered = req.request_id;
+        probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(&req, id, start.max(wire::now_stamp()))));
         std::thread::sleep(Duration::from_millis(100));
     }
-    // A plan that started more than the 0.5 s deadline ago is refused and cannot move the car.
-    probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(99, wire::now_stamp() - 0.8)));
-    let r = report(&mut c, Duration::from_secs(30));
+    // A plan that started more than the 0.5 s deadline ago (an answer to a newer request, asked
+    // 0.8 s ago, that starts at its pose) is refused and cannot move the car.
+    std::thread::sleep(Duration::from_millis(1000));
+    let late = requests_seen(&probe, "car1").into_iter().find(|r| r.request_id > answered).expect("a newer request");
+    assert!(wire::now_stamp() - late.stamp > 0.7, "{late:?}");
+    probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(&late, 99, late.stamp)));
+    let r = report_exit(&mut c, Duration::from_secs(30), &[4, 5]);
     let poses: Vec<PoseMsg> = probe.on("rstp/v1/car1/pose").into_iter().filter_map(|(p, _)| wire::decode::<PoseMsg>(&p).ok()).collect();
     let before: Vec<&PoseMsg> = poses.iter().filter(|p| p.stamp < start - 0.05).collect();
     assert!(before.len() > 10, "{} poses before the start", before.len());
@@ -386,7 +426,7 @@ fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
     use rstp_proto::wire::PoseMsg;
     use rstp_proto::TrajPoint;
     let m = Mosquitto::start();
-    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose"]);
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/pose", "rstp/v1/car1/request"]);
     let mut c = car(&m, "car1", "ss.toml", &["--timeout", "10"]);
     assert!(probe.wait_for("rstp/v1/car1/pose", Duration::from_secs(20), |_| true).is_some(), "the car published no pose");
     // Accelerate for 1 s, cruise at 0.5 m/s to 3.7 s, stop at 4.7 s.
@@ -405,20 +445,20 @@ fn a_car_rolling_forward_ignores_a_new_plan_that_starts_in_reverse() {
         })
         .collect();
     let start = wire::now_stamp() + 0.3;
-    let plan = |id: u64, start_stamp: f64, trajectory: &[TrajPoint]| probe_plan("car1", id, start_stamp, trajectory);
     let mut sent_west = None;
     for id in 0..50 {
         let now = wire::now_stamp();
+        let req = newest_request(&probe, "car1");
         if (18..=23).contains(&id) {
             // From 1.5 s after the start, while the car cruises at 0.5 m/s.
-            probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, now - 0.05, &west)));
+            probe.publish("rstp/v1/car1/plan", &wire::encode(&probe_plan(&req, id, now - 0.05, &west)));
             sent_west = sent_west.or(Some(now));
         } else {
-            probe.publish("rstp/v1/car1/plan", &wire::encode(&plan(id, start.max(now), &east)));
+            probe.publish("rstp/v1/car1/plan", &wire::encode(&probe_plan(&req, id, start.max(now), &east)));
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    let r = report(&mut c, Duration::from_secs(30));
+    let r = report_exit(&mut c, Duration::from_secs(30), &[4, 5]);
     let sent_west = sent_west.expect("the reverse plan was sent");
     let poses: Vec<PoseMsg> = probe.on("rstp/v1/car1/pose").into_iter().filter_map(|(p, _)| wire::decode::<PoseMsg>(&p).ok()).collect();
     let at_west: Vec<&PoseMsg> = poses.iter().filter(|p| (p.stamp - sent_west).abs() < 0.1).collect();
@@ -469,7 +509,7 @@ fn demo_runs_the_scene_through_the_embedded_broker() {
     let out = rstp_tests::run(
         "rstp-server",
         "rstp-server",
-        &["demo", "--scene", &scene("ss.toml").display().to_string(), "--planner", PLANNER, "--json", "--svg", &svg.display().to_string()],
+        &["demo", "--scene", &scene("ss.toml").display().to_string(), "--planner", PLANNER, "--json", "--svg", &svg.display().to_string(), "--plan-key", &key_file(dir.path(), "plan.key", KEY)],
     );
     let (stdout, stderr) = rstp_tests::text(&out);
     assert!(out.status.success(), "{stdout}\n{}", tail(&stderr));
@@ -481,6 +521,8 @@ fn demo_runs_the_scene_through_the_embedded_broker() {
     assert!(s["planning_ms"]["median"].as_f64().is_some() && s["planning_ms"]["p99"].as_f64().is_some(), "{s}");
     assert!(s["stops"].as_u64().is_some());
     assert!(s["broker"].as_str().unwrap().starts_with("mqtt://127.0.0.1:"));
+    // Signed plans through the embedded broker (the MAC rides as a user property): none refused.
+    assert_eq!((s["exit_code"].as_i64(), s["plans_refused"].as_i64()), (Some(0), Some(0)), "{s}");
     let pic = std::fs::read_to_string(&svg).unwrap();
     assert!(pic.starts_with("<svg") || pic.contains("<svg"), "not an SVG");
 }
@@ -522,7 +564,7 @@ fn documented_acls_keep_each_car_to_its_own_topics() {
     assert!(spy.on("rstp/v1/car1/plan").is_empty() && spy.on("rstp/v1/car1/pose").is_empty(), "car2 read car1's topics");
     // A car without its password is refused: it never gets a plan.
     let mut intruder = car(&m, "car2", "ss.toml", &["--username", "car2", "--password", "wrong", "--timeout", "3"]);
-    let r = report(&mut intruder, Duration::from_secs(20));
+    let r = report_exit(&mut intruder, Duration::from_secs(20), &[5]);
     assert_eq!(r["plans"], 0, "{r}");
 }
 
@@ -573,7 +615,7 @@ fn udp_backend_commands_the_car_from_plans_and_stops_when_the_pose_stops() {
     }
     let d = stopped_at.expect("the car was not stopped when its pose stopped");
     assert!(d <= Duration::from_millis(300), "stopped {d:?} after the last pose");
-    let r = report(&mut onboard, Duration::from_secs(20));
+    let r = report_exit(&mut onboard, Duration::from_secs(20), &[5]);
     assert!(r["plans"].as_u64().unwrap() >= 1, "{r}");
 }
 
@@ -590,7 +632,7 @@ fn a_request_that_outlasts_the_planning_budget_gets_a_stop_that_says_so() {
             .collect();
     let _srv = Proc::spawn("rstp-server", &bin("rstp-server", "rstp-server"), &args);
     let mut c = car(&m, "car1", "ss.toml", &["--goal", "0.5,3.0,0", "--timeout", "8"]);
-    let r = report(&mut c, Duration::from_secs(40));
+    let r = report_exit(&mut c, Duration::from_secs(40), &[5]);
     assert!(r["plans_stop"].as_u64().unwrap() >= 1 && r["plans_stop"] == r["plans"], "{r}");
     assert_eq!(r["plans_adopted"], 0);
     let said = probe.on("rstp/v1/car1/status").into_iter().filter_map(|(p, _)| wire::decode::<StatusMsg>(&p).ok()).any(|s| {
@@ -606,7 +648,7 @@ fn a_stop_plan_holds_the_car_and_its_status_says_why() {
     let _srv = server(&m, "ss.toml", &[]);
     // A goal inside the map's obstacles: every plan is a stop.
     let mut c = car(&m, "car1", "ss.toml", &["--goal", "0.5,3.0,0", "--timeout", "4"]);
-    let r = report(&mut c, Duration::from_secs(30));
+    let r = report_exit(&mut c, Duration::from_secs(30), &[5]);
     assert!(r["plans_stop"].as_u64().unwrap() >= 1 && r["plans_stop"] == r["plans"], "{r}");
     assert_eq!(r["plans_adopted"], 0);
     let p = r["final_pose"].clone();
@@ -615,4 +657,159 @@ fn a_stop_plan_holds_the_car_and_its_status_says_why() {
         s.state == VehicleState::Stopped && s.reason.as_deref().is_some_and(|r| r.starts_with("plan says stop: hybrid A*: goal") && r.contains("in collision"))
     });
     assert!(said, "no stopped status with the planner's reason");
+}
+
+/// A plan key file (32 random-looking bytes as hex) in `dir`.
+fn key_file(dir: &std::path::Path, name: &str, key: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, format!("{key}\n")).unwrap();
+    p.display().to_string()
+}
+
+/// From rest at the SS start, 6 s in reverse at up to 0.5 m/s: into the wall west of it.
+fn reverse_into_the_wall() -> Vec<rstp_proto::TrajPoint> {
+    east_of_the_start(60, |t| if t <= 1.0 { (-0.25 * t * t, -0.5 * t) } else { (-0.25 - 0.5 * (t - 1.0), -0.5) })
+}
+
+const KEY: &str = "6f1c0d9e2b7a45c3a8e1f0b2d4c6e8a0917b3c5d7e9f1a2b4c6d8e0f1a3b5c7d";
+
+/// Publishes `plan` on its vehicle's plan topic with the MAC user property `mac` (None: none).
+fn publish_plan(probe: &MqttProbe, plan: &PlanMsg, mac: Option<String>) {
+    use rumqttc::v5::mqttbytes::v5::PublishProperties;
+    let topic = wire::topic(&plan.vehicle, Channel::Plan);
+    let properties = PublishProperties { user_properties: mac.map(|m| ("rstp-mac".to_string(), m)).into_iter().collect(), ..Default::default() };
+    probe.client.publish_with_properties(topic, rumqttc::v5::mqttbytes::QoS::AtLeastOnce, false, wire::encode(plan), properties).expect("probe publish");
+}
+
+#[test]
+fn a_rogue_plan_that_answers_no_request_of_the_car_is_refused_and_locks_nothing_out() {
+    // Any client allowed on the plan topic: a well-formed stop for request 2^53 used to make the
+    // car ignore every later genuine plan (older request ids) until its timeout, and a rogue ok
+    // plan was driven. Both are refused now, with a warning, and the car reaches the goal.
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/status", "rstp/v1/car1/request"]);
+    let _srv = server(&m, "ss.toml", &[]);
+    let mut c = car(&m, "car1", "ss.toml", &["--seed", "8", "--timeout", "40"]);
+    let drives = |p: &[u8]| wire::decode::<StatusMsg>(p).is_ok_and(|m| m.state == VehicleState::Driving);
+    assert!(probe.wait_for("rstp/v1/car1/status", Duration::from_secs(30), drives).is_some(), "the car never drove");
+    let req = newest_request(&probe, "car1");
+    let stop = PlanMsg { request_id: 1 << 53, status: wire::PlanStatus::Stop, reason: Some("rogue".into()), trajectory: vec![], ..probe_plan(&req, 1, req.stamp, &[]) };
+    publish_plan(&probe, &stop, None);
+    // An ok plan that reverses into the wall, for the car's request of an earlier run (its id,
+    // another stamp).
+    let west = reverse_into_the_wall();
+    let replay = PlanMsg { request_stamp: req.stamp - 60.0, start_stamp: Some(req.stamp - 60.0), ..probe_plan(&req, 2, req.stamp, &west) };
+    publish_plan(&probe, &replay, None);
+    let r = report(&mut c, Duration::from_secs(60));
+    assert_reached(&r, "after rogue plans");
+    assert!(r["plans_refused"].as_u64().unwrap_or(0) >= 2, "{r}");
+    let log = c.stderr();
+    assert!(log.lines().any(|l| l.contains("WARN") && l.contains("plan refused") && l.contains("never issued by this car")), "{}", tail(&log));
+    assert!(log.lines().any(|l| l.contains("WARN") && l.contains("plan refused") && l.contains("is not the stamp")), "{}", tail(&log));
+}
+
+#[test]
+fn with_a_plan_key_the_car_drives_only_plans_signed_with_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), "plan.key", KEY);
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/status", "rstp/v1/car1/request"]);
+    let _srv = server(&m, "ss.toml", &["--plan-key", &key]);
+    let mut c = car(&m, "car1", "ss.toml", &["--seed", "9", "--plan-key", &key]);
+    let drives = |p: &[u8]| wire::decode::<StatusMsg>(p).is_ok_and(|m| m.state == VehicleState::Driving);
+    assert!(probe.wait_for("rstp/v1/car1/status", Duration::from_secs(30), drives).is_some(), "the car never drove: {}", tail(&c.stderr()));
+    // Plans that answer the car's newest request, as a server's would, reversing into the wall:
+    // unsigned, signed with another key, and signed for another car's topic.
+    let west = reverse_into_the_wall();
+    let req = newest_request(&probe, "car1");
+    let forged = probe_plan(&req, 1, req.stamp, &west);
+    let other = rstp_proto::auth::PlanKey::from_bytes(b"a key that is not the car's one", "test").unwrap();
+    let own = rstp_proto::auth::PlanKey::from_bytes(KEY.as_bytes(), "test").unwrap();
+    publish_plan(&probe, &forged, None);
+    publish_plan(&probe, &forged, Some(other.sign("rstp/v1/car1/plan", &wire::encode(&forged))));
+    publish_plan(&probe, &forged, Some(own.sign("rstp/v1/car2/plan", &wire::encode(&forged))));
+    let r = report(&mut c, Duration::from_secs(70));
+    assert_reached(&r, "signed plans");
+    assert!(r["plans_refused"].as_u64().unwrap_or(0) >= 3, "{r}");
+    let log = c.stderr();
+    assert!(log.lines().any(|l| l.contains("WARN") && l.contains("plan refused") && l.contains("unsigned plan")), "{}", tail(&log));
+    assert_eq!(log.lines().filter(|l| l.contains("WARN") && l.contains("plan refused") && l.contains("wrong plan MAC")).count(), 2, "{}", tail(&log));
+    // A server without the key: every plan is refused, the car never drives (failsafe, exit 5).
+    drop(_srv);
+    let m = Mosquitto::start();
+    let _srv = server(&m, "ss.toml", &[]);
+    let mut c = car(&m, "car1", "ss.toml", &["--plan-key", &key, "--timeout", "5"]);
+    let r = report_exit(&mut c, Duration::from_secs(40), &[5]);
+    assert_eq!((r["plans"].as_u64(), r["plans_adopted"].as_u64()), (Some(0), Some(0)), "{r}");
+    assert!(r["plans_refused"].as_u64().unwrap_or(0) >= 1, "no plan came: {r}");
+    let p = &r["final_pose"];
+    assert!((p["x"].as_f64().unwrap() - 0.86).abs() < 1e-6, "the car moved: {p}");
+    // A key too short is refused at start.
+    let short = key_file(dir.path(), "short.key", "short");
+    let mut c = car(&m, "car1", "ss.toml", &["--plan-key", &short]);
+    let (code, _) = c.wait_code(Duration::from_secs(20));
+    assert_eq!(code, Some(1));
+    assert!(c.stderr().contains("at least 16"), "{}", c.stderr());
+}
+
+/// The retained status of `vehicle` as a new subscriber reads it.
+fn retained_status(m: &Mosquitto, vehicle: &str) -> Option<StatusMsg> {
+    let topic = wire::topic(vehicle, Channel::Status);
+    let probe = MqttProbe::connect(m.port, &[&topic]);
+    probe.wait_for(&topic, Duration::from_secs(3), |_| true)?;
+    probe.on(&topic).last().and_then(|(p, _)| wire::decode::<StatusMsg>(p).ok())
+}
+
+#[test]
+fn a_car_that_ends_its_run_leaves_run_ended_as_its_retained_status_not_the_last_will() {
+    // The car used to publish its final status and disconnect at once, closing the socket with
+    // the broker's acknowledgement still unread: the kernel reset the connection, and the broker
+    // (which had not read the DISCONNECT yet) published the last will over the status, in about
+    // half the runs. Several runs make that visible.
+    // A flood of messages on the car's plan topic keeps bytes arriving while it leaves.
+    let m = Mosquitto::start();
+    let _srv = server(&m, "ss.toml", &[]);
+    let flood = MqttProbe::connect(m.port, &[]);
+    for i in 0..5 {
+        let vehicle = format!("clean{i}");
+        let mut c = car(&m, &vehicle, "ss.toml", &["--timeout", "1.5"]);
+        let topic = wire::topic(&vehicle, Channel::Plan);
+        while c.running() {
+            let _ = flood.client.try_publish(topic.clone(), rumqttc::v5::mqttbytes::QoS::AtMostOnce, false, vec![b' '; 2000]);
+            std::thread::sleep(Duration::from_micros(500));
+        }
+        report_exit(&mut c, Duration::from_secs(30), &[4, 5]);
+        let s = retained_status(&m, &vehicle).unwrap_or_else(|| panic!("run {i}: no retained status"));
+        assert_eq!((s.state, s.reason.as_deref()), (VehicleState::Offline, Some("run ended")), "run {i}: {}", tail(&c.stderr()));
+    }
+}
+
+#[test]
+fn a_collision_and_a_timeout_end_the_run_with_their_own_exit_codes() {
+    // No server: the probe plays one, answering the car's request with a plan that reverses
+    // into the wall west of the SS start: exit 3. Without any plan: the failsafe holds the car
+    // until the timeout: exit 5.
+    let m = Mosquitto::start();
+    let probe = MqttProbe::connect(m.port, &["rstp/v1/car1/request"]);
+    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "15"]);
+    let start = newest_request(&probe, "car1").start();
+    // Re-sent every 0.1 s for the car's newest request (the same path: it confirms the plan).
+    for id in 0..100 {
+        if !c.running() {
+            break;
+        }
+        let req = newest_request(&probe, "car1");
+        publish_plan(&probe, &probe_plan(&req, id, start.max(wire::now_stamp()), &reverse_into_the_wall()), None);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let r = report_exit(&mut c, Duration::from_secs(40), &[3]);
+    assert!(!r["collision"].is_null() && r["ended"] == "collision", "{r}");
+    let mut c = car(&m, "car1", "ss.toml", &["--timeout", "1"]);
+    let r = report_exit(&mut c, Duration::from_secs(30), &[5]);
+    assert_eq!((r["ended"].as_str(), r["final_stop"].as_str()), (Some("timeout"), Some("waiting for a plan")), "{r}");
+    // The demo says the same: timed out before the goal.
+    let out = rstp_tests::run("rstp-server", "rstp-server", &["demo", "--scene", &scene("ss.toml").display().to_string(), "--planner", PLANNER, "--json", "--timeout", "1"]);
+    let s: Value = serde_json::from_str(rstp_tests::text(&out).0.trim()).unwrap();
+    assert!(matches!(out.status.code(), Some(4 | 5)) && s["exit_code"].as_i64() == out.status.code().map(i64::from), "{:?}: {s}", out.status);
+    assert_eq!(s["reached_goal"], Value::Bool(false));
 }

@@ -156,6 +156,30 @@ impl Proc {
         (ok, self.stdout())
     }
 
+    /// Waits for the exit (up to `timeout`, then kills); returns (the exit code, None when
+    /// killed or timed out, and stdout).
+    pub fn wait_code(&mut self, timeout: Duration) -> (Option<i32>, String) {
+        let until = Instant::now() + timeout;
+        let mut code = None;
+        if let Some(c) = self.child.as_mut() {
+            loop {
+                match c.try_wait() {
+                    Ok(Some(s)) => {
+                        code = s.code();
+                        self.child = None;
+                        break;
+                    }
+                    _ if Instant::now() >= until => {
+                        self.kill();
+                        break;
+                    }
+                    _ => std::thread::sleep(Duration::from_millis(50)),
+                }
+            }
+        }
+        (code, self.stdout())
+    }
+
     pub fn stdout(&self) -> String {
         std::fs::read_to_string(&self.stdout_path).unwrap_or_default()
     }

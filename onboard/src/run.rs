@@ -447,17 +447,24 @@ fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> 
 fn leave(conn: &mut rumqttc::v5::Connection, c: &Client, vehicle: &str) {
     use rumqttc::v5::RecvTimeoutError;
     use rumqttc::Outgoing;
-    let until = Instant::now() + LEAVE_WITHIN;
-    let left = || until.saturating_duration_since(Instant::now());
-    // Let out what the control loop queued last, until the event loop idles: then the status
-    // is the only request queued, and the next outgoing publish is it.
+    // Let out what the control loop queued last, until the event loop idles (at most 0.3 s:
+    // plans may keep coming): then the status is the only request queued, and the next outgoing
+    // publish is it. (Were it not, the DISCONNECT still follows the status, and the broker
+    // handles a connection's packets in order.)
+    let drained_by = Instant::now() + Duration::from_millis(300);
     loop {
-        match conn.recv_timeout(Duration::from_millis(30).min(left())) {
+        let wait = Duration::from_millis(30).min(drained_by.saturating_duration_since(Instant::now()));
+        if wait.is_zero() {
+            break;
+        }
+        match conn.recv_timeout(wait) {
             Err(RecvTimeoutError::Timeout) => break,
-            Ok(Ok(_)) if !left().is_zero() => {}
-            _ => return,
+            Ok(Ok(_)) => {}
+            Ok(Err(_)) | Err(RecvTimeoutError::Disconnected) => return,
         }
     }
+    let until = Instant::now() + LEAVE_WITHIN;
+    let left = || until.saturating_duration_since(Instant::now());
     let status = status_bytes(vehicle, VehicleState::Offline, Some("run ended".into()));
     if c.try_publish(wire::topic(vehicle, Channel::Status), QoS::AtLeastOnce, true, status).is_err() {
         return;
