@@ -143,7 +143,10 @@ impl Piece {
     fn new(shape: ConvexPolygon, verts: Vec<[f64; 2]>) -> Self {
         let aabb = aabb_of(&verts);
         let n = verts.len();
-        let axes = (0..n)
+        // Each edge normal's extent takes a pass over the vertices: a piece with many vertices
+        // is culled on the footprint's axes alone (a weaker bound, still a lower bound).
+        let edges = if n <= HULL_MAX_VERTICES { n } else { 0 };
+        let axes = (0..edges)
             .filter_map(|i| {
                 let (a, b) = (verts[i], verts[(i + 1) % n]);
                 let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
@@ -182,6 +185,10 @@ fn project(points: &[[f64; 2]], axis: [f64; 2]) -> (f64, f64) {
     points.iter().map(|p| axis[0] * p[0] + axis[1] * p[1]).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| (lo.min(d), hi.max(d)))
 }
 
+/// Convex map pieces up to this many vertices are made into parry shapes through parry's hull
+/// (as they always were); larger ones keep their own vertices ([`StaticWorld::new`]).
+const HULL_MAX_VERTICES: usize = 64;
+
 /// The static obstacles as convex parry shapes with their bounding boxes.
 pub struct StaticWorld {
     shapes: Vec<Piece>,
@@ -199,7 +206,19 @@ impl StaticWorld {
             };
             for piece in pieces {
                 let pts: Vec<Vector> = piece.iter().map(|p| Vector::new(p[0], p[1])).collect();
-                let shape = ConvexPolygon::from_convex_hull(&pts).ok_or(GeometryError::Degenerate(i))?;
+                // parry's hull drops a vertex whose edges turn by less than about 1e-4 rad, so a
+                // finely sampled curve (a 99,999-vertex circle) loses every vertex, and its hull
+                // takes quadratic time on such a curve. A piece is convex (checked above): a large
+                // one, or one parry's hull refuses, keeps its own vertices, counter-clockwise.
+                let own = || {
+                    let mut ccw = pts.clone();
+                    if signed_area(&piece) < 0.0 {
+                        ccw.reverse();
+                    }
+                    ConvexPolygon::from_convex_polyline_unmodified(ccw)
+                };
+                let hull = if piece.len() <= HULL_MAX_VERTICES { ConvexPolygon::from_convex_hull(&pts) } else { None };
+                let shape = hull.or_else(own).ok_or(GeometryError::Degenerate(i))?;
                 shapes.push(Piece::new(shape, piece));
             }
         }
@@ -587,6 +606,27 @@ mod tests {
         // From the notch, the nearest faces are y = 1 (under the box's bottom at 1.55) and x = 1.
         let d = w.clearance(&tiny, &Pose::new(1.6, 1.6, 0.0), 10.0);
         assert!((d - 0.55).abs() < 1e-9, "{d}");
+    }
+
+    #[test]
+    fn a_finely_sampled_convex_polygon_is_one_piece_with_its_true_clearance() {
+        // 99,999 vertices on a circle of radius 0.5 about (3, 0): every turn is 6e-5 rad. It was
+        // refused as "degenerate" (parry dropped every vertex as collinear).
+        let n = 99_999;
+        let circle: Vec<[f64; 2]> = (0..n)
+            .map(|k| {
+                let a = std::f64::consts::TAU * k as f64 / n as f64;
+                [3.0 + 0.5 * a.cos(), 0.5 * a.sin()]
+            })
+            .collect();
+        let map = StaticMap { polygons: vec![circle] };
+        assert!(map.validate().is_ok());
+        let w = StaticWorld::new(&map).unwrap();
+        assert_eq!(w.len(), 1);
+        // The front bumper of the unit car at x = 0.75: 2.5 - 0.75 = 1.75 m from the circle.
+        let d = w.clearance(&unit_car(), &Pose::new(0.0, 0.0, 0.0), 10.0);
+        assert!((d - 1.75).abs() < 1e-6, "{d}");
+        assert!(w.collides(&unit_car(), &Pose::new(2.0, 0.0, 0.0)));
     }
 
     /// The real lab map's collision shapes (the shipped static scene's map).

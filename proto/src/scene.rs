@@ -408,7 +408,8 @@ mod tests {
 
     #[test]
     fn absurd_numbers_in_a_scene_are_refused_with_the_field_the_value_and_the_range() {
-        let cases: [(&dyn Fn(&str) -> String, &str); 6] = [
+        type Edit<'a> = &'a dyn Fn(&str) -> String;
+        let cases: [(Edit, &str); 6] = [
             (&|s| s.replace("length = 0.6", "length = 1e308"), "obstacle 0: length = 1e308 is out of range: allowed 0.001 ..= 20 m"),
             (&|s| s.replace("speed = 0.4", "speed = 1e9"), "obstacle 0: speed = 1e9 is out of range: allowed 0 ..= 20 m/s"),
             (&|s| s.replace("x = 3.5", "x = -1e300"), "obstacle 0.x = -1e300 is out of range"),
@@ -420,7 +421,6 @@ mod tests {
                         "vehicle = \"f1tenth\"",
                         "[vehicle]\nname = \"big\"\nwheelbase = 1e200\nfront_overhang = 0.13\nrear_overhang = 0.15\nwidth = 0.25\nmax_steer = 0.4\nmax_steer_rate = 3.2\nmax_accel = 2.0\nmin_speed = -2.5\nmax_speed = 2.5\n",
                     )
-                    .replacen("[map]", "[map]", 1)
                 },
                 "vehicle big: wheelbase = 1e200 is out of range: allowed 0.001 ..= 20 m",
             ),
