@@ -861,6 +861,24 @@ mod tests {
     }
 
     #[test]
+    fn each_way_a_run_ends_has_its_exit_code() {
+        use RunEnd::*;
+        let code = |ended, collision, goal, failsafe| outcome_of(ended, collision, goal, failsafe).exit_code();
+        assert_eq!(code(Goal, false, true, false), 0);
+        // A signal (the real car's normal end) is a success wherever the car is.
+        assert_eq!(code(Stopped, false, false, true), 0);
+        assert_eq!(code(Collision, true, false, false), 3);
+        assert_eq!(code(Timeout, false, false, false), 4);
+        assert_eq!(code(Timeout, false, false, true), 5);
+        // The real car at its goal when the timeout ends the run: a success.
+        assert_eq!(code(Timeout, false, true, false), 0);
+        let distinct: std::collections::BTreeSet<u8> =
+            [Outcome::Success, Outcome::Collision, Outcome::GoalNotReached, Outcome::Failsafe].iter().map(|o| o.exit_code()).collect();
+        assert_eq!(distinct.len(), 4);
+        assert!(EXIT_CODES_HELP.contains("3 collision") && EXIT_CODES_HELP.contains("5 timed out"));
+    }
+
+    #[test]
     fn options_are_checked() {
         let mut o = RunOptions::new(BrokerUrl::parse("127.0.0.1:1883").unwrap(), "car1", "SS", Pose::new(0.0, 0.0, 0.0));
         assert!(o.validate().is_ok());
