@@ -155,4 +155,30 @@ fn broken_scenes_are_rejected_with_a_clear_message() {
         ),
         "length and width must be positive",
     );
+    // Absurd numbers: named with their value and range (a standing box until 1e308 made the check
+    // run for ever; a 1e308 m box and a 1e200 m wheelbase passed).
+    let box_with = |f: &str| {
+        format!(
+            "{}{GOAL}[[obstacles]]\nlength = 0.6\nwidth = 0.4\nx = 3.5\ny = 1.2\nyaw = 0.0\nspeed = 0.4\nt_end = 7.1\n{f}\n",
+            header(&lab_map())
+        )
+    };
+    let started = std::time::Instant::now();
+    check_fails_with(
+        &box_with("").replace("speed = 0.4", "speed = 0.0").replace("t_end = 7.1", "t_end = 1e308"),
+        "obstacle 0: t_end = 1e308 is out of range: allowed -3600 ..= 3600 s",
+    );
+    assert!(started.elapsed().as_secs() < 20, "{:?}", started.elapsed());
+    check_fails_with(&box_with("").replace("length = 0.6", "length = 1e308"), "obstacle 0: length = 1e308 is out of range");
+    let inline = "[vehicle]\nname = \"big\"\nwheelbase = 1e200\nfront_overhang = 0.13\nrear_overhang = 0.15\nwidth = 0.25\nmax_steer = 0.4\nmax_steer_rate = 3.2\nmax_accel = 2.0\nmin_speed = -2.5\nmax_speed = 2.5\n";
+    check_fails_with(
+        &format!("{}{GOAL}", header(&lab_map()).replace("vehicle = \"f1tenth\"\n", "").replace("[map]", &format!("{inline}[map]"))),
+        "vehicle big: wheelbase = 1e200 is out of range",
+    );
+    // A directory as the map, and a NaN in the TPCAP header (it was blamed on the start).
+    check_fails_with(&format!("{}{GOAL}", header(dir.path().to_str().unwrap())), "is a directory, not a file");
+    let nan = dir.path().join("nan.csv");
+    let lab = fs::read_to_string(lab_map()).unwrap();
+    fs::write(&nan, format!("NaN,{}", lab.split_once(',').unwrap().1)).unwrap();
+    check_fails_with(&format!("{}{GOAL}", header(nan.to_str().unwrap())), "header field x0 is not a finite number");
 }
