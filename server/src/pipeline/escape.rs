@@ -39,7 +39,7 @@
 //!
 //! **Why after two batches where the box is imminent.** Tried only after all N_retry batches, the
 //! escape saved the same starts, but a request in a box's way then spent 1.5-2.5 s on rejected
-//! batches first, most of the server's 2.5 s budget; tried after two batches for every start a box
+//! batches first, most of a 2.5 s budget; tried after two batches for every start a box
 //! reaches within the horizon, it cost seconds on starts whose later batches plan. Hence
 //! [`EscapeSettings::after_batches`] only within [`EscapeSettings::imminent_s`].
 //!
@@ -170,10 +170,15 @@ pub struct Escape {
     pub duration_s: f64,
 }
 
-/// The last time (s, scene time) at which a box of `obstacles` moves; `None` without boxes or
-/// with a box that never stops.
+/// The last time (s, scene time) at which a box of `obstacles` moves (a standing box's
+/// `t_start`: it is where it is from the start, however late its `t_end`); `None` without boxes
+/// or with a box that never stops.
 fn last_move(obstacles: &Obstacles<'_>) -> Option<f64> {
-    let t = obstacles.boxes.iter().map(|b| b.t_end.max(b.t_start)).fold(f64::NEG_INFINITY, f64::max);
+    let t = obstacles
+        .boxes
+        .iter()
+        .map(|b| if b.speed.abs() < 1e-6 { b.t_start } else { b.t_end.max(b.t_start) })
+        .fold(f64::NEG_INFINITY, f64::max);
     t.is_finite().then_some(t)
 }
 
@@ -362,6 +367,28 @@ mod tests {
         let ss = scene("ss");
         let ss_world = ss.static_world().unwrap();
         assert_eq!(standing_threat(&Obstacles::new(&ss_world, &ss.obstacles), v, &car, 0.0, 0.0), None);
+    }
+
+    #[test]
+    fn a_standing_box_is_scanned_once_however_late_its_t_end() {
+        // CS_1's box, standing where the car stands across its lane, and another one far away
+        // until t_end = 3600 s: the scan ends at their t_start (a scan every 10 ms to 3600 s
+        // took seconds per request).
+        let cs1 = scene("cs1");
+        let world = cs1.static_world().unwrap();
+        let v = &cs1.vehicle;
+        let car = Pose::new(2.2, 1.2, -std::f64::consts::FRAC_PI_2);
+        let far = rstp_proto::scene::MovingBox { x: 0.0, y: 0.0, speed: 0.0, t_start: 0.0, t_end: 3600.0, ..cs1.obstacles[0] };
+        let boxes = [far];
+        let obs = Obstacles::new(&world, &boxes);
+        assert_eq!(last_move(&obs), Some(0.0));
+        assert_eq!(standing_threat(&obs, v, &car, 0.0, 0.0), None);
+        let on_car = rstp_proto::scene::MovingBox { x: 2.2, y: 1.2, ..far };
+        let boxes = [far, on_car];
+        assert_eq!(standing_threat(&Obstacles::new(&world, &boxes), v, &car, 0.0, 0.0), Some(0.0));
+        // A moving box still counts until it comes to rest.
+        let obs = Obstacles::new(&world, &cs1.obstacles);
+        assert_eq!(last_move(&obs), Some(cs1.obstacles[0].t_end.max(cs1.obstacles[0].t_start)));
     }
 
     #[test]
