@@ -102,6 +102,10 @@ struct PlanArgs {
     t0: f64,
     #[command(flatten)]
     pipeline: rstp_server::cli::pipeline::PipelineArgs,
+    /// Wall-clock budget of the request (ms), as `serve --budget-ms` gives it: the best
+    /// acceptable plan found by then, or stop (default: none).
+    #[arg(long, value_parser = rstp_server::eval::cli::positive_ms)]
+    budget_ms: Option<f64>,
     /// ONNX Runtime intra-op threads per model call (0 = all cores).
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -310,7 +314,8 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
         None => scene.start.ok_or_else(|| anyhow!("scene {} has no [start]; pass --start X,Y,YAW", scene.name))?,
     };
-    let settings = PlanSettings { t0: args.t0, seed: args.seed, ..args.pipeline.settings() };
+    let budget = args.budget_ms.map(|ms| std::time::Duration::from_secs_f64(ms / 1e3));
+    let settings = PlanSettings { t0: args.t0, seed: args.seed, budget, ..args.pipeline.settings() };
     // Bad input is refused before the models are loaded.
     p::check_start(&scene, &start, settings.t0)?;
     let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;

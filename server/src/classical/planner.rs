@@ -61,6 +61,10 @@ pub trait Planner: Send + Sync {
         self.name()
     }
     fn plan(&self, query: &PlanQuery) -> PlanOutcome;
+    /// Makes the first request as fast as the later ones (the server calls it once at start):
+    /// RSTP samples one batch, so ONNX Runtime has run and the sampler knows its speed for the
+    /// planning budget. Default: nothing to do.
+    fn warm_up(&self) {}
     /// One request of the planning service: from `start` to the goal of `scene` (the server's
     /// map, the request's goal and its moving boxes) with `settings` (the request's noise seed,
     /// composition and budget over the server's pipeline). The default plans the query from

@@ -50,6 +50,10 @@ pub struct PipelineArgs {
     /// alone samples; the boxes enter through the guidance, the later stages and the filter).
     #[arg(long, value_enum, default_value_t = Switch::On, help_heading = "Pipeline")]
     pub dym: Switch,
+    /// At most N DyM terms: those of the N boxes nearest the straight way from the start to the
+    /// goal (default: one per box, the paper's composition).
+    #[arg(long, value_parser = clap::value_parser!(u16).range(0..=64), help_heading = "Pipeline")]
+    pub dym_terms: Option<u16>,
     /// Candidates per batch.
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u16).range(1..=64), help_heading = "Pipeline")]
     pub candidates: u16,
@@ -158,6 +162,7 @@ impl PipelineArgs {
             wait: wait::WaitSettings::switched(self.wait.on()),
             ddim: DdimConfig { anchor: self.anchor, candidates: usize::from(self.candidates), ..DdimConfig::default() },
             obstacle_terms: self.dym.on(),
+            max_obstacle_terms: self.dym_terms.map(usize::from),
             batches: Some(self.batches),
             ..PlanSettings::default()
         }

@@ -68,6 +68,20 @@ pub struct EvalArgs {
     /// Tracking threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// RSTP's wall-clock budget per request (ms), as `serve --budget-ms` gives it: the best
+    /// acceptable plan found by then, or stop (default: none, so the results do not depend on
+    /// the machine's speed).
+    #[arg(long, value_parser = positive_ms)]
+    pub budget_ms: Option<f64>,
+}
+
+/// A budget in ms: a finite number > 0.
+pub fn positive_ms(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 3.6e6 => Ok(v),
+        Ok(v) => Err(format!("the budget must be a number of milliseconds in (0, 3600000], got {v}")),
+        Err(e) => Err(format!("not a number of milliseconds: {e}")),
+    }
 }
 
 /// The run's settings from the flags (shared by one scene and a scene family).
@@ -79,6 +93,7 @@ fn eval_config(args: &EvalArgs) -> Result<EvalConfig, EvalError> {
     cfg.threads = args.threads;
     cfg.ompl.time_budget_s = args.ompl_budget;
     cfg.plan = args.pipeline.settings();
+    cfg.plan.budget = args.budget_ms.map(|ms| std::time::Duration::from_secs_f64(ms / 1e3));
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;

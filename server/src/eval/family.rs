@@ -471,7 +471,7 @@ pub fn family_csv(planner: &str, records: &[FamilyRecord]) -> String {
 }
 
 /// RSTP's stage switches that differ from their defaults.
-fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs) -> String {
+fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs, budget_ms: Option<f64>) -> String {
     use crate::cli::pipeline::Switch::{Off, On};
     let switches = [
         ("filter", p.filter, On),
@@ -487,8 +487,16 @@ fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs) -> String {
         ("escape", p.escape, On),
         ("wait", p.wait, On),
     ];
-    let changed: Vec<String> =
+    let mut changed: Vec<String> =
         switches.iter().filter(|(_, s, d)| s != d).map(|(n, s, _)| format!("{n} {}", if s.on() { "on" } else { "off" })).collect();
+    if !p.dym.on() {
+        changed.push("dym off".into());
+    } else if let Some(k) = p.dym_terms {
+        changed.push(format!("at most {k} DyM term(s)"));
+    }
+    if let Some(ms) = budget_ms {
+        changed.push(format!("budget {ms} ms"));
+    }
     if changed.is_empty() {
         "every stage at its default".into()
     } else {
@@ -533,7 +541,7 @@ pub fn run_cli(args: &EvalArgs, dir: &Path, cfg: &EvalConfig) -> Result<Summary,
         noise: cfg.noise,
         seed: cfg.seed,
         limit: args.limit,
-        pipeline: matches!(cfg.planner, PlannerName::Rstp | PlannerName::RstpNsf).then(|| pipeline_note(&args.pipeline)),
+        pipeline: matches!(cfg.planner, PlannerName::Rstp | PlannerName::RstpNsf).then(|| pipeline_note(&args.pipeline, args.budget_ms)),
     };
     let scenes: Vec<(String, usize)> = family.iter().map(|f| (f.name.clone(), f.scene.obstacles.len())).collect();
     let summary = summarize_family(&info, &scenes, &records);

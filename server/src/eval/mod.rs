@@ -262,7 +262,13 @@ pub fn build_planner(scene: &Scene, cfg: &EvalConfig) -> Result<Box<dyn Planner>
                 }
             };
             let settings = PlanSettings { seed: cfg.seed, ..cfg.plan.clone() };
-            Box::new(crate::pipeline::planner::RstpAdapter::load(scene, &paths, &opts, settings, variant).map_err(|e| err(e.to_string()))?)
+            let planner = crate::pipeline::planner::RstpAdapter::load(scene, &paths, &opts, settings, variant).map_err(|e| err(e.to_string()))?;
+            // Under a budget, the first request must find the sampler as `serve` has it: warm,
+            // and knowing its own speed.
+            if cfg.plan.budget.is_some() {
+                planner.warm_up();
+            }
+            Box::new(planner)
         }
     })
 }

@@ -43,6 +43,9 @@ pub enum DdimError {
     Invalid(String),
     #[error(transparent)]
     Compose(#[from] ComposeError),
+    /// The deadline ([`Sampler::set_deadline`]) passed before the last step: no candidates.
+    #[error("ddim: the deadline passed after {steps_done} of {steps} steps")]
+    Deadline { steps_done: usize, steps: usize },
 }
 
 /// Descending DDIM step indices, evenly spaced from 0: `(np.arange(steps) * (T // steps))[::-1]`
@@ -261,6 +264,11 @@ pub struct Sampler {
     x0: Vec<f32>,
     eps: Vec<f32>,
     time: Vec<i64>,
+    /// Checked before every step ([`Sampler::set_deadline`]).
+    deadline: Option<Instant>,
+    /// Measured cost of one model row in one step (ms, a moving average over the calls that
+    /// finished; [`Sampler::estimate_ms`]).
+    row_ms: Option<f64>,
 }
 
 impl Sampler {
@@ -296,7 +304,24 @@ impl Sampler {
             x0: vec![],
             eps: vec![],
             time: vec![],
+            deadline: None,
+            row_ms: None,
         })
+    }
+
+    /// Every later sampling call stops before a step that would start after `deadline`, with
+    /// [`DdimError::Deadline`] (the planning budget's hard edge: at most one step past it);
+    /// `None`: no deadline (the default).
+    pub fn set_deadline(&mut self, deadline: Option<Instant>) {
+        self.deadline = deadline;
+    }
+
+    /// What a batch of `candidates` composed of the base and `terms` obstacle terms will take to
+    /// sample (ms), from the cost per model row and step measured on this machine so far (None
+    /// before the first finished call). Model calls cost about in proportion to their rows here
+    /// (19 ms for 8 rows, 50 ms for 24 on two cores: the estimate errs on the safe side).
+    pub fn estimate_ms(&self, candidates: usize, terms: usize) -> Option<f64> {
+        self.row_ms.map(|r| r * (self.steps.len() * candidates * (1 + terms)) as f64)
     }
 
     pub fn models(&self) -> &ModelSet {
@@ -395,6 +420,9 @@ impl Sampler {
         let mut stats = CallStats::default();
         let n_steps = self.steps.len();
         for (i, st) in self.steps.iter().enumerate() {
+            if self.deadline.is_some_and(|d| Instant::now() >= d) {
+                return Err(DdimError::Deadline { steps_done: i, steps: n_steps });
+            }
             self.time.fill(st.t);
             let s =
                 self.composer
@@ -431,6 +459,10 @@ impl Sampler {
             }
         }
         let poses = self.x.chunks_exact(row).map(|r| row_poses(r, l, &self.norm)).collect();
+        if stats.rows > 0 {
+            let r = ms(t_all.elapsed()) / stats.rows as f64;
+            self.row_ms = Some(self.row_ms.map_or(r, |m| 0.7 * m + 0.3 * r));
+        }
         let timings = Timings {
             inference_ms: ms(stats.inference),
             total_ms: ms(t_all.elapsed()),
@@ -1002,5 +1034,21 @@ mod tests {
             checked += 1;
         }
         assert_eq!(checked, 3);
+    }
+
+    #[test]
+    fn a_passed_deadline_stops_sampling_before_the_next_step() {
+        let (mut s, stm, _) = sampler();
+        let comp = Composition::base(stm);
+        let (a, b) = (Pose::new(0.0, 0.0, 0.0), Pose::new(1.0, 0.0, 0.0));
+        s.set_deadline(Some(Instant::now()));
+        let e = s.sample(&comp, &a, &b, Noise::Seed(0), false).unwrap_err();
+        assert!(matches!(e, DdimError::Deadline { steps_done: 0, steps } if steps == s.steps().len()), "{e}");
+        // A deadline far ahead changes nothing, and None clears it.
+        s.set_deadline(Some(Instant::now() + Duration::from_secs(3600)));
+        let far = s.sample(&comp, &a, &b, Noise::Seed(0), false).unwrap();
+        s.set_deadline(None);
+        let free = s.sample(&comp, &a, &b, Noise::Seed(0), false).unwrap();
+        assert_eq!(far.tau_n, free.tau_n);
     }
 }

@@ -298,14 +298,25 @@ pub struct PlanSettings {
     /// guidance, the stages after the sampler and the filter; each DDIM step then costs one
     /// model call of 8 rows however many boxes there are, instead of 8 x (1 + boxes). Default true.
     pub obstacle_terms: bool,
+    /// At most this many DyM terms (`serve`/`plan`/`eval --dym-terms N`): the boxes that come
+    /// nearest the straight line from the start to the goal within the models' horizon
+    /// ([`relevant_obstacles`]); the others enter only through the guidance, the stages after
+    /// the sampler and the filter. Each term costs one more model call per DDIM step. `None`
+    /// (default): one term per box, the paper's composition.
+    pub max_obstacle_terms: Option<usize>,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::pipeline::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
-    /// Wall-clock budget of one planning call: once spent, no rejected batch is extended and no
-    /// further batch drawn (batch 0 always is), and the request stops with that reason. The
-    /// server sets it (`serve --budget-ms`): a plan later than the car's lead and deadline is
-    /// refused as stale anyway. `None` (default; `plan`, `eval`, `tables`): no budget, so the
-    /// results do not depend on the machine's speed.
+    /// Wall-clock budget of one planning call, a hard one: the composition keeps only the DyM
+    /// terms whose first batch the sampler expects to finish in time
+    /// ([`crate::pipeline::runner::BATCH_SHARE`]); no batch is started that the last one's time
+    /// says would end after it; sampling stops before the next DDIM step once it has passed
+    /// (an unfinished batch has no candidates); the expansions derive nothing more, no fallback
+    /// is tried, and the request ends with the first acceptable plan found, or stop with that
+    /// reason. The server sets it (`serve --budget-ms`, default
+    /// [`crate::service::serve::DEFAULT_BUDGET_MS`]); `plan` and `eval` take `--budget-ms` to
+    /// do as it does. `None` (default): no budget, so the results do not depend on the
+    /// machine's speed.
     pub budget: Option<std::time::Duration>,
 }
 
@@ -329,6 +340,7 @@ impl Default for PlanSettings {
             escape: crate::pipeline::escape::EscapeSettings::default(),
             wait: crate::pipeline::wait::WaitSettings::default(),
             obstacle_terms: true,
+            max_obstacle_terms: None,
             batches: None,
             budget: None,
         }
@@ -712,10 +724,28 @@ impl RstpPlanner {
         self.sampler.dt()
     }
 
-    /// The composition for the scene's moving obstacles at `t0`.
-    pub fn composition(
+    /// Samples one batch of the base model from the scene's start (its goal where it has none)
+    /// to its goal and drops it: ONNX Runtime's first calls are slow, and the sampler then knows
+    /// its own speed ([`crate::model::ddim::Sampler::estimate_ms`]).
+    pub fn warm_up(&mut self, scene: &Scene) -> Result<(), PlanError> {
+        let start = scene.start.unwrap_or(scene.goal);
+        let comp = Composition::base(self.base);
+        self.sampler.sample(&comp, &start, &scene.goal, crate::model::ddim::Noise::Seed(0), false)?;
+        Ok(())
+    }
+
+    /// The composition for the scene's moving obstacles at `t0`, from the scene's start (its goal
+    /// where it has none; see [`Self::composition_for`]).
+    pub fn composition(&self, scene: &Scene, settings: &PlanSettings) -> Result<Composition, PlanError> {
+        self.composition_for(scene, &scene.start.unwrap_or(scene.goal), settings)
+    }
+
+    /// The composition of a request from `start` at `settings.t0`: one DyM term per box, or for
+    /// the `settings.max_obstacle_terms` boxes nearest its way ([`relevant_obstacles`]).
+    pub fn composition_for(
         &self,
         scene: &Scene,
+        start: &Pose,
         settings: &PlanSettings,
     ) -> Result<Composition, PlanError> {
         let w = settings.weights;
@@ -733,7 +763,9 @@ impl RstpPlanner {
             });
         };
         let t0 = settings.t0;
-        for o in &scene.obstacles {
+        let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * self.sampler.dt();
+        let chosen = relevant_obstacles(scene, start, t0, horizon_s, self.sampler.dt(), settings.max_obstacle_terms);
+        for o in chosen.iter().filter_map(|&i| scene.obstacles.get(i)) {
             let p = o.pose_at(t0);
             let (vx, vy) = o.velocity_at(t0);
             let state = ObstacleState {
@@ -747,6 +779,41 @@ impl RstpPlanner {
         }
         Ok(comp)
     }
+}
+
+/// The indices of the scene's boxes that get a DyM term, at most `max` of them (`None`: all, in
+/// the scene's order). A box's distance is the least, over the predicted poses from `t0` to
+/// `t0 + horizon_s` every `dt`, between its centre and the segment from `start` to the scene's
+/// goal: the boxes nearest the way the car has to go, nearest first (ties in the scene's order).
+pub fn relevant_obstacles(scene: &Scene, start: &Pose, t0: f64, horizon_s: f64, dt: f64, max: Option<usize>) -> Vec<usize> {
+    let n = scene.obstacles.len();
+    let Some(max) = max.filter(|&m| m < n) else { return (0..n).collect() };
+    let (a, b) = ((start.x, start.y), (scene.goal.x, scene.goal.y));
+    let steps = if dt > 0.0 && horizon_s.is_finite() && horizon_s > 0.0 { (horizon_s / dt).ceil().min(1e4) as usize } else { 0 };
+    let mut scored: Vec<(f64, usize)> = scene
+        .obstacles
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let d = (0..=steps)
+                .map(|j| {
+                    let p = o.pose_at(t0 + j as f64 * dt);
+                    point_segment_distance((p.x, p.y), a, b)
+                })
+                .fold(f64::INFINITY, f64::min);
+            (if d.is_nan() { f64::INFINITY } else { d }, i)
+        })
+        .collect();
+    scored.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+    scored.into_iter().take(max).map(|(_, i)| i).collect()
+}
+
+/// Distance (m) from `p` to the segment `a`-`b`.
+fn point_segment_distance(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let len2 = dx * dx + dy * dy;
+    let u = if len2 > 0.0 { (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    (p.0 - a.0 - u * dx).hypot(p.1 - a.1 - u * dy)
 }
 
 /// The `--json` object (keys `status`, `trajectory`, `costs`, `retries`, `timing_ms` are the
@@ -1329,5 +1396,65 @@ mod tests {
         let svg = picture(&cs, &start, 0.0, &r).to_svg();
         assert!(svg.matches("traj-candidate").count() >= 8 * n);
         assert!(!svg.contains("traj-chosen"));
+    }
+
+    #[test]
+    fn at_most_n_dym_terms_go_to_the_boxes_nearest_the_way_to_the_goal() {
+        // CS_3's three boxes: box 0 drives along the start's corridor (3 cm from the straight
+        // way), box 2 crosses it near the goal (0.29 m), box 1 stays in the right passage (1.3 m).
+        let cs3 = scene("cs3");
+        let start = cs3.start.unwrap();
+        let nearest = |max| relevant_obstacles(&cs3, &start, 0.0, 12.7, 0.1, max);
+        assert_eq!(nearest(None), vec![0, 1, 2]);
+        assert_eq!(nearest(Some(3)), vec![0, 1, 2]);
+        assert_eq!(nearest(Some(9)), vec![0, 1, 2]);
+        assert_eq!(nearest(Some(2)), vec![0, 2]);
+        assert_eq!(nearest(Some(1)), vec![0]);
+        assert!(nearest(Some(0)).is_empty());
+        // From the right passage, box 1 is the nearest.
+        let east = Pose::new(3.3, 1.0, std::f64::consts::FRAC_PI_2);
+        assert_eq!(relevant_obstacles(&cs3, &east, 0.0, 12.7, 0.1, Some(1)), vec![1]);
+        // The composition keeps exactly those terms, each on its own box.
+        let p = planner();
+        let s = PlanSettings { max_obstacle_terms: Some(2), ..PlanSettings::default() };
+        let comp = p.composition_for(&cs3, &start, &s).unwrap();
+        assert_eq!(comp.terms.len(), 2);
+        let n = p.sampler.normalisation();
+        for (term, b) in comp.terms.iter().zip([&cs3.obstacles[0], &cs3.obstacles[2]]) {
+            assert_eq!(term.cond[0], n.normalise(b.x, b.y).0 as f32);
+        }
+        let none = PlanSettings { max_obstacle_terms: Some(0), ..PlanSettings::default() };
+        assert!(p.composition_for(&cs3, &start, &none).unwrap().terms.is_empty());
+    }
+
+    #[test]
+    fn a_spent_budget_ends_the_request_after_its_first_batch_and_says_why() {
+        // A yaw-rate bound no candidate keeps: without a budget every batch is drawn.
+        let mut p = planner();
+        let cs1 = scene("cs1");
+        let start = cs1.start.unwrap();
+        let strict = SafetyFilterSettings { r_max: 1e-6, ..SafetyFilterSettings::rstp(&cs1.vehicle) };
+        let base = PlanSettings { filter: Some(strict), ..PlanSettings::default() };
+        let free = p.plan(&cs1, &start, &base).unwrap();
+        assert_eq!(free.status, PlanStatus::Stop);
+        assert!(free.batches > 1);
+        // A spent budget: batch 0 is sampled whole and judged, nothing extended, no further
+        // batch, no fallback; the reason says why.
+        let s = PlanSettings { budget: Some(std::time::Duration::ZERO), ..base.clone() };
+        let r = p.plan(&cs1, &start, &s).unwrap();
+        assert_eq!((r.status, r.batches), (PlanStatus::Stop, 1));
+        assert!(r.trajectory.is_none());
+        assert_eq!(r.trace[0].candidates.len(), free.trace[0].candidates.len());
+        assert!(r.trace[0].candidates.iter().all(|c| !matches!(c.stage(), Stage::Retime | Stage::Splice | Stage::Bend)));
+        assert_eq!((r.escape.is_some(), r.wait.is_some()), (false, false));
+        let why = r.rejections.join(" | ");
+        assert!(why.contains("the planning budget was spent"), "{why}");
+        // Batch 0's composition is sized to the budget: with the sampler's speed known, no time
+        // left means the base model alone.
+        let cs3 = scene("cs3");
+        let r = p.plan(&cs3, &cs3.start.unwrap(), &s).unwrap();
+        assert_eq!(r.obstacle_terms, 0);
+        let r = p.plan(&cs3, &cs3.start.unwrap(), &PlanSettings { batches: Some(1), ..PlanSettings::default() }).unwrap();
+        assert_eq!(r.obstacle_terms, 3);
     }
 }

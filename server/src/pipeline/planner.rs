@@ -80,6 +80,18 @@ impl Planner for RstpAdapter {
         &self.name
     }
 
+    fn warm_up(&self) {
+        let t = Instant::now();
+        let r = match self.inner.lock() {
+            Ok(mut p) => p.warm_up(&self.scene),
+            Err(_) => return,
+        };
+        match r {
+            Ok(()) => tracing::info!(ms = t.elapsed().as_secs_f64() * 1e3, "planner warmed up"),
+            Err(e) => tracing::warn!(error = %e, "warm-up failed; the first request will be slower"),
+        }
+    }
+
     /// The request's scene and settings, planned as the variant plans (RSTP-NSF without the
     /// filter, the Diffuser without the boxes).
     fn serve(&self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Served {

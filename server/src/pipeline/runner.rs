@@ -28,6 +28,10 @@ use super::safety_filter::{self, BatchSource, FilterOutcome, SafetyFilterSetting
 use super::stages::{Context, Derivation, Parent, Stages, When};
 use crate::model::ddim::{DdimError, Noise};
 
+/// Under a budget, a request composes only as many DyM terms as let its first batch be sampled
+/// in this share of the time left (the rest: its fits, the filter, the tracking check).
+pub const BATCH_SHARE: f64 = 0.75;
+
 /// The wall-clock budget of one planning call (`PlanSettings::budget`), shared by every part of
 /// it: the request from the start, the fallback's requests from later poses.
 #[derive(Debug, Clone, Copy)]
@@ -118,6 +122,25 @@ impl RstpPlanner {
         Ok(out)
     }
 
+    /// Under a budget, the most DyM terms (at most `settings.max_obstacle_terms`) whose batch the
+    /// sampler expects to finish in [`BATCH_SHARE`] of the time left, by its own measured speed
+    /// ([`crate::model::ddim::Sampler::estimate_ms`]); at least 0, the base model alone. None:
+    /// no budget, no obstacle terms, or no measurement yet (the request's settings hold).
+    fn terms_that_fit(&self, scene: &Scene, settings: &PlanSettings, budget: &Budget) -> Option<usize> {
+        let left = budget.deadline()?.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3;
+        if !settings.obstacle_terms || scene.obstacles.is_empty() {
+            return None;
+        }
+        let most = settings.max_obstacle_terms.unwrap_or(usize::MAX).min(scene.obstacles.len());
+        let b = settings.ddim.candidates;
+        self.sampler.estimate_ms(b, 0)?;
+        let fits = (0..=most).rev().find(|&k| self.sampler.estimate_ms(b, k).is_some_and(|ms| ms <= BATCH_SHARE * left)).unwrap_or(0);
+        if fits < most {
+            tracing::debug!(terms = fits, of = most, left_ms = left, "DyM terms cut to fit the planning budget");
+        }
+        Some(fits)
+    }
+
     /// One request from `start` at `settings.t0`, without a fallback: the batches, their stages and
     /// the safety filter.
     pub(super) fn plan_from(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings, budget: &Budget) -> Result<PlanResult, PlanError> {
@@ -133,7 +156,10 @@ impl RstpPlanner {
                 settings.ddim
             )));
         }
-        let comp = self.composition(scene, settings)?;
+        let comp = match self.terms_that_fit(scene, settings, budget) {
+            Some(k) => self.composition_for(scene, start, &PlanSettings { max_obstacle_terms: Some(k), ..settings.clone() })?,
+            None => self.composition_for(scene, start, settings)?,
+        };
         let dt = self.sampler.dt();
         if settings.filter.is_none() {
             let default_dt = SafetyFilterSettings::rstp(&scene.vehicle).dt;
@@ -147,7 +173,7 @@ impl RstpPlanner {
         let splice = crate::pipeline::splice::SpliceSettings { enabled: settings.splice.enabled && filter.enabled, ..settings.splice.clone() };
         let splicer = super::plan::cached_splicer(&mut self.splicer, scene, &splice);
         let stages = Stages::build(settings, &filter, splicer);
-        let cx = Context { scene, obstacles: &obstacles, vehicle: &scene.vehicle, t0: settings.t0, dt, filter: &filter };
+        let cx = Context { scene, obstacles: &obstacles, vehicle: &scene.vehicle, t0: settings.t0, dt, filter: &filter, deadline: budget.deadline() };
         let norm = *self.sampler.normalisation();
         let guide = crate::model::guidance::ClearanceGuide {
             obstacles: &obstacles,
@@ -287,14 +313,32 @@ impl BatchSource for Run<'_, '_> {
         let horizon = self.sampler.horizon();
         let guide = self.guide;
         let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
-        let c = self.sampler.sample_guided(
+        let t = Instant::now();
+        // Batch 0 always finishes (the composition was sized for it, [`RstpPlanner::terms_that_fit`]):
+        // a late plan may still be in time at a car that leads its requests, no plan never is.
+        // Later batches stop at the deadline.
+        self.sampler.set_deadline(if k == 0 { None } else { self.cx.deadline });
+        let drawn = self.sampler.sample_guided(
             self.comp,
             self.start,
             &self.goal,
             Noise::Seed(self.seed.wrapping_add(k as u64)),
             false,
             guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>),
-        )?;
+        );
+        self.sampler.set_deadline(None);
+        let c = match drawn {
+            Ok(c) => c,
+            // The budget ran out between two DDIM steps of a later batch: an empty batch, which
+            // the filter rejects and, the budget being spent, neither extends nor follows.
+            Err(DdimError::Deadline { steps_done, steps }) => {
+                tracing::debug!(steps_done, steps, "the planning budget was spent while sampling");
+                self.ms.sample += t.elapsed().as_secs_f64() * 1e3;
+                self.batches.push(Vec::new());
+                return Ok(Vec::new());
+            }
+            Err(e) => return Err(e),
+        };
         self.ms.sample += c.timings.total_ms;
         let mut samples = c.poses;
         for stage in &self.stages.refine {

@@ -796,13 +796,23 @@ pub fn run_filter_with<S: BatchSource>(
         }
     };
     let mut batches: Vec<BatchVerdict> = Vec::with_capacity(settings.n_retry);
+    // How long the last batch took to draw: a batch that would end after the deadline is not
+    // started (its samples would be cut off before the last DDIM step and wasted).
+    let mut last_draw: Option<std::time::Duration> = None;
     for k in 0..settings.n_retry {
+        let left = deadline.map(|d| d.saturating_duration_since(std::time::Instant::now()));
         if k > 0 && spent() {
             note_spent(&mut batches, "no further batch drawn");
             break;
         }
+        if k > 0 && left.zip(last_draw).is_some_and(|(left, took)| left < took) {
+            note_spent(&mut batches, "no further batch drawn (it would end after the budget)");
+            break;
+        }
         let mut budget_cut = false;
+        let t_draw = std::time::Instant::now();
         let mut batch = source.draw(k)?;
+        last_draw = Some(t_draw.elapsed());
         let mut vetoes: Vec<Option<String>> = vec![None; batch.len()];
         let mut extended = false;
         loop {
@@ -1591,6 +1601,29 @@ mod tests {
         let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
         let why = batches[0].reason.clone().unwrap_or_default();
         assert!(why.ends_with("the planning budget was spent: not extended"), "{why}");
+        // A batch that would end after the deadline is not started: batch 0 took 600 ms to draw
+        // and about 400 ms are left of a 1 s budget, so batch 1 is never asked for.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_millis(1000);
+        let mut drawn = 0;
+        let out = run_filter_extended(
+            |_| {
+                drawn += 1;
+                std::thread::sleep(std::time::Duration::from_millis(600));
+                Ok::<_, String>(vec![arc()])
+            },
+            |_, _: &[Vec<Pose>]| Vec::new(),
+            |_: &[Pose]| Err("x".into()),
+            0.0,
+            &obs,
+            &car(),
+            &s,
+            Some(deadline),
+        )
+        .unwrap();
+        let FilterOutcome::Stop { batches } = out else { panic!("{out:?}") };
+        assert_eq!((drawn, batches.len()), (1, 1));
+        let why = batches[0].reason.clone().unwrap_or_default();
+        assert!(why.ends_with("no further batch drawn (it would end after the budget)"), "{why}");
         // A budget not yet spent changes nothing.
         let far = std::time::Instant::now() + std::time::Duration::from_secs(3600);
         let out = run_filter_extended(|_| Ok::<_, String>(vec![arc()]), |_, _: &[Vec<Pose>]| vec![arc()], |_: &[Pose]| Err("x".into()), 0.0, &obs, &car(), &s, Some(far)).unwrap();

@@ -32,6 +32,16 @@ pub struct Context<'a> {
     /// The models' time step (s).
     pub dt: f64,
     pub filter: &'a SafetyFilterSettings,
+    /// The planning budget's deadline ([`super::runner::Budget`]): the expansions of a rejected
+    /// batch derive nothing from a candidate they come to after it.
+    pub deadline: Option<std::time::Instant>,
+}
+
+impl Context<'_> {
+    /// Whether the planning budget is spent.
+    pub fn spent(&self) -> bool {
+        self.deadline.is_some_and(|d| std::time::Instant::now() >= d)
+    }
 }
 
 /// Changes one sample in place (its poses in, its poses out, as many).
@@ -164,7 +174,7 @@ impl Expand for Retime {
         batch
             .par_iter()
             .enumerate()
-            .filter(|(_, c)| drawn(c))
+            .filter(|(_, c)| drawn(c) && !cx.spent())
             .filter_map(|(i, c)| {
                 super::retime::retime(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.0)
                     .map(|poses| Derivation { stage: Stage::Retime, of: Parent::Batch(i), poses })
@@ -196,7 +206,9 @@ impl Expand for Splice<'_> {
             .par_iter()
             .enumerate()
             .map(|(i, c)| {
-                if drawn(c) {
+                if cx.spent() {
+                    Vec::new()
+                } else if drawn(c) {
                     self.splicer.splices(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.timing).into_iter().map(|s| (i, s)).collect()
                 } else if c.stage() == Stage::Retime {
                     self.splicer

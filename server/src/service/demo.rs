@@ -46,6 +46,8 @@ pub struct DemoOptions {
     pub replan_hz: f64,
     /// The server drops requests older than this (ms).
     pub deadline_ms: f64,
+    /// The server's planning budget per request, from its stamp (ms; `serve --budget-ms`).
+    pub budget_ms: f64,
     /// How far ahead of its pose the car starts each requested plan (`onboard::plan_lead`).
     pub plan_lead: rstp_onboard::plan_lead::PlanLead,
     /// The service confirms the car's tracked trajectory while it stays safe (`crate::service::confirm`).
@@ -71,6 +73,7 @@ impl DemoOptions {
             plan_deadline_ms: 500.0,
             replan_hz: 5.0,
             deadline_ms: 300.0,
+            budget_ms: serve::DEFAULT_BUDGET_MS,
             plan_lead: rstp_onboard::plan_lead::PlanLead::Auto,
             confirm: true,
             pipeline: crate::pipeline::plan::PlanSettings::default(),
@@ -160,6 +163,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     let mut sopts = ServeOptions::new(BrokerOptions::new(url.clone(), serve::unique_client_id("rstp-demo-server")), scene.clone(), opts.planner.clone());
     sopts.replan_hz = opts.replan_hz;
     sopts.deadline_ms = opts.deadline_ms;
+    sopts.budget_ms = opts.budget_ms;
     sopts.confirm = opts.confirm;
     sopts.pipeline = opts.pipeline.clone();
     sopts.plan_key = opts.plan_key.clone();
@@ -388,6 +392,10 @@ pub struct DemoArgs {
     /// The server drops requests older than this when planning would start (ms).
     #[arg(long, default_value_t = 300.0)]
     pub deadline_ms: f64,
+    /// The server's planning budget per request, from its stamp (ms): the plan found by then,
+    /// or stop (`serve --budget-ms`).
+    #[arg(long, default_value_t = serve::DEFAULT_BUDGET_MS, value_parser = crate::eval::cli::positive_ms)]
+    pub budget_ms: f64,
     /// The car's plans start this long after their request (ms), or `auto` (the recent round
     /// trips' 90 % quantile); 0: no latency compensation.
     #[arg(long, default_value = "auto", value_parser = rstp_onboard::plan_lead::PlanLead::parse_ms)]
@@ -416,6 +424,7 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<(String, u8)> {
     o.plan_deadline_ms = args.plan_deadline_ms;
     o.replan_hz = args.replan_hz;
     o.deadline_ms = args.deadline_ms;
+    o.budget_ms = args.budget_ms;
     o.plan_lead = args.plan_lead_ms;
     o.confirm = !args.no_confirm;
     o.pipeline = args.pipeline.settings();

@@ -42,6 +42,7 @@ impl WorkerPlanner {
         cfg.models.intra_threads = opts.intra_threads;
         cfg.models.sessions = Some((crate::model::energy::default_sessions() / opts.workers.max(1)).max(1));
         let planner = build_planner(&opts.scene, &cfg).map_err(|e| ServeError::Planner(e.to_string()))?;
+        planner.warm_up();
         Ok(Self { planner, name: opts.planner.name() })
     }
 
@@ -590,8 +591,9 @@ mod tests {
         };
         let full = request_settings(&o, &req(0.0)).budget.unwrap().as_secs_f64();
         assert!(full <= o.budget_ms / 1e3 && full > o.budget_ms / 1e3 - 0.05, "{full}");
-        let waited = request_settings(&o, &req(1.0)).budget.unwrap().as_secs_f64();
-        assert!((full - waited - 1.0).abs() < 0.05, "{full} {waited}");
+        let half = o.budget_ms / 2e3;
+        let waited = request_settings(&o, &req(half)).budget.unwrap().as_secs_f64();
+        assert!((full - waited - half).abs() < 0.05, "{full} {waited}");
         assert_eq!(request_settings(&o, &req(10.0)).budget, Some(std::time::Duration::ZERO));
         // The planner's own default (plan, eval): no budget.
         assert_eq!(PlanSettings::default().budget, None);
