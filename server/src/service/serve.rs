@@ -4,9 +4,10 @@
 //! `$share/{group}/…` when a share group is given, so several instances split the requests) and
 //! publishes plans on `rstp/v1/{vehicle}/plan` (QoS 1). The event-loop task only parses and
 //! checks messages; planning runs on dedicated worker threads ([`queue::Queue`]), each with its
-//! own planner. Per vehicle only the newest request waits (older ones are superseded), a vehicle
-//! is planned at most `replan_hz` times a second, and a request older than the deadline when a
-//! worker takes it is dropped. A request that offers the car's tracked trajectory goes to the
+//! own planner. Per vehicle only the newest request waits (older ones are superseded, the newest
+//! keeps the vehicle's turn), vehicles are served round robin, at most `queue_limit` vehicles
+//! wait (see [`queue`] for the bounds), a vehicle is planned at most `replan_hz` times a
+//! second, and a request older than the deadline when a worker takes it is dropped. A request that offers the car's tracked trajectory goes to the
 //! confirmer thread instead (`crate::service::confirm`, docs/protocol.md "Confirmation"): it is confirmed
 //! or stopped within about a millisecond, not behind a plan in progress, and queued for planning
 //! only when the trajectory fails its check.
@@ -103,6 +104,9 @@ pub enum ServeError {
 /// newer requests wait behind it.
 pub const DEFAULT_BUDGET_MS: f64 = 2500.0;
 
+/// The largest `--queue-limit`.
+pub const MAX_QUEUE_LIMIT: usize = 100_000;
+
 /// Settings of the service.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
@@ -120,6 +124,10 @@ pub struct ServeOptions {
     pub share_group: Option<String>,
     /// Only these vehicles are served (None: any).
     pub vehicles: Option<Vec<String>>,
+    /// At most this many vehicles wait for a planner at once (each with its newest request);
+    /// a new one in a full queue drops the request received longest ago. Default
+    /// [`queue::DEFAULT_LIMIT`].
+    pub queue_limit: usize,
     /// Planning threads (each with its own planner).
     pub workers: usize,
     /// ONNX Runtime threads per model call (rstp).
@@ -150,6 +158,7 @@ impl ServeOptions {
             budget_ms: DEFAULT_BUDGET_MS,
             share_group: None,
             vehicles: None,
+            queue_limit: queue::DEFAULT_LIMIT,
             workers: 1,
             intra_threads: 1,
             instance,
@@ -168,6 +177,9 @@ impl ServeOptions {
         }
         if !(self.budget_ms.is_finite() && self.budget_ms > 0.0) {
             return Err(ServeError::Config(format!("--budget-ms must be a positive number, got {}", self.budget_ms)));
+        }
+        if self.queue_limit == 0 || self.queue_limit > MAX_QUEUE_LIMIT {
+            return Err(ServeError::Config(format!("--queue-limit must be 1 ..= {MAX_QUEUE_LIMIT}, got {}", self.queue_limit)));
         }
         if self.workers == 0 || self.workers > 64 {
             return Err(ServeError::Config(format!("--workers must be 1 ..= 64, got {}", self.workers)));
@@ -196,6 +208,8 @@ pub struct ServeStats {
     pub plans_stop: AtomicU64,
     /// Ok plans that confirmed the request's tracked trajectory (also counted in `plans_ok`).
     pub confirmed: AtomicU64,
+    /// Requests dropped unplanned because `queue_limit` vehicles were waiting.
+    pub queue_full: AtomicU64,
 }
 
 impl ServeStats {
@@ -209,6 +223,7 @@ impl ServeStats {
             plans_ok = g(&self.plans_ok),
             plans_stop = g(&self.plans_stop),
             confirmed = g(&self.confirmed),
+            queue_full = g(&self.queue_full),
             "service statistics"
         );
     }
@@ -300,7 +315,7 @@ where
     let stats = Arc::new(ServeStats::default());
     let mqtt = mqtt_options(&opts.broker)?;
     let (client, mut eventloop) = AsyncClient::new(mqtt, 256);
-    let queue = Arc::new(Queue::new(Duration::from_secs_f64(1.0 / opts.replan_hz)));
+    let queue = Arc::new(Queue::with_limit(Duration::from_secs_f64(1.0 / opts.replan_hz), opts.queue_limit));
     let filter = wire::all_vehicles(Channel::Request);
     let filter = match &opts.share_group {
         Some(g) => wire::shared(g, &filter),
@@ -339,9 +354,14 @@ where
                     match intake(&opts, &topic, &p.payload) {
                         Ok(req) => {
                             debug!(vehicle = %req.vehicle, request_id = req.request_id, "request");
-                            // A tracked trajectory is checked at once, not behind a plan in progress.
+                            // A tracked trajectory is checked at once, not behind a plan in
+                            // progress; with the confirmer's queue full it waits its turn in
+                            // the planning queue (whose worker tries the confirmation first).
                             let req = match (&confirmer, req.tracked.is_some()) {
-                                (Some(c), true) => c.send(req).err().map(|e| e.0),
+                                (Some(c), true) => match c.try_send(req) {
+                                    Ok(()) => None,
+                                    Err(std::sync::mpsc::TrySendError::Full(r) | std::sync::mpsc::TrySendError::Disconnected(r)) => Some(r),
+                                },
                                 _ => Some(req),
                             };
                             if let Some(req) = req {
@@ -383,6 +403,7 @@ where
         }
     });
     let _ = joined.await;
+    stats.queue_full.store(queue.dropped(), Ordering::Relaxed);
     if client.try_disconnect().is_ok() {
         // Let the event loop send the DISCONNECT (and pending plans).
         let _ = tokio::time::timeout(Duration::from_millis(300), async {
@@ -471,6 +492,11 @@ pub struct ServeArgs {
     /// Serve only these vehicles (comma-separated); default any.
     #[arg(long, value_delimiter = ',')]
     pub vehicles: Option<Vec<String>>,
+    /// At most this many vehicles wait for a planner at once (per vehicle only its newest
+    /// request waits; vehicles are served round robin). A new vehicle in a full queue drops the
+    /// request received longest ago, logged at WARN at most every 5 s.
+    #[arg(long, default_value_t = queue::DEFAULT_LIMIT)]
+    pub queue_limit: usize,
     /// Planning threads.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
@@ -541,6 +567,7 @@ impl ServeArgs {
         o.budget_ms = self.budget_ms;
         o.share_group = self.share_group.clone();
         o.vehicles = self.vehicles.clone();
+        o.queue_limit = self.queue_limit;
         o.workers = self.workers;
         o.intra_threads = self.threads;
         o.pipeline = self.pipeline.settings();
@@ -605,6 +632,9 @@ mod tests {
         let mut o = opts();
         o.share_group = Some("a/b".into());
         assert!(o.validate().is_err());
+        let mut o = opts();
+        o.queue_limit = 0;
+        assert!(o.validate().unwrap_err().to_string().contains("--queue-limit"));
         let mut o = opts();
         o.broker.password = Some("x".into());
         assert!(mqtt_options(&o.broker).is_err());

@@ -1,10 +1,36 @@
-//! The requests waiting for a planner: per vehicle only the newest, each vehicle at most once
-//! per `min_interval`, served oldest-first across vehicles.
+//! The requests waiting for a planner, fair across vehicles: per vehicle only the newest waits
+//! (it takes over the older one's turn), vehicles are served round robin (a vehicle goes to the
+//! back of the line when a worker takes its request, and a newer request of a waiting vehicle
+//! keeps its place), each vehicle at most once per `min_interval` and by one worker at a time,
+//! and at most `limit` vehicles wait in total.
+//!
+//! Bounds: one waiting request per vehicle (an older request of a car is never worth planning
+//! once a newer one came); `limit` waiting vehicles in all (`--queue-limit`,
+//! [`DEFAULT_LIMIT`]). When a request of a vehicle that is not waiting finds the queue full,
+//! the waiting request received longest ago is dropped for it (counted, and logged at `WARN` at
+//! most every [`DROP_WARN_EVERY`]): that one is the likeliest to be stale by its turn, and a car
+//! asking at 5 Hz always holds a request received within the last 0.2 s, so a flood spread over
+//! many vehicle ids cannot push it out unless it renews `limit` requests in those 0.2 s.
+//!
+//! With round robin a car waits at most one round for its plan: one plan (or one stale drop,
+//! which costs nothing) for each vehicle ahead of it, however many requests the others send and
+//! however long their planning takes. The old order (oldest received first) put a car's
+//! request at the back each time it superseded its own older one: a car asking every 0.2 s among
+//! 200 ids flooding at 0.5 Hz each waited behind the flood for as long as it lasted.
 
 use rstp_proto::wire::PlanRequest;
-use std::collections::{HashMap, HashSet};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+use tracing::warn;
+
+/// Default bound on the vehicles waiting at once (`--queue-limit`): well above the fleet one
+/// server plans for (a worker plans a few to a few tens of requests a second), small enough
+/// that a round over a full queue stays short.
+pub const DEFAULT_LIMIT: usize = 64;
+
+/// Drops for the bound are logged at most this often (with the count since the last warning).
+pub const DROP_WARN_EVERY: Duration = Duration::from_secs(5);
 
 struct Pending {
     req: PlanRequest,
@@ -13,10 +39,17 @@ struct Pending {
 
 #[derive(Default)]
 struct State {
+    /// Per waiting vehicle its newest request.
     pending: HashMap<String, Pending>,
+    /// The waiting vehicles in turn order (each once; exactly the keys of `pending`).
+    order: VecDeque<String>,
     last_start: HashMap<String, Instant>,
     busy: HashSet<String>,
     shutdown: bool,
+    /// Requests dropped for the bound, in all and since the last warning.
+    dropped: u64,
+    unwarned: u64,
+    last_warn: Option<Instant>,
 }
 
 /// A request taken by a worker; [`Queue::done`] must be called with its vehicle.
@@ -30,11 +63,18 @@ pub struct Queue {
     state: Mutex<State>,
     cv: Condvar,
     min_interval: Duration,
+    limit: usize,
 }
 
 impl Queue {
+    /// A queue of at most [`DEFAULT_LIMIT`] waiting vehicles.
     pub fn new(min_interval: Duration) -> Self {
-        Self { state: Mutex::new(State::default()), cv: Condvar::new(), min_interval }
+        Self::with_limit(min_interval, DEFAULT_LIMIT)
+    }
+
+    /// A queue of at most `limit` (at least 1) waiting vehicles.
+    pub fn with_limit(min_interval: Duration, limit: usize) -> Self {
+        Self { state: Mutex::new(State::default()), cv: Condvar::new(), min_interval, limit: limit.max(1) }
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -42,16 +82,62 @@ impl Queue {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Queues a request; returns true when it replaced an older one of the same vehicle.
+    /// Queues a request; returns true when it replaced an older one of the same vehicle (which
+    /// keeps its turn). A new vehicle in a full queue drops the request received longest ago.
     pub fn push(&self, req: PlanRequest) -> bool {
+        let now = Instant::now();
         let mut s = self.lock();
-        let replaced = s.pending.insert(req.vehicle.clone(), Pending { req, received: Instant::now() }).is_some();
+        if let Some(p) = s.pending.get_mut(&req.vehicle) {
+            *p = Pending { req, received: now };
+            drop(s);
+            self.cv.notify_one();
+            return true;
+        }
+        if s.pending.len() >= self.limit {
+            self.drop_oldest(&mut s, now);
+        }
+        // Only starts within the interval matter; forget the others (a flood of ids).
+        if s.last_start.len() > self.limit {
+            let min_interval = self.min_interval;
+            s.last_start.retain(|_, t| now.duration_since(*t) < min_interval);
+        }
+        s.order.push_back(req.vehicle.clone());
+        s.pending.insert(req.vehicle.clone(), Pending { req, received: now });
         drop(s);
         self.cv.notify_one();
-        replaced
+        false
     }
 
-    /// Waits for the next eligible request (None after [`Queue::shutdown`]).
+    /// Drops the waiting request received longest ago (the queue is full).
+    fn drop_oldest(&self, s: &mut State, now: Instant) {
+        let Some(victim) = s.pending.iter().min_by_key(|(_, p)| p.received).map(|(v, _)| v.clone()) else {
+            return;
+        };
+        let age = s.pending.remove(&victim).map(|p| now.duration_since(p.received)).unwrap_or_default();
+        s.order.retain(|v| v != &victim);
+        s.dropped += 1;
+        s.unwarned += 1;
+        if s.last_warn.is_none_or(|t| now.duration_since(t) >= DROP_WARN_EVERY) {
+            warn!(
+                vehicle = %victim,
+                waited_ms = age.as_secs_f64() * 1e3,
+                dropped = s.unwarned,
+                dropped_total = s.dropped,
+                limit = self.limit,
+                "request queue full (--queue-limit vehicles waiting): dropped the request received longest ago (the count since the last warning)"
+            );
+            s.last_warn = Some(now);
+            s.unwarned = 0;
+        }
+    }
+
+    /// Requests dropped so far because the queue was full.
+    pub fn dropped(&self) -> u64 {
+        self.lock().dropped
+    }
+
+    /// Waits for the next eligible request (None after [`Queue::shutdown`]): the first vehicle
+    /// in turn order that no worker is planning for and whose interval has passed.
     pub fn pop(&self) -> Option<Job> {
         let mut s = self.lock();
         loop {
@@ -59,23 +145,20 @@ impl Queue {
                 return None;
             }
             let now = Instant::now();
-            let mut best: Option<(&String, Instant)> = None;
+            let mut pick: Option<usize> = None;
             let mut next_ready: Option<Instant> = None;
-            for (v, p) in &s.pending {
+            for (i, v) in s.order.iter().enumerate() {
                 if s.busy.contains(v) {
                     continue;
                 }
                 let ready = s.last_start.get(v).map_or(now, |t| *t + self.min_interval);
                 if ready <= now {
-                    if best.is_none_or(|(_, r)| p.received < r) {
-                        best = Some((v, p.received));
-                    }
-                } else {
-                    next_ready = Some(next_ready.map_or(ready, |n: Instant| n.min(ready)));
+                    pick = Some(i);
+                    break;
                 }
+                next_ready = Some(next_ready.map_or(ready, |n: Instant| n.min(ready)));
             }
-            if let Some((v, _)) = best {
-                let v = v.clone();
+            if let Some(v) = pick.and_then(|i| s.order.remove(i)) {
                 if let Some(p) = s.pending.remove(&v) {
                     s.busy.insert(v.clone());
                     s.last_start.insert(v, now);
@@ -132,16 +215,24 @@ mod tests {
         }
     }
 
+    /// Takes the next job and marks it done (planned); returns its vehicle and id.
+    fn serve_one(q: &Queue) -> (String, u64) {
+        let j = q.pop().unwrap();
+        q.done(&j.req.vehicle);
+        (j.req.vehicle, j.req.request_id)
+    }
+
     #[test]
-    fn newest_request_per_vehicle_oldest_vehicle_first_rate_limited() {
+    fn newest_request_per_vehicle_keeps_the_vehicles_turn_rate_limited() {
         let q = Queue::new(Duration::from_millis(100));
         assert!(!q.push(req("a", 1)));
         assert!(!q.push(req("b", 1)));
         assert!(q.push(req("a", 2)), "a's first request is superseded");
-        let j = q.pop().unwrap();
-        assert_eq!((j.req.vehicle.as_str(), j.req.request_id), ("b", 1));
+        // a came first: its newer request takes its turn (the old queue served b first).
         let j = q.pop().unwrap();
         assert_eq!((j.req.vehicle.as_str(), j.req.request_id), ("a", 2));
+        let j = q.pop().unwrap();
+        assert_eq!((j.req.vehicle.as_str(), j.req.request_id), ("b", 1));
         q.done("a");
         q.done("b");
         // a was just planned: its next request waits for the interval.
@@ -152,6 +243,110 @@ mod tests {
         assert!(t.elapsed() >= Duration::from_millis(80), "waited only {:?}", t.elapsed());
         q.shutdown();
         assert!(q.pop().is_none());
+    }
+
+    #[test]
+    fn vehicles_are_served_round_robin_however_often_they_ask() {
+        let q = Queue::with_limit(Duration::ZERO, 16);
+        for v in ["a", "b", "c"] {
+            q.push(req(v, 1));
+        }
+        assert_eq!(serve_one(&q), ("a".into(), 1));
+        // a asks again at once, and again: behind b and c, and only its newest is planned.
+        q.push(req("a", 2));
+        q.push(req("a", 3));
+        q.push(req("c", 2));
+        assert_eq!(serve_one(&q), ("b".into(), 1));
+        q.push(req("b", 2));
+        assert_eq!(serve_one(&q), ("c".into(), 2));
+        assert_eq!(serve_one(&q), ("a".into(), 3));
+        assert_eq!(serve_one(&q), ("b".into(), 2));
+        // A vehicle being planned for keeps its place for its next request, but is skipped
+        // until its worker is done.
+        q.push(req("a", 4));
+        q.push(req("b", 3));
+        let j = q.pop().unwrap();
+        assert_eq!(j.req.vehicle, "a");
+        q.push(req("a", 5));
+        assert_eq!(serve_one(&q), ("b".into(), 3));
+        q.done("a");
+        assert_eq!(serve_one(&q), ("a".into(), 5));
+    }
+
+    #[test]
+    fn a_car_among_200_flooding_ids_is_served_within_the_first_round() {
+        // 200 ids ask once every 2 s, the car every 0.2 s (one request of it per 20 of the
+        // flood); each step the worker plans one. The old queue (oldest received first) put
+        // the car's renewed request behind every waiting flood request, for ever.
+        let q = Queue::with_limit(Duration::ZERO, 256);
+        let flood = |k: usize| req(&format!("f{:03}", k % 200), k as u64);
+        for k in 0..200 {
+            q.push(flood(k));
+        }
+        let mut car_id = 0;
+        let mut k = 200;
+        let mut served_car = None;
+        for pops in 1..=400 {
+            for _ in 0..20 {
+                q.push(flood(k));
+                k += 1;
+            }
+            car_id += 1;
+            q.push(req("car", car_id));
+            let (v, id) = serve_one(&q);
+            if v == "car" {
+                assert_eq!(id, car_id, "the car's newest request is planned");
+                served_car = Some(pops);
+                break;
+            }
+        }
+        let pops = served_car.expect("the car was never served in 400 plans");
+        assert!(pops <= 201, "the car waited {pops} plans, more than one round of the 200 others");
+        // And it is served once per round after that, not starved again.
+        let mut since = 0;
+        for _ in 0..1000 {
+            for _ in 0..20 {
+                q.push(flood(k));
+                k += 1;
+            }
+            car_id += 1;
+            q.push(req("car", car_id));
+            since += 1;
+            if serve_one(&q).0 == "car" {
+                assert!(since <= 201, "{since} plans between two of the car's");
+                since = 0;
+            }
+        }
+        assert!(since <= 201);
+    }
+
+    #[test]
+    fn at_most_limit_vehicles_wait_and_the_oldest_received_is_dropped() {
+        let q = Queue::with_limit(Duration::ZERO, 4);
+        for v in ["a", "b", "c", "d"] {
+            assert!(!q.push(req(v, 1)));
+        }
+        // a renews its request; e and f find the queue full: b, then c, received longest ago, go.
+        q.push(req("a", 2));
+        assert!(!q.push(req("e", 1)));
+        assert!(!q.push(req("f", 1)));
+        assert_eq!(q.dropped(), 2);
+        let served: Vec<_> = (0..4).map(|_| serve_one(&q)).collect();
+        let want: Vec<(String, u64)> = [("a", 2), ("d", 1), ("e", 1), ("f", 1)].iter().map(|(v, i)| (v.to_string(), *i)).collect();
+        assert_eq!(served, want);
+        // Superseding never drops anyone, and a flood of 10,000 ids leaves 4 waiting.
+        for k in 0..10_000 {
+            q.push(req(&format!("x{k}"), 1));
+        }
+        assert_eq!(q.lock().pending.len(), 4);
+        assert_eq!(q.lock().order.len(), 4);
+        assert_eq!(q.dropped(), 2 + 9_996);
+        for k in 9_996..10_000 {
+            assert_eq!(serve_one(&q), (format!("x{k}"), 1));
+        }
+        // Start times older than the interval are forgotten (here: all, the interval is zero).
+        q.push(req("y", 1));
+        assert!(q.lock().last_start.is_empty(), "{} start times kept", q.lock().last_start.len());
     }
 
     #[test]

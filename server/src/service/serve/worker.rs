@@ -131,9 +131,14 @@ pub struct Workers {
     pub handles: Vec<JoinHandle<()>>,
     /// Requests that offer a tracked trajectory go here (with `--no-confirm`: None); the
     /// confirmer answers them in about a millisecond, or queues them for planning when the
-    /// trajectory fails its check. Dropping it ends the confirmer.
-    pub confirmer: Option<mpsc::Sender<PlanRequest>>,
+    /// trajectory fails its check. It holds at most [`CONFIRM_QUEUE`] requests: when full, a
+    /// request goes to the planning queue instead (fair and bounded; the worker that takes it
+    /// tries the confirmation first). Dropping it ends the confirmer.
+    pub confirmer: Option<mpsc::SyncSender<PlanRequest>>,
 }
+
+/// Requests waiting for the confirmer at most (about a millisecond each).
+pub const CONFIRM_QUEUE: usize = 64;
 
 /// Starts the planning threads (planners are built here, so a missing model fails the start)
 /// and, unless the service plans every request from scratch, the confirmer thread: it answers
@@ -159,7 +164,7 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
     }
     let mut confirmer = None;
     if opts.confirm {
-        let (tx, rx) = mpsc::channel::<PlanRequest>();
+        let (tx, rx) = mpsc::sync_channel::<PlanRequest>(CONFIRM_QUEUE);
         let h = std::thread::Builder::new()
             .name("confirmer".into())
             .spawn(move || ctx.confirm_loop(rx))
