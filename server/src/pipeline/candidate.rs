@@ -31,6 +31,8 @@ pub enum Stage {
     Bend,
     Escape,
     Wait,
+    /// The trajectory the car drives, offered with its request (a replan's warm start).
+    Previous,
 }
 
 impl Stage {
@@ -49,6 +51,7 @@ impl Stage {
             Stage::Bend => "bend",
             Stage::Escape => "escape",
             Stage::Wait => "wait",
+            Stage::Previous => "previous",
         }
     }
 }
@@ -61,6 +64,8 @@ pub enum Origin {
     Sample,
     /// Made by `stage` from candidate `of` of the same batch (an earlier index).
     Derived { stage: Stage, of: usize },
+    /// The trajectory the car drives, from the request (`PlanSettings::previous`).
+    Previous,
 }
 
 /// One candidate: poses every `dt` from the request's start, and its origin.
@@ -79,6 +84,7 @@ impl Candidate {
     pub fn stage(&self) -> Stage {
         match self.origin {
             Origin::Sample => Stage::Sample,
+            Origin::Previous => Stage::Previous,
             Origin::Derived { stage, .. } => stage,
         }
     }
@@ -102,14 +108,14 @@ pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
         let mut i = i;
         loop {
             match origin(i) {
-                Origin::Sample => return None,
+                Origin::Sample | Origin::Previous => return None,
                 Origin::Derived { stage: Stage::Fit, of } => return Some(of),
                 Origin::Derived { of, .. } => i = of,
             }
         }
     };
     match origin(index) {
-        Origin::Sample => Lineage::default(),
+        Origin::Sample | Origin::Previous => Lineage::default(),
         Origin::Derived { stage: Stage::Fit, of } => Lineage { fit_of: Some(of), ..Lineage::default() },
         Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), splice_of: None },
         Origin::Derived { stage: Stage::Bend, of } => {

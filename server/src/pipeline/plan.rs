@@ -304,6 +304,13 @@ pub struct PlanSettings {
     /// the sampler and the filter. Each term costs one more model call per DDIM step. `None`
     /// (default): one term per box, the paper's composition.
     pub max_obstacle_terms: Option<usize>,
+    /// The trajectory the car drives, timed from the request's start (`t = 0` at the start
+    /// pose), where it failed its confirmation (`serve`, [`crate::service::confirm`]): the first
+    /// batch gets it, resampled every `dt` over the models' horizon, as one more candidate
+    /// (`Stage::Previous`) beside the samples and fits, so the filter may keep it and a
+    /// rejected batch retimes and splices it like them (a warm start: the car's own path,
+    /// slowed down to let a box pass, often does). None (default): no such candidate.
+    pub previous: Option<rstp_proto::Trajectory>,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::pipeline::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
@@ -341,6 +348,7 @@ impl Default for PlanSettings {
             wait: crate::pipeline::wait::WaitSettings::default(),
             obstacle_terms: true,
             max_obstacle_terms: None,
+            previous: None,
             batches: None,
             budget: None,
         }
@@ -416,6 +424,8 @@ impl StageMs {
             Stage::Splice | Stage::Bend => &mut self.splice,
             Stage::Escape => &mut self.escape,
             Stage::Wait => &mut self.wait,
+            // Resampling the car's trajectory takes microseconds: it counts with the sampling.
+            Stage::Previous => &mut self.sample,
         }
     }
 
@@ -1456,5 +1466,37 @@ mod tests {
         assert_eq!(r.obstacle_terms, 0);
         let r = p.plan(&cs3, &cs3.start.unwrap(), &PlanSettings { batches: Some(1), ..PlanSettings::default() }).unwrap();
         assert_eq!(r.obstacle_terms, 3);
+    }
+
+    #[test]
+    fn the_cars_trajectory_is_one_more_candidate_of_the_first_batch_only() {
+        let mut p = planner();
+        let cs1 = scene("cs1");
+        let start = cs1.start.unwrap();
+        let strict = SafetyFilterSettings { r_max: 1e-6, ..SafetyFilterSettings::rstp(&cs1.vehicle) };
+        // A trajectory the car drives: 3 s straight east at 0.5 m/s from the start.
+        let points = (0..=30)
+            .map(|j| {
+                let t = j as f64 * 0.1;
+                rstp_proto::trajectory::TrajPoint { t, x: start.x + 0.5 * t, y: start.y, yaw: 0.0, v: 0.5 }
+            })
+            .collect();
+        let prev = rstp_proto::Trajectory::new(points);
+        let s = PlanSettings { filter: Some(strict), previous: Some(prev.clone()), batches: Some(3), ..PlanSettings::default() };
+        let r = p.plan(&cs1, &start, &s).unwrap();
+        assert!(r.batches >= 2);
+        let previous = |b: usize| r.trace[b].candidates.iter().filter(|c| c.origin == super::super::candidate::Origin::Previous).collect::<Vec<_>>();
+        let first = previous(0);
+        assert_eq!(first.len(), 1);
+        assert!((1..r.batches).all(|b| previous(b).is_empty()));
+        // Every dt over the horizon, held at its end.
+        let poses = &first[0].poses;
+        assert_eq!(poses.len(), p.sampler.horizon());
+        let dt = p.dt();
+        assert!((poses[10].x - (start.x + 0.5 * 10.0 * dt)).abs() < 1e-9, "{:?}", poses[10]);
+        assert!((poses[poses.len() - 1].x - (start.x + 1.5)).abs() < 1e-9);
+        // Without it, no such candidate.
+        let r = p.plan(&cs1, &start, &PlanSettings { previous: None, ..s }).unwrap();
+        assert!(r.trace.iter().all(|b| b.candidates.iter().all(|c| c.stage() != Stage::Previous)));
     }
 }

@@ -85,6 +85,8 @@ impl RstpPlanner {
             return Ok(first);
         }
         let t_fallback = Instant::now();
+        // The fallbacks plan from later poses and times: the car's trajectory is not theirs.
+        let settings = &PlanSettings { previous: None, ..settings.clone() };
         let outcome = {
             let mut replan = Replan { planner: self, scene, obstacles: &obstacles, start, settings, filter: &filter, budget: &budget };
             fb.run(&mut replan, &first, threat)?
@@ -192,6 +194,7 @@ impl RstpPlanner {
             guide: &guide,
             stages: &stages,
             cx: &cx,
+            previous: settings.previous.as_ref(),
             batches: Vec::new(),
             ms: StageMs::default(),
         };
@@ -286,9 +289,17 @@ struct Run<'r, 'a> {
     guide: &'r crate::model::guidance::ClearanceGuide<'a>,
     stages: &'r Stages<'r>,
     cx: &'r Context<'a>,
+    /// The car's trajectory, added to batch 0 (`PlanSettings::previous`).
+    previous: Option<&'r rstp_proto::Trajectory>,
     /// Every batch drawn, with its candidates' origins.
     batches: Vec<Vec<Candidate>>,
     ms: StageMs,
+}
+
+/// The car's trajectory as a candidate: its poses every `dt` from its start over `horizon` states
+/// (held at its end when it is shorter); empty for a trajectory without points.
+pub(crate) fn previous_poses(prev: &rstp_proto::Trajectory, horizon: usize, dt: f64) -> Vec<Pose> {
+    (0..horizon).filter_map(|j| prev.sample(j as f64 * dt).map(|p| p.pose())).collect()
 }
 
 /// `derived` appended to `batch`, each naming its parent's index there.
@@ -352,6 +363,12 @@ impl BatchSource for Run<'_, '_> {
             let derived = stage.expand(self.cx, &batch);
             append_derived(&mut batch, derived);
             self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        if let Some(prev) = self.previous.filter(|_| k == 0) {
+            let poses = previous_poses(prev, horizon, self.cx.dt);
+            if poses.len() == horizon {
+                batch.push(Candidate { poses, origin: Origin::Previous });
+            }
         }
         let poses = batch.iter().map(|c| c.poses.clone()).collect();
         self.batches.push(batch);

@@ -149,9 +149,9 @@ impl Expand for Fit {
     }
 }
 
-/// The samples and fits a rejected batch's expansions work on.
+/// The samples, fits and the car's previous trajectory a rejected batch's expansions work on.
 fn drawn(c: &Candidate) -> bool {
-    matches!(c.stage(), Stage::Sample | Stage::Fit)
+    matches!(c.stage(), Stage::Sample | Stage::Fit | Stage::Previous)
 }
 
 /// The retiming limits of a request: the filter's yaw bound per step, the models' step.

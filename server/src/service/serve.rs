@@ -98,11 +98,15 @@ pub enum ServeError {
     Client(String),
 }
 
-/// Default planning budget of a request, from its stamp (ms): the car's automatic lead is at
-/// most 2 s (`rstp_onboard::plan_lead`) and it refuses a plan that arrives more than its 0.5 s
-/// plan deadline after the plan's start, so a later answer is never driven; meanwhile the car's
-/// newer requests wait behind it.
-pub const DEFAULT_BUDGET_MS: f64 = 2500.0;
+/// Default planning budget of a request, from its stamp (ms). The car stops when no answer (a
+/// plan, or the confirmation of the trajectory it drives) came for its 0.5 s plan deadline, and
+/// it asks at 5 Hz: the request that needs a new plan comes at most 0.2 s after the last answer,
+/// which leaves 0.3 s for that plan. Within the budget the planner composes only the DyM terms its
+/// first batch has time for, draws no batch it cannot finish and answers with the first
+/// acceptable plan, or stop ([`crate::pipeline::plan::PlanSettings::budget`]); batch 0 always
+/// finishes, so on a loaded machine the answer may come late rather than empty. Meanwhile the
+/// car's newer requests wait behind it.
+pub const DEFAULT_BUDGET_MS: f64 = 300.0;
 
 /// The largest `--queue-limit`.
 pub const MAX_QUEUE_LIMIT: usize = 100_000;
@@ -482,8 +486,9 @@ pub struct ServeArgs {
     /// Drop requests older than this when planning would start (ms).
     #[arg(long, default_value_t = 300.0)]
     pub deadline_ms: f64,
-    /// Stop planning a request this long after its stamp (ms) and answer stop: a later plan is
-    /// stale at the car (its lead is at most 2 s, its plan deadline 0.5 s).
+    /// Stop planning a request this long after its stamp (ms) and answer with the first
+    /// acceptable plan found by then, or stop: the default fits the car's 0.5 s plan deadline
+    /// between its 5 Hz requests (a GPU server can afford more).
     #[arg(long, default_value_t = DEFAULT_BUDGET_MS)]
     pub budget_ms: f64,
     /// Share the requests with other instances of this group (MQTT v5 `$share/NAME/...`).

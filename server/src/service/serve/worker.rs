@@ -260,7 +260,12 @@ impl Ctx {
             Confirmation::Failed(id, why) => Some((id, why)),
             Confirmation::NotOffered => None,
         };
-        let settings = request_settings(&self.opts, &req);
+        let mut settings = request_settings(&self.opts, &req);
+        // The trajectory that failed its check is the first batch's warm start (its retiming
+        // often lets the box pass).
+        if replaced.is_some() {
+            settings.previous = req.tracked.as_ref().map(|t| rstp_proto::Trajectory::new(t.trajectory.clone()));
+        }
         // A car on its tracked trajectory is at the trajectory's first pose at the plan's start
         // (it said so by offering it); any other car where it was measured.
         let start = match (&replaced, &req.tracked) {
