@@ -135,25 +135,8 @@ impl Proc {
 
     /// Waits for the exit (up to `timeout`, then kills); returns (success, stdout).
     pub fn wait(&mut self, timeout: Duration) -> (bool, String) {
-        let until = Instant::now() + timeout;
-        let mut ok = false;
-        if let Some(c) = self.child.as_mut() {
-            loop {
-                match c.try_wait() {
-                    Ok(Some(s)) => {
-                        ok = s.success();
-                        self.child = None;
-                        break;
-                    }
-                    _ if Instant::now() >= until => {
-                        self.kill();
-                        break;
-                    }
-                    _ => std::thread::sleep(Duration::from_millis(50)),
-                }
-            }
-        }
-        (ok, self.stdout())
+        let (code, out) = self.wait_code(timeout);
+        (code == Some(0), out)
     }
 
     /// Waits for the exit (up to `timeout`, then kills); returns (the exit code, None when

@@ -446,13 +446,8 @@ mod tests {
         assert!((s.obstacles[0].pose_at(0.0).x - 2.4).abs() < 1e-9);
     }
 
-    #[test]
-    fn a_tracked_trajectory_that_fails_and_cannot_be_replaced_gets_a_stop_with_the_reason() {
-        // The car drives a trajectory along the south corridor that does not end at its request's
-        // goal (so it is not kept), and a box now stands where the car is (so no new plan can
-        // start there). The server used to send nothing, and the car drove on until its
-        // plan deadline.
-        use rumqttc::v5::MqttOptions;
+    /// SS and the options of a one-thread Hybrid A* service on it (no broker needed).
+    fn ss_hybrid_astar() -> (Scene, ServeOptions) {
         let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
         let mut o = ServeOptions::new(
             super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
@@ -460,6 +455,17 @@ mod tests {
             crate::service::serve::PlannerChoice::hybrid_astar(),
         );
         o.workers = 1;
+        (scene, o)
+    }
+
+    #[test]
+    fn a_tracked_trajectory_that_fails_and_cannot_be_replaced_gets_a_stop_with_the_reason() {
+        // The car drives a trajectory along the south corridor that does not end at its request's
+        // goal (so it is not kept), and a box now stands where the car is (so no new plan can
+        // start there). The server used to send nothing, and the car drove on until its
+        // plan deadline.
+        use rumqttc::v5::MqttOptions;
+        let (scene, o) = ss_hybrid_astar();
         let mut backend = WorkerPlanner::build(&o).unwrap();
         // Publishing needs no broker: the client queues the message (the event loop is kept).
         let (client, _eventloop) = AsyncClient::new(MqttOptions::new("t", "127.0.0.1", 1), 16);
@@ -509,13 +515,7 @@ mod tests {
 
     #[test]
     fn hybrid_astar_backend_plans_and_refuses_bad_starts() {
-        let scene = Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
-        let mut o = ServeOptions::new(
-            super::super::BrokerOptions::new(wire::BrokerUrl::parse("127.0.0.1:1").unwrap(), "t".into()),
-            scene.clone(),
-            crate::service::serve::PlannerChoice::hybrid_astar(),
-        );
-        o.workers = 1;
+        let (scene, o) = ss_hybrid_astar();
         let mut b = WorkerPlanner::build(&o).unwrap();
         let start = scene.start.unwrap();
         let settings = PlanSettings::default();
