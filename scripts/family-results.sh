@@ -11,7 +11,9 @@
 # apart (docs/evaluation.md, "Scene families"). The rows: RSTP with every stage on; RSTP with the
 # classical fallbacks off (splice, bend, escape, wait); RSTP with the paper's sampler (no guidance, no
 # anchoring; the stages after the sampler on); RSTP under the server's default 300 ms budget per
-# request (its figures depend on the machine and its load); the Hybrid A* baseline.
+# request (its figures depend on the machine and its load), alone and with up to 5 requests per start
+# (`eval --requests 5`: the standing car asks again every 0.2 s, as under `serve`); the Hybrid A*
+# baseline.
 # Per-run outputs go to out/families/ (JSON summaries, per-start CSVs, Markdown tables).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -48,6 +50,7 @@ ROWS=(
   "rstp-no-fallbacks|rstp|--splice off --bend off --escape off --wait off"
   "rstp-paper-sampler|rstp|--guidance off --anchor 0"
   "rstp-budget|rstp|--budget-ms 300"
+  "rstp-budget-5|rstp|--budget-ms 300 --requests 5"
   "hybrid-astar|hybrid-astar|"
 )
 for family in dev heldout; do
@@ -67,7 +70,9 @@ import json, sys
 out, quick, commit, when, elapsed, only = sys.argv[1], sys.argv[2] == "1", sys.argv[3], sys.argv[4], sys.argv[5], sys.argv[6].strip(",")
 rows = [("rstp", "RSTP, every stage on"), ("rstp-no-fallbacks", "RSTP, splice / bend / escape / wait off"),
         ("rstp-paper-sampler", "RSTP, the paper's sampler (no guidance, no anchoring)"),
-        ("rstp-budget", "RSTP, every stage on, serve's 300 ms budget per request"), ("hybrid-astar", "Hybrid A* (baseline)")]
+        ("rstp-budget", "RSTP, every stage on, serve's 300 ms budget per request"),
+        ("rstp-budget-5", "RSTP, as above, up to 5 requests 0.2 s apart (the car asking again for 1 s)"),
+        ("hybrid-astar", "Hybrid A* (baseline)")]
 def pct(v):
     return "–" if v is None else f"{100 * v:.1f} %"
 def sec(v):

@@ -73,6 +73,11 @@ pub struct EvalArgs {
     /// the machine's speed).
     #[arg(long, value_parser = positive_ms)]
     pub budget_ms: Option<f64>,
+    /// Requests per start: where one stops, the car (standing at the start) asks again 0.2 s
+    /// later, as under `serve`; the start fails when all of them stop (C.T: from the first
+    /// request to the last answer).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=100))]
+    pub requests: u16,
 }
 
 /// A budget in ms: a finite number > 0.
@@ -94,6 +99,7 @@ fn eval_config(args: &EvalArgs) -> Result<EvalConfig, EvalError> {
     cfg.ompl.time_budget_s = args.ompl_budget;
     cfg.plan = args.pipeline.settings();
     cfg.plan.budget = args.budget_ms.map(|ms| std::time::Duration::from_secs_f64(ms / 1e3));
+    cfg.requests = usize::from(args.requests);
     if matches!(planner, PlannerName::Rstp | PlannerName::RstpNsf) {
         let paths = resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())
             .map_err(|e| EvalError::Planner { planner: planner.name().into(), why: e.to_string() })?;

@@ -471,7 +471,7 @@ pub fn family_csv(planner: &str, records: &[FamilyRecord]) -> String {
 }
 
 /// RSTP's stage switches that differ from their defaults.
-fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs, budget_ms: Option<f64>) -> String {
+fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs, budget_ms: Option<f64>, requests: u16) -> String {
     use crate::cli::pipeline::Switch::{Off, On};
     let switches = [
         ("filter", p.filter, On),
@@ -496,6 +496,9 @@ fn pipeline_note(p: &crate::cli::pipeline::PipelineArgs, budget_ms: Option<f64>)
     }
     if let Some(ms) = budget_ms {
         changed.push(format!("budget {ms} ms"));
+    }
+    if requests > 1 {
+        changed.push(format!("up to {requests} requests per start"));
     }
     if changed.is_empty() {
         "every stage at its default".into()
@@ -541,7 +544,7 @@ pub fn run_cli(args: &EvalArgs, dir: &Path, cfg: &EvalConfig) -> Result<Summary,
         noise: cfg.noise,
         seed: cfg.seed,
         limit: args.limit,
-        pipeline: matches!(cfg.planner, PlannerName::Rstp | PlannerName::RstpNsf).then(|| pipeline_note(&args.pipeline, args.budget_ms)),
+        pipeline: matches!(cfg.planner, PlannerName::Rstp | PlannerName::RstpNsf).then(|| pipeline_note(&args.pipeline, args.budget_ms, args.requests)),
     };
     let scenes: Vec<(String, usize)> = family.iter().map(|f| (f.name.clone(), f.scene.obstacles.len())).collect();
     let summary = summarize_family(&info, &scenes, &records);

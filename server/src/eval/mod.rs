@@ -41,7 +41,7 @@ use crate::mpc::MpcSettings;
 use crate::classical::mppi::{MppiConfig, MppiPlanner};
 use crate::classical::ompl::{OmplConfig, OmplKind, OmplPlanner};
 use crate::pipeline::plan::{ModelPaths, PlanSettings};
-use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+use crate::classical::planner::{HybridAStarPlanner, PlanOutcome, PlanQuery, Planner, SpeedProfile};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -49,7 +49,7 @@ use rayon::prelude::*;
 use rstp_onboard::track::{run_tracking, TrackOptions};
 use rstp_onboard::NoiseConfig;
 use rstp_proto::geometry::{Obstacles, StaticWorld};
-use rstp_proto::{Pose, Scene, Trajectory};
+use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -203,7 +203,15 @@ pub struct EvalConfig {
     pub mpc_v_ref: f64,
     /// Tracking threads (0: all cores).
     pub threads: usize,
+    /// Requests per start (`eval --requests K`, default 1): where a request stops, the car,
+    /// standing at the start, asks again [`REQUEST_PERIOD_S`] later (or when the answer came, if
+    /// that is later) from the scene time it has then reached, as the car does under `serve`'s
+    /// budget; a start fails when all K stop. The plan tracked stands still until its request.
+    pub requests: usize,
 }
+
+/// The car's request period (s): it asks at 5 Hz (`rstp_onboard::run::RunOptions::replan_hz`).
+pub const REQUEST_PERIOD_S: f64 = 0.2;
 
 impl EvalConfig {
     pub fn new(planner: PlannerName, tracker: Tracker) -> Self {
@@ -221,6 +229,7 @@ impl EvalConfig {
             seed: 0,
             mpc_v_ref: 0.8,
             threads: 0,
+            requests: 1,
         }
     }
 }
@@ -462,9 +471,32 @@ pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> 
     crate::pipeline::escape::standing_threat(&Obstacles::new(world, &scene.obstacles), &scene.vehicle, pose, 0.0, 0.0)
 }
 
-fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start) -> Planned {
-    let out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0 });
-    let ct = out.planning_time.as_secs_f64();
+/// Plans from `start`, asking up to `requests` times ([`EvalConfig::requests`]): the last answer,
+/// the time from the first request to it (s), and how long the car stood before that request (s).
+fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize) -> (PlanOutcome, f64, f64) {
+    let mut waited = 0.0;
+    let mut out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0 });
+    for _ in 1..requests.max(1) {
+        if out.failure.is_none() && out.trajectory.is_some() {
+            break;
+        }
+        waited += out.planning_time.as_secs_f64().max(REQUEST_PERIOD_S);
+        out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: waited });
+    }
+    let ct = waited + out.planning_time.as_secs_f64();
+    (out, ct, waited)
+}
+
+/// `traj` (scene times from its request's `t0`) after the car stood at its first pose from scene
+/// time 0: standing points every 0.1 s before it (none for a plan from time 0).
+fn after_standing(traj: Trajectory) -> Trajectory {
+    let Some(first) = traj.points.first().copied().filter(|p| p.t > 1e-9) else { return traj };
+    let standing = (0..).map(|k| k as f64 * 0.1).take_while(|&t| t < first.t - 1e-9).map(|t| TrajPoint { t, v: 0.0, ..first });
+    Trajectory::new(standing.chain(traj.points.iter().copied()).collect())
+}
+
+fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start, requests: usize) -> Planned {
+    let (out, ct, _waited) = plan_requests(scene, planner, start, requests);
     let ws = out.stats.get("warm_start_s").and_then(|v| v.as_f64());
     let mut record = StartRecord {
         index: start.index,
@@ -515,7 +547,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
             record.failure = Some(format!("invalid plan: {:?}", t.validate().err()));
             None
         }
-        (None, Some(t)) => Some(t),
+        (None, Some(t)) => Some(after_standing(t)),
     };
     let Some(traj) = traj else { return Planned { record, traj: None } };
     let clearance = plan_min_clearance(scene, world, &traj, 1.0);
@@ -592,7 +624,7 @@ pub fn run(
     let world = scene.static_world().map_err(|e| EvalError::Scene(e.to_string()))?;
     let mut planned = Vec::with_capacity(starts.len());
     for (k, s) in starts.iter().enumerate() {
-        planned.push(plan_one(scene, &world, planner, s));
+        planned.push(plan_one(scene, &world, planner, s, cfg.requests));
         progress("plan", k + 1);
     }
     let done = std::sync::atomic::AtomicUsize::new(0);
@@ -866,6 +898,59 @@ pub fn write_file(path: &Path, text: &str) -> Result<(), EvalError> {
 mod tests {
     use super::*;
     use crate::classical::hybrid_astar::tests::lab_scene;
+
+    /// Stops every request before scene time `ready`, then plans a 1 s drive east; records the
+    /// times it was asked for.
+    struct Ready {
+        ready: f64,
+        asked: std::sync::Mutex<Vec<f64>>,
+    }
+
+    impl Planner for Ready {
+        fn name(&self) -> &str {
+            "ready"
+        }
+        fn plan(&self, q: &PlanQuery) -> PlanOutcome {
+            self.asked.lock().unwrap().push(q.t0);
+            let planning_time = std::time::Duration::from_millis(50);
+            let stats = serde_json::json!({ "planner": "ready" });
+            if q.t0 < self.ready {
+                return PlanOutcome { path: None, trajectory: None, planning_time, failure: Some("stop: not yet".into()), stats };
+            }
+            let points = (0..=10).map(|k| TrajPoint { t: q.t0 + 0.1 * k as f64, x: q.start.x + 0.05 * k as f64, y: q.start.y, yaw: 0.0, v: 0.5 }).collect();
+            PlanOutcome { path: None, trajectory: Some(Trajectory::new(points)), planning_time, failure: None, stats }
+        }
+    }
+
+    #[test]
+    fn a_stopped_request_is_asked_again_a_request_period_later_and_the_car_stands_until_then() {
+        let scene = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
+        let start = Start { index: 0, pose: scene.start.unwrap() };
+        let p = Ready { ready: 0.5, asked: Default::default() };
+        // One request (the default): it stops.
+        let (out, ct, waited) = plan_requests(&scene, &p, &start, 1);
+        assert!(out.failure.is_some());
+        assert_eq!((waited, p.asked.lock().unwrap().clone()), (0.0, vec![0.0]));
+        assert!((ct - 0.05).abs() < 1e-9);
+        // Five: asked at 0, 0.2, 0.4 and 0.6 s (each answer came within the period); planned then.
+        p.asked.lock().unwrap().clear();
+        let (out, ct, waited) = plan_requests(&scene, &p, &start, 5);
+        assert!(out.failure.is_none());
+        let asked = p.asked.lock().unwrap().clone();
+        assert_eq!(asked.len(), 4);
+        assert!(asked.iter().zip([0.0, 0.2, 0.4, 0.6]).all(|(a, b)| (a - b).abs() < 1e-9), "{asked:?}");
+        assert!((waited - 0.6).abs() < 1e-9 && (ct - 0.65).abs() < 1e-9, "{waited} {ct}");
+        // The plan tracked stands at the start until 0.6 s, then drives as planned.
+        let t = after_standing(out.trajectory.unwrap());
+        assert_eq!(t.points[0].t, 0.0);
+        assert!(t.points.iter().take_while(|q| q.t < 0.6 - 1e-9).all(|q| q.v == 0.0 && q.x == start.pose.x));
+        assert!(t.validate().is_ok());
+        assert!((t.points.last().unwrap().t - 1.6).abs() < 1e-9);
+        // Three are not enough: it stops, asked at 0, 0.2 and 0.4 s.
+        p.asked.lock().unwrap().clear();
+        assert!(plan_requests(&scene, &p, &start, 3).0.failure.is_some());
+        assert_eq!(p.asked.lock().unwrap().len(), 3);
+    }
 
     #[test]
     fn a_start_in_a_box_way_is_reached_when_the_box_touches_the_standing_car() {
