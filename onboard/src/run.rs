@@ -45,6 +45,8 @@ pub struct RunOptions {
     pub client_id: String,
     pub username: Option<String>,
     pub password: Option<String>,
+    /// The PEM files of TLS to an `mqtts://` broker (the CA, optionally a client certificate).
+    pub tls: crate::mqtt::TlsFiles,
     pub vehicle: String,
     /// The scene name sent with every request (the server refuses others).
     pub scene_name: String,
@@ -96,6 +98,7 @@ impl RunOptions {
             client_id: format!("rstp-onboard-{vehicle}-{}", std::process::id()),
             username: None,
             password: None,
+            tls: crate::mqtt::TlsFiles::default(),
             vehicle: vehicle.into(),
             scene_name: scene_name.into(),
             goal,
@@ -143,9 +146,6 @@ impl RunOptions {
         if self.password.is_some() && self.username.is_none() {
             return Err(RunError::Config("--password needs --username".into()));
         }
-        if self.broker.tls {
-            return Err(RunError::Config("rstp-onboard speaks plain MQTT (mqtt://); TLS is not built into the onboard binary".into()));
-        }
         Ok(())
     }
 }
@@ -160,6 +160,8 @@ pub enum RunError {
     Sim(#[from] crate::sim::SimError),
     #[error("udp: {0}")]
     Udp(String),
+    #[error(transparent)]
+    Tls(#[from] crate::mqtt::TlsError),
     #[error("cannot start the MQTT thread: {0}")]
     Thread(String),
 }
@@ -347,10 +349,12 @@ fn status_bytes(vehicle: &str, state: VehicleState, reason: Option<String>) -> V
 }
 
 /// The car's MQTT options: the shared part ([`crate::mqtt::client_options`]: 5 s keep-alive,
-/// 2 s connection timeout) and the last will `offline` on the retained `status` topic.
-fn mqtt_options(o: &RunOptions) -> MqttOptions {
+/// 2 s connection timeout), the transport (TLS for `mqtts://`) and the last will `offline` on the
+/// retained `status` topic.
+fn mqtt_options(o: &RunOptions) -> Result<MqttOptions, RunError> {
     let credentials = o.username.as_deref().map(|u| (u, o.password.as_deref().unwrap_or_default()));
     let mut m = crate::mqtt::client_options(o.client_id.clone(), &o.broker, 5, 2, credentials);
+    crate::mqtt::set_transport(&mut m, &o.broker, &o.tls)?;
     m.set_last_will(LastWill::new(
         wire::topic(&o.vehicle, Channel::Status),
         status_bytes(&o.vehicle, VehicleState::Offline, Some("connection lost (last will)".into())),
@@ -358,12 +362,12 @@ fn mqtt_options(o: &RunOptions) -> MqttOptions {
         true,
         None,
     ));
-    m
+    Ok(m)
 }
 
 /// The MQTT thread: connection, (re)subscription, decoding.
 fn spawn_mqtt(o: &RunOptions, listen_obstacles: bool, stop: Arc<AtomicBool>) -> Result<(Client, mpsc::Receiver<Incoming>, std::thread::JoinHandle<()>), RunError> {
-    let (client, mut conn) = Client::new(mqtt_options(o), 256);
+    let (client, mut conn) = Client::new(mqtt_options(o)?, 256);
     let (tx, rx) = mpsc::channel();
     let c = client.clone();
     let vehicle = o.vehicle.clone();
@@ -722,7 +726,7 @@ pub fn jitter(lateness_ms: &[f64]) -> Jitter {
 /// Arguments of `rstp-onboard run`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
-    /// Broker URL: mqtt://HOST:PORT.
+    /// Broker URL: mqtt://HOST:PORT, or mqtts://HOST:PORT (TLS; with --tls-ca).
     #[arg(long)]
     pub broker: String,
     /// Vehicle id (topic level: A-Z a-z 0-9 _ -).
@@ -777,6 +781,15 @@ pub struct RunArgs {
     /// Password (default: the environment variable RSTP_MQTT_PASSWORD).
     #[arg(long)]
     pub password: Option<String>,
+    /// CA certificate (PEM) that signed the broker's, for an mqtts:// --broker (TLS, rustls).
+    #[arg(long, value_name = "FILE")]
+    pub tls_ca: Option<std::path::PathBuf>,
+    /// Client certificate (PEM) for a broker that asks for one (with --tls-key).
+    #[arg(long, value_name = "FILE")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// Private key (PEM) of --tls-cert.
+    #[arg(long, value_name = "FILE")]
+    pub tls_key: Option<std::path::PathBuf>,
     /// Print the run report as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -814,6 +827,7 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     let mut o = RunOptions::new(broker, &args.vehicle, &scene_name, goal);
     o.username = args.username.clone();
     o.password = args.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
+    o.tls = crate::mqtt::TlsFiles { ca: args.tls_ca.clone(), client_cert: args.tls_cert.clone(), client_key: args.tls_key.clone() };
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
     o.plan_lead = args.plan_lead_ms;
     o.replan_hz = args.replan_hz;

@@ -70,14 +70,14 @@ pub struct BrokerOptions {
     pub client_id: String,
     pub username: Option<String>,
     pub password: Option<String>,
-    /// CA certificate (PEM) for `mqtts://` (needs the `tls` feature).
-    pub tls_ca: Option<PathBuf>,
+    /// The PEM files of TLS to an `mqtts://` broker (the CA, optionally a client certificate).
+    pub tls: rstp_onboard::mqtt::TlsFiles,
     pub keep_alive_s: u64,
 }
 
 impl BrokerOptions {
     pub fn new(url: BrokerUrl, client_id: String) -> Self {
-        Self { url, client_id, username: None, password: None, tls_ca: None, keep_alive_s: 5 }
+        Self { url, client_id, username: None, password: None, tls: Default::default(), keep_alive_s: 5 }
     }
 }
 
@@ -90,10 +90,8 @@ pub enum ServeError {
     Wire(#[from] WireError),
     #[error("planner: {0}")]
     Planner(String),
-    #[error("TLS (mqtts:// or --tls-ca) needs rstp-server built with `--features tls`")]
-    NoTls,
-    #[error("TLS: {0}")]
-    Tls(String),
+    #[error(transparent)]
+    Tls(#[from] rstp_onboard::mqtt::TlsError),
     #[error("MQTT client: {0}")]
     Client(String),
 }
@@ -234,7 +232,8 @@ impl ServeStats {
 }
 
 /// MQTT options of the service: the shared part ([`rstp_onboard::mqtt::client_options`]: v5,
-/// `tcp_nodelay`, keep-alive at least 5 s, 3 s connection timeout, credentials) and TLS.
+/// `tcp_nodelay`, keep-alive at least 5 s, 3 s connection timeout, credentials) and the
+/// transport ([`rstp_onboard::mqtt::set_transport`]: TLS for `mqtts://`).
 pub fn mqtt_options(b: &BrokerOptions) -> Result<MqttOptions, ServeError> {
     let credentials = match (&b.username, &b.password) {
         (Some(u), p) => Some((u.as_str(), p.as_deref().unwrap_or_default())),
@@ -242,31 +241,8 @@ pub fn mqtt_options(b: &BrokerOptions) -> Result<MqttOptions, ServeError> {
         (None, None) => None,
     };
     let mut o = rstp_onboard::mqtt::client_options(b.client_id.clone(), &b.url, b.keep_alive_s.max(5), 3, credentials);
-    if b.url.tls || b.tls_ca.is_some() {
-        tls::configure(&mut o, b)?;
-    }
+    rstp_onboard::mqtt::set_transport(&mut o, &b.url, &b.tls)?;
     Ok(o)
-}
-
-#[cfg(feature = "tls")]
-mod tls {
-    use super::{BrokerOptions, ServeError};
-    pub fn configure(o: &mut rumqttc::v5::MqttOptions, b: &BrokerOptions) -> Result<(), ServeError> {
-        let ca = match &b.tls_ca {
-            Some(p) => std::fs::read(p).map_err(|e| ServeError::Tls(format!("{}: {e}", p.display())))?,
-            None => return Err(ServeError::Tls("mqtts:// needs --tls-ca FILE (the broker's CA certificate, PEM)".into())),
-        };
-        o.set_transport(rumqttc::Transport::tls(ca, None, None));
-        Ok(())
-    }
-}
-
-#[cfg(not(feature = "tls"))]
-mod tls {
-    use super::{BrokerOptions, ServeError};
-    pub fn configure(_: &mut rumqttc::v5::MqttOptions, _: &BrokerOptions) -> Result<(), ServeError> {
-        Err(ServeError::NoTls)
-    }
 }
 
 /// Checks the planner choice before connecting (a missing model is an error that says how to
@@ -467,7 +443,7 @@ pub fn unique_client_id(prefix: &str) -> String {
 /// Arguments of `rstp-server serve`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
-    /// Broker URL: mqtt://HOST:PORT (mqtts:// with the `tls` feature).
+    /// Broker URL: mqtt://HOST:PORT, or mqtts://HOST:PORT (TLS; with --tls-ca).
     #[arg(long)]
     pub broker: String,
     /// Folder of the RSTP bundles (stm, dym), for --planner rstp.
@@ -518,10 +494,16 @@ pub struct ServeArgs {
     /// the process list).
     #[arg(long)]
     pub password: Option<String>,
-    /// CA certificate (PEM) of the broker, for mqtts:// (needs the `tls` feature).
-    #[arg(long)]
+    /// CA certificate (PEM) that signed the broker's, for an mqtts:// --broker (TLS, rustls).
+    #[arg(long, value_name = "FILE")]
     pub tls_ca: Option<PathBuf>,
     /// MQTT client id and instance name (default rstp-server-PID-...).
+    /// Client certificate (PEM) for a broker that asks for one (with --tls-key).
+    #[arg(long, value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// Private key (PEM) of --tls-cert.
+    #[arg(long, value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
     #[arg(long)]
     pub client_id: Option<String>,
     /// Plan every request from scratch (the paper), never confirming the trajectory a car says
@@ -565,7 +547,7 @@ impl ServeArgs {
         let mut b = BrokerOptions::new(url, id);
         b.username = self.username.clone();
         b.password = self.password.clone().or_else(|| std::env::var("RSTP_MQTT_PASSWORD").ok());
-        b.tls_ca = self.tls_ca.clone();
+        b.tls = rstp_onboard::mqtt::TlsFiles { ca: self.tls_ca.clone(), client_cert: self.tls_cert.clone(), client_key: self.tls_key.clone() };
         let mut o = ServeOptions::new(b, scene, planner);
         o.replan_hz = self.replan_hz;
         o.deadline_ms = self.deadline_ms;
@@ -644,6 +626,9 @@ mod tests {
         o.broker.password = Some("x".into());
         assert!(mqtt_options(&o.broker).is_err());
         // A base weight without the sum rule, or a negative weight: refused at start, not per request.
+        let mut o = opts();
+        o.broker.url.tls = true;
+        assert!(mqtt_options(&o.broker).unwrap_err().to_string().contains("--tls-ca"));
         let mut o = opts();
         o.pipeline.weights = crate::pipeline::plan::Weights { base: 5.0, obstacle: 0.8 };
         assert!(o.validate().unwrap_err().to_string().contains("--weights"));
