@@ -349,7 +349,7 @@ fn a_cars_last_will_works_on_its_own_status_only() {
     let status1 = wire::topic("car1", Channel::Status);
     assert!(monitor.wait(Duration::from_secs(5), |l| l.got(&status1, b"car1 offline")), "car1's last will was not published: {:?}", monitor.on(&status1));
     // The retained will is there for a late subscriber.
-    let late = Peer::connect(&b, "dashboard-2", "planner2", None);
+    let late = Peer::connect(&b, "rstp-server-a", "planner", None);
     late.subscribe(&status1);
     assert!(late.wait(Duration::from_secs(5), |l| l.got(&status1, b"car1 offline")), "car1's retained status is not retained");
     // car1's account with a will on car2's status: mosquitto 2.0.11 accepts the connection, and
