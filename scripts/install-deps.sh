@@ -5,7 +5,8 @@
 #     PyTorch / ONNX / onnxruntime (scripts/rstp_learn: training, export, reference sampler, tests),
 #     then the package rstp_learn itself (pyproject.toml: an editable install of scripts/rstp_learn);
 #   * mosquitto (Debian package: the broker of the MQTT integration tests, mosquitto_passwd for the
-#     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root).
+#     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root);
+#   * the openssl command (Debian package openssl: the TLS test makes its CA and certificates with it).
 # The ONNX Runtime library that the server loads is the onnxruntime wheel's (pinned in
 # scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
@@ -24,5 +25,9 @@ ensure_rstp_learn
 if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
   echo "install-deps: installing mosquitto (apt-get)"
   apt_install mosquitto
+fi
+if ! command -v openssl >/dev/null 2>&1; then
+  echo "install-deps: installing openssl (apt-get)"
+  apt_install openssl
 fi
 echo "install-deps: ok"
