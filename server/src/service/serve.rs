@@ -107,7 +107,7 @@ pub enum ServeError {
 pub const DEFAULT_BUDGET_MS: f64 = 300.0;
 
 /// The largest `--queue-limit`.
-pub const MAX_QUEUE_LIMIT: usize = 100_000;
+pub const MAX_QUEUE_LIMIT: usize = 4096;
 
 /// Settings of the service.
 #[derive(Debug, Clone)]
@@ -127,8 +127,8 @@ pub struct ServeOptions {
     /// Only these vehicles are served (None: any).
     pub vehicles: Option<Vec<String>>,
     /// At most this many vehicles wait for a planner at once (each with its newest request);
-    /// a new one in a full queue drops the request received longest ago. Default
-    /// [`queue::DEFAULT_LIMIT`].
+    /// a new one in a full queue drops the request of the vehicle that asked least steadily
+    /// (see [`queue`]). Default [`queue::DEFAULT_LIMIT`].
     pub queue_limit: usize,
     /// Planning threads (each with its own planner).
     pub workers: usize,
@@ -475,7 +475,8 @@ pub struct ServeArgs {
     pub vehicles: Option<Vec<String>>,
     /// At most this many vehicles wait for a planner at once (per vehicle only its newest
     /// request waits; vehicles are served round robin). A new vehicle in a full queue drops the
-    /// request received longest ago, logged at WARN at most every 5 s.
+    /// request of the vehicle that asked least steadily (it or a waiting one), logged at WARN at
+    /// most every 5 s.
     #[arg(long, default_value_t = queue::DEFAULT_LIMIT)]
     pub queue_limit: usize,
     /// Planning threads.
@@ -497,13 +498,13 @@ pub struct ServeArgs {
     /// CA certificate (PEM) that signed the broker's, for an mqtts:// --broker (TLS, rustls).
     #[arg(long, value_name = "FILE")]
     pub tls_ca: Option<PathBuf>,
-    /// MQTT client id and instance name (default rstp-server-PID-...).
     /// Client certificate (PEM) for a broker that asks for one (with --tls-key).
     #[arg(long, value_name = "FILE")]
     pub tls_cert: Option<PathBuf>,
     /// Private key (PEM) of --tls-cert.
     #[arg(long, value_name = "FILE")]
     pub tls_key: Option<PathBuf>,
+    /// MQTT client id and instance name (default rstp-server-PID-...).
     #[arg(long)]
     pub client_id: Option<String>,
     /// Plan every request from scratch (the paper), never confirming the trajectory a car says
@@ -625,10 +626,10 @@ mod tests {
         let mut o = opts();
         o.broker.password = Some("x".into());
         assert!(mqtt_options(&o.broker).is_err());
-        // A base weight without the sum rule, or a negative weight: refused at start, not per request.
         let mut o = opts();
         o.broker.url.tls = true;
         assert!(mqtt_options(&o.broker).unwrap_err().to_string().contains("--tls-ca"));
+        // A base weight without the sum rule, or a negative weight: refused at start, not per request.
         let mut o = opts();
         o.pipeline.weights = crate::pipeline::plan::Weights { base: 5.0, obstacle: 0.8 };
         assert!(o.validate().unwrap_err().to_string().contains("--weights"));

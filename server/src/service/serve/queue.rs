@@ -6,11 +6,15 @@
 //!
 //! Bounds: one waiting request per vehicle (an older request of a car is never worth planning
 //! once a newer one came); `limit` waiting vehicles in all (`--queue-limit`,
-//! [`DEFAULT_LIMIT`]). When a request of a vehicle that is not waiting finds the queue full,
-//! the waiting request received longest ago is dropped for it (counted, and logged at `WARN` at
-//! most every [`DROP_WARN_EVERY`]): that one is the likeliest to be stale by its turn, and a car
-//! asking at 5 Hz always holds a request received within the last 0.2 s, so a flood spread over
-//! many vehicle ids cannot push it out unless it renews `limit` requests in those 0.2 s.
+//! [`DEFAULT_LIMIT`]). When a request of a vehicle that is not waiting finds the queue full, one
+//! request is dropped (counted, and logged at `WARN` at most every [`DROP_WARN_EVERY`]): of the
+//! waiting ones and the newcomer, the one whose vehicle asked least steadily, by its
+//! **activity** (its requests, each decaying with [`ACTIVITY_TAU`]; ties: the one received
+//! longest ago, so the newcomer wins a tie). A car asking at 5 Hz scores about 10, an id that
+//! asks once 1, so a flood spread over many ids churns its own requests and cannot push the car
+//! out (dropping merely the oldest did: 20 new ids per 0.2 s in a queue of 16 dropped the car
+//! before each of its turns). Activity is kept for at most [`ACTIVITY_PER_SLOT`] x `limit`
+//! vehicles (the less active half forgotten when full).
 //!
 //! With round robin a car waits at most one round for its plan: one plan (or one stale drop,
 //! which costs nothing) for each vehicle ahead of it, however many requests the others send and
@@ -32,6 +36,31 @@ pub const DEFAULT_LIMIT: usize = 64;
 /// Drops for the bound are logged at most this often (with the count since the last warning).
 pub const DROP_WARN_EVERY: Duration = Duration::from_secs(5);
 
+/// Time constant of a vehicle's activity (s): each request adds 1, decaying as exp(-t / tau).
+pub const ACTIVITY_TAU: f64 = 2.0;
+
+/// Vehicles whose activity is kept, per waiting slot (at most [`ACTIVITY_MAX`]): when the table
+/// is full, the less active half is forgotten. A car's first request has standing until
+/// `limit x ACTIVITY_PER_SLOT / 2` other ids have asked (2,048 by default, 0.2 s at 10,000
+/// new ids a second); from its second request on it is more active than any id that asked once.
+pub const ACTIVITY_PER_SLOT: usize = 64;
+
+/// The most vehicles whose activity is kept.
+pub const ACTIVITY_MAX: usize = 65_536;
+
+/// A vehicle's decayed request count.
+#[derive(Clone, Copy)]
+struct Activity {
+    score: f64,
+    at: Instant,
+}
+
+impl Activity {
+    fn at(&self, now: Instant) -> f64 {
+        self.score * (-now.saturating_duration_since(self.at).as_secs_f64() / ACTIVITY_TAU).exp()
+    }
+}
+
 struct Pending {
     req: PlanRequest,
     received: Instant,
@@ -44,6 +73,8 @@ struct State {
     /// The waiting vehicles in turn order (each once; exactly the keys of `pending`).
     order: VecDeque<String>,
     last_start: HashMap<String, Instant>,
+    /// How steadily each vehicle asks (bounded; see [`ACTIVITY_PER_SLOT`]).
+    activity: HashMap<String, Activity>,
     busy: HashSet<String>,
     shutdown: bool,
     /// Requests dropped for the bound, in all and since the last warning.
@@ -83,18 +114,20 @@ impl Queue {
     }
 
     /// Queues a request; returns true when it replaced an older one of the same vehicle (which
-    /// keeps its turn). A new vehicle in a full queue drops the request received longest ago.
+    /// keeps its turn). A new vehicle in a full queue drops the least active vehicle's request:
+    /// a waiting one's, or its own.
     pub fn push(&self, req: PlanRequest) -> bool {
         let now = Instant::now();
         let mut s = self.lock();
+        let score = self.count_request(&mut s, &req.vehicle, now);
         if let Some(p) = s.pending.get_mut(&req.vehicle) {
             *p = Pending { req, received: now };
             drop(s);
             self.cv.notify_one();
             return true;
         }
-        if s.pending.len() >= self.limit {
-            self.drop_oldest(&mut s, now);
+        if s.pending.len() >= self.limit && !self.make_room(&mut s, &req.vehicle, score, now) {
+            return false;
         }
         // Only starts within the interval matter; forget the others (a flood of ids).
         if s.last_start.len() > self.limit {
@@ -108,13 +141,48 @@ impl Queue {
         false
     }
 
-    /// Drops the waiting request received longest ago (the queue is full).
-    fn drop_oldest(&self, s: &mut State, now: Instant) {
-        let Some(victim) = s.pending.iter().min_by_key(|(_, p)| p.received).map(|(v, _)| v.clone()) else {
-            return;
+    /// Adds one request to the vehicle's activity; returns the new score.
+    fn count_request(&self, s: &mut State, vehicle: &str, now: Instant) -> f64 {
+        let score = s.activity.get(vehicle).map_or(0.0, |a| a.at(now)) + 1.0;
+        let capacity = (self.limit * ACTIVITY_PER_SLOT).min(ACTIVITY_MAX);
+        if !s.activity.contains_key(vehicle) && s.activity.len() >= capacity {
+            // Forget the less active half (amortised O(1) a request).
+            let mut all: Vec<(f64, String)> = s.activity.iter().map(|(v, a)| (a.at(now), v.clone())).collect();
+            let cut = all.len() / 2;
+            all.select_nth_unstable_by(cut, |a, b| a.0.total_cmp(&b.0));
+            for (_, v) in &all[..cut] {
+                s.activity.remove(v);
+            }
+        }
+        s.activity.insert(vehicle.to_string(), Activity { score, at: now });
+        score
+    }
+
+    /// The queue is full and `vehicle` (activity `score`) is not waiting: drops the request of
+    /// the least active waiting vehicle (ties: received longest ago) unless every waiting one
+    /// is more active than `vehicle`; then its own request is dropped and false returned.
+    fn make_room(&self, s: &mut State, vehicle: &str, score: f64, now: Instant) -> bool {
+        let activity = |v: &str| s.activity.get(v).map_or(0.0, |a| a.at(now));
+        let least = s
+            .pending
+            .iter()
+            .map(|(v, p)| (v, activity(v), p.received))
+            .min_by(|a, b| a.1.total_cmp(&b.1).then(a.2.cmp(&b.2)))
+            .map(|(v, a, r)| (v.clone(), a, r));
+        let (dropped, age, admitted) = match least {
+            Some((v, a, received)) if a <= score => {
+                s.pending.remove(&v);
+                s.order.retain(|w| w != &v);
+                (v, now.duration_since(received), true)
+            }
+            _ => (vehicle.to_string(), Duration::ZERO, false),
         };
-        let age = s.pending.remove(&victim).map(|p| now.duration_since(p.received)).unwrap_or_default();
-        s.order.retain(|v| v != &victim);
+        self.count_drop(s, &dropped, age, now);
+        admitted
+    }
+
+    /// Counts a request dropped for the bound; warns at most every [`DROP_WARN_EVERY`].
+    fn count_drop(&self, s: &mut State, victim: &str, age: Duration, now: Instant) {
         s.dropped += 1;
         s.unwarned += 1;
         if s.last_warn.is_none_or(|t| now.duration_since(t) >= DROP_WARN_EVERY) {
@@ -124,7 +192,7 @@ impl Queue {
                 dropped = s.unwarned,
                 dropped_total = s.dropped,
                 limit = self.limit,
-                "request queue full (--queue-limit vehicles waiting): dropped the request received longest ago (the count since the last warning)"
+                "request queue full (--queue-limit vehicles waiting): dropped the request of the vehicle that asked least steadily (the count since the last warning)"
             );
             s.last_warn = Some(now);
             s.unwarned = 0;
@@ -326,7 +394,8 @@ mod tests {
         for v in ["a", "b", "c", "d"] {
             assert!(!q.push(req(v, 1)));
         }
-        // a renews its request; e and f find the queue full: b, then c, received longest ago, go.
+        // a renews its request; e and f find the queue full: b, then c (as active as e and f,
+        // received longest ago) go.
         q.push(req("a", 2));
         assert!(!q.push(req("e", 1)));
         assert!(!q.push(req("f", 1)));
@@ -347,6 +416,48 @@ mod tests {
         // Start times older than the interval are forgotten (here: all, the interval is zero).
         q.push(req("y", 1));
         assert!(q.lock().last_start.is_empty(), "{} start times kept", q.lock().last_start.len());
+    }
+
+    #[test]
+    fn a_full_queue_drops_ids_that_ask_once_not_a_car_that_asks_steadily() {
+        // Each step 20 new ids ask once, the car once, and one request is planned. Dropping the
+        // request received longest ago dropped the car before each of its turns.
+        let q = Queue::with_limit(Duration::ZERO, 4);
+        let (mut k, mut car_id, mut since, mut car_plans) = (0, 0, 0, 0);
+        for _ in 0..200 {
+            for _ in 0..20 {
+                q.push(req(&format!("once{k}"), 1));
+                k += 1;
+            }
+            car_id += 1;
+            q.push(req("car", car_id));
+            since += 1;
+            let (v, id) = serve_one(&q);
+            if v == "car" {
+                assert_eq!(id, car_id);
+                car_plans += 1;
+                since = 0;
+            }
+            // (Its first request has no standing yet: the next newcomers may drop it.)
+            assert!(since <= if car_plans == 0 { 8 } else { 4 }, "{since} plans since the car's last, with 4 waiting at most");
+        }
+        assert!(car_plans >= 40, "{car_plans} plans for the car in 200");
+        // The newcomers churned among themselves; activity is kept for 4 x 64 vehicles at most.
+        assert!(q.dropped() > 3_000);
+        assert!(q.lock().activity.len() <= 256);
+        assert!(q.lock().activity.contains_key("car"));
+        // Four cars as steady as each other fill the queue: a fifth, asking once, is refused.
+        let q = Queue::with_limit(Duration::ZERO, 4);
+        for _ in 0..3 {
+            for v in ["a", "b", "c", "d"] {
+                q.push(req(v, 1));
+            }
+        }
+        assert!(!q.push(req("e", 1)));
+        assert_eq!(q.dropped(), 1);
+        let mut waiting: Vec<String> = q.lock().order.iter().cloned().collect();
+        waiting.sort();
+        assert_eq!(waiting, ["a", "b", "c", "d"]);
     }
 
     #[test]
