@@ -402,6 +402,8 @@ fn the_binaries_drive_a_car_through_the_shipped_configuration() {
     let monitor = Peer::connect(&b, "dashboard", "monitor", None);
     monitor.subscribe("rstp/v1/+/plan");
     monitor.subscribe("rstp/v1/+/status");
+    // Built first (cargo may take minutes when the sources changed).
+    let (server_bin, car_bin) = (bin("rstp-server", "rstp-server"), bin("rstp-onboard", "rstp-onboard"));
     let server = |account: &str, id: &str| {
         let args: Vec<String> = [
             "serve",
@@ -423,7 +425,7 @@ fn the_binaries_drive_a_car_through_the_shipped_configuration() {
         .iter()
         .map(|s| s.to_string())
         .collect();
-        Proc::spawn(id, &bin("rstp-server", "rstp-server"), &args)
+        Proc::spawn(id, &server_bin, &args)
     };
     let _s1 = server("planner", "srv-a");
     let _s2 = server("planner2", "srv-b");
@@ -449,8 +451,10 @@ fn the_binaries_drive_a_car_through_the_shipped_configuration() {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    let mut car = Proc::spawn("rstp-onboard", &bin("rstp-onboard", "rstp-onboard"), &args);
+    let started = Instant::now();
+    let mut car = Proc::spawn("rstp-onboard", &car_bin, &args);
     let (code, out) = car.wait_code(Duration::from_secs(50));
+    eprintln!("the car's run took {:.1} s", started.elapsed().as_secs_f64());
     assert_eq!(code, Some(0), "the car did not reach the goal:\nstdout: {out}\nstderr: {}", car.stderr());
     let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("report is not JSON ({e}): {out}"));
     assert_eq!(report["reached_goal"], serde_json::Value::Bool(true), "{report}");
