@@ -137,6 +137,16 @@ pub struct Workers {
     pub confirmer: Option<mpsc::SyncSender<PlanRequest>>,
 }
 
+/// Stale drops logged at WARN before they are thinned out ([`stale_warned`]).
+pub const STALE_WARN_FIRST: u64 = 10;
+/// After the first [`STALE_WARN_FIRST`], every this-many-th stale drop is logged at WARN.
+pub const STALE_WARN_EVERY: u64 = 100;
+
+/// Whether the `n`-th stale drop (from 1) is logged at WARN.
+fn stale_warned(n: u64) -> bool {
+    n <= STALE_WARN_FIRST || n.is_multiple_of(STALE_WARN_EVERY)
+}
+
 /// Requests waiting for the confirmer at most (about a millisecond each).
 pub const CONFIRM_QUEUE: usize = 64;
 
@@ -229,18 +239,21 @@ impl Ctx {
         debug!("confirmer done");
     }
 
-    /// True (logged and counted) when `req` is older than the deadline.
+    /// True (logged and counted) when `req` is older than the deadline. The first
+    /// [`STALE_WARN_FIRST`] stale drops are logged at WARN, then every [`STALE_WARN_EVERY`]th with
+    /// the count so far (a flood of requests would otherwise write a line per request), the rest
+    /// at DEBUG.
     fn stale(&self, req: &PlanRequest) -> bool {
         let age = wire::now_stamp() - req.stamp;
         let deadline_s = self.opts.deadline_ms / 1e3;
         if age > deadline_s {
-            self.stats.stale.fetch_add(1, Ordering::Relaxed);
-            warn!(
-                vehicle = %req.vehicle,
-                request_id = req.request_id,
-                reason = %format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3),
-                "request rejected, no plan"
-            );
+            let n = self.stats.stale.fetch_add(1, Ordering::Relaxed) + 1;
+            let reason = format!("stale request: {:.0} ms old, the deadline is {:.0} ms", age * 1e3, deadline_s * 1e3);
+            if stale_warned(n) {
+                warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, stale_so_far = n, "request rejected, no plan");
+            } else {
+                debug!(vehicle = %req.vehicle, request_id = req.request_id, %reason, stale_so_far = n, "request rejected, no plan");
+            }
             return true;
         }
         false
@@ -444,6 +457,14 @@ mod tests {
         // A plan that starts 0.5 s after the pose: the box 0.2 m further on at scene t = 0.
         let s = request_scene(&base, &PlanRequest { start_stamp: Some(100.5), ..req });
         assert!((s.obstacles[0].pose_at(0.0).x - 2.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stale_drops_are_warned_about_first_then_every_hundredth() {
+        let warned: Vec<u64> = (1..=1000).filter(|&n| stale_warned(n)).collect();
+        assert_eq!(warned.len(), 10 + 10);
+        assert_eq!(&warned[..11], &[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 100]);
+        assert_eq!(warned.last(), Some(&1000));
     }
 
     /// SS and the options of a one-thread Hybrid A* service on it (no broker needed).
