@@ -747,16 +747,18 @@ impl RstpPlanner {
     /// The composition for the scene's moving obstacles at `t0`, from the scene's start (its goal
     /// where it has none; see [`Self::composition_for`]).
     pub fn composition(&self, scene: &Scene, settings: &PlanSettings) -> Result<Composition, PlanError> {
-        self.composition_for(scene, &scene.start.unwrap_or(scene.goal), settings)
+        self.composition_for(scene, &scene.start.unwrap_or(scene.goal), settings, settings.max_obstacle_terms)
     }
 
     /// The composition of a request from `start` at `settings.t0`: one DyM term per box, or for
-    /// the `settings.max_obstacle_terms` boxes nearest its way ([`relevant_obstacles`]).
+    /// the `max_terms` boxes nearest its way ([`relevant_obstacles`]; the request's own
+    /// `settings.max_obstacle_terms`, or fewer where the planning budget asks for fewer).
     pub fn composition_for(
         &self,
         scene: &Scene,
         start: &Pose,
         settings: &PlanSettings,
+        max_terms: Option<usize>,
     ) -> Result<Composition, PlanError> {
         let w = settings.weights;
         w.check(settings.rule).map_err(PlanError::BadInput)?;
@@ -774,7 +776,7 @@ impl RstpPlanner {
         };
         let t0 = settings.t0;
         let horizon_s = self.sampler.horizon().saturating_sub(1) as f64 * self.sampler.dt();
-        let chosen = relevant_obstacles(scene, start, t0, horizon_s, self.sampler.dt(), settings.max_obstacle_terms);
+        let chosen = relevant_obstacles(scene, start, t0, horizon_s, self.sampler.dt(), max_terms);
         for o in chosen.iter().filter_map(|&i| scene.obstacles.get(i)) {
             let p = o.pose_at(t0);
             let (vx, vy) = o.velocity_at(t0);
@@ -1427,14 +1429,14 @@ mod tests {
         // The composition keeps exactly those terms, each on its own box.
         let p = planner();
         let s = PlanSettings { max_obstacle_terms: Some(2), ..PlanSettings::default() };
-        let comp = p.composition_for(&cs3, &start, &s).unwrap();
+        let comp = p.composition_for(&cs3, &start, &s, s.max_obstacle_terms).unwrap();
         assert_eq!(comp.terms.len(), 2);
         let n = p.sampler.normalisation();
         for (term, b) in comp.terms.iter().zip([&cs3.obstacles[0], &cs3.obstacles[2]]) {
             assert_eq!(term.cond[0], n.normalise(b.x, b.y).0 as f32);
         }
         let none = PlanSettings { max_obstacle_terms: Some(0), ..PlanSettings::default() };
-        assert!(p.composition_for(&cs3, &start, &none).unwrap().terms.is_empty());
+        assert!(p.composition_for(&cs3, &start, &none, none.max_obstacle_terms).unwrap().terms.is_empty());
     }
 
     #[test]

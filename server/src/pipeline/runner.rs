@@ -158,10 +158,8 @@ impl RstpPlanner {
                 settings.ddim
             )));
         }
-        let comp = match self.terms_that_fit(scene, settings, budget) {
-            Some(k) => self.composition_for(scene, start, &PlanSettings { max_obstacle_terms: Some(k), ..settings.clone() })?,
-            None => self.composition_for(scene, start, settings)?,
-        };
+        let max_terms = self.terms_that_fit(scene, settings, budget).or(settings.max_obstacle_terms);
+        let comp = self.composition_for(scene, start, settings, max_terms)?;
         let dt = self.sampler.dt();
         if settings.filter.is_none() {
             let default_dt = SafetyFilterSettings::rstp(&scene.vehicle).dt;
@@ -175,7 +173,7 @@ impl RstpPlanner {
         let splice = crate::pipeline::splice::SpliceSettings { enabled: settings.splice.enabled && filter.enabled, ..settings.splice.clone() };
         let splicer = super::plan::cached_splicer(&mut self.splicer, scene, &splice);
         let stages = Stages::build(settings, &filter, splicer);
-        let cx = Context { scene, obstacles: &obstacles, vehicle: &scene.vehicle, t0: settings.t0, dt, filter: &filter, deadline: budget.deadline() };
+        let cx = Context { scene, obstacles: &obstacles, vehicle: &scene.vehicle, t0: settings.t0, dt, filter: &filter, budget: *budget };
         let norm = *self.sampler.normalisation();
         let guide = crate::model::guidance::ClearanceGuide {
             obstacles: &obstacles,
@@ -298,7 +296,7 @@ struct Run<'r, 'a> {
 
 /// The car's trajectory as a candidate: its poses every `dt` from its start over `horizon` states
 /// (held at its end when it is shorter); empty for a trajectory without points.
-pub(crate) fn previous_poses(prev: &rstp_proto::Trajectory, horizon: usize, dt: f64) -> Vec<Pose> {
+fn previous_poses(prev: &rstp_proto::Trajectory, horizon: usize, dt: f64) -> Vec<Pose> {
     (0..horizon).filter_map(|j| prev.sample(j as f64 * dt).map(|p| p.pose())).collect()
 }
 
@@ -328,7 +326,7 @@ impl BatchSource for Run<'_, '_> {
         // Batch 0 always finishes (the composition was sized for it, [`RstpPlanner::terms_that_fit`]):
         // a late plan may still be in time at a car that leads its requests, no plan never is.
         // Later batches stop at the deadline.
-        self.sampler.set_deadline(if k == 0 { None } else { self.cx.deadline });
+        self.sampler.set_deadline(if k == 0 { None } else { self.cx.budget.deadline() });
         let drawn = self.sampler.sample_guided(
             self.comp,
             self.start,

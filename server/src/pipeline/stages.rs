@@ -32,16 +32,9 @@ pub struct Context<'a> {
     /// The models' time step (s).
     pub dt: f64,
     pub filter: &'a SafetyFilterSettings,
-    /// The planning budget's deadline ([`super::runner::Budget`]): the expansions of a rejected
-    /// batch derive nothing from a candidate they come to after it.
-    pub deadline: Option<std::time::Instant>,
-}
-
-impl Context<'_> {
-    /// Whether the planning budget is spent.
-    pub fn spent(&self) -> bool {
-        self.deadline.is_some_and(|d| std::time::Instant::now() >= d)
-    }
+    /// The request's planning budget: the expansions of a rejected batch derive nothing from a
+    /// candidate they come to after it is spent.
+    pub budget: super::runner::Budget,
 }
 
 /// Changes one sample in place (its poses in, its poses out, as many).
@@ -174,7 +167,7 @@ impl Expand for Retime {
         batch
             .par_iter()
             .enumerate()
-            .filter(|(_, c)| drawn(c) && !cx.spent())
+            .filter(|(_, c)| drawn(c) && !cx.budget.spent())
             .filter_map(|(i, c)| {
                 super::retime::retime(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.0)
                     .map(|poses| Derivation { stage: Stage::Retime, of: Parent::Batch(i), poses })
@@ -206,7 +199,7 @@ impl Expand for Splice<'_> {
             .par_iter()
             .enumerate()
             .map(|(i, c)| {
-                if cx.spent() {
+                if cx.budget.spent() {
                     Vec::new()
                 } else if drawn(c) {
                     self.splicer.splices(&c.poses, cx.t0, cx.obstacles, cx.vehicle, &limits, &self.timing).into_iter().map(|s| (i, s)).collect()
