@@ -58,6 +58,12 @@ pub struct MovingBox {
 }
 
 impl MovingBox {
+    /// Whether it moves at all: a speed above 0 over a time span. A box that does not stands at
+    /// its centre from start to end, however late its `t_end`.
+    pub fn moves(&self) -> bool {
+        self.speed > 0.0 && self.t_end > self.t_start
+    }
+
     /// A box moving at constant velocity (`vx`, `vy`) from centre (`x`, `y`) at `t_start` until
     /// `t_end` (an obstacle observation turned into a prediction). The heading is the velocity's
     /// direction; a standing box (speed below 1e-6 m/s) takes `yaw` (default 0).

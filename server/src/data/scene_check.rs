@@ -30,7 +30,7 @@ pub const MAX_MOTION_SAMPLES: usize = 20_000;
 pub fn motion_samples(o: &MovingBox, bounds: &Bounds) -> impl Iterator<Item = f64> {
     let duration = (o.t_end - o.t_start).max(0.0);
     let reach = bounds.width().hypot(bounds.height()) + o.radius();
-    let moving = if o.speed > 0.0 && duration > 0.0 { duration.min(reach / o.speed) } else { 0.0 };
+    let moving = if o.moves() { duration.min(reach / o.speed) } else { 0.0 };
     let steps = (moving / SAMPLE_STEP_S).ceil();
     let (steps, dt) = if steps.is_finite() && steps <= MAX_MOTION_SAMPLES as f64 {
         (steps as usize, SAMPLE_STEP_S)

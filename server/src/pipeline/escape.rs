@@ -177,7 +177,7 @@ fn last_move(obstacles: &Obstacles<'_>) -> Option<f64> {
     let t = obstacles
         .boxes
         .iter()
-        .map(|b| if b.speed.abs() < 1e-6 { b.t_start } else { b.t_end.max(b.t_start) })
+        .map(|b| if b.moves() { b.t_end } else { b.t_start })
         .fold(f64::NEG_INFINITY, f64::max);
     t.is_finite().then_some(t)
 }
