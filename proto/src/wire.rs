@@ -186,7 +186,7 @@ impl WirePose {
     fn check(&self, prefix: &str) -> Result<(), WireError> {
         check(&format!("{prefix}.x"), self.x, -MAX_COORD, MAX_COORD)?;
         check(&format!("{prefix}.y"), self.y, -MAX_COORD, MAX_COORD)?;
-        check(&format!("{prefix}.yaw"), self.yaw, -100.0, 100.0)?;
+        check(&format!("{prefix}.yaw"), self.yaw, -crate::limits::MAX_YAW, crate::limits::MAX_YAW)?;
         check(&format!("{prefix}.speed"), self.speed, -MAX_SPEED, MAX_SPEED)
     }
 }
@@ -267,7 +267,7 @@ impl ObstacleObs {
         check(&f("vx"), self.vx, -MAX_SPEED, MAX_SPEED)?;
         check(&f("vy"), self.vy, -MAX_SPEED, MAX_SPEED)?;
         if let Some(yaw) = self.yaw {
-            check(&f("yaw"), yaw, -100.0, 100.0)?;
+            check(&f("yaw"), yaw, -crate::limits::MAX_YAW, crate::limits::MAX_YAW)?;
         }
         check(&f("length"), self.length, 1e-3, MAX_OBSTACLE_SIZE)?;
         check(&f("width"), self.width, 1e-3, MAX_OBSTACLE_SIZE)?;
