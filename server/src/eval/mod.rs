@@ -471,9 +471,9 @@ pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> 
     crate::pipeline::escape::standing_threat(&Obstacles::new(world, &scene.obstacles), &scene.vehicle, pose, 0.0, 0.0)
 }
 
-/// Plans from `start`, asking up to `requests` times ([`EvalConfig::requests`]): the last answer,
-/// the time from the first request to it (s), and how long the car stood before that request (s).
-fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize) -> (PlanOutcome, f64, f64) {
+/// Plans from `start`, asking up to `requests` times ([`EvalConfig::requests`]): the last answer
+/// (its trajectory from the scene time of its request) and the time from the first request to it (s).
+fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize) -> (PlanOutcome, f64) {
     let mut waited = 0.0;
     let mut out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0 });
     for _ in 1..requests.max(1) {
@@ -484,7 +484,7 @@ fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: 
         out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: waited });
     }
     let ct = waited + out.planning_time.as_secs_f64();
-    (out, ct, waited)
+    (out, ct)
 }
 
 /// `traj` (scene times from its request's `t0`) after the car stood at its first pose from scene
@@ -496,7 +496,7 @@ fn after_standing(traj: Trajectory) -> Trajectory {
 }
 
 fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start, requests: usize) -> Planned {
-    let (out, ct, _waited) = plan_requests(scene, planner, start, requests);
+    let (out, ct) = plan_requests(scene, planner, start, requests);
     let ws = out.stats.get("warm_start_s").and_then(|v| v.as_f64());
     let mut record = StartRecord {
         index: start.index,
@@ -928,18 +928,18 @@ mod tests {
         let start = Start { index: 0, pose: scene.start.unwrap() };
         let p = Ready { ready: 0.5, asked: Default::default() };
         // One request (the default): it stops.
-        let (out, ct, waited) = plan_requests(&scene, &p, &start, 1);
+        let (out, ct) = plan_requests(&scene, &p, &start, 1);
         assert!(out.failure.is_some());
-        assert_eq!((waited, p.asked.lock().unwrap().clone()), (0.0, vec![0.0]));
+        assert_eq!(p.asked.lock().unwrap().clone(), vec![0.0]);
         assert!((ct - 0.05).abs() < 1e-9);
         // Five: asked at 0, 0.2, 0.4 and 0.6 s (each answer came within the period); planned then.
         p.asked.lock().unwrap().clear();
-        let (out, ct, waited) = plan_requests(&scene, &p, &start, 5);
+        let (out, ct) = plan_requests(&scene, &p, &start, 5);
         assert!(out.failure.is_none());
         let asked = p.asked.lock().unwrap().clone();
         assert_eq!(asked.len(), 4);
         assert!(asked.iter().zip([0.0, 0.2, 0.4, 0.6]).all(|(a, b)| (a - b).abs() < 1e-9), "{asked:?}");
-        assert!((waited - 0.6).abs() < 1e-9 && (ct - 0.65).abs() < 1e-9, "{waited} {ct}");
+        assert!((ct - 0.65).abs() < 1e-9, "{ct}");
         // The plan tracked stands at the start until 0.6 s, then drives as planned.
         let t = after_standing(out.trajectory.unwrap());
         assert_eq!(t.points[0].t, 0.0);
