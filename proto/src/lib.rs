@@ -14,9 +14,11 @@
 //!   moving boxes (on `parry2d`);
 //! * [`picture`] — SVG pictures of scenes, trajectories and executed runs;
 //! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1);
-//! * [`auth`] — the plans' MAC with a key shared by the service and the car.
+//! * [`auth`] — the plans' MAC with a key shared by the service and the car;
+//! * [`fuzz`] — the fuzz targets' entry points (untrusted bytes into every parser above).
 
 pub mod auth;
+pub mod fuzz;
 pub mod geometry;
 pub mod logging;
 pub mod kinematics;

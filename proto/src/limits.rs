@@ -30,6 +30,10 @@ pub const MAX_ACCEL: f64 = 100.0;
 /// [`MAX_NONCONVEX_VERTICES`].
 pub const MAX_POLYGON_VERTICES: usize = 100_000;
 pub const MAX_NONCONVEX_VERTICES: usize = 5_000;
+/// Most pixels of a map_server occupancy image (width x height): 50 million cells is a 350 m square
+/// at 0.05 m per cell. The image decoder refuses larger images from their header, before it
+/// allocates anything, so a forged header cannot ask for gigabytes.
+pub const MAX_MAP_PIXELS: u64 = 50_000_000;
 
 /// A number outside its allowed range; the message names the field, the value and the range.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

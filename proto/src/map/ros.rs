@@ -35,6 +35,7 @@
 //! the resulting [`StaticMap`].
 
 use super::{MapError, StaticMap};
+use crate::limits;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -151,8 +152,8 @@ impl MapMeta {
             return Err("origin must be finite".into());
         }
         // A 1e308 origin or cell size would put the map's rectangles beyond any float arithmetic.
-        crate::limits::check("resolution", y.resolution, 0.0, crate::limits::MAX_COORD, "m per cell").map_err(|e| e.to_string())?;
-        crate::limits::check_pose("origin", &crate::Pose::new(origin[0], origin[1], origin[2])).map_err(|e| e.to_string())?;
+        limits::check("resolution", y.resolution, 0.0, crate::limits::MAX_COORD, "m per cell").map_err(|e| e.to_string())?;
+        limits::check_pose("origin", &crate::Pose::new(origin[0], origin[1], origin[2])).map_err(|e| e.to_string())?;
         for (name, v) in [("occupied_thresh", y.occupied_thresh), ("free_thresh", y.free_thresh)] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("{name} must lie in [0, 1], got {v}"));
@@ -265,14 +266,26 @@ fn rect_polygon(r: &CellRect, height: usize, resolution: f64, origin: &[f64; 3])
     [[x0, y0], [x1, y0], [x1, y1], [x0, y1]].map(|p| grid_to_world(origin, p)).to_vec()
 }
 
-/// Decode the map image into per-pixel values (mean of the colour channels, alpha ignored).
-fn read_image(path: &Path) -> Result<(Vec<u8>, usize, usize), String> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| format!("cannot open image: {e}"))?
+/// Decode the map image into per-pixel values (mean of the colour channels, alpha ignored). The
+/// format is guessed from the bytes; images above [`limits::MAX_MAP_PIXELS`] are refused from their
+/// header.
+fn read_image(bytes: &[u8]) -> Result<(Vec<u8>, usize, usize), String> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
-        .map_err(|e| format!("cannot read image: {e}"))?
-        .decode()
-        .map_err(|e| format!("malformed image: {e}"))?;
+        .map_err(|e| format!("cannot read image: {e}"))?;
+    let mut image_limits = image::Limits::default();
+    // An RGBA image of the most pixels, and its RGB copy below.
+    image_limits.max_alloc = Some(limits::MAX_MAP_PIXELS * 8);
+    reader.limits(image_limits.clone());
+    let (w, h) = reader.into_dimensions().map_err(|e| format!("malformed image: {e}"))?;
+    if u64::from(w) * u64::from(h) > limits::MAX_MAP_PIXELS {
+        return Err(format!("image is {w} x {h} pixels, more than the {} accepted", limits::MAX_MAP_PIXELS));
+    }
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image: {e}"))?;
+    reader.limits(image_limits);
+    let img = reader.decode().map_err(|e| format!("malformed image: {e}"))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     if w == 0 || h == 0 {
         return Err(format!("image is empty ({w} x {h} pixels)"));
@@ -306,8 +319,21 @@ pub fn load_with(path: &Path, options: &LoadOptions) -> Result<RosMap, MapError>
             image_path.display()
         )));
     }
-    let (values, width, height) =
-        read_image(&image_path).map_err(|msg| fmt(format!("image {}: {msg}", image_path.display())))?;
+    let bytes = std::fs::read(&image_path)
+        .map_err(|source| MapError::Io { path: image_path.display().to_string(), source })?;
+    from_parts(&meta, &bytes, image_path, options).map_err(|e| match e {
+        MapError::Format { msg, .. } => fmt(msg),
+        other => other,
+    })
+}
+
+/// Build the map from checked metadata and the image file's bytes (`image_path` is only kept as
+/// [`RosMap::image_path`] and named in errors).
+pub fn from_parts(meta: &MapMeta, image: &[u8], image_path: PathBuf, options: &LoadOptions) -> Result<RosMap, MapError> {
+    let (values, width, height) = read_image(image).map_err(|msg| MapError::Format {
+        path: image_path.display().to_string(),
+        msg: format!("image {}: {msg}", image_path.display()),
+    })?;
     let cells: Vec<bool> = values
         .iter()
         .map(|&v| match meta.classify(v) {
@@ -629,5 +655,19 @@ mod tests {
         // included), the left wall, the right wall merged with the unknown strip, the interior
         // wall and the box.
         assert_eq!(scene.map.polygons.len(), 6, "{:?}", scene.map.polygons);
+    }
+
+    /// A forged image header cannot make the loader allocate: a 100,000 x 100,000 PGM (10 GB of
+    /// cells) is refused from its header, with the sizes in the message, and so is one just over
+    /// the limit (which the decoder's own 512 MiB allocation cap would have let through).
+    #[test]
+    fn an_image_header_asking_for_gigabytes_is_refused_before_decoding() {
+        let meta = MapMeta::parse("image: big.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n").unwrap();
+        for (w, h) in [(100_000u64, 100_000u64), (10_000, 5_001)] {
+            let mut bytes = format!("P5\n{w} {h}\n255\n").into_bytes();
+            bytes.extend_from_slice(&[254; 64]);
+            let err = from_parts(&meta, &bytes, PathBuf::from("big.pgm"), &LoadOptions::default()).unwrap_err().to_string();
+            assert!(err.contains(&format!("{w} x {h} pixels")) && err.contains("50000000"), "{err}");
+        }
     }
 }

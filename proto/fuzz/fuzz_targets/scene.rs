@@ -1,0 +1,3 @@
+#![no_main]
+//! See `rstp_proto::fuzz::scene`.
+libfuzzer_sys::fuzz_target!(|data: &[u8]| rstp_proto::fuzz::scene(data));
