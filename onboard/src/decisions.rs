@@ -594,6 +594,11 @@ impl Decisions {
             (None, Some(a), Some(s)) if !self.at_goal => a.tracker.control(t, &s),
             _ => hold,
         };
+        // The car's speed cap (`--max-speed`), whatever the plan and the tracker say.
+        let cmd = match self.opts.max_speed {
+            Some(m) if cmd.speed.is_finite() => Command { speed: cmd.speed.clamp(-m, m), ..cmd },
+            _ => cmd,
+        };
         if let Some(r) = &reason {
             if self.stopped_reason.is_none() {
                 out.push(Output::Note(Note::Stopped { t, reason: r.clone() }));
@@ -1134,6 +1139,31 @@ mod tests {
             assert_eq!(p.to_string(), "  12.4 s  0.82 m/s  plans 23  stops 0  driving");
             let p = Progress { t: 3.0, speed: -0.5, plans: 4, stops: 1, state: VehicleState::Stopped, reason: Some("waiting for a plan".into()) };
             assert_eq!(p.to_string(), "   3.0 s -0.50 m/s  plans 4  stops 1  stopped (waiting for a plan)");
+        }
+
+        #[test]
+        fn the_speed_cap_holds_every_command_of_a_driven_plan() {
+            // The plan cruises at 0.5 m/s and the tracker adds up to 0.5 m/s when behind
+            // schedule; with --max-speed 0.3 no command is faster.
+            let mut o = opts();
+            o.max_speed = Some(0.3);
+            let mut r = Run::new(o);
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.until(0.1);
+            let p1 = r.plan(answer(&req, "p1", east(0.0, 0.0)));
+            let mut out = r.tick(vec![p1]);
+            out.extend(r.confirming_until(4.0));
+            let speeds: Vec<f64> = picked(&out, |o| match o {
+                Output::Command { cmd, .. } => Some(cmd.speed),
+                _ => None,
+            });
+            let top = speeds.iter().copied().fold(0.0, f64::max);
+            assert!((top - 0.3).abs() < 1e-12, "top speed {top}");
+            assert!(speeds.iter().filter(|v| **v == 0.3).count() > 50, "the capped car drives");
+            // Uncapped, the same run drives faster than the cap.
+            let r = driving(4.0);
+            assert!(r.measured.unwrap().v > 0.45, "{:?}", r.measured);
         }
 
         // ---- What each side does with bad input (the car) ----

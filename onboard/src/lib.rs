@@ -16,12 +16,16 @@
 //!   planning service's);
 //! * [`plan_lead`] — latency compensation: requests ask for plans that start once they will
 //!   have arrived;
-//! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers.
+//! * [`udp`] — the JSON-over-UDP pose-in / command-out link to the real car's drivers;
+//! * [`ros2`] (cargo feature `ros2`, on by default) — the native ROS 2 link over DDS (pure Rust,
+//!   no ROS installation): Odometry in, AckermannDriveStamped out (docs/f1tenth.md).
 
 pub mod decisions;
 pub mod mqtt;
 pub mod plan_lead;
 pub mod pure_pursuit;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod run;
 pub mod sim;
 pub mod track;

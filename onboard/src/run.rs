@@ -89,6 +89,9 @@ pub struct RunOptions {
     /// The key shared with the planning service (`--plan-key`): plans without its valid MAC
     /// are refused unread (`rstp_proto::auth`). None (default): plans are not checked.
     pub plan_key: Option<PlanKey>,
+    /// The car never commands a faster |speed| than this (m/s, `--max-speed`), on every
+    /// backend. None (default): the vehicle's own limits only.
+    pub max_speed: Option<f64>,
 }
 
 impl RunOptions {
@@ -121,6 +124,7 @@ impl RunOptions {
             against_motion_speed: 0.1,
             progress: None,
             plan_key: None,
+            max_speed: None,
         }
     }
 
@@ -143,6 +147,11 @@ impl RunOptions {
         if let Some(c) = &self.composition {
             c.check()?;
         }
+        if let Some(v) = self.max_speed {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(RunError::Config(format!("--max-speed must be a positive number of m/s, got {v}")));
+            }
+        }
         if self.password.is_some() && self.username.is_none() {
             return Err(RunError::Config("--password needs --username".into()));
         }
@@ -164,6 +173,8 @@ pub enum RunError {
     Tls(#[from] crate::mqtt::TlsError),
     #[error("cannot start the MQTT thread: {0}")]
     Thread(String),
+    #[error("ros2: {0}")]
+    Ros2(String),
 }
 
 /// Where the car's pose comes from and its commands go.
@@ -172,6 +183,9 @@ pub enum Backend {
     Sim { car: Box<SimCar>, scene: Box<Scene>, executed: Vec<TrajPoint> },
     /// The real car over UDP (see docs/protocol.md).
     Udp(UdpLink),
+    /// The real car over ROS 2 (see [`crate::ros2`], docs/f1tenth.md).
+    #[cfg(feature = "ros2")]
+    Ros2(Box<crate::ros2::Ros2Link>),
 }
 
 impl Backend {
@@ -190,6 +204,8 @@ impl Backend {
         match self {
             Backend::Sim { car, .. } => Some(car.measured_state()),
             Backend::Udp(link) => link.poll_pose(),
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.poll_pose(),
         }
     }
 
@@ -197,6 +213,8 @@ impl Backend {
         match self {
             Backend::Sim { car, .. } => car.steer(),
             Backend::Udp(link) => link.last_steer(),
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.last_steer(),
         }
     }
 
@@ -208,6 +226,55 @@ impl Backend {
                 executed.push(TrajPoint { t: car.time(), x: s.x, y: s.y, yaw: s.yaw, v: s.v });
             }
             Backend::Udp(link) => link.send_command(cmd, stop),
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.send_command(cmd, stop),
+        }
+    }
+
+    /// The car's status, where the backend has a channel of its own for it (ROS 2).
+    fn status(&mut self, _json: &[u8]) {
+        #[cfg(feature = "ros2")]
+        if let Backend::Ros2(link) = self {
+            link.send_status(_json);
+        }
+    }
+
+    /// The last command of a run: speed 0, steering held (a simulated car is not stepped again).
+    fn end(&mut self, cmd: Command, stop: Option<&str>) {
+        match self {
+            Backend::Sim { .. } => {}
+            Backend::Udp(link) => link.send_command(cmd, stop),
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.send_final(cmd.steer, stop.unwrap_or("run ended")),
+        }
+    }
+
+    /// Obstacle observations the backend received itself (ROS 2's obstacle topic).
+    fn received_obstacles(&mut self) -> Vec<ObstaclesMsg> {
+        match self {
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.poll_obstacles(),
+            _ => vec![],
+        }
+    }
+
+    /// Whether the obstacle observations come over MQTT (`obstacles`): the real car's, unless
+    /// its ROS 2 link has an obstacle topic.
+    fn obstacles_over_mqtt(&self) -> bool {
+        match self {
+            Backend::Sim { .. } => false,
+            Backend::Udp(_) => true,
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => !link.has_obstacle_topic(),
+        }
+    }
+
+    fn vehicle(&self) -> &rstp_proto::Vehicle {
+        match self {
+            Backend::Sim { scene, .. } => &scene.vehicle,
+            Backend::Udp(link) => link.vehicle(),
+            #[cfg(feature = "ros2")]
+            Backend::Ros2(link) => link.vehicle(),
         }
     }
 
@@ -216,7 +283,7 @@ impl Backend {
             Backend::Sim { car, scene, .. } => Some(
                 scene.obstacles.iter().enumerate().map(|(i, b)| ObstacleObs::from_box(i as u32, b, car.time(), stamp)).collect(),
             ),
-            Backend::Udp(_) => None,
+            _ => None,
         }
     }
 }
@@ -537,7 +604,9 @@ fn carry_out(outputs: Vec<Output>, backend: &mut Backend, client: &Client, topic
                 }
             }
             Output::Status { state, reason } => {
-                let _ = client.try_publish(topics.status.clone(), QoS::AtLeastOnce, true, status_bytes(vehicle, state, reason));
+                let bytes = status_bytes(vehicle, state, reason);
+                backend.status(&bytes);
+                let _ = client.try_publish(topics.status.clone(), QoS::AtLeastOnce, true, bytes);
             }
             Output::Note(n) => n.log(vehicle),
         }
@@ -551,7 +620,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     opts.validate()?;
     let is_sim = matches!(backend, Backend::Sim { .. });
     let mqtt_stop = Arc::new(AtomicBool::new(false));
-    let (client, rx, mqtt_thread) = spawn_mqtt(opts, !is_sim, mqtt_stop.clone())?;
+    let (client, rx, mqtt_thread) = spawn_mqtt(opts, backend.obstacles_over_mqtt(), mqtt_stop.clone())?;
     let vehicle = opts.vehicle.clone();
     let topics = Topics {
         pose: wire::topic(&vehicle, Channel::Pose),
@@ -560,10 +629,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         status: wire::topic(&vehicle, Channel::Status),
     };
     let period = Duration::from_secs_f64(1.0 / opts.control_hz);
-    let vehicle_params = match &backend {
-        Backend::Sim { scene, .. } => scene.vehicle.clone(),
-        Backend::Udp(link) => link.vehicle().clone(),
-    };
+    let vehicle_params = backend.vehicle().clone();
     let mut decisions = Decisions::new(opts, vehicle_params);
 
     let started = Instant::now();
@@ -614,6 +680,9 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             };
             carry_out(decisions.handle(ev), &mut backend, &client, &topics, &vehicle);
         }
+        for m in backend.received_obstacles() {
+            carry_out(decisions.handle(DecisionEvent::Obstacles(m)), &mut backend, &client, &topics, &vehicle);
+        }
 
         // The command.
         let measured = backend.measure();
@@ -623,7 +692,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         // Goal and the end of a sim run.
         let truth = match &backend {
             Backend::Sim { car, .. } => Some(car.true_state()),
-            Backend::Udp(_) => decisions.last_state(),
+            _ => decisions.last_state(),
         };
         carry_out(decisions.handle(DecisionEvent::Moved { state: truth }), &mut backend, &client, &topics, &vehicle);
         if t_run - progress_at >= PROGRESS_EVERY_S {
@@ -656,11 +725,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
     // Stop the car (a simulated one is not stepped again), then leave.
     for o in decisions.handle(DecisionEvent::End { steer: backend.held_steer() }) {
         match o {
-            Output::Command { cmd, stop } => {
-                if let Backend::Udp(link) = &mut backend {
-                    link.send_command(cmd, stop.as_deref());
-                }
-            }
+            Output::Command { cmd, stop } => backend.end(cmd, stop.as_deref()),
             other => carry_out(vec![other], &mut backend, &client, &topics, &vehicle),
         }
     }
@@ -692,7 +757,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
             report.executed = Trajectory::new(executed);
             report.reached_goal = at_goal && report.collision.is_none();
         }
-        Backend::Udp(_) => {
+        _ => {
             report.final_pose = decisions.last_state().map(|s| s.pose()).unwrap_or(opts.goal);
             report.reached_goal = at_goal;
         }
@@ -732,7 +797,7 @@ pub struct RunArgs {
     /// Vehicle id (topic level: A-Z a-z 0-9 _ -).
     #[arg(long)]
     pub vehicle: String,
-    /// Where the pose comes from: sim (the simulated car) or udp (the real car).
+    /// Where the pose comes from: sim (the simulated car), udp or ros2 (the real car).
     #[arg(long, value_enum)]
     pub backend: BackendKind,
     /// Scene file: the map, goal and start (sim: also the moving boxes). Required for sim; for
@@ -773,9 +838,18 @@ pub struct RunArgs {
     /// UDP: where the command datagrams go.
     #[arg(long, default_value = "127.0.0.1:9871")]
     pub udp_send: String,
-    /// UDP: stop when no pose arrived for this long (ms).
-    #[arg(long, default_value_t = 200.0)]
-    pub pose_timeout_ms: f64,
+    /// UDP and ROS 2: stop when no valid pose arrived for this long (ms; default 200 for udp,
+    /// 100 for ros2).
+    #[arg(long)]
+    pub pose_timeout_ms: Option<f64>,
+    /// The car never commands a faster |speed| than this (m/s), whatever the plan says; every
+    /// backend. First drives: 0.5 to 1.
+    #[arg(long)]
+    pub max_speed: Option<f64>,
+    /// The ROS 2 link (--backend ros2).
+    #[cfg(feature = "ros2")]
+    #[command(flatten)]
+    pub ros2: crate::ros2::Ros2Args,
     #[arg(long)]
     pub username: Option<String>,
     /// Password (default: the environment variable RSTP_MQTT_PASSWORD).
@@ -807,6 +881,9 @@ pub struct RunArgs {
 pub enum BackendKind {
     Sim,
     Udp,
+    /// ROS 2 topics over DDS (docs/f1tenth.md).
+    #[cfg(feature = "ros2")]
+    Ros2,
 }
 
 /// `rstp-onboard run`: builds the options and backend from the arguments and runs until the
@@ -830,6 +907,7 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
     o.tls = crate::mqtt::TlsFiles { ca: args.tls_ca.clone(), client_cert: args.tls_cert.clone(), client_key: args.tls_key.clone() };
     o.plan_deadline_s = args.plan_deadline_ms / 1e3;
     o.plan_lead = args.plan_lead_ms;
+    o.max_speed = args.max_speed;
     o.replan_hz = args.replan_hz;
     o.pose_hz = args.pose_hz;
     o.plan_key = PlanKey::resolve(args.plan_key.as_deref(), std::env::var(rstp_proto::auth::PLAN_KEY_ENV).ok())
@@ -855,10 +933,28 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
             o.timeout_s = args.timeout;
             o.exit_at_goal = false;
             let vehicle = scene.as_ref().map(|s| s.vehicle.clone()).unwrap_or_else(rstp_proto::Vehicle::f1tenth);
-            Backend::Udp(UdpLink::bind(&args.udp_listen, &args.udp_send, Duration::from_secs_f64(args.pose_timeout_ms / 1e3), vehicle)?)
+            let timeout = pose_timeout(args.pose_timeout_ms, 200.0)?;
+            Backend::Udp(UdpLink::bind(&args.udp_listen, &args.udp_send, timeout, vehicle)?)
+        }
+        #[cfg(feature = "ros2")]
+        BackendKind::Ros2 => {
+            o.timeout_s = args.timeout;
+            o.exit_at_goal = false;
+            let vehicle = scene.as_ref().map(|s| s.vehicle.clone()).unwrap_or_else(rstp_proto::Vehicle::f1tenth);
+            let cfg = args.ros2.config(&args.vehicle, pose_timeout(args.pose_timeout_ms, 100.0)?)?;
+            Backend::Ros2(Box::new(crate::ros2::Ros2Link::open(cfg, vehicle, &args.vehicle)?))
         }
     };
     run_vehicle(&o, backend, stop)
+}
+
+/// `--pose-timeout-ms`, or the backend's default.
+fn pose_timeout(ms: Option<f64>, default_ms: f64) -> Result<Duration, RunError> {
+    let ms = ms.unwrap_or(default_ms);
+    if !(ms.is_finite() && ms > 0.0 && ms <= 60_000.0) {
+        return Err(RunError::Config(format!("--pose-timeout-ms must be within (0, 60000], got {ms}")));
+    }
+    Ok(Duration::from_secs_f64(ms / 1e3))
 }
 
 #[cfg(test)]
