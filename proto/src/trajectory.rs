@@ -28,7 +28,7 @@ impl Gear {
 }
 
 /// One point of a trajectory.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TrajPoint {
     /// Time from the start of the trajectory (s).
     pub t: f64,

@@ -20,6 +20,7 @@
 
 use crate::trajectory::{TrajPoint, Trajectory};
 use crate::{MovingBox, Pose};
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -168,7 +169,7 @@ pub trait Validate {
 }
 
 /// A planar state: rear-axle pose (m, m, rad) and signed speed (m/s).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WirePose {
     pub x: f64,
@@ -192,7 +193,7 @@ impl WirePose {
 }
 
 /// `pose`: the car's localised pose, published at a fixed rate.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PoseMsg {
     pub v: u32,
@@ -217,8 +218,9 @@ impl Validate for PoseMsg {
 }
 
 /// One moving obstacle as a perception source saw it: centre (m), velocity (m/s), heading (rad;
-/// default the velocity's direction, 0 when standing), box size (m), when it was seen.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// default the velocity's direction, 0 when standing), box size (m), when it was seen, and
+/// (revision 1.2) when it will stop if that is known (`moves_until`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleObs {
     /// Track id of the perception source.
@@ -233,31 +235,51 @@ pub struct ObstacleObs {
     pub length: f64,
     pub width: f64,
     pub stamp: f64,
+    /// Revision 1.2: when the box stops (s since the epoch, the sender's clock), where that is
+    /// known (a box that parks, a scripted one): it moves at (`vx`, `vy`) from `stamp` until
+    /// then and stands afterwards. At or after `stamp`. Absent: it keeps its velocity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moves_until: Option<f64>,
 }
 
 impl ObstacleObs {
     /// The observation of a scene box at time `t` (scene time), stamped `stamp`.
+    /// A moving box's observation also says when it stops (`moves_until`: the scene knows its
+    /// `t_end`).
     pub fn from_box(id: u32, b: &MovingBox, t: f64, stamp: f64) -> Self {
         let p = b.pose_at(t);
         let (vx, vy) = b.velocity_at(t);
-        Self { id, x: p.x, y: p.y, vx, vy, yaw: Some(p.yaw), length: b.length, width: b.width, stamp }
+        let moving = vx != 0.0 || vy != 0.0;
+        let moves_until = moving.then(|| stamp + (b.t_end - t).max(0.0));
+        Self { id, x: p.x, y: p.y, vx, vy, yaw: Some(p.yaw), length: b.length, width: b.width, stamp, moves_until }
     }
 
-    /// The constant-velocity box this observation predicts, at time `t_now` (same clock as
-    /// `stamp`) placed at scene time `t0` and moving for `horizon_s` after it.
+    /// The box this observation predicts, at time `t_now` (same clock as `stamp`) placed at
+    /// scene time `t0`: at constant velocity for `horizon_s` after it, or, with `moves_until`,
+    /// until then (and standing afterwards, where it stopped).
     pub fn predict(&self, t_now: f64, t0: f64, horizon_s: f64) -> MovingBox {
         let age = (t_now - self.stamp).max(0.0);
-        MovingBox::constant_velocity(
-            self.x + self.vx * age,
-            self.y + self.vy * age,
+        // How long it moves after `stamp`, and of that, after `t_now`.
+        let moves_for = self.moves_until.map_or(f64::INFINITY, |u| (u - self.stamp).max(0.0));
+        let moved = age.min(moves_for);
+        let left = (moves_for - age).clamp(0.0, horizon_s);
+        let mut b = MovingBox::constant_velocity(
+            self.x + self.vx * moved,
+            self.y + self.vy * moved,
             self.vx,
             self.vy,
             self.yaw,
             self.length,
             self.width,
             t0,
-            t0 + horizon_s,
-        )
+            t0 + left,
+        );
+        if left <= 0.0 && b.speed > 0.0 {
+            // Stopped already: it stands, heading as it drove.
+            b.speed = 0.0;
+            b.t_end = t0 + horizon_s;
+        }
+        b
     }
 
     fn check(&self, i: usize) -> Result<(), WireError> {
@@ -271,7 +293,12 @@ impl ObstacleObs {
         }
         check(&f("length"), self.length, 1e-3, MAX_OBSTACLE_SIZE)?;
         check(&f("width"), self.width, 1e-3, MAX_OBSTACLE_SIZE)?;
-        check_stamp(&f("stamp"), self.stamp)
+        check_stamp(&f("stamp"), self.stamp)?;
+        if let Some(u) = self.moves_until {
+            check_stamp(&f("moves_until"), u)?;
+            check(&f("moves_until - stamp"), u - self.stamp, 0.0, 1.7e10)?;
+        }
+        Ok(())
     }
 }
 
@@ -287,7 +314,7 @@ fn check_obstacles(obs: &[ObstacleObs]) -> Result<(), WireError> {
 
 /// `obstacles`: moving-obstacle observations of a perception source (in simulation: the
 /// simulated world).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ObstaclesMsg {
     pub v: u32,
@@ -308,7 +335,7 @@ impl Validate for ObstaclesMsg {
 
 /// `request`: everything a server needs to plan for this vehicle, so that any instance can
 /// answer it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlanRequest {
     pub v: u32,
@@ -355,7 +382,7 @@ pub const MAX_PLAN_ID_LEN: usize = 128;
 /// plan that [`PlanMsg::confirms`] it, in milliseconds; otherwise it plans. The car sends it only
 /// while it drives on the trajectory's schedule (within a tolerance), so that the check's timing
 /// holds. Any server instance can confirm it (nothing is remembered between requests).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrackedPlan {
     /// The id of the plan the trajectory came from (the plan the car adopted).
@@ -421,7 +448,7 @@ impl TrackedPlan {
 }
 
 /// The composition rule (paper eq. (compose) and the two rules it is compared with).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CompositionRule {
     /// `eps = eps_u + sum_i nu_i (eps_i(O_i) - eps_u)` with one shared unconditional eps_u (the paper).
@@ -433,7 +460,7 @@ pub enum CompositionRule {
 }
 
 /// Per-request composition settings of a [`PlanRequest`].
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CompositionMsg {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -469,6 +496,19 @@ impl PlanRequest {
     pub fn start(&self) -> f64 {
         self.start_stamp.unwrap_or(self.stamp)
     }
+
+    /// Whether a request that parsed but did not validate can still be answered with a refusal
+    /// (revision 1.2): its version, vehicle id and stamp are valid, so that the answer names the
+    /// request as the car knows it (`request_id`, `request_stamp`). Its `start_stamp` is copied
+    /// only where valid ([`Self::valid_start_stamp`]).
+    pub fn answerable(&self) -> bool {
+        check_version(self.v).is_ok() && check_vehicle_id(&self.vehicle).is_ok() && check_stamp("stamp", self.stamp).is_ok()
+    }
+
+    /// `start_stamp` where it is valid (0 ..= [`MAX_PLAN_LEAD_S`] after `stamp`).
+    pub fn valid_start_stamp(&self) -> Option<f64> {
+        self.start_stamp.filter(|s| check("start_stamp - stamp", s - self.stamp, 0.0, MAX_PLAN_LEAD_S).is_ok())
+    }
 }
 
 impl Validate for PlanRequest {
@@ -496,16 +536,37 @@ impl Validate for PlanRequest {
     }
 }
 
-/// Status of a plan: `ok` (drive the trajectory) or `stop` (no acceptable trajectory: stop).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Status of a plan: `ok` (drive the trajectory), `stop` (no acceptable trajectory: stop) or,
+/// from revision 1.2, `refused` (the request cannot be planned as it stands: stop; `reason`
+/// says why).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum PlanStatus {
     Ok,
     Stop,
+    Refused,
+}
+
+/// The goal criterion (revision 1.2): a car is *at the goal* when its rear-axle centre is within
+/// [`GOAL_TOLERANCE_M`] of the goal's, its heading within [`GOAL_YAW_TOLERANCE_DEG`] of the
+/// goal's and its |speed| below [`GOAL_SPEED_TOLERANCE`]. A car at the goal stops requesting; a
+/// server answers a request whose pose is at its goal with [`PlanMsg::goal_reached`].
+pub const GOAL_TOLERANCE_M: f64 = 0.15;
+/// See [`GOAL_TOLERANCE_M`] (degrees).
+pub const GOAL_YAW_TOLERANCE_DEG: f64 = 20.0;
+/// See [`GOAL_TOLERANCE_M`] (m/s).
+pub const GOAL_SPEED_TOLERANCE: f64 = 0.05;
+
+/// Whether a car at (`x`, `y`, `yaw`) rolling at `speed` is at the goal `goal` by the goal
+/// criterion ([`GOAL_TOLERANCE_M`]).
+pub fn at_goal(x: f64, y: f64, yaw: f64, speed: f64, goal: &Pose) -> bool {
+    (x - goal.x).hypot(y - goal.y) <= GOAL_TOLERANCE_M
+        && crate::pose::wrap_angle(yaw - goal.yaw).abs().to_degrees() <= GOAL_YAW_TOLERANCE_DEG
+        && speed.abs() < GOAL_SPEED_TOLERANCE
 }
 
 /// `plan`: the server's answer to one request.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlanMsg {
     pub v: u32,
@@ -546,6 +607,11 @@ pub struct PlanMsg {
     /// request offered no trajectory, or the server does not confirm (`--no-confirm`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replaces: Option<String>,
+    /// Revision 1.2: true when the request's pose is at its goal by the goal criterion
+    /// ([`at_goal`]): the answer is `ok` with a trajectory that stands there, and the car is at
+    /// its goal and stops requesting. Absent (false) otherwise.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_reached: bool,
 }
 
 impl PlanMsg {
@@ -579,22 +645,33 @@ impl Validate for PlanMsg {
                 return Err(WireError::Invalid { what: "confirms".into(), why: "only an ok plan confirms a trajectory".into() });
             }
         }
+        let only_ok = |what: &str, set: bool| match set && self.status != PlanStatus::Ok {
+            true => Err(WireError::Invalid { what: what.into(), why: "only an ok plan carries it".into() }),
+            false => Ok(()),
+        };
+        only_ok("goal_reached", self.goal_reached)?;
+        if self.status == PlanStatus::Refused {
+            only_ok("replaces", self.replaces.is_some())?;
+            if self.reason.as_deref().is_none_or(str::is_empty) {
+                return Err(WireError::Invalid { what: "reason".into(), why: "a refused request's answer says why".into() });
+            }
+        }
         check_points("trajectory", &self.trajectory)?;
         match self.status {
             PlanStatus::Ok => Trajectory::new(self.trajectory.clone())
                 .validate()
                 .map_err(|e| WireError::Invalid { what: "trajectory".into(), why: e.to_string() }),
-            PlanStatus::Stop if !self.trajectory.is_empty() => Err(WireError::Invalid {
+            PlanStatus::Stop | PlanStatus::Refused if !self.trajectory.is_empty() => Err(WireError::Invalid {
                 what: "trajectory".into(),
-                why: "a stop plan carries no trajectory".into(),
+                why: "a stop or refused plan carries no trajectory".into(),
             }),
-            PlanStatus::Stop => Ok(()),
+            PlanStatus::Stop | PlanStatus::Refused => Ok(()),
         }
     }
 }
 
 /// What the vehicle is doing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum VehicleState {
     /// Connected, waiting for a plan.
@@ -611,7 +688,7 @@ pub enum VehicleState {
 
 /// `status` (retained): the vehicle's state; the broker publishes the last will
 /// (`"state": "offline"`) when the vehicle's connection dies.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StatusMsg {
     pub v: u32,
@@ -629,6 +706,33 @@ impl Validate for StatusMsg {
         check_stamp("stamp", self.stamp)
     }
 }
+
+/// The JSON Schema (draft 2020-12) of every message, by channel, as `docs/schema/{channel}.schema.json`
+/// holds them: derived from these types, so they cannot drift (a test compares them with the
+/// files; `RSTP_WRITE_SCHEMAS=1 cargo test -p rstp-proto schema` rewrites the files). The
+/// ranges and cross-field rules of [`Validate`] are the document's (docs/protocol.md); the
+/// schemas give the shape: fields, types, required ones, no unknown ones.
+pub fn schemas() -> Vec<(Channel, serde_json::Value)> {
+    fn one<T: JsonSchema>(channel: Channel, what: &str) -> (Channel, serde_json::Value) {
+        let mut s = schemars::schema_for!(T);
+        s.insert("$id".into(), format!("https://rstp.invalid/schema/v1/{channel}.schema.json").into());
+        s.insert(
+            "description".into(),
+            format!("{what}, published on rstp/v1/{{vehicle}}/{channel} (protocol version 1, revision {REVISION}; docs/protocol.md).").into(),
+        );
+        (channel, s.to_value())
+    }
+    vec![
+        one::<PoseMsg>(Channel::Pose, "The car's localised pose"),
+        one::<PlanRequest>(Channel::Request, "A plan request of a car"),
+        one::<PlanMsg>(Channel::Plan, "The planning service's answer to one request"),
+        one::<StatusMsg>(Channel::Status, "The car's state (retained; the last will is one)"),
+        one::<ObstaclesMsg>(Channel::Obstacles, "Moving-obstacle observations of a perception source"),
+    ]
+}
+
+/// The newest revision of version 1 this crate speaks (docs/protocol.md, "Revisions").
+pub const REVISION: &str = "1.2";
 
 /// Encodes a message as JSON bytes. Validation is the caller's business; non-finite numbers
 /// become `null`, which the decoder rejects.
@@ -734,7 +838,7 @@ mod tests {
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.5 },
             start_stamp: Some(1.7e9 + 0.4),
             goal: Some(WirePose { x: 2.79, y: 3.37, yaw: -0.09, speed: 0.0 }),
-            obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9 }],
+            obstacles: vec![ObstacleObs { id: 1, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 1.7e9, moves_until: None }],
             composition: Some(CompositionMsg { rule: Some(CompositionRule::Shared), obstacle_weight: Some(0.3), base_weight: None }),
             tracked: Some(TrackedPlan {
                 plan_id: "srv-0".into(),
@@ -766,6 +870,7 @@ mod tests {
             server: "srv".into(),
             confirms: None,
             replaces: None,
+            goal_reached: false,
         }
     }
 
@@ -964,7 +1069,7 @@ mod tests {
 
     #[test]
     fn observations_predict_constant_velocity_boxes() {
-        let o = ObstacleObs { id: 0, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 100.0 };
+        let o = ObstacleObs { id: 0, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 100.0, moves_until: None };
         // Seen 0.5 s ago: 0.2 m further west now (scene time 0).
         let b = o.predict(100.5, 0.0, 10.0);
         let p = b.pose_at(0.0);
@@ -975,5 +1080,116 @@ mod tests {
         // A standing box keeps its reported heading.
         let s = ObstacleObs { vx: 0.0, yaw: Some(0.7), ..o }.predict(100.0, 0.0, 10.0);
         assert_eq!(s.pose_at(3.0), Pose::new(3.5, 1.2, 0.7));
+    }
+
+    #[test]
+    fn an_observation_that_says_when_its_box_stops_predicts_it_standing_from_then_on() {
+        // Seen at 100 driving west at 0.4 m/s, stopping at 101.5.
+        let o = ObstacleObs { id: 0, x: 3.5, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 100.0, moves_until: Some(101.5) };
+        assert!(o.check(0).is_ok());
+        // Predicted from 100.5 (scene t = 0): 0.2 m on, 1 s more of driving, then it stands.
+        let b = o.predict(100.5, 0.0, 60.0);
+        assert!((b.pose_at(0.0).x - 3.3).abs() < 1e-12);
+        assert!((b.pose_at(1.0).x - 2.9).abs() < 1e-12);
+        assert!((b.pose_at(30.0).x - 2.9).abs() < 1e-12, "it parks where it stopped");
+        assert_eq!(b.velocity_at(2.0), (0.0, 0.0));
+        assert!((b.pose_at(30.0).yaw - std::f64::consts::PI).abs() < 1e-12, "heading as it drove");
+        // Predicted after it stopped: standing where it stopped.
+        let late = o.predict(103.0, 0.0, 60.0);
+        assert!((late.pose_at(0.0).x - 2.9).abs() < 1e-12 && (late.pose_at(10.0).x - 2.9).abs() < 1e-12);
+        assert!(!late.moves());
+        // Without it, the same observation drives on at constant velocity (as in revision 1.1).
+        let cv = ObstacleObs { moves_until: None, ..o }.predict(100.5, 0.0, 60.0);
+        assert!((cv.pose_at(30.0).x - (3.3 - 12.0)).abs() < 1e-9);
+        // Before its stamp, out of range, absent from the JSON when not set; older messages decode.
+        assert!(matches!(ObstacleObs { moves_until: Some(99.0), ..o }.check(0), Err(WireError::OutOfRange { field, .. }) if field == "obstacles[0].moves_until - stamp"));
+        assert!(ObstacleObs { moves_until: Some(f64::NAN), ..o }.check(0).is_err());
+        assert!(!String::from_utf8(encode(&ObstacleObs { moves_until: None, ..o })).unwrap().contains("moves_until"));
+        let text = br#"{"v":1,"vehicle":"car1","seq":1,"stamp":100.0,"obstacles":[{"id":0,"x":3.5,"y":1.2,"vx":-0.4,"vy":0.0,"length":0.6,"width":0.4,"stamp":100.0}]}"#;
+        assert_eq!(decode::<ObstaclesMsg>(text).unwrap().obstacles[0].moves_until, None);
+    }
+
+    #[test]
+    fn a_scene_box_is_observed_with_the_time_it_stops() {
+        // CS_1's box: 0.4 m/s west from t = 0 to 7.1 s.
+        let b = MovingBox { length: 0.6, width: 0.4, x: 3.5, y: 1.2, yaw: std::f64::consts::PI, speed: 0.4, t_start: 0.0, t_end: 7.1 };
+        let o = ObstacleObs::from_box(0, &b, 2.0, 1000.0);
+        assert!((o.moves_until.unwrap() - 1005.1).abs() < 1e-9);
+        // Its prediction is the box itself.
+        let p = o.predict(1000.0, 0.0, 60.0);
+        for t in [0.0, 3.0, 5.1, 8.0, 40.0] {
+            assert!(p.pose_at(t).distance(&b.pose_at(2.0 + t)) < 1e-9, "t = {t}");
+        }
+        // Parked: observed standing, nothing more to say.
+        let parked = ObstacleObs::from_box(0, &b, 9.0, 1000.0);
+        assert_eq!((parked.vx, parked.vy, parked.moves_until), (0.0, 0.0, None));
+    }
+
+    #[test]
+    fn refused_answers_say_why_and_carry_nothing_else() {
+        let refused = PlanMsg { status: PlanStatus::Refused, trajectory: vec![], reason: Some("start outside the bounds".into()), ..plan() };
+        assert!(String::from_utf8(encode(&refused)).unwrap().contains(r#""status":"refused""#));
+        assert_eq!(decode::<PlanMsg>(&encode(&refused)).unwrap(), refused);
+        let what = |p: PlanMsg| match p.validate() {
+            Err(WireError::Invalid { what, .. }) => what,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(what(PlanMsg { reason: None, ..refused.clone() }), "reason");
+        assert_eq!(what(PlanMsg { trajectory: plan().trajectory, ..refused.clone() }), "trajectory");
+        assert_eq!(what(PlanMsg { confirms: Some("a".into()), ..refused.clone() }), "confirms");
+        assert_eq!(what(PlanMsg { replaces: Some("a".into()), ..refused.clone() }), "replaces");
+        assert_eq!(what(PlanMsg { goal_reached: true, ..refused }), "goal_reached");
+    }
+
+    #[test]
+    fn the_goal_criterion_and_the_goal_reached_flag() {
+        let g = Pose::new(2.0, 3.0, 0.1);
+        assert!(at_goal(2.1, 3.1, 0.2, 0.01, &g));
+        assert!(!at_goal(2.2, 3.0, 0.1, 0.0, &g), "0.2 m off");
+        assert!(!at_goal(2.0, 3.0, 0.1 + 25f64.to_radians(), 0.0, &g), "25 degrees off");
+        assert!(!at_goal(2.0, 3.0, 0.1, 0.06, &g), "rolling");
+        assert!(at_goal(2.0, 3.0, 0.1 + 2.0 * std::f64::consts::PI, -0.04, &g), "headings wrap");
+        // Written only when true; older plans decode as false.
+        assert!(!String::from_utf8(encode(&plan())).unwrap().contains("goal_reached"));
+        let at = PlanMsg { goal_reached: true, ..plan() };
+        assert!(String::from_utf8(encode(&at)).unwrap().contains(r#""goal_reached":true"#));
+        assert_eq!(decode::<PlanMsg>(&encode(&at)).unwrap(), at);
+        assert!(PlanMsg { status: PlanStatus::Stop, trajectory: vec![], ..at }.validate().is_err());
+    }
+
+    #[test]
+    fn the_schemas_in_docs_are_those_of_the_types() {
+        // docs/schema/ is generated from the types; rewrite it with RSTP_WRITE_SCHEMAS=1.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/schema");
+        let write = std::env::var_os("RSTP_WRITE_SCHEMAS").is_some();
+        let schemas = schemas();
+        assert_eq!(schemas.len(), Channel::ALL.len());
+        for (channel, schema) in schemas {
+            let path = dir.join(format!("{channel}.schema.json"));
+            let text = serde_json::to_string_pretty(&schema).unwrap() + "\n";
+            if write {
+                std::fs::create_dir_all(&dir).unwrap();
+                std::fs::write(&path, &text).unwrap();
+            }
+            let on_disk = std::fs::read_to_string(&path).unwrap_or_default();
+            assert!(on_disk == text, "{} differs from the {channel} message's type: regenerate with RSTP_WRITE_SCHEMAS=1 cargo test -p rstp-proto schema", path.display());
+        }
+    }
+
+    #[test]
+    fn the_schemas_refuse_unknown_fields_and_name_the_required_ones() {
+        let plan = schemas().into_iter().find(|(c, _)| *c == Channel::Plan).unwrap().1;
+        assert_eq!(plan["additionalProperties"], serde_json::Value::Bool(false));
+        let required: Vec<&str> = plan["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        for f in ["v", "vehicle", "plan_id", "request_id", "request_stamp", "stamp", "status", "trajectory", "planning_ms", "planner", "server"] {
+            assert!(required.contains(&f), "{f} not required: {required:?}");
+        }
+        for f in ["start_stamp", "reason", "confirms", "replaces", "goal_reached"] {
+            assert!(!required.contains(&f), "{f} required");
+        }
+        let text = plan.to_string();
+        assert!(text.contains("refused") && text.contains("goal_reached"), "{text}");
+        let obstacles = schemas().into_iter().find(|(c, _)| *c == Channel::Obstacles).unwrap().1;
+        assert!(obstacles.to_string().contains("moves_until"));
     }
 }
