@@ -33,7 +33,8 @@
 //!   reverse while the car rolls forward faster than `against_motion_speed`, or the other way):
 //!   every plan starts from rest, and the car would first brake along its own heading, a path no
 //!   check saw. It is ignored like a stale plan;
-//! * the plan says `stop`;
+//! * the plan says `stop`, or the server `refused` the request (revision 1.2: the request
+//!   cannot be planned as it stands; logged at warn with the server's reason);
 //! * the broker connection is lost;
 //! * a malformed plan arrives (it is also logged with the reason);
 //! * no fresh pose came (UDP: none for `pose_timeout`).
@@ -151,8 +152,10 @@ pub enum Note {
     Stopped { t: f64, reason: String },
     /// The car drives again (info).
     Driving { t: f64 },
-    /// The goal is reached (info).
-    GoalReached { t: f64 },
+    /// The goal is reached (info); `by_server`: the server's answer said so (`goal_reached`).
+    GoalReached { t: f64, by_server: bool },
+    /// The server refused a request (`status: refused`): the car stops (warn).
+    RequestRefused { request_id: u64, reason: String },
     /// A request without the tracked trajectory: the car is off its path or schedule (debug).
     NotOffered { cross_track: f64, along_track: f64, done: bool },
 }
@@ -180,7 +183,10 @@ impl Note {
             }
             Note::Stopped { t, reason } => info!(%vehicle, t = *t, reason = %reason, "failsafe stop"),
             Note::Driving { t } => info!(%vehicle, t = *t, "driving"),
-            Note::GoalReached { t } => info!(%vehicle, t = *t, "goal reached"),
+            Note::GoalReached { t, by_server } => info!(%vehicle, t = *t, by_server = *by_server, "goal reached"),
+            Note::RequestRefused { request_id, reason } => {
+                warn!(%vehicle, request_id = *request_id, reason = %reason, "request refused by the server; stopping")
+            }
             Note::NotOffered { cross_track, along_track, done } => {
                 debug!(%vehicle, cross_track = *cross_track, along_track = *along_track, done = *done, "tracked trajectory not offered")
             }
@@ -203,6 +209,8 @@ pub struct Tally {
     /// Valid plans received (ok and stop, confirmations included).
     pub plans: usize,
     pub plans_stop: usize,
+    /// Answers that refused the request (`status: refused`, revision 1.2): each stops the car.
+    pub requests_refused: usize,
     /// Plans that replaced the tracked trajectory.
     pub plans_adopted: usize,
     /// Plans that confirmed the tracked trajectory (`PlanMsg::confirms`).
@@ -296,7 +304,7 @@ pub struct Decisions {
     connected: bool,
     active: Option<Active>,
     lead: LeadEstimator,
-    /// The reason of the newest plan, when it says stop.
+    /// Why the newest answer stops the car (`plan says stop: …`, `request refused: …`).
     stop_plan: Option<String>,
     newest_request_answered: u64,
     request_id: u64,
@@ -465,7 +473,11 @@ impl Decisions {
         if plan.confirms.is_none() {
             self.tally.planning_ms.push(plan.planning_ms);
         }
-        self.lead.record(stamp - plan.request_stamp);
+        // The lead covers the round trips of planning: confirmations (a millisecond's check) and
+        // refusals say nothing about how long a new plan takes.
+        if plan.confirms.is_none() && plan.status != PlanStatus::Refused {
+            self.lead.record(stamp - plan.request_stamp);
+        }
         if plan.request_id < self.newest_request_answered {
             out.push(Output::Note(Note::OlderRequest { request_id: plan.request_id }));
             return;
@@ -507,8 +519,27 @@ impl Decisions {
         match plan.status {
             PlanStatus::Stop => {
                 self.tally.plans_stop += 1;
-                self.stop_plan = Some(plan.reason.clone().unwrap_or_else(|| "no reason given".into()));
+                self.stop_plan = Some(format!("plan says stop: {}", plan.reason.as_deref().unwrap_or("no reason given")));
                 self.active = None;
+            }
+            PlanStatus::Refused => {
+                // Like a stop: the request as it stands gets no plan (a start in a wall, another
+                // scene); the next requests are made from where the car then is.
+                self.tally.requests_refused += 1;
+                let reason = plan.reason.clone().unwrap_or_else(|| "no reason given".into());
+                out.push(Output::Note(Note::RequestRefused { request_id: plan.request_id, reason: reason.clone() }));
+                self.stop_plan = Some(format!("request refused: {reason}"));
+                self.active = None;
+            }
+            PlanStatus::Ok if plan.goal_reached => {
+                // The server found the request's pose at its goal: the car stands there and stops
+                // requesting.
+                self.stop_plan = None;
+                self.active = None;
+                if !self.at_goal {
+                    self.at_goal = true;
+                    out.push(Output::Note(Note::GoalReached { t, by_server: true }));
+                }
             }
             PlanStatus::Ok => {
                 self.stop_plan = None;
@@ -579,7 +610,7 @@ impl Decisions {
             } else if !self.connected {
                 Some("not connected to the broker".into())
             } else if let Some(why) = &self.stop_plan {
-                Some(format!("plan says stop: {why}"))
+                Some(why.clone())
             } else {
                 match &self.active {
                     None => Some("waiting for a plan".into()),
@@ -613,17 +644,30 @@ impl Decisions {
         out.push(Output::Command { cmd, stop: reason });
     }
 
-    /// The goal check: reached at rest within the tolerances, with the trajectory done.
+    /// The goal check (the protocol's goal criterion, `wire::at_goal`, with the run's
+    /// tolerances): at rest within the tolerances, with the trajectory done or the rest of it
+    /// within the tolerances too (a plan's last seconds are often a creep of a few cm/s, which the
+    /// car need not finish; a trajectory that only passes the goal slowly is not done).
     fn moved(&mut self, state: Option<State>, out: &mut Vec<Output>) {
         let Some(s) = state else { return };
         let o = &self.opts;
         let g = o.goal;
-        let near = s.pose().distance(&g) <= o.goal_tolerance_m
-            && wrap_angle(s.yaw - g.yaw).abs().to_degrees() <= o.goal_yaw_tolerance_deg
-            && s.v.abs() < o.stopped_speed;
-        let done = self.active.as_ref().is_some_and(|a| a.tracker.is_done());
-        if near && done && !self.at_goal {
-            out.push(Output::Note(Note::GoalReached { t: self.t }));
+        let near = |x: f64, y: f64, yaw: f64, v: f64| {
+            (x - g.x).hypot(y - g.y) <= o.goal_tolerance_m
+                && wrap_angle(yaw - g.yaw).abs().to_degrees() <= o.goal_yaw_tolerance_deg
+                && v.abs() < o.stopped_speed
+        };
+        let t = self.t;
+        let done = self.active.as_ref().is_some_and(|a| {
+            a.tracker.is_done()
+                || a.tracker.start_time().is_some_and(|t0| {
+                    let traj = a.tracker.trajectory();
+                    let from = traj.points.first().map_or(0.0, |p| p.t) + (t - t0);
+                    t >= t0 && traj.points.iter().filter(|p| p.t >= from).all(|p| near(p.x, p.y, p.yaw, p.v))
+                })
+        });
+        if near(s.x, s.y, s.yaw, s.v) && done && !self.at_goal {
+            out.push(Output::Note(Note::GoalReached { t: self.t, by_server: false }));
             self.at_goal = true;
         }
     }
@@ -928,6 +972,7 @@ mod tests {
                 server: "test".into(),
                 confirms: None,
                 replaces: None,
+                goal_reached: false,
             }
         }
 
@@ -1187,6 +1232,86 @@ mod tests {
             assert_eq!(r.car.tally().stops.len(), 1);
             // It stays stopped.
             assert_stopped(&r.tick(vec![]), "waiting for a plan");
+        }
+
+        #[test]
+        fn a_refused_request_stops_the_car_at_once_and_says_why() {
+            let mut r = driving(1.0);
+            let req = r.next_request();
+            let refused = PlanMsg {
+                status: PlanStatus::Refused,
+                reason: Some("start outside the bounds".into()),
+                ..answer(&req, "r1", vec![])
+            };
+            let lead = r.car.lead.clone();
+            let out = r.tick(vec![r.plan(refused)]);
+            assert_stopped(&out, "request refused: start outside the bounds");
+            assert!(notes(&out).contains(&Note::RequestRefused { request_id: req.request_id, reason: "start outside the bounds".into() }));
+            assert_eq!(r.car.tally().requests_refused, 1);
+            assert!(r.car.active.is_none());
+            // A refusal is no planning round trip.
+            assert_eq!(r.car.lead.lead(PlanLead::Auto), lead.lead(PlanLead::Auto));
+            // The next requests plan afresh; a plan moves the car again.
+            let req = r.next_request();
+            assert!(req.tracked.is_none());
+            let p = answer(&req, "p9", east(r.x(), 0.0));
+            r.tick(vec![r.plan(p)]);
+            assert!(command(&r.until(r.t() + 0.5)).1.is_none());
+        }
+
+        #[test]
+        fn the_server_saying_the_goal_is_reached_ends_the_requests() {
+            let mut o = opts();
+            o.goal = rstp_proto::Pose::new(0.05, 0.0, 0.0);
+            let mut r = Run::new(o);
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            let standing = vec![TrajPoint { t: 0.0, x: 0.0, y: 0.0, yaw: 0.0, v: 0.0 }, TrajPoint { t: 1.0, x: 0.0, y: 0.0, yaw: 0.0, v: 0.0 }];
+            let out = r.tick(vec![r.plan(PlanMsg { goal_reached: true, ..answer(&req, "g1", standing) })]);
+            assert!(r.car.at_goal());
+            assert!(notes(&out).iter().any(|n| matches!(n, Note::GoalReached { by_server: true, .. })));
+            let out = r.until(2.0);
+            assert!(requests(&out).is_empty(), "a car at its goal asked again");
+            assert_eq!(command(&out).0.speed, 0.0);
+            assert_eq!(r.car.progress().state, VehicleState::Goal);
+        }
+
+        #[test]
+        fn a_car_within_the_goal_criterion_for_the_rest_of_its_trajectory_has_arrived_without_the_creep() {
+            // 0.5 m east at 0.5 m/s, then 4 s creeping 4 cm towards the goal at 0.01 m/s.
+            let mut pts: Vec<TrajPoint> = (0..=10).map(|i| TrajPoint { t: i as f64 * 0.1, x: i as f64 * 0.05, y: 0.0, yaw: 0.0, v: if i == 10 { 0.01 } else { 0.5 } }).collect();
+            pts.extend((1..=40).map(|i| TrajPoint { t: 1.0 + i as f64 * 0.1, x: 0.5 + i as f64 * 0.001, y: 0.0, yaw: 0.0, v: if i == 40 { 0.0 } else { 0.01 } }));
+            let mut o = opts();
+            o.goal = rstp_proto::Pose::new(0.54, 0.0, 0.0);
+            o.plan_lead = PlanLead::Fixed(0.0);
+            let mut r = Run::new(o);
+            r.tick(vec![Event::LinkUp]);
+            let req = r.request.clone().unwrap();
+            r.tick(vec![r.plan(answer(&req, "p1", pts))]);
+            let mut arrived = None;
+            for _ in 0..300 {
+                let t = r.t();
+                // Each tick's plan deadline kept fresh (a server confirming).
+                if let Some(a) = r.car.active.as_mut() {
+                    a.fresh = t;
+                }
+                if notes(&r.tick(vec![])).iter().any(|n| matches!(n, Note::GoalReached { by_server: false, .. })) {
+                    arrived = Some(t);
+                    break;
+                }
+            }
+            let t = arrived.expect("never arrived");
+            assert!(t < 3.0, "arrived at {t} s: it waited for the creep to end");
+        }
+
+        #[test]
+        fn confirmations_do_not_shorten_the_lead() {
+            let r = driving(3.0);
+            let lead = r.car.lead.lead(PlanLead::Auto);
+            // driving() got p1 0.1 s after its request, then confirmed each request one tick
+            // later: 20 ms round trips, none counted (the lead would be 70 ms).
+            assert!(r.car.tally().plans_confirmed > 5);
+            assert!((lead - (0.1 + 0.05)).abs() < 1e-6, "{lead}");
         }
 
         #[test]
@@ -1666,7 +1791,7 @@ mod tests {
                     seq: 1,
                     stamp,
                     obstacles: (0..n)
-                        .map(|i| ObstacleObs { id: i as u32, x: 3.0, y: i as f64, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp })
+                        .map(|i| ObstacleObs { id: i as u32, x: 3.0, y: i as f64, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp, moves_until: None })
                         .collect(),
                 })
             };
@@ -1682,7 +1807,7 @@ mod tests {
             let req = r.next_request();
             assert!((req.stamp - EPOCH - 1.2).abs() < STAMP_EPS && req.obstacles.is_empty());
             // A simulated world's boxes are its own: published, and in the requests.
-            let world = vec![ObstacleObs { id: 7, x: 3.0, y: 0.0, vx: 0.0, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: EPOCH }];
+            let world = vec![ObstacleObs { id: 7, x: 3.0, y: 0.0, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: EPOCH, moves_until: Some(EPOCH + 3.0) }];
             let mut car = Decisions::new(&opts(), Vehicle::f1tenth());
             car.handle(Event::LinkUp);
             car.handle(obs(2, EPOCH));

@@ -65,7 +65,8 @@ pub struct RunOptions {
     pub switch_threshold_m: f64,
     pub compare_length_m: f64,
     pub pure_pursuit: PurePursuitConfig,
-    /// Goal reached at rest within these tolerances. Defaults 0.15 m, 20 deg, 0.05 m/s.
+    /// Goal reached at rest within these tolerances. Defaults the protocol's goal criterion
+    /// (`wire::at_goal`): 0.15 m, 20 deg, 0.05 m/s.
     pub goal_tolerance_m: f64,
     pub goal_yaw_tolerance_deg: f64,
     pub stopped_speed: f64,
@@ -113,9 +114,9 @@ impl RunOptions {
             switch_threshold_m: 0.25,
             compare_length_m: 2.0,
             pure_pursuit: PurePursuitConfig::default(),
-            goal_tolerance_m: 0.15,
-            goal_yaw_tolerance_deg: 20.0,
-            stopped_speed: 0.05,
+            goal_tolerance_m: wire::GOAL_TOLERANCE_M,
+            goal_yaw_tolerance_deg: wire::GOAL_YAW_TOLERANCE_DEG,
+            stopped_speed: wire::GOAL_SPEED_TOLERANCE,
             timeout_s: Some(120.0),
             exit_at_goal: true,
             composition: None,

@@ -196,7 +196,9 @@ impl SimCar {
         self.clearance = c;
         self.min_clearance = self.min_clearance.min(c);
         if c <= 0.0 && self.collision.is_none() {
-            tracing::info!(t = self.t, x = pose.x, y = pose.y, yaw = pose.yaw, "collision");
+            // DEBUG: the safety filter's tracking check runs this car on every candidate it
+            // accepts or rejects; a run's own collision is reported by its caller.
+            tracing::debug!(t = self.t, x = pose.x, y = pose.y, yaw = pose.yaw, "collision");
             self.collision = Some(Collision { t: self.t, pose });
         }
     }
