@@ -229,7 +229,7 @@ fn request(vehicle: &str, pose: WirePose, stamp: f64) -> PlanRequest {
 }
 
 #[test]
-fn bad_requests_get_no_plan_and_a_logged_reason_while_others_are_served() {
+fn bad_requests_get_a_refusal_or_no_plan_and_a_logged_reason_while_others_are_served() {
     let m = Mosquitto::start();
     let probe = MqttProbe::connect(m.port, &["rstp/v1/+/plan"]);
     let mut srv = server(&m, "ss.toml", &["--vehicles", "car1,bad1,bad2,bad3,bad4"]);
@@ -249,8 +249,16 @@ fn bad_requests_get_no_plan_and_a_logged_reason_while_others_are_served() {
     let r = report(&mut c, Duration::from_secs(70));
     assert_reached(&r, "car1 next to bad requests");
     assert!(srv.running(), "the server died: {}", tail(&srv.stderr()));
-    for v in ["bad1", "bad2", "bad3", "bad4", "ghost"] {
+    // Unparsable, of another version, stale or from a vehicle not served: no answer. A request
+    // that parsed but cannot be planned (a start outside the bounds): refused with the reason.
+    for v in ["bad1", "bad2", "bad4", "ghost"] {
         assert!(probe.on(&wire::topic(v, Channel::Plan)).is_empty(), "a plan was published for {v}");
+    }
+    let refusals: Vec<PlanMsg> = probe.on(&wire::topic("bad3", Channel::Plan)).iter().filter_map(|(p, _)| wire::decode::<PlanMsg>(p).ok()).collect();
+    assert!(!refusals.is_empty(), "no refusal for bad3");
+    for r in &refusals {
+        assert_eq!((r.status, r.request_id, r.trajectory.len()), (wire::PlanStatus::Refused, 1, 0), "{r:?}");
+        assert!(r.reason.as_deref().is_some_and(|w| w.contains("outside the bounds")), "{r:?}");
     }
     let log = srv.stderr();
     for reason in ["malformed JSON", "outside the bounds", "stale request", "unknown vehicle \"ghost\"", "unknown protocol version 2"] {
@@ -292,7 +300,7 @@ fn the_server_confirms_a_tracked_trajectory_while_it_is_safe_replaces_it_when_a_
     let traj = first.trajectory();
     let standing_at = |t: f64| {
         let p = traj.sample(t).unwrap();
-        wire::ObstacleObs { id: 0, x: p.x, y: p.y, vx: 0.0, vy: 0.0, yaw: Some(p.yaw), length: 0.3, width: 0.2, stamp: wire::now_stamp() }
+        wire::ObstacleObs { id: 0, x: p.x, y: p.y, vx: 0.0, vy: 0.0, yaw: Some(p.yaw), length: 0.3, width: 0.2, stamp: wire::now_stamp(), moves_until: None }
     };
     let later = ask(3, vec![standing_at(3.0)], Some(tracked.clone()));
     assert_eq!((later.confirms.as_deref(), later.replaces.as_deref()), (None, Some(first.plan_id.as_str())), "{later:?}");
@@ -367,6 +375,7 @@ fn probe_plan(req: &PlanRequest, id: u64, start_stamp: f64, trajectory: &[rstp_p
         server: "probe".into(),
         confirms: None,
         replaces: None,
+        goal_reached: false,
     }
 }
 

@@ -366,6 +366,7 @@ mod tests {
             }
             let passes = |b: usize| e.candidates.iter().filter(move |c| c.batch == b && c.class == Class::Passes);
             match r.status {
+                PlanStatus::Refused => panic!("{k}: the planner refused"),
                 // Stop: no candidate of any batch could be accepted.
                 PlanStatus::Stop => {
                     stops += 1;

@@ -961,6 +961,7 @@ impl PlanReport {
         let status = match self.status {
             PlanStatus::Ok => "ok",
             PlanStatus::Stop => "stop (empty plan: the car stops)",
+            PlanStatus::Refused => "refused",
         };
         let _ = writeln!(
             s,
@@ -1061,6 +1062,7 @@ pub fn picture(scene: &Scene, start: &Pose, t0: f64, r: &PlanResult) -> Picture 
     let status = match r.status {
         PlanStatus::Ok => "ok",
         PlanStatus::Stop => "stop",
+        PlanStatus::Refused => "refused",
     };
     pic.title(&format!(
         "{}: RSTP plan at t0 = {t0:.1} s ({status}, {} batch(es))",

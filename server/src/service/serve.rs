@@ -208,6 +208,8 @@ pub struct ServeStats {
     pub stale: AtomicU64,
     pub plans_ok: AtomicU64,
     pub plans_stop: AtomicU64,
+    /// Refusals sent (`status: refused`; the requests are also counted in `rejected`).
+    pub refusals: AtomicU64,
     /// Ok plans that confirmed the request's tracked trajectory (also counted in `plans_ok`).
     pub confirmed: AtomicU64,
     /// Requests dropped unplanned because `queue_limit` vehicles were waiting.
@@ -224,6 +226,7 @@ impl ServeStats {
             stale = g(&self.stale),
             plans_ok = g(&self.plans_ok),
             plans_stop = g(&self.plans_stop),
+            refusals = g(&self.refusals),
             confirmed = g(&self.confirmed),
             queue_full = g(&self.queue_full),
             "service statistics"
@@ -257,30 +260,40 @@ pub fn check_planner(choice: &PlannerChoice) -> Result<(), ServeError> {
     Ok(())
 }
 
+/// A request the event loop refuses: the vehicle of its topic, why, and the request when it can
+/// be answered with a refusal (`status: refused`, revision 1.2: it parsed, its version, vehicle
+/// and stamp are valid, the vehicle is served and its topic's). Requests that do not parse, of
+/// another version, of a vehicle outside `--vehicles` or naming another vehicle than their
+/// topic get no answer.
+#[derive(Debug)]
+struct Rejection {
+    vehicle: String,
+    error: WireError,
+    answer: Option<PlanRequest>,
+}
+
 /// What the event loop does with one received request.
-fn intake(opts: &ServeOptions, topic: &str, payload: &[u8]) -> Result<PlanRequest, (String, WireError)> {
-    let (vehicle, channel) = wire::parse_topic(topic).map_err(|e| ("?".to_string(), e))?;
+fn intake(opts: &ServeOptions, topic: &str, payload: &[u8]) -> Result<PlanRequest, Rejection> {
+    let reject = |vehicle: &str, error, answer| Rejection { vehicle: vehicle.to_string(), error, answer };
+    let (vehicle, channel) = wire::parse_topic(topic).map_err(|e| reject("?", e, None))?;
     if channel != Channel::Request {
-        return Err((vehicle, WireError::Topic(topic.into())));
+        return Err(reject(&vehicle, WireError::Topic(topic.into()), None));
     }
-    let req: PlanRequest = wire::decode(payload).map_err(|e| (vehicle.clone(), e))?;
-    wire::check_same_vehicle(&vehicle, &req.vehicle).map_err(|e| (vehicle.clone(), e))?;
+    // A vehicle the service does not serve gets nothing, whatever it sent.
     if let Some(allowed) = &opts.vehicles {
         if !allowed.iter().any(|v| v == &vehicle) {
-            return Err((
-                vehicle.clone(),
-                WireError::Invalid { what: "vehicle".into(), why: format!("unknown vehicle {vehicle:?} (not in --vehicles)") },
-            ));
+            let why = format!("unknown vehicle {vehicle:?} (not in --vehicles)");
+            return Err(reject(&vehicle, WireError::Invalid { what: "vehicle".into(), why }, None));
         }
     }
+    let req: PlanRequest = wire::decode(payload).map_err(|e| {
+        let answer = serde_json::from_slice::<PlanRequest>(payload).ok().filter(|r| r.answerable() && r.vehicle == vehicle);
+        reject(&vehicle, e, answer)
+    })?;
+    wire::check_same_vehicle(&vehicle, &req.vehicle).map_err(|e| reject(&vehicle, e, None))?;
     if req.scene != opts.scene.name {
-        return Err((
-            vehicle,
-            WireError::Invalid {
-                what: "scene".into(),
-                why: format!("this server plans in scene {:?}, the request is for {:?}", opts.scene.name, req.scene),
-            },
-        ));
+        let why = format!("this server plans in scene {:?}, the request is for {:?}", opts.scene.name, req.scene);
+        return Err(reject(&vehicle, WireError::Invalid { what: "scene".into(), why }, Some(req)));
     }
     Ok(req)
 }
@@ -302,7 +315,7 @@ where
         None => filter,
     };
     // Planners are built (models loaded) before the first request is taken.
-    let worker::Workers { handles: workers, confirmer } = worker::start(&opts, queue.clone(), client.clone(), stats.clone())?;
+    let worker::Workers { handles: workers, confirmer, answers } = worker::start(&opts, queue.clone(), client.clone(), stats.clone())?;
     info!(
         broker = %opts.broker.url,
         subscription = %filter,
@@ -350,9 +363,15 @@ where
                                 }
                             }
                         }
-                        Err((vehicle, reason)) => {
+                        Err(Rejection { vehicle, error: reason, answer }) => {
                             stats.rejected.fetch_add(1, Ordering::Relaxed);
-                            warn!(%vehicle, %topic, %reason, "request rejected, no plan");
+                            match answer {
+                                Some(req) => {
+                                    warn!(%vehicle, %topic, request_id = req.request_id, %reason, "request rejected, refusal sent");
+                                    answers.refuse(&req, &reason.to_string());
+                                }
+                                None => warn!(%vehicle, %topic, %reason, "request rejected, no plan"),
+                            }
                         }
                     }
                 }
@@ -602,14 +621,26 @@ mod tests {
         let mut o = opts();
         assert!(intake(&o, "rstp/v1/car1/request", &request("car1", "SS")).is_ok());
         let e = intake(&o, "rstp/v1/car1/request", &request("car2", "SS")).unwrap_err();
-        assert!(matches!(e.1, WireError::VehicleMismatch { .. }));
+        assert!(matches!(e.error, WireError::VehicleMismatch { .. }) && e.answer.is_none());
+        // Another scene: refused with an answer (revision 1.2), so the car knows at once.
         let e = intake(&o, "rstp/v1/car1/request", &request("car1", "CS_1")).unwrap_err();
-        assert!(e.1.to_string().contains("plans in scene \"SS\""), "{}", e.1);
+        assert!(e.error.to_string().contains("plans in scene \"SS\""), "{}", e.error);
+        assert_eq!(e.answer.map(|r| r.request_id), Some(1));
         let e = intake(&o, "rstp/v1/car1/request", b"{\"v\":1,").unwrap_err();
-        assert!(matches!(e.1, WireError::Json(_)));
+        assert!(matches!(e.error, WireError::Json(_)) && e.answer.is_none());
+        // Parsed but out of range: answered; the answer names the request.
+        let bad = String::from_utf8(request("car1", "SS")).unwrap().replace("\"x\":0.86", "\"x\":1e6");
+        let e = intake(&o, "rstp/v1/car1/request", bad.as_bytes()).unwrap_err();
+        assert!(matches!(&e.error, WireError::OutOfRange { field, .. } if field == "pose.x"), "{}", e.error);
+        assert!(e.answer.is_some());
+        // Of another version, or with a stamp out of range: nothing to answer with.
+        for (from, to) in [("\"v\":1", "\"v\":2"), ("\"request_id\":1,\"stamp\":", "\"request_id\":1,\"stamp\":-")] {
+            let bad = String::from_utf8(request("car1", "SS")).unwrap().replace(from, to);
+            assert!(intake(&o, "rstp/v1/car1/request", bad.as_bytes()).unwrap_err().answer.is_none(), "{bad}");
+        }
         o.vehicles = Some(vec!["car2".into()]);
-        let e = intake(&o, "rstp/v1/car1/request", &request("car1", "SS")).unwrap_err();
-        assert!(e.1.to_string().contains("unknown vehicle"), "{}", e.1);
+        let e = intake(&o, "rstp/v1/car1/request", &request("car1", "CS_1")).unwrap_err();
+        assert!(e.error.to_string().contains("unknown vehicle") && e.answer.is_none(), "{}", e.error);
     }
 
     #[test]

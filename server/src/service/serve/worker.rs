@@ -135,6 +135,19 @@ pub struct Workers {
     /// request goes to the planning queue instead (fair and bounded; the worker that takes it
     /// tries the confirmation first). Dropping it ends the confirmer.
     pub confirmer: Option<mpsc::SyncSender<PlanRequest>>,
+    /// Publishes the answers the event loop gives itself (refusals).
+    pub answers: Answers,
+}
+
+/// The event loop's way to answer a request it refuses (`status: refused`, revision 1.2), with
+/// the planning threads' plan ids and key.
+pub struct Answers(Ctx);
+
+impl Answers {
+    /// Publishes the refusal of `req` (parsed, maybe not valid: see `PlanRequest::answerable`).
+    pub fn refuse(&self, req: &PlanRequest, reason: &str) {
+        self.0.refuse(req, &self.0.opts.planner.name(), reason, Instant::now());
+    }
 }
 
 /// Stale drops logged at WARN before they are thinned out ([`stale_warned`]).
@@ -172,6 +185,7 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
             .map_err(|e| ServeError::Config(format!("cannot start a planning thread: {e}")))?;
         handles.push(h);
     }
+    let answers = Answers(ctx.clone());
     let mut confirmer = None;
     if opts.confirm {
         let (tx, rx) = mpsc::sync_channel::<PlanRequest>(CONFIRM_QUEUE);
@@ -182,7 +196,7 @@ pub fn start(opts: &ServeOptions, queue: Arc<Queue>, client: AsyncClient, stats:
         handles.push(h);
         confirmer = Some(tx);
     }
-    Ok(Workers { handles, confirmer })
+    Ok(Workers { handles, confirmer, answers })
 }
 
 /// What [`Ctx::try_confirm`] did.
@@ -230,6 +244,9 @@ impl Ctx {
                 continue;
             }
             let scene = request_scene(&self.opts.scene, &req);
+            if self.try_goal(&req, &scene, &planner, Instant::now()) {
+                continue;
+            }
             if let Confirmation::Failed(..) = self.try_confirm(&req, &scene, &planner, Instant::now(), std::time::Duration::ZERO) {
                 if self.queue.push(req) {
                     self.stats.superseded.fetch_add(1, Ordering::Relaxed);
@@ -267,6 +284,9 @@ impl Ctx {
         }
         let scene = request_scene(&self.opts.scene, &req);
         let started = Instant::now();
+        if self.try_goal(&req, &scene, backend.name(), started) {
+            return true;
+        }
         // The tracked trajectory that failed the check, and why.
         let replaced = match self.try_confirm(&req, &scene, backend.name(), started, job.waited) {
             Confirmation::Answered => return true,
@@ -291,8 +311,10 @@ impl Ctx {
                 match self.refusal_stop(&req, backend.name(), replaced.as_ref(), &reason, started) {
                     Some(stop) => self.publish(stop, job.waited),
                     None => {
+                        // Refused (revision 1.2): the car learns it at once, not at its deadline.
                         self.stats.rejected.fetch_add(1, Ordering::Relaxed);
-                        warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, no plan");
+                        warn!(vehicle = %req.vehicle, request_id = req.request_id, %reason, "request rejected, refusal sent");
+                        self.refuse(&req, backend.name(), &reason, started);
                     }
                 }
                 return true;
@@ -368,6 +390,35 @@ impl Ctx {
         Some(PlanMsg { reason: Some(format!("{why}; no new plan: {reason}")), ..self.plan_msg(req, planner, PlanStatus::Stop, started) })
     }
 
+    /// Answers a request whose pose is at its goal by the goal criterion (`wire::at_goal`): an
+    /// `ok` plan with `goal_reached` that stands there for a second. False: not at the goal.
+    fn try_goal(&self, req: &PlanRequest, scene: &Scene, planner: &str, started: Instant) -> bool {
+        let p = &req.pose;
+        if !wire::at_goal(p.x, p.y, p.yaw, p.speed, &scene.goal) {
+            return false;
+        }
+        let stand = |t| TrajPoint { t, x: p.x, y: p.y, yaw: p.yaw, v: 0.0 };
+        let msg = PlanMsg { trajectory: vec![stand(0.0), stand(1.0)], goal_reached: true, ..self.plan_msg(req, planner, PlanStatus::Ok, started) };
+        debug!(vehicle = %req.vehicle, request_id = req.request_id, "at the goal");
+        self.publish(msg, std::time::Duration::ZERO);
+        true
+    }
+
+    /// Publishes the refusal of `req` (`status: refused` with `reason`). The request may not
+    /// have validated: its start stamp is copied only where valid, and an answer that would not
+    /// validate is not sent.
+    fn refuse(&self, req: &PlanRequest, planner: &str, reason: &str, started: Instant) {
+        let msg = PlanMsg {
+            reason: Some(reason.to_string()),
+            start_stamp: req.valid_start_stamp(),
+            ..self.plan_msg(req, planner, PlanStatus::Refused, started)
+        };
+        match wire::Validate::validate(&msg) {
+            Ok(()) => self.publish(msg, std::time::Duration::ZERO),
+            Err(e) => debug!(vehicle = %req.vehicle, error = %e, "refusal not sent"),
+        }
+    }
+
     /// The answer to `req` with a fresh plan id, stamped now, planning time since `started`, no
     /// trajectory yet.
     fn plan_msg(
@@ -394,6 +445,7 @@ impl Ctx {
             server: self.opts.instance.clone(),
             confirms: None,
             replaces: None,
+            goal_reached: false,
         }
     }
 
@@ -401,11 +453,12 @@ impl Ctx {
         match msg.status {
             PlanStatus::Ok => self.stats.plans_ok.fetch_add(1, Ordering::Relaxed),
             PlanStatus::Stop => self.stats.plans_stop.fetch_add(1, Ordering::Relaxed),
+            PlanStatus::Refused => self.stats.refusals.fetch_add(1, Ordering::Relaxed),
         };
         let topic = wire::topic(&msg.vehicle, Channel::Plan);
         if msg.status == PlanStatus::Stop {
             info!(vehicle = %msg.vehicle, request_id = msg.request_id, reason = msg.reason.as_deref().unwrap_or(""), "stop plan");
-        } else {
+        } else if msg.status == PlanStatus::Ok {
             debug!(
                 vehicle = %msg.vehicle,
                 request_id = msg.request_id,
@@ -444,7 +497,7 @@ mod tests {
             pose: WirePose { x: 0.86, y: 0.03, yaw: 0.0, speed: 0.0 },
             start_stamp: None,
             goal: Some(WirePose { x: 1.0, y: 2.0, yaw: 0.5, speed: 0.0 }),
-            obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0 }],
+            obstacles: vec![ObstacleObs { id: 0, x: 3.0, y: 1.2, vx: -0.4, vy: 0.0, yaw: None, length: 0.6, width: 0.4, stamp: 99.0, moves_until: None }],
             composition: None,
             tracked: None,
         };
@@ -510,7 +563,7 @@ mod tests {
             pose: WirePose { x: s.x, y: s.y, yaw: 0.0, speed: 0.5 },
             start_stamp: None,
             goal: Some(WirePose { x: scene.goal.x, y: scene.goal.y, yaw: scene.goal.yaw, speed: 0.0 }),
-            obstacles: vec![ObstacleObs { id: 0, x: s.x + 0.15, y: s.y, vx: 0.0, vy: 0.0, yaw: None, length: 0.3, width: 0.3, stamp: now }],
+            obstacles: vec![ObstacleObs { id: 0, x: s.x + 0.15, y: s.y, vx: 0.0, vy: 0.0, yaw: None, length: 0.3, width: 0.3, stamp: now, moves_until: None }],
             composition: None,
             tracked: Some(wire::TrackedPlan { plan_id: "s-1".into(), trajectory: corridor }),
         };
@@ -532,6 +585,19 @@ mod tests {
         assert!(ctx.handle(&mut backend, Job { req: untracked, waited: std::time::Duration::ZERO }));
         assert_eq!(ctx.stats.plans_stop.load(Ordering::Relaxed), 1);
         assert_eq!(ctx.stats.rejected.load(Ordering::Relaxed), 1);
+        // ... and, from revision 1.2, a refusal that says why.
+        assert_eq!(ctx.stats.refusals.load(Ordering::Relaxed), 1);
+        // A request whose pose is at its goal: an ok answer that says so, nothing planned.
+        let g = scene.goal;
+        let at_goal = PlanRequest {
+            tracked: None,
+            obstacles: vec![],
+            stamp: wire::now_stamp(),
+            pose: WirePose { x: g.x + 0.05, y: g.y, yaw: g.yaw, speed: 0.01 },
+            ..req
+        };
+        assert!(ctx.handle(&mut backend, Job { req: at_goal, waited: std::time::Duration::ZERO }));
+        assert_eq!(ctx.stats.plans_ok.load(Ordering::Relaxed), 1);
     }
 
     #[test]
