@@ -445,19 +445,49 @@ pub fn default_sessions() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 8)
 }
 
-/// Candidate locations of the ONNX Runtime library: `ORT_DYLIB_PATH` if set, else the venv's wheel
-/// under the repository root (this crate's parent) and under the current directory's ancestors.
+/// Candidate locations of the ONNX Runtime library, in the order they are tried (none depends on
+/// where the binary was built; docs/deployment.md, "ONNX Runtime"):
+/// 1. `ORT_DYLIB_PATH` when set (then nothing else);
+/// 2. beside the running binary: `libonnxruntime.so.1.32.0`, then `libonnxruntime.so`;
+/// 3. the project's `.venv` (the onnxruntime wheel's library) in the binary's folder and each
+///    folder above it (a checkout's `target/release/rstp-server` finds that checkout's);
+/// 4. the same under the current directory and each folder above it.
 pub fn ort_library_candidates() -> Vec<PathBuf> {
     if let Ok(p) = std::env::var("ORT_DYLIB_PATH") {
         if !p.is_empty() {
             return vec![PathBuf::from(p)];
         }
     }
-    let mut roots = vec![Path::new(env!("CARGO_MANIFEST_DIR")).join("..")];
-    if let Ok(cwd) = std::env::current_dir() {
-        roots.extend(cwd.ancestors().map(Path::to_path_buf));
+    let exe_dir = std::env::current_exe().ok().and_then(|e| e.canonicalize().ok()).and_then(|e| e.parent().map(Path::to_path_buf));
+    let cwd = std::env::current_dir().ok();
+    ort_library_candidates_from(exe_dir.as_deref(), cwd.as_deref())
+}
+
+/// [`ort_library_candidates`] for a binary in `exe_dir` run from `cwd` (without `ORT_DYLIB_PATH`).
+pub fn ort_library_candidates_from(exe_dir: Option<&Path>, cwd: Option<&Path>) -> Vec<PathBuf> {
+    let mut out = vec![];
+    if let Some(d) = exe_dir {
+        out.push(d.join(VENV_ORT_LIB));
+        out.push(d.join("libonnxruntime.so"));
     }
-    roots.iter().flat_map(|r| venv_ort_libraries(r)).collect()
+    let roots = exe_dir.into_iter().flat_map(Path::ancestors).chain(cwd.into_iter().flat_map(Path::ancestors));
+    for r in roots {
+        // Only a root with a .venv, except the fallback below (so the list stays short).
+        if r.join(".venv").is_dir() {
+            for p in venv_ort_libraries(r) {
+                if !out.contains(&p) {
+                    out.push(p);
+                }
+            }
+        }
+    }
+    if !out.iter().any(|p| p.components().any(|c| c.as_os_str() == ".venv")) {
+        // No .venv anywhere: name where the set-up scripts put the library.
+        if let Some(r) = cwd {
+            out.extend(venv_ort_libraries(r));
+        }
+    }
+    out
 }
 
 /// The onnxruntime wheel's library in `root/.venv`, one path per `lib/python3*` folder there (the
@@ -490,7 +520,7 @@ pub fn environment() -> Result<&'static Environment, EnergyError> {
         let cands = ort_library_candidates();
         let lib = cands.iter().find(|p| p.exists()).cloned().ok_or_else(|| {
             format!(
-                "libonnxruntime not found (run scripts/demo.sh or scripts/install-deps.sh, which install the pinned onnxruntime wheel into .venv, or set ORT_DYLIB_PATH to a libonnxruntime.so.1.32.0); looked at {}",
+                "libonnxruntime not found (run scripts/demo.sh or scripts/install-deps.sh, which install the pinned onnxruntime wheel into .venv, put libonnxruntime.so.1.32.0 beside the binary, or set ORT_DYLIB_PATH to one); ORT_DYLIB_PATH is not set, looked at {}",
                 cands.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
             )
         })?;
@@ -945,6 +975,32 @@ pub(crate) mod tests {
         let found = venv_ort_libraries(root.path());
         assert_eq!(found, vec![capi.join(VENV_ORT_LIB)]);
         assert!(found[0].exists());
+    }
+
+    #[test]
+    fn the_runtime_library_is_searched_beside_the_binary_then_in_the_binarys_checkout_then_the_working_directorys() {
+        // Two checkouts: the binary built in one, run from the other. Neither is this crate's.
+        let built = tempfile::tempdir().unwrap();
+        let other = tempfile::tempdir().unwrap();
+        let venv_lib = |root: &Path| {
+            let capi = root.join(".venv/lib/python3.11").join(VENV_ORT_SUBDIR);
+            std::fs::create_dir_all(&capi).unwrap();
+            capi.join(VENV_ORT_LIB)
+        };
+        let (a, b) = (venv_lib(built.path()), venv_lib(other.path()));
+        let exe = built.path().join("target/release");
+        std::fs::create_dir_all(&exe).unwrap();
+        let c = ort_library_candidates_from(Some(&exe), Some(other.path()));
+        assert_eq!(c, vec![exe.join(VENV_ORT_LIB), exe.join("libonnxruntime.so"), a.clone(), b.clone()]);
+        // A binary installed alone (no checkout above it): beside it, then the working directory's.
+        let alone = tempfile::tempdir().unwrap();
+        let c = ort_library_candidates_from(Some(alone.path()), Some(other.path()));
+        assert_eq!(c, vec![alone.path().join(VENV_ORT_LIB), alone.path().join("libonnxruntime.so"), b]);
+        // Nothing anywhere: the error names the places, the set-up scripts' among them.
+        let c = ort_library_candidates_from(Some(alone.path()), Some(alone.path()));
+        assert_eq!(c.len(), 3);
+        assert!(c[2].ends_with(Path::new(".venv/lib/python3.11").join(VENV_ORT_SUBDIR).join(VENV_ORT_LIB)), "{c:?}");
+        assert!(!c.iter().any(|p| p.starts_with(env!("CARGO_MANIFEST_DIR"))), "the build's checkout is searched: {c:?}");
     }
 
     #[test]
