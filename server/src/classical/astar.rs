@@ -602,7 +602,7 @@ mod tests {
         let scene = lab_scene();
         let planner = AStarPlanner::new(&scene, AStarConfig::default(), SpeedProfile::default()).unwrap();
         let start = Pose::new(0.86, 0.03, 0.0);
-        let out = planner.plan(&PlanQuery { start, goal: LAB_GOAL, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start, goal: LAB_GOAL, t0: 0.0, attempt: 0 });
         assert!(out.is_success(), "{:?}", out.failure);
         let traj = out.trajectory.unwrap();
         traj.validate().unwrap();

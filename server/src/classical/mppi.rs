@@ -424,7 +424,7 @@ mod tests {
         let goal = Pose::new(3.0, 1.5, 0.0);
         let scene = scene_from_polygons(dir.path(), &[rect(4.8, 2.8, 4.9, 2.9)], goal, [0.0, 0.0, 5.0, 3.0]);
         let planner = MppiPlanner::new(&scene, MppiConfig::default(), MppiPlanner::warm_start_astar()).unwrap();
-        let q = PlanQuery { start: Pose::new(1.0, 1.0, 0.0), goal, t0: 2.0 };
+        let q = PlanQuery { start: Pose::new(1.0, 1.0, 0.0), goal, t0: 2.0, attempt: 0 };
         let out = planner.plan(&q);
         assert!(out.is_success(), "{:?} {}", out.failure, out.stats);
         let traj = out.trajectory.clone().unwrap();
@@ -451,7 +451,7 @@ mod tests {
         let goal = Pose::new(4.2, 1.5, 0.0);
         let scene = scene_from_polygons(dir.path(), &[rect(2.0, 1.0, 2.5, 2.0)], goal, [0.0, 0.0, 5.0, 3.0]);
         let planner = MppiPlanner::new(&scene, MppiConfig::default(), MppiPlanner::warm_start_astar()).unwrap();
-        let out = planner.plan(&PlanQuery { start: Pose::new(0.6, 1.5, 0.0), goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start: Pose::new(0.6, 1.5, 0.0), goal, t0: 0.0, attempt: 0 });
         assert!(out.is_success(), "{:?} {}", out.failure, out.stats);
         let world = scene.static_world().unwrap();
         let traj = out.trajectory.unwrap();
@@ -468,7 +468,7 @@ mod tests {
         let goal = Pose::new(4.2, 1.5, 0.0);
         let scene = scene_from_polygons(dir.path(), &[rect(2.0, 0.0, 2.5, 3.0)], goal, [0.0, 0.0, 5.0, 3.0]);
         let planner = MppiPlanner::new(&scene, MppiConfig::default(), MppiPlanner::warm_start_astar()).unwrap();
-        let out = planner.plan(&PlanQuery { start: Pose::new(0.6, 1.5, 0.0), goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start: Pose::new(0.6, 1.5, 0.0), goal, t0: 0.0, attempt: 0 });
         assert!(!out.is_success() && out.trajectory.is_none());
         assert!(out.failure.unwrap().contains("warm start"));
     }

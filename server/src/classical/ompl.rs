@@ -334,7 +334,7 @@ mod tests {
             let cfg = OmplConfig { time_budget_s: 0.5, seed: 3, ..OmplConfig::default() };
             let p = OmplPlanner::new(&scene, kind, cfg, SpeedProfile::default(), python.clone(), default_script()).unwrap();
             let start = Pose::new(0.6, 0.8, 0.0);
-            let out = p.plan(&PlanQuery { start, goal, t0: 1.0 });
+            let out = p.plan(&PlanQuery { start, goal, t0: 1.0, attempt: 0 });
             assert!(out.is_success(), "{kind:?}: {:?}", out.failure);
             assert!(out.planning_time.as_secs_f64() >= 0.4, "anytime planners use the budget");
             let traj = out.trajectory.unwrap();
@@ -350,7 +350,7 @@ mod tests {
         }
         // A goal inside the wall is a failure with a reason.
         let p = OmplPlanner::new(&scene, OmplKind::BitStar, OmplConfig { time_budget_s: 0.2, ..OmplConfig::default() }, SpeedProfile::default(), python, default_script()).unwrap();
-        let out = p.plan(&PlanQuery { start: Pose::new(0.6, 0.8, 0.0), goal: Pose::new(2.2, 1.0, 0.0), t0: 0.0 });
+        let out = p.plan(&PlanQuery { start: Pose::new(0.6, 0.8, 0.0), goal: Pose::new(2.2, 1.0, 0.0), t0: 0.0, attempt: 0 });
         assert!(!out.is_success());
         assert!(out.failure.unwrap().contains("goal"));
     }

@@ -19,6 +19,10 @@ pub struct PlanQuery {
     pub start: Pose,
     pub goal: Pose,
     pub t0: f64,
+    /// How many requests for this start came before this one (0: the first). A sampling planner
+    /// draws other noise for each, as `serve` does (its noise seed is the request id).
+    #[serde(default)]
+    pub attempt: u32,
 }
 
 /// What a planner returned. On failure `path` and `trajectory` are `None` and `failure` says why.
@@ -72,7 +76,7 @@ pub trait Planner: Send + Sync {
     /// scene does not see the request's moving boxes, nor the settings of the learned pipeline.
     fn serve(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> Served {
         let _ = settings;
-        let out = self.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+        let out = self.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
         match (out.trajectory, out.failure) {
             (Some(t), None) if t.len() >= 2 => Served::Ok(rebase(t.points)),
             (_, Some(f)) => Served::Stop(format!("{}: {f}", self.label())),
@@ -394,7 +398,7 @@ mod tests {
         assert_eq!(planner.name(), "hybrid_astar");
 
         let start = Pose::new(3.0, 0.0, 0.0);
-        let out = planner.plan(&PlanQuery { start, goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start, goal, t0: 0.0, attempt: 0 });
         assert!(out.is_success(), "{:?}", out.failure);
         let path = out.path.as_ref().unwrap();
         assert_valid_path(&scene, &cfg, path, &start, &goal);
@@ -412,18 +416,18 @@ mod tests {
 
         // Another goal than the planner was built for.
         let goal2 = Pose::new(-1.5, -1.0, 0.0);
-        let out = planner.plan(&PlanQuery { start, goal: goal2, t0: 2.0 });
+        let out = planner.plan(&PlanQuery { start, goal: goal2, t0: 2.0, attempt: 0 });
         assert!(out.is_success(), "{:?}", out.failure);
         assert_valid_path(&scene, &cfg, out.path.as_ref().unwrap(), &start, &goal2);
         assert_eq!(out.trajectory.as_ref().unwrap().points[0].t, 2.0);
         assert_eq!(out.stats["goal_cached"], false);
 
         // Failures: no path, no trajectory, a reason.
-        let out = planner.plan(&PlanQuery { start: Pose::new(2.0, 0.4, 0.0), goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start: Pose::new(2.0, 0.4, 0.0), goal, t0: 0.0, attempt: 0 });
         assert!(!out.is_success() && out.path.is_none() && out.trajectory.is_none());
         assert_eq!(out.stats["error_kind"], "start_in_collision");
         assert!(out.failure.unwrap().contains("collision"));
-        let out = planner.plan(&PlanQuery { start, goal: Pose::new(2.0, 0.36, 0.0), t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start, goal: Pose::new(2.0, 0.36, 0.0), t0: 0.0, attempt: 0 });
         assert_eq!(out.stats["error_kind"], "goal_in_collision");
     }
 
@@ -432,7 +436,7 @@ mod tests {
         let scene = lab_scene();
         let planner = HybridAStarPlanner::new(&scene, HybridAStarConfig::default(), SpeedProfile::default()).unwrap();
         let start = Pose::new(0.86, 0.03, 0.0);
-        let out = planner.plan(&PlanQuery { start, goal: LAB_GOAL, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start, goal: LAB_GOAL, t0: 0.0, attempt: 0 });
         let traj = out.trajectory.unwrap();
         traj.validate().unwrap();
         for w in traj.points.windows(2) {

@@ -475,13 +475,14 @@ pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> 
 /// (its trajectory from the scene time of its request) and the time from the first request to it (s).
 fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize) -> (PlanOutcome, f64) {
     let mut waited = 0.0;
-    let mut out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0 });
-    for _ in 1..requests.max(1) {
+    let mut out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0, attempt: 0 });
+    for attempt in 1..requests.max(1) {
         if out.failure.is_none() && out.trajectory.is_some() {
             break;
         }
         waited += out.planning_time.as_secs_f64().max(REQUEST_PERIOD_S);
-        out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: waited });
+        let attempt = u32::try_from(attempt).unwrap_or(u32::MAX);
+        out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: waited, attempt });
     }
     let ct = waited + out.planning_time.as_secs_f64();
     (out, ct)
@@ -900,10 +901,11 @@ mod tests {
     use crate::classical::hybrid_astar::tests::lab_scene;
 
     /// Stops every request before scene time `ready`, then plans a 1 s drive east; records the
-    /// times it was asked for.
+    /// times it was asked for and the attempt numbers.
     struct Ready {
         ready: f64,
         asked: std::sync::Mutex<Vec<f64>>,
+        attempts: std::sync::Mutex<Vec<u32>>,
     }
 
     impl Planner for Ready {
@@ -912,6 +914,7 @@ mod tests {
         }
         fn plan(&self, q: &PlanQuery) -> PlanOutcome {
             self.asked.lock().unwrap().push(q.t0);
+            self.attempts.lock().unwrap().push(q.attempt);
             let planning_time = std::time::Duration::from_millis(50);
             let stats = serde_json::json!({ "planner": "ready" });
             if q.t0 < self.ready {
@@ -926,7 +929,7 @@ mod tests {
     fn a_stopped_request_is_asked_again_a_request_period_later_and_the_car_stands_until_then() {
         let scene = Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml")).unwrap();
         let start = Start { index: 0, pose: scene.start.unwrap() };
-        let p = Ready { ready: 0.5, asked: Default::default() };
+        let p = Ready { ready: 0.5, asked: Default::default(), attempts: Default::default() };
         // One request (the default): it stops.
         let (out, ct) = plan_requests(&scene, &p, &start, 1);
         assert!(out.failure.is_some());
@@ -939,6 +942,8 @@ mod tests {
         let asked = p.asked.lock().unwrap().clone();
         assert_eq!(asked.len(), 4);
         assert!(asked.iter().zip([0.0, 0.2, 0.4, 0.6]).all(|(a, b)| (a - b).abs() < 1e-9), "{asked:?}");
+        // Each request after the first is a new attempt (the RSTP planner draws other noise).
+        assert_eq!(p.attempts.lock().unwrap()[1..], [0, 1, 2, 3]);
         assert!((ct - 0.65).abs() < 1e-9, "{ct}");
         // The plan tracked stands at the start until 0.6 s, then drives as planned.
         let t = after_standing(out.trajectory.unwrap());

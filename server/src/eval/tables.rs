@@ -96,7 +96,7 @@ pub fn table3_rows(
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })?;
         let (mut failures, mut ct) = (0, Vec::new());
         for start in starts {
-            let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+            let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
             ct.push(out.planning_time.as_secs_f64());
             let ok = out.failure.is_none() && out.trajectory.as_ref().is_some_and(|t| t.len() >= 2 && plan_min_clearance(scene, &world, t, 1.0) > 0.0);
             failures += usize::from(!ok);
@@ -202,7 +202,7 @@ pub fn table4_rows(scene: &Scene, planner: &dyn Planner, starts: &[[f64; 2]], no
     let mut rows = Vec::new();
     for (k, s) in starts.iter().enumerate() {
         let start = Pose::new(s[0], s[1], 0.0);
-        let out = planner.plan(&PlanQuery { start, goal: scene.goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 });
         let mut row = Table4Row {
             scene: scene.name.clone(),
             start: *s,
@@ -404,7 +404,7 @@ pub fn yaw_rate_figure(scene: &Scene, start: &Pose, models: &ModelPaths, setting
         let s = PlanSettings { rule, no_filter: true, ..settings.clone() };
         let p = crate::pipeline::planner::RstpAdapter::load(scene, models, opts, s, crate::pipeline::planner::Variant::Nsf)
             .map_err(|e| EvalError::Planner { planner: "rstp".into(), why: e.to_string() })?;
-        let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+        let out = p.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
         match out.trajectory {
             Some(t) => series.push((label.to_string(), yaw_rates(&t))),
             None => series.push((format!("{label}: no plan"), Vec::new())),
@@ -433,7 +433,7 @@ pub fn trajectories_figure(scene: &Scene, start: &Pose, cfg: &EvalConfig, planne
                 continue;
             }
         };
-        let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0 });
+        let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
         match out.trajectory {
             Some(t) => {
                 let style = TrajStyle::Custom { color: COLORS[k % COLORS.len()].into(), width: 2.2, opacity: 0.9 };

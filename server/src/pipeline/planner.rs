@@ -136,6 +136,8 @@ impl Planner for RstpAdapter {
         let started = Instant::now();
         let mut settings = self.settings.clone();
         settings.t0 = query.t0;
+        // A repeated request draws other noise, as serve's (seeded by the request id) do.
+        settings.seed = settings.seed.wrapping_add(u64::from(query.attempt));
         let other;
         let scene = if query.goal.distance(&self.scene.goal) < 1e-9 && (query.goal.yaw - self.scene.goal.yaw).abs() < 1e-9 {
             &self.scene
