@@ -387,8 +387,8 @@ pub const MAX_PLAN_ID_LEN: usize = 128;
 pub struct TrackedPlan {
     /// The id of the plan the trajectory came from (the plan the car adopted).
     pub plan_id: String,
-    /// The trajectory from the request's start on: `t = 0` at [`PlanRequest::start`], strictly
-    /// increasing, at least 2 points.
+    /// The trajectory from the request's start on: `t = 0` at the request's start
+    /// (`start_stamp`, else `stamp`: [`PlanRequest::start`]), strictly increasing, at least 2 points.
     pub trajectory: Vec<TrajPoint>,
 }
 
@@ -588,7 +588,9 @@ pub struct PlanMsg {
     /// trajectory, why that one failed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
-    /// The trajectory; `t` in seconds from the request's pose (empty for `stop`).
+    /// The trajectory; `t` in seconds from the plan's start ([`Self::start`]: `start_stamp`, else
+    /// `request_stamp`), strictly increasing, at least 2 points for `ok`; empty for `stop` and
+    /// `refused`.
     pub trajectory: Vec<TrajPoint>,
     /// Wall-clock planning time (ms).
     pub planning_ms: f64,
