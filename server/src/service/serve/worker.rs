@@ -581,7 +581,7 @@ mod tests {
         assert!(wire::Validate::validate(&ctx.plan_msg(&req, "x", PlanStatus::Stop, Instant::now())).is_ok());
         // A request that offered no trajectory and cannot be planned still gets no plan.
         assert!(ctx.refusal_stop(&req, "hybrid_astar", None, "bad start", Instant::now()).is_none());
-        let untracked = PlanRequest { tracked: None, stamp: wire::now_stamp(), ..req };
+        let untracked = PlanRequest { tracked: None, stamp: wire::now_stamp(), ..req.clone() };
         assert!(ctx.handle(&mut backend, Job { req: untracked, waited: std::time::Duration::ZERO }));
         assert_eq!(ctx.stats.plans_stop.load(Ordering::Relaxed), 1);
         assert_eq!(ctx.stats.rejected.load(Ordering::Relaxed), 1);
