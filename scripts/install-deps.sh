@@ -8,6 +8,7 @@
 #     ACL test and docs/mosquitto), installed with apt-get when missing (sudo when not root);
 #   * the openssl command (Debian package openssl: the TLS test makes its CA and certificates with it);
 #   * paho-mqtt and jsonschema (scripts/requirements-vehicle.txt: the third-party vehicle test, tests/python).
+#   * Eclipse Cyclone DDS (scripts/requirements-ros2.txt: the F1TENTH stack's DDS peer of tests/ros2.rs).
 # The ONNX Runtime library that the server loads is the onnxruntime wheel's (pinned in
 # scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
@@ -16,7 +17,7 @@ source scripts/setup-common.sh
 ensure_venv
 # --no-cache-dir: PyTorch's CUDA wheels are about 3 GB; pip's HTTP cache would hold a second copy
 # (and a third while it writes it), which once filled a CI machine's disk.
-for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt scripts/requirements-vehicle.txt; do
+for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt scripts/requirements-vehicle.txt scripts/requirements-ros2.txt; do
   if [ -f "$req" ]; then
     .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir -r "$req"
   fi
