@@ -37,6 +37,16 @@
 //! against the map and the moving boxes), or the car stops. Where no box reaches the standing car,
 //! the planner waits at the start instead ([`crate::pipeline::wait`]).
 //!
+//! **Last resort.** Where the request still ends in a stop (the plans from every refuge failed, or
+//! the planning budget was spent before the escape could plan from one), the plan is the drive to
+//! the earliest refuge alone ([`crate::pipeline::fallback::Fallback::last_resort`],
+//! `EscapeReport::refuge_only`), ending at rest there, if its whole way passes the tracking check
+//! with the refuge as its goal: the car that stops there is safe, the car that stops at the start is
+//! hit. The search is bounded by [`EscapeSettings::max_time_s`] and
+//! [`EscapeSettings::max_layer`], so it runs after the budget too. `eval` counts such a request
+//! as a planning failure (it plans no way to the goal); `serve` sends it, and the car asks again
+//! from where it is.
+//!
 //! **Why after two batches where the box is imminent.** Tried only after all N_retry batches, the
 //! escape saved the same starts, but a request in a box's way then spent 1.5-2.5 s on rejected
 //! batches first, most of a 2.5 s budget; tried after two batches for every start a box
@@ -329,7 +339,7 @@ fn distinct(a: &Pose, b: &Pose) -> bool {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rstp_proto::Scene;
 
@@ -339,7 +349,7 @@ mod tests {
 
     /// D_C's start 72: facing south with its nose across CS_1's lane (y 1.0 ... 1.4) and, in CS_2,
     /// where that box crosses 0.44 s later.
-    const START_72: (f64, f64, f64) = (3.0061636208017957, 1.5064106373069774, -1.5584805904115626);
+    pub(crate) const START_72: (f64, f64, f64) = (3.0061636208017957, 1.5064106373069774, -1.5584805904115626);
 
     fn start_72() -> Pose {
         Pose::new(START_72.0, START_72.1, START_72.2)

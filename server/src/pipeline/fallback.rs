@@ -56,6 +56,21 @@ pub trait Fallback {
     fn run(&self, replan: &mut Replan<'_>, first: &PlanResult, threat: Option<f64>) -> Result<FallbackOutcome, PlanError>;
     /// Says in `out` (a stop) why it found nothing.
     fn report_failure(&self, out: &mut PlanResult, threat: Option<f64>, why: &str);
+    /// Where the request ends in a stop: a trajectory that is still safer than standing at the
+    /// start (poses every `dt` from it, and the report), without a plan to the goal. None here.
+    fn last_resort(&self, _replan: &LastResort<'_>, _threat: Option<f64>) -> Option<(Vec<Pose>, FallbackReport)> {
+        None
+    }
+}
+
+/// What [`Fallback::last_resort`] may use: no planner, so no batch (it runs after the budget too).
+pub struct LastResort<'a> {
+    pub scene: &'a Scene,
+    pub obstacles: &'a Obstacles<'a>,
+    pub start: &'a Pose,
+    pub t0: f64,
+    pub dt: f64,
+    pub filter: &'a SafetyFilterSettings,
 }
 
 /// The enabled fallbacks of `settings`, in order, their settings checked.
@@ -166,6 +181,7 @@ impl Fallback for Escape {
                     search_ms,
                     refuges_tried: tried - 1,
                     first_batch: first.batches,
+                    refuge_only: false,
                 };
                 return Ok(FallbackOutcome::Found { poses, then: Box::new(then), report: FallbackReport::Escape(report) });
             }
@@ -180,6 +196,49 @@ impl Fallback for Escape {
     fn report_failure(&self, out: &mut PlanResult, threat: Option<f64>, why: &str) {
         let threat = threat.unwrap_or(f64::INFINITY);
         out.escape_failure = Some(format!("a box reaches the car standing at the start after {threat:.2} s, and no escape was found: {why}"));
+    }
+
+    /// The drive to the earliest refuge alone, where its whole way passes the tracking check: a
+    /// refuge is a standing pose no box comes near until every box rests, so the car that stops
+    /// there is safe, where the car that stops at the start is hit. The search takes 0.01-65 ms
+    /// (bounded by [`super::escape::EscapeSettings::max_time_s`] and `max_layer`), so it runs
+    /// even after the planning budget is spent; nothing else does.
+    fn last_resort(&self, r: &LastResort<'_>, threat: Option<f64>) -> Option<(Vec<Pose>, FallbackReport)> {
+        let threat = threat?;
+        let check = r.filter.tracking().unwrap_or(safety_filter::TrackingCheck {
+            margin: 0.0,
+            noise: r.filter.tracking_noise,
+            noisy_runs: r.filter.tracking_noisy_runs,
+        });
+        let t_search = Instant::now();
+        for tier in &self.0.tiers {
+            let escapes = super::escape::search(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier);
+            for (tried, esc) in escapes.iter().enumerate() {
+                if esc.poses.len() < 2 {
+                    continue;
+                }
+                // The car's run must end at the refuge (the check's goal), clear of everything.
+                let at_refuge = Scene { goal: esc.refuge, ..r.scene.clone() };
+                if let Err(why) = check.run(&at_refuge, r.t0, &esc.poses, r.dt) {
+                    tracing::debug!(refuge = ?esc.refuge, why, "the way to the refuge fails the tracking check");
+                    continue;
+                }
+                let search_ms = t_search.elapsed().as_secs_f64() * 1e3;
+                tracing::info!(threat_s = threat, refuge = ?esc.refuge, margin = tier.margin, search_ms, "no plan to the goal: the car drives to a refuge");
+                let report = EscapeReport {
+                    refuge: esc.refuge,
+                    duration_s: esc.duration_s,
+                    threat_s: threat,
+                    margin: tier.margin,
+                    search_ms,
+                    refuges_tried: tried,
+                    first_batch: 0,
+                    refuge_only: true,
+                };
+                return Some((esc.poses.clone(), FallbackReport::Escape(report)));
+            }
+        }
+        None
     }
 }
 

@@ -566,6 +566,9 @@ pub struct EscapeReport {
     pub refuges_tried: usize,
     /// The first batch drawn from the refuge (the batches before it were drawn from the start).
     pub first_batch: usize,
+    /// The plan ends at the refuge: nothing to the goal was found from it (or the budget was
+    /// spent), and driving there beats standing in the box's way. The car asks again from there.
+    pub refuge_only: bool,
 }
 
 /// Checks a start pose against the scene (finite, inside the bounds, clear of the map and of the
@@ -1470,6 +1473,46 @@ mod tests {
         assert_eq!(r.obstacle_terms, 0);
         let r = p.plan(&cs3, &cs3.start.unwrap(), &PlanSettings { batches: Some(1), ..PlanSettings::default() }).unwrap();
         assert_eq!(r.obstacle_terms, 3);
+    }
+
+    #[test]
+    fn a_car_in_a_boxs_way_drives_to_a_refuge_when_no_plan_to_the_goal_is_found() {
+        // D_C start 72 of CS_2: the box reaches the standing car within 0.5 s, and escapes exist
+        // (the escape's own tests). A yaw-rate bound no candidate keeps: nothing from the start,
+        // and nothing from any refuge either, so the full escape finds no plan.
+        let mut p = planner();
+        let cs2 = scene("cs2");
+        let start = Pose::new(crate::pipeline::escape::tests::START_72.0, crate::pipeline::escape::tests::START_72.1, crate::pipeline::escape::tests::START_72.2);
+        let strict = SafetyFilterSettings { r_max: 1e-6, ..SafetyFilterSettings::rstp(&cs2.vehicle) };
+        let world = cs2.static_world().unwrap();
+        let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs2.obstacles);
+        for budget in [None, Some(std::time::Duration::ZERO)] {
+            let s = PlanSettings { filter: Some(strict.clone()), budget, ..PlanSettings::default() };
+            let r = p.plan(&cs2, &start, &s).unwrap();
+            // Not a stop in the box's way: the drive to a refuge, which ends at rest there.
+            assert_eq!(r.status, PlanStatus::Ok, "budget {budget:?}: {:?}", r.rejections);
+            let e = r.escape.unwrap();
+            assert!(e.refuge_only && e.threat_s < 0.5, "{e:?}");
+            assert!(r.chosen.is_none());
+            let t = r.trajectory.as_ref().unwrap();
+            assert!(t.validate().is_ok());
+            let (first, last) = (t.points[0], *t.points.last().unwrap());
+            assert_eq!((first.x, first.y), (start.x, start.y));
+            assert!(Pose::new(last.x, last.y, last.yaw).distance(&e.refuge) < 1e-9 && last.v.abs() < 1e-9);
+            // Clear of the map and the box all the way, and the box never comes to the car
+            // standing at the refuge afterwards.
+            assert!(t.points.iter().all(|q| obstacles.clearance(&cs2.vehicle, &Pose::new(q.x, q.y, q.yaw), q.t, 1.0) > 0.0));
+            assert_eq!(crate::pipeline::escape::standing_threat(&obstacles, &cs2.vehicle, &e.refuge, last.t, 0.0), None);
+            // The stop's reasons stay for the log.
+            assert!(!r.rejections.is_empty());
+        }
+        // With the escape switched off the car still stops.
+        let off = PlanSettings {
+            filter: Some(strict),
+            escape: crate::pipeline::escape::EscapeSettings::switched(false),
+            ..PlanSettings::default()
+        };
+        assert_eq!(p.plan(&cs2, &start, &off).unwrap().status, PlanStatus::Stop);
     }
 
     #[test]

@@ -178,7 +178,22 @@ impl Planner for RstpAdapter {
                     "escape": r.escape,
                     "wait": r.wait,
                 });
+                // A drive to a refuge is safer than standing in a box's way, but it is no plan to
+                // the goal: a planning failure here (`serve` sends it; the car asks again there).
+                let refuge = r.escape.as_ref().filter(|e| e.refuge_only).map(|e| e.refuge);
                 match (r.status, r.trajectory) {
+                    (PlanStatus::Ok, Some(_)) if refuge.is_some() => PlanOutcome {
+                        path: None,
+                        trajectory: None,
+                        planning_time,
+                        failure: Some(format!(
+                            "stop: no acceptable candidate in {} batch(es); a refuge at ({:.2}, {:.2}) was found, no plan to the goal",
+                            r.batches,
+                            refuge.map_or(f64::NAN, |p| p.x),
+                            refuge.map_or(f64::NAN, |p| p.y)
+                        )),
+                        stats,
+                    },
                     (PlanStatus::Ok, Some(t)) if !t.is_empty() => {
                         let shifted = Trajectory::new(
                             t.points.iter().map(|p| rstp_proto::TrajPoint { t: p.t + query.t0, ..*p }).collect(),

@@ -22,7 +22,7 @@ use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
 
 use super::candidate::{BatchTrace, Candidate, Origin};
-use super::fallback::{self, FallbackOutcome, FallbackReport, Replan};
+use super::fallback::{self, FallbackOutcome, FallbackReport, LastResort, Replan};
 use super::plan::{Chosen, PlanError, PlanResult, PlanSettings, PlanStatus, RstpPlanner, StageMs, TimingMs};
 use super::safety_filter::{self, BatchSource, FilterOutcome, SafetyFilterSettings};
 use super::stages::{Context, Derivation, Parent, Stages, When};
@@ -81,8 +81,12 @@ impl RstpPlanner {
         };
         let first_settings = if before >= n { settings.clone() } else { PlanSettings { batches: Some(before), ..settings.clone() } };
         let first = self.plan_from(scene, start, &first_settings, &budget)?;
-        if first.status == PlanStatus::Ok || budget.spent() {
+        let last_resort = LastResort { scene, obstacles: &obstacles, start, t0: settings.t0, dt, filter: &filter };
+        if first.status == PlanStatus::Ok {
             return Ok(first);
+        }
+        if budget.spent() {
+            return at_refuge(first, fb.last_resort(&last_resort, threat), dt, t_all);
         }
         let t_fallback = Instant::now();
         // The fallbacks plan from later poses and times: the car's trajectory is not theirs.
@@ -120,6 +124,7 @@ impl RstpPlanner {
             if let Some(why) = why {
                 fb.report_failure(&mut out, threat, &why);
             }
+            return at_refuge(out, fb.last_resort(&last_resort, threat), dt, t_all);
         }
         Ok(out)
     }
@@ -401,6 +406,19 @@ impl BatchSource for Run<'_, '_> {
 /// `a` followed by `b`, a later request of the same planning call whose candidates start `start_s`
 /// after `a`'s: `b`'s batches after `a`'s (its chosen batch renumbered), `b`'s outcome, both
 /// timings (the total from `t_all`). A fallback report of `b`'s is not kept.
+/// `out` (a stop) turned into the drive to a refuge, where [`Fallback::last_resort`] found one:
+/// status ok, no chosen candidate, the escape report saying `refuge_only`; the stop's reasons stay.
+fn at_refuge(mut out: PlanResult, found: Option<(Vec<Pose>, FallbackReport)>, dt: f64, t_all: Instant) -> Result<PlanResult, PlanError> {
+    let Some((poses, FallbackReport::Escape(report))) = found else { return Ok(out) };
+    out.trajectory = Some(safety_filter::to_trajectory(&poses, dt)?);
+    out.status = PlanStatus::Ok;
+    out.chosen = None;
+    out.costs = None;
+    out.escape = Some(report);
+    out.timing_ms.total = t_all.elapsed().as_secs_f64() * 1e3;
+    Ok(out)
+}
+
 pub(super) fn append(mut a: PlanResult, b: PlanResult, start_s: f64, t_all: Instant) -> PlanResult {
     let offset = a.batches;
     a.trace.extend(b.trace.into_iter().map(|mut t| {
