@@ -269,12 +269,13 @@ pub fn check_planner(choice: &PlannerChoice) -> Result<(), ServeError> {
 struct Rejection {
     vehicle: String,
     error: WireError,
-    answer: Option<PlanRequest>,
+    /// Boxed: a request is large, and a rejection is the rare path.
+    answer: Option<Box<PlanRequest>>,
 }
 
 /// What the event loop does with one received request.
 fn intake(opts: &ServeOptions, topic: &str, payload: &[u8]) -> Result<PlanRequest, Rejection> {
-    let reject = |vehicle: &str, error, answer| Rejection { vehicle: vehicle.to_string(), error, answer };
+    let reject = |vehicle: &str, error, answer: Option<PlanRequest>| Rejection { vehicle: vehicle.to_string(), error, answer: answer.map(Box::new) };
     let (vehicle, channel) = wire::parse_topic(topic).map_err(|e| reject("?", e, None))?;
     if channel != Channel::Request {
         return Err(reject(&vehicle, WireError::Topic(topic.into()), None));
