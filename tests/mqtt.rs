@@ -8,7 +8,7 @@
 //! the composed ones included, are `composed_scenes_reach_the_goal_with_the_rstp_planner`.
 
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, StatusMsg, VehicleState, WirePose};
-use rstp_tests::{bin, scene, MqttProbe, Mosquitto, Proc};
+use rstp_tests::{bin, car_args, scene, MqttProbe, Mosquitto, Proc};
 use serde_json::Value;
 use std::time::{Duration, Instant};
 
@@ -25,23 +25,7 @@ fn server(m: &Mosquitto, scene_file: &str, extra: &[&str]) -> Proc {
 }
 
 fn car(m: &Mosquitto, vehicle: &str, scene_file: &str, extra: &[&str]) -> Proc {
-    let mut args: Vec<String> = [
-        "run",
-        "--broker",
-        &m.url(),
-        "--vehicle",
-        vehicle,
-        "--backend",
-        "sim",
-        "--scene",
-        &scene(scene_file).display().to_string(),
-        "--noise",
-        "0.01",
-        "--json",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let mut args = car_args(&m.url(), vehicle, "sim", scene_file, &["--noise", "0.01"]);
     if !extra.contains(&"--timeout") {
         args.extend(["--timeout".to_string(), "60".to_string()]);
     }

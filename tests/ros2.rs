@@ -6,7 +6,7 @@
 //! participants on 127.0.0.1 (no multicast), each test in a DDS domain of its own.
 
 use rstp_proto::wire::{self, PlanRequest};
-use rstp_tests::{bin, repo, scene, MqttProbe, Mosquitto, Proc};
+use rstp_tests::{bin, car_args, repo, scene, MqttProbe, Mosquitto, Proc};
 use serde_json::Value;
 use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime};
@@ -61,30 +61,10 @@ fn stack(domain: u32, vehicle: &str, out: &std::path::Path, extra: &[&str]) -> P
 }
 
 fn onboard(m: &Mosquitto, domain: u32, vehicle: &str, extra: &[&str]) -> Proc {
-    let mut args: Vec<String> = [
-        "run",
-        "--broker",
-        &m.url(),
-        "--vehicle",
-        vehicle,
-        "--backend",
-        "ros2",
-        "--scene",
-        &scene("cs1.toml").display().to_string(),
-        "--ros-domain-id",
-        &domain.to_string(),
-        "--ros-localhost-only",
-        "--ros-obstacles-topic",
-        "/rstp/obstacles",
-        "--max-speed",
-        &MAX_SPEED.to_string(),
-        "--timeout",
-        "100",
-        "--json",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let (domain, max_speed) = (domain.to_string(), MAX_SPEED.to_string());
+    let ros = ["--ros-domain-id", &domain, "--ros-localhost-only", "--ros-obstacles-topic", "/rstp/obstacles"];
+    let flags: Vec<&str> = ros.iter().copied().chain(["--max-speed", &max_speed, "--timeout", "100"]).collect();
+    let mut args = car_args(&m.url(), vehicle, "ros2", "cs1.toml", &flags);
     args.extend(extra.iter().map(|s| s.to_string()));
     Proc::spawn("rstp-onboard", &bin("rstp-onboard", "rstp-onboard"), &args)
 }

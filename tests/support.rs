@@ -53,6 +53,14 @@ pub fn text(out: &Output) -> (String, String) {
 
 // ---- MQTT deployment helpers (tests/mqtt.rs) ----
 
+/// The command line of `rstp-onboard run` on `broker` as `vehicle`, with `backend` in scene file
+/// `scene_file`, reporting JSON, then `extra`.
+pub fn car_args(broker: &str, vehicle: &str, backend: &str, scene_file: &str, extra: &[&str]) -> Vec<String> {
+    let scene = scene(scene_file).display().to_string();
+    let base = ["run", "--broker", broker, "--vehicle", vehicle, "--backend", backend, "--scene", &scene, "--json"];
+    base.iter().chain(extra).map(|s| s.to_string()).collect()
+}
+
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 

@@ -173,16 +173,7 @@ impl Fallback for Escape {
                 tried += 1;
                 let batches = s.refuge_batches.min(replan.filter.n_retry.max(1));
                 let Some((poses, then)) = replan.after(&esc.poses, seed, batches)? else { continue };
-                let report = EscapeReport {
-                    refuge: esc.refuge,
-                    duration_s: esc.duration_s,
-                    threat_s: threat,
-                    margin: tier.margin,
-                    search_ms,
-                    refuges_tried: tried - 1,
-                    first_batch: first.batches,
-                    refuge_only: false,
-                };
+                let report = EscapeReport { refuges_tried: tried - 1, first_batch: first.batches, ..escape_report(esc, threat, tier.margin, search_ms) };
                 return Ok(FallbackOutcome::Found { poses, then: Box::new(then), report: FallbackReport::Escape(report) });
             }
         }
@@ -225,20 +216,26 @@ impl Fallback for Escape {
                 }
                 let search_ms = t_search.elapsed().as_secs_f64() * 1e3;
                 tracing::info!(threat_s = threat, refuge = ?esc.refuge, margin = tier.margin, search_ms, "no plan to the goal: the car drives to a refuge");
-                let report = EscapeReport {
-                    refuge: esc.refuge,
-                    duration_s: esc.duration_s,
-                    threat_s: threat,
-                    margin: tier.margin,
-                    search_ms,
-                    refuges_tried: tried,
-                    first_batch: 0,
-                    refuge_only: true,
-                };
+                let report = EscapeReport { refuges_tried: tried, refuge_only: true, ..escape_report(esc, threat, tier.margin, search_ms) };
                 return Some((esc.poses.clone(), FallbackReport::Escape(report)));
             }
         }
         None
+    }
+}
+
+/// The report of escape `esc` found at `margin` in `search_ms` (`threat`: when the box reaches the
+/// standing car); no refuge tried before it, the first batch 0, a plan from the refuge follows.
+fn escape_report(esc: &super::escape::Escape, threat: f64, margin: f64, search_ms: f64) -> EscapeReport {
+    EscapeReport {
+        refuge: esc.refuge,
+        duration_s: esc.duration_s,
+        threat_s: threat,
+        margin,
+        search_ms,
+        refuges_tried: 0,
+        first_batch: 0,
+        refuge_only: false,
     }
 }
 
