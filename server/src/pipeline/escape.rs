@@ -42,8 +42,9 @@
 //! the earliest refuge alone ([`crate::pipeline::fallback::Fallback::last_resort`],
 //! `EscapeReport::refuge_only`), ending at rest there, if its whole way passes the tracking check
 //! with the refuge as its goal: the car that stops there is safe, the car that stops at the start is
-//! hit. The search is bounded by [`EscapeSettings::max_time_s`] and
-//! [`EscapeSettings::max_layer`], so it runs after the budget too. `eval` counts such a request
+//! hit. Its searches stop after [`EscapeSettings::last_resort_ms`] of wall time (100 ms), so it
+//! runs after the budget too. The full escape's searches stop at the budget's deadline
+//! ([`search_until`]): one search with 20,000 states per layer took 12 s in a held-out family scene. `eval` counts such a request
 //! as a planning failure (it plans no way to the goal); `serve` sends it, and the car asks again
 //! from where it is.
 //!
@@ -64,6 +65,7 @@
 //! start, as the planner does.
 
 use std::collections::HashSet;
+use std::time::Instant;
 
 use rstp_proto::geometry::Obstacles;
 use rstp_proto::kinematics::{step, Control, State};
@@ -71,6 +73,9 @@ use rstp_proto::{Pose, Vehicle};
 
 /// Integration steps per control period.
 pub const SUBSTEPS: usize = 2;
+
+/// States expanded (or tested as refuges) between two looks at the clock of [`search_until`].
+pub const DEADLINE_CHECK: usize = 64;
 
 /// Step (s) of the scans of [`standing_threat`] and of the refuge test.
 pub const STANDING_SCAN_S: f64 = 0.01;
@@ -111,6 +116,10 @@ pub struct EscapeSettings {
     pub max_refuges: usize,
     /// Layers searched after the first with a refuge. Default 2.
     pub extra_layers: usize,
+    /// Wall time (ms) of the last resort's searches, over all tiers (the drive to a refuge alone,
+    /// after the planning budget too). Default 100: a search with 20,000 states per layer in a
+    /// map with several boxes can take seconds.
+    pub last_resort_ms: f64,
 }
 
 impl Default for EscapeSettings {
@@ -132,6 +141,7 @@ impl Default for EscapeSettings {
             max_plans: 6,
             max_refuges: 3,
             extra_layers: 2,
+            last_resort_ms: 100.0,
         }
     }
 }
@@ -149,6 +159,9 @@ impl EscapeSettings {
             if !(m.margin.is_finite() && m.margin >= 0.0 && m.refuge_margin.is_finite() && m.refuge_margin >= 0.0) {
                 return Err(format!("escape margins must be finite and >= 0 m, got {} and {}", m.margin, m.refuge_margin));
             }
+        }
+        if !positive(self.last_resort_ms) {
+            return Err(format!("escape: last_resort_ms must be a finite number > 0 (ms), got {}", self.last_resort_ms));
         }
         if !(self.imminent_s.is_finite() && self.imminent_s >= 0.0) {
             return Err(format!("escape: imminent_s must be a finite number >= 0 (s), got {}", self.imminent_s));
@@ -238,6 +251,23 @@ pub fn search(
     settings: &EscapeSettings,
     margins: &Margins,
 ) -> Vec<Escape> {
+    search_until(obstacles, vehicle, start, t0, dt, settings, margins, None)
+}
+
+/// [`search`] that stops at `deadline` (wall clock), with the refuges found by then (checked
+/// every [`DEADLINE_CHECK`] states and at every layer).
+#[allow(clippy::too_many_arguments)]
+pub fn search_until(
+    obstacles: &Obstacles<'_>,
+    vehicle: &Vehicle,
+    start: &Pose,
+    t0: f64,
+    dt: f64,
+    settings: &EscapeSettings,
+    margins: &Margins,
+    deadline: Option<Instant>,
+) -> Vec<Escape> {
+    let late = || deadline.is_some_and(|d| Instant::now() >= d);
     let searchable = settings.enabled && start.is_finite() && t0.is_finite() && dt.is_finite() && dt > 0.0;
     if last_move(obstacles).is_none() || !searchable || settings.validate().is_err() {
         return Vec::new();
@@ -266,11 +296,17 @@ pub fn search(
     let mut found: Vec<(usize, usize)> = Vec::new(); // (node, layer index)
     let mut first_found: Option<usize> = None;
     let layers = (settings.max_time_s / dt).floor() as usize;
-    for k in 1..=layers {
+    'layers: for k in 1..=layers {
+        if late() {
+            break;
+        }
         let t_prev = t0 + (k - 1) as f64 * dt;
         let mut seen: HashSet<[i64; 5]> = HashSet::new();
         let mut next = Vec::new();
-        'expand: for &i in &layer {
+        'expand: for (n, &i) in layer.iter().enumerate() {
+            if n % DEADLINE_CHECK == DEADLINE_CHECK - 1 && late() {
+                break 'layers;
+            }
             let (s0, steer0) = (nodes[i].state, nodes[i].steer);
             for &a in &accels {
                 for &steer in steers.iter().filter(|&&d| (d - steer0).abs() <= max_steer_step) {
@@ -301,8 +337,8 @@ pub fn search(
             break;
         }
         let t = t0 + k as f64 * dt;
-        for &i in &next {
-            if found.len() >= settings.max_refuges {
+        for (n, &i) in next.iter().enumerate() {
+            if found.len() >= settings.max_refuges || (n % DEADLINE_CHECK == DEADLINE_CHECK - 1 && late()) {
                 break;
             }
             let s = nodes[i].state;
@@ -471,6 +507,22 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_search_stops_at_its_deadline_with_what_it_found() {
+        let cs2 = scene("cs2");
+        let world = cs2.static_world().unwrap();
+        let obs = Obstacles::new(&world, &cs2.obstacles);
+        let settings = EscapeSettings::default();
+        let m = &settings.tiers[0];
+        let (v, start) = (&cs2.vehicle, start_72());
+        // Without a deadline, or with one far off, the refuges; with one already past, none.
+        let all = search(&obs, v, &start, 0.0, 0.1, &settings, m);
+        assert!(!all.is_empty());
+        let later = Instant::now() + std::time::Duration::from_secs(3600);
+        assert_eq!(search_until(&obs, v, &start, 0.0, 0.1, &settings, m, Some(later)), all);
+        assert!(search_until(&obs, v, &start, 0.0, 0.1, &settings, m, Some(Instant::now())).is_empty());
+    }
+
+    #[test]
     fn settings_refuse_what_cannot_be_searched() {
         assert!(EscapeSettings::default().validate().is_ok());
         let bad = |f: &dyn Fn(&mut EscapeSettings)| {
@@ -481,6 +533,7 @@ pub(crate) mod tests {
         assert!(bad(&|s| s.tiers[1].margin = f64::NAN));
         assert!(bad(&|s| s.tiers[0].refuge_margin = -0.1));
         assert!(bad(&|s| s.max_time_s = 0.0));
+        assert!(bad(&|s| s.last_resort_ms = 0.0));
         assert!(bad(&|s| s.max_layer = 0));
         assert!(bad(&|s| s.cell[2] = 0.0));
         assert!(bad(&|s| s.max_steer_step = f64::INFINITY));

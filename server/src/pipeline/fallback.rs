@@ -163,7 +163,7 @@ impl Fallback for Escape {
                 break;
             }
             let t_search = Instant::now();
-            let escapes = super::escape::search(replan.obstacles, &replan.scene.vehicle, replan.start, t0, dt, s, tier);
+            let escapes = super::escape::search_until(replan.obstacles, &replan.scene.vehicle, replan.start, t0, dt, s, tier, replan.budget.deadline());
             search_ms += t_search.elapsed().as_secs_f64() * 1e3;
             tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
             for esc in &escapes {
@@ -191,9 +191,9 @@ impl Fallback for Escape {
 
     /// The drive to the earliest refuge alone, where its whole way passes the tracking check: a
     /// refuge is a standing pose no box comes near until every box rests, so the car that stops
-    /// there is safe, where the car that stops at the start is hit. The search takes 0.01-65 ms
-    /// (bounded by [`super::escape::EscapeSettings::max_time_s`] and `max_layer`), so it runs
-    /// even after the planning budget is spent; nothing else does.
+    /// there is safe, where the car that stops at the start is hit. Its searches stop after
+    /// [`super::escape::EscapeSettings::last_resort_ms`] of wall time, so it runs even after the
+    /// planning budget is spent; nothing else does.
     fn last_resort(&self, r: &LastResort<'_>, threat: Option<f64>) -> Option<(Vec<Pose>, FallbackReport)> {
         let threat = threat?;
         let check = r.filter.tracking().unwrap_or(safety_filter::TrackingCheck {
@@ -202,8 +202,12 @@ impl Fallback for Escape {
             noisy_runs: r.filter.tracking_noisy_runs,
         });
         let t_search = Instant::now();
+        let deadline = t_search + std::time::Duration::from_secs_f64(self.0.last_resort_ms.max(0.0) / 1e3);
         for tier in &self.0.tiers {
-            let escapes = super::escape::search(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier);
+            if Instant::now() >= deadline {
+                break;
+            }
+            let escapes = super::escape::search_until(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier, Some(deadline));
             for (tried, esc) in escapes.iter().enumerate() {
                 if esc.poses.len() < 2 {
                     continue;

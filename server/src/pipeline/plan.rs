@@ -1486,8 +1486,10 @@ mod tests {
         let strict = SafetyFilterSettings { r_max: 1e-6, ..SafetyFilterSettings::rstp(&cs2.vehicle) };
         let world = cs2.static_world().unwrap();
         let obstacles = rstp_proto::geometry::Obstacles::new(&world, &cs2.obstacles);
+        // The last resort's wall-time cap made generous: the test is about the drive, not the clock.
+        let escape = crate::pipeline::escape::EscapeSettings { last_resort_ms: 60_000.0, ..Default::default() };
         for budget in [None, Some(std::time::Duration::ZERO)] {
-            let s = PlanSettings { filter: Some(strict.clone()), budget, ..PlanSettings::default() };
+            let s = PlanSettings { filter: Some(strict.clone()), budget, escape, ..PlanSettings::default() };
             let r = p.plan(&cs2, &start, &s).unwrap();
             // Not a stop in the box's way: the drive to a refuge, which ends at rest there.
             assert_eq!(r.status, PlanStatus::Ok, "budget {budget:?}: {:?}", r.rejections);
