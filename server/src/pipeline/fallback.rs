@@ -18,7 +18,7 @@ use rstp_proto::{Pose, Scene};
 use super::candidate::Stage;
 use super::plan::{EscapeReport, PlanError, PlanResult, PlanSettings, PlanStatus, RstpPlanner, WaitReport};
 use super::runner::Budget;
-use super::safety_filter::{self, SafetyFilterSettings};
+use super::safety_filter::SafetyFilterSettings;
 
 /// What a fallback found.
 pub enum FallbackOutcome {
@@ -123,11 +123,7 @@ impl Replan<'_> {
         let mut poses = prefix.to_vec();
         poses.extend(route.points.iter().skip(1).map(|p| Pose::new(p.x, p.y, p.yaw)));
         // Without a tracking margin the way there is still driven, at margin 0.
-        let check = self.filter.tracking().unwrap_or(safety_filter::TrackingCheck {
-            margin: 0.0,
-            noise: self.filter.tracking_noise,
-            noisy_runs: self.filter.tracking_noisy_runs,
-        });
+        let check = self.filter.tracking_or_unmargined();
         if let Err(why) = check.run(self.scene, self.settings.t0, &poses, dt) {
             tracing::debug!(from = ?from, t0 = then_settings.t0, why, "the way there and the plan from there fail the tracking check");
             return Ok(None);
@@ -196,17 +192,11 @@ impl Fallback for Escape {
     /// planning budget is spent; nothing else does.
     fn last_resort(&self, r: &LastResort<'_>, threat: Option<f64>) -> Option<(Vec<Pose>, FallbackReport)> {
         let threat = threat?;
-        let check = r.filter.tracking().unwrap_or(safety_filter::TrackingCheck {
-            margin: 0.0,
-            noise: r.filter.tracking_noise,
-            noisy_runs: r.filter.tracking_noisy_runs,
-        });
+        let check = r.filter.tracking_or_unmargined();
         let t_search = Instant::now();
         let deadline = t_search + std::time::Duration::from_secs_f64(self.0.last_resort_ms.max(0.0) / 1e3);
         for tier in &self.0.tiers {
-            if Instant::now() >= deadline {
-                break;
-            }
+            // (A search that starts past the deadline returns nothing at once.)
             let escapes = super::escape::search_until(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier, Some(deadline));
             for (tried, esc) in escapes.iter().enumerate() {
                 if esc.poses.len() < 2 {

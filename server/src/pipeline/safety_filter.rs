@@ -891,6 +891,12 @@ impl SafetyFilterSettings {
     pub fn tracking(&self) -> Option<TrackingCheck> {
         self.tracking_margin.map(|margin| TrackingCheck { margin, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs })
     }
+
+    /// The tracking check of a trajectory the fallbacks put together, which is always driven:
+    /// [`SafetyFilterSettings::tracking`], or at margin 0 without a tracking margin.
+    pub fn tracking_or_unmargined(&self) -> TrackingCheck {
+        self.tracking().unwrap_or(TrackingCheck { margin: 0.0, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs })
+    }
 }
 
 impl TrackingCheck {
