@@ -14,6 +14,8 @@
 //!   moving boxes (on `parry2d`);
 //! * [`picture`] — SVG pictures of scenes, trajectories and executed runs;
 //! * [`wire`] — the MQTT messages and topics between the car and the planning service (v1);
+//! * [`record`] — recordings of runs in Foxglove's schemas (MCAP, and a live view's channels;
+//!   feature `record`);
 //! * [`auth`] — the plans' MAC with a key shared by the service and the car;
 //! * [`fuzz`] — the fuzz targets' entry points (untrusted bytes into every parser above).
 
@@ -26,6 +28,8 @@ pub mod limits;
 pub mod map;
 pub mod picture;
 pub mod pose;
+#[cfg(feature = "record")]
+pub mod record;
 pub mod scene;
 pub mod stats;
 pub mod trajectory;

@@ -37,12 +37,17 @@ impl Write for Stderr {
     }
 }
 
-/// Installs the global subscriber (once per process; a second call does nothing).
+/// Installs the global subscriber (once per process; a second call does nothing). With the
+/// `record` feature the events also go to the open recording's log channel ([`crate::record::LogLayer`]).
 pub fn init(default: &str) {
+    use tracing_subscriber::util::SubscriberInitExt as _;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt()
+    let subscriber = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(|| Stderr)
         .with_ansi(std::io::stderr().is_terminal())
-        .try_init();
+        .finish();
+    #[cfg(feature = "record")]
+    let subscriber = tracing_subscriber::layer::SubscriberExt::with(subscriber, crate::record::LogLayer);
+    let _ = subscriber.try_init();
 }
