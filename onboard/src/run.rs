@@ -26,6 +26,7 @@ use rstp_proto::auth::{PlanKey, MAC_PROPERTY};
 use rstp_proto::wire::{
     self, BrokerUrl, Channel, ObstacleObs, ObstaclesMsg, PlanMsg, StatusMsg, VehicleState, WireError,
 };
+use rstp_proto::record::{Recorder, Recording};
 use rstp_proto::stats::percentile_sorted;
 use rstp_proto::{Pose, Scene, State, TrajPoint, Trajectory};
 use rumqttc::v5::mqttbytes::v5::{LastWill, Packet};
@@ -93,6 +94,9 @@ pub struct RunOptions {
     /// The car never commands a faster |speed| than this (m/s, `--max-speed`), on every
     /// backend. None (default): the vehicle's own limits only.
     pub max_speed: Option<f64>,
+    /// Where the car's poses, commands, status, received plans and obstacle observations are
+    /// recorded (`--record`, [`rstp_proto::record`]). None (default): not recorded.
+    pub recorder: Option<Recorder>,
 }
 
 impl RunOptions {
@@ -126,6 +130,7 @@ impl RunOptions {
             progress: None,
             plan_key: None,
             max_speed: None,
+            recorder: None,
         }
     }
 
@@ -413,7 +418,12 @@ fn check_plan_mac(key: Option<&PlanKey>, topic: &str, p: &rumqttc::v5::mqttbytes
 }
 
 fn status_bytes(vehicle: &str, state: VehicleState, reason: Option<String>) -> Vec<u8> {
-    wire::encode(&StatusMsg { v: wire::VERSION, vehicle: vehicle.into(), state, reason, stamp: wire::now_stamp() })
+    wire::encode(&status_msg(vehicle, state, reason))
+}
+
+/// The status message, stamped now.
+fn status_msg(vehicle: &str, state: VehicleState, reason: Option<String>) -> StatusMsg {
+    StatusMsg { v: wire::VERSION, vehicle: vehicle.into(), state, reason, stamp: wire::now_stamp() }
 }
 
 /// The car's MQTT options: the shared part ([`crate::mqtt::client_options`]: 5 s keep-alive,
@@ -585,12 +595,28 @@ struct Topics {
     request: String,
     obstacles: String,
     status: String,
+    /// And the recording, if any.
+    recorder: Option<Recorder>,
+}
+
+/// Records what the car does (see [`RunOptions::recorder`]).
+fn record(rec: &Recorder, o: &Output, params: &rstp_proto::Vehicle, vehicle: &str) {
+    match o {
+        Output::Command { cmd, stop } => rec.command(vehicle, cmd.speed, cmd.steer, stop.as_deref(), wire::now_stamp()),
+        Output::Pose(m) => rec.car_pose(vehicle, params, Pose::new(m.x, m.y, m.yaw), m.speed, m.stamp),
+        Output::Obstacles(m) => rec.obstacles(&m.obstacles, m.stamp),
+        // The status where it is sent (carry_out).
+        Output::Status { .. } | Output::Request(_) | Output::Note(_) => {}
+    }
 }
 
 /// Carries out the car's decisions: the command to the backend, the messages to the broker,
 /// the notes to the log.
 fn carry_out(outputs: Vec<Output>, backend: &mut Backend, client: &Client, topics: &Topics, vehicle: &str) {
     for o in outputs {
+        if let Some(rec) = &topics.recorder {
+            record(rec, &o, backend.vehicle(), vehicle);
+        }
         match o {
             Output::Command { cmd, stop } => backend.apply(cmd, stop.as_deref()),
             Output::Pose(msg) => {
@@ -605,7 +631,11 @@ fn carry_out(outputs: Vec<Output>, backend: &mut Backend, client: &Client, topic
                 }
             }
             Output::Status { state, reason } => {
-                let bytes = status_bytes(vehicle, state, reason);
+                let msg = status_msg(vehicle, state, reason);
+                if let Some(rec) = &topics.recorder {
+                    rec.status(&msg);
+                }
+                let bytes = wire::encode(&msg);
                 backend.status(&bytes);
                 let _ = client.try_publish(topics.status.clone(), QoS::AtLeastOnce, true, bytes);
             }
@@ -628,6 +658,7 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
         request: wire::topic(&vehicle, Channel::Request),
         obstacles: wire::topic(&vehicle, Channel::Obstacles),
         status: wire::topic(&vehicle, Channel::Status),
+        recorder: opts.recorder.clone(),
     };
     let period = Duration::from_secs_f64(1.0 / opts.control_hz);
     let vehicle_params = backend.vehicle().clone();
@@ -672,11 +703,16 @@ pub fn run_vehicle(opts: &RunOptions, mut backend: Backend, stop: Arc<AtomicBool
                 Incoming::Connected => DecisionEvent::LinkUp,
                 Incoming::Disconnected(why) => DecisionEvent::LinkDown(why),
                 Incoming::Obstacles(m) => DecisionEvent::Obstacles(m),
-                Incoming::Plan(plan, at) => DecisionEvent::Plan {
+                Incoming::Plan(plan, at) => {
+                    if let (Some(rec), Ok(p)) = (&opts.recorder, &plan) {
+                        rec.plan(&format!("{vehicle}/{}", p.plan_id), &p.trajectory, p.start(), wire::now_stamp(), true);
+                    }
+                    DecisionEvent::Plan {
                     plan,
-                    received: at.saturating_duration_since(started).as_secs_f64(),
-                    stamp: wire::now_stamp(),
-                },
+                        received: at.saturating_duration_since(started).as_secs_f64(),
+                        stamp: wire::now_stamp(),
+                    }
+                }
                 Incoming::Refused(reason) => DecisionEvent::PlanRefused { reason },
             };
             carry_out(decisions.handle(ev), &mut backend, &client, &topics, &vehicle);
@@ -876,6 +912,10 @@ pub struct RunArgs {
     /// Default: the key in the environment variable RSTP_PLAN_KEY; neither: plans unchecked.
     #[arg(long, value_name = "FILE")]
     pub plan_key: Option<std::path::PathBuf>,
+    /// Record the run to this MCAP file (Foxglove's schemas, docs/foxglove.md): the car's pose,
+    /// footprint, commands and status, the plans it receives, the obstacle observations, the logs.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -946,7 +986,25 @@ pub fn run_command(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<RunReport, R
             Backend::Ros2(Box::new(crate::ros2::Ros2Link::open(cfg, vehicle, &args.vehicle)?))
         }
     };
-    run_vehicle(&o, backend, stop)
+    // A recording that cannot start is an error before the car moves; one that fails later
+    // logs and the run goes on.
+    let recording = match &args.record {
+        Some(path) => Some(Recording::open(Some(path)).map_err(|e| RunError::Config(e.to_string()))?),
+        None => None,
+    };
+    o.recorder = recording.as_ref().and_then(Recording::recorder);
+    if let (Some(rec), Some(scene)) = (&o.recorder, &scene) {
+        let mut scene = scene.clone();
+        scene.goal = goal;
+        rec.scene(&scene, wire::now_stamp());
+    }
+    let report = run_vehicle(&o, backend, stop);
+    if let Some(r) = recording {
+        if let Err(e) = r.finish() {
+            tracing::error!(error = %e, "the recording is incomplete");
+        }
+    }
+    report
 }
 
 /// `--pose-timeout-ms`, or the backend's default.
