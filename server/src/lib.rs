@@ -20,3 +20,5 @@ pub mod data;
 pub mod eval;
 pub mod service;
 pub mod cli;
+pub mod record;
+pub mod render;

@@ -60,6 +60,9 @@ enum Command {
     /// One RSTP planning cycle: composed diffusion (StM + one DyM term per moving obstacle), DDIM,
     /// safety filter; prints the chosen trajectory (times from 0) or "stop".
     Plan(PlanArgs),
+    /// Draw one moment of a recording (`--record`) as SVG and/or PNG: map, boxes, the newest
+    /// request's candidates by verdict, the plan, the car.
+    Render(rstp_server::render::RenderArgs),
     /// The models' quality gate on raw samples of the reference sampler (scripts/quality-gate.sh).
     Gate {
         #[command(subcommand)]
@@ -93,6 +96,10 @@ struct PlanArgs {
     /// SVG of every candidate (faint) and the chosen trajectory (bold).
     #[arg(long)]
     svg: Option<PathBuf>,
+    /// Record the request to this MCAP file (docs/foxglove.md): the map, the goal, every batch's
+    /// candidates coloured by the filter's verdict, the chosen plan, the boxes, the plan event.
+    #[arg(long, value_name = "FILE.mcap")]
+    record: Option<PathBuf>,
     /// Classify every candidate (touches map / box, yaw-rate limit, tracking check, passes), driving
     /// each clear one with the car's pure pursuit; text: one line per candidate, JSON: "explain".
     #[arg(long)]
@@ -333,6 +340,9 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         }
         p::picture(&scene, &start, settings.t0, &result).save(svg)?;
     }
+    if let Some(path) = &args.record {
+        rstp_server::record::record_plan(path, &scene, &start, &settings, &result, serde_json::to_value(&report)?)?;
+    }
     // Written with error handling (a closed pipe is an error, not a panic).
     use std::io::Write as _;
     let mut out = std::io::stdout().lock();
@@ -363,6 +373,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Datagen(args) => datagen(args),
+        Command::Render(args) => {
+            println!("{}", rstp_server::render::render_command(&args)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Demo(args) => {
             let (text, code) = rstp_server::service::demo::demo_command(&args)?;
             println!("{}", text.trim_end());

@@ -74,6 +74,11 @@ pub trait Planner: Send + Sync {
     /// composition and budget over the server's pipeline). The default plans the query from
     /// `start` to the request's goal at time 0 in the planner's own scene: a planner built for one
     /// scene does not see the request's moving boxes, nor the settings of the learned pipeline.
+    /// [`Planner::serve`] and, for a planner that keeps one, the request's trace (every batch's
+    /// candidates and the filter's verdicts), for a recording (`crate::record`). Default: no trace.
+    fn serve_traced(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> (Served, Option<crate::pipeline::plan::PlanResult>) {
+        (self.serve(scene, start, settings), None)
+    }
     fn serve(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> Served {
         let _ = settings;
         let out = self.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });

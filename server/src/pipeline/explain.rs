@@ -183,6 +183,13 @@ fn first_contact(poses: &[Pose], dt: f64, touches: impl Fn(usize, &Pose) -> bool
 /// the first contact times, the cost terms with the filter off (RSTP-NSF), and the tracking check
 /// of the clear candidates the filter never asked about (it stops at the first that passes).
 pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> Result<Explanation, PlanError> {
+    classify(scene, settings, result, true)
+}
+
+/// [`explain`], driving the clear candidates the filter never asked the tracking check about only
+/// with `drive` (without, they count as [`Class::Passes`]: what the filter itself knows; a
+/// recording's classes, `crate::record`, are these, at a fraction of the cost).
+pub fn classify(scene: &Scene, settings: &PlanSettings, result: &PlanResult, drive: bool) -> Result<Explanation, PlanError> {
     let dt = result.dt;
     let filter = settings.filter_settings(&scene.vehicle, dt);
     let world = scene
@@ -237,6 +244,7 @@ pub fn explain(scene: &Scene, settings: &PlanSettings, result: &PlanResult) -> R
                     let check = match (tracking, batch.verdict.checks.get(i)) {
                         (None, _) => Check::Passed,
                         (Some(_), Some(c)) if *c != Check::NotAsked => c.clone(),
+                        (Some(_), _) if !drive => Check::NotAsked,
                         (Some(c), _) => match c.run(scene, t0, poses, dt) {
                             Ok(()) => Check::Passed,
                             Err(e) => Check::Vetoed(e),

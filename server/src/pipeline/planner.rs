@@ -95,6 +95,10 @@ impl Planner for RstpAdapter {
     /// The request's scene and settings, planned as the variant plans (RSTP-NSF without the
     /// filter, the Diffuser without the boxes).
     fn serve(&self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Served {
+        self.serve_traced(scene, start, settings).0
+    }
+
+    fn serve_traced(&self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> (Served, Option<crate::pipeline::plan::PlanResult>) {
         let mut settings = settings.clone();
         settings.no_filter = self.variant != Variant::Rstp;
         let mut own;
@@ -107,11 +111,11 @@ impl Planner for RstpAdapter {
         };
         let result = match self.inner.lock() {
             Ok(mut p) => p.plan(scene, start, &settings),
-            Err(_) => return Served::Stop("planner error: the planner's lock was poisoned by an earlier panic".into()),
+            Err(_) => return (Served::Stop("planner error: the planner's lock was poisoned by an earlier panic".into()), None),
         };
-        match result {
-            Ok(r) => match (r.status, r.trajectory) {
-                (PlanStatus::Ok, Some(t)) if t.len() >= 2 => Served::Ok(rebase(t.points)),
+        let served = match &result {
+            Ok(r) => match (r.status, &r.trajectory) {
+                (PlanStatus::Ok, Some(t)) if t.len() >= 2 => Served::Ok(rebase(t.points.clone())),
                 _ => {
                     let why = if r.rejections.is_empty() {
                         "no acceptable candidate".to_string()
@@ -119,17 +123,18 @@ impl Planner for RstpAdapter {
                         format!("safety filter rejected every batch: {}", r.rejections.join("; "))
                     };
                     // Why the fallbacks (escape, wait) found nothing either, where they were tried.
-                    let fallbacks: Vec<String> = r.escape_failure.into_iter().chain(r.wait_failure).collect();
+                    let fallbacks: Vec<String> = r.escape_failure.iter().chain(&r.wait_failure).cloned().collect();
                     Served::Stop(if fallbacks.is_empty() { why } else { format!("{why}; {}", fallbacks.join("; ")) })
                 }
             },
             Err(PlanError::BadStart { start, why }) => Served::Refused(format!("start pose {start}: {why}")),
-            Err(PlanError::BadInput(why)) => Served::Refused(why),
+            Err(PlanError::BadInput(why)) => Served::Refused(why.clone()),
             Err(e) => {
                 tracing::error!(error = %e, "planner error");
                 Served::Stop(format!("planner error: {e}"))
             }
-        }
+        };
+        (served, result.ok())
     }
 
     fn plan(&self, query: &PlanQuery) -> PlanOutcome {

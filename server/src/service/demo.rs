@@ -60,6 +60,9 @@ pub struct DemoOptions {
     /// The key both sides share (`--plan-key`): the service signs its plans, the car drives
     /// only plans that carry its valid MAC. None: unsigned.
     pub plan_key: Option<rstp_proto::auth::PlanKey>,
+    /// Where both sides record the run (`--record`, `--foxglove`; [`crate::record`]): the
+    /// service its requests, the car its poses, commands and status. None: not recorded.
+    pub recorder: Option<rstp_proto::record::Recorder>,
 }
 
 impl DemoOptions {
@@ -79,6 +82,7 @@ impl DemoOptions {
             pipeline: crate::pipeline::plan::PlanSettings::default(),
             status_line: false,
             plan_key: None,
+            recorder: None,
         }
     }
 }
@@ -167,6 +171,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     sopts.confirm = opts.confirm;
     sopts.pipeline = opts.pipeline.clone();
     sopts.plan_key = opts.plan_key.clone();
+    sopts.recorder = opts.recorder.clone();
     let stop_car = Arc::new(AtomicBool::new(false));
     let serve_error: Arc<Mutex<Option<serve::ServeError>>> = Arc::default();
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -202,6 +207,7 @@ pub fn run_demo(scene: &Scene, opts: &DemoOptions) -> Result<DemoSummary, DemoEr
     ropts.replan_hz = opts.replan_hz;
     ropts.timeout_s = Some(opts.timeout_s);
     ropts.plan_key = opts.plan_key.clone();
+    ropts.recorder = opts.recorder.clone();
     let sim = SimConfig { noise: NoiseConfig { sigma_xy: opts.noise, sigma_yaw: opts.noise }, seed: opts.seed, ..SimConfig::default() };
     let backend = Backend::sim(scene, start, sim)?;
     let status = opts.status_line.then(|| {
@@ -410,6 +416,8 @@ pub struct DemoArgs {
     /// `--plan-key`; default the environment variable RSTP_PLAN_KEY; neither: unsigned).
     #[arg(long, value_name = "FILE")]
     pub plan_key: Option<PathBuf>,
+    #[command(flatten)]
+    pub record: crate::record::RecordArgs,
 }
 
 /// `rstp-server demo`: runs and returns the text to print and the exit code (how the run went,
@@ -431,7 +439,13 @@ pub fn demo_command(args: &DemoArgs) -> anyhow::Result<(String, u8)> {
     o.status_line = true;
     o.plan_key = serve::plan_key(args.plan_key.as_deref())?;
     o.svg = Some(args.svg.clone().unwrap_or_else(|| PathBuf::from(format!("out/demo_{}.svg", scene.name))));
-    let s = run_demo(&scene, &o)?;
+    let session = crate::record::Session::open(&args.record)?;
+    o.recorder = session.as_ref().and_then(crate::record::Session::recorder);
+    let s = run_demo(&scene, &o);
+    if let Some(session) = session {
+        session.finish();
+    }
+    let s = s?;
     if args.json {
         return Ok((serde_json::to_string(&s)?, s.exit_code));
     }

@@ -146,6 +146,9 @@ pub struct ServeOptions {
     /// The key shared with the cars (`--plan-key`): every plan is published with its MAC
     /// (`rstp_proto::auth`). None: plans are not signed.
     pub plan_key: Option<rstp_proto::auth::PlanKey>,
+    /// Where the map, every request's candidates, plans and events are recorded (`--record`,
+    /// `--foxglove`; [`crate::record`]). None: not recorded.
+    pub recorder: Option<rstp_proto::record::Recorder>,
 }
 
 impl ServeOptions {
@@ -167,6 +170,7 @@ impl ServeOptions {
             pipeline: crate::pipeline::plan::PlanSettings::default(),
             confirm: true,
             plan_key: None,
+            recorder: None,
         }
     }
 
@@ -306,6 +310,9 @@ where
 {
     opts.validate()?;
     check_planner(&opts.planner)?;
+    if let Some(rec) = &opts.recorder {
+        rec.scene(&opts.scene, wire::now_stamp());
+    }
     let stats = Arc::new(ServeStats::default());
     let mqtt = mqtt_options(&opts.broker)?;
     let (client, mut eventloop) = AsyncClient::new(mqtt, 256);
@@ -536,6 +543,8 @@ pub struct ServeArgs {
     /// the environment variable RSTP_PLAN_KEY; neither: plans are not signed.
     #[arg(long, value_name = "FILE")]
     pub plan_key: Option<PathBuf>,
+    #[command(flatten)]
+    pub record: crate::record::RecordArgs,
 }
 
 /// The plan key of a command line: `--plan-key FILE`, else the environment variable
@@ -588,8 +597,14 @@ impl ServeArgs {
 
 /// `rstp-server serve`: runs until SIGINT/SIGTERM.
 pub fn serve_command(args: &ServeArgs) -> Result<(), ServeError> {
-    let opts = args.options()?;
-    serve_until_signal(opts).map(|_| ())
+    let mut opts = args.options()?;
+    let session = crate::record::Session::open(&args.record).map_err(|e| ServeError::Config(e.to_string()))?;
+    opts.recorder = session.as_ref().and_then(crate::record::Session::recorder);
+    let served = serve_until_signal(opts).map(|_| ());
+    if let Some(s) = session {
+        s.finish();
+    }
+    served
 }
 
 #[cfg(test)]

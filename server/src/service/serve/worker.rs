@@ -5,7 +5,8 @@ use super::{ServeError, ServeOptions, ServeStats};
 use crate::service::confirm::{confirm, ConfirmSettings, NotConfirmed};
 use crate::classical::planner::{Planner, Served};
 use crate::eval::{build_planner, EvalConfig, Tracker};
-use crate::pipeline::plan::{check_start, PlanSettings};
+use crate::pipeline::plan::{check_start, PlanResult, PlanSettings};
+use crate::record::Planned;
 use rstp_proto::geometry::StaticWorld;
 use rstp_proto::wire::{self, Channel, PlanMsg, PlanRequest, PlanStatus};
 use rstp_proto::{Pose, Scene, TrajPoint, Trajectory};
@@ -54,12 +55,22 @@ impl WorkerPlanner {
     /// `settings` (RSTP's composition and noise seed; see [`request_settings`]). `Err`: the request
     /// cannot be planned (bad start, bad weights) and gets no plan.
     pub fn plan(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings) -> Result<Answer, String> {
-        check_start(scene, start, 0.0).map_err(|e| e.to_string())?;
-        match self.planner.serve(scene, start, settings) {
+        self.plan_traced(scene, start, settings, false).0
+    }
+
+    /// [`WorkerPlanner::plan`] and, with `trace` and a planner that keeps one, the request's
+    /// trace (for a recording).
+    pub fn plan_traced(&mut self, scene: &Scene, start: &Pose, settings: &PlanSettings, trace: bool) -> (Result<Answer, String>, Option<PlanResult>) {
+        if let Err(e) = check_start(scene, start, 0.0) {
+            return (Err(e.to_string()), None);
+        }
+        let (served, result) = if trace { self.planner.serve_traced(scene, start, settings) } else { (self.planner.serve(scene, start, settings), None) };
+        let answer = match served {
             Served::Ok(points) => Ok(Answer::Ok(points)),
             Served::Stop(why) => Ok(Answer::Stop(why)),
             Served::Refused(why) => Err(why),
-        }
+        };
+        (answer, result)
     }
 }
 
@@ -305,7 +316,8 @@ impl Ctx {
             (Some(_), Some(t)) => t.trajectory.first().map_or(req.pose.pose(), |p| p.pose()),
             _ => req.pose.pose(),
         };
-        let answer = match backend.plan(&scene, &start, &settings) {
+        let (answer, trace) = backend.plan_traced(&scene, &start, &settings, self.opts.recorder.is_some());
+        let answer = match answer {
             Ok(a) => a,
             Err(reason) => {
                 match self.refusal_stop(&req, backend.name(), replaced.as_ref(), &reason, started) {
@@ -343,7 +355,8 @@ impl Ctx {
             self.publish(stop, job.waited);
             return true;
         }
-        self.publish(msg, job.waited);
+        let planned = trace.map(|result| Planned { scene, settings, result });
+        self.publish_planned(msg, job.waited, planned);
         true
     }
 
@@ -450,6 +463,11 @@ impl Ctx {
     }
 
     fn publish(&self, msg: PlanMsg, waited: std::time::Duration) {
+        self.publish_planned(msg, waited, None);
+    }
+
+    /// Publishes `msg`, then records it (with the planner's trace of the request, where it has one).
+    fn publish_planned(&self, msg: PlanMsg, waited: std::time::Duration, planned: Option<Planned>) {
         match msg.status {
             PlanStatus::Ok => self.stats.plans_ok.fetch_add(1, Ordering::Relaxed),
             PlanStatus::Stop => self.stats.plans_stop.fetch_add(1, Ordering::Relaxed),
@@ -476,6 +494,9 @@ impl Ctx {
         };
         if let Err(e) = self.client.try_publish_with_properties(topic, QoS::AtLeastOnce, false, payload, properties) {
             warn!(vehicle = %msg.vehicle, error = %e, "cannot publish the plan (client queue full or closed)");
+        }
+        if let Some(rec) = &self.opts.recorder {
+            crate::record::answer(rec, &msg, planned);
         }
     }
 }
