@@ -9,6 +9,8 @@
 #   * the openssl command (Debian package openssl: the TLS test makes its CA and certificates with it);
 #   * paho-mqtt and jsonschema (scripts/requirements-vehicle.txt: the third-party vehicle test, tests/python).
 #   * Eclipse Cyclone DDS (scripts/requirements-ros2.txt: the F1TENTH stack's DDS peer of tests/ros2.rs).
+#   * mcap, foxglove-schemas-protobuf and websockets (scripts/requirements-foxglove.txt: the recording
+#     and live-view test, tests/python/test_foxglove.py).
 # The ONNX Runtime library that the server loads is the onnxruntime wheel's (pinned in
 # scripts/requirements-learn.txt); scripts/demo.sh installs that wheel alone when the demo runs first.
 set -euo pipefail
@@ -17,7 +19,7 @@ source scripts/setup-common.sh
 ensure_venv
 # --no-cache-dir: PyTorch's CUDA wheels are about 3 GB; pip's HTTP cache would hold a second copy
 # (and a third while it writes it), which once filled a CI machine's disk.
-for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt scripts/requirements-vehicle.txt scripts/requirements-ros2.txt; do
+for req in scripts/mpc_reference/requirements.txt scripts/requirements-learn.txt scripts/requirements-eval.txt scripts/requirements-vehicle.txt scripts/requirements-ros2.txt scripts/requirements-foxglove.txt; do
   if [ -f "$req" ]; then
     .venv/bin/pip install --quiet --disable-pip-version-check --no-cache-dir -r "$req"
   fi
