@@ -75,7 +75,7 @@ fn yaw_of(q: &Option<Quaternion>) -> f64 {
 fn pose_of(p: &Option<foxglove::schemas::Pose>) -> Pose {
     match p {
         Some(p) => {
-            let v = p.position.clone().unwrap_or_default();
+            let v = p.position.unwrap_or_default();
             Pose::new(v.x, v.y, yaw_of(&p.orientation))
         }
         None => Pose::new(0.0, 0.0, 0.0),
@@ -172,7 +172,7 @@ pub fn picture(m: &Moment, title: &str) -> Result<Picture, String> {
                 .flat_map(|e| &e.cubes)
                 .map(|c| {
                     let p = pose_of(&c.pose);
-                    let s = c.size.clone().unwrap_or_default();
+                    let s = c.size.unwrap_or_default();
                     MovingBox { length: s.x, width: s.y, x: p.x, y: p.y, yaw: p.yaw, speed: 0.0, t_start: 0.0, t_end: 0.0 }
                 })
                 .collect()
