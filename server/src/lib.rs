@@ -10,7 +10,8 @@
 //! * [`data`] — demonstrations, start sets, scene checks;
 //! * [`eval`] — the paper's tables and the quality gate;
 //! * [`service`] — the MQTT planning service and the one-process demo;
-//! * [`cli`] — the command-line flags the subcommands share.
+//! * [`cli`] — the command-line flags the subcommands share;
+//! * [`track`] — a track of one's own: from a SLAM map and a goal to served models (`track new`).
 
 pub mod model;
 pub mod pipeline;
@@ -20,5 +21,6 @@ pub mod data;
 pub mod eval;
 pub mod service;
 pub mod cli;
+pub mod track;
 pub mod record;
 pub mod render;

@@ -68,13 +68,23 @@ enum Command {
         #[command(subcommand)]
         command: rstp_server::eval::quality_gate::GateCommand,
     },
+    /// A track of one's own: from a SLAM map (map_server YAML + PGM) and a goal to trained, exported
+    /// and evaluated models in one folder, for `--track` of plan, serve, demo and eval (docs/tracks.md).
+    Track {
+        #[command(subcommand)]
+        command: rstp_server::track::TrackCommand,
+    },
 }
 
 #[derive(clap::Args)]
 struct PlanArgs {
     /// Scene file (map, goal, moving obstacles).
-    #[arg(long)]
-    scene: PathBuf,
+    #[arg(long, required_unless_present = "track")]
+    scene: Option<PathBuf>,
+    /// A track folder made by `rstp-server track new`: its scene and models (instead of --scene
+    /// and --models).
+    #[arg(long, conflicts_with_all = ["scene", "models", "base", "obstacle_model"])]
+    track: Option<PathBuf>,
     /// Start pose X,Y,YAW (m, m, rad); default the scene's [start].
     #[arg(long, allow_hyphen_values = true)]
     start: Option<String>,
@@ -277,22 +287,7 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
         cfg = cfg.with_yield(datagen::YieldSettings::default());
     }
     let generator = datagen::Generator::new(&scene, cfg.clone(), exclude)?;
-    let bar = indicatif::ProgressBar::new(args.count as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} demos ({per_sec}, eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    // Without a terminal the bar is hidden: log the progress instead, every 5 %.
-    let logged = std::sync::atomic::AtomicUsize::new(0);
-    let step = (args.count / 20).max(1);
-    let data = datagen::generate(&generator, &|n| {
-        bar.set_position(n as u64);
-        if bar.is_hidden() && n >= logged.load(std::sync::atomic::Ordering::Relaxed) + step {
-            logged.store(n, std::sync::atomic::Ordering::Relaxed);
-            tracing::info!(kept = n, of = args.count, elapsed_s = bar.elapsed().as_secs(), "datagen progress");
-        }
-    })?;
-    bar.finish();
+    let data = datagen::generate_with_bar(&generator)?;
     let command: Vec<String> = std::env::args().collect();
     let manifest = datagen::write(&args.out, &scene, &cfg, &data, &command.join(" "))?;
     if let Some(svg) = &args.svg {
@@ -315,7 +310,11 @@ fn datagen(args: DatagenArgs) -> Result<ExitCode> {
 fn plan(args: PlanArgs) -> Result<ExitCode> {
     use anyhow::{anyhow, Context};
     use rstp_server::pipeline::plan::{self as p, PlanReport, PlanSettings, RstpPlanner};
-    let scene = rstp_proto::Scene::load(&args.scene)?;
+    let (scene_path, models) = match &args.track {
+        Some(dir) => rstp_server::track::layout::scene_and_models(dir)?,
+        None => (args.scene.clone().ok_or_else(|| anyhow!("pass --scene FILE or --track DIR"))?, args.models.clone()),
+    };
+    let scene = rstp_proto::Scene::load(&scene_path)?;
     rstp_proto::limits::check_scene_time("--t0", args.t0)?;
     let start = match &args.start {
         Some(s) => rstp_proto::Pose::parse_csv(s).map_err(|e| anyhow!("--start: {e}"))?,
@@ -325,7 +324,7 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
     let settings = PlanSettings { t0: args.t0, seed: args.seed, budget, ..args.pipeline.settings() };
     // Bad input is refused before the models are loaded.
     p::check_start(&scene, &start, settings.t0)?;
-    let paths = p::resolve_models(&args.models, args.base.as_deref(), args.obstacle_model.as_deref())?;
+    let paths = p::resolve_models(&models, args.base.as_deref(), args.obstacle_model.as_deref())?;
     let sessions = args.sessions.unwrap_or_else(rstp_server::model::energy::default_sessions);
     let opts = rstp_server::model::energy::LoadOptions { intra_threads: args.threads, sessions, ..Default::default() };
     let mut planner = RstpPlanner::load(&paths, &opts, settings.ddim)?;
@@ -372,17 +371,28 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{}", rstp_server::eval::quality_gate::run_cli(&command)?);
             Ok(ExitCode::SUCCESS)
         }
+        Command::Track { command } => {
+            println!("{}", rstp_server::track::run_cli(&command)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Datagen(args) => datagen(args),
         Command::Render(args) => {
             println!("{}", rstp_server::render::render_command(&args)?);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Demo(args) => {
+        Command::Demo(mut args) => {
+            if let Some(dir) = args.track.take() {
+                (args.scene, args.models) = rstp_server::track::layout::scene_and_models(&dir)?;
+            }
             let (text, code) = rstp_server::service::demo::demo_command(&args)?;
             println!("{}", text.trim_end());
             Ok(ExitCode::from(code))
         }
-        Command::Serve(args) => {
+        Command::Serve(mut args) => {
+            if let Some(dir) = args.track.take() {
+                let (scene, models) = rstp_server::track::layout::scene_and_models(&dir)?;
+                (args.scene, args.models) = (Some(scene), models);
+            }
             rstp_server::service::serve::serve_command(&args)?;
             Ok(ExitCode::SUCCESS)
         }

@@ -622,6 +622,27 @@ pub struct Dataset {
     pub git_commit: Option<String>,
 }
 
+/// [`generate`] under a progress bar (hidden without a terminal: then a log line every 5 %).
+pub fn generate_with_bar(generator: &Generator<'_>) -> Result<Dataset, DatagenError> {
+    let count = generator.config.count;
+    let bar = indicatif::ProgressBar::new(count as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} demos ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let logged = std::sync::atomic::AtomicUsize::new(0);
+    let step = (count / 20).max(1);
+    let data = generate(generator, &|n| {
+        bar.set_position(n as u64);
+        if bar.is_hidden() && n >= logged.load(std::sync::atomic::Ordering::Relaxed) + step {
+            logged.store(n, std::sync::atomic::Ordering::Relaxed);
+            tracing::info!(kept = n, of = count, elapsed_s = bar.elapsed().as_secs(), "datagen progress");
+        }
+    })?;
+    bar.finish();
+    Ok(data)
+}
+
 /// Run attempts until `count` demonstrations are kept. `progress` is told the number kept so far.
 pub fn generate(generator: &Generator<'_>, progress: &dyn Fn(usize)) -> Result<Dataset, DatagenError> {
     let cfg = &generator.config;

@@ -41,45 +41,18 @@ impl Navigable {
     /// clearance from the map.
     pub fn new(scene: &Scene, resolution: f64, margin: f64) -> Result<Self, NavigableError> {
         let world = scene.static_world()?;
-        let b = scene.bounds;
-        let cols = ((b.width() / resolution).ceil() as usize).max(1);
-        let rows = ((b.height() / resolution).ceil() as usize).max(1);
-        let origin = [b.x_min, b.y_min];
-        let half_width = scene.vehicle.width / 2.0;
-        let free: Vec<bool> = (0..rows * cols)
-            .map(|k| {
-                let (c, r) = (k % cols, k / cols);
-                let x = origin[0] + (c as f64 + 0.5) * resolution;
-                let y = origin[1] + (r as f64 + 0.5) * resolution;
-                world.point_distance(x, y, 1.0) > half_width
-            })
-            .collect();
+        let grid = FreeGrid::new(scene, &world, resolution);
+        let (cols, rows, origin) = (grid.cols, grid.rows, grid.origin);
         let gc = ((scene.goal.x - origin[0]) / resolution).floor();
         let gr = ((scene.goal.y - origin[1]) / resolution).floor();
         if gc < 0.0 || gr < 0.0 || gc as usize >= cols || gr as usize >= rows {
             return Err(NavigableError::GoalNotFree);
         }
         let g = gr as usize * cols + gc as usize;
-        if !free[g] {
+        if !grid.free[g] {
             return Err(NavigableError::GoalNotFree);
         }
-        let mut reachable = vec![false; rows * cols];
-        let mut queue = VecDeque::from([g]);
-        reachable[g] = true;
-        while let Some(k) = queue.pop_front() {
-            let (c, r) = ((k % cols) as i64, (k / cols) as i64);
-            for (dc, dr) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-                let (nc, nr) = (c + dc, r + dr);
-                if nc < 0 || nr < 0 || nc as usize >= cols || nr as usize >= rows {
-                    continue;
-                }
-                let n = nr as usize * cols + nc as usize;
-                if free[n] && !reachable[n] {
-                    reachable[n] = true;
-                    queue.push_back(n);
-                }
-            }
-        }
+        let reachable = grid.flood(g);
         let cells = (0..rows * cols).filter(|&k| reachable[k]).collect();
         Ok(Self { resolution, origin, cols, rows, reachable, cells, world, vehicle: scene.vehicle.clone(), margin })
     }
@@ -120,6 +93,81 @@ impl Navigable {
         }
         Err(NavigableError::NoSample(TRIES))
     }
+}
+
+/// The free cells of a grid over the scene bounds: centre farther than the car's half width from
+/// every static obstacle.
+struct FreeGrid {
+    cols: usize,
+    rows: usize,
+    origin: [f64; 2],
+    free: Vec<bool>,
+}
+
+impl FreeGrid {
+    fn new(scene: &Scene, world: &StaticWorld, resolution: f64) -> Self {
+        let b = scene.bounds;
+        let cols = ((b.width() / resolution).ceil() as usize).max(1);
+        let rows = ((b.height() / resolution).ceil() as usize).max(1);
+        let origin = [b.x_min, b.y_min];
+        let half_width = scene.vehicle.width / 2.0;
+        let free = (0..rows * cols)
+            .map(|k| {
+                let (c, r) = (k % cols, k / cols);
+                let x = origin[0] + (c as f64 + 0.5) * resolution;
+                let y = origin[1] + (r as f64 + 0.5) * resolution;
+                world.point_distance(x, y, 1.0) > half_width
+            })
+            .collect();
+        Self { cols, rows, origin, free }
+    }
+
+    /// The free cells connected to cell `from` (4-neighbourhood), `from` included.
+    fn flood(&self, from: usize) -> Vec<bool> {
+        let (cols, rows) = (self.cols, self.rows);
+        let mut reached = vec![false; rows * cols];
+        let mut queue = VecDeque::from([from]);
+        reached[from] = true;
+        while let Some(k) = queue.pop_front() {
+            let (c, r) = ((k % cols) as i64, (k / cols) as i64);
+            for (dc, dr) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                let (nc, nr) = (c + dc, r + dr);
+                if nc < 0 || nr < 0 || nc as usize >= cols || nr as usize >= rows {
+                    continue;
+                }
+                let n = nr as usize * cols + nc as usize;
+                if self.free[n] && !reached[n] {
+                    reached[n] = true;
+                    queue.push_back(n);
+                }
+            }
+        }
+        reached
+    }
+}
+
+/// The area (m^2) of the largest connected free region of the scene's grid at `resolution`, wherever
+/// it lies (the navigable area is the one connected to the goal): a goal cut off from the map's
+/// main free space has a navigable area far below it.
+pub fn largest_free_area(scene: &Scene, resolution: f64) -> Result<f64, NavigableError> {
+    let world = scene.static_world()?;
+    let grid = FreeGrid::new(scene, &world, resolution);
+    let mut seen = vec![false; grid.free.len()];
+    let mut largest = 0usize;
+    for k in 0..grid.free.len() {
+        if grid.free[k] && !seen[k] {
+            let region = grid.flood(k);
+            let mut n = 0;
+            for (s, r) in seen.iter_mut().zip(&region) {
+                if *r {
+                    *s = true;
+                    n += 1;
+                }
+            }
+            largest = largest.max(n);
+        }
+    }
+    Ok(largest as f64 * resolution * resolution)
 }
 
 #[cfg(test)]

@@ -11,11 +11,15 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     /// Scene file (map, goal, moving boxes).
-    #[arg(long, required_unless_present = "scenes", conflicts_with = "scenes")]
+    #[arg(long, required_unless_present_any = ["scenes", "track"], conflicts_with = "scenes")]
     pub scene: Option<PathBuf>,
     /// Start set (data/test_sets/d_a.json or d_c.json).
-    #[arg(long, required_unless_present = "scenes", conflicts_with = "scenes")]
+    #[arg(long, required_unless_present_any = ["scenes", "track"], conflicts_with = "scenes")]
     pub starts: Option<PathBuf>,
+    /// A track folder made by `rstp-server track new`: its scene, its models and (unless --starts
+    /// is given) its start set starts/d_a.json.
+    #[arg(long, conflicts_with_all = ["scene", "scenes", "models"])]
+    pub track: Option<PathBuf>,
     /// A scene family instead: a folder of scene files NAME.toml, each with its start set
     /// NAME.starts.json; summarised per scene and overall over the fair starts (`--limit` per scene).
     #[arg(long)]
@@ -113,6 +117,15 @@ fn eval_config(args: &EvalArgs) -> Result<EvalConfig, EvalError> {
 /// `--scenes DIR`, the scene family's report ([`super::family`]); it returns the summary of the
 /// family's fair starts.
 pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
+    if let Some(dir) = &args.track {
+        let track = crate::track::Track::open(dir).map_err(|e| EvalError::Scene(e.to_string()))?;
+        let mut args = args.clone();
+        args.track = None;
+        args.scene = Some(track.scene());
+        args.models = track.models();
+        args.starts = args.starts.or_else(|| Some(track.starts()));
+        return run_cli(&args);
+    }
     let cfg = eval_config(args)?;
     if let Some(dir) = &args.scenes {
         return super::family::run_cli(args, dir, &cfg);

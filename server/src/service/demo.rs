@@ -369,6 +369,10 @@ fn picture(scene: &Scene, r: &RunReport, path: &std::path::Path) -> Result<(), D
 pub struct DemoArgs {
     #[arg(long, default_value = "scenes/ss.toml")]
     pub scene: PathBuf,
+    /// A track folder made by `rstp-server track new`: its scene and models (instead of --scene
+    /// and --models).
+    #[arg(long, conflicts_with_all = ["scene", "models"])]
+    pub track: Option<PathBuf>,
     /// Localization noise of the simulated car (standard deviation, m and rad).
     #[arg(long, default_value_t = 0.01)]
     pub noise: f64,

@@ -477,8 +477,12 @@ pub struct ServeArgs {
     #[arg(long, default_value = crate::pipeline::plan::DEFAULT_MODELS_DIR)]
     pub models: PathBuf,
     /// The scene (map) the vehicles drive in; requests name it.
-    #[arg(long)]
-    pub scene: PathBuf,
+    #[arg(long, required_unless_present = "track")]
+    pub scene: Option<PathBuf>,
+    /// A track folder made by `rstp-server track new`: its scene and models (instead of --scene
+    /// and --models).
+    #[arg(long, conflicts_with_all = ["scene", "models"])]
+    pub track: Option<PathBuf>,
     /// The planner: rstp (the paper's, bundles from --models) or any other of `eval --planner`
     /// (the classical ones plan on the static map and do not see the moving boxes).
     #[arg(long, value_enum, default_value_t = crate::eval::PlannerName::Rstp)]
@@ -571,7 +575,8 @@ pub fn planner_choice(planner: PlannerName, models: &std::path::Path) -> Result<
 impl ServeArgs {
     pub fn options(&self) -> Result<ServeOptions, ServeError> {
         let url = BrokerUrl::parse(&self.broker)?;
-        let scene = Scene::load(&self.scene).map_err(|e| ServeError::Config(e.to_string()))?;
+        let path = self.scene.as_ref().ok_or_else(|| ServeError::Config("pass --scene FILE or --track DIR".into()))?;
+        let scene = Scene::load(path).map_err(|e| ServeError::Config(e.to_string()))?;
         let planner = planner_choice(self.planner, &self.models)?;
         let id = self.client_id.clone().unwrap_or_else(|| unique_client_id("rstp-server"));
         let mut b = BrokerOptions::new(url, id);
