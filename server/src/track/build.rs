@@ -167,7 +167,7 @@ pub fn run(args: &NewArgs) -> Result<Outcome, TrackError> {
         profile: profile.label().into(),
         device: args.device.name().into(),
         seed: args.seed,
-        command: std::env::args().collect::<Vec<_>>().join(" "),
+        command: std::iter::once("rstp-server".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" "),
         python: info.clone(),
         machine: Machine::here(info.gpu.clone()),
     };

@@ -2,8 +2,8 @@
 //!
 //! * `quick`: tiny counts, a tiny network and a few dozen steps: checks the whole chain in a few
 //!   minutes (the test suite runs it); its models are not meant to plan well.
-//! * `full`: sized for a 2-core CPU without a GPU (about an hour): the shipped network, a few
-//!   thousand demonstrations and steps each.
+//! * `full`: sized for a 2-core CPU without a GPU (under an hour when the machine is idle): the
+//!   shipped network, a few thousand demonstrations, 1,500 and 1,200 steps.
 //! * `paper`: the paper's sizes (10,000 demonstrations per kind, 100,000 / 60,000 steps): for a
 //!   GPU (`--device cuda`); on a CPU it takes days.
 
@@ -28,6 +28,13 @@ pub struct TrainSizes {
     /// The last steps in which the lr decays linearly to a tenth (0: none).
     pub cooldown: usize,
     pub checkpoint_every: usize,
+}
+
+impl TrainSizes {
+    /// The shipped models' network and batch (channels 16/64/128, batch 64).
+    fn shipped(steps: usize, cooldown: usize, checkpoint_every: usize) -> Self {
+        Self { channels: [16, 64, 128], time_emb_dim: 64, batch_size: 64, steps, cooldown, checkpoint_every }
+    }
 }
 
 /// Every count of a profile.
@@ -78,14 +85,7 @@ impl Profile {
                 }
             }
             ProfileName::Full => {
-                let shipped = |steps| TrainSizes {
-                    channels: [16, 64, 128],
-                    time_emb_dim: 64,
-                    batch_size: 64,
-                    steps,
-                    cooldown: 1000,
-                    checkpoint_every: 250,
-                };
+                let shipped = |steps| TrainSizes::shipped(steps, 500, 250);
                 Self {
                     name,
                     starts: 200,
@@ -94,8 +94,8 @@ impl Profile {
                     box_pool: 200,
                     static_demos: 3000,
                     dynamic_demos: 1500,
-                    stm: shipped(3000),
-                    dym: shipped(2500),
+                    stm: shipped(1500),
+                    dym: shipped(1200),
                     vit: [64, 2, 4],
                     gate_starts: 100,
                     gate_per_start: 8,
@@ -104,14 +104,7 @@ impl Profile {
                 }
             }
             ProfileName::Paper => {
-                let shipped = |steps| TrainSizes {
-                    channels: [16, 64, 128],
-                    time_emb_dim: 64,
-                    batch_size: 64,
-                    steps,
-                    cooldown: 10_000,
-                    checkpoint_every: 1000,
-                };
+                let shipped = |steps| TrainSizes::shipped(steps, 10_000, 1000);
                 Self {
                     name,
                     starts: 1045,
