@@ -9,7 +9,7 @@ use crate::model::compose::Rule;
 use crate::model::ddim::{DdimConfig, DEFAULT_ANCHOR};
 use crate::model::guidance::{self, GuidanceSettings};
 use crate::pipeline::plan::{PlanSettings, Weights, DEFAULT_WEIGHTS};
-use crate::pipeline::{escape, kinematic_fit, repair, retime, safety_filter, settle, smoothing, splice, wait};
+use crate::pipeline::{escape, kinematic_fit, repair, retime, route, safety_filter, settle, smoothing, splice, wait};
 
 /// A stage's switch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -31,6 +31,13 @@ fn batches_in_range(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(n) if (1..=64).contains(&n) => Ok(n),
         _ => Err(format!("{s:?} is not a number of batches in 1 ..= 64")),
+    }
+}
+
+fn noisy_runs_in_range(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if n <= safety_filter::MAX_TRACKING_NOISY_RUNS => Ok(n),
+        _ => Err(format!("{s:?} is not a number of noisy runs in 0 ..= {}", safety_filter::MAX_TRACKING_NOISY_RUNS)),
     }
 }
 
@@ -130,6 +137,22 @@ pub struct PipelineArgs {
     /// Waiting at the start where every batch was rejected and no box reaches the standing car.
     #[arg(long, value_enum, default_value_t = Switch::On, help_heading = "Pipeline")]
     pub wait: Switch,
+    /// Route warm start: one batch drawn from a Hybrid A* route around the standing boxes, noised
+    /// and denoised by the composed models (SDEdit).
+    #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
+    pub route: Switch,
+    /// The batch it replaces (0 = the first).
+    #[arg(long, default_value_t = 1, help_heading = "Pipeline")]
+    pub route_batch: usize,
+    /// The DDIM step it starts at (0 = the noisiest).
+    #[arg(long, default_value_t = route::DEFAULT_STEP, help_heading = "Pipeline")]
+    pub route_step: usize,
+    /// The route's distance from the map and the standing boxes (m).
+    #[arg(long, default_value_t = route::RouteSettings::default().margin, help_heading = "Pipeline")]
+    pub route_margin: f64,
+    /// The tracking check's runs under localization noise, after its clean run: none may collide.
+    #[arg(long, default_value_t = safety_filter::RSTP_TRACKING_NOISY_RUNS, value_parser = noisy_runs_in_range, help_heading = "Pipeline")]
+    pub noisy_runs: usize,
 }
 
 impl PipelineArgs {
@@ -164,6 +187,13 @@ impl PipelineArgs {
             obstacle_terms: self.dym.on(),
             max_obstacle_terms: self.dym_terms.map(usize::from),
             batches: Some(self.batches),
+            noisy_runs: Some(self.noisy_runs),
+            route: route::RouteSettings {
+                batch: self.route_batch,
+                step: self.route_step,
+                margin: self.route_margin,
+                ..route::RouteSettings::switched(self.route.on())
+            },
             ..PlanSettings::default()
         }
     }
@@ -187,7 +217,14 @@ mod tests {
     #[test]
     fn the_default_flags_give_the_planners_default_settings() {
         let s = parse(&[]).unwrap();
-        assert_eq!(s, PlanSettings { batches: Some(safety_filter::DEFAULT_N_RETRY), ..PlanSettings::default() });
+        assert_eq!(
+            s,
+            PlanSettings {
+                batches: Some(safety_filter::DEFAULT_N_RETRY),
+                noisy_runs: Some(safety_filter::RSTP_TRACKING_NOISY_RUNS),
+                ..PlanSettings::default()
+            }
+        );
     }
 
     #[test]
@@ -211,7 +248,7 @@ mod tests {
 
     #[test]
     fn bad_switches_and_numbers_are_refused_with_the_flag_named() {
-        for args in [&["--fit", "maybe"][..], &["--batches", "0"], &["--batches", "65"], &["--weights", "1"], &["--rule", "mean"]] {
+        for args in [&["--fit", "maybe"][..], &["--batches", "0"], &["--batches", "65"], &["--weights", "1"], &["--rule", "mean"], &["--noisy-runs", "17"]] {
             let e = parse(args).unwrap_err().to_string();
             assert!(e.contains(args[0]), "{args:?}: {e}");
         }

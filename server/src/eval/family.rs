@@ -26,7 +26,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// Where an accepted plan comes from: the most classical stage in its lineage (escape > wait >
-/// splice > retime > fit > the sample itself).
+/// splice > route > retime > fit > the sample itself).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Source {
@@ -38,6 +38,9 @@ pub enum Source {
     Retime,
     /// A start splice of a sample or fit.
     Splice,
+    /// A sample warm-started from a Hybrid A* route around the standing boxes (or its fit or
+    /// retiming): the models' trajectory along a classical route (`crate::pipeline::route`).
+    Route,
     /// A plan that begins with an escape from a moving box's way.
     Escape,
     /// A plan that begins with a wait at the start.
@@ -46,7 +49,7 @@ pub enum Source {
 
 impl Source {
     /// The table's column order.
-    pub const ALL: [Source; 6] = [Source::Sample, Source::Fit, Source::Retime, Source::Splice, Source::Escape, Source::Wait];
+    pub const ALL: [Source; 7] = [Source::Sample, Source::Fit, Source::Retime, Source::Route, Source::Splice, Source::Escape, Source::Wait];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -54,6 +57,7 @@ impl Source {
             Source::Fit => "fit",
             Source::Retime => "retime",
             Source::Splice => "splice",
+            Source::Route => "route",
             Source::Escape => "escape",
             Source::Wait => "wait",
         }
@@ -73,6 +77,8 @@ pub fn source(r: &StartRecord) -> Source {
         Source::Wait
     } else if r.plan_from_splice {
         Source::Splice
+    } else if r.plan_from_route {
+        Source::Route
     } else if r.plan_from_retime {
         Source::Retime
     } else if r.plan_from_fit {
@@ -89,6 +95,9 @@ pub struct SourceCounts {
     pub fit: usize,
     pub retime: usize,
     pub splice: usize,
+    /// Absent from summaries written before the route warm start.
+    #[serde(default)]
+    pub route: usize,
     pub escape: usize,
     pub wait: usize,
 }
@@ -100,6 +109,7 @@ impl SourceCounts {
             Source::Fit => self.fit,
             Source::Retime => self.retime,
             Source::Splice => self.splice,
+            Source::Route => self.route,
             Source::Escape => self.escape,
             Source::Wait => self.wait,
         }
@@ -111,6 +121,7 @@ impl SourceCounts {
             Source::Fit => &mut self.fit,
             Source::Retime => &mut self.retime,
             Source::Splice => &mut self.splice,
+            Source::Route => &mut self.route,
             Source::Escape => &mut self.escape,
             Source::Wait => &mut self.wait,
         };
@@ -382,7 +393,7 @@ fn row(out: &mut String, g: &GroupSummary) {
     let share = |s: Source| pct((g.planned > 0).then(|| g.sources.get(s) as f64 / g.planned as f64), 1);
     let _ = writeln!(
         out,
-        "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+        "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
         g.scene,
         g.boxes.map_or("–".into(), |b| b.to_string()),
         g.n,
@@ -395,6 +406,7 @@ fn row(out: &mut String, g: &GroupSummary) {
         share(Source::Sample),
         share(Source::Fit),
         share(Source::Retime),
+        share(Source::Route),
         share(Source::Splice),
         share(Source::Escape),
         share(Source::Wait),
@@ -418,9 +430,9 @@ pub fn family_markdown(s: &FamilySummary) -> String {
         if s.noise > 0.0 { format!(", noise {}", s.noise) } else { String::new() },
     );
     out.push_str(
-        "| scene | boxes | n | hopeless | F.Rate | C.Rate | C.T p50 (s) | p95 | max | sample | fit | retime | splice | escape | wait | learned |\n",
+        "| scene | boxes | n | hopeless | F.Rate | C.Rate | C.T p50 (s) | p95 | max | sample | fit | retime | route | splice | escape | wait | learned |\n",
     );
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for g in &s.scenes {
         row(&mut out, g);
     }
@@ -428,7 +440,7 @@ pub fn family_markdown(s: &FamilySummary) -> String {
     let _ = writeln!(
         out,
         "\nn, the rates and C.T are over the fair starts; the source columns are shares of their accepted plans ({}), each \
-         counted under the most classical stage of its lineage (escape > wait > splice > retime > fit > sample); \
+         counted under the most classical stage of its lineage (escape > wait > splice > route > retime > fit > sample); \
          learned = sample + fit + retime.",
         o.planned
     );
@@ -602,6 +614,7 @@ mod tests {
             plan_from_splice: false,
             plan_from_escape: false,
             plan_from_wait: false,
+            plan_from_route: false,
             box_reaches_start_s: f64::NAN,
             batch_rejections: vec![],
         }
@@ -646,6 +659,9 @@ mod tests {
         assert_eq!(source(&StartRecord { plan_from_fit: true, ..r.clone() }), Source::Fit);
         assert_eq!(source(&StartRecord { plan_from_fit: true, plan_from_retime: true, ..r.clone() }), Source::Retime);
         assert_eq!(source(&StartRecord { plan_from_retime: true, plan_from_splice: true, ..r.clone() }), Source::Splice);
+        assert_eq!(source(&StartRecord { plan_from_fit: true, plan_from_retime: true, plan_from_route: true, ..r.clone() }), Source::Route);
+        assert_eq!(source(&StartRecord { plan_from_route: true, plan_from_splice: true, ..r.clone() }), Source::Splice);
+        assert!(!Source::Route.learned(), "the route is Hybrid A*'s");
         assert_eq!(source(&StartRecord { plan_from_splice: true, plan_from_wait: true, ..r.clone() }), Source::Wait);
         let everything = StartRecord {
             plan_from_fit: true,
@@ -734,12 +750,12 @@ mod tests {
         assert!(rows[1].starts_with("| s1 | 1 | 1 | 1 (1 failed, 0 collided) | 0.00% | 0.00% | 0.100 |"), "{}", rows[1]);
         assert!(rows[2].starts_with("| s2 | 2 | 1 | 0 | 100.00% | 100.00% |"), "{}", rows[2]);
         // s2 planned nothing: no shares.
-        assert!(rows[2].ends_with("| – | – | – | – | – | – | – |"), "{}", rows[2]);
-        assert!(rows[3].ends_with("| 0.0% | 0.0% | 100.0% | 0.0% | 0.0% | 0.0% | 100.0% |"), "{}", rows[3]);
+        assert!(rows[2].ends_with("| – | – | – | – | – | – | – | – |"), "{}", rows[2]);
+        assert!(rows[3].ends_with("| 0.0% | 0.0% | 100.0% | 0.0% | 0.0% | 0.0% | 0.0% | 100.0% |"), "{}", rows[3]);
         assert!(rows[4].starts_with("| all | – | 3 | 1 (1 failed, 0 collided) | 33.33% | 33.33% |"), "{}", rows[4]);
-        assert!(rows[4].ends_with("| 50.0% | 0.0% | 50.0% | 0.0% | 0.0% | 0.0% | 100.0% |"), "{}", rows[4]);
+        assert!(rows[4].ends_with("| 50.0% | 0.0% | 50.0% | 0.0% | 0.0% | 0.0% | 0.0% | 100.0% |"), "{}", rows[4]);
         let columns = |l: &str| l.matches('|').count();
-        assert!(rows.iter().all(|r| columns(r) == 17), "{md}");
+        assert!(rows.iter().all(|r| columns(r) == 18), "{md}");
         assert!(md.contains("- empty plan: 1"), "{md}");
     }
 

@@ -342,6 +342,10 @@ pub struct StartRecord {
     pub plan_from_escape: bool,
     /// The plan begins with a wait at the start (RSTP, `crate::pipeline::wait`).
     pub plan_from_wait: bool,
+    /// The plan is or descends from a sample warm-started from a route guide (RSTP,
+    /// `crate::pipeline::route`).
+    #[serde(default)]
+    pub plan_from_route: bool,
     /// When a moving box first touches the car standing at its start (s after the plan's start,
     /// [`box_reaches_standing`]; NaN when none ever does): how long a start in a box's way has
     /// to get out of it, whatever the planner.
@@ -527,6 +531,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         plan_from_splice: out.stats.get("chosen_splice").and_then(|v| v.as_bool()).unwrap_or(false),
         plan_from_escape: out.stats.get("escape").is_some_and(|v| !v.is_null()),
         plan_from_wait: out.stats.get("wait").is_some_and(|v| !v.is_null()),
+        plan_from_route: out.stats.get("chosen_route").and_then(|v| v.as_bool()).unwrap_or(false),
         box_reaches_start_s: box_reaches_standing(scene, world, &start.pose).unwrap_or(f64::NAN),
         batch_rejections: out
             .stats
@@ -740,12 +745,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
          reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,\
-         box_reaches_start_s,plan_from_escape,plan_from_wait\n",
+         box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -774,6 +779,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             num(r.box_reaches_start_s),
             r.plan_from_escape,
             r.plan_from_wait,
+            r.plan_from_route,
         );
     }
     out
@@ -1064,7 +1070,7 @@ mod tests {
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
             assert!(
-                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape,plan_from_wait"),
+                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route"),
                 "{header}"
             );
             // SS has no moving box: no start is in one's way.

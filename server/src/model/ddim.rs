@@ -175,6 +175,17 @@ pub enum Noise<'a> {
     Given(&'a [f32]),
 }
 
+/// A warm start of the sampler (SDEdit, Meng et al. 2022): trajectories `x0` [B·4·L] (normalised,
+/// as many values as the noise) noised to the level of DDIM step `step` (0 = the first, the
+/// noisiest) with the call's noise, `x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) noise`,
+/// and denoised from that step on by the composed models. The later the step, the closer the
+/// samples stay to `x0`; the model's part is the shape and the time law.
+#[derive(Debug, Clone, Copy)]
+pub struct Warm<'a> {
+    pub x0: &'a [f32],
+    pub step: usize,
+}
+
 /// `n` standard-normal f32 from ChaCha20 seeded with `seed`.
 pub fn standard_normal(seed: u64, n: usize) -> Vec<f32> {
     let mut rng = ChaCha20Rng::seed_from_u64(seed);
@@ -390,7 +401,37 @@ impl Sampler {
         goal: [f32; 4],
         noise: Noise<'_>,
         trace: bool,
+        guide: Option<X0Guide<'_>>,
+    ) -> Result<Candidates, DdimError> {
+        self.sample_from(comp, start, goal, noise, trace, guide, None)
+    }
+
+    /// [`Sampler::sample_guided`] warm-started from trajectories `warm` ([`Warm`]: SDEdit): the
+    /// sampler noises them to the level of step `warm.step` and runs the steps from there.
+    pub fn sample_warm(
+        &mut self,
+        comp: &Composition,
+        start: &Pose,
+        goal: &Pose,
+        noise: Noise<'_>,
+        guide: Option<X0Guide<'_>>,
+        warm: Warm<'_>,
+    ) -> Result<Candidates, DdimError> {
+        let s = self.norm.state(start.x, start.y, start.yaw);
+        let g = self.norm.state(goal.x, goal.y, goal.yaw);
+        self.sample_from(comp, s, g, noise, false, guide, Some(warm))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn sample_from(
+        &mut self,
+        comp: &Composition,
+        start: [f32; 4],
+        goal: [f32; 4],
+        noise: Noise<'_>,
+        trace: bool,
         mut guide: Option<X0Guide<'_>>,
+        warm: Option<Warm<'_>>,
     ) -> Result<Candidates, DdimError> {
         let t_all = Instant::now();
         let l = self.horizon;
@@ -412,6 +453,28 @@ impl Sampler {
         if start.iter().chain(goal.iter()).any(|v| !v.is_finite()) {
             return Err(DdimError::Invalid("start and goal must be finite".into()));
         }
+        let first = match warm {
+            None => 0,
+            Some(w) => {
+                if w.x0.len() != self.x.len() || w.x0.iter().any(|v| !v.is_finite()) {
+                    return Err(DdimError::Invalid(format!(
+                        "a warm start needs {} finite values (the noise's), got {}",
+                        self.x.len(),
+                        w.x0.len()
+                    )));
+                }
+                let Some(st) = self.steps.get(w.step) else {
+                    return Err(DdimError::Invalid(format!("a warm start at step {} of {}", w.step, self.steps.len())));
+                };
+                // x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) eps, c3 = sqrt(alpha_bar_t).
+                let a = st.c[2];
+                let s = (1.0 - a * a).max(0.0).sqrt();
+                for (x, x0) in self.x.iter_mut().zip(w.x0) {
+                    *x = a * x0 + s * *x;
+                }
+                w.step
+            }
+        };
         comp.validate(&self.models, b)?;
         self.eps.resize(b * row, 0.0);
         self.time.resize(b, 0);
@@ -419,7 +482,7 @@ impl Sampler {
         let mut tr = trace.then(|| vec![self.x.clone()]);
         let mut stats = CallStats::default();
         let n_steps = self.steps.len();
-        for (i, st) in self.steps.iter().enumerate() {
+        for (i, st) in self.steps.iter().enumerate().skip(first) {
             if self.deadline.is_some_and(|d| Instant::now() >= d) {
                 return Err(DdimError::Deadline { steps_done: i, steps: n_steps });
             }
@@ -466,7 +529,7 @@ impl Sampler {
         let timings = Timings {
             inference_ms: ms(stats.inference),
             total_ms: ms(t_all.elapsed()),
-            steps: self.steps.len(),
+            steps: self.steps.len() - first,
             onnx_calls: stats.onnx_calls,
             rows: stats.rows,
         };
@@ -616,6 +679,67 @@ mod tests {
         assert_eq!(c.len(), 256);
         assert_eq!(c[0], n.normalise(xs[0], ys[0]).0 as f32);
         assert_eq!(c[128 + 127], n.normalise(xs[127], ys[127]).1 as f32);
+    }
+
+    #[test]
+    fn a_warm_start_stays_near_its_route_the_later_it_begins_and_checks_its_input() {
+        let (stm_file, dym_file) = checked_in();
+        let (mut s, stm, _) = sampler_for(&stm_file, &dym_file);
+        let start = Pose::new(0.5, 1.0, 0.3);
+        let goal = Pose::new(3.5, 4.0, -2.0);
+        let comp = Composition::base(stm);
+        let (l, b) = (128, 8);
+        // A route the models never drew: a dog-leg through (3.5, 1.0), heading along each leg.
+        let corner = Pose::new(3.5, 1.0, 0.0);
+        let route: Vec<Pose> = (0..l)
+            .map(|j| {
+                let u = j as f64 / (l - 1) as f64;
+                if u < 0.5 {
+                    let v = 2.0 * u;
+                    Pose::new(start.x + v * (corner.x - start.x), start.y, 0.0)
+                } else {
+                    let v = 2.0 * u - 1.0;
+                    Pose::new(corner.x, corner.y + v * (goal.y - corner.y), std::f64::consts::FRAC_PI_2)
+                }
+            })
+            .collect();
+        let norm = *s.normalisation();
+        let mut row = vec![0f32; 4 * l];
+        for (j, p) in route.iter().enumerate() {
+            for (c, v) in norm.state(p.x, p.y, p.yaw).into_iter().enumerate() {
+                row[c * l + j] = v;
+            }
+        }
+        let x0 = row.repeat(b);
+        // Mean distance (m) of the samples' middle states from the route's.
+        let off = |c: &Candidates| -> f64 {
+            let (mut sum, mut n) = (0.0, 0);
+            for poses in &c.poses {
+                for j in 8..l - 8 {
+                    sum += poses[j].distance(&route[j]);
+                    n += 1;
+                }
+            }
+            sum / n as f64
+        };
+        let cold = off(&s.sample(&comp, &start, &goal, Noise::Seed(5), false).unwrap());
+        let warm: Vec<f64> = [2, 5, 7]
+            .iter()
+            .map(|&step| {
+                let c = s.sample_warm(&comp, &start, &goal, Noise::Seed(5), None, Warm { x0: &x0, step }).unwrap();
+                assert_eq!(c.timings.steps, 8 - step);
+                assert!(c.poses.iter().all(|p| p[0].distance(&start) < 1e-4 && p[l - 1].distance(&goal) < 1e-4), "inpainted");
+                off(&c)
+            })
+            .collect();
+        assert!(warm[0] < cold && warm[1] < warm[0] && warm[2] < warm[1], "cold {cold:.3} m, warm {warm:?}");
+        assert!(warm[2] < 0.25 && cold > 1.0, "from the last step the samples keep to the route: cold {cold:.3} m, warm {warm:?}");
+        // Bad input: a route of the wrong size, a step past the last, a NaN.
+        assert!(s.sample_warm(&comp, &start, &goal, Noise::Seed(5), None, Warm { x0: &row, step: 5 }).is_err());
+        assert!(s.sample_warm(&comp, &start, &goal, Noise::Seed(5), None, Warm { x0: &x0, step: 8 }).is_err());
+        let mut nan = x0.clone();
+        nan[3] = f32::NAN;
+        assert!(s.sample_warm(&comp, &start, &goal, Noise::Seed(5), None, Warm { x0: &nan, step: 5 }).is_err());
     }
 
     #[test]

@@ -33,6 +33,9 @@ pub enum Stage {
     Wait,
     /// The trajectory the car drives, offered with its request (a replan's warm start).
     Previous,
+    /// A sample warm-started from a Hybrid A* route around the standing boxes
+    /// ([`super::route`]).
+    Route,
 }
 
 impl Stage {
@@ -52,6 +55,7 @@ impl Stage {
             Stage::Escape => "escape",
             Stage::Wait => "wait",
             Stage::Previous => "previous",
+            Stage::Route => "route",
         }
     }
 }
@@ -66,6 +70,8 @@ pub enum Origin {
     Derived { stage: Stage, of: usize },
     /// The trajectory the car drives, from the request (`PlanSettings::previous`).
     Previous,
+    /// Drawn by the sampler warm-started from a route guide ([`super::route`]), and refined.
+    Route,
 }
 
 /// One candidate: poses every `dt` from the request's start, and its origin.
@@ -85,6 +91,7 @@ impl Candidate {
         match self.origin {
             Origin::Sample => Stage::Sample,
             Origin::Previous => Stage::Previous,
+            Origin::Route => Stage::Route,
             Origin::Derived { stage, .. } => stage,
         }
     }
@@ -99,6 +106,8 @@ pub struct Lineage {
     pub fit_of: Option<usize>,
     pub retime_of: Option<usize>,
     pub splice_of: Option<usize>,
+    /// It is or descends from a sample of the route warm start ([`Origin::Route`]).
+    pub route: bool,
 }
 
 pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
@@ -108,24 +117,40 @@ pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
         let mut i = i;
         loop {
             match origin(i) {
-                Origin::Sample | Origin::Previous => return None,
+                Origin::Sample | Origin::Previous | Origin::Route => return None,
                 Origin::Derived { stage: Stage::Fit, of } => return Some(of),
                 Origin::Derived { of, .. } => i = of,
             }
         }
     };
+    let route = {
+        let mut i = index;
+        loop {
+            match origin(i) {
+                Origin::Route => break true,
+                Origin::Sample | Origin::Previous => break false,
+                // A parent always has an earlier index.
+                Origin::Derived { of, .. } if of < i => i = of,
+                Origin::Derived { .. } => break false,
+            }
+        }
+    };
+    Lineage { route, ..lineage_of(origin, fit_of, index) }
+}
+
+fn lineage_of(origin: impl Fn(usize) -> Origin, fit_of: impl Fn(usize) -> Option<usize>, index: usize) -> Lineage {
     match origin(index) {
-        Origin::Sample | Origin::Previous => Lineage::default(),
+        Origin::Sample | Origin::Previous | Origin::Route => Lineage::default(),
         Origin::Derived { stage: Stage::Fit, of } => Lineage { fit_of: Some(of), ..Lineage::default() },
-        Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), splice_of: None },
+        Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), splice_of: None, route: false },
         Origin::Derived { stage: Stage::Bend, of } => {
             let base = match origin(of) {
                 Origin::Derived { stage: Stage::Splice | Stage::Retime, of: base } => base,
                 _ => of,
             };
-            Lineage { fit_of: fit_of(base), retime_of: None, splice_of: Some(base) }
+            Lineage { fit_of: fit_of(base), retime_of: None, splice_of: Some(base), route: false }
         }
-        Origin::Derived { of, .. } => Lineage { fit_of: fit_of(of), retime_of: None, splice_of: Some(of) },
+        Origin::Derived { of, .. } => Lineage { fit_of: fit_of(of), retime_of: None, splice_of: Some(of), route: false },
     }
 }
 

@@ -28,6 +28,7 @@ pub mod settle;
 pub mod kinematic_fit;
 pub mod retime;
 pub mod splice;
+pub mod route;
 pub mod escape;
 pub mod wait;
 pub mod explain;

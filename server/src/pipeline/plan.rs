@@ -311,9 +311,14 @@ pub struct PlanSettings {
     /// rejected batch retimes and splices it like them (a warm start: the car's own path,
     /// slowed down to let a box pass, often does). None (default): no such candidate.
     pub previous: Option<rstp_proto::Trajectory>,
+    /// The route warm start of one batch ([`crate::pipeline::route`]; ours, off by default).
+    pub route: crate::pipeline::route::RouteSettings,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::pipeline::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
+    /// The tracking check's noisy runs (overrides the filter's `tracking_noisy_runs`); `None`: the
+    /// filter's ([`crate::pipeline::safety_filter::RSTP_TRACKING_NOISY_RUNS`] by default).
+    pub noisy_runs: Option<usize>,
     /// Wall-clock budget of one planning call, a hard one: the composition keeps only the DyM
     /// terms whose first batch the sampler expects to finish in time
     /// ([`crate::pipeline::runner::BATCH_SHARE`]); no batch is started that the last one's time
@@ -349,7 +354,9 @@ impl Default for PlanSettings {
             obstacle_terms: true,
             max_obstacle_terms: None,
             previous: None,
+            route: crate::pipeline::route::RouteSettings::default(),
             batches: None,
+            noisy_runs: None,
             budget: None,
         }
     }
@@ -358,7 +365,7 @@ impl Default for PlanSettings {
 impl PlanSettings {
     /// The safety-filter settings a request runs with: `filter`, or else the planner's default
     /// ([`SafetyFilterSettings::rstp`]) at the models' time step `dt`; disabled for `no_filter`;
-    /// `batches` as its `n_retry` when set.
+    /// `batches` as its `n_retry` and `noisy_runs` as its `tracking_noisy_runs` when set.
     pub fn filter_settings(&self, vehicle: &rstp_proto::Vehicle, dt: f64) -> SafetyFilterSettings {
         let mut f = match &self.filter {
             Some(f) => f.clone(),
@@ -369,6 +376,9 @@ impl PlanSettings {
         }
         if let Some(n) = self.batches {
             f.n_retry = n;
+        }
+        if let Some(n) = self.noisy_runs {
+            f.tracking_noisy_runs = n;
         }
         f
     }
@@ -424,8 +434,9 @@ impl StageMs {
             Stage::Splice | Stage::Bend => &mut self.splice,
             Stage::Escape => &mut self.escape,
             Stage::Wait => &mut self.wait,
-            // Resampling the car's trajectory takes microseconds: it counts with the sampling.
-            Stage::Previous => &mut self.sample,
+            // Resampling the car's trajectory takes microseconds: it counts with the sampling, and
+            // so do the route guide and its warm-started batch.
+            Stage::Previous | Stage::Route => &mut self.sample,
         }
     }
 
@@ -486,6 +497,8 @@ pub struct Chosen {
     /// The candidate (index in the batch, a sample or a fit) whose start splice it is; `None`: not
     /// spliced.
     pub splice_of: Option<usize>,
+    /// It is or descends from a sample of the route warm start ([`crate::pipeline::route`]).
+    pub route: bool,
 }
 
 /// The result of one planning request.
@@ -1333,7 +1346,7 @@ mod tests {
         };
         let a = p.plan(&ss, &start, &s).unwrap();
         assert_eq!(a.status, PlanStatus::Ok);
-        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None, splice_of: None }));
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None, splice_of: None, route: false }));
         assert_eq!(
             (
                 a.batches,

@@ -180,6 +180,7 @@ impl Planner for RstpAdapter {
                     "chosen_fit": r.chosen.map(|c| c.fit_of.is_some()),
                     "chosen_retime": r.chosen.map(|c| c.retime_of.is_some()),
                     "chosen_splice": r.chosen.map(|c| c.splice_of.is_some()),
+                    "chosen_route": r.chosen.map(|c| c.route),
                     "escape": r.escape,
                     "wait": r.wait,
                 });

@@ -198,6 +198,7 @@ impl RstpPlanner {
             stages: &stages,
             cx: &cx,
             previous: settings.previous.as_ref(),
+            route: settings.route,
             batches: Vec::new(),
             ms: StageMs::default(),
         };
@@ -242,7 +243,14 @@ impl RstpPlanner {
                 }
                 let traj = safety_filter::to_trajectory(&poses, dt)?;
                 let lineage = trace.get(batch).map(|b| super::candidate::lineage(&b.candidates, index)).unwrap_or_default();
-                let chosen = Chosen { batch, index, fit_of: lineage.fit_of, retime_of: lineage.retime_of, splice_of: lineage.splice_of };
+                let chosen = Chosen {
+                    batch,
+                    index,
+                    fit_of: lineage.fit_of,
+                    retime_of: lineage.retime_of,
+                    splice_of: lineage.splice_of,
+                    route: lineage.route,
+                };
                 (PlanStatus::Ok, Some(traj), costs, Some(chosen), Vec::new())
             }
             None => {
@@ -294,6 +302,8 @@ struct Run<'r, 'a> {
     cx: &'r Context<'a>,
     /// The car's trajectory, added to batch 0 (`PlanSettings::previous`).
     previous: Option<&'r rstp_proto::Trajectory>,
+    /// The route warm start of one batch ([`super::route`]).
+    route: super::route::RouteSettings,
     /// Every batch drawn, with its candidates' origins.
     batches: Vec<Vec<Candidate>>,
     ms: StageMs,
@@ -320,6 +330,37 @@ fn append_derived(batch: &mut Vec<Candidate>, derived: Vec<Derivation>) -> Vec<V
     added
 }
 
+impl Run<'_, '_> {
+    /// Batch `k`'s warm start, where it is the route's batch and a guide was found: the guide's
+    /// normalised states once per candidate ([B·4·L]).
+    fn route_guide(&mut self, k: usize) -> Option<Vec<f32>> {
+        if !self.route.enabled || k != self.route.batch || self.cx.budget.spent() {
+            return None;
+        }
+        let t = Instant::now();
+        let l = self.sampler.horizon();
+        let left = self.cx.budget.deadline().map(|d| d.saturating_duration_since(Instant::now()).as_secs_f64());
+        let guide = super::route::guide(self.cx.scene, self.start, self.cx.t0, l, self.cx.dt, &self.route, left);
+        self.ms.add(super::candidate::Stage::Route, t.elapsed().as_secs_f64() * 1e3);
+        let poses = match guide {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::debug!(error = %e, "no route warm start");
+                return None;
+            }
+        };
+        let norm = *self.sampler.normalisation();
+        let mut row = vec![0f32; 4 * l];
+        for (j, p) in poses.iter().enumerate() {
+            let s = norm.state(p.x, p.y, p.yaw);
+            for (c, v) in s.into_iter().enumerate() {
+                row[c * l + j] = v;
+            }
+        }
+        Some(row.repeat(self.sampler.config().candidates))
+    }
+}
+
 impl BatchSource for Run<'_, '_> {
     type Error = DdimError;
 
@@ -332,14 +373,16 @@ impl BatchSource for Run<'_, '_> {
         // a late plan may still be in time at a car that leads its requests, no plan never is.
         // Later batches stop at the deadline.
         self.sampler.set_deadline(if k == 0 { None } else { self.cx.budget.deadline() });
-        let drawn = self.sampler.sample_guided(
-            self.comp,
-            self.start,
-            &self.goal,
-            Noise::Seed(self.seed.wrapping_add(k as u64)),
-            false,
-            guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>),
-        );
+        let warm = self.route_guide(k);
+        let noise = Noise::Seed(self.seed.wrapping_add(k as u64));
+        let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
+        let drawn = match &warm {
+            Some(x0) => {
+                let warm = crate::model::ddim::Warm { x0, step: self.route.step };
+                self.sampler.sample_warm(self.comp, self.start, &self.goal, noise, hook, warm)
+            }
+            None => self.sampler.sample_guided(self.comp, self.start, &self.goal, noise, false, hook),
+        };
         self.sampler.set_deadline(None);
         let c = match drawn {
             Ok(c) => c,
@@ -360,7 +403,8 @@ impl BatchSource for Run<'_, '_> {
             samples = samples.par_iter().map(|p| stage.refine(self.cx, p)).collect();
             self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
         }
-        let mut batch: Vec<Candidate> = samples.into_iter().map(Candidate::sample).collect();
+        let origin = if warm.is_some() { Origin::Route } else { Origin::Sample };
+        let mut batch: Vec<Candidate> = samples.into_iter().map(|poses| Candidate { poses, origin }).collect();
         for stage in self.stages.expand.iter().filter(|s| s.when() == When::EveryBatch) {
             let t = Instant::now();
             let derived = stage.expand(self.cx, &batch);

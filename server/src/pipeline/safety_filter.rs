@@ -126,8 +126,20 @@ pub const RSTP_TRACKING_MARGIN: f64 = 0.02;
 /// the collision-free rule's figures).
 pub const RSTP_TRACKING_NOISE: f64 = 0.02;
 
-/// [`SafetyFilterSettings::rstp`]'s noisy runs of the tracking check, after the clean one.
-pub const RSTP_TRACKING_NOISY_RUNS: usize = 2;
+/// [`SafetyFilterSettings::rstp`]'s noisy runs of the tracking check, after the clean one. Each
+/// costs about a millisecond. With 2, plans that the car's pure pursuit drove into a box in one
+/// run of 3 to 10 under the evaluation's noise got through (2026-12-24, both scene families with
+/// the classical fallbacks off: 1 tracked collision in 186 held-out starts; with 8, none there and
+/// none in the 54 development starts, for 1 more refused start in each; `eval --noisy-runs N`).
+pub const RSTP_TRACKING_NOISY_RUNS: usize = 8;
+
+/// The most noisy runs a tracking check may ask for.
+pub const MAX_TRACKING_NOISY_RUNS: usize = 16;
+
+/// The noise seed of the tracking check's noisy run `k` is this plus `k` (k = 1 ..= runs): far from
+/// the seeds an evaluation drives its starts with (`eval --seed S`: `S + start index`), so that the
+/// check never draws the very noise the car is then judged under.
+pub const TRACKING_NOISE_SEED_BASE: u64 = 0x7472_6163_6b00_0000;
 
 /// Default cap of the clearance computation (m): clearances beyond it are not distinguished. 1 m is
 /// larger than the lab corridors' half-widths (0.35-0.55 m) and lets the bounding-box cull of
@@ -272,8 +284,8 @@ impl SafetyFilterSettings {
         if !(self.tracking_noise.is_finite() && self.tracking_noise >= 0.0) {
             return Err(format!("tracking_noise must be a finite number >= 0, got {}", self.tracking_noise));
         }
-        if self.tracking_noisy_runs > 16 {
-            return Err(format!("tracking_noisy_runs must be at most 16, got {}", self.tracking_noisy_runs));
+        if self.tracking_noisy_runs > MAX_TRACKING_NOISY_RUNS {
+            return Err(format!("tracking_noisy_runs must be at most {MAX_TRACKING_NOISY_RUNS}, got {}", self.tracking_noisy_runs));
         }
         if let Some(v) = self.speed_limit {
             if !(v.is_finite() && v > 0.0) {
@@ -876,7 +888,7 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
 
 /// What the tracking check asks of a candidate ([`SafetyFilterSettings::tracking`]): the clean run
 /// keeps `margin` and ends on the goal ([`tracking_check`]), then `noisy_runs` more runs with
-/// localization noise `noise` (seeds 1 ..= runs) must each be free of collisions. Asking the noisy
+/// localization noise `noise` (seeds [`TRACKING_NOISE_SEED_BASE`] + 1 ..= runs) must each be free of collisions. Asking the noisy
 /// runs for the margin too refused 7 more of 54 starts of the development family for 3 fewer
 /// collisions (2026-12-23).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -951,12 +963,13 @@ impl TrackingCheck {
             ));
         }
         if noise > 0.0 {
-            for seed in 1..=runs as u64 {
+            for run in 1..=runs as u64 {
+                let seed = TRACKING_NOISE_SEED_BASE.wrapping_add(run);
                 let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
                 let noisy = TrackOptions { sim, ..opts };
                 let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
                 if let Some(c) = r.collision {
-                    return Err(format!("the car's pure pursuit under {noise} localization noise (run {seed}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+                    return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
                 }
             }
         }

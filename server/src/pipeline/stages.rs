@@ -131,7 +131,7 @@ impl Expand for Fit {
             .par_iter()
             .enumerate()
             .map(|(i, c)| {
-                if c.origin != Origin::Sample {
+                if !matches!(c.origin, Origin::Sample | Origin::Route) {
                     return None;
                 }
                 let f = super::kinematic_fit::fit(&c.poses, cx.vehicle, cx.dt, &self.0);
@@ -144,7 +144,7 @@ impl Expand for Fit {
 
 /// The samples, fits and the car's previous trajectory a rejected batch's expansions work on.
 fn drawn(c: &Candidate) -> bool {
-    matches!(c.stage(), Stage::Sample | Stage::Fit | Stage::Previous)
+    matches!(c.stage(), Stage::Sample | Stage::Fit | Stage::Previous | Stage::Route)
 }
 
 /// The retiming limits of a request: the filter's yaw bound per step, the models' step.

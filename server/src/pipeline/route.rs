@@ -1,0 +1,201 @@
+//! Route warm start (ours): a batch drawn by the composed models around the way a box leaves open.
+//!
+//! The learned models know the routes of their demonstrations. Where a box stands in the corridor
+//! such a route takes, every sample follows that route into it, and no push on the samples
+//! (clearance guidance, the barrier energy) moves them to another corridor: the model's next step
+//! pulls them back (docs/results-history.md, "the sampler's levers"). This stage gives the sampler
+//! the other corridor and leaves the trajectory to it:
+//! 1. [`guide`]: a Hybrid A* path from the start to the goal around the map **and the boxes that
+//!    stand** over the models' horizon (a box at rest there, or one that comes to rest within it, at
+//!    its resting pose), timed with the baseline's speed profile and resampled every `dt` over
+//!    the horizon (held at the goal);
+//! 2. the sampler noises that guide to the level of DDIM step [`RouteSettings::step`] (SDEdit,
+//!    [`crate::model::ddim::Warm`]) with each candidate's own noise and denoises it from there with
+//!    the same composition, guidance and inpainting as every batch; the refine stages, the fit
+//!    and the filter then treat the candidates as samples.
+//!
+//! It replaces the noise of one batch, [`RouteSettings::batch`] (default 1, the first retry), and
+//! only where the guide's route differs from the samples' (a box on the way): the samples of that
+//! batch come from the guide, not from the start's usual route. Its candidates carry their own
+//! origin ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
+//! samples: the route is Hybrid A*'s, the trajectory the models'.
+
+use rstp_proto::{Pose, Scene};
+
+use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
+use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
+
+/// Settings of the route warm start.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RouteSettings {
+    pub enabled: bool,
+    /// The batch whose noise the guide's warm start replaces (0 = the first).
+    pub batch: usize,
+    /// The DDIM step the warm start begins at (0 = the noisiest; of 8 by default).
+    pub step: usize,
+    /// Hybrid A*'s expansions for the guide at most (a count, not a time: the guide does not
+    /// depend on the machine's speed; the planning budget, where there is one, also limits the
+    /// search's time).
+    pub max_expansions: usize,
+    /// Hybrid A*'s distance from the map and the standing boxes (m): room for the samples around
+    /// the guide and for the car's tracking error.
+    pub margin: f64,
+}
+
+/// Default first step of the warm start: the last of 8 (t = 12 of 100, alpha_bar 0.97). On the
+/// development scene family with the classical fallbacks off (2026-12-24, docs/results-history.md),
+/// with the tracking check's 2 noisy runs, 34 of 54 starts failed without it, 29, 29 and 26 with it
+/// from step 5, 6 and 7; with 8 noisy runs 35 without it, 26 from step 7.
+pub const DEFAULT_STEP: usize = 7;
+
+impl Default for RouteSettings {
+    fn default() -> Self {
+        Self { enabled: false, batch: 1, step: DEFAULT_STEP, max_expansions: 40_000, margin: 0.08 }
+    }
+}
+
+impl RouteSettings {
+    pub fn switched(on: bool) -> Self {
+        Self { enabled: on, ..Self::default() }
+    }
+}
+
+/// The scene's map with the footprints of the boxes that stand between `t0` and `t0 + horizon_s`
+/// (at rest there or moving only after it, or coming to rest within it: at their resting pose) as
+/// polygons; None when no box stands.
+pub fn standing_boxes_scene(scene: &Scene, t0: f64, horizon_s: f64) -> Option<Scene> {
+    let t1 = t0 + horizon_s;
+    let rest: Vec<[[f64; 2]; 4]> = scene
+        .obstacles
+        .iter()
+        .filter(|b| !b.moves() || b.t_end <= t1 || b.t_start >= t1)
+        .map(|b| {
+            let p = b.pose_at(t1);
+            let (c, s) = (p.yaw.cos(), p.yaw.sin());
+            let (hl, hw) = (b.length / 2.0, b.width / 2.0);
+            [[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]].map(|[u, v]| [p.x + c * u - s * v, p.y + s * u + c * v])
+        })
+        .collect();
+    if rest.is_empty() {
+        return None;
+    }
+    let mut out = scene.clone();
+    out.obstacles.clear();
+    out.map.polygons.extend(rest.iter().map(|r| r.to_vec()));
+    Some(out)
+}
+
+/// Why there is no guide.
+#[derive(Debug, thiserror::Error)]
+pub enum RouteError {
+    #[error("no box stands on the way")]
+    NoStandingBox,
+    #[error("route guide: {0}")]
+    Search(#[from] HybridAStarError),
+    #[error("route guide: {0}")]
+    Failed(String),
+}
+
+/// The guide of a request from `start` at scene time `t0`: `horizon` poses every `dt` (see the
+/// module docs).
+/// `time_left_s`: the planning budget's time left (None: no budget).
+pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, settings: &RouteSettings, time_left_s: Option<f64>) -> Result<Vec<Pose>, RouteError> {
+    let horizon_s = horizon.saturating_sub(1) as f64 * dt;
+    let blocked = standing_boxes_scene(scene, t0, horizon_s).ok_or(RouteError::NoStandingBox)?;
+    let started = std::time::Instant::now();
+    // At the route's margin first, then at Hybrid A*'s own (a start that stands closer than the
+    // margin to a box, or a gap narrower than the car plus twice the margin).
+    let mut why = String::new();
+    let mut found = None;
+    for margin in [settings.margin, HybridAStarConfig::default().safety_margin.min(settings.margin)] {
+        let left = time_left_s.map(|t| t - started.elapsed().as_secs_f64());
+        if left.is_some_and(|t| t <= 0.0) {
+            break;
+        }
+        let config = HybridAStarConfig {
+            max_expansions: settings.max_expansions,
+            time_limit_s: left.map_or(0.0, |t| t.max(1e-3)),
+            safety_margin: margin,
+            ..HybridAStarConfig::default()
+        };
+        let planner = HybridAStarPlanner::new(&blocked, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
+        let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
+        if let Some(t) = out.trajectory {
+            found = Some(t);
+            break;
+        }
+        why = format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()));
+        if margin <= HybridAStarConfig::default().safety_margin {
+            break;
+        }
+    }
+    let traj = found.ok_or(RouteError::Failed(why))?;
+    let t_first = traj.points.first().map_or(0.0, |p| p.t);
+    let poses: Vec<Pose> = (0..horizon).filter_map(|j| traj.sample(t_first + j as f64 * dt).map(|p| p.pose())).collect();
+    if poses.len() != horizon {
+        return Err(RouteError::Failed("the guide's trajectory could not be resampled".into()));
+    }
+    Ok(poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rstp_proto::MovingBox;
+
+    fn lab() -> Scene {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/ss.toml");
+        Scene::load(&root).unwrap()
+    }
+
+    /// A start of the development family whose every sample takes the corridor a standing box
+    /// closes (docs/results-history.md): the car must back out and pass above the box.
+    #[test]
+    fn a_route_warm_start_plans_past_a_box_that_closes_the_models_corridor() {
+        use crate::model::ddim::DdimConfig;
+        use crate::model::energy::LoadOptions;
+        use crate::pipeline::candidate::Stage;
+        use crate::pipeline::plan::{resolve_models, PlanSettings, PlanStatus, RstpPlanner};
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let scene = Scene::load(&root.join("scenes/random/dev/dev_008.toml")).unwrap();
+        let paths = resolve_models(&root.join("models"), None, None).unwrap();
+        let mut p = RstpPlanner::load(&paths, &LoadOptions::default(), DdimConfig::default()).unwrap();
+        let start = Pose::new(3.34043, 1.21274, -2.1341);
+        let off = PlanSettings {
+            batches: Some(1),
+            splice: crate::pipeline::splice::SpliceSettings::switched(false),
+            escape: crate::pipeline::escape::EscapeSettings::switched(false),
+            wait: crate::pipeline::wait::WaitSettings::switched(false),
+            ..PlanSettings::default()
+        };
+        let plain = p.plan(&scene, &start, &off).unwrap();
+        assert_eq!(plain.status, PlanStatus::Stop, "the models alone take the closed corridor");
+        let route = RouteSettings { batch: 0, ..RouteSettings::switched(true) };
+        let r = p.plan(&scene, &start, &PlanSettings { route, ..off }).unwrap();
+        assert_eq!(r.status, PlanStatus::Ok, "{:?}", r.rejections);
+        assert!(r.chosen.is_some_and(|c| c.route), "the plan is a route sample or its fit");
+        assert!(r.trace[0].candidates.iter().any(|c| c.stage() == Stage::Route));
+        // It plans around the box: the trajectory passes above it (y > 1.6 m at x = 2.2 m).
+        let traj = r.trajectory.unwrap();
+        let near = traj.points.iter().filter(|q| (q.x - 2.2).abs() < 0.1).map(|q| q.y).fold(f64::NAN, f64::max);
+        assert!(near > 1.6, "{near}");
+    }
+
+    #[test]
+    fn only_the_boxes_that_stand_over_the_horizon_become_walls() {
+        let mut scene = lab();
+        let walls = scene.map.polygons.len();
+        assert!(standing_boxes_scene(&scene, 0.0, 12.7).is_none(), "no box: no guide scene");
+        let standing = MovingBox { length: 0.4, width: 0.3, x: 1.0, y: 1.0, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 100.0 };
+        let passing = MovingBox { speed: 0.5, t_end: 100.0, ..standing };
+        let parking = MovingBox { speed: 0.5, t_end: 2.0, ..standing };
+        scene.obstacles = vec![standing, passing, parking];
+        let s = standing_boxes_scene(&scene, 0.0, 12.7).unwrap();
+        assert_eq!(s.map.polygons.len(), walls + 2, "the passing box is the models' and the retiming's");
+        assert!(s.obstacles.is_empty());
+        // The parking box at its resting place, 1 m on.
+        let last = s.map.polygons.last().unwrap();
+        let cx = last.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+        assert!((cx - 2.0).abs() < 1e-9, "{cx}");
+    }
+}
