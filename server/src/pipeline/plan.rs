@@ -497,7 +497,9 @@ pub struct Chosen {
     /// The candidate (index in the batch, a sample or a fit) whose start splice it is; `None`: not
     /// spliced.
     pub splice_of: Option<usize>,
-    /// It is or descends from a sample of the route warm start ([`crate::pipeline::route`]).
+    /// It is or descends from a sample of the route warm start ([`crate::pipeline::route`]);
+    /// written only when true.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub route: bool,
 }
 
