@@ -175,6 +175,23 @@ impl std::fmt::Debug for Recorder {
     }
 }
 
+/// On the recording's thread: the transform `map` → `vehicle` and the footprint (`corners`) at `pose`.
+fn log_car(c: &Channels, vehicle: &str, corners: &[[f64; 2]], pose: Pose, speed: f64, stamp: f64) {
+    let ns = stamp_nanos(stamp);
+    let tf = FrameTransform {
+        timestamp: Some(timestamp(stamp)),
+        parent_frame_id: MAP_FRAME.into(),
+        child_frame_id: vehicle.to_string(),
+        translation: Some(Vector3 { x: pose.x, y: pose.y, z: 0.0 }),
+        rotation: Some(yaw_quaternion(pose.yaw)),
+    };
+    c.tf.log_with_time(&tf, ns);
+    let mut e = entity(&format!("car/{vehicle}"), stamp);
+    e.lines.push(polygon_line(corners, CAR, 0.03));
+    e.metadata.push(kv("speed", &format!("{speed:.3}")));
+    c.footprint.log_with_time(&SceneUpdate { deletions: vec![], entities: vec![e] }, ns);
+}
+
 /// Nanoseconds since the Unix epoch of a stamp (s); 0 for a stamp that is not one.
 pub fn stamp_nanos(stamp: f64) -> u64 {
     if stamp.is_finite() && stamp > 0.0 {
@@ -230,20 +247,17 @@ impl Recorder {
     /// The car's pose: the transform `map` → `vehicle` and its footprint there.
     pub fn car_pose(&self, vehicle: &str, params: &Vehicle, pose: Pose, speed: f64, stamp: f64) {
         let (vehicle, corners) = (vehicle.to_string(), params.footprint(&pose));
+        self.send(move |c| log_car(c, &vehicle, &corners, pose, speed, stamp));
+    }
+
+    /// A run of the car (a simulated one: the evaluation's tracking), each point's pose and speed
+    /// at `origin + t`, as [`Recorder::car_pose`] logs them; one job on the queue.
+    pub fn car_run(&self, vehicle: &str, params: &Vehicle, run: Vec<TrajPoint>, origin: f64) {
+        let (vehicle, params) = (vehicle.to_string(), params.clone());
         self.send(move |c| {
-            let ns = stamp_nanos(stamp);
-            let tf = FrameTransform {
-                timestamp: Some(timestamp(stamp)),
-                parent_frame_id: MAP_FRAME.into(),
-                child_frame_id: vehicle.clone(),
-                translation: Some(Vector3 { x: pose.x, y: pose.y, z: 0.0 }),
-                rotation: Some(yaw_quaternion(pose.yaw)),
-            };
-            c.tf.log_with_time(&tf, ns);
-            let mut e = entity(&format!("car/{vehicle}"), stamp);
-            e.lines.push(polygon_line(&corners, CAR, 0.03));
-            e.metadata.push(kv("speed", &format!("{speed:.3}")));
-            c.footprint.log_with_time(&SceneUpdate { deletions: vec![], entities: vec![e] }, ns);
+            for p in &run {
+                log_car(c, &vehicle, &params.footprint(&p.pose()), p.pose(), p.v, origin + p.t);
+            }
         });
     }
 

@@ -1,17 +1,18 @@
 //! Recordings and the live view of the planning side: `--record FILE.mcap` (`demo`, `serve`,
-//! `plan`) and `--foxglove HOST:PORT` (`demo`, `serve`: a Foxglove WebSocket server with the same
-//! channels). The channels and the conversions the car shares live in [`rstp_proto::record`];
+//! `plan`, `eval`) and `--foxglove HOST:PORT` (`demo`, `serve`: a Foxglove WebSocket server with
+//! the same channels). The channels and the conversions the car shares live in [`rstp_proto::record`];
 //! here: the session (recording + live server), and each request as the planner saw it — its
 //! candidates batch by batch, classified as the safety filter left them
 //! ([`crate::pipeline::explain::classify`] without driving the unasked ones), the moving boxes of
 //! its scene, the chosen plan, and its plan event (the answer, timings, the stage trace). The
 //! classification runs on the recording's thread, never on a planning thread.
 
+use crate::classical::planner::rebase;
 use crate::pipeline::explain::{classify, Class, Explanation};
 use crate::pipeline::plan::{PlanResult, PlanSettings};
 use rstp_proto::record::{self, CandidateLine, RecordError, Recorder, Recording, Verdict};
 use rstp_proto::wire::PlanMsg;
-use rstp_proto::Scene;
+use rstp_proto::{MovingBox, Scene, TrajPoint};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -138,6 +139,27 @@ pub fn single(rec: &Recorder, key: &str, event: serde_json::Value, planned: Plan
     }
     let key = key.to_string();
     rec.send(move |c| log_request(c, &key, event, Some(&planned), stamp));
+}
+
+/// Records one request of `eval --record` at `origin + t0` (`origin`: the stamp of the start's
+/// scene time 0, `t0`: the request's scene time): the plan (`plan`, scene times; none: a failure, which clears it), the moving
+/// boxes (`boxes`, also for a planner without a trace) and the event, with the candidates, stage
+/// trace and timings where the planner kept a trace.
+pub fn evaluated(rec: &Recorder, key: &str, event: serde_json::Value, plan: &[TrajPoint], boxes: &[MovingBox], planned: Option<Planned>, (origin, t0): (f64, f64)) {
+    let stamp = origin + t0;
+    let start_stamp = origin + plan.first().map_or(t0, |p| p.t);
+    rec.plan(key, &rebase(plan.to_vec()), start_stamp, stamp, false);
+    let key = key.to_string();
+    let untraced = planned.is_none().then(|| {
+        let horizon_s = plan.last().zip(plan.first()).map_or(4.0, |(l, f)| (l.t - f.t).max(4.0));
+        record::boxes_update(&key, boxes, t0, horizon_s, stamp)
+    });
+    rec.send(move |c| {
+        if let Some(b) = &untraced {
+            c.boxes.log_with_time(b, record::stamp_nanos(stamp));
+        }
+        log_request(c, &key, event, planned.as_ref(), stamp);
+    });
 }
 
 /// On the recording's thread: the candidates batch by batch and the boxes, then the event with

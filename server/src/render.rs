@@ -62,7 +62,8 @@ pub struct Moment {
     pub plan: Option<SceneUpdate>,
     pub boxes: Option<SceneUpdate>,
     pub obstacles: Option<SceneUpdate>,
-    /// The car's poses up to the moment.
+    /// The car's poses up to the moment (of the frame of the newest pose: in an `eval --record`
+    /// recording, the start's run, not the runs before it).
     pub car: Vec<Pose>,
     /// The newest plan event.
     pub event: Option<serde_json::Value>,
@@ -99,6 +100,7 @@ pub fn moment(bytes: &[u8], at: Option<f64>) -> Result<Moment, String> {
     let scene = |data: &[u8]| SceneUpdate::decode(data).map_err(|e| e.to_string());
     let mut messages: Vec<_> = mcap::MessageStream::new(bytes).map_err(|e| e.to_string())?.collect::<Result<_, _>>().map_err(|e| e.to_string())?;
     messages.sort_by_key(|m| m.log_time);
+    let mut car_frame = String::new();
     for m in messages.iter().filter(|m| m.log_time <= until) {
         let data = &m.data[..];
         match m.channel.topic.as_str() {
@@ -118,6 +120,10 @@ pub fn moment(bytes: &[u8], at: Option<f64>) -> Result<Moment, String> {
             topics::TF => {
                 let t = FrameTransform::decode(data).map_err(|e| e.to_string())?;
                 let v = t.translation.unwrap_or_default();
+                if t.child_frame_id != car_frame {
+                    out.car.clear();
+                    car_frame = t.child_frame_id;
+                }
                 out.car.push(Pose::new(v.x, v.y, yaw_of(&t.rotation)));
             }
             topics::EVENTS => out.event = serde_json::from_slice(data).ok(),

@@ -244,3 +244,82 @@ def test_a_recorded_plan_request_matches_its_json_candidate_by_candidate(server_
             assert max(abs(a[0] - p[0]) + abs(a[1] - p[1]) for a, p in zip(points, c["poses"])) < 1e-9
         events = [decode(t, data) for t, _, data in messages if t == "/planner/events"]
         assert len(events) == 1 and events[0]["status"] == report["status"]
+
+
+def eval_rows(csv_path):
+    import csv
+    with open(csv_path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_recorded_eval_holds_every_request_on_its_own_span_and_changes_no_result(server_bin):
+    with tempfile.TemporaryDirectory() as d:
+        d = pathlib.Path(d)
+        mcap_path = d / "eval.mcap"
+        base = [str(server_bin), "eval", "--scene", "scenes/cs1.toml", "--starts", "data/test_sets/d_c.json", "--limit", "2",
+                "--planner", "rstp", "--tracker", "pure-pursuit"]
+        results = {}
+        for name, extra in [("plain", []), ("recorded", ["--record", str(mcap_path)])]:
+            r = subprocess.run(base + ["--csv", str(d / f"{name}.csv")] + extra, cwd=REPO, capture_output=True, text=True, timeout=120,
+                               env=dict(os.environ, NO_COLOR="1"))
+            assert r.returncode == 0, r.stderr[-3000:]
+            results[name] = eval_rows(d / f"{name}.csv")
+        # The same results with and without the recording (the computation times aside).
+        timing = {"ct_s", "ws_s"}
+        strip = lambda rows: [{k: v for k, v in row.items() if k not in timing} for row in rows]
+        assert strip(results["plain"]) == strip(results["recorded"])
+        rows = results["recorded"]
+        assert len(rows) == 2
+
+        summary, messages = read_mcap(mcap_path)
+        # The channels with messages (the car's commands, status, received plans and observations
+        # are not the evaluation's), with their schemas.
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert {"/map", "/goal", "/tf", "/car/footprint", "/planner/candidates", "/planner/plan", "/planner/boxes",
+                "/planner/events"} <= set(topics) <= set(CHANNELS)
+        for topic, c in topics.items():
+            assert summary.schemas[c.schema_id].name == CHANNELS[topic][1]
+        counts = Counter(t for t, _, _ in messages)
+        assert counts["/map"] == 1 and counts["/goal"] == 1
+        first = messages[0][1]
+        events = [(decode(t, data), (lt - first) / 1e9) for t, lt, data in messages if t == "/planner/events"]
+        # One request per start (--requests 1), start k at k x 60 s, in the order of the CSV.
+        assert [(e["start"], e["attempt"], e["vehicle"]) for e, _ in events] == [(int(row["index"]), 0, f"start{row['index']}") for row in rows]
+        for k, (e, at) in enumerate(events):
+            assert abs(at - 60 * k) < 1e-3 and e["planner"] == "rstp" and e["t0"] == 0
+        # Every request planned: one candidate set (a message per batch) against its event.
+        cands = {}
+        for t, _, data in messages:
+            if t == "/planner/candidates":
+                u = decode(t, data)
+                for e in u.entities:
+                    cands.setdefault(meta(e)["request"], []).append(meta(e))
+        assert set(cands) == {f"{e['vehicle']}/0" for e, _ in events}
+        assert counts["/planner/candidates"] == sum(len(e["batches"]) for e, _ in events)
+        assert counts["/planner/boxes"] == counts["/planner/plan"] == len(events)
+        for (e, _), row in zip(events, rows):
+            assert e["stages"] and "total" in e["timing_ms"]
+            mine = cands[f"{e['vehicle']}/0"]
+            for b in e["batches"]:
+                batch = [c for c in mine if int(c["batch"]) == b["batch"]]
+                assert len(batch) == b["candidates"] and dict(Counter(c["verdict"] for c in batch)) == b["counts"]
+            # The planner's answer; the evaluation may still fail a plan it checks afterwards.
+            assert (e["status"] == "ok") == (row["failure"] == "" or row["failure"].startswith(("plan collides", "invalid plan")))
+            chosen = sum(c["verdict"] == "chosen" for c in mine)
+            if e["status"] == "ok" and e["escape"] is None and e["wait"] is None:
+                assert chosen == 1
+            elif e["status"] == "stop" and e["escape"] is None:
+                assert chosen == 0
+        # The car: standing at its start at its span's origin, then its tracked run inside the span.
+        for k, row in enumerate(rows):
+            poses = [(lt - first) / 1e9 for t, lt, data in messages if t == "/tf" and decode(t, data).child_frame_id == f"start{row['index']}"]
+            assert poses and min(poses) == pytest.approx(60 * k, abs=1e-3) and max(poses) < 60 * (k + 1)
+            if row["tracked"] == "true":
+                assert len(poses) > 10
+        assert counts["/tf"] == counts["/car/footprint"]
+
+        # The second start's request as a picture.
+        png = d / "start1.png"
+        r = subprocess.run([str(server_bin), "render", str(mcap_path), "--at", "60.5", "--png", str(png)], cwd=REPO, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -56,6 +56,14 @@ pub enum Served {
     Refused(String),
 }
 
+/// What a planner that keeps a trace made of one query ([`Planner::plan_traced`]): the settings
+/// it planned with (the query's `t0`, the attempt's noise seed) and its result.
+#[derive(Debug, Clone)]
+pub struct PlanTrace {
+    pub settings: crate::pipeline::plan::PlanSettings,
+    pub result: crate::pipeline::plan::PlanResult,
+}
+
 /// A planner: built once per scene, queried many times, shareable between threads. The
 /// evaluation asks it [`Planner::plan`]; the planning service asks it [`Planner::serve`].
 pub trait Planner: Send + Sync {
@@ -69,16 +77,22 @@ pub trait Planner: Send + Sync {
     /// RSTP samples one batch, so ONNX Runtime has run and the sampler knows its speed for the
     /// planning budget. Default: nothing to do.
     fn warm_up(&self) {}
-    /// One request of the planning service: from `start` to the goal of `scene` (the server's
-    /// map, the request's goal and its moving boxes) with `settings` (the request's noise seed,
-    /// composition and budget over the server's pipeline). The default plans the query from
-    /// `start` to the request's goal at time 0 in the planner's own scene: a planner built for one
-    /// scene does not see the request's moving boxes, nor the settings of the learned pipeline.
+    /// [`Planner::plan`] and, for a planner that keeps one, the query's trace (the settings it
+    /// planned with, every batch's candidates and the filter's verdicts), for a recording
+    /// (`eval --record`, `crate::record`). The outcome is the one `plan` returns. Default: no trace.
+    fn plan_traced(&self, query: &PlanQuery) -> (PlanOutcome, Option<PlanTrace>) {
+        (self.plan(query), None)
+    }
     /// [`Planner::serve`] and, for a planner that keeps one, the request's trace (every batch's
     /// candidates and the filter's verdicts), for a recording (`crate::record`). Default: no trace.
     fn serve_traced(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> (Served, Option<crate::pipeline::plan::PlanResult>) {
         (self.serve(scene, start, settings), None)
     }
+    /// One request of the planning service: from `start` to the goal of `scene` (the server's
+    /// map, the request's goal and its moving boxes) with `settings` (the request's noise seed,
+    /// composition and budget over the server's pipeline). The default plans the query from
+    /// `start` to the request's goal at time 0 in the planner's own scene: a planner built for one
+    /// scene does not see the request's moving boxes, nor the settings of the learned pipeline.
     fn serve(&self, scene: &Scene, start: &Pose, settings: &crate::pipeline::plan::PlanSettings) -> Served {
         let _ = settings;
         let out = self.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });

@@ -82,6 +82,11 @@ pub struct EvalArgs {
     /// request to the last answer).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=100))]
     pub requests: u16,
+    /// Record the evaluation to this MCAP file (docs/foxglove.md): every request as `plan
+    /// --record` records one (RSTP: the candidates by verdict, the boxes, the stage trace; other
+    /// planners: the plan) and the tracked run of the car, start k at k × 60 s of the recording.
+    #[arg(long, value_name = "FILE.mcap", conflicts_with = "scenes")]
+    pub record: Option<PathBuf>,
 }
 
 /// A budget in ms: a finite number > 0.
@@ -126,7 +131,7 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
         args.starts = args.starts.or_else(|| Some(track.starts()));
         return run_cli(&args);
     }
-    let cfg = eval_config(args)?;
+    let mut cfg = eval_config(args)?;
     if let Some(dir) = &args.scenes {
         return super::family::run_cli(args, dir, &cfg);
     }
@@ -164,8 +169,24 @@ pub fn run_cli(args: &EvalArgs) -> Result<Summary, EvalError> {
             tracing::info!(phase, done = n, of = total, elapsed_s = bar.elapsed().as_secs(), "eval progress");
         }
     };
-    let records = run(&scene, &starts, built.as_ref(), &cfg, &progress)?;
+    // Opened last, so that its first message is the map (the clock of `render --at`).
+    let recording = match &args.record {
+        Some(p) => Some(
+            rstp_proto::record::Recording::open(Some(p)).map_err(|e| EvalError::Io { path: p.display().to_string(), why: e.to_string() })?,
+        ),
+        None => None,
+    };
+    cfg.record = recording.as_ref().and_then(rstp_proto::record::Recording::recorder);
+    let records = run(&scene, &starts, built.as_ref(), &cfg, &progress);
     bar.finish_and_clear();
+    cfg.record = None;
+    if let Some(recording) = recording {
+        // A recording that could not be written is logged; the evaluation's results stand.
+        if let Err(e) = recording.finish() {
+            tracing::error!(error = %e, "the recording is incomplete");
+        }
+    }
+    let records = records?;
     let summary = summarize(&records, planner, &scene.name, &set.name, &cfg, args.limit);
     let md = summary_markdown(&summary, baseline.as_ref());
     if let Some(p) = &args.csv {

@@ -208,7 +208,16 @@ pub struct EvalConfig {
     /// that is later) from the scene time it has then reached, as the car does under `serve`'s
     /// budget; a start fails when all K stop. The plan tracked stands still until its request.
     pub requests: usize,
+    /// Record the run (`eval --record FILE.mcap`, [`crate::record`]): every request as `plan
+    /// --record` records one and the tracked run of the car, start k of the run on its own span
+    /// of the recording's clock ([`RECORD_SPAN_S`]). It changes no result. None: not recorded.
+    pub record: Option<rstp_proto::record::Recorder>,
 }
+
+/// The span of each start in an `eval --record` recording (s): start k (of the starts evaluated,
+/// in order) at k × `RECORD_SPAN_S` after the recording's first message, its requests at that
+/// origin + their scene time `t0`, its tracked run at the origin + the run's time (cut at the span).
+pub const RECORD_SPAN_S: f64 = 60.0;
 
 /// The car's request period (s): it asks at 5 Hz (`rstp_onboard::run::RunOptions::replan_hz`).
 pub const REQUEST_PERIOD_S: f64 = 0.2;
@@ -230,6 +239,7 @@ impl EvalConfig {
             mpc_v_ref: 0.8,
             threads: 0,
             requests: 1,
+            record: None,
         }
     }
 }
@@ -475,18 +485,63 @@ pub fn box_reaches_standing(scene: &Scene, world: &StaticWorld, pose: &Pose) -> 
     crate::pipeline::escape::standing_threat(&Obstacles::new(world, &scene.obstacles), &scene.vehicle, pose, 0.0, 0.0)
 }
 
+/// One start's place in an `eval --record` recording: the start's frame (`start<index>`, the
+/// vehicle of its plan events) and the origin of its span (the stamp of its scene time 0).
+struct RecordAt<'a> {
+    rec: &'a rstp_proto::record::Recorder,
+    vehicle: String,
+    origin: f64,
+}
+
+impl RecordAt<'_> {
+    /// One request and the planner's answer: the plan (cleared by a failure), the plan event
+    /// (`planner`, the start, the attempt, the query's `t0`, the outcome) and, where the planner
+    /// kept a trace, the candidates, boxes, timings and stages as `plan --record` has them.
+    fn request(&self, scene: &Scene, planner: &dyn Planner, start: &Start, q: &PlanQuery, out: &PlanOutcome, trace: Option<crate::classical::planner::PlanTrace>) {
+        let points = match (&out.failure, &out.trajectory) {
+            (None, Some(t)) => t.points.clone(),
+            _ => Vec::new(),
+        };
+        let event = serde_json::json!({
+            "vehicle": self.vehicle,
+            "request_id": q.attempt,
+            "planner": planner.name(),
+            "start": start.index,
+            "attempt": q.attempt,
+            "t0": q.t0,
+            "status": if points.is_empty() { "stop" } else { "ok" },
+            "reason": out.failure,
+            "planning_ms": out.planning_time.as_secs_f64() * 1e3,
+            "stats": out.stats,
+            "trajectory": crate::classical::planner::rebase(points.clone()),
+        });
+        let planned = trace.map(|t| crate::record::Planned { scene: scene.clone(), settings: t.settings, result: t.result });
+        let key = crate::record::request_key(&self.vehicle, u64::from(q.attempt));
+        crate::record::evaluated(self.rec, &key, event, &points, &scene.obstacles, planned, (self.origin, q.t0));
+    }
+}
+
 /// Plans from `start`, asking up to `requests` times ([`EvalConfig::requests`]): the last answer
-/// (its trajectory from the scene time of its request) and the time from the first request to it (s).
-fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize) -> (PlanOutcome, f64) {
+/// (its trajectory from the scene time of its request) and the time from the first request to it
+/// (s). With `rec`, every request is recorded (the planner asked for its trace).
+fn plan_requests(scene: &Scene, planner: &dyn Planner, start: &Start, requests: usize, rec: Option<&RecordAt>) -> (PlanOutcome, f64) {
+    let ask = |q: PlanQuery| match rec {
+        None => planner.plan(&q),
+        Some(r) => {
+            let (out, trace) = planner.plan_traced(&q);
+            r.request(scene, planner, start, &q, &out, trace);
+            out
+        }
+    };
     let mut waited = 0.0;
-    let mut out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0, attempt: 0 });
+    let mut out = ask(PlanQuery { start: start.pose, goal: scene.goal, t0: 0.0, attempt: 0 });
     for attempt in 1..requests.max(1) {
         if out.failure.is_none() && out.trajectory.is_some() {
             break;
         }
         waited += out.planning_time.as_secs_f64().max(REQUEST_PERIOD_S);
         let attempt = u32::try_from(attempt).unwrap_or(u32::MAX);
-        out = planner.plan(&PlanQuery { start: start.pose, goal: scene.goal, t0: waited, attempt });
+        out = ask(PlanQuery { start: start.pose, goal: scene.goal, t0: waited, attempt });
     }
     let ct = waited + out.planning_time.as_secs_f64();
     (out, ct)
@@ -500,8 +555,8 @@ fn after_standing(traj: Trajectory) -> Trajectory {
     Trajectory::new(standing.chain(traj.points.iter().copied()).collect())
 }
 
-fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start, requests: usize) -> Planned {
-    let (out, ct) = plan_requests(scene, planner, start, requests);
+fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &Start, requests: usize, rec: Option<&RecordAt>) -> Planned {
+    let (out, ct) = plan_requests(scene, planner, start, requests, rec);
     let ws = out.stats.get("warm_start_s").and_then(|v| v.as_f64());
     let mut record = StartRecord {
         index: start.index,
@@ -570,7 +625,10 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
     Planned { record, traj: Some(traj) }
 }
 
-fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut StartRecord, traj: &Trajectory) {
+/// Tracks `traj` with the run's tracker into `rec`; with `keep`, returns the car's run (its poses
+/// and speeds every 0.1 s or more, times from the plan's first point) for a recording.
+fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut StartRecord, traj: &Trajectory, keep: bool) -> Vec<TrajPoint> {
+    let mut driven = Vec::new();
     rec.tracked = true;
     match cfg.tracker {
         Tracker::Mpc => {
@@ -590,6 +648,10 @@ fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut Sta
                 rec.tracking_goal_distance_m = last.pose().distance(&scene.goal);
                 rec.tracking_goal_yaw_error_deg = rstp_proto::pose::wrap_angle(last.yaw - scene.goal.yaw).abs().to_degrees();
             }
+            if keep {
+                let points = run.states.iter().enumerate().map(|(i, s)| TrajPoint { t: i as f64 * run.ts, x: s.x, y: s.y, yaw: s.yaw, v: s.v });
+                driven = thin(points);
+            }
         }
         Tracker::PurePursuit => {
             let mut opts = TrackOptions::default();
@@ -605,6 +667,9 @@ fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut Sta
                     rec.tracking_min_clearance_m = r.min_clearance_m;
                     rec.tracking_goal_distance_m = r.goal_distance_m;
                     rec.tracking_goal_yaw_error_deg = r.goal_yaw_error_deg;
+                    if keep {
+                        driven = thin(r.executed.points.into_iter());
+                    }
                 }
                 Err(e) => {
                     rec.tracked = false;
@@ -613,6 +678,23 @@ fn track_one(scene: &Scene, world: &StaticWorld, cfg: &EvalConfig, rec: &mut Sta
             }
         }
     }
+    driven
+}
+
+/// A run's points every 0.1 s or more (the last one kept), inside its recording span.
+fn thin(points: impl Iterator<Item = TrajPoint>) -> Vec<TrajPoint> {
+    let mut out: Vec<TrajPoint> = Vec::new();
+    let mut last = None;
+    for p in points.take_while(|p| p.t < RECORD_SPAN_S) {
+        if out.last().is_none_or(|q| p.t - q.t >= 0.1 - 1e-9) {
+            out.push(p);
+            last = None;
+        } else {
+            last = Some(p);
+        }
+    }
+    out.extend(last);
+    out
 }
 
 /// Plan from every start (one at a time), then track the plans (in parallel); `progress` is
@@ -628,18 +710,36 @@ pub fn run(
         return Err(EvalError::NoStarts);
     }
     let world = scene.static_world().map_err(|e| EvalError::Scene(e.to_string()))?;
+    // The recording's clock: the map and goal at `base`, start k from `base + k × span`.
+    let base = rstp_proto::wire::now_stamp().floor();
+    if let Some(rec) = &cfg.record {
+        rec.scene(scene, base);
+    }
+    let record_at = |k: usize, s: &Start| {
+        let rec = cfg.record.as_ref()?;
+        Some(RecordAt { rec, vehicle: format!("start{}", s.index), origin: base + k as f64 * RECORD_SPAN_S })
+    };
     let mut planned = Vec::with_capacity(starts.len());
     for (k, s) in starts.iter().enumerate() {
-        planned.push(plan_one(scene, &world, planner, s, cfg.requests));
+        let at = record_at(k, s);
+        if let Some(at) = &at {
+            at.rec.car_pose(&at.vehicle, &scene.vehicle, s.pose, 0.0, at.origin);
+        }
+        planned.push(plan_one(scene, &world, planner, s, cfg.requests, at.as_ref()));
         progress("plan", k + 1);
     }
     let done = std::sync::atomic::AtomicUsize::new(0);
     let track_all = || {
         planned
             .into_par_iter()
-            .map(|mut p| {
+            .zip(starts.par_iter().enumerate())
+            .map(|(mut p, (k, s))| {
                 if let Some(t) = &p.traj {
-                    track_one(scene, &world, cfg, &mut p.record, t);
+                    let at = record_at(k, s);
+                    let driven = track_one(scene, &world, cfg, &mut p.record, t, at.is_some());
+                    if let Some(at) = at {
+                        at.rec.car_run(&at.vehicle, &scene.vehicle, driven, at.origin);
+                    }
                 }
                 let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 progress("track", n);
@@ -937,13 +1037,13 @@ mod tests {
         let start = Start { index: 0, pose: scene.start.unwrap() };
         let p = Ready { ready: 0.5, asked: Default::default(), attempts: Default::default() };
         // One request (the default): it stops.
-        let (out, ct) = plan_requests(&scene, &p, &start, 1);
+        let (out, ct) = plan_requests(&scene, &p, &start, 1, None);
         assert!(out.failure.is_some());
         assert_eq!(p.asked.lock().unwrap().clone(), vec![0.0]);
         assert!((ct - 0.05).abs() < 1e-9);
         // Five: asked at 0, 0.2, 0.4 and 0.6 s (each answer came within the period); planned then.
         p.asked.lock().unwrap().clear();
-        let (out, ct) = plan_requests(&scene, &p, &start, 5);
+        let (out, ct) = plan_requests(&scene, &p, &start, 5, None);
         assert!(out.failure.is_none());
         let asked = p.asked.lock().unwrap().clone();
         assert_eq!(asked.len(), 4);
@@ -959,7 +1059,7 @@ mod tests {
         assert!((t.points.last().unwrap().t - 1.6).abs() < 1e-9);
         // Three are not enough: it stops, asked at 0, 0.2 and 0.4 s.
         p.asked.lock().unwrap().clear();
-        assert!(plan_requests(&scene, &p, &start, 3).0.failure.is_some());
+        assert!(plan_requests(&scene, &p, &start, 3, None).0.failure.is_some());
         assert_eq!(p.asked.lock().unwrap().len(), 3);
     }
 
@@ -989,6 +1089,16 @@ mod tests {
         assert_eq!("BLM".parse::<PlannerName>().unwrap(), PlannerName::HybridAStar);
         assert!("rrt".parse::<PlannerName>().is_err());
         assert_eq!("pure-pursuit".parse::<Tracker>().unwrap(), Tracker::PurePursuit);
+    }
+
+    #[test]
+    fn a_recorded_run_keeps_a_pose_every_tenth_of_a_second_and_its_last_inside_the_span() {
+        let at = |t: f64| TrajPoint { t, x: t, y: 0.0, yaw: 0.0, v: 1.0 };
+        let kept: Vec<f64> = thin((0..=26).map(|k| at(k as f64 * 0.02))).iter().map(|p| p.t).collect();
+        assert_eq!(kept.len(), 7);
+        assert!((kept[5] - 0.5).abs() < 1e-9 && (kept[6] - 0.5).abs() > 1e-9);
+        let long = thin((0..1000).map(|k| at(k as f64 * 0.1)));
+        assert!(long.last().is_some_and(|p| p.t < RECORD_SPAN_S));
     }
 
     #[test]

@@ -9,7 +9,7 @@
 
 use crate::model::energy::LoadOptions;
 use crate::pipeline::plan::{ModelPaths, PlanSettings, PlanStatus, RstpPlanner};
-use crate::classical::planner::{rebase, PlanOutcome, PlanQuery, Planner, Served};
+use crate::classical::planner::{rebase, PlanOutcome, PlanQuery, PlanTrace, Planner, Served};
 use crate::pipeline::plan::PlanError;
 use rstp_proto::{Pose, Scene, Trajectory};
 use serde_json::json;
@@ -138,6 +138,12 @@ impl Planner for RstpAdapter {
     }
 
     fn plan(&self, query: &PlanQuery) -> PlanOutcome {
+        self.plan_traced(query).0
+    }
+
+    /// [`Planner::plan`] and its trace: the settings of the query and the pipeline's result (moved,
+    /// not copied: `plan` costs the same).
+    fn plan_traced(&self, query: &PlanQuery) -> (PlanOutcome, Option<PlanTrace>) {
         let started = Instant::now();
         let mut settings = self.settings.clone();
         settings.t0 = query.t0;
@@ -155,13 +161,14 @@ impl Planner for RstpAdapter {
         let result = match self.inner.lock() {
             Ok(mut p) => p.plan(scene, &query.start, &settings),
             Err(_) => {
-                return PlanOutcome {
+                let outcome = PlanOutcome {
                     path: None,
                     trajectory: None,
                     planning_time: started.elapsed(),
                     failure: Some("the planner's lock was poisoned by an earlier panic".into()),
                     stats: json!({ "planner": self.name, "error_kind": "poisoned" }),
-                }
+                };
+                return (outcome, None);
             }
         };
         let planning_time = started.elapsed();
@@ -187,7 +194,7 @@ impl Planner for RstpAdapter {
                 // A drive to a refuge is safer than standing in a box's way, but it is no plan to
                 // the goal: a planning failure here (`serve` sends it; the car asks again there).
                 let refuge = r.escape.as_ref().filter(|e| e.refuge_only).map(|e| e.refuge);
-                match (r.status, r.trajectory) {
+                let outcome = match (r.status, &r.trajectory) {
                     (PlanStatus::Ok, Some(_)) if refuge.is_some() => PlanOutcome {
                         path: None,
                         trajectory: None,
@@ -213,15 +220,19 @@ impl Planner for RstpAdapter {
                         failure: Some(format!("stop: no acceptable candidate in {} batch(es)", r.batches)),
                         stats,
                     },
-                }
+                };
+                (outcome, Some(PlanTrace { settings, result: r }))
             }
-            Err(e) => PlanOutcome {
-                path: None,
-                trajectory: None,
-                planning_time,
-                failure: Some(e.to_string()),
-                stats: json!({ "planner": self.name, "error_kind": "error" }),
-            },
+            Err(e) => {
+                let outcome = PlanOutcome {
+                    path: None,
+                    trajectory: None,
+                    planning_time,
+                    failure: Some(e.to_string()),
+                    stats: json!({ "planner": self.name, "error_kind": "error" }),
+                };
+                (outcome, None)
+            }
         }
     }
 }
