@@ -388,9 +388,13 @@ impl Sampler {
         trace: bool,
         guide: Option<X0Guide<'_>>,
     ) -> Result<Candidates, DdimError> {
-        let s = self.norm.state(start.x, start.y, start.yaw);
-        let g = self.norm.state(goal.x, goal.y, goal.yaw);
+        let (s, g) = self.states(start, goal);
         self.sample_normalised(comp, s, g, noise, trace, guide)
+    }
+
+    /// `start` and `goal` as normalised states.
+    fn states(&self, start: &Pose, goal: &Pose) -> ([f32; 4], [f32; 4]) {
+        (self.norm.state(start.x, start.y, start.yaw), self.norm.state(goal.x, goal.y, goal.yaw))
     }
 
     /// [`Sampler::sample_guided`] with start / goal given as normalised states [x_n, y_n, cos, sin].
@@ -417,8 +421,7 @@ impl Sampler {
         guide: Option<X0Guide<'_>>,
         warm: Warm<'_>,
     ) -> Result<Candidates, DdimError> {
-        let s = self.norm.state(start.x, start.y, start.yaw);
-        let g = self.norm.state(goal.x, goal.y, goal.yaw);
+        let (s, g) = self.states(start, goal);
         self.sample_from(comp, s, g, noise, false, guide, Some(warm))
     }
 
