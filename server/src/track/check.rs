@@ -201,7 +201,7 @@ mod tests {
         assert!(e.starts_with("map ") && e.contains("room.pgm"), "{e}");
         std::fs::remove_file(dir.path().join("room.pgm")).unwrap();
         let e = load_map(&yaml).unwrap_err().to_string();
-        assert!(e.contains("cannot read") && e.contains("room.pgm"), "{e}");
+        assert!(e.contains("does not exist") && e.contains("room.pgm"), "{e}");
         for res in ["0", "-0.05"] {
             let yaml = write_map(dir.path(), "bad", res, 10, 10, |_, _| false);
             let e = load_map(&yaml).unwrap_err().to_string();
