@@ -25,14 +25,14 @@ fn bench(c: &mut Criterion) {
         let world = scene.static_world().expect("the lab map builds");
         let obs = Obstacles::new(&world, &scene.obstacles);
         for (tier, m) in [("margin_0.05", &settings.tiers[0]), ("margin_0.03", &settings.tiers[2])] {
-            let found = search(&obs, &scene.vehicle, &start, 0.0, 0.1, &settings, m);
+            let found = search(&obs, &scene.vehicle, &start, 0.0, 0.1, &settings, m, None);
             println!(
                 "escape/{name}/{tier}: {} refuge(s){}",
                 found.len(),
                 found.first().map(|e| format!(", the first after {:.1} s", e.duration_s)).unwrap_or_default()
             );
             c.bench_function(&format!("escape/{name}/{tier}"), |b| {
-                b.iter(|| search(&obs, &scene.vehicle, black_box(&start), 0.0, 0.1, &settings, m))
+                b.iter(|| search(&obs, &scene.vehicle, black_box(&start), 0.0, 0.1, &settings, m, None))
             });
         }
     }

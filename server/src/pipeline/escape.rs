@@ -44,7 +44,7 @@
 //! with the refuge as its goal: the car that stops there is safe, the car that stops at the start is
 //! hit. Its searches stop after [`EscapeSettings::last_resort_ms`] of wall time (100 ms), so it
 //! runs after the budget too. The full escape's searches stop at the budget's deadline
-//! ([`search_until`]): one search with 20,000 states per layer took 12 s in a held-out family scene. `eval` counts such a request
+//! ([`search`]): one search with 20,000 states per layer took 12 s in a held-out family scene. `eval` counts such a request
 //! as a planning failure (it plans no way to the goal); `serve` sends it, and the car asks again
 //! from where it is.
 //!
@@ -74,7 +74,7 @@ use rstp_proto::{Pose, Vehicle};
 /// Integration steps per control period.
 pub const SUBSTEPS: usize = 2;
 
-/// States expanded (or tested as refuges) between two looks at the clock of [`search_until`].
+/// States expanded (or tested as refuges) between two looks at the clock of [`search`].
 pub const DEADLINE_CHECK: usize = 64;
 
 /// Step (s) of the scans of [`standing_threat`] and of the refuge test.
@@ -240,24 +240,11 @@ fn bounded_accel(v: f64, a: f64, h: f64, vehicle: &Vehicle) -> f64 {
 /// Escapes from `start` (the car at rest at scene time `t0`), nearest in time first: see the
 /// module docs. `dt` is the control period and the spacing of the returned poses (the models'
 /// `dt`), keeping `margins`. Empty when the lattice holds none within
-/// [`EscapeSettings::max_time_s`].
+/// [`EscapeSettings::max_time_s`]. With a `deadline` (wall clock) the search stops there, with the
+/// refuges found by then (checked every [`DEADLINE_CHECK`] states and at every layer); None: no
+/// deadline, the result does not depend on the machine's speed.
 #[allow(clippy::too_many_arguments)]
 pub fn search(
-    obstacles: &Obstacles<'_>,
-    vehicle: &Vehicle,
-    start: &Pose,
-    t0: f64,
-    dt: f64,
-    settings: &EscapeSettings,
-    margins: &Margins,
-) -> Vec<Escape> {
-    search_until(obstacles, vehicle, start, t0, dt, settings, margins, None)
-}
-
-/// [`search`] that stops at `deadline` (wall clock), with the refuges found by then (checked
-/// every [`DEADLINE_CHECK`] states and at every layer).
-#[allow(clippy::too_many_arguments)]
-pub fn search_until(
     obstacles: &Obstacles<'_>,
     vehicle: &Vehicle,
     start: &Pose,
@@ -448,7 +435,7 @@ pub(crate) mod tests {
         let threat = standing_threat(&obs, v, &start, 0.0, 0.0).unwrap();
         assert!(threat < 0.5, "the box reaches the standing car after {threat} s");
         for m in &settings.tiers {
-            let escapes = search(&obs, v, &start, 0.0, dt, &settings, m);
+            let escapes = search(&obs, v, &start, 0.0, dt, &settings, m, None);
             assert!(!escapes.is_empty() && escapes.len() <= settings.max_refuges, "margin {}: {}", m.margin, escapes.len());
             for e in &escapes {
                 let n = e.poses.len();
@@ -478,7 +465,7 @@ pub(crate) mod tests {
             }
             // Breadth-first in time: the first refuge is the earliest.
             assert!(escapes.windows(2).all(|w| w[0].duration_s <= w[1].duration_s));
-            assert_eq!(escapes, search(&obs, v, &start, 0.0, dt, &settings, m), "deterministic");
+            assert_eq!(escapes, search(&obs, v, &start, 0.0, dt, &settings, m, None), "deterministic");
         }
     }
 
@@ -494,16 +481,16 @@ pub(crate) mod tests {
         let threat = standing_threat(&obs, &cs1.vehicle, &start_72(), 0.0, 0.0).unwrap();
         assert!(threat < 0.2, "{threat}");
         for m in &settings.tiers {
-            assert!(search(&obs, &cs1.vehicle, &start_72(), 0.0, 0.1, &settings, m).is_empty());
+            assert!(search(&obs, &cs1.vehicle, &start_72(), 0.0, 0.1, &settings, m, None).is_empty());
         }
         // Off, or without boxes, there is nothing to search.
         let cs2 = scene("cs2");
         let w2 = cs2.static_world().unwrap();
         let o2 = Obstacles::new(&w2, &cs2.obstacles);
         let off = EscapeSettings::switched(false);
-        assert!(search(&o2, &cs2.vehicle, &start_72(), 0.0, 0.1, &off, &off.tiers[0]).is_empty());
+        assert!(search(&o2, &cs2.vehicle, &start_72(), 0.0, 0.1, &off, &off.tiers[0], None).is_empty());
         let none = Obstacles::new(&w2, &[]);
-        assert!(search(&none, &cs2.vehicle, &start_72(), 0.0, 0.1, &settings, &settings.tiers[0]).is_empty());
+        assert!(search(&none, &cs2.vehicle, &start_72(), 0.0, 0.1, &settings, &settings.tiers[0], None).is_empty());
     }
 
     #[test]
@@ -515,11 +502,11 @@ pub(crate) mod tests {
         let m = &settings.tiers[0];
         let (v, start) = (&cs2.vehicle, start_72());
         // Without a deadline, or with one far off, the refuges; with one already past, none.
-        let all = search(&obs, v, &start, 0.0, 0.1, &settings, m);
+        let all = search(&obs, v, &start, 0.0, 0.1, &settings, m, None);
         assert!(!all.is_empty());
         let later = Instant::now() + std::time::Duration::from_secs(3600);
-        assert_eq!(search_until(&obs, v, &start, 0.0, 0.1, &settings, m, Some(later)), all);
-        assert!(search_until(&obs, v, &start, 0.0, 0.1, &settings, m, Some(Instant::now())).is_empty());
+        assert_eq!(search(&obs, v, &start, 0.0, 0.1, &settings, m, Some(later)), all);
+        assert!(search(&obs, v, &start, 0.0, 0.1, &settings, m, Some(Instant::now())).is_empty());
     }
 
     #[test]

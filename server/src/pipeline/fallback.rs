@@ -159,7 +159,7 @@ impl Fallback for Escape {
                 break;
             }
             let t_search = Instant::now();
-            let escapes = super::escape::search_until(replan.obstacles, &replan.scene.vehicle, replan.start, t0, dt, s, tier, replan.budget.deadline());
+            let escapes = super::escape::search(replan.obstacles, &replan.scene.vehicle, replan.start, t0, dt, s, tier, replan.budget.deadline());
             search_ms += t_search.elapsed().as_secs_f64() * 1e3;
             tracing::info!(threat_s = threat, margin = tier.margin, refuges = escapes.len(), search_ms, "a box reaches the standing car: escape search");
             for esc in &escapes {
@@ -197,7 +197,7 @@ impl Fallback for Escape {
         let deadline = t_search + std::time::Duration::from_secs_f64(self.0.last_resort_ms.max(0.0) / 1e3);
         for tier in &self.0.tiers {
             // (A search that starts past the deadline returns nothing at once.)
-            let escapes = super::escape::search_until(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier, Some(deadline));
+            let escapes = super::escape::search(r.obstacles, &r.scene.vehicle, r.start, r.t0, r.dt, &self.0, tier, Some(deadline));
             for (tried, esc) in escapes.iter().enumerate() {
                 if esc.poses.len() < 2 {
                     continue;
