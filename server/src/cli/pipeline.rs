@@ -34,13 +34,6 @@ fn batches_in_range(s: &str) -> Result<usize, String> {
     }
 }
 
-fn noisy_runs_in_range(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(n) if n <= safety_filter::MAX_TRACKING_NOISY_RUNS => Ok(n),
-        _ => Err(format!("{s:?} is not a number of noisy runs in 0 ..= {}", safety_filter::MAX_TRACKING_NOISY_RUNS)),
-    }
-}
-
 /// The planning pipeline's flags (see the module docs and `--help`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct PipelineArgs {
@@ -151,8 +144,13 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = route::RouteSettings::default().margin, help_heading = "Pipeline")]
     pub route_margin: f64,
     /// The tracking check's runs under localization noise, after its clean run: none may collide.
-    #[arg(long, default_value_t = safety_filter::RSTP_TRACKING_NOISY_RUNS, value_parser = noisy_runs_in_range, help_heading = "Pipeline")]
-    pub noisy_runs: usize,
+    #[arg(
+        long,
+        default_value_t = safety_filter::RSTP_TRACKING_NOISY_RUNS as u16,
+        value_parser = clap::value_parser!(u16).range(0..=safety_filter::MAX_TRACKING_NOISY_RUNS as i64),
+        help_heading = "Pipeline"
+    )]
+    pub noisy_runs: u16,
 }
 
 impl PipelineArgs {
@@ -187,7 +185,7 @@ impl PipelineArgs {
             obstacle_terms: self.dym.on(),
             max_obstacle_terms: self.dym_terms.map(usize::from),
             batches: Some(self.batches),
-            noisy_runs: Some(self.noisy_runs),
+            noisy_runs: Some(usize::from(self.noisy_runs)),
             route: route::RouteSettings {
                 batch: self.route_batch,
                 step: self.route_step,

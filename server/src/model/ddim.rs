@@ -556,6 +556,19 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// One candidate's normalised states [4·L] (rows x_n, y_n, cos, sin) of `poses` (L of them): the
+/// inverse of [`row_poses`].
+pub fn poses_row(poses: &[Pose], norm: &Normalisation) -> Vec<f32> {
+    let l = poses.len();
+    let mut row = vec![0f32; 4 * l];
+    for (j, p) in poses.iter().enumerate() {
+        for (c, v) in norm.state(p.x, p.y, p.yaw).into_iter().enumerate() {
+            row[c * l + j] = v;
+        }
+    }
+    row
+}
+
 /// The poses (metres, radians) of one candidate's normalised states `row` [4·L] (rows x_n, y_n,
 /// cos, sin).
 pub fn row_poses(row: &[f32], l: usize, norm: &Normalisation) -> Vec<Pose> {
@@ -706,13 +719,9 @@ mod tests {
                 }
             })
             .collect();
-        let norm = *s.normalisation();
-        let mut row = vec![0f32; 4 * l];
-        for (j, p) in route.iter().enumerate() {
-            for (c, v) in norm.state(p.x, p.y, p.yaw).into_iter().enumerate() {
-                row[c * l + j] = v;
-            }
-        }
+        let row = poses_row(&route, s.normalisation());
+        let back = row_poses(&row, l, s.normalisation());
+        assert!(back.iter().zip(&route).all(|(a, b)| a.distance(b) < 1e-5), "poses_row inverts row_poses");
         let x0 = row.repeat(b);
         // Mean distance (m) of the samples' middle states from the route's.
         let off = |c: &Candidates| -> f64 {

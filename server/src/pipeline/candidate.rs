@@ -135,23 +135,21 @@ pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
             }
         }
     };
-    Lineage { route, ..lineage_of(origin, fit_of, index) }
-}
-
-fn lineage_of(origin: impl Fn(usize) -> Origin, fit_of: impl Fn(usize) -> Option<usize>, index: usize) -> Lineage {
-    match origin(index) {
+    let mut l = match origin(index) {
         Origin::Sample | Origin::Previous | Origin::Route => Lineage::default(),
         Origin::Derived { stage: Stage::Fit, of } => Lineage { fit_of: Some(of), ..Lineage::default() },
-        Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), splice_of: None, route: false },
+        Origin::Derived { stage: Stage::Retime, of } => Lineage { fit_of: fit_of(of), retime_of: Some(of), ..Lineage::default() },
         Origin::Derived { stage: Stage::Bend, of } => {
             let base = match origin(of) {
                 Origin::Derived { stage: Stage::Splice | Stage::Retime, of: base } => base,
                 _ => of,
             };
-            Lineage { fit_of: fit_of(base), retime_of: None, splice_of: Some(base), route: false }
+            Lineage { fit_of: fit_of(base), splice_of: Some(base), ..Lineage::default() }
         }
-        Origin::Derived { of, .. } => Lineage { fit_of: fit_of(of), retime_of: None, splice_of: Some(of), route: false },
-    }
+        Origin::Derived { of, .. } => Lineage { fit_of: fit_of(of), splice_of: Some(of), ..Lineage::default() },
+    };
+    l.route = route;
+    l
 }
 
 /// One batch of a request as the pipeline left it.

@@ -65,23 +65,18 @@ impl RouteSettings {
 /// polygons; None when no box stands.
 pub fn standing_boxes_scene(scene: &Scene, t0: f64, horizon_s: f64) -> Option<Scene> {
     let t1 = t0 + horizon_s;
-    let rest: Vec<[[f64; 2]; 4]> = scene
+    let rest: Vec<Vec<[f64; 2]>> = scene
         .obstacles
         .iter()
         .filter(|b| !b.moves() || b.t_end <= t1 || b.t_start >= t1)
-        .map(|b| {
-            let p = b.pose_at(t1);
-            let (c, s) = (p.yaw.cos(), p.yaw.sin());
-            let (hl, hw) = (b.length / 2.0, b.width / 2.0);
-            [[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]].map(|[u, v]| [p.x + c * u - s * v, p.y + s * u + c * v])
-        })
+        .map(|b| rstp_proto::geometry::box_corners(&b.pose_at(t1), b.length, b.width).to_vec())
         .collect();
     if rest.is_empty() {
         return None;
     }
     let mut out = scene.clone();
     out.obstacles.clear();
-    out.map.polygons.extend(rest.iter().map(|r| r.to_vec()));
+    out.map.polygons.extend(rest);
     Some(out)
 }
 
@@ -105,9 +100,11 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
     let started = std::time::Instant::now();
     // At the route's margin first, then at Hybrid A*'s own (a start that stands closer than the
     // margin to a box, or a gap narrower than the car plus twice the margin).
+    let own = HybridAStarConfig::default().safety_margin;
+    let margins = if settings.margin > own { vec![settings.margin, own] } else { vec![settings.margin] };
     let mut why = String::new();
     let mut found = None;
-    for margin in [settings.margin, HybridAStarConfig::default().safety_margin.min(settings.margin)] {
+    for margin in margins {
         let left = time_left_s.map(|t| t - started.elapsed().as_secs_f64());
         if left.is_some_and(|t| t <= 0.0) {
             break;
@@ -125,9 +122,6 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
             break;
         }
         why = format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()));
-        if margin <= HybridAStarConfig::default().safety_margin {
-            break;
-        }
     }
     let traj = found.ok_or(RouteError::Failed(why))?;
     let t_first = traj.points.first().map_or(0.0, |p| p.t);

@@ -349,14 +349,7 @@ impl Run<'_, '_> {
                 return None;
             }
         };
-        let norm = *self.sampler.normalisation();
-        let mut row = vec![0f32; 4 * l];
-        for (j, p) in poses.iter().enumerate() {
-            let s = norm.state(p.x, p.y, p.yaw);
-            for (c, v) in s.into_iter().enumerate() {
-                row[c * l + j] = v;
-            }
-        }
+        let row = crate::model::ddim::poses_row(&poses, self.sampler.normalisation());
         Some(row.repeat(self.sampler.config().candidates))
     }
 }
