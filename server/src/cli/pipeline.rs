@@ -9,7 +9,7 @@ use crate::model::compose::Rule;
 use crate::model::ddim::{DdimConfig, DEFAULT_ANCHOR};
 use crate::model::guidance::{self, GuidanceSettings};
 use crate::pipeline::plan::{PlanSettings, Weights, DEFAULT_WEIGHTS};
-use crate::pipeline::{escape, kinematic_fit, repair, retime, route, safety_filter, settle, smoothing, splice, wait};
+use crate::pipeline::{compensate, escape, kinematic_fit, repair, retime, route, safety_filter, settle, smoothing, splice, wait};
 
 /// A stage's switch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -31,6 +31,15 @@ fn batches_in_range(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(n) if (1..=64).contains(&n) => Ok(n),
         _ => Err(format!("{s:?} is not a number of batches in 1 ..= 64")),
+    }
+}
+
+/// A clearance in metres: a finite number in 0 ..= 1.
+fn metres(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("a clearance must be a number of metres in 0 ..= 1, got {v}")),
+        Err(e) => Err(format!("not a number of metres: {e}")),
     }
 }
 
@@ -106,6 +115,9 @@ pub struct PipelineArgs {
     /// Its rounds.
     #[arg(long, default_value_t = repair::DEFAULT_ITERATIONS, help_heading = "Pipeline")]
     pub repair_rounds: usize,
+    /// The clearance it aims for (m).
+    #[arg(long, default_value_t = repair::RepairSettings::default().margin, value_parser = metres, help_heading = "Pipeline")]
+    pub repair_margin: f64,
     /// Goal settling of each sample's tail.
     #[arg(long, value_enum, default_value_t = Switch::On, help_heading = "Pipeline")]
     pub settle: Switch,
@@ -141,8 +153,12 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = route::DEFAULT_STEP, help_heading = "Pipeline")]
     pub route_step: usize,
     /// The route's distance from the map and the standing boxes (m).
-    #[arg(long, default_value_t = route::RouteSettings::default().margin, help_heading = "Pipeline")]
+    #[arg(long, default_value_t = route::RouteSettings::default().margin, value_parser = metres, help_heading = "Pipeline")]
     pub route_margin: f64,
+    /// Tracking compensation: a rejected batch's samples, fits and retimings moved against the car's
+    /// own tracking error (driven in the simulated car), beside them.
+    #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
+    pub compensate: Switch,
     /// The tracking check's runs under localization noise, after its clean run: none may collide.
     #[arg(
         long,
@@ -162,7 +178,7 @@ impl PipelineArgs {
             weights: self.weights,
             no_filter: !self.filter.on(),
             smoothing: rounds(self.smoothing, self.smoothing_passes),
-            repair: repair::RepairSettings::with_iterations(rounds(self.repair, self.repair_rounds)),
+            repair: repair::RepairSettings { margin: self.repair_margin, ..repair::RepairSettings::with_iterations(rounds(self.repair, self.repair_rounds)) },
             guidance: GuidanceSettings::with_rounds(rounds(self.guidance, self.guidance_rounds))
                 .with_slip(rounds(self.slip, self.slip_rounds))
                 .with_barrier(if self.barrier.on() {
@@ -192,6 +208,7 @@ impl PipelineArgs {
                 margin: self.route_margin,
                 ..route::RouteSettings::switched(self.route.on())
             },
+            compensate: compensate::CompensateSettings::switched(self.compensate.on()),
             ..PlanSettings::default()
         }
     }
@@ -240,15 +257,18 @@ mod tests {
         let tuned = parse(&["--smoothing-passes", "3", "--repair-rounds", "7", "--settle-radius", "0.2", "--slip", "on", "--rule", "per-model", "--weights", "1,0.8"]).unwrap();
         assert_eq!((tuned.smoothing, tuned.repair.iterations, tuned.settle, tuned.guidance.slip.rounds), (3, 7, 0.2, SLIP_ROUNDS));
         assert_eq!((tuned.rule, tuned.weights.obstacle), (Rule::PerModel, 0.8));
+        let margins = parse(&["--repair-margin", "0.1", "--route-margin", "0.15"]).unwrap();
+        assert_eq!((margins.repair.margin, margins.route.margin), (0.1, 0.15));
         // A number of a stage that is off does not switch it on.
         assert_eq!(parse(&["--smoothing", "off", "--smoothing-passes", "3"]).unwrap().smoothing, 0);
     }
 
     #[test]
     fn bad_switches_and_numbers_are_refused_with_the_flag_named() {
-        for args in [&["--fit", "maybe"][..], &["--batches", "0"], &["--batches", "65"], &["--weights", "1"], &["--rule", "mean"], &["--noisy-runs", "17"]] {
+        for args in [&["--fit", "maybe"][..], &["--batches", "0"], &["--batches", "65"], &["--weights", "1"], &["--rule", "mean"], &["--noisy-runs", "17"], &["--repair-margin", "NaN"], &["--route-margin=-0.1"]] {
             let e = parse(args).unwrap_err().to_string();
-            assert!(e.contains(args[0]), "{args:?}: {e}");
+            let flag = args[0].split('=').next().unwrap_or_default();
+            assert!(e.contains(flag), "{args:?}: {e}");
         }
     }
 }

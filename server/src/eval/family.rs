@@ -164,6 +164,10 @@ pub struct GroupSummary {
     pub sources: SourceCounts,
     /// (sample + fit + retime) / planned.
     pub learned_share: Option<f64>,
+    /// Accepted plans that are a candidate's tracking compensation (`crate::pipeline::compensate`),
+    /// counted under that candidate's source too. Absent from summaries written before it.
+    #[serde(default)]
+    pub compensated: usize,
     /// Planning failures by reason (first words of the message).
     pub failure_reasons: BTreeMap<String, usize>,
     pub tracked: usize,
@@ -326,6 +330,7 @@ pub fn group(scene: &str, boxes: Option<usize>, records: &[&FamilyRecord]) -> Gr
         planned,
         sources,
         learned_share: (planned > 0).then(|| learned as f64 / planned as f64),
+        compensated: fair.iter().filter(|r| r.planned && r.plan_compensated).count(),
         failure_reasons,
         tracked: tracked.len(),
         min_tracking_clearance_m: min_clearance,
@@ -615,6 +620,7 @@ mod tests {
             plan_from_escape: false,
             plan_from_wait: false,
             plan_from_route: false,
+            plan_compensated: false,
             box_reaches_start_s: f64::NAN,
             batch_rejections: vec![],
         }

@@ -356,6 +356,10 @@ pub struct StartRecord {
     /// `crate::pipeline::route`).
     #[serde(default)]
     pub plan_from_route: bool,
+    /// The plan is the tracking compensation of a candidate (RSTP, `crate::pipeline::compensate`):
+    /// its source is that candidate's.
+    #[serde(default)]
+    pub plan_compensated: bool,
     /// When a moving box first touches the car standing at its start (s after the plan's start,
     /// [`box_reaches_standing`]; NaN when none ever does): how long a start in a box's way has
     /// to get out of it, whatever the planner.
@@ -587,6 +591,7 @@ fn plan_one(scene: &Scene, world: &StaticWorld, planner: &dyn Planner, start: &S
         plan_from_escape: out.stats.get("escape").is_some_and(|v| !v.is_null()),
         plan_from_wait: out.stats.get("wait").is_some_and(|v| !v.is_null()),
         plan_from_route: out.stats.get("chosen_route").and_then(|v| v.as_bool()).unwrap_or(false),
+        plan_compensated: out.stats.get("chosen_compensated").and_then(|v| v.as_bool()).unwrap_or(false),
         box_reaches_start_s: box_reaches_standing(scene, world, &start.pose).unwrap_or(f64::NAN),
         batch_rejections: out
             .stats
@@ -845,12 +850,12 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
         "planner,index,x,y,yaw,planned,failure,ct_s,ws_s,plan_points,plan_duration_s,plan_length_m,plan_gear_shifts,\
          plan_min_clearance_m,tracked,tracking_collision,tracking_outcome,tracking_error_mean_m,tracking_error_max_m,\
          reached_goal,tracking_min_clearance_m,tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,\
-         box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route\n",
+         box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route,plan_compensated\n",
     );
     for r in records {
         let _ = writeln!(
             out,
-            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{planner},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.index,
             r.x,
             r.y,
@@ -880,6 +885,7 @@ pub fn to_csv(planner: &str, records: &[StartRecord]) -> String {
             r.plan_from_escape,
             r.plan_from_wait,
             r.plan_from_route,
+            r.plan_compensated,
         );
     }
     out
@@ -1180,7 +1186,7 @@ mod tests {
             let columns = |l: &str| l.split(',').count();
             let header = csv.lines().next().unwrap_or_default();
             assert!(
-                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route"),
+                header.ends_with(",tracking_goal_distance_m,tracking_goal_yaw_error_deg,plan_from_fit,plan_from_retime,plan_from_splice,box_reaches_start_s,plan_from_escape,plan_from_wait,plan_from_route,plan_compensated"),
                 "{header}"
             );
             // SS has no moving box: no start is in one's way.

@@ -25,6 +25,9 @@ pub enum Stage {
     /// The tracking check of the filter's choice.
     Tracking,
     Retime,
+    /// The tracking compensation of a candidate: moved against the car's tracking error
+    /// ([`super::compensate`]).
+    Compensate,
     /// The start splice (a Hybrid A* start manoeuvre joined onto a candidate).
     Splice,
     /// The bend splice (a gentler manoeuvre in place of a bend the car cannot make).
@@ -50,6 +53,7 @@ impl Stage {
             Stage::Filter => "filter",
             Stage::Tracking => "tracking",
             Stage::Retime => "retime",
+            Stage::Compensate => "compensate",
             Stage::Splice => "splice",
             Stage::Bend => "bend",
             Stage::Escape => "escape",
@@ -108,9 +112,18 @@ pub struct Lineage {
     pub splice_of: Option<usize>,
     /// It is or descends from a sample of the route warm start ([`Origin::Route`]).
     pub route: bool,
+    /// It is the tracking compensation of its candidate ([`Stage::Compensate`]), whose lineage the
+    /// other fields give.
+    pub compensated: bool,
 }
 
 pub fn lineage(batch: &[Candidate], index: usize) -> Lineage {
+    // A compensation names its candidate, with an earlier index, and keeps its lineage.
+    if let Some(Origin::Derived { stage: Stage::Compensate, of }) = batch.get(index).map(|c| c.origin) {
+        if of < index {
+            return Lineage { compensated: true, ..lineage(batch, of) };
+        }
+    }
     let origin = |i: usize| batch.get(i).map_or(Origin::Sample, |c| c.origin);
     let fit_of = |i: usize| -> Option<usize> {
         // A fit names its sample; a retiming or splice keeps its candidate's.
@@ -164,4 +177,28 @@ pub struct BatchTrace {
     /// When the batch's candidates start (s after the request's `t0`): where an escape reaches
     /// its refuge or a wait ends, for the batches drawn from there; 0 for the others.
     pub start_s: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn derived(stage: Stage, of: usize) -> Candidate {
+        Candidate { poses: Vec::new(), origin: Origin::Derived { stage, of } }
+    }
+
+    #[test]
+    fn a_compensation_keeps_the_lineage_of_its_candidate() {
+        let batch = vec![
+            Candidate { poses: Vec::new(), origin: Origin::Route },
+            derived(Stage::Fit, 0),
+            derived(Stage::Retime, 1),
+            derived(Stage::Compensate, 2),
+            derived(Stage::Compensate, 0),
+        ];
+        let retimed = lineage(&batch, 2);
+        assert_eq!(lineage(&batch, 3), Lineage { compensated: true, ..retimed });
+        assert_eq!((retimed.fit_of, retimed.retime_of, retimed.route, retimed.compensated), (Some(0), Some(1), true, false));
+        assert_eq!(lineage(&batch, 4), Lineage { route: true, compensated: true, ..Lineage::default() });
+    }
 }

@@ -7,7 +7,7 @@
 //! * [`stages`]: the phases as small interfaces (refine, expand, verify) and the ordered lists of
 //!   a request; [`fallback`]: the fallbacks (escape, wait); [`runner`]: runs them under one budget;
 //! * the stages, each in the module of its concept: [`smoothing`], [`repair`], [`settle`]
-//!   (refine), [`kinematic_fit`], [`retime`], [`splice`] (expand), [`safety_filter`] (the paper's
+//!   (refine), [`kinematic_fit`], [`retime`], [`compensate`], [`splice`] (expand), [`safety_filter`] (the paper's
 //!   filter and the tracking check), [`escape`], [`wait`] (fallbacks);
 //! * [`explain`]: `plan --explain`, why a request ended as it did, candidate by candidate;
 //! * [`planner`]: RSTP (and RSTP-NSF, the plain Diffuser) behind the planner interface of
@@ -27,6 +27,7 @@ pub mod repair;
 pub mod settle;
 pub mod kinematic_fit;
 pub mod retime;
+pub mod compensate;
 pub mod splice;
 pub mod route;
 pub mod escape;

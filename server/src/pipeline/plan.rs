@@ -313,6 +313,9 @@ pub struct PlanSettings {
     pub previous: Option<rstp_proto::Trajectory>,
     /// The route warm start of one batch ([`crate::pipeline::route`]; ours, off by default).
     pub route: crate::pipeline::route::RouteSettings,
+    /// The tracking compensation of a rejected batch's candidates ([`crate::pipeline::compensate`];
+    /// ours, off by default).
+    pub compensate: crate::pipeline::compensate::CompensateSettings,
     /// `N_retry`, the batches drawn at most (overrides the filter's `n_retry`); `None`: the
     /// filter's ([`crate::pipeline::safety_filter::DEFAULT_N_RETRY`] by default).
     pub batches: Option<usize>,
@@ -355,6 +358,7 @@ impl Default for PlanSettings {
             max_obstacle_terms: None,
             previous: None,
             route: crate::pipeline::route::RouteSettings::default(),
+            compensate: crate::pipeline::compensate::CompensateSettings::default(),
             batches: None,
             noisy_runs: None,
             budget: None,
@@ -414,7 +418,10 @@ pub struct StageMs {
     pub filter: f64,
     pub tracking: f64,
     pub retime: f64,
+    pub compensate: f64,
     pub splice: f64,
+    /// The route guide's search (`crate::pipeline::route`; its warm-started batch counts as sampling).
+    pub route: f64,
     pub escape: f64,
     pub wait: f64,
 }
@@ -430,13 +437,14 @@ impl StageMs {
             Stage::Filter => &mut self.filter,
             Stage::Tracking => &mut self.tracking,
             Stage::Retime => &mut self.retime,
+            Stage::Compensate => &mut self.compensate,
             // Bend splices are made by the splice stage.
             Stage::Splice | Stage::Bend => &mut self.splice,
             Stage::Escape => &mut self.escape,
             Stage::Wait => &mut self.wait,
-            // Resampling the car's trajectory takes microseconds: it counts with the sampling, and
-            // so do the route guide and its warm-started batch.
-            Stage::Previous | Stage::Route => &mut self.sample,
+            // Resampling the car's trajectory takes microseconds: it counts with the sampling.
+            Stage::Previous => &mut self.sample,
+            Stage::Route => &mut self.route,
         }
     }
 
@@ -456,7 +464,7 @@ impl StageMs {
     }
 
     /// Every stage's time with its name, in the pipeline's order.
-    pub fn named(&self) -> [(&'static str, f64); 11] {
+    pub fn named(&self) -> [(&'static str, f64); 13] {
         Self::ORDER.map(|s| (s.name(), self.get(s)))
     }
 
@@ -467,7 +475,8 @@ impl StageMs {
     }
 
     /// One stage per field, in the pipeline's order (bend splices count as the splice stage's).
-    const ORDER: [Stage; 11] = [
+    const ORDER: [Stage; 13] = [
+        Stage::Route,
         Stage::Sample,
         Stage::Smoothing,
         Stage::Repair,
@@ -476,6 +485,7 @@ impl StageMs {
         Stage::Filter,
         Stage::Tracking,
         Stage::Retime,
+        Stage::Compensate,
         Stage::Splice,
         Stage::Escape,
         Stage::Wait,
@@ -501,6 +511,10 @@ pub struct Chosen {
     /// written only when true.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub route: bool,
+    /// It is the tracking compensation ([`crate::pipeline::compensate`]) of the candidate the
+    /// other fields describe; written only when true.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub compensated: bool,
 }
 
 /// The result of one planning request.
@@ -1348,7 +1362,7 @@ mod tests {
         };
         let a = p.plan(&ss, &start, &s).unwrap();
         assert_eq!(a.status, PlanStatus::Ok);
-        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None, splice_of: None, route: false }));
+        assert_eq!(a.chosen, Some(Chosen { batch: 0, index: 0, fit_of: None, retime_of: None, splice_of: None, route: false, compensated: false }));
         assert_eq!(
             (
                 a.batches,

@@ -188,6 +188,7 @@ impl Planner for RstpAdapter {
                     "chosen_retime": r.chosen.map(|c| c.retime_of.is_some()),
                     "chosen_splice": r.chosen.map(|c| c.splice_of.is_some()),
                     "chosen_route": r.chosen.map(|c| c.route),
+                    "chosen_compensated": r.chosen.map(|c| c.compensated),
                     "escape": r.escape,
                     "wait": r.wait,
                 });

@@ -250,6 +250,7 @@ impl RstpPlanner {
                     retime_of: lineage.retime_of,
                     splice_of: lineage.splice_of,
                     route: lineage.route,
+                    compensated: lineage.compensated,
                 };
                 (PlanStatus::Ok, Some(traj), costs, Some(chosen), Vec::new())
             }

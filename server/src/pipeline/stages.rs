@@ -4,7 +4,7 @@
 //! 1. **refine** ([`Refine`]): each sample in place — smoothing, clearance repair, goal settling;
 //! 2. **expand** ([`Expand`]): new candidates derived from the batch's — the kinematic fit beside
 //!    every sample ([`When::EveryBatch`]); for a batch the safety filter rejected, once, the
-//!    retimings and the start and bend splices ([`When::Rejected`]);
+//!    retimings, their tracking compensations and the start and bend splices ([`When::Rejected`]);
 //! 3. the **safety filter** (Algorithm 1, fixed: [`super::safety_filter`]) chooses, and a
 //!    **verifier** ([`Verify`]: the tracking check) may veto its choice;
 //! 4. a **fallback** ([`Fallback`]: escape, wait) where every batch from the start was rejected.
@@ -176,6 +176,30 @@ impl Expand for Retime {
     }
 }
 
+/// The tracking compensations of the samples, fits and retimings ([`super::compensate`]).
+pub struct Compensate(pub super::compensate::CompensateSettings);
+
+impl Expand for Compensate {
+    fn stage(&self) -> Stage {
+        Stage::Compensate
+    }
+    fn when(&self) -> When {
+        When::Rejected
+    }
+    fn expand(&self, cx: &Context<'_>, batch: &[Candidate]) -> Vec<Derivation> {
+        let world = super::compensate::empty_world(cx.scene);
+        batch
+            .par_iter()
+            .enumerate()
+            .filter(|(_, c)| (drawn(c) || c.stage() == Stage::Retime) && !cx.budget.spent())
+            .filter_map(|(i, c)| {
+                super::compensate::compensate(&c.poses, &world, cx.dt, &self.0)
+                    .map(|poses| Derivation { stage: Stage::Compensate, of: Parent::Batch(i), poses })
+            })
+            .collect()
+    }
+}
+
 /// The start splices of the samples and fits, with (where the splicer's settings have bends on)
 /// their bend splices and those of their start splices, candidate by candidate; then the bend
 /// splices of the retimings ([`super::splice`]: a retiming's push off where a box comes to rest
@@ -280,6 +304,9 @@ impl<'a> Stages<'a> {
             }
             if settings.retime.enabled {
                 expand.push(Box::new(Retime(settings.retime)));
+            }
+            if settings.compensate.enabled {
+                expand.push(Box::new(Compensate(settings.compensate)));
             }
             if let Some(splicer) = splicer.filter(|_| settings.splice.enabled) {
                 let timing = super::retime::RetimeSettings { enabled: true, ..settings.retime };
