@@ -48,9 +48,15 @@ pub struct RouteSettings {
 /// from step 5, 6 and 7; with 8 noisy runs 35 without it, 26 from step 7.
 pub const DEFAULT_STEP: usize = 7;
 
+/// Default distance of the guide from the map and the standing boxes (m). On the development family
+/// (2026-12-24, docs/results-history.md), of 54 starts with the fallbacks off 26 failed at 0.08 m
+/// and 24 at 0.14 m; with every stage on, 11 and 9. Planning the first 11 failures at 0.08 m
+/// again, 0.14 m planned 3 of them and 0.2 m 2 (it closes gaps beside the boxes).
+pub const DEFAULT_MARGIN: f64 = 0.14;
+
 impl Default for RouteSettings {
     fn default() -> Self {
-        Self { enabled: false, batch: 1, step: DEFAULT_STEP, max_expansions: 40_000, margin: 0.08 }
+        Self { enabled: false, batch: 1, step: DEFAULT_STEP, max_expansions: 40_000, margin: DEFAULT_MARGIN }
     }
 }
 
