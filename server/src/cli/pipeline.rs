@@ -146,8 +146,11 @@ pub struct PipelineArgs {
     /// and denoised by the composed models (SDEdit).
     #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
     pub route: Switch,
-    /// The batch it replaces (0 = the first).
-    #[arg(long, default_value_t = 1, help_heading = "Pipeline")]
+    /// How its samples join a request: beside a rejected batch's samples, or in place of a batch's.
+    #[arg(long, value_enum, default_value_t = route::RouteMode::Extend, help_heading = "Pipeline")]
+    pub route_mode: route::RouteMode,
+    /// The batch they join or replace (0 = the first).
+    #[arg(long, default_value_t = route::RouteSettings::default().batch, help_heading = "Pipeline")]
     pub route_batch: usize,
     /// The DDIM step it starts at (0 = the noisiest).
     #[arg(long, default_value_t = route::DEFAULT_STEP, help_heading = "Pipeline")]
@@ -203,6 +206,7 @@ impl PipelineArgs {
             batches: Some(self.batches),
             noisy_runs: Some(usize::from(self.noisy_runs)),
             route: route::RouteSettings {
+                mode: self.route_mode,
                 batch: self.route_batch,
                 step: self.route_step,
                 margin: self.route_margin,

@@ -14,10 +14,12 @@
 //!    the same composition, guidance and inpainting as every batch; the refine stages, the fit
 //!    and the filter then treat the candidates as samples.
 //!
-//! It replaces the noise of one batch, [`RouteSettings::batch`] (default 1, the first retry), and
-//! only where the guide's route differs from the samples' (a box on the way): the samples of that
-//! batch come from the guide, not from the start's usual route. Its candidates carry their own
-//! origin ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
+//! By default ([`RouteMode::Extend`]) the route samples join batch [`RouteSettings::batch`] (0)
+//! where the safety filter rejected its samples, before its retimings and splices: a request whose
+//! samples pass never searches a guide, and from the last DDIM step the route samples cost one
+//! model step for the batch. [`RouteMode::Replace`] draws them in place of that batch's samples
+//! (measured at batch 1, the first retry). Their candidates carry their own origin
+//! ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
 //! samples: the route is Hybrid A*'s, the trajectory the models'.
 
 use rstp_proto::{Pose, Scene};
@@ -25,11 +27,23 @@ use rstp_proto::{Pose, Scene};
 use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
 use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
 
+/// How the route samples join a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RouteMode {
+    /// They join batch `batch` where the filter rejected it, beside its samples (and before its
+    /// retimings and splices): a request whose samples pass never searches a guide, and from step
+    /// 7 of 8 the route samples cost one DDIM step.
+    Extend,
+    /// They replace the samples of batch `batch`.
+    Replace,
+}
+
 /// Settings of the route warm start.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RouteSettings {
     pub enabled: bool,
-    /// The batch whose noise the guide's warm start replaces (0 = the first).
+    pub mode: RouteMode,
+    /// The batch the route samples join or replace (0 = the first).
     pub batch: usize,
     /// The DDIM step the warm start begins at (0 = the noisiest; of 8 by default).
     pub step: usize,
@@ -56,7 +70,7 @@ pub const DEFAULT_MARGIN: f64 = 0.14;
 
 impl Default for RouteSettings {
     fn default() -> Self {
-        Self { enabled: false, batch: 1, step: DEFAULT_STEP, max_expansions: 40_000, margin: DEFAULT_MARGIN }
+        Self { enabled: false, mode: RouteMode::Extend, batch: 0, step: DEFAULT_STEP, max_expansions: 40_000, margin: DEFAULT_MARGIN }
     }
 }
 
@@ -170,15 +184,20 @@ mod tests {
         };
         let plain = p.plan(&scene, &start, &off).unwrap();
         assert_eq!(plain.status, PlanStatus::Stop, "the models alone take the closed corridor");
-        let route = RouteSettings { batch: 0, ..RouteSettings::switched(true) };
-        let r = p.plan(&scene, &start, &PlanSettings { route, ..off }).unwrap();
-        assert_eq!(r.status, PlanStatus::Ok, "{:?}", r.rejections);
-        assert!(r.chosen.is_some_and(|c| c.route), "the plan is a route sample or its fit");
-        assert!(r.trace[0].candidates.iter().any(|c| c.stage() == Stage::Route));
-        // It plans around the box: the trajectory passes above it (y > 1.6 m at x = 2.2 m).
-        let traj = r.trajectory.unwrap();
-        let near = traj.points.iter().filter(|q| (q.x - 2.2).abs() < 0.1).map(|q| q.y).fold(f64::NAN, f64::max);
-        assert!(near > 1.6, "{near}");
+        // Beside the rejected samples of batch 0 (the default), and in their place.
+        for mode in [RouteMode::Extend, RouteMode::Replace] {
+            let route = RouteSettings { batch: 0, mode, ..RouteSettings::switched(true) };
+            let r = p.plan(&scene, &start, &PlanSettings { route, ..off.clone() }).unwrap();
+            assert_eq!(r.status, PlanStatus::Ok, "{mode:?}: {:?}", r.rejections);
+            assert!(r.chosen.is_some_and(|c| c.route), "{mode:?}: the plan is a route sample or its fit");
+            let first = if mode == RouteMode::Extend { Stage::Sample } else { Stage::Route };
+            assert_eq!(r.trace[0].candidates[0].stage(), first, "{mode:?}");
+            assert!(r.trace[0].candidates.iter().any(|c| c.stage() == Stage::Route));
+            // It plans around the box: the trajectory passes above it (y > 1.6 m at x = 2.2 m).
+            let traj = r.trajectory.unwrap();
+            let near = traj.points.iter().filter(|q| (q.x - 2.2).abs() < 0.1).map(|q| q.y).fold(f64::NAN, f64::max);
+            assert!(near > 1.6, "{mode:?}: {near}");
+        }
     }
 
     #[test]

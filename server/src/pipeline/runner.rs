@@ -355,6 +355,54 @@ impl Run<'_, '_> {
     }
 }
 
+impl Run<'_, '_> {
+    /// `samples` through the refine stages, as candidates of `origin`, with their every-batch
+    /// expansions (the fits) after them.
+    fn refined(&mut self, mut samples: Vec<Vec<Pose>>, origin: Origin) -> Vec<Candidate> {
+        for stage in &self.stages.refine {
+            let t = Instant::now();
+            samples = samples.par_iter().map(|p| stage.refine(self.cx, p)).collect();
+            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        let mut batch: Vec<Candidate> = samples.into_iter().map(|poses| Candidate { poses, origin }).collect();
+        for stage in self.stages.expand.iter().filter(|s| s.when() == When::EveryBatch) {
+            let t = Instant::now();
+            let derived = stage.expand(self.cx, &batch);
+            append_derived(&mut batch, derived);
+            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        batch
+    }
+
+    /// In [`super::route::RouteMode::Extend`], the route samples that join rejected batch `k`
+    /// where it is the route's batch and a guide was found: drawn from the guide warm start with
+    /// the batch's own noise (to the end of the DDIM steps, within the budget), refined, with their
+    /// fits (parents' indices within the returned list).
+    fn route_samples(&mut self, k: usize) -> Vec<Candidate> {
+        let Some(x0) = self.route_guide(k) else { return Vec::new() };
+        let t = Instant::now();
+        let horizon = self.sampler.horizon();
+        let guide = self.guide;
+        let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
+        let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
+        self.sampler.set_deadline(self.cx.budget.deadline());
+        let warm = crate::model::ddim::Warm { x0: &x0, step: self.route.step };
+        let drawn = self.sampler.sample_warm(self.comp, self.start, &self.goal, Noise::Seed(self.seed.wrapping_add(k as u64)), hook, warm);
+        self.sampler.set_deadline(None);
+        match drawn {
+            Ok(c) => {
+                self.ms.sample += c.timings.total_ms;
+                self.refined(c.poses, Origin::Route)
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "no route samples");
+                self.ms.sample += t.elapsed().as_secs_f64() * 1e3;
+                Vec::new()
+            }
+        }
+    }
+}
+
 impl BatchSource for Run<'_, '_> {
     type Error = DdimError;
 
@@ -367,7 +415,7 @@ impl BatchSource for Run<'_, '_> {
         // a late plan may still be in time at a car that leads its requests, no plan never is.
         // Later batches stop at the deadline.
         self.sampler.set_deadline(if k == 0 { None } else { self.cx.budget.deadline() });
-        let warm = self.route_guide(k);
+        let warm = if self.route.mode == super::route::RouteMode::Replace { self.route_guide(k) } else { None };
         let noise = Noise::Seed(self.seed.wrapping_add(k as u64));
         let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
         let drawn = match &warm {
@@ -391,20 +439,8 @@ impl BatchSource for Run<'_, '_> {
             Err(e) => return Err(e),
         };
         self.ms.sample += c.timings.total_ms;
-        let mut samples = c.poses;
-        for stage in &self.stages.refine {
-            let t = Instant::now();
-            samples = samples.par_iter().map(|p| stage.refine(self.cx, p)).collect();
-            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
-        }
         let origin = if warm.is_some() { Origin::Route } else { Origin::Sample };
-        let mut batch: Vec<Candidate> = samples.into_iter().map(|poses| Candidate { poses, origin }).collect();
-        for stage in self.stages.expand.iter().filter(|s| s.when() == When::EveryBatch) {
-            let t = Instant::now();
-            let derived = stage.expand(self.cx, &batch);
-            append_derived(&mut batch, derived);
-            self.ms.add(stage.stage(), t.elapsed().as_secs_f64() * 1e3);
-        }
+        let mut batch = self.refined(c.poses, origin);
         if let Some(prev) = self.previous.filter(|_| k == 0) {
             let poses = previous_poses(prev, horizon, self.cx.dt);
             if poses.len() == horizon {
@@ -416,9 +452,20 @@ impl BatchSource for Run<'_, '_> {
         Ok(poses)
     }
 
-    fn extend(&mut self, _k: usize, _batch: &[Vec<Pose>]) -> Vec<Vec<Pose>> {
+    fn extend(&mut self, k: usize, _batch: &[Vec<Pose>]) -> Vec<Vec<Pose>> {
+        let route = if self.route.mode == super::route::RouteMode::Extend { self.route_samples(k) } else { Vec::new() };
         let Some(batch) = self.batches.last_mut() else { return Vec::new() };
         let mut added = Vec::new();
+        // The route samples (and their fits) join the batch first: the expansions below work on
+        // them too.
+        let first = batch.len();
+        for mut c in route {
+            if let Origin::Derived { of, .. } = &mut c.origin {
+                *of += first;
+            }
+            added.push(c.poses.clone());
+            batch.push(c);
+        }
         for stage in self.stages.expand.iter().filter(|s| s.when() == When::Rejected) {
             let t = Instant::now();
             let derived = stage.expand(self.cx, batch);
