@@ -353,9 +353,7 @@ impl Run<'_, '_> {
         let row = crate::model::ddim::poses_row(&poses, self.sampler.normalisation());
         Some(row.repeat(self.sampler.config().candidates))
     }
-}
 
-impl Run<'_, '_> {
     /// `samples` through the refine stages, as candidates of `origin`, with their every-batch
     /// expansions (the fits) after them.
     fn refined(&mut self, mut samples: Vec<Vec<Pose>>, origin: Origin) -> Vec<Candidate> {
