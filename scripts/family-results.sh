@@ -9,8 +9,8 @@
 #
 # Every run: pure pursuit with 0.02 m / 0.02 rad localization noise, seed 0, hopeless starts reported
 # apart (docs/evaluation.md, "Scene families"). The rows: RSTP with every stage on; RSTP with the
-# classical fallbacks off (splice, bend, escape, wait), without and with the route warm start (one batch
-# denoised from a Hybrid A* route around the standing boxes); RSTP with the paper's sampler (no guidance, no
+# classical fallbacks off (splice, bend, escape, wait), without and with the route warm start (samples
+# denoised from a Hybrid A* route around the standing boxes beside a rejected first batch); RSTP with the paper's sampler (no guidance, no
 # anchoring; the stages after the sampler on); RSTP under the server's default 300 ms budget per
 # request (its figures depend on the machine and its load), alone and with up to 5 requests per start
 # (`eval --requests 5`: the standing car asks again every 0.2 s, as under `serve`); the Hybrid A*
