@@ -354,6 +354,27 @@ impl Run<'_, '_> {
         Some(row.repeat(self.sampler.config().candidates))
     }
 
+    /// Batch `k`'s candidates from the composed models with the clearance guidance (seed
+    /// `seed + k`): from the noise, or warm-started from the guide's rows `warm` at the route's
+    /// step; sampling stops at `deadline`.
+    fn sample(&mut self, k: usize, warm: Option<&[f32]>, deadline: Option<Instant>) -> Result<crate::model::ddim::Candidates, DdimError> {
+        let horizon = self.sampler.horizon();
+        let guide = self.guide;
+        let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
+        let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
+        let noise = Noise::Seed(self.seed.wrapping_add(k as u64));
+        self.sampler.set_deadline(deadline);
+        let drawn = match warm {
+            Some(x0) => {
+                let warm = crate::model::ddim::Warm { x0, step: self.route.step };
+                self.sampler.sample_warm(self.comp, self.start, &self.goal, noise, hook, warm)
+            }
+            None => self.sampler.sample_guided(self.comp, self.start, &self.goal, noise, false, hook),
+        };
+        self.sampler.set_deadline(None);
+        drawn
+    }
+
     /// `samples` through the refine stages, as candidates of `origin`, with their every-batch
     /// expansions (the fits) after them.
     fn refined(&mut self, mut samples: Vec<Vec<Pose>>, origin: Origin) -> Vec<Candidate> {
@@ -379,15 +400,7 @@ impl Run<'_, '_> {
     fn route_samples(&mut self, k: usize) -> Vec<Candidate> {
         let Some(x0) = self.route_guide(k) else { return Vec::new() };
         let t = Instant::now();
-        let horizon = self.sampler.horizon();
-        let guide = self.guide;
-        let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
-        let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
-        self.sampler.set_deadline(self.cx.budget.deadline());
-        let warm = crate::model::ddim::Warm { x0: &x0, step: self.route.step };
-        let drawn = self.sampler.sample_warm(self.comp, self.start, &self.goal, Noise::Seed(self.seed.wrapping_add(k as u64)), hook, warm);
-        self.sampler.set_deadline(None);
-        match drawn {
+        match self.sample(k, Some(&x0), self.cx.budget.deadline()) {
             Ok(c) => {
                 self.ms.sample += c.timings.total_ms;
                 self.refined(c.poses, Origin::Route)
@@ -406,24 +419,13 @@ impl BatchSource for Run<'_, '_> {
 
     fn draw(&mut self, k: usize) -> Result<Vec<Vec<Pose>>, DdimError> {
         let horizon = self.sampler.horizon();
-        let guide = self.guide;
-        let mut push = |i: usize, n: usize, x0: &mut [f32]| guide.apply(i, n, x0, horizon);
+        let warm = if self.route.mode == super::route::RouteMode::Replace { self.route_guide(k) } else { None };
         let t = Instant::now();
         // Batch 0 always finishes (the composition was sized for it, [`RstpPlanner::terms_that_fit`]):
         // a late plan may still be in time at a car that leads its requests, no plan never is.
         // Later batches stop at the deadline.
-        self.sampler.set_deadline(if k == 0 { None } else { self.cx.budget.deadline() });
-        let warm = if self.route.mode == super::route::RouteMode::Replace { self.route_guide(k) } else { None };
-        let noise = Noise::Seed(self.seed.wrapping_add(k as u64));
-        let hook = guide.settings.enabled().then_some(&mut push as crate::model::ddim::X0Guide<'_>);
-        let drawn = match &warm {
-            Some(x0) => {
-                let warm = crate::model::ddim::Warm { x0, step: self.route.step };
-                self.sampler.sample_warm(self.comp, self.start, &self.goal, noise, hook, warm)
-            }
-            None => self.sampler.sample_guided(self.comp, self.start, &self.goal, noise, false, hook),
-        };
-        self.sampler.set_deadline(None);
+        let deadline = if k == 0 { None } else { self.cx.budget.deadline() };
+        let drawn = self.sample(k, warm.as_deref(), deadline);
         let c = match drawn {
             Ok(c) => c,
             // The budget ran out between two DDIM steps of a later batch: an empty batch, which
