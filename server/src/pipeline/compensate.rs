@@ -90,7 +90,8 @@ pub fn empty_world(scene: &Scene) -> Scene {
 /// (clean, from rest at the first pose, as the tracking check drives); None where it cannot.
 fn drive(world: &Scene, poses: &[Pose], dt: f64) -> Option<Vec<TrajPoint>> {
     let traj = super::safety_filter::to_trajectory(poses, dt).ok()?;
-    let opts = TrackOptions { timeout_margin_s: 3.0, measure_tracking_error: false, ..TrackOptions::default() };
+    // Nothing is near in the empty world: any clearance cap measures the same run.
+    let opts = super::safety_filter::check_run_options(TrackOptions::default().sim.clearance_cap);
     run_tracking(world, &traj, &opts).ok().map(|r| r.executed.points)
 }
 

@@ -927,17 +927,9 @@ impl TrackingCheck {
             b.t_start -= t0;
             b.t_end -= t0;
         }
-        // Only the run matters here, not the goal test; 3 s past the plan's end let the car settle.
         // Clearances above the margin do not change the verdict, so the simulated car measures them
-        // only up to just above it (a small cap culls almost every map polygon per tick), and the
-        // cross-track error is not measured.
-        let defaults = TrackOptions::default();
-        let opts = TrackOptions {
-            timeout_margin_s: 3.0,
-            measure_tracking_error: false,
-            sim: rstp_onboard::sim::SimConfig { clearance_cap: margin + 0.05, ..defaults.sim },
-            ..defaults
-        };
+        // only up to just above it (a small cap culls almost every map polygon per tick).
+        let opts = check_run_options(margin + 0.05);
         let r = run_tracking(&shifted, &traj, &opts).map_err(|e| format!("the car cannot track it: {e}"))?;
         if let Some(c) = r.collision {
             return Err(format!("the car's pure pursuit collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
@@ -974,6 +966,20 @@ impl TrackingCheck {
             }
         }
         Ok(())
+    }
+}
+
+/// How the tracking check drives a candidate, and the tracking compensation
+/// (`crate::pipeline::compensate`) with it: only the run matters, not the goal test, and 3 s past
+/// the plan's end let the car settle; the cross-track error is not measured, and clearances only up
+/// to `clearance_cap` (m).
+pub fn check_run_options(clearance_cap: f64) -> rstp_onboard::track::TrackOptions {
+    let defaults = rstp_onboard::track::TrackOptions::default();
+    rstp_onboard::track::TrackOptions {
+        timeout_margin_s: 3.0,
+        measure_tracking_error: false,
+        sim: rstp_onboard::sim::SimConfig { clearance_cap, ..defaults.sim },
+        ..defaults
     }
 }
 
