@@ -12,7 +12,8 @@
 # classical fallbacks off (splice, bend, escape, wait), without and with the route warm start (samples
 # denoised from a Hybrid A* route around the standing boxes beside a rejected first batch); RSTP with the paper's sampler (no guidance, no
 # anchoring; the stages after the sampler on); RSTP under the server's default 300 ms budget per
-# request (its figures depend on the machine and its load), alone and with up to 5 requests per start
+# request (its figures depend on the machine and its load; batch 0 drawn from the route, the default
+# under a budget, and from the noise beside it), alone and with up to 5 requests per start
 # (`eval --requests 5`: the standing car asks again every 0.2 s, as under `serve`); the Hybrid A*
 # baseline.
 # Per-run outputs go to out/families/ (JSON summaries, per-start CSVs, Markdown tables).
@@ -52,6 +53,7 @@ ROWS=(
   "rstp-route|rstp|--splice off --bend off --escape off --wait off --route on"
   "rstp-paper-sampler|rstp|--guidance off --anchor 0"
   "rstp-budget|rstp|--budget-ms 300"
+  "rstp-budget-no-route|rstp|--budget-ms 300 --route off"
   "rstp-budget-5|rstp|--budget-ms 300 --requests 5"
   "hybrid-astar|hybrid-astar|"
 )
@@ -73,7 +75,8 @@ out, quick, commit, when, elapsed, only = sys.argv[1], sys.argv[2] == "1", sys.a
 rows = [("rstp", "RSTP, every stage on"), ("rstp-no-fallbacks", "RSTP, splice / bend / escape / wait off"),
         ("rstp-route", "RSTP, as above with the route warm start (`--route on`)"),
         ("rstp-paper-sampler", "RSTP, the paper's sampler (no guidance, no anchoring)"),
-        ("rstp-budget", "RSTP, every stage on, serve's 300 ms budget per request"),
+        ("rstp-budget", "RSTP, every stage on, serve's 300 ms budget per request (batch 0 from the route, the default under a budget)"),
+        ("rstp-budget-no-route", "RSTP, as above without the route (`--route off`: batch 0 from the noise)"),
         ("rstp-budget-5", "RSTP, as above, up to 5 requests 0.2 s apart (the car asking again for 1 s)"),
         ("hybrid-astar", "Hybrid A* (baseline)")]
 def pct(v):

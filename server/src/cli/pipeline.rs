@@ -142,12 +142,13 @@ pub struct PipelineArgs {
     /// Waiting at the start where every batch was rejected and no box reaches the standing car.
     #[arg(long, value_enum, default_value_t = Switch::On, help_heading = "Pipeline")]
     pub wait: Switch,
-    /// Route warm start: one batch drawn from a Hybrid A* route around the standing boxes, noised
-    /// and denoised by the composed models (SDEdit).
-    #[arg(long, value_enum, default_value_t = Switch::Off, help_heading = "Pipeline")]
-    pub route: Switch,
-    /// How its samples join a request: beside a rejected batch's samples, or in place of a batch's.
-    #[arg(long, value_enum, default_value_t = route::RouteMode::Extend, help_heading = "Pipeline")]
+    /// Route warm start: samples drawn from a Hybrid A* route around the standing boxes, noised
+    /// and denoised by the composed models (SDEdit); auto: for requests with a planning budget.
+    #[arg(long, value_enum, default_value_t = route::RouteSwitch::Auto, help_heading = "Pipeline")]
+    pub route: route::RouteSwitch,
+    /// How its samples join a request: beside a rejected batch's samples, or in place of a batch's;
+    /// auto: in place under a planning budget, beside without one.
+    #[arg(long, value_enum, default_value_t = route::RouteMode::Auto, help_heading = "Pipeline")]
     pub route_mode: route::RouteMode,
     /// The batch they join or replace (0 = the first).
     #[arg(long, default_value_t = route::RouteSettings::default().batch, help_heading = "Pipeline")]
@@ -206,11 +207,12 @@ impl PipelineArgs {
             batches: Some(self.batches),
             noisy_runs: Some(usize::from(self.noisy_runs)),
             route: route::RouteSettings {
+                switch: self.route,
                 mode: self.route_mode,
                 batch: self.route_batch,
                 step: self.route_step,
                 margin: self.route_margin,
-                ..route::RouteSettings::switched(self.route.on())
+                ..route::RouteSettings::default()
             },
             compensate: compensate::CompensateSettings::switched(self.compensate.on()),
             ..PlanSettings::default()

@@ -331,8 +331,11 @@ impl Sampler {
     /// sample (ms), from the cost per model row and step measured on this machine so far (None
     /// before the first finished call). Model calls cost about in proportion to their rows here
     /// (19 ms for 8 rows, 50 ms for 24 on two cores: the estimate errs on the safe side).
-    pub fn estimate_ms(&self, candidates: usize, terms: usize) -> Option<f64> {
-        self.row_ms.map(|r| r * (self.steps.len() * candidates * (1 + terms)) as f64)
+    /// `first`: the DDIM step the batch begins at (0 from the noise; a warm start's step,
+    /// [`Warm::step`], runs the steps from there).
+    pub fn estimate_ms(&self, candidates: usize, terms: usize, first: usize) -> Option<f64> {
+        let steps = self.steps.len().saturating_sub(first);
+        self.row_ms.map(|r| r * (steps * candidates * (1 + terms)) as f64)
     }
 
     pub fn models(&self) -> &ModelSet {

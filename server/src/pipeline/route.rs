@@ -14,12 +14,26 @@
 //!    the same composition, guidance and inpainting as every batch; the refine stages, the fit
 //!    and the filter then treat the candidates as samples.
 //!
-//! By default ([`RouteMode::Extend`]) the route samples join batch [`RouteSettings::batch`] (0)
-//! where the safety filter rejected its samples, before its retimings and splices: a request whose
-//! samples pass never searches a guide, and from the last DDIM step the route samples cost one
-//! model step for the batch. [`RouteMode::Replace`] draws them in place of that batch's samples
-//! (measured at batch 1, the first retry). Their candidates carry their own origin
-//! ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
+//! Two modes ([`RouteMode`]). [`RouteMode::Extend`]: the route samples join batch
+//! [`RouteSettings::batch`] (0) where the safety filter rejected its samples, before its
+//! retimings and splices: a request whose samples pass never searches a guide, and from the last
+//! DDIM step the route samples cost one model step for the batch. [`RouteMode::Replace`]: they are
+//! drawn in place of that batch's samples; at batch 0 the guide is searched before the batches, so
+//! that under a budget the composition is sized for the time the search leaves (and for the
+//! warm start's one step). Under a budget the search gets at most
+//! [`super::runner::ROUTE_SHARE`] of the time left.
+//!
+//! By default ([`RouteSwitch::Auto`], [`RouteMode::Auto`]) a request with a planning budget
+//! (`serve`, `demo`) draws its batch 0 from the route, and one without (`plan` and `eval` by
+//! default) draws none. Under serve's 300 ms budget that took the development family from 27
+//! failures and 2 tracked collisions of 54 fair starts to 22 and 0, the held-out family from 72 and
+//! 1 of 186 to 52 and 0, with C.T p95 0.35 -> 0.36 s and 0.37 -> 0.36 s (2026-12-24,
+//! docs/results-history.md). Without a budget `--route on` helps too (every stage on, dev 16 -> 10
+//! failures in extend mode), but the offline evaluation keeps the models' own plans by default, so
+//! that its tables measure the composition; there extend beats replace (20 against 22 failures
+//! with the fallbacks off) because the samples from the noise pass more often when time allows
+//! them. Route candidates carry their
+//! own origin ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
 //! samples: the route is Hybrid A*'s, the trajectory the models'.
 
 use rstp_proto::{Pose, Scene};
@@ -27,9 +41,23 @@ use rstp_proto::{Pose, Scene};
 use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
 use crate::classical::planner::{HybridAStarPlanner, PlanQuery, Planner, SpeedProfile};
 
+/// When the route warm start runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RouteSwitch {
+    /// For a request with a planning budget (`serve`'s and `demo`'s default), off for one without
+    /// (`plan`'s and `eval`'s default).
+    Auto,
+    On,
+    Off,
+}
+
 /// How the route samples join a request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum RouteMode {
+    /// In place of the batch's samples for a request with a planning budget (there is no time for
+    /// both: the guide is searched first and the batch sized for what it leaves), beside them for
+    /// one without.
+    Auto,
     /// They join batch `batch` where the filter rejected it, beside its samples (and before its
     /// retimings and splices): a request whose samples pass never searches a guide, and from step
     /// 7 of 8 the route samples cost one DDIM step.
@@ -41,7 +69,7 @@ pub enum RouteMode {
 /// Settings of the route warm start.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RouteSettings {
-    pub enabled: bool,
+    pub switch: RouteSwitch,
     pub mode: RouteMode,
     /// The batch the route samples join or replace (0 = the first).
     pub batch: usize,
@@ -70,13 +98,34 @@ pub const DEFAULT_MARGIN: f64 = 0.14;
 
 impl Default for RouteSettings {
     fn default() -> Self {
-        Self { enabled: false, mode: RouteMode::Extend, batch: 0, step: DEFAULT_STEP, max_expansions: 40_000, margin: DEFAULT_MARGIN }
+        Self { switch: RouteSwitch::Auto, mode: RouteMode::Auto, batch: 0, step: DEFAULT_STEP, max_expansions: 40_000, margin: DEFAULT_MARGIN }
     }
 }
 
 impl RouteSettings {
     pub fn switched(on: bool) -> Self {
-        Self { enabled: on, ..Self::default() }
+        Self { switch: if on { RouteSwitch::On } else { RouteSwitch::Off }, ..Self::default() }
+    }
+
+    /// These settings for a request with (`budgeted`) or without a planning budget: the switch
+    /// on or off and the mode extend or replace, never auto.
+    pub fn for_request(&self, budgeted: bool) -> Self {
+        let on = match self.switch {
+            RouteSwitch::On => true,
+            RouteSwitch::Off => false,
+            RouteSwitch::Auto => budgeted,
+        };
+        let mode = match self.mode {
+            RouteMode::Auto if budgeted => RouteMode::Replace,
+            RouteMode::Auto => RouteMode::Extend,
+            m => m,
+        };
+        Self { switch: if on { RouteSwitch::On } else { RouteSwitch::Off }, mode, ..*self }
+    }
+
+    /// On (after [`RouteSettings::for_request`]; an unresolved auto is off).
+    pub fn enabled(&self) -> bool {
+        self.switch == RouteSwitch::On
     }
 }
 
@@ -183,7 +232,14 @@ mod tests {
             ..PlanSettings::default()
         };
         let plain = p.plan(&scene, &start, &off).unwrap();
-        assert_eq!(plain.status, PlanStatus::Stop, "the models alone take the closed corridor");
+        assert_eq!(plain.status, PlanStatus::Stop, "the models alone take the closed corridor (auto: no route without a budget)");
+        assert!(plain.trace.iter().flat_map(|b| &b.candidates).all(|c| c.stage() != Stage::Route));
+        // Auto, under a budget: the route in place of batch 0 (a budget this start never meets).
+        let budgeted = PlanSettings { budget: Some(std::time::Duration::from_secs(30)), ..off.clone() };
+        let r = p.plan(&scene, &start, &budgeted).unwrap();
+        assert_eq!(r.status, PlanStatus::Ok, "{:?}", r.rejections);
+        assert!(r.trace[0].candidates.iter().take(8).all(|c| c.stage() == Stage::Route));
+        assert!(r.timing_ms.stages.route > 0.0, "the guide's search is timed");
         // Beside the rejected samples of batch 0 (the default), and in their place.
         for mode in [RouteMode::Extend, RouteMode::Replace] {
             let route = RouteSettings { batch: 0, mode, ..RouteSettings::switched(true) };
@@ -197,6 +253,22 @@ mod tests {
             let traj = r.trajectory.unwrap();
             let near = traj.points.iter().filter(|q| (q.x - 2.2).abs() < 0.1).map(|q| q.y).fold(f64::NAN, f64::max);
             assert!(near > 1.6, "{mode:?}: {near}");
+        }
+    }
+
+    #[test]
+    fn auto_routes_the_requests_with_a_budget_in_place_of_their_batch() {
+        let auto = RouteSettings { margin: 0.2, ..RouteSettings::default() };
+        assert_eq!((auto.switch, auto.mode), (RouteSwitch::Auto, RouteMode::Auto), "the default");
+        let budgeted = auto.for_request(true);
+        assert!(budgeted.enabled());
+        assert_eq!((budgeted.mode, budgeted.margin), (RouteMode::Replace, 0.2));
+        assert!(!auto.for_request(false).enabled());
+        assert_eq!(auto.for_request(false).mode, RouteMode::Extend);
+        for budget in [true, false] {
+            let on = RouteSettings { mode: RouteMode::Extend, ..RouteSettings::switched(true) }.for_request(budget);
+            assert!(on.enabled() && on.mode == RouteMode::Extend, "explicit settings hold");
+            assert!(!RouteSettings::switched(false).for_request(budget).enabled());
         }
     }
 

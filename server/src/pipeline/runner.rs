@@ -32,6 +32,10 @@ use crate::model::ddim::{DdimError, Noise};
 /// in this share of the time left (the rest: its fits, the filter, the tracking check).
 pub const BATCH_SHARE: f64 = 0.75;
 
+/// Under a budget, the route guide's search ([`super::route::guide`]) gets at most this share of
+/// the time left when it begins: the batch it warm-starts, the fits and the filter need the rest.
+pub const ROUTE_SHARE: f64 = 0.4;
+
 /// The wall-clock budget of one planning call (`PlanSettings::budget`), shared by every part of
 /// it: the request from the start, the fallback's requests from later poses.
 #[derive(Debug, Clone, Copy)]
@@ -131,17 +135,21 @@ impl RstpPlanner {
 
     /// Under a budget, the most DyM terms (at most `settings.max_obstacle_terms`) whose batch the
     /// sampler expects to finish in [`BATCH_SHARE`] of the time left, by its own measured speed
-    /// ([`crate::model::ddim::Sampler::estimate_ms`]); at least 0, the base model alone. None:
-    /// no budget, no obstacle terms, or no measurement yet (the request's settings hold).
-    fn terms_that_fit(&self, scene: &Scene, settings: &PlanSettings, budget: &Budget) -> Option<usize> {
+    /// ([`crate::model::ddim::Sampler::estimate_ms`]), the batch running the DDIM steps from
+    /// `first_step` (a warm start's); at least 0, the base model alone. None: no budget, no
+    /// obstacle terms, or no measurement yet (the request's settings hold).
+    fn terms_that_fit(&self, scene: &Scene, settings: &PlanSettings, budget: &Budget, first_step: usize) -> Option<usize> {
         let left = budget.deadline()?.saturating_duration_since(Instant::now()).as_secs_f64() * 1e3;
         if !settings.obstacle_terms || scene.obstacles.is_empty() {
             return None;
         }
         let most = settings.max_obstacle_terms.unwrap_or(usize::MAX).min(scene.obstacles.len());
         let b = settings.ddim.candidates;
-        self.sampler.estimate_ms(b, 0)?;
-        let fits = (0..=most).rev().find(|&k| self.sampler.estimate_ms(b, k).is_some_and(|ms| ms <= BATCH_SHARE * left)).unwrap_or(0);
+        self.sampler.estimate_ms(b, 0, first_step)?;
+        let fits = (0..=most)
+            .rev()
+            .find(|&k| self.sampler.estimate_ms(b, k, first_step).is_some_and(|ms| ms <= BATCH_SHARE * left))
+            .unwrap_or(0);
         if fits < most {
             tracing::debug!(terms = fits, of = most, left_ms = left, "DyM terms cut to fit the planning budget");
         }
@@ -163,7 +171,18 @@ impl RstpPlanner {
                 settings.ddim
             )));
         }
-        let max_terms = self.terms_that_fit(scene, settings, budget).or(settings.max_obstacle_terms);
+        // The route in place of batch 0: its guide is searched first, so that batch 0's composition
+        // is sized for the time the search leaves and for the DDIM steps from the warm start.
+        let route = settings.route.for_request(budget.deadline().is_some());
+        let t_route = Instant::now();
+        let early_guide = (route.enabled() && route.mode == super::route::RouteMode::Replace && route.batch == 0)
+            .then(|| search_guide(scene, start, settings.t0, self.sampler.horizon(), self.sampler.dt(), &route, budget));
+        let mut ms = StageMs::default();
+        if early_guide.is_some() {
+            ms.add(super::candidate::Stage::Route, t_route.elapsed().as_secs_f64() * 1e3);
+        }
+        let first_step = if matches!(early_guide, Some(Some(_))) { route.step } else { 0 };
+        let max_terms = self.terms_that_fit(scene, settings, budget, first_step).or(settings.max_obstacle_terms);
         let comp = self.composition_for(scene, start, settings, max_terms)?;
         let dt = self.sampler.dt();
         if settings.filter.is_none() {
@@ -198,9 +217,10 @@ impl RstpPlanner {
             stages: &stages,
             cx: &cx,
             previous: settings.previous.as_ref(),
-            route: settings.route,
+            route,
+            early_guide,
             batches: Vec::new(),
-            ms: StageMs::default(),
+            ms,
         };
         let t_cycle = Instant::now();
         let outcome = safety_filter::run_filter_with(&mut run, settings.t0, &obstacles, &scene.vehicle, &filter, budget.deadline())?;
@@ -305,9 +325,26 @@ struct Run<'r, 'a> {
     previous: Option<&'r rstp_proto::Trajectory>,
     /// The route warm start of one batch ([`super::route`]).
     route: super::route::RouteSettings,
+    /// The route batch's guide where it was searched before the batches (in place of batch 0):
+    /// `Some(None)` when none was found.
+    early_guide: Option<Option<Vec<Pose>>>,
     /// Every batch drawn, with its candidates' origins.
     batches: Vec<Vec<Candidate>>,
     ms: StageMs,
+}
+
+/// The route guide of a request from `start` at `t0` ([`super::route::guide`]), its search given
+/// [`ROUTE_SHARE`] of the budget's time left; None where there is none (no box stands, or the
+/// search found no way in its time).
+fn search_guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, route: &super::route::RouteSettings, budget: &Budget) -> Option<Vec<Pose>> {
+    let left = budget.deadline().map(|d| d.saturating_duration_since(Instant::now()).as_secs_f64() * ROUTE_SHARE);
+    match super::route::guide(scene, start, t0, horizon, dt, route, left) {
+        Ok(poses) => Some(poses),
+        Err(e) => {
+            tracing::debug!(error = %e, "no route warm start");
+            None
+        }
+    }
 }
 
 /// The car's trajectory as a candidate: its poses every `dt` from its start over `horizon` states
@@ -335,19 +372,17 @@ impl Run<'_, '_> {
     /// Batch `k`'s warm start, where it is the route's batch and a guide was found: the guide's
     /// normalised states once per candidate ([B·4·L]).
     fn route_guide(&mut self, k: usize) -> Option<Vec<f32>> {
-        if !self.route.enabled || k != self.route.batch || self.cx.budget.spent() {
+        if !self.route.enabled() || k != self.route.batch {
             return None;
         }
-        let t = Instant::now();
-        let l = self.sampler.horizon();
-        let left = self.cx.budget.deadline().map(|d| d.saturating_duration_since(Instant::now()).as_secs_f64());
-        let guide = super::route::guide(self.cx.scene, self.start, self.cx.t0, l, self.cx.dt, &self.route, left);
-        self.ms.add(super::candidate::Stage::Route, t.elapsed().as_secs_f64() * 1e3);
-        let poses = match guide {
-            Ok(p) => p,
-            Err(e) => {
-                tracing::debug!(error = %e, "no route warm start");
-                return None;
+        let poses = match self.early_guide.take() {
+            Some(found) => found?,
+            None if self.cx.budget.spent() => return None,
+            None => {
+                let t = Instant::now();
+                let found = search_guide(self.cx.scene, self.start, self.cx.t0, self.sampler.horizon(), self.cx.dt, &self.route, &self.cx.budget);
+                self.ms.add(super::candidate::Stage::Route, t.elapsed().as_secs_f64() * 1e3);
+                found?
             }
         };
         let row = crate::model::ddim::poses_row(&poses, self.sampler.normalisation());
