@@ -327,6 +327,7 @@ impl Polygons {
 
 /// Exact distances to the map at the nodes of a fine grid. At any point the true distance lies
 /// within `err` of the value at the nearest node (distance is 1-Lipschitz).
+#[derive(Clone)]
 struct DistanceField {
     x0: f64,
     y0: f64,
@@ -341,19 +342,27 @@ impl DistanceField {
     fn new(polys: &Polygons, x_range: (f64, f64), y_range: (f64, f64), res: f64, cap: f64) -> Self {
         let nx = ((x_range.1 - x_range.0) / res).ceil() as usize + 1;
         let ny = ((y_range.1 - y_range.0) / res).ceil() as usize + 1;
-        let mut d = Vec::with_capacity(nx * ny);
-        for j in 0..ny {
-            for i in 0..nx {
-                let p = [x_range.0 + i as f64 * res, y_range.0 + j as f64 * res];
+        // Half the cell diagonal plus the f32 rounding slack.
+        let err = res * SQRT_2 / 2.0 + 1e-6;
+        let mut field = Self { x0: x_range.0, y0: y_range.0, res, nx, ny, err, d: vec![f32::INFINITY; nx * ny] };
+        field.lower_to(polys, cap);
+        field
+    }
+
+    /// Each node's value lowered to its distance to `polys` (capped at `cap`) where that is
+    /// nearer: the field of the union of the polygons it had and `polys`.
+    fn lower_to(&mut self, polys: &Polygons, cap: f64) {
+        for j in 0..self.ny {
+            for i in 0..self.nx {
+                let p = [self.x0 + i as f64 * self.res, self.y0 + j as f64 * self.res];
                 // Stored as f32 rounded down, so the stored value never exceeds the true one.
                 let exact = polys.distance(p, cap);
                 let v = exact as f32;
-                d.push(if (v as f64) > exact { f32_prev(v) } else { v });
+                let v = if (v as f64) > exact { f32_prev(v) } else { v };
+                let d = &mut self.d[j * self.nx + i];
+                *d = d.min(v);
             }
         }
-        // Half the cell diagonal plus the f32 rounding slack.
-        let err = res * SQRT_2 / 2.0 + 1e-6;
-        Self { x0: x_range.0, y0: y_range.0, res, nx, ny, err, d }
     }
 
     /// Lower and upper bounds on the distance at (x, y), or `None` outside the grid.
@@ -410,11 +419,45 @@ enum Quick {
     Unknown,
 }
 
+/// Distance fields of static maps ([`MapData::with_walls`]), keyed by the map, the bounds, the
+/// vehicle's cover and the cap: the route guide plans on the same map with other walls (the
+/// standing boxes) in every request, and the map's field is most of a planner's cost to build.
+static MAP_FIELDS: std::sync::Mutex<Vec<(u64, Arc<DistanceField>)>> = std::sync::Mutex::new(Vec::new());
+
+/// Maps whose fields [`MAP_FIELDS`] keeps (the oldest goes first).
+const MAP_FIELDS_KEPT: usize = 4;
+
+fn map_field_key(map: &StaticMap, bounds: &Bounds, numbers: &[f64]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    for poly in &map.polygons {
+        poly.len().hash(&mut h);
+        for v in poly {
+            v[0].to_bits().hash(&mut h);
+            v[1].to_bits().hash(&mut h);
+        }
+    }
+    for v in [bounds.x_min, bounds.x_max, bounds.y_min, bounds.y_max].iter().chain(numbers) {
+        v.to_bits().hash(&mut h);
+    }
+    h.finish()
+}
+
 impl MapData {
+    #[cfg(test)]
     fn new(scene: &Scene, margin: f64) -> Result<Self, HybridAStarError> {
+        Self::with_walls(scene, &[], margin)
+    }
+
+    /// The map data of `scene`'s map with `walls` added as polygons. With walls, the map's own
+    /// distance field comes from [`MAP_FIELDS`] (computed once) and only the walls' distances
+    /// are computed; the field is the same as that of one map holding both.
+    fn with_walls(scene: &Scene, walls: &[Vec<[f64; 2]>], margin: f64) -> Result<Self, HybridAStarError> {
         let vehicle = scene.vehicle.clone();
-        let world = scene.static_world()?;
-        let polys = Polygons::new(&scene.map);
+        let mut map = scene.map.clone();
+        map.polygons.extend(walls.iter().cloned());
+        let world = StaticWorld::new(&map)?;
+        let polys = Polygons::new(&map);
         let (front, rear, hw) =
             (vehicle.wheelbase + vehicle.front_overhang, vehicle.rear_overhang, vehicle.width / 2.0);
         let length = front + rear;
@@ -428,13 +471,31 @@ impl MapData {
         let b = scene.bounds;
         let field_res = 0.02;
         let cap = (circle_radius + margin + 4.0 * field_res).max(0.25);
-        let field = DistanceField::new(
-            &polys,
-            (b.x_min - reach - field_res, b.x_max + reach + field_res),
-            (b.y_min - reach - field_res, b.y_max + reach + field_res),
-            field_res,
-            cap,
-        );
+        let x_range = (b.x_min - reach - field_res, b.x_max + reach + field_res);
+        let y_range = (b.y_min - reach - field_res, b.y_max + reach + field_res);
+        let field = if walls.is_empty() {
+            DistanceField::new(&polys, x_range, y_range, field_res, cap)
+        } else {
+            let key = map_field_key(&scene.map, &b, &[reach, field_res, cap]);
+            // A poisoned lock only means another thread panicked while holding it; the list holds
+            // whole entries (each pushed complete), so it is used as it is.
+            let cached = MAP_FIELDS.lock().unwrap_or_else(std::sync::PoisonError::into_inner).iter().find(|(k, _)| *k == key).map(|(_, f)| Arc::clone(f));
+            let base = match cached {
+                Some(f) => f,
+                None => {
+                    let f = Arc::new(DistanceField::new(&Polygons::new(&scene.map), x_range, y_range, field_res, cap));
+                    let mut list = MAP_FIELDS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                    if list.len() >= MAP_FIELDS_KEPT {
+                        list.remove(0);
+                    }
+                    list.push((key, Arc::clone(&f)));
+                    f
+                }
+            };
+            let mut field = (*base).clone();
+            field.lower_to(&Polygons::new(&StaticMap { polygons: walls.to_vec() }), cap);
+            field
+        };
         let inner_radius = hw.min(rear).min(front).max(0.0);
         Ok(Self {
             vehicle,
@@ -748,6 +809,17 @@ impl HybridAStar {
 
     /// A planner to `goal` in `scene`'s static map.
     pub fn with_goal(scene: &Scene, goal: Pose, config: HybridAStarConfig) -> Result<Self, HybridAStarError> {
+        Self::on_map(scene, &[], goal, config)
+    }
+
+    /// A planner to the scene's goal on its map with `walls` added as polygons (the route guide's
+    /// standing boxes). The map's own distance field is computed once per map and kept for the
+    /// next call, so that a request pays for its walls alone.
+    pub fn with_walls(scene: &Scene, walls: &[Vec<[f64; 2]>], config: HybridAStarConfig) -> Result<Self, HybridAStarError> {
+        Self::on_map(scene, walls, scene.goal, config)
+    }
+
+    fn on_map(scene: &Scene, walls: &[Vec<[f64; 2]>], goal: Pose, config: HybridAStarConfig) -> Result<Self, HybridAStarError> {
         config.validate().map_err(HybridAStarError::InvalidConfig)?;
         scene.vehicle.validate().map_err(HybridAStarError::InvalidConfig)?;
         let b = scene.bounds;
@@ -755,8 +827,8 @@ impl HybridAStar {
             return Err(HybridAStarError::InvalidConfig(format!("scene bounds are empty: {b:?}")));
         }
         let started = Instant::now();
-        let map = Arc::new(MapData::new(scene, config.safety_margin)?);
-        debug!(elapsed_ms = started.elapsed().as_secs_f64() * 1e3, "hybrid A*: distance field built");
+        let map = Arc::new(MapData::with_walls(scene, walls, config.safety_margin)?);
+        debug!(elapsed_ms = started.elapsed().as_secs_f64() * 1e3, walls = walls.len(), "hybrid A*: distance field built");
         Self::build(map, goal, config)
     }
 
@@ -1478,6 +1550,29 @@ pub(crate) mod tests {
         let cfg = HybridAStarConfig { time_limit_s: 1e-9, ..HybridAStarConfig::default() };
         let err = HybridAStar::new(&scene, cfg).unwrap().plan(&start).unwrap_err();
         assert!(matches!(err, HybridAStarError::Timeout { .. }), "{err}");
+    }
+
+    #[test]
+    fn walls_on_the_kept_map_field_plan_as_a_map_that_holds_them() {
+        let scene = lab_scene();
+        let walls = vec![vec![[1.9, 1.0], [2.3, 1.0], [2.3, 1.3], [1.9, 1.3]], vec![[0.4, 0.0], [0.8, 0.0], [0.8, 0.3], [0.4, 0.3]]];
+        let mut merged = scene.clone();
+        merged.map.polygons.extend(walls.iter().cloned());
+        for margin in [0.14, 0.03] {
+            let one = MapData::new(&merged, margin).unwrap();
+            // Twice: the map's field computed, then taken from the kept ones.
+            for _ in 0..2 {
+                let kept = MapData::with_walls(&scene, &walls, margin).unwrap();
+                assert_eq!(one.field.d, kept.field.d, "margin {margin}");
+                assert_eq!((one.field.nx, one.field.ny), (kept.field.nx, kept.field.ny));
+            }
+        }
+        let cfg = HybridAStarConfig { safety_margin: 0.08, ..HybridAStarConfig::default() };
+        let start = Pose::new(0.5, 1.5, 0.0);
+        let a = HybridAStar::new(&merged, cfg.clone()).unwrap().plan(&start).unwrap();
+        let b = HybridAStar::with_walls(&scene, &walls, cfg).unwrap().plan(&start).unwrap();
+        assert_eq!(a.stats.expanded, b.stats.expanded);
+        assert_eq!(a.path.points.len(), b.path.points.len());
     }
 
     #[test]

@@ -255,6 +255,12 @@ impl HybridAStarPlanner {
         Ok(Self { planner: HybridAStar::new(scene, config)?, profile })
     }
 
+    /// [`HybridAStar::with_walls`]: the scene's map with `walls` added.
+    pub fn with_walls(scene: &Scene, walls: &[Vec<[f64; 2]>], config: HybridAStarConfig, profile: SpeedProfile) -> Result<Self, HybridAStarError> {
+        profile.validate().map_err(HybridAStarError::InvalidConfig)?;
+        Ok(Self { planner: HybridAStar::with_walls(scene, walls, config)?, profile })
+    }
+
     pub fn from_planner(planner: HybridAStar, profile: SpeedProfile) -> Result<Self, HybridAStarError> {
         profile.validate().map_err(HybridAStarError::InvalidConfig)?;
         Ok(Self { planner, profile })

@@ -129,24 +129,16 @@ impl RouteSettings {
     }
 }
 
-/// The scene's map with the footprints of the boxes that stand between `t0` and `t0 + horizon_s`
-/// (at rest there or moving only after it, or coming to rest within it: at their resting pose) as
-/// polygons; None when no box stands.
-pub fn standing_boxes_scene(scene: &Scene, t0: f64, horizon_s: f64) -> Option<Scene> {
+/// The footprints of the boxes that stand between `t0` and `t0 + horizon_s` (at rest there or
+/// moving only after it, or coming to rest within it: at their resting pose) as polygons.
+pub fn standing_boxes(scene: &Scene, t0: f64, horizon_s: f64) -> Vec<Vec<[f64; 2]>> {
     let t1 = t0 + horizon_s;
-    let rest: Vec<Vec<[f64; 2]>> = scene
+    scene
         .obstacles
         .iter()
         .filter(|b| !b.moves() || b.t_end <= t1 || b.t_start >= t1)
         .map(|b| rstp_proto::geometry::box_corners(&b.pose_at(t1), b.length, b.width).to_vec())
-        .collect();
-    if rest.is_empty() {
-        return None;
-    }
-    let mut out = scene.clone();
-    out.obstacles.clear();
-    out.map.polygons.extend(rest);
-    Some(out)
+        .collect()
 }
 
 /// Why there is no guide.
@@ -165,7 +157,10 @@ pub enum RouteError {
 /// `time_left_s`: the planning budget's time left (None: no budget).
 pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, settings: &RouteSettings, time_left_s: Option<f64>) -> Result<Vec<Pose>, RouteError> {
     let horizon_s = horizon.saturating_sub(1) as f64 * dt;
-    let blocked = standing_boxes_scene(scene, t0, horizon_s).ok_or(RouteError::NoStandingBox)?;
+    let walls = standing_boxes(scene, t0, horizon_s);
+    if walls.is_empty() {
+        return Err(RouteError::NoStandingBox);
+    }
     let started = std::time::Instant::now();
     // At the route's margin first, then at Hybrid A*'s own (a start that stands closer than the
     // margin to a box, or a gap narrower than the car plus twice the margin).
@@ -184,7 +179,7 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
             safety_margin: margin,
             ..HybridAStarConfig::default()
         };
-        let planner = HybridAStarPlanner::new(&blocked, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
+        let planner = HybridAStarPlanner::with_walls(scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
         let out = planner.plan(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 });
         if let Some(t) = out.trajectory {
             found = Some(t);
@@ -275,17 +270,15 @@ mod tests {
     #[test]
     fn only_the_boxes_that_stand_over_the_horizon_become_walls() {
         let mut scene = lab();
-        let walls = scene.map.polygons.len();
-        assert!(standing_boxes_scene(&scene, 0.0, 12.7).is_none(), "no box: no guide scene");
+        assert!(standing_boxes(&scene, 0.0, 12.7).is_empty(), "no box: no walls");
         let standing = MovingBox { length: 0.4, width: 0.3, x: 1.0, y: 1.0, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 100.0 };
         let passing = MovingBox { speed: 0.5, t_end: 100.0, ..standing };
         let parking = MovingBox { speed: 0.5, t_end: 2.0, ..standing };
         scene.obstacles = vec![standing, passing, parking];
-        let s = standing_boxes_scene(&scene, 0.0, 12.7).unwrap();
-        assert_eq!(s.map.polygons.len(), walls + 2, "the passing box is the models' and the retiming's");
-        assert!(s.obstacles.is_empty());
+        let walls = standing_boxes(&scene, 0.0, 12.7);
+        assert_eq!(walls.len(), 2, "the passing box is the models' and the retiming's");
         // The parking box at its resting place, 1 m on.
-        let last = s.map.polygons.last().unwrap();
+        let last = walls.last().unwrap();
         let cx = last.iter().map(|p| p[0]).sum::<f64>() / 4.0;
         assert!((cx - 2.0).abs() < 1e-9, "{cx}");
     }
