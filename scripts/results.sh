@@ -333,6 +333,11 @@ if [ -f docs/results-families.md ]; then
   cat docs/results-families.md
   echo
 fi
+# The closed-loop demos on a family's scenes (scripts/family-demo.sh; written by hand from its tables).
+if [ -f docs/results-family-demos.md ]; then
+  cat docs/results-family-demos.md
+  echo
+fi
 echo "## Figures"
 echo
 for f in "$FIG"/*.svg; do echo "- [$(basename "$f")](figures/$(basename "$f"))"; done
