@@ -485,10 +485,13 @@ impl MapData {
                 None => {
                     let f = Arc::new(DistanceField::new(&Polygons::new(&scene.map), x_range, y_range, field_res, cap));
                     let mut list = MAP_FIELDS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-                    if list.len() >= MAP_FIELDS_KEPT {
-                        list.remove(0);
+                    // Another planning thread may have kept the same map meanwhile: one entry each.
+                    if !list.iter().any(|(k, _)| *k == key) {
+                        if list.len() >= MAP_FIELDS_KEPT {
+                            list.remove(0);
+                        }
+                        list.push((key, Arc::clone(&f)));
                     }
-                    list.push((key, Arc::clone(&f)));
                     f
                 }
             };

@@ -251,8 +251,7 @@ impl HybridAStarPlanner {
     /// Build the planner for the scene's goal (queries to other goals work too, but pay for their
     /// own heuristic).
     pub fn new(scene: &Scene, config: HybridAStarConfig, profile: SpeedProfile) -> Result<Self, HybridAStarError> {
-        profile.validate().map_err(HybridAStarError::InvalidConfig)?;
-        Ok(Self { planner: HybridAStar::new(scene, config)?, profile })
+        Self::with_walls(scene, &[], config, profile)
     }
 
     /// [`HybridAStar::with_walls`]: the scene's map with `walls` added.

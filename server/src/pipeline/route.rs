@@ -32,9 +32,9 @@
 //! failures in extend mode), but the offline evaluation keeps the models' own plans by default, so
 //! that its tables measure the composition; there extend beats replace (20 against 22 failures
 //! with the fallbacks off) because the samples from the noise pass more often when time allows
-//! them. Route candidates carry their
-//! own origin ([`super::candidate::Stage::Route`]), and the evaluation counts them apart from the
-//! samples: the route is Hybrid A*'s, the trajectory the models'.
+//! them. Route candidates carry their own origin ([`super::candidate::Stage::Route`]), and the
+//! evaluation counts them apart from the samples: the route is Hybrid A*'s, the trajectory the
+//! models'.
 
 use rstp_proto::{Pose, Scene};
 
@@ -235,7 +235,7 @@ mod tests {
         assert_eq!(r.status, PlanStatus::Ok, "{:?}", r.rejections);
         assert!(r.trace[0].candidates.iter().take(8).all(|c| c.stage() == Stage::Route));
         assert!(r.timing_ms.stages.route > 0.0, "the guide's search is timed");
-        // Beside the rejected samples of batch 0 (the default), and in their place.
+        // `--route on`: beside the rejected samples of batch 0 (its mode without a budget), and in their place.
         for mode in [RouteMode::Extend, RouteMode::Replace] {
             let route = RouteSettings { batch: 0, mode, ..RouteSettings::switched(true) };
             let r = p.plan(&scene, &start, &PlanSettings { route, ..off.clone() }).unwrap();
