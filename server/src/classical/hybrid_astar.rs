@@ -209,6 +209,8 @@ pub enum HybridAStarError {
     Timeout { expanded: usize, elapsed: Duration },
     #[error("expansion limit reached ({expanded} expansions)")]
     ExpansionLimit { expanded: usize },
+    #[error("stopped by its caller after {expanded} expansions")]
+    Stopped { expanded: usize },
     #[error("internal error: the found path failed its final check ({0})")]
     InvalidPath(String),
 }
@@ -227,6 +229,7 @@ impl HybridAStarError {
             Self::NoPath { .. } => "no_path",
             Self::Timeout { .. } => "timeout",
             Self::ExpansionLimit { .. } => "expansion_limit",
+            Self::Stopped { .. } => "stopped",
             Self::InvalidPath(_) => "invalid_path",
         }
     }
@@ -1074,6 +1077,13 @@ impl HybridAStar {
     /// Plan from `start` to the planner's goal (see the module documentation for what the path
     /// guarantees).
     pub fn plan(&self, start: &Pose) -> Result<HybridAStarResult, HybridAStarError> {
+        self.plan_while(start, &|| true)
+    }
+
+    /// [`HybridAStar::plan`] asking `go_on` as often as the time limit is checked (every 32
+    /// expansions): once it answers false, the search ends with [`HybridAStarError::Stopped`]
+    /// (a caller that runs searches side by side stops the ones it no longer needs).
+    pub fn plan_while(&self, start: &Pose, go_on: &(dyn Fn() -> bool + Sync)) -> Result<HybridAStarResult, HybridAStarError> {
         let started = Instant::now();
         if !start.is_finite() {
             return Err(HybridAStarError::NotFinite);
@@ -1098,11 +1108,11 @@ impl HybridAStar {
             debug!(?start, "hybrid A*: goal unreachable in the holonomic grid");
             return Err(HybridAStarError::NoPath { expanded: 0 });
         }
-        match self.search(&self.lattice, start, h0, relief, started, 0) {
+        match self.search(&self.lattice, start, h0, relief, started, 0, go_on) {
             Err(HybridAStarError::NoPath { expanded }) if expanded > 0 && expanded < c.refine_below => {
                 let Some(fine) = &self.fine else { return Err(HybridAStarError::NoPath { expanded }) };
                 debug!(expanded, "hybrid A*: lattice exhausted early; retrying on the refined lattice");
-                let mut res = self.search(fine, start, h0, relief, started, expanded)?;
+                let mut res = self.search(fine, start, h0, relief, started, expanded, go_on)?;
                 res.stats.refined = true;
                 Ok(res)
             }
@@ -1111,7 +1121,8 @@ impl HybridAStar {
     }
 
     /// One A* search on lattice `lat`; `prior` expansions were spent before (they count towards
-    /// the limit).
+    /// the limit). `go_on`: [`HybridAStar::plan_while`].
+    #[allow(clippy::too_many_arguments)]
     fn search(
         &self,
         lat: &Lattice,
@@ -1120,6 +1131,7 @@ impl HybridAStar {
         relief: Option<&Relief>,
         started: Instant,
         prior: usize,
+        go_on: &(dyn Fn() -> bool + Sync),
     ) -> Result<HybridAStarResult, HybridAStarError> {
         let c = &self.config;
         let b = &self.map.bounds;
@@ -1173,6 +1185,10 @@ impl HybridAStar {
                         debug!(expanded = stats.expanded, "hybrid A*: time limit");
                         return Err(HybridAStarError::Timeout { expanded: stats.expanded, elapsed });
                     }
+                }
+                if !go_on() {
+                    debug!(expanded = stats.expanded, "hybrid A*: stopped by its caller");
+                    return Err(HybridAStarError::Stopped { expanded: stats.expanded });
                 }
             }
             if stats.expanded >= c.max_expansions {
@@ -1553,6 +1569,15 @@ pub(crate) mod tests {
         let cfg = HybridAStarConfig { time_limit_s: 1e-9, ..HybridAStarConfig::default() };
         let err = HybridAStar::new(&scene, cfg).unwrap().plan(&start).unwrap_err();
         assert!(matches!(err, HybridAStarError::Timeout { .. }), "{err}");
+        // A caller that no longer needs the search stops it at its next check (32 expansions).
+        let planner = HybridAStar::new(&scene, HybridAStarConfig::default()).unwrap();
+        let asked = std::sync::atomic::AtomicUsize::new(0);
+        let go_on = || asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) < 2;
+        let err = planner.plan_while(&start, &go_on).unwrap_err();
+        assert!(matches!(err, HybridAStarError::Stopped { expanded } if expanded <= 3 * 32 + 1), "{err}");
+        assert_eq!(err.kind(), "stopped");
+        // Left to go on, the same search finds its way.
+        assert!(planner.plan_while(&start, &|| true).is_ok());
     }
 
     #[test]

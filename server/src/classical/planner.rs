@@ -288,6 +288,14 @@ impl Planner for HybridAStarPlanner {
     }
 
     fn plan(&self, query: &PlanQuery) -> PlanOutcome {
+        self.plan_while(query, &|| true)
+    }
+}
+
+impl HybridAStarPlanner {
+    /// [`Planner::plan`] through [`HybridAStar::plan_while`]: the search ends once `go_on`
+    /// answers false.
+    pub fn plan_while(&self, query: &PlanQuery, go_on: &(dyn Fn() -> bool + Sync)) -> PlanOutcome {
         let started = Instant::now();
         let cached = same_pose(&query.goal, &self.planner.goal());
         let other;
@@ -302,7 +310,7 @@ impl Planner for HybridAStarPlanner {
                 Err(e) => return failure(self.name(), &e, started.elapsed(), cached),
             }
         };
-        match planner.plan(&query.start) {
+        match planner.plan_while(&query.start, go_on) {
             Ok(res) => {
                 let trajectory = time_parametrize(&res.path, &self.profile, query.t0);
                 let planning_time = started.elapsed();
@@ -333,7 +341,8 @@ fn failure(name: &str, e: &HybridAStarError, planning_time: Duration, cached: bo
     let expanded = match e {
         HybridAStarError::NoPath { expanded }
         | HybridAStarError::Timeout { expanded, .. }
-        | HybridAStarError::ExpansionLimit { expanded } => Some(*expanded),
+        | HybridAStarError::ExpansionLimit { expanded }
+        | HybridAStarError::Stopped { expanded } => Some(*expanded),
         _ => None,
     };
     debug!(error = %e, "hybrid A* planner: failure");
