@@ -510,10 +510,11 @@ impl BatchSource for Run<'_, '_> {
         added
     }
 
-    fn verify(&mut self, poses: &[Pose]) -> Result<(), String> {
+    fn verify(&mut self, index: usize, poses: &[Pose]) -> Result<(), String> {
         let Some(v) = &self.stages.verify else { return Ok(()) };
         let t = Instant::now();
-        let r = v.verify(self.cx, poses);
+        let route = self.batches.last().is_some_and(|b| super::candidate::lineage(b, index).route);
+        let r = v.verify(self.cx, poses, route);
         self.ms.add(v.stage(), t.elapsed().as_secs_f64() * 1e3);
         r
     }

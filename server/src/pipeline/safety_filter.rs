@@ -736,9 +736,9 @@ pub trait BatchSource {
     /// The candidates to add to batch `k` (as it stands) when none of it is acceptable; empty:
     /// nothing to add.
     fn extend(&mut self, k: usize, batch: &[Vec<Pose>]) -> Vec<Vec<Pose>>;
-    /// `Err(why)` vetoes the filter's choice (asked only where [`Self::verifies`] and the settings
-    /// have a tracking margin).
-    fn verify(&mut self, poses: &[Pose]) -> Result<(), String>;
+    /// `Err(why)` vetoes the filter's choice, candidate `index` of the batch as it stands (asked
+    /// only where [`Self::verifies`] and the settings have a tracking margin).
+    fn verify(&mut self, index: usize, poses: &[Pose]) -> Result<(), String>;
     /// Whether it has a second opinion to give.
     fn verifies(&self) -> bool {
         true
@@ -766,7 +766,7 @@ where
     fn extend(&mut self, k: usize, batch: &[Vec<Pose>]) -> Vec<Vec<Pose>> {
         (self.extend)(k, batch)
     }
-    fn verify(&mut self, poses: &[Pose]) -> Result<(), String> {
+    fn verify(&mut self, _index: usize, poses: &[Pose]) -> Result<(), String> {
         (self.verify)(poses)
     }
 }
@@ -833,7 +833,7 @@ pub fn run_filter_with<S: BatchSource>(
                 verdict = decide(verdict.costs, t0, settings, &vetoes);
             }
             while let Some(index) = verdict.chosen {
-                let veto = if checked { source.verify(&batch[index]).err() } else { None };
+                let veto = if checked { source.verify(index, &batch[index]).err() } else { None };
                 match veto {
                     None => {
                         if checked {
@@ -886,6 +886,13 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
     TrackingCheck::clean(margin).run(scene, t0, poses, dt)
 }
 
+/// Whether the tracking check asks the noisy runs of the route's candidates ([`super::route`])
+/// for the margin too. They follow Hybrid A*'s way, at its own 0.03 m margin where the route's
+/// closes every gap, and the candidates that pass the clean margin and collision-free noisy runs
+/// there still collided in the evaluation's own noisy runs: under serve's budget 2 of 54 dev
+/// starts and 1 of 186 held-out starts (2026-12-24, docs/results-history.md).
+pub const RSTP_ROUTE_NOISY_MARGIN: bool = true;
+
 /// What the tracking check asks of a candidate ([`SafetyFilterSettings::tracking`]): the clean run
 /// keeps `margin` and ends on the goal ([`tracking_check`]), then `noisy_runs` more runs with
 /// localization noise `noise` (seeds [`TRACKING_NOISE_SEED_BASE`] + 1 ..= runs) must each be free of collisions. Asking the noisy
@@ -896,25 +903,27 @@ pub struct TrackingCheck {
     pub margin: f64,
     pub noise: f64,
     pub noisy_runs: usize,
+    /// The noisy runs keep the margin too (the route's candidates, [`RSTP_ROUTE_NOISY_MARGIN`]).
+    pub noisy_margin: bool,
 }
 
 impl SafetyFilterSettings {
     /// The tracking check these settings ask for; `None` without a tracking margin.
     pub fn tracking(&self) -> Option<TrackingCheck> {
-        self.tracking_margin.map(|margin| TrackingCheck { margin, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs })
+        self.tracking_margin.map(|margin| TrackingCheck { margin, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs, noisy_margin: false })
     }
 
     /// The tracking check of a trajectory the fallbacks put together, which is always driven:
     /// [`SafetyFilterSettings::tracking`], or at margin 0 without a tracking margin.
     pub fn tracking_or_unmargined(&self) -> TrackingCheck {
-        self.tracking().unwrap_or(TrackingCheck { margin: 0.0, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs })
+        self.tracking().unwrap_or(TrackingCheck { margin: 0.0, noise: self.tracking_noise, noisy_runs: self.tracking_noisy_runs, noisy_margin: false })
     }
 }
 
 impl TrackingCheck {
     /// The clean run alone, at `margin`.
     pub fn clean(margin: f64) -> Self {
-        Self { margin, noise: 0.0, noisy_runs: 0 }
+        Self { margin, noise: 0.0, noisy_runs: 0, noisy_margin: false }
     }
 
     /// Drives the candidate `poses` (pose `j` at scene time `t0 + j dt`); `Err` says why it is vetoed.
@@ -962,6 +971,12 @@ impl TrackingCheck {
                 let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
                 if let Some(c) = r.collision {
                     return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+                }
+                if self.noisy_margin && r.min_clearance_m < required {
+                    return Err(format!(
+                        "tracked by the car's pure pursuit under {noise} localization noise (run {run}) it comes {:.3} m from an obstacle (margin {margin} m)",
+                        r.min_clearance_m
+                    ));
                 }
             }
         }
@@ -1742,7 +1757,7 @@ mod tests {
         scene.goal = poses[poses.len() - 1];
         let b = MovingBox { length: 0.3, width: 0.3, x: start.x + 1.2, y: start.y + 1.0, yaw: -FRAC_PI_2, speed: 1.0, t_start: 0.6, t_end: 1.6 };
         scene.obstacles = vec![];
-        let noisy = TrackingCheck { margin: RSTP_TRACKING_MARGIN, noise: RSTP_TRACKING_NOISE, noisy_runs: 2 };
+        let noisy = TrackingCheck { margin: RSTP_TRACKING_MARGIN, noise: RSTP_TRACKING_NOISE, noisy_runs: 2, noisy_margin: false };
         let clear = noisy.run(&scene, 0.0, &poses, 0.1);
         assert_eq!(clear, Ok(()), "the straight run keeps clear of the map under the planner's noise");
         assert_eq!(clear, noisy.run(&scene, 0.0, &poses, 0.1), "seeded: the same verdict");

@@ -76,7 +76,8 @@ pub trait Expand: Send + Sync {
 /// A second opinion on the filter's choice: `Err(why)` vetoes it, and the filter chooses again.
 pub trait Verify: Send + Sync {
     fn stage(&self) -> Stage;
-    fn verify(&self, cx: &Context<'_>, poses: &[Pose]) -> Result<(), String>;
+    /// `route`: the candidate descends from the route's samples ([`super::candidate::lineage`]).
+    fn verify(&self, cx: &Context<'_>, poses: &[Pose], route: bool) -> Result<(), String>;
 }
 
 /// Smoothing passes ([`super::smoothing`]).
@@ -269,8 +270,9 @@ impl Verify for Tracking {
     fn stage(&self) -> Stage {
         Stage::Tracking
     }
-    fn verify(&self, cx: &Context<'_>, poses: &[Pose]) -> Result<(), String> {
-        self.0.run(cx.scene, cx.t0, poses, cx.dt)
+    fn verify(&self, cx: &Context<'_>, poses: &[Pose], route: bool) -> Result<(), String> {
+        let check = super::safety_filter::TrackingCheck { noisy_margin: self.0.noisy_margin || (route && super::safety_filter::RSTP_ROUTE_NOISY_MARGIN), ..self.0 };
+        check.run(cx.scene, cx.t0, poses, cx.dt)
     }
 }
 
