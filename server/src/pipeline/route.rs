@@ -157,62 +157,22 @@ pub enum RouteError {
 
 /// The guide of a request from `start` at scene time `t0`: `horizon` poses every `dt` (see the
 /// module docs).
-/// `time_left_s`: the planning budget's time left (None: no budget). Under a budget a search that
-/// runs out of time goes on in the background ([`KEPT`]), and a later request from about the same
-/// pose in the same scene (a car that stands and asks again) takes its way at no cost.
+/// `time_left_s`: the planning budget's time left (None: no budget).
 pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, settings: &RouteSettings, time_left_s: Option<f64>) -> Result<Vec<Pose>, RouteError> {
     let horizon_s = horizon.saturating_sub(1) as f64 * dt;
     let walls = standing_boxes(scene, t0, horizon_s);
     if walls.is_empty() {
         return Err(RouteError::NoStandingBox);
     }
-    let traj = if time_left_s.is_some() {
-        let kept = KeptGuide::of(scene, &walls, start, settings, dt);
-        match kept_guide(&kept) {
-            Some(Kept::Found(t)) => t,
-            Some(Kept::NoWay(why)) => return Err(RouteError::Failed(why)),
-            Some(Kept::Searching) => return Err(RouteError::Failed("a search from this pose goes on in the background".into())),
-            None => match search_way(scene, &walls, start, settings, dt, time_left_s, true) {
-                Ok(t) => t,
-                Err((e, timed_out)) => {
-                    if timed_out {
-                        search_in_background(kept, scene, walls, *start, *settings, dt);
-                    }
-                    return Err(e);
-                }
-            },
-        }
-    } else {
-        search_way(scene, &walls, start, settings, dt, None, false).map_err(|(e, _)| e)?
-    };
-    let t_first = traj.points.first().map_or(0.0, |p| p.t);
-    let poses: Vec<Pose> = (0..horizon).filter_map(|j| traj.sample(t_first + j as f64 * dt).map(|p| p.pose())).collect();
-    if poses.len() != horizon {
-        return Err(RouteError::Failed("the guide's trajectory could not be resampled".into()));
-    }
-    Ok(poses)
-}
-
-/// Hybrid A*'s way from `start` to the goal around the map and `walls`, at the route's margin and at
-/// Hybrid A*'s own (for a start that stands closer than the margin to a box, or a gap narrower than
-/// the car plus twice the margin), side by side: the first where it finds a way, else the second.
-/// The second search ends once the first has found one; with `early` (under a budget, and in the
-/// background) the first ends once the second has found one and run as long again, so that a
-/// first search that cannot find a way does not hold the time of a second one that did (without,
-/// the result does not depend on the timing). `Err((why, timed_out))`: `timed_out` where a search
-/// ran out of time (with more, it might have found a way).
-fn search_way(
-    scene: &Scene,
-    walls: &[Vec<[f64; 2]>],
-    start: &Pose,
-    settings: &RouteSettings,
-    dt: f64,
-    time_left_s: Option<f64>,
-    early: bool,
-) -> Result<rstp_proto::Trajectory, (RouteError, bool)> {
     let started = std::time::Instant::now();
+    // At the route's margin and at Hybrid A*'s own (for a start that stands closer than the margin
+    // to a box, or a gap narrower than the car plus twice the margin), side by side: the first
+    // where it finds a way, else the second. The second search ends once the first has found one;
+    // under a budget the first ends once the second has found one and run as long again, so that a
+    // first search that cannot find a way does not hold the time of a second one that did (the
+    // results without a budget do not depend on the timing).
     let own = HybridAStarConfig::default().safety_margin;
-    let search = |margin: f64, go_on: &(dyn Fn() -> bool + Sync)| -> Result<rstp_proto::Trajectory, (RouteError, bool)> {
+    let search = |margin: f64, go_on: &(dyn Fn() -> bool + Sync)| -> Result<rstp_proto::Trajectory, RouteError> {
         let left = time_left_s.map(|t| t - started.elapsed().as_secs_f64());
         let config = HybridAStarConfig {
             max_expansions: settings.max_expansions,
@@ -220,140 +180,53 @@ fn search_way(
             safety_margin: margin,
             ..HybridAStarConfig::default()
         };
-        let planner = HybridAStarPlanner::with_walls(scene, walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).map_err(|e| (e.into(), false))?;
+        let planner = HybridAStarPlanner::with_walls(scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
         let out = planner.plan_while(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 }, go_on);
-        let timed_out = out.stats.get("error_kind").and_then(|k| k.as_str()) == Some("timeout");
-        out.trajectory.ok_or_else(|| {
-            (RouteError::Failed(format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()))), timed_out)
-        })
+        out.trajectory.ok_or_else(|| RouteError::Failed(format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()))))
     };
-    if settings.margin <= own {
-        return search(settings.margin, &|| true);
-    }
-    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-    let first_found = AtomicBool::new(false);
-    // When the second search found its way (ns after `started`; 0: not yet).
-    let second_found = AtomicU64::new(0);
-    let (first, second) = std::thread::scope(|s| {
-        let second = s.spawn(|| {
-            let r = search(own, &|| !first_found.load(Ordering::Relaxed));
-            if r.is_ok() {
-                second_found.store((started.elapsed().as_nanos() as u64).max(1), Ordering::Relaxed);
+    let found = if settings.margin > own {
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        let first_found = AtomicBool::new(false);
+        // When the second search found its way (ns after `started`; 0: not yet).
+        let second_found = AtomicU64::new(0);
+        let budgeted = time_left_s.is_some();
+        let (first, second) = std::thread::scope(|s| {
+            let second = s.spawn(|| {
+                let r = search(own, &|| !first_found.load(Ordering::Relaxed));
+                if r.is_ok() {
+                    second_found.store((started.elapsed().as_nanos() as u64).max(1), Ordering::Relaxed);
+                }
+                r
+            });
+            let first = search(settings.margin, &|| {
+                let at = second_found.load(Ordering::Relaxed);
+                !budgeted || at == 0 || (started.elapsed().as_nanos() as u64) < at.saturating_mul(2)
+            });
+            if first.is_ok() {
+                first_found.store(true, Ordering::Relaxed);
             }
-            r
+            let second = second.join().unwrap_or_else(|_| Err(RouteError::Failed("the search thread panicked".into())));
+            (first, second)
         });
-        let first = search(settings.margin, &|| {
-            let at = second_found.load(Ordering::Relaxed);
-            !early || at == 0 || (started.elapsed().as_nanos() as u64) < at.saturating_mul(2)
-        });
-        if first.is_ok() {
-            first_found.store(true, Ordering::Relaxed);
+        match (first, second) {
+            (Ok(t), _) => Ok(t),
+            (Err(e), Ok(t)) => {
+                tracing::debug!(margin = own, first = %e, "route guide at Hybrid A*'s own margin");
+                Ok(t)
+            }
+            (Err(RouteError::Failed(a)), Err(RouteError::Failed(b))) => Err(RouteError::Failed(format!("{a}; {b}"))),
+            (Err(e), Err(_)) => Err(e),
         }
-        let second = second.join().unwrap_or_else(|_| Err((RouteError::Failed("the search thread panicked".into()), false)));
-        (first, second)
-    });
-    match (first, second) {
-        (Ok(t), _) => Ok(t),
-        (Err((e, _)), Ok(t)) => {
-            tracing::debug!(margin = own, first = %e, "route guide at Hybrid A*'s own margin");
-            Ok(t)
-        }
-        (Err((RouteError::Failed(a), ta)), Err((RouteError::Failed(b), tb))) => Err((RouteError::Failed(format!("{a}; {b}")), ta || tb)),
-        (Err((e, ta)), Err((_, tb))) => Err((e, ta || tb)),
+    } else {
+        search(settings.margin, &|| true)
+    };
+    let traj = found?;
+    let t_first = traj.points.first().map_or(0.0, |p| p.t);
+    let poses: Vec<Pose> = (0..horizon).filter_map(|j| traj.sample(t_first + j as f64 * dt).map(|p| p.pose())).collect();
+    if poses.len() != horizon {
+        return Err(RouteError::Failed("the guide's trajectory could not be resampled".into()));
     }
-}
-
-/// A way searched to its end in the background ([`search_in_background`]): for which request, and
-/// what came of it.
-struct KeptGuide {
-    /// The scene's name, its map's size and goal, the standing boxes' corners.
-    scene: (String, usize, [f64; 3]),
-    walls: Vec<Vec<[f64; 2]>>,
-    start: Pose,
-    /// The route's margin, expansions and the models' dt.
-    settings: (f64, usize, f64),
-    state: Kept,
-}
-
-#[derive(Debug, Clone)]
-enum Kept {
-    Searching,
-    Found(rstp_proto::Trajectory),
-    NoWay(String),
-}
-
-/// How near a request's start (m, rad) and its boxes' corners (m) must be to a kept way's to take it:
-/// a standing car's localization noise, a standing box's observed corners.
-const KEPT_NEAR_M: f64 = 0.05;
-const KEPT_NEAR_RAD: f64 = 0.1;
-/// Ways [`KEPT`] holds at most (the oldest goes first).
-const KEPT_MOST: usize = 8;
-
-impl KeptGuide {
-    fn of(scene: &Scene, walls: &[Vec<[f64; 2]>], start: &Pose, settings: &RouteSettings, dt: f64) -> Self {
-        let g = scene.goal;
-        Self {
-            scene: (scene.name.clone(), scene.map.polygons.len(), [g.x, g.y, g.yaw]),
-            walls: walls.to_vec(),
-            start: *start,
-            settings: (settings.margin, settings.max_expansions, dt),
-            state: Kept::Searching,
-        }
-    }
-
-    /// The same scene, boxes and settings, and a start near this one's.
-    fn serves(&self, other: &KeptGuide) -> bool {
-        let near = |a: &[f64; 2], b: &[f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]) <= KEPT_NEAR_M;
-        self.scene == other.scene
-            && self.settings == other.settings
-            && self.walls.len() == other.walls.len()
-            && self.walls.iter().zip(&other.walls).all(|(a, b)| a.len() == b.len() && a.iter().zip(b).all(|(p, q)| near(p, q)))
-            && self.start.distance(&other.start) <= KEPT_NEAR_M
-            && rstp_proto::pose::wrap_angle(self.start.yaw - other.start.yaw).abs() <= KEPT_NEAR_RAD
-    }
-}
-
-/// The ways searched in the background, for the requests after the one that ran out of time.
-static KEPT: std::sync::Mutex<Vec<KeptGuide>> = std::sync::Mutex::new(Vec::new());
-
-/// What became of the kept way that serves `request`, if one does.
-fn kept_guide(request: &KeptGuide) -> Option<Kept> {
-    let kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
-    kept.iter().rev().find(|k| k.serves(request)).map(|k| k.state.clone())
-}
-
-/// Searches `request`'s way to its end (Hybrid A*'s expansion limit, no time limit) on a thread of
-/// its own and keeps what it finds. One search at a time: while one runs, no other starts.
-fn search_in_background(request: KeptGuide, scene: &Scene, walls: Vec<Vec<[f64; 2]>>, start: Pose, settings: RouteSettings, dt: f64) {
-    {
-        let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
-        if kept.iter().any(|k| matches!(k.state, Kept::Searching)) {
-            return;
-        }
-        if kept.len() >= KEPT_MOST {
-            kept.remove(0);
-        }
-        kept.push(request);
-    }
-    let scene = scene.clone();
-    let spawned = std::thread::Builder::new().name("route-guide".into()).spawn(move || {
-        let t = std::time::Instant::now();
-        let state = match search_way(&scene, &walls, &start, &settings, dt, None, true) {
-            Ok(traj) => Kept::Found(traj),
-            Err((RouteError::Failed(why), _)) => Kept::NoWay(why),
-            Err((e, _)) => Kept::NoWay(e.to_string()),
-        };
-        tracing::debug!(ms = t.elapsed().as_secs_f64() * 1e3, found = matches!(state, Kept::Found(_)), "route guide searched in the background");
-        let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(k) = kept.iter_mut().find(|k| matches!(k.state, Kept::Searching)) {
-            k.state = state;
-        }
-    });
-    if let Err(e) = spawned {
-        tracing::warn!(error = %e, "the route guide's background search could not start");
-        let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
-        kept.retain(|k| !matches!(k.state, Kept::Searching));
-    }
+    Ok(poses)
 }
 
 #[cfg(test)]
@@ -452,40 +325,6 @@ mod tests {
         let planner = HybridAStarPlanner::with_walls(&scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).unwrap();
         let out = planner.plan_while(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 }, &|| true);
         assert!(out.trajectory.is_none(), "{:?}", out.stats);
-    }
-
-    /// A standing car that asks again: the first request's search runs out of its time and goes on
-    /// in the background; a later request from about the same pose takes its way.
-    #[test]
-    fn a_search_out_of_time_goes_on_for_the_next_request_from_the_same_pose() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let scene = Scene::load(&root.join("scenes/random/heldout/heldout_008.toml")).unwrap();
-        let start = scene.start.unwrap();
-        let (horizon, dt) = (128, 0.1);
-        let settings = RouteSettings::switched(true);
-        // 1 ms: the way there takes about 18,000 expansions.
-        let err = guide(&scene, &start, 0.0, horizon, dt, &settings, Some(1e-3)).unwrap_err();
-        assert!(err.to_string().contains("time limit"), "{err}");
-        let again = Pose::new(start.x + 0.01, start.y - 0.01, start.yaw + 0.02);
-        let mut found = None;
-        for _ in 0..600 {
-            match guide(&scene, &again, 0.2, horizon, dt, &settings, Some(1e-3)) {
-                Ok(poses) => {
-                    found = Some(poses);
-                    break;
-                }
-                Err(e) => assert!(e.to_string().contains("background"), "{e}"),
-            }
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        }
-        let poses = found.expect("the background search ends within 30 s");
-        assert_eq!(poses.len(), horizon);
-        assert!(poses[0].distance(&start) < 1e-6, "the kept way starts where its search did");
-        // The same as without a budget, where nothing is kept.
-        assert_eq!(poses, guide(&scene, &start, 0.0, horizon, dt, &settings, None).unwrap());
-        // From elsewhere it is not taken.
-        let far = Pose::new(start.x + 0.2, start.y, start.yaw);
-        assert!(guide(&scene, &far, 0.0, horizon, dt, &settings, Some(1e-3)).is_err());
     }
 
     #[test]
