@@ -132,6 +132,14 @@ impl RouteSettings {
     }
 }
 
+/// The guide's Hybrid A* steering costs (per metre at full lock, and per full change; Hybrid A*'s
+/// own: 0.1 and 0.2): a guide that turns less sharply and changes its steering less often is one
+/// the car's pure pursuit tracks. Under serve's 300 ms budget (2026-12-24, docs/results-history.md)
+/// the held-out family's failures went from 44-47 of 186 to 37 and 43, the development family's from
+/// 19-21 of 54 to 15 and 19, with no tracked collision; 1.0 and 1.0 gave 46 and 23.
+pub const GUIDE_STEER_COST: f64 = 0.4;
+pub const GUIDE_STEER_CHANGE_COST: f64 = 0.6;
+
 /// The footprints of the boxes that stand between `t0` and `t0 + horizon_s` (at rest there or
 /// moving only after it, or coming to rest within it: at their resting pose) as polygons.
 pub fn standing_boxes(scene: &Scene, t0: f64, horizon_s: f64) -> Vec<Vec<[f64; 2]>> {
@@ -178,6 +186,8 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
             max_expansions: settings.max_expansions,
             time_limit_s: left.map_or(0.0, |t| t.max(1e-3)),
             safety_margin: margin,
+            steer_cost: GUIDE_STEER_COST,
+            steer_change_cost: GUIDE_STEER_CHANGE_COST,
             ..HybridAStarConfig::default()
         };
         let planner = HybridAStarPlanner::with_walls(scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
@@ -318,10 +328,16 @@ mod tests {
         assert!(poses[0].distance(&start) < 1e-6, "{:?}", poses[0]);
         // (A long way round: the guide ends where the horizon does, on the way to the goal.)
         let end = poses.last().unwrap();
-        assert!(end.distance(&scene.goal) < 0.6 * start.distance(&scene.goal), "{end:?}");
+        assert!(end.distance(&scene.goal) < 0.7 * start.distance(&scene.goal), "{end:?}");
         // At the route's margin alone there is none.
         let walls = standing_boxes(&scene, 0.0, (horizon - 1) as f64 * dt);
-        let config = HybridAStarConfig { max_expansions: settings.max_expansions, safety_margin: settings.margin, ..HybridAStarConfig::default() };
+        let config = HybridAStarConfig {
+            max_expansions: settings.max_expansions,
+            safety_margin: settings.margin,
+            steer_cost: GUIDE_STEER_COST,
+            steer_change_cost: GUIDE_STEER_CHANGE_COST,
+            ..HybridAStarConfig::default()
+        };
         let planner = HybridAStarPlanner::with_walls(&scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).unwrap();
         let out = planner.plan_while(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 }, &|| true);
         assert!(out.trajectory.is_none(), "{:?}", out.stats);
