@@ -140,6 +140,18 @@ impl RouteSettings {
 pub const GUIDE_STEER_COST: f64 = 0.4;
 pub const GUIDE_STEER_CHANGE_COST: f64 = 0.6;
 
+/// The guide's Hybrid A* settings at `margin` (m), its search ending after `time_limit_s` (0: no limit).
+fn guide_config(settings: &RouteSettings, margin: f64, time_limit_s: f64) -> HybridAStarConfig {
+    HybridAStarConfig {
+        max_expansions: settings.max_expansions,
+        time_limit_s,
+        safety_margin: margin,
+        steer_cost: GUIDE_STEER_COST,
+        steer_change_cost: GUIDE_STEER_CHANGE_COST,
+        ..HybridAStarConfig::default()
+    }
+}
+
 /// The footprints of the boxes that stand between `t0` and `t0 + horizon_s` (at rest there or
 /// moving only after it, or coming to rest within it: at their resting pose) as polygons.
 pub fn standing_boxes(scene: &Scene, t0: f64, horizon_s: f64) -> Vec<Vec<[f64; 2]>> {
@@ -182,14 +194,7 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
     let own = HybridAStarConfig::default().safety_margin;
     let search = |margin: f64, go_on: &(dyn Fn() -> bool + Sync)| -> Result<rstp_proto::Trajectory, RouteError> {
         let left = time_left_s.map(|t| t - started.elapsed().as_secs_f64());
-        let config = HybridAStarConfig {
-            max_expansions: settings.max_expansions,
-            time_limit_s: left.map_or(0.0, |t| t.max(1e-3)),
-            safety_margin: margin,
-            steer_cost: GUIDE_STEER_COST,
-            steer_change_cost: GUIDE_STEER_CHANGE_COST,
-            ..HybridAStarConfig::default()
-        };
+        let config = guide_config(settings, margin, left.map_or(0.0, |t| t.max(1e-3)));
         let planner = HybridAStarPlanner::with_walls(scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
         let out = planner.plan_while(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 }, go_on);
         out.trajectory.ok_or_else(|| RouteError::Failed(format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()))))
@@ -331,13 +336,7 @@ mod tests {
         assert!(end.distance(&scene.goal) < 0.7 * start.distance(&scene.goal), "{end:?}");
         // At the route's margin alone there is none.
         let walls = standing_boxes(&scene, 0.0, (horizon - 1) as f64 * dt);
-        let config = HybridAStarConfig {
-            max_expansions: settings.max_expansions,
-            safety_margin: settings.margin,
-            steer_cost: GUIDE_STEER_COST,
-            steer_change_cost: GUIDE_STEER_CHANGE_COST,
-            ..HybridAStarConfig::default()
-        };
+        let config = guide_config(&settings, settings.margin, 0.0);
         let planner = HybridAStarPlanner::with_walls(&scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).unwrap();
         let out = planner.plan_while(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 }, &|| true);
         assert!(out.trajectory.is_none(), "{:?}", out.stats);

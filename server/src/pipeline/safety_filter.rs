@@ -886,13 +886,6 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
     TrackingCheck::clean(margin).run(scene, t0, poses, dt)
 }
 
-/// Whether the tracking check asks the noisy runs of the route's candidates ([`super::route`])
-/// for the margin too. They follow Hybrid A*'s way, at its own 0.03 m margin where the route's
-/// closes every gap, and the candidates that pass the clean margin and collision-free noisy runs
-/// there still collided in the evaluation's own noisy runs: under serve's budget 2 of 54 dev
-/// starts and 1 of 186 held-out starts (2026-12-24, docs/results-history.md).
-pub const RSTP_ROUTE_NOISY_MARGIN: bool = true;
-
 /// What the tracking check asks of a candidate ([`SafetyFilterSettings::tracking`]): the clean run
 /// keeps `margin` and ends on the goal ([`tracking_check`]), then `noisy_runs` more runs with
 /// localization noise `noise` (seeds [`TRACKING_NOISE_SEED_BASE`] + 1 ..= runs) must each be free of collisions. Asking the noisy
@@ -903,7 +896,11 @@ pub struct TrackingCheck {
     pub margin: f64,
     pub noise: f64,
     pub noisy_runs: usize,
-    /// The noisy runs keep the margin too (the route's candidates, [`RSTP_ROUTE_NOISY_MARGIN`]).
+    /// The noisy runs keep the margin too. The planner asks it of the route's candidates
+    /// ([`super::route`]): they follow Hybrid A*'s way, at its own 0.03 m margin where the route's
+    /// closes every gap, and candidates that kept the clean margin and whose noisy runs were free
+    /// of collisions there still collided in the evaluation's own noisy runs: under serve's budget
+    /// 2 of 54 dev starts and 1 of 186 held-out starts (2026-12-24, 114def5; docs/results-history.md).
     pub noisy_margin: bool,
 }
 
@@ -946,13 +943,19 @@ impl TrackingCheck {
         // A car that stands closer than the margin already cannot keep it: it may not come closer
         // than it stands (the start is part of the run, so the run's minimum never exceeds it).
         let required = margin.min(r.start_clearance_m);
-        if r.min_clearance_m < required {
-            let why = if required < margin {
-                format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
-            } else {
-                format!("margin {margin} m")
-            };
-            return Err(format!("tracked by the car's pure pursuit it comes {:.3} m from an obstacle ({why})", r.min_clearance_m));
+        // The veto of a run (`under`: which one, for the message) that comes closer than that.
+        let too_close = |min: f64, under: &str| {
+            (min < required).then(|| {
+                let why = if required < margin {
+                    format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
+                } else {
+                    format!("margin {margin} m")
+                };
+                format!("tracked by the car's pure pursuit{under} it comes {min:.3} m from an obstacle ({why})")
+            })
+        };
+        if let Some(veto) = too_close(r.min_clearance_m, "") {
+            return Err(veto);
         }
         // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
         // goal's heading, would leave the car short of it and the next request from about the same
@@ -968,15 +971,14 @@ impl TrackingCheck {
                 let seed = TRACKING_NOISE_SEED_BASE.wrapping_add(run);
                 let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
                 let noisy = TrackOptions { sim, ..opts };
-                let r = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
-                if let Some(c) = r.collision {
+                let rn = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
+                if let Some(c) = rn.collision {
                     return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
                 }
-                if self.noisy_margin && r.min_clearance_m < required {
-                    return Err(format!(
-                        "tracked by the car's pure pursuit under {noise} localization noise (run {run}) it comes {:.3} m from an obstacle (margin {margin} m)",
-                        r.min_clearance_m
-                    ));
+                if self.noisy_margin {
+                    if let Some(veto) = too_close(rn.min_clearance_m, &format!(" under {noise} localization noise (run {run})")) {
+                        return Err(veto);
+                    }
                 }
             }
         }

@@ -271,7 +271,8 @@ impl Verify for Tracking {
         Stage::Tracking
     }
     fn verify(&self, cx: &Context<'_>, poses: &[Pose], route: bool) -> Result<(), String> {
-        let check = super::safety_filter::TrackingCheck { noisy_margin: self.0.noisy_margin || (route && super::safety_filter::RSTP_ROUTE_NOISY_MARGIN), ..self.0 };
+        // The route's candidates keep the margin in the noisy runs too (`TrackingCheck::noisy_margin`).
+        let check = super::safety_filter::TrackingCheck { noisy_margin: self.0.noisy_margin || route, ..self.0 };
         check.run(cx.scene, cx.t0, poses, cx.dt)
     }
 }
