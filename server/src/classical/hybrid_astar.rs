@@ -347,23 +347,45 @@ impl DistanceField {
         let ny = ((y_range.1 - y_range.0) / res).ceil() as usize + 1;
         // Half the cell diagonal plus the f32 rounding slack.
         let err = res * SQRT_2 / 2.0 + 1e-6;
-        let mut field = Self { x0: x_range.0, y0: y_range.0, res, nx, ny, err, d: vec![f32::INFINITY; nx * ny] };
+        // Nodes farther than `cap` from every polygon hold `cap` (as f32, rounded down).
+        let far = cap as f32;
+        let far = if (far as f64) > cap { f32_prev(far) } else { far };
+        let mut field = Self { x0: x_range.0, y0: y_range.0, res, nx, ny, err, d: vec![far; nx * ny] };
         field.lower_to(polys, cap);
         field
     }
 
     /// Each node's value lowered to its distance to `polys` (capped at `cap`) where that is
     /// nearer: the field of the union of the polygons it had and `polys`.
+    ///
+    /// Only the nodes within `cap` of a polygon's bounding box can change (every stored distance is
+    /// capped at `cap` already), so each polygon visits those alone: a box of 0.5 m costs a few
+    /// thousand nodes, not the whole grid.
     fn lower_to(&mut self, polys: &Polygons, cap: f64) {
-        for j in 0..self.ny {
-            for i in 0..self.nx {
-                let p = [self.x0 + i as f64 * self.res, self.y0 + j as f64 * self.res];
-                // Stored as f32 rounded down, so the stored value never exceeds the true one.
-                let exact = polys.distance(p, cap);
-                let v = exact as f32;
-                let v = if (v as f64) > exact { f32_prev(v) } else { v };
-                let d = &mut self.d[j * self.nx + i];
-                *d = d.min(v);
+        if self.nx == 0 || self.ny == 0 {
+            return;
+        }
+        // The node index range [lo, hi] (clamped to the grid) covering [a, b] on an axis from `o`.
+        let range = |a: f64, b: f64, o: f64, n: usize| -> Option<(usize, usize)> {
+            let lo = ((a - o) / self.res).floor().max(0.0);
+            let hi = ((b - o) / self.res).ceil().min((n - 1) as f64);
+            (lo.is_finite() && hi.is_finite() && lo <= hi).then_some((lo as usize, hi as usize))
+        };
+        for (poly, bb) in &polys.polys {
+            let one = Polygons { polys: vec![(poly.clone(), *bb)] };
+            let (Some((i0, i1)), Some((j0, j1))) = (range(bb[0] - cap, bb[2] + cap, self.x0, self.nx), range(bb[1] - cap, bb[3] + cap, self.y0, self.ny)) else {
+                continue;
+            };
+            for j in j0..=j1 {
+                for i in i0..=i1 {
+                    let p = [self.x0 + i as f64 * self.res, self.y0 + j as f64 * self.res];
+                    // Stored as f32 rounded down, so the stored value never exceeds the true one.
+                    let exact = one.distance(p, cap);
+                    let v = exact as f32;
+                    let v = if (v as f64) > exact { f32_prev(v) } else { v };
+                    let d = &mut self.d[j * self.nx + i];
+                    *d = d.min(v);
+                }
             }
         }
     }
@@ -1593,6 +1615,19 @@ pub(crate) mod tests {
                 let kept = MapData::with_walls(&scene, &walls, margin).unwrap();
                 assert_eq!(one.field.d, kept.field.d, "margin {margin}");
                 assert_eq!((one.field.nx, one.field.ny), (kept.field.nx, kept.field.ny));
+            }
+        }
+        // Each node holds its distance to the nearest polygon (capped, as f32 rounded down), as
+        // the brute force over every node and every polygon gives it, though each polygon only
+        // visits the nodes near it.
+        let field = MapData::with_walls(&scene, &walls, 0.03).unwrap().field;
+        let polys = Polygons::new(&merged.map);
+        let cap = field.d.iter().copied().fold(0.0f32, f32::max) as f64;
+        for j in (0..field.ny).step_by(3) {
+            for i in (0..field.nx).step_by(3) {
+                let exact = polys.distance([field.x0 + i as f64 * field.res, field.y0 + j as f64 * field.res], cap);
+                let stored = field.d[j * field.nx + i] as f64;
+                assert!(stored <= exact && exact - stored < 1e-6, "node ({i}, {j}): {stored} against {exact}");
             }
         }
         let cfg = HybridAStarConfig { safety_margin: 0.08, ..HybridAStarConfig::default() };
