@@ -39,6 +39,7 @@
 //! evaluation counts them apart from the samples: the route is Hybrid A*'s, the trajectory the
 //! models'.
 
+use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
 
 use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
@@ -153,13 +154,27 @@ fn guide_config(settings: &RouteSettings, margin: f64, time_limit_s: f64) -> Hyb
 }
 
 /// The footprints of the boxes that stand between `t0` and `t0 + horizon_s` (at rest there or
-/// moving only after it, or coming to rest within it: at their resting pose) as polygons.
-pub fn standing_boxes(scene: &Scene, t0: f64, horizon_s: f64) -> Vec<Vec<[f64; 2]>> {
+/// moving only after it, or coming to rest within it: at their resting pose) as polygons, but for
+/// a box that comes to rest within `margin` (m) of the car standing at `start`: the car leaves
+/// before it arrives, or the request's retimings find that it cannot (as a wall it would close
+/// every way from the start).
+pub fn standing_boxes(scene: &Scene, start: &Pose, t0: f64, horizon_s: f64, margin: f64) -> Vec<Vec<[f64; 2]>> {
     let t1 = t0 + horizon_s;
+    let nothing = rstp_proto::geometry::StaticWorld::new(&rstp_proto::map::StaticMap { polygons: Vec::new() });
     scene
         .obstacles
         .iter()
         .filter(|b| !b.moves() || b.t_end <= t1 || b.t_start >= t1)
+        .filter(|b| {
+            // A box that moves before it comes to rest, and rests where the car stands.
+            let parks = b.moves() && b.t_start < t1;
+            let rest = b.pose_at(t1);
+            let resting = rstp_proto::MovingBox { x: rest.x, y: rest.y, speed: 0.0, ..**b };
+            let at_start = |world: &rstp_proto::geometry::StaticWorld| {
+                Obstacles::new(world, std::slice::from_ref(&resting)).box_clearance(&scene.vehicle, start, t1, margin + 1e-3) < margin
+            };
+            !(parks && nothing.as_ref().is_ok_and(at_start))
+        })
         .map(|b| rstp_proto::geometry::box_corners(&b.pose_at(t1), b.length, b.width).to_vec())
         .collect()
 }
@@ -180,7 +195,7 @@ pub enum RouteError {
 /// `time_left_s`: the planning budget's time left (None: no budget).
 pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, settings: &RouteSettings, time_left_s: Option<f64>) -> Result<Vec<Pose>, RouteError> {
     let horizon_s = horizon.saturating_sub(1) as f64 * dt;
-    let walls = standing_boxes(scene, t0, horizon_s);
+    let walls = standing_boxes(scene, start, t0, horizon_s, settings.margin);
     if walls.is_empty() {
         return Err(RouteError::NoStandingBox);
     }
@@ -237,6 +252,7 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
     };
     let traj = found?;
     let t_first = traj.points.first().map_or(0.0, |p| p.t);
+    tracing::debug!(duration_s = traj.duration(), horizon_s, within = traj.duration() <= horizon_s, "route guide found");
     let poses: Vec<Pose> = (0..horizon).filter_map(|j| traj.sample(t_first + j as f64 * dt).map(|p| p.pose())).collect();
     if poses.len() != horizon {
         return Err(RouteError::Failed("the guide's trajectory could not be resampled".into()));
@@ -335,7 +351,7 @@ mod tests {
         let end = poses.last().unwrap();
         assert!(end.distance(&scene.goal) < 0.7 * start.distance(&scene.goal), "{end:?}");
         // At the route's margin alone there is none.
-        let walls = standing_boxes(&scene, 0.0, (horizon - 1) as f64 * dt);
+        let walls = standing_boxes(&scene, &start, 0.0, (horizon - 1) as f64 * dt, settings.margin);
         let config = guide_config(&settings, settings.margin, 0.0);
         let planner = HybridAStarPlanner::with_walls(&scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).unwrap();
         let out = planner.plan_while(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 }, &|| true);
@@ -345,16 +361,26 @@ mod tests {
     #[test]
     fn only_the_boxes_that_stand_over_the_horizon_become_walls() {
         let mut scene = lab();
-        assert!(standing_boxes(&scene, 0.0, 12.7).is_empty(), "no box: no walls");
+        let start = Pose::new(0.5, 1.5, 0.0);
+        assert!(standing_boxes(&scene, &start, 0.0, 12.7, DEFAULT_MARGIN).is_empty(), "no box: no walls");
         let standing = MovingBox { length: 0.4, width: 0.3, x: 1.0, y: 1.0, yaw: 0.0, speed: 0.0, t_start: 0.0, t_end: 100.0 };
         let passing = MovingBox { speed: 0.5, t_end: 100.0, ..standing };
         let parking = MovingBox { speed: 0.5, t_end: 2.0, ..standing };
         scene.obstacles = vec![standing, passing, parking];
-        let walls = standing_boxes(&scene, 0.0, 12.7);
+        let walls = standing_boxes(&scene, &start, 0.0, 12.7, DEFAULT_MARGIN);
         assert_eq!(walls.len(), 2, "the passing box is the models' and the retiming's");
         // The parking box at its resting place, 1 m on.
         let last = walls.last().unwrap();
         let cx = last.iter().map(|p| p[0]).sum::<f64>() / 4.0;
         assert!((cx - 2.0).abs() < 1e-9, "{cx}");
+        // A car that stands where the parking box comes to rest: that box is no wall (the car
+        // leaves before it arrives, or the retimings find that it cannot) ...
+        let beside = Pose::new(2.0, 1.3, 0.0);
+        let walls = standing_boxes(&scene, &beside, 0.0, 12.7, DEFAULT_MARGIN);
+        assert_eq!(walls.len(), 1, "{walls:?}");
+        let cx = walls[0].iter().map(|p| p[0]).sum::<f64>() / 4.0;
+        assert!((cx - 1.0).abs() < 1e-9, "the standing box stays: {cx}");
+        // ... but a box that stands beside the car from the start is one.
+        assert_eq!(standing_boxes(&scene, &Pose::new(1.0, 1.3, 0.0), 0.0, 12.7, DEFAULT_MARGIN).len(), 2);
     }
 }
