@@ -168,14 +168,17 @@ fn when_the_pose_stream_stops_the_zero_command_comes_within_the_pose_timeout() {
     let cmds = commands(&r);
     // Driving until the last pose.
     assert!(cmds.iter().any(|c| c.0 <= last_pose && c.1 > 0.1), "the car did not drive before the pose stopped");
-    // The first zero command after the last pose: within the 100 ms pose timeout, one 20 ms
-    // control tick, the stand-in's 10 ms loop, and up to 70 ms of scheduling delay on a loaded
-    // 2-core machine (140 ms measured there); every command from then on is zero.
-    let first_zero = cmds.iter().position(|c| c.0 > last_pose && c.1 == 0.0).expect("no zero command after the pose stopped");
+    // The zero commands for good begin within the 100 ms pose timeout, one 20 ms control tick,
+    // the stand-in's 10 ms loop, and up to 70 ms of scheduling delay on a loaded 2-core machine
+    // (140 ms measured there) after the last pose: no command after that drives. (A zero command
+    // may come sooner, while the last pose is still fresh, with driving commands after it: a CI run
+    // on 2026-12-24 saw one 37 ms after the last pose.)
+    let last_drive = cmds.iter().rposition(|c| c.1 != 0.0).expect("the car never drove");
+    let first_zero = last_drive + 1;
+    assert!(first_zero < cmds.len(), "no zero command after the pose stopped");
     let delay_ms = (cmds[first_zero].0 - last_pose) * 1e3;
-    eprintln!("zero command {delay_ms:.0} ms after the last pose");
-    assert!(delay_ms <= 200.0, "zero command {delay_ms:.0} ms after the last pose");
-    assert!(cmds[first_zero..].iter().all(|c| c.1 == 0.0), "the car drove again without a pose");
+    eprintln!("zero commands for good {delay_ms:.0} ms after the last pose");
+    assert!(delay_ms <= 200.0, "the car drove on {delay_ms:.0} ms after the last pose");
     assert!(cmds.last().unwrap().0 - last_pose > 1.0, "the commands went on (stop commands at the control rate)");
     assert!(onb.stderr().contains("no fresh pose"), "{}", tail(&onb.stderr()));
 }
