@@ -39,7 +39,6 @@
 //! evaluation counts them apart from the samples: the route is Hybrid A*'s, the trajectory the
 //! models'.
 
-use rstp_proto::geometry::Obstacles;
 use rstp_proto::{Pose, Scene};
 
 use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
@@ -160,22 +159,22 @@ fn guide_config(settings: &RouteSettings, margin: f64, time_limit_s: f64) -> Hyb
 /// every way from the start).
 pub fn standing_boxes(scene: &Scene, start: &Pose, t0: f64, horizon_s: f64, margin: f64) -> Vec<Vec<[f64; 2]>> {
     let t1 = t0 + horizon_s;
-    let nothing = rstp_proto::geometry::StaticWorld::new(&rstp_proto::map::StaticMap { polygons: Vec::new() });
     scene
         .obstacles
         .iter()
-        .filter(|b| !b.moves() || b.t_end <= t1 || b.t_start >= t1)
-        .filter(|b| {
-            // A box that moves before it comes to rest, and rests where the car stands.
-            let parks = b.moves() && b.t_start < t1;
+        .filter_map(|b| {
+            // A box that moves within the horizon: one still moving at its end is the models' and
+            // the retimings', one that comes to rest where the car stands is no wall either.
+            let moves_within = b.moves() && b.t_start < t1;
+            if moves_within && b.t_end > t1 {
+                return None;
+            }
             let rest = b.pose_at(t1);
-            let resting = rstp_proto::MovingBox { x: rest.x, y: rest.y, speed: 0.0, ..**b };
-            let at_start = |world: &rstp_proto::geometry::StaticWorld| {
-                Obstacles::new(world, std::slice::from_ref(&resting)).box_clearance(&scene.vehicle, start, t1, margin + 1e-3) < margin
-            };
-            !(parks && nothing.as_ref().is_ok_and(at_start))
+            if moves_within && rstp_proto::geometry::footprint_box_clearance(&scene.vehicle, start, &rest, b.length, b.width) < margin {
+                return None;
+            }
+            Some(rstp_proto::geometry::box_corners(&rest, b.length, b.width).to_vec())
         })
-        .map(|b| rstp_proto::geometry::box_corners(&b.pose_at(t1), b.length, b.width).to_vec())
         .collect()
 }
 
