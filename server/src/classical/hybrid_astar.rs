@@ -309,8 +309,13 @@ impl Polygons {
 
     /// Distance from a point to the nearest polygon (0 inside one), capped at `cap`.
     fn distance(&self, p: [f64; 2], cap: f64) -> f64 {
+        Self::distance_among(&self.polys, p, cap)
+    }
+
+    /// [`Self::distance`] among `polys` (polygons with their bounding boxes).
+    fn distance_among(polys: &[(Vec<[f64; 2]>, [f64; 4])], p: [f64; 2], cap: f64) -> f64 {
         let mut best = cap;
-        for (poly, bb) in &self.polys {
+        for (poly, bb) in polys {
             let dx = (bb[0] - p[0]).max(0.0).max(p[0] - bb[2]);
             let dy = (bb[1] - p[1]).max(0.0).max(p[1] - bb[3]);
             if dx.hypot(dy) >= best {
@@ -371,8 +376,8 @@ impl DistanceField {
             let hi = ((b - o) / self.res).ceil().min((n - 1) as f64);
             (lo.is_finite() && hi.is_finite() && lo <= hi).then_some((lo as usize, hi as usize))
         };
-        for (poly, bb) in &polys.polys {
-            let one = Polygons { polys: vec![(poly.clone(), *bb)] };
+        for entry in &polys.polys {
+            let bb = entry.1;
             let (Some((i0, i1)), Some((j0, j1))) = (range(bb[0] - cap, bb[2] + cap, self.x0, self.nx), range(bb[1] - cap, bb[3] + cap, self.y0, self.ny)) else {
                 continue;
             };
@@ -380,7 +385,7 @@ impl DistanceField {
                 for i in i0..=i1 {
                     let p = [self.x0 + i as f64 * self.res, self.y0 + j as f64 * self.res];
                     // Stored as f32 rounded down, so the stored value never exceeds the true one.
-                    let exact = one.distance(p, cap);
+                    let exact = Polygons::distance_among(std::slice::from_ref(entry), p, cap);
                     let v = exact as f32;
                     let v = if (v as f64) > exact { f32_prev(v) } else { v };
                     let d = &mut self.d[j * self.nx + i];
