@@ -943,19 +943,19 @@ impl TrackingCheck {
         // A car that stands closer than the margin already cannot keep it: it may not come closer
         // than it stands (the start is part of the run, so the run's minimum never exceeds it).
         let required = margin.min(r.start_clearance_m);
-        // The veto of a run (`under`: which one, for the message) that comes closer than that.
-        let too_close = |min: f64, under: &str| {
+        // Why a run that comes `min` from an obstacle is vetoed, if it comes closer than that.
+        let too_close = |min: f64| {
             (min < required).then(|| {
                 let why = if required < margin {
                     format!("the car stands {:.3} m from an obstacle and comes closer", r.start_clearance_m)
                 } else {
                     format!("margin {margin} m")
                 };
-                format!("tracked by the car's pure pursuit{under} it comes {min:.3} m from an obstacle ({why})")
+                format!("it comes {min:.3} m from an obstacle ({why})")
             })
         };
-        if let Some(veto) = too_close(r.min_clearance_m, "") {
-            return Err(veto);
+        if let Some(why) = too_close(r.min_clearance_m) {
+            return Err(format!("tracked by the car's pure pursuit {why}"));
         }
         // Every candidate ends on the goal (it is inpainted): a run that ends elsewhere, or off the
         // goal's heading, would leave the car short of it and the next request from about the same
@@ -975,10 +975,8 @@ impl TrackingCheck {
                 if let Some(c) = rn.collision {
                     return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
                 }
-                if self.noisy_margin {
-                    if let Some(veto) = too_close(rn.min_clearance_m, &format!(" under {noise} localization noise (run {run})")) {
-                        return Err(veto);
-                    }
+                if let Some(why) = too_close(rn.min_clearance_m).filter(|_| self.noisy_margin) {
+                    return Err(format!("tracked by the car's pure pursuit under {noise} localization noise (run {run}) {why}"));
                 }
             }
         }
