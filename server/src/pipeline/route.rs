@@ -7,8 +7,9 @@
 //! the other corridor and leaves the trajectory to it:
 //! 1. [`guide`]: a Hybrid A* path from the start to the goal around the map **and the boxes that
 //!    stand** over the models' horizon (a box at rest there, or one that comes to rest within it, at
-//!    its resting pose), timed with the baseline's speed profile and resampled every `dt` over
-//!    the horizon (held at the goal);
+//!    its resting pose), timed with the baseline's speed profile (a guide that would then end
+//!    after the horizon, at up to the demonstrations' 1.1 m/s: [`fit_to_horizon`]) and resampled
+//!    every `dt` over the horizon (held at the goal);
 //! 2. the sampler noises that guide to the level of DDIM step [`RouteSettings::step`] (SDEdit,
 //!    [`crate::model::ddim::Warm`]) with each candidate's own noise and denoises it from there with
 //!    the same composition, guidance and inpainting as every batch; the refine stages, the fit
@@ -42,7 +43,8 @@
 use rstp_proto::{Pose, Scene};
 
 use crate::classical::hybrid_astar::{HybridAStarConfig, HybridAStarError};
-use crate::classical::planner::{HybridAStarPlanner, PlanQuery, SpeedProfile};
+use crate::classical::planner::{time_parametrize, HybridAStarPlanner, PlanQuery, SpeedProfile};
+use crate::classical::reference_path::ReferencePath;
 
 /// When the route warm start runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -178,6 +180,44 @@ pub fn standing_boxes(scene: &Scene, start: &Pose, t0: f64, horizon_s: f64, marg
         .collect()
 }
 
+/// The fastest cruise speed of a guide (m/s): the demonstrations' first reference speed (the data
+/// generator's MPC, [`crate::mpc::MpcSettings::static_scene`]), the speed the models drive
+/// at and the safety filter's yaw-rate bound is taken at.
+pub fn guide_top_speed() -> f64 {
+    crate::mpc::MpcSettings::static_scene().v_ref_start
+}
+
+/// The guide's timing: `baseline` (the path timed with the baseline's speed profile) where it ends
+/// within `horizon_s`, else the path timed at the lowest cruise speed up to [`guide_top_speed`] that
+/// ends it within the horizon (at that speed where none does). The models' goal is inpainted at the
+/// horizon's end: a guide that ends later makes the samples jump there. Under serve's 300 ms budget
+/// (2026-12-24, docs/results-history.md) the held-out family's failures went from 121 and 116 of 549
+/// to 112, the development family's from 61 to 58 of 199.
+fn fit_to_horizon(path: &ReferencePath, baseline: rstp_proto::Trajectory, horizon_s: f64, dt: f64) -> rstp_proto::Trajectory {
+    let slow = SpeedProfile { dt, ..SpeedProfile::default() };
+    let top = guide_top_speed();
+    if baseline.duration() <= horizon_s || top <= slow.cruise_speed {
+        return baseline;
+    }
+    let timed = |v: f64| time_parametrize(path, &SpeedProfile { cruise_speed: v, ..slow }, 0.0);
+    let fastest = timed(top);
+    if fastest.duration() > horizon_s {
+        return fastest;
+    }
+    // The duration falls as the cruise speed rises: bisect to 1 cm/s.
+    let (mut lo, mut hi, mut best) = (slow.cruise_speed, top, fastest);
+    while hi - lo > 0.01 {
+        let mid = 0.5 * (lo + hi);
+        let t = timed(mid);
+        if t.duration() <= horizon_s {
+            (hi, best) = (mid, t);
+        } else {
+            lo = mid;
+        }
+    }
+    best
+}
+
 /// Why there is no guide.
 #[derive(Debug, thiserror::Error)]
 pub enum RouteError {
@@ -206,12 +246,15 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
     // first search that cannot find a way does not hold the time of a second one that did (the
     // results without a budget do not depend on the timing).
     let own = HybridAStarConfig::default().safety_margin;
-    let search = |margin: f64, go_on: &(dyn Fn() -> bool + Sync)| -> Result<rstp_proto::Trajectory, RouteError> {
+    let search = |margin: f64, go_on: &(dyn Fn() -> bool + Sync)| -> Result<(ReferencePath, rstp_proto::Trajectory), RouteError> {
         let left = time_left_s.map(|t| t - started.elapsed().as_secs_f64());
         let config = guide_config(settings, margin, left.map_or(0.0, |t| t.max(1e-3)));
         let planner = HybridAStarPlanner::with_walls(scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() })?;
         let out = planner.plan_while(&PlanQuery { start: *start, goal: scene.goal, t0: 0.0, attempt: 0 }, go_on);
-        out.trajectory.ok_or_else(|| RouteError::Failed(format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into()))))
+        match (out.path, out.trajectory) {
+            (Some(path), Some(traj)) => Ok((path, traj)),
+            _ => Err(RouteError::Failed(format!("at margin {margin} m: {}", out.failure.unwrap_or_else(|| "no trajectory".into())))),
+        }
     };
     let found = if settings.margin > own {
         use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -249,9 +292,10 @@ pub fn guide(scene: &Scene, start: &Pose, t0: f64, horizon: usize, dt: f64, sett
     } else {
         search(settings.margin, &|| true)
     };
-    let traj = found?;
+    let (path, baseline) = found?;
+    let traj = fit_to_horizon(&path, baseline, horizon_s, dt);
     let t_first = traj.points.first().map_or(0.0, |p| p.t);
-    tracing::debug!(duration_s = traj.duration(), horizon_s, within = traj.duration() <= horizon_s, "route guide found");
+    tracing::debug!(duration_s = traj.duration(), horizon_s, within = traj.duration() <= horizon_s + 1e-9, "route guide found");
     let poses: Vec<Pose> = (0..horizon).filter_map(|j| traj.sample(t_first + j as f64 * dt).map(|p| p.pose())).collect();
     if poses.len() != horizon {
         return Err(RouteError::Failed("the guide's trajectory could not be resampled".into()));
@@ -355,6 +399,40 @@ mod tests {
         let planner = HybridAStarPlanner::with_walls(&scene, &walls, config, SpeedProfile { dt, ..SpeedProfile::default() }).unwrap();
         let out = planner.plan_while(&PlanQuery { start, goal: scene.goal, t0: 0.0, attempt: 0 }, &|| true);
         assert!(out.trajectory.is_none(), "{:?}", out.stats);
+    }
+
+    /// A guide that the baseline's 0.8 m/s would end after the horizon is timed at the lowest cruise
+    /// speed up to the demonstrations' that ends it within the horizon; a short one keeps the
+    /// baseline's timing, and one too long for the top speed drives at it.
+    #[test]
+    fn a_guide_longer_than_the_horizon_is_timed_to_end_within_it() {
+        use crate::classical::reference_path::{Gear, PathPoint};
+        let straight = |length: f64| ReferencePath {
+            points: (0..=(length / 0.02).round() as usize).map(|i| PathPoint { x: i as f64 * 0.02, y: 0.0, yaw: 0.0, gear: Gear::Forward }).collect(),
+        };
+        let (horizon_s, dt) = (12.7, 0.1);
+        let slow = SpeedProfile { dt, ..SpeedProfile::default() };
+        let top = guide_top_speed();
+        assert!((top - 1.1).abs() < 1e-12, "{top}");
+        let speed = |t: &rstp_proto::Trajectory| t.points.iter().map(|p| p.v.abs()).fold(0.0, f64::max);
+        // 6 m: 8.3 s at 0.8 m/s, kept as it is.
+        let short = straight(6.0);
+        let base = time_parametrize(&short, &slow, 0.0);
+        assert_eq!(fit_to_horizon(&short, base.clone(), horizon_s, dt), base);
+        // 11 m: 14.55 s at 0.8 m/s, 11.1 s at 1.1 m/s; fitted, it ends within the horizon and
+        // not 0.1 s (one dt) before it.
+        let long = straight(11.0);
+        let base = time_parametrize(&long, &slow, 0.0);
+        assert!(base.duration() > horizon_s);
+        let fitted = fit_to_horizon(&long, base, horizon_s, dt);
+        assert!(fitted.duration() <= horizon_s && fitted.duration() > horizon_s - 0.2, "{}", fitted.duration());
+        assert!(speed(&fitted) > 0.8 && speed(&fitted) <= top + 1e-9, "{}", speed(&fitted));
+        let end = fitted.points.last().unwrap();
+        assert!((end.x - 11.0).abs() < 1e-9 && end.v == 0.0, "it still ends at the path's end, at rest");
+        // 16 m: over the horizon even at the top speed, driven at it.
+        let longer = straight(16.0);
+        let fitted = fit_to_horizon(&longer, time_parametrize(&longer, &slow, 0.0), horizon_s, dt);
+        assert!((speed(&fitted) - top).abs() < 1e-9 && fitted.duration() > horizon_s, "{} {}", speed(&fitted), fitted.duration());
     }
 
     #[test]
