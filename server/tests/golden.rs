@@ -16,6 +16,11 @@
 //! `RSTP_GOLDEN=full cargo test --release -p rstp-server --test golden` (about 13 minutes on two
 //! cores). Rewrite the fixture (only when a change of behaviour is intended, and say so in the
 //! commit): `RSTP_GOLDEN=write cargo test --release -p rstp-server --test golden`.
+//!
+//! ONNX Runtime's kernels differ between CPUs in the last bits of a float, and a few plans with
+//! them. The folder holds one fixture per kind of machine (`plans.jsonl`, `plans.<machine>.jsonl`:
+//! `RSTP_GOLDEN=write RSTP_GOLDEN_FIXTURE=plans.<machine>.jsonl`), and the plans must be one of
+//! them record for record; `RSTP_GOLDEN_OUT=FILE` writes the records planned, to compare builds.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -31,8 +36,20 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden/plans.jsonl")
+/// The golden folder: one fixture per machine whose arithmetic gives other plans.
+fn golden_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden")
+}
+
+/// The fixtures: `plans.jsonl` and every `plans.*.jsonl`, by name.
+fn fixtures() -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(golden_dir())
+        .expect("the golden folder")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("plans") && n.ends_with(".jsonl")))
+        .collect();
+    out.sort();
+    out
 }
 
 /// The stage variants: every stage on, then each one off.
@@ -157,29 +174,47 @@ fn plan_all(quick: bool) -> Vec<String> {
 fn the_planner_gives_the_golden_plans_with_every_stage_at_its_default_and_each_switched() {
     let mode = std::env::var("RSTP_GOLDEN").unwrap_or_default();
     let lines = plan_all(mode.is_empty());
+    // RSTP_GOLDEN_OUT=FILE: the records planned, for a comparison between builds or machines.
+    if let Ok(out) = std::env::var("RSTP_GOLDEN_OUT") {
+        std::fs::write(&out, lines.join("\n") + "\n").unwrap();
+    }
     if mode == "write" {
-        let path = fixture();
-        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        // RSTP_GOLDEN_FIXTURE: the file's name in the golden folder (plans.jsonl by default).
+        let name = std::env::var("RSTP_GOLDEN_FIXTURE").unwrap_or_else(|_| "plans.jsonl".into());
+        let path = golden_dir().join(name);
+        std::fs::create_dir_all(golden_dir()).unwrap();
         std::fs::write(&path, lines.join("\n") + "\n").unwrap();
         eprintln!("wrote {} golden plans to {}", lines.len(), path.display());
         return;
     }
-    let text = std::fs::read_to_string(fixture()).expect("the golden fixture (see the module docs to write it)");
-    // The fixture's records of the cases planned.
-    let expected: Vec<&str> = text
-        .lines()
-        .filter(|l| {
-            let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
-            let (scene, start, variant) = (v["scene"].as_str().unwrap_or_default(), v["start"].as_u64().unwrap_or(u64::MAX), v["variant"].as_str().unwrap_or_default());
-            mode == "full" || in_quick(scene, start, variant)
-        })
-        .collect();
-    assert_eq!(lines.len(), expected.len(), "number of golden cases");
-    let differ: Vec<String> = lines
-        .iter()
-        .zip(&expected)
-        .filter(|(a, b)| a.as_str() != **b)
-        .map(|(a, b)| format!("expected {b}\n     got {a}"))
-        .collect();
-    assert!(differ.is_empty(), "{} of {} plans differ from the golden ones:\n{}", differ.len(), lines.len(), differ.iter().take(5).cloned().collect::<Vec<_>>().join("\n"));
+    // The plans must be one fixture's, record for record: the one this machine's arithmetic gives
+    // (ONNX Runtime's kernels differ between CPUs in the last bits, and so do some plans).
+    let mut best: Option<(PathBuf, Vec<String>)> = None;
+    for path in fixtures() {
+        let text = std::fs::read_to_string(&path).unwrap();
+        // The fixture's records of the cases planned.
+        let expected: Vec<&str> = text
+            .lines()
+            .filter(|l| {
+                let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
+                let (scene, start, variant) = (v["scene"].as_str().unwrap_or_default(), v["start"].as_u64().unwrap_or(u64::MAX), v["variant"].as_str().unwrap_or_default());
+                mode == "full" || in_quick(scene, start, variant)
+            })
+            .collect();
+        let mut differ: Vec<String> =
+            lines.iter().zip(&expected).filter(|(a, b)| a.as_str() != **b).map(|(a, b)| format!("expected {b}\n     got {a}")).collect();
+        if lines.len() != expected.len() {
+            differ.push(format!("{} golden cases planned, {} in the fixture", lines.len(), expected.len()));
+        }
+        if differ.is_empty() {
+            eprintln!("the plans are those of {}", path.display());
+            return;
+        }
+        if best.as_ref().is_none_or(|(_, d)| differ.len() < d.len()) {
+            best = Some((path, differ));
+        }
+    }
+    let (path, differ) = best.expect("a golden fixture (see the module docs to write it)");
+    let path = path.display();
+    panic!("no fixture holds these plans; {} of {} differ from the nearest, {path}:\n{}", differ.len(), lines.len(), differ.iter().take(5).cloned().collect::<Vec<_>>().join("\n"));
 }

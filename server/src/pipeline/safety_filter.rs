@@ -133,6 +133,19 @@ pub const RSTP_TRACKING_NOISE: f64 = 0.02;
 /// none in the 54 development starts, for 1 more refused start in each; `eval --noisy-runs N`).
 pub const RSTP_TRACKING_NOISY_RUNS: usize = 8;
 
+/// A noisy run of the tracking check that comes closer than this to an obstacle (m; twice the
+/// evaluation's noise) makes the check drive [`CLOSE_RUNS_FACTOR`] times its noisy runs in all.
+/// The runs split where a plan passes close: of a plan whose 8 runs kept 0.023-0.033 m from the
+/// wall, 41 of 200 runs hit it (a three-point turn by the wall, heldout_039, 2026-12-24); 8 runs
+/// miss such a share one time in six, 32 one time in 1,300. Under serve's 300 ms budget, every start
+/// of both scene families (2026-12-24, docs/results-history.md): tracked collisions 2 -> 0 of 549
+/// held-out starts and 1 -> 0 of 199 development starts, for 112-114 -> 123 and 58 -> 68 failures
+/// (the runs driven as many at a time as there are threads; one at a time, 129 and 72).
+pub const CLOSE_RUN_M: f64 = 0.04;
+
+/// See [`CLOSE_RUN_M`].
+pub const CLOSE_RUNS_FACTOR: usize = 4;
+
 /// The most noisy runs a tracking check may ask for.
 pub const MAX_TRACKING_NOISY_RUNS: usize = 16;
 
@@ -888,7 +901,9 @@ pub fn tracking_check(scene: &Scene, t0: f64, poses: &[Pose], dt: f64, margin: f
 
 /// What the tracking check asks of a candidate ([`SafetyFilterSettings::tracking`]): the clean run
 /// keeps `margin` and ends on the goal ([`tracking_check`]), then `noisy_runs` more runs with
-/// localization noise `noise` (seeds [`TRACKING_NOISE_SEED_BASE`] + 1 ..= runs) must each be free of collisions. Asking the noisy
+/// localization noise `noise` (seeds [`TRACKING_NOISE_SEED_BASE`] + 1 ..= runs, and on to
+/// [`CLOSE_RUNS_FACTOR`] times as many where one of them comes closer than [`CLOSE_RUN_M`]) must
+/// each be free of collisions. Asking the noisy
 /// runs for the margin too refused 7 more of 54 starts of the development family for 3 fewer
 /// collisions (2026-12-23).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -967,16 +982,33 @@ impl TrackingCheck {
             ));
         }
         if noise > 0.0 {
-            for run in 1..=runs as u64 {
+            // Where a run comes close, the runs go on: close passes are where the car's runs split
+            // (a cusp taken a little late), and the runs that collide may be a few in ten.
+            // The runs are driven as many at a time as there are threads (the verdict, the first
+            // vetoed run's, does not depend on how many).
+            use rayon::prelude::*;
+            let drive = |run: u64| {
                 let seed = TRACKING_NOISE_SEED_BASE.wrapping_add(run);
                 let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::sim::NoiseConfig { sigma_xy: noise, sigma_yaw: noise }, seed, ..opts.sim };
-                let noisy = TrackOptions { sim, ..opts };
-                let rn = run_tracking(&shifted, &traj, &noisy).map_err(|e| format!("the car cannot track it: {e}"))?;
-                if let Some(c) = rn.collision {
-                    return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
-                }
-                if let Some(why) = too_close(rn.min_clearance_m).filter(|_| self.noisy_margin) {
-                    return Err(format!("tracked by the car's pure pursuit under {noise} localization noise (run {run}) {why}"));
+                run_tracking(&shifted, &traj, &TrackOptions { sim, ..opts })
+            };
+            let at_once = rayon::current_num_threads().max(1) as u64;
+            let mut all = runs as u64;
+            let mut done = 0u64;
+            while done < all {
+                let next = (done + 1..=all.min(done + at_once)).collect::<Vec<u64>>();
+                done += next.len() as u64;
+                for (run, rn) in next.par_iter().map(|&run| (run, drive(run))).collect::<Vec<_>>() {
+                    let rn = rn.map_err(|e| format!("the car cannot track it: {e}"))?;
+                    if let Some(c) = rn.collision {
+                        return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
+                    }
+                    if let Some(why) = too_close(rn.min_clearance_m).filter(|_| self.noisy_margin) {
+                        return Err(format!("tracked by the car's pure pursuit under {noise} localization noise (run {run}) {why}"));
+                    }
+                    if rn.min_clearance_m < CLOSE_RUN_M {
+                        all = (runs * CLOSE_RUNS_FACTOR) as u64;
+                    }
                 }
             }
         }
@@ -1688,6 +1720,38 @@ mod tests {
         let only_colliding = vec![batch[1].clone()];
         let v = evaluate_batch(&only_colliding, 0.0, &obs, &car(), &s);
         assert!(v.reason.unwrap_or_default().starts_with("least-cost candidate 0 collides"));
+    }
+
+    /// A plan of the held-out family (a three-point turn by the wall, 0.052 m from it) whose first 8
+    /// noisy runs keep 0.02-0.04 m from the wall while about one run in five hits it: the close
+    /// runs make the check drive on, and it finds a collision.
+    #[test]
+    fn a_plan_whose_noisy_runs_come_close_is_driven_until_its_collisions_show() {
+        use rstp_onboard::track::run_tracking;
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join("tests/fixtures/tracking/heldout_039_turn_by_the_wall.json")).unwrap()).unwrap();
+        let scene = Scene::load(&root.join("..").join(fixture["scene"].as_str().unwrap())).unwrap();
+        let dt = fixture["dt"].as_f64().unwrap();
+        let poses: Vec<Pose> = fixture["poses"].as_array().unwrap().iter().map(|p| Pose::new(p[0].as_f64().unwrap(), p[1].as_f64().unwrap(), p[2].as_f64().unwrap())).collect();
+        let traj = to_trajectory(&poses, dt).unwrap();
+        let opts = check_run_options(RSTP_TRACKING_MARGIN + 0.05);
+        let run = |seed: u64| {
+            let sim = rstp_onboard::sim::SimConfig { noise: rstp_onboard::NoiseConfig { sigma_xy: RSTP_TRACKING_NOISE, sigma_yaw: RSTP_TRACKING_NOISE }, seed, ..opts.sim };
+            run_tracking(&scene, &traj, &rstp_onboard::track::TrackOptions { sim, ..opts }).unwrap()
+        };
+        // The first RSTP_TRACKING_NOISY_RUNS runs: free of collisions, some closer than CLOSE_RUN_M.
+        let first: Vec<_> = (1..=RSTP_TRACKING_NOISY_RUNS as u64).map(|k| run(TRACKING_NOISE_SEED_BASE + k)).collect();
+        assert!(first.iter().all(|r| r.collision.is_none()), "{:?}", first.iter().map(|r| r.min_clearance_m).collect::<Vec<_>>());
+        assert!(first.iter().any(|r| r.min_clearance_m < CLOSE_RUN_M));
+        // Many runs: a share of them collide.
+        let hits = (0..100u64).filter(|&k| run(k).collision.is_some()).count();
+        assert!((5..=50).contains(&hits), "{hits} of 100");
+        // The clean run keeps the margin; the check drives on and vetoes it.
+        let check = SafetyFilterSettings::rstp(&scene.vehicle).tracking().unwrap();
+        assert_eq!(check.noisy_runs, RSTP_TRACKING_NOISY_RUNS);
+        assert!(TrackingCheck::clean(RSTP_TRACKING_MARGIN).run(&scene, 0.0, &poses, dt).is_ok());
+        let e = check.run(&scene, 0.0, &poses, dt).unwrap_err();
+        assert!(e.contains("localization noise") && e.contains("collides"), "{e}");
     }
 
     #[test]
