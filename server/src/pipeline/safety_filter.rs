@@ -996,9 +996,9 @@ impl TrackingCheck {
             let mut all = runs as u64;
             let mut done = 0u64;
             while done < all {
-                let next = (done + 1..=all.min(done + at_once)).collect::<Vec<u64>>();
-                done += next.len() as u64;
-                for (run, rn) in next.par_iter().map(|&run| (run, drive(run))).collect::<Vec<_>>() {
+                let first = done + 1;
+                done = all.min(done + at_once);
+                for (run, rn) in (first..=done).into_par_iter().map(|run| (run, drive(run))).collect::<Vec<_>>() {
                     let rn = rn.map_err(|e| format!("the car cannot track it: {e}"))?;
                     if let Some(c) = rn.collision {
                         return Err(format!("the car's pure pursuit under {noise} localization noise (run {run}) collides at t = {:.2} s at ({:.2}, {:.2})", c.t, c.x, c.y));
